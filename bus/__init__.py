@@ -1,0 +1,1 @@
+"""CAN protocol (DBC), bus helpers, vcan and latency tools."""

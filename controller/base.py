@@ -1,0 +1,101 @@
+"""What every tracking controller shares: the delay D, the command history, the last
+guard on each command, and the counters. Subclasses supply `_compute`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .error_model import split_delay, tracking_error
+from .limits import CommandLimits, guard_command
+from .params import Params
+from .predictor import CommandHistory
+from .trajectory import Trajectory
+
+
+@dataclass
+class StepResult:
+    """One control step: the command sent and what led to it."""
+
+    v: float
+    w: float
+    error: np.ndarray            # e(k) at the measurement instant (Eq. 12)
+    ref_pose: np.ndarray         # reference (x_r, y_r, theta_r) at the measurement instant
+    status: str = "ok"           # "solved", OSQP's status on a fallback, or "ok" for closed-form laws
+    fallback: str = ""           # "", "plan" or "feedforward"
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    step_time_s: float = 0.0
+    guarded: bool = False        # the last guard changed the command
+    extra: dict = field(default_factory=dict)
+
+
+class TrackingController(ABC):
+    """Common life of a controller: set_delay, step, reset. Commands are always within limits."""
+
+    mode: str = "base"
+    uses_prediction: bool = True
+
+    def __init__(self, params: Params, trajectory: Trajectory) -> None:
+        self.params = params
+        self.trajectory = trajectory
+        self.limits = CommandLimits.from_params(params)
+        self.ts = params.rhc.sample_time_s
+        self.history = CommandHistory()
+        self.prev_command = np.zeros(2)
+        self.steps = 0
+        self.solver_failures = 0
+        self.guard_activations = 0
+        self.set_delay(params.rhc.delay_s)
+
+    def set_delay(self, delay: float) -> None:
+        """Set D (seconds); d and gamma follow from D = (d-1) Ts + gamma (Section 4.2)."""
+        if not (math.isfinite(delay) and delay >= 0):
+            raise ValueError(f"delay must be a finite number >= 0, got {delay!r}")
+        self.delay = float(delay)
+        self.d, self.gamma = split_delay(self.delay, self.ts)
+
+    def reset(self) -> None:
+        """Forget the past commands: the robot is taken to be at rest."""
+        self.history.clear()
+        self.prev_command[:] = 0.0
+
+    def step(self, t: float, pose: tuple[float, float, float]) -> StepResult:
+        """Compute, guard and record the command to send at time t for the measured pose."""
+        start = time.perf_counter()
+        result = self._compute(t, pose)
+        v, w, changed = guard_command(result.v, result.w, self.prev_command[0], self.prev_command[1],
+                                      self.ts, self.limits)
+        result.v, result.w, result.guarded = v, w, changed
+        self.guard_activations += changed
+        self.prev_command[0], self.prev_command[1] = v, w
+        self.history.record(t, v, w)
+        self.steps += 1
+        result.step_time_s = time.perf_counter() - start
+        return result
+
+    def predicted_pose(self, t: float, pose: tuple[float, float, float]) -> tuple[float, tuple[float, float, float]]:
+        """(t + D, pose at t + D) through the inputs in flight, or (t, pose) without prediction."""
+        if not self.uses_prediction or self.delay == 0.0:
+            return t, tuple(pose)
+        return t + self.delay, self.history.predict(t, pose, self.delay)
+
+    def measured_error(self, t: float, pose) -> tuple[np.ndarray, np.ndarray]:
+        """(e(k), reference pose) at the measurement instant t (Eq. 12)."""
+        ref = self.trajectory.sample(t)
+        ref_pose = np.array([ref.x[0], ref.y[0], ref.theta[0]])
+        return tracking_error(np.asarray(pose, dtype=float), ref_pose), ref_pose
+
+    @abstractmethod
+    def _compute(self, t: float, pose: tuple[float, float, float]) -> StepResult:
+        """The unguarded command for time t."""
+
+    def counters(self) -> dict[str, int]:
+        """Counters for summaries and telemetry."""
+        return {"steps": self.steps, "solver_failures": self.solver_failures,
+                "guard_activations": self.guard_activations}

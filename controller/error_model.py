@@ -1,0 +1,126 @@
+"""Tracking-error model: Eq. 12 (error in the robot frame), Eq. 22 (its linearisation)
+and the exact discretisation with a fractional input delay (Eqs. 24-29, as corrected
+in paper-notes).
+
+With x = w_r t the matrix exponential of A_c (Eq. 22) is, in closed form,
+
+    exp(A_c t) = [[ cos x,  sin x, v_r t * x f2(x) ],
+                  [-sin x,  cos x, v_r t f1(x)     ],
+                  [   0,      0,        1          ]]
+
+with f1 = sin x / x, f2 = (1 - cos x) / x^2, f3 = (x - sin x) / x^3, which are
+evaluated by their Taylor series near x = 0 (the safe branch as w_r -> 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+SERIES_BELOW = 1e-2  # |x| below which f1, f2, f3 use their Taylor series (error < 1e-17)
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap an angle (or array of angles) to [-pi, pi)."""
+    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+
+
+def tracking_error(pose: np.ndarray, ref_pose: np.ndarray) -> np.ndarray:
+    """Error state e = Rot(theta) (q_r - q) in the robot frame, heading wrapped (Eq. 12)."""
+    x, y, theta = pose
+    dx, dy = ref_pose[0] - x, ref_pose[1] - y
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(ref_pose[2] - theta))])
+
+
+def continuous_model(v_r: float, w_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """A_c and B_c of the linearised error model (Eq. 22)."""
+    a_c = np.array([[0.0, w_r, 0.0], [-w_r, 0.0, v_r], [0.0, 0.0, 0.0]])
+    b_c = np.array([[-1.0, 0.0], [0.0, 0.0], [0.0, -1.0]])
+    return a_c, b_c
+
+
+def _f123(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f1 = sin x / x, f2 = (1 - cos x)/x^2, f3 = (x - sin x)/x^3, safe at x = 0."""
+    x = np.asarray(x, dtype=float)
+    small = np.abs(x) < SERIES_BELOW
+    any_small = bool(small.any())
+    xs = np.where(small, 1.0, x) if any_small else x  # avoid 0/0 where the series is used
+    sin_x = np.sin(xs)
+    f1 = sin_x / xs
+    f2 = (1 - np.cos(xs)) / (xs * xs)
+    f3 = (xs - sin_x) / (xs * xs * xs)
+    if any_small:
+        x2 = x[small] ** 2
+        f1[small] = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
+        f2[small] = 0.5 - x2 / 24 * (1 - x2 / 30 * (1 - x2 / 56))
+        f3[small] = 1 / 6 - x2 / 120 * (1 - x2 / 42 * (1 - x2 / 72))
+    return f1, f2, f3
+
+
+def transition(v_r: np.ndarray, w_r: np.ndarray, t: float, out: np.ndarray | None = None) -> np.ndarray:
+    """exp(A_c t) for each (v_r, w_r) pair: shape (n, 3, 3) (Eq. 27 with t = Ts)."""
+    v_r, w_r = np.atleast_1d(v_r), np.atleast_1d(w_r)
+    x = w_r * t
+    f1, f2, _ = _f123(x)
+    c, s = np.cos(x), np.sin(x)
+    phi = np.zeros((v_r.size, 3, 3)) if out is None else out
+    phi[:, 0, 0] = c
+    phi[:, 0, 1] = s
+    phi[:, 0, 2] = v_r * t * x * f2
+    phi[:, 1, 0] = -s
+    phi[:, 1, 1] = c
+    phi[:, 1, 2] = v_r * t * f1
+    phi[:, 2, 0] = 0.0
+    phi[:, 2, 1] = 0.0
+    phi[:, 2, 2] = 1.0
+    return phi
+
+
+def input_integral(v_r: np.ndarray, w_r: np.ndarray, tau: float, out: np.ndarray | None = None) -> np.ndarray:
+    """integral_0^tau exp(A_c s) ds B_c for each (v_r, w_r): shape (n, 3, 2) (Eqs. 28-29, corrected)."""
+    v_r, w_r = np.atleast_1d(v_r), np.atleast_1d(w_r)
+    x = w_r * tau
+    f1, f2, f3 = _f123(x)
+    gam = np.zeros((v_r.size, 3, 2)) if out is None else out
+    gam[:, 0, 0] = -tau * f1
+    gam[:, 0, 1] = -v_r * w_r * tau**3 * f3
+    gam[:, 1, 0] = w_r * tau * tau * f2
+    gam[:, 1, 1] = -v_r * tau * tau * f2
+    gam[:, 2, 0] = 0.0
+    gam[:, 2, 1] = -tau
+    return gam
+
+
+def discretise(
+    v_r: np.ndarray, w_r: np.ndarray, ts: float, gamma: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact discretisation with fractional delay (paper-notes correction of Eqs. 26-29).
+
+    e(k+1) = Phi e(k) + Gamma1 u(k-d) + Gamma0 u(k-d+1), where u(k-d) acts for the first
+    gamma seconds of the interval and u(k-d+1) for the remaining Ts - gamma:
+
+        Phi    = exp(A_c Ts)
+        Gamma0 = integral_0^(Ts-gamma) exp(A_c s) ds B_c
+        Gamma1 = exp(A_c (Ts-gamma)) integral_0^gamma exp(A_c s) ds B_c
+
+    Returns (Phi, Gamma1, Gamma0) with shapes (n,3,3), (n,3,2), (n,3,2).
+    """
+    if not 0.0 <= gamma <= ts:
+        raise ValueError(f"gamma must be in [0, Ts], got {gamma}")
+    phi = transition(v_r, w_r, ts)
+    gamma0 = input_integral(v_r, w_r, ts - gamma)
+    gamma1 = transition(v_r, w_r, ts - gamma) @ input_integral(v_r, w_r, gamma)
+    return phi, gamma1, gamma0
+
+
+def split_delay(delay: float, ts: float) -> tuple[int, float]:
+    """Split D into d and gamma with D = (d-1) Ts + gamma, 0 <= gamma < Ts (Section 4.2)."""
+    if delay < 0:
+        raise ValueError(f"delay must be >= 0, got {delay}")
+    whole = math.floor(delay / ts + 1e-9)
+    gamma = max(delay - whole * ts, 0.0)
+    if gamma < 1e-12:
+        gamma = 0.0
+    return whole + 1, gamma

@@ -1,0 +1,95 @@
+"""Command limits: the curvature-preserving saturation of Eqs. 52-53, the wheel-speed
+polytope of Eq. 51, and the acceleration limit between steps. `guard_command` is the
+last line of defence: whatever comes in, what comes out is finite and within limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .params import Params
+
+LIMIT_TOL = 1e-9  # relative slack when checking a command against a limit (float rounding)
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """The limits every command must satisfy, in (v, w) terms."""
+
+    v_max: float
+    w_max: float
+    wheel_speed_max: float
+    accel_max: float
+    ang_accel_max: float
+    track_width: float
+    wheel_radius: float
+
+    @classmethod
+    def from_params(cls, params: Params) -> CommandLimits:
+        """Collect the limits from the parameter sections."""
+        lim, rob = params.limits, params.robot
+        return cls(lim.v_max, lim.w_max, lim.wheel_speed_max, lim.accel_max, lim.ang_accel_max,
+                   rob.track_width_m, rob.wheel_radius_m)
+
+    @property
+    def wheel_v_max(self) -> float:
+        """Largest |v +- w L/2| allowed by the wheel limit: r w~max (Eq. 51)."""
+        return self.wheel_radius * self.wheel_speed_max
+
+
+def saturate(v: float, w: float, limits: CommandLimits) -> tuple[float, float]:
+    """Curvature-preserving saturation (Eqs. 52-53), with the wheel limits of Eq. 51 in sigma.
+
+    sigma = max(|v|/v_max, |w|/w_max, |v +- w L/2| / (r w~max), 1); (v, w) / sigma keeps w/v.
+    """
+    half = 0.5 * limits.track_width * w
+    sigma = max(abs(v) / limits.v_max, abs(w) / limits.w_max,
+                (abs(v) + abs(half)) / limits.wheel_v_max, 1.0)
+    return v / sigma, w / sigma
+
+
+def limit_acceleration(v: float, w: float, prev_v: float, prev_w: float, ts: float,
+                       limits: CommandLimits) -> tuple[float, float]:
+    """Move from the previous command towards (v, w) no faster than the acceleration limits.
+
+    The result lies on the segment from the previous command to (v, w); when both ends are
+    within the (convex) velocity limits, so is the result.
+    """
+    dv, dw = v - prev_v, w - prev_w
+    scale = 1.0
+    if abs(dv) > limits.accel_max * ts:
+        scale = min(scale, limits.accel_max * ts / abs(dv))
+    if abs(dw) > limits.ang_accel_max * ts:
+        scale = min(scale, limits.ang_accel_max * ts / abs(dw))
+    return prev_v + scale * dv, prev_w + scale * dw
+
+
+def guard_command(v: float, w: float, prev_v: float, prev_w: float, ts: float,
+                  limits: CommandLimits) -> tuple[float, float, bool]:
+    """Last guard: finite, saturated (Eqs. 52-53), acceleration-limited. Returns (v, w, changed)."""
+    if not (math.isfinite(v) and math.isfinite(w)):
+        v, w = prev_v, prev_w
+    sat_v, sat_w = saturate(v, w, limits)
+    out_v, out_w = limit_acceleration(sat_v, sat_w, prev_v, prev_w, ts, limits)
+    changed = bool(abs(out_v - v) > 1e-12 or abs(out_w - w) > 1e-12)
+    return float(out_v), float(out_w), changed
+
+
+def violations(v: float, w: float, prev_v: float, prev_w: float, ts: float, limits: CommandLimits) -> list[str]:
+    """Names of the limits that (v, w) breaks, given the previous command (empty if none)."""
+    broken = []
+    slack = 1 + LIMIT_TOL
+    if not (math.isfinite(v) and math.isfinite(w)):
+        return ["nan"]
+    if abs(v) > limits.v_max * slack:
+        broken.append("v_max")
+    if abs(w) > limits.w_max * slack:
+        broken.append("w_max")
+    if abs(v) + 0.5 * limits.track_width * abs(w) > limits.wheel_v_max * slack:
+        broken.append("wheel_speed_max")
+    if abs(v - prev_v) > limits.accel_max * ts * slack + 1e-12:
+        broken.append("accel_max")
+    if abs(w - prev_w) > limits.ang_accel_max * ts * slack + 1e-12:
+        broken.append("ang_accel_max")
+    return broken

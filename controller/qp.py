@@ -1,0 +1,219 @@
+"""The tracking QP of Eq. 39 in sparse (state and input) form, solved by OSQP.
+
+Decision vector z = [x_1 .. x_h, u_0 .. u_{nu-1}], where x_j is the predicted error
+e(k+j) and u_i an error input u_e. The cost is Eq. 39,
+
+    sum_j (x_j - A_r^j e0)' Q (x_j - A_r^j e0) + sum_i u_i' R u_i,
+
+and the LTV prediction of Eq. 30 becomes equality rows. Two layouts:
+
+* single input (nu = h): x_{j+1} = Phi_j x_j + Gamma_j u_j, the delay-free model used by
+  the `predictor` and `none` modes;
+* two inputs (nu = h + 1): x_{j+1} = Phi_j x_j + Gamma1_j u_j + Gamma0_j u_{j+1}, the
+  fractional-delay model of Eq. 26 that the literal `paper` mode optimises (Eq. 31).
+
+Inequality rows hold the velocity box, the wheel-speed polytope of Eq. 51 and the
+acceleration limits. Their matrix never changes; only bounds do. The dynamics rows
+change every step (LTV), always in the same sparsity pattern, with explicit zeros, so
+OSQP is set up once and then only updated (q, l, u, Ax) and warm-started.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .limits import CommandLimits
+from .params import OsqpParams
+
+N_STATE, N_INPUT = 3, 2
+ROWS_PER_INPUT = 6  # v box, w box, right wheel, left wheel, dv, dw
+
+
+@dataclass
+class QpSolution:
+    """What one solve returned: the error inputs, the status and OSQP's own figures."""
+
+    inputs: np.ndarray  # (nu, 2) error inputs u_e; valid only if solved
+    solved: bool
+    status: str
+    iterations: int
+    solve_time_s: float
+
+
+class TrackingQp:
+    """Set up once, update values in place, solve: the OSQP life cycle for Eq. 39."""
+
+    def __init__(self, horizon: int, two_input: bool, q_diag, r_diag, a_r_diag,
+                 limits: CommandLimits, ts: float, settings: OsqpParams) -> None:
+        self.h = horizon
+        self.two_input = two_input
+        self.nu = horizon + 1 if two_input else horizon
+        self.nx = N_STATE * horizon
+        self.nz = self.nx + N_INPUT * self.nu
+        self.limits = limits
+        self.ts = ts
+        self.settings = settings
+        self._q_diag = np.asarray(q_diag, dtype=float)
+        self._r_diag = np.asarray(r_diag, dtype=float)
+        powers = np.asarray(a_r_diag, dtype=float)[None, :] ** np.arange(1, horizon + 1)[:, None]
+        self._q_target = -2.0 * self._q_diag[None, :] * powers  # (h, 3): q_x = this * e0
+        self._build_pattern()
+        self._q = np.zeros(self.nz)
+        self._lower = np.zeros(self.n_rows)
+        self._upper = np.zeros(self.n_rows)
+        self._solver: osqp.OSQP | None = None
+
+    # ----- pattern -------------------------------------------------------------
+    def _x(self, j: int) -> int:
+        """Column of the first entry of x_j, j = 1..h."""
+        return N_STATE * (j - 1)
+
+    def _u(self, i: int) -> int:
+        """Column of the first entry of u_i, i = 0..nu-1."""
+        return self.nx + N_INPUT * i
+
+    def _build_pattern(self) -> None:
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+
+        def add(r: int, c: int, v: float) -> None:
+            rows.append(r)
+            cols.append(c)
+            vals.append(v)
+
+        h = self.h
+        # dynamics: Phi_j x_j + G u - x_{j+1} = rhs_j (rhs_0 = -Phi_0 e0)
+        for j in range(h):
+            for a in range(N_STATE):
+                add(N_STATE * j + a, self._x(j + 1) + a, -1.0)
+        self._phi_slot = len(vals)
+        for j in range(1, h):
+            for a in range(N_STATE):
+                for b in range(N_STATE):
+                    add(N_STATE * j + a, self._x(j) + b, 0.0)
+        self._gamma_slot = len(vals)
+        offsets = (0, 1) if self.two_input else (0,)
+        for offset in offsets:
+            for j in range(h):
+                for a in range(N_STATE):
+                    for b in range(N_INPUT):
+                        add(N_STATE * j + a, self._u(j + offset) + b, 0.0)
+        self._gamma_end = len(vals)
+        # inequality rows, one block of ROWS_PER_INPUT per input
+        half_track = 0.5 * self.limits.track_width
+        base = self.nx
+        for i in range(self.nu):
+            r0 = base + ROWS_PER_INPUT * i
+            cu = self._u(i)
+            add(r0, cu, 1.0)
+            add(r0 + 1, cu + 1, 1.0)
+            add(r0 + 2, cu, 1.0)
+            add(r0 + 2, cu + 1, half_track)
+            add(r0 + 3, cu, 1.0)
+            add(r0 + 3, cu + 1, -half_track)
+            add(r0 + 4, cu, 1.0)
+            add(r0 + 5, cu + 1, 1.0)
+            if i > 0:
+                add(r0 + 4, self._u(i - 1), -1.0)
+                add(r0 + 5, self._u(i - 1) + 1, -1.0)
+        self._fix_row = base + ROWS_PER_INPUT * self.nu
+        if self.two_input:  # rows pinning u_0 to the input already chosen (Eq. 44)
+            add(self._fix_row, self._u(0), 1.0)
+            add(self._fix_row + 1, self._u(0) + 1, 1.0)
+        self.n_rows = self._fix_row + (2 if self.two_input else 0)
+        ids = np.arange(1, len(vals) + 1, dtype=float)
+        pattern = sp.csc_matrix((ids, (rows, cols)), shape=(self.n_rows, self.nz))
+        self._csc_from_coo = pattern.data.astype(np.int64) - 1  # csc position -> coo entry
+        self._a_coo = np.array(vals)
+        self._a_csc = self._a_coo[self._csc_from_coo]
+        self._a_indices, self._a_indptr = pattern.indices.copy(), pattern.indptr.copy()
+        diag = np.concatenate([np.tile(2.0 * self._q_diag, h), np.tile(2.0 * self._r_diag, self.nu)])
+        self._p = sp.diags(diag, format="csc")
+
+    # ----- per-step update ------------------------------------------------------
+    def update(self, e0: np.ndarray, phi: np.ndarray, gamma_a: np.ndarray, gamma_b: np.ndarray | None,
+               feedforward: np.ndarray, prev_command: np.ndarray, pinned: np.ndarray | None) -> None:
+        """Write this step's values into the fixed pattern.
+
+        e0: (3,) initial error; phi: (h,3,3) Phi_j; gamma_a: (h,3,2) input matrix of u_j
+        (Gamma_j, or Gamma1_j in the two-input layout); gamma_b: (h,3,2) Gamma0_j of u_{j+1}
+        (two-input only); feedforward: (nu,2) the reference inputs that u_e is added to;
+        prev_command: (2,) last sent (v, w); pinned: (2,) u_e of u_0 in the two-input
+        layout, or None to leave u_0 free.
+        """
+        h, lim, ts = self.h, self.limits, self.ts
+        a = self._a_coo
+        a[self._phi_slot:self._gamma_slot] = phi[1:].reshape(-1)
+        gamma_block = N_STATE * N_INPUT * h
+        a[self._gamma_slot:self._gamma_slot + gamma_block] = gamma_a.reshape(-1)
+        if self.two_input:
+            a[self._gamma_slot + gamma_block:self._gamma_end] = gamma_b.reshape(-1)
+        np.take(a, self._csc_from_coo, out=self._a_csc)
+        np.multiply(self._q_target, e0[None, :], out=self._q[:self.nx].reshape(h, N_STATE))
+        rhs = -(phi[0] @ e0)
+        self._lower[:N_STATE] = rhs
+        self._upper[:N_STATE] = rhs
+        self._lower[N_STATE:self.nx] = 0.0
+        self._upper[N_STATE:self.nx] = 0.0
+        ffv, ffw = feedforward[:, 0], feedforward[:, 1]
+        lo = self._lower[self.nx:self._fix_row].reshape(self.nu, ROWS_PER_INPUT)
+        hi = self._upper[self.nx:self._fix_row].reshape(self.nu, ROWS_PER_INPUT)
+        half = 0.5 * lim.track_width
+        wheel = lim.wheel_v_max
+        lo[:, 0] = -lim.v_max - ffv
+        hi[:, 0] = lim.v_max - ffv
+        lo[:, 1] = -lim.w_max - ffw
+        hi[:, 1] = lim.w_max - ffw
+        lo[:, 2] = -wheel - (ffv + half * ffw)
+        hi[:, 2] = wheel - (ffv + half * ffw)
+        lo[:, 3] = -wheel - (ffv - half * ffw)
+        hi[:, 3] = wheel - (ffv - half * ffw)
+        dv, dw = lim.accel_max * ts, lim.ang_accel_max * ts
+        lo[0, 4] = prev_command[0] - dv - ffv[0]
+        hi[0, 4] = prev_command[0] + dv - ffv[0]
+        lo[0, 5] = prev_command[1] - dw - ffw[0]
+        hi[0, 5] = prev_command[1] + dw - ffw[0]
+        lo[1:, 4] = -dv - np.diff(ffv)
+        hi[1:, 4] = dv - np.diff(ffv)
+        lo[1:, 5] = -dw - np.diff(ffw)
+        hi[1:, 5] = dw - np.diff(ffw)
+        if self.two_input:
+            if pinned is None:
+                self._lower[self._fix_row:] = -np.inf
+                self._upper[self._fix_row:] = np.inf
+            else:
+                self._lower[self._fix_row:] = pinned
+                self._upper[self._fix_row:] = pinned
+
+    def solve(self) -> QpSolution:
+        """Solve with the values of the last update (the first call sets OSQP up)."""
+        if self._solver is None:
+            self._setup()
+        else:
+            self._solver.update(q=self._q, l=self._lower, u=self._upper, Ax=self._a_csc)
+        result = self._solver.solve()
+        info = result.info
+        solved = info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        x = result.x
+        if solved and (x is None or not np.all(np.isfinite(x))):
+            solved = False
+        inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
+        return QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
+                          solve_time_s=float(info.solve_time))
+
+    def _setup(self) -> None:
+        a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, verbose=False,
+                           polish=False, warm_starting=True, eps_abs=self.settings.eps_abs,
+                           eps_rel=self.settings.eps_rel, max_iter=self.settings.max_iter)
+
+    def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """(P, q, A, l, u) of the current problem, copies, for independent checks."""
+        a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
+        return self._p.copy(), self._q.copy(), a, self._lower.copy(), self._upper.copy()

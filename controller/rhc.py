@@ -1,0 +1,97 @@
+"""The receding-horizon tracking controller (Sections 4.3-4.4) in three delay modes.
+
+* `predictor` (default): predict the error at t + D, the instant the new input starts to
+  act, through the inputs in flight; then optimise over inputs that can still be chosen,
+  with the delay-free model x_{j+1} = Phi_j x_j + Gamma_j u_j on the grid t + D + j Ts.
+* `paper`: the literal scheme of Eqs. 30-50. U = [u(k-d) .. u(k-d+h)] (Eq. 31) with the
+  fractional-delay model of Eq. 26; at the first step both leading moves are chosen, and
+  from then on u(k-d) is the move chosen the step before (Eq. 44) and the first free move
+  is sent (the two-moves rule of Figs. 4-5).
+* `none`: delay-blind; the delay-free model from the measured error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .base import StepResult, TrackingController
+from .error_model import input_integral, tracking_error, transition
+from .limits import saturate
+from .params import Params
+from .qp import TrackingQp
+from .trajectory import Trajectory
+
+RHC_MODES = ("predictor", "paper", "none")
+
+
+class RecedingHorizonController(TrackingController):
+    """OSQP-based RHC of Eq. 39 with an LTV prediction along the reference."""
+
+    def __init__(self, params: Params, trajectory: Trajectory, mode: str = "predictor") -> None:
+        if mode not in RHC_MODES:
+            raise ValueError(f"RHC mode must be one of {RHC_MODES}, got {mode!r}")
+        self.mode = mode
+        self.uses_prediction = mode == "predictor"
+        super().__init__(params, trajectory)
+        rhc = params.rhc
+        self.h = rhc.horizon
+        self.qp = TrackingQp(rhc.horizon, mode == "paper", rhc.q, rhc.r, rhc.a_r, self.limits, self.ts, params.osqp)
+        self.nu = self.qp.nu
+        self.sent_index = 1 if mode == "paper" else 0
+        # input i acts from grid step max(i - 1, 0) in the paper layout, from step i otherwise
+        input_step = np.maximum(np.arange(self.nu) - 1, 0) if mode == "paper" else np.arange(self.nu)
+        self._input_step = input_step
+        self._offsets = np.arange(self.h + 1) * self.ts
+        self._feedforward = np.zeros((self.nu, 2))
+        self._plan: np.ndarray | None = None  # absolute (v, w) plan of the last good solve
+        self._plan_next = 0                    # index in _plan of the next fallback move
+        self._pinned = np.zeros(2)
+
+    def reset(self) -> None:
+        """Forget the past commands and the last plan."""
+        super().reset()
+        self._plan = None
+
+    def _compute(self, t: float, pose) -> StepResult:
+        error_now, ref_now = self.measured_error(t, pose)
+        t_pred, pose_pred = self.predicted_pose(t, pose)
+        ref = self.trajectory.sample(t_pred + self._offsets)
+        e0 = tracking_error(np.asarray(pose_pred, dtype=float), np.array([ref.x[0], ref.y[0], ref.theta[0]]))
+        v_r, w_r = ref.v[:self.h], ref.w[:self.h]
+        phi = transition(v_r, w_r, self.ts)
+        if self.mode == "paper":
+            gamma = self.gamma
+            gamma0 = input_integral(v_r, w_r, self.ts - gamma)
+            gamma1 = transition(v_r, w_r, self.ts - gamma) @ input_integral(v_r, w_r, gamma)
+            gamma_a, gamma_b = gamma1, gamma0
+        else:
+            gamma_a, gamma_b = input_integral(v_r, w_r, self.ts), None
+        ff = self._feedforward
+        ff[:, 0] = ref.v[self._input_step]
+        ff[:, 1] = ref.w[self._input_step]
+        ff[self.sent_index, 0] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
+        pinned = None
+        if self.mode == "paper" and self.steps > 0:
+            self._pinned[:] = self.prev_command - ff[0]  # u(k-d): the move chosen last step
+            pinned = self._pinned
+        self.qp.update(e0, phi, gamma_a, gamma_b, ff, self.prev_command, pinned)
+        solution = self.qp.solve()
+        result = StepResult(v=0.0, w=0.0, error=error_now, ref_pose=ref_now, status=solution.status,
+                            iterations=solution.iterations, solve_time_s=solution.solve_time_s,
+                            extra={"e_pred": e0})
+        if solution.solved:
+            plan = ff + solution.inputs
+            self._plan, self._plan_next = plan, self.sent_index + 1
+            result.v, result.w = plan[self.sent_index]
+            return result
+        self.solver_failures += 1
+        if self._plan is not None and self._plan_next < self.nu:
+            result.v, result.w = self._plan[self._plan_next]  # the shifted previous plan
+            self._plan_next += 1
+            result.fallback = "plan"
+        else:
+            result.v, result.w = saturate(ff[self.sent_index, 0], ff[self.sent_index, 1], self.limits)
+            result.fallback = "feedforward"
+        return result

@@ -1,0 +1,191 @@
+"""Reference trajectories and their nominal inputs (Eqs. 19-21).
+
+A trajectory supplies x_r(t), y_r(t) and their first two derivatives; the base
+class turns those into the reference pose and inputs (theta_r, v_r, w_r) with a
+forward/reverse sign. Where the speed is zero the heading is held at its last
+value instead of dividing by zero.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import make_smoothing_spline
+
+SPEED_EPS = 1e-9  # m/s: below this the reference is treated as standing still
+
+
+class TrajectoryError(ValueError):
+    """The trajectory is unusable; the message is one line and names the culprit."""
+
+
+@dataclass
+class ReferenceSample:
+    """Reference pose and nominal inputs at a set of times (arrays of equal length)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+
+class Trajectory(ABC):
+    """A twice-differentiable reference path (x_r(t), y_r(t))."""
+
+    name: str = "trajectory"
+
+    def __init__(self, reverse: bool = False) -> None:
+        self.reverse = reverse
+        self._last_heading = 0.0
+        self._heading_known = False
+
+    @abstractmethod
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Return x, y, dx, dy, ddx, ddy at times t."""
+
+    def sample(self, t: np.ndarray | float) -> ReferenceSample:
+        """Reference pose and inputs at times t: Eq. 19 (v_r), Eq. 20 (theta_r), Eq. 21 (w_r)."""
+        times = np.atleast_1d(np.asarray(t, dtype=float))
+        x, y, dx, dy, ddx, ddy = self.derivatives(times)
+        speed_sq = dx * dx + dy * dy
+        speed = np.sqrt(speed_sq)
+        moving = speed > SPEED_EPS
+        sign = -1.0 if self.reverse else 1.0
+        heading = np.arctan2(dy, dx) + (math.pi if self.reverse else 0.0)
+        if not moving.all():
+            heading = self._hold_heading(heading, moving)
+        elif times.size:
+            self._last_heading = float(heading[-1])
+            self._heading_known = True
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(moving, (dx * ddy - dy * ddx) / np.where(moving, speed_sq, 1.0), 0.0)
+        return ReferenceSample(x=x, y=y, theta=heading, v=sign * speed, w=w)
+
+    def _hold_heading(self, heading: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """Replace headings where the reference stands still by the last valid one."""
+        index = np.where(moving, np.arange(moving.size), -1)
+        np.maximum.accumulate(index, out=index)
+        if not self._heading_known and moving.any():
+            self._last_heading = float(heading[np.argmax(moving)])
+        held = np.where(index >= 0, heading[np.maximum(index, 0)], self._last_heading)
+        if moving.any():
+            self._last_heading = float(held[-1])
+            self._heading_known = True
+        return held
+
+
+class FigureEight(Trajectory):
+    """The paper's eight: x_r = 0.8 sin(4 pi t / 30), y_r = sin(2 pi t / 30) (Section 5.3)."""
+
+    name = "eight"
+    start_pose = (-0.4, 0.1, 0.0)
+
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        a, b = 4 * math.pi / 30, 2 * math.pi / 30
+        sa, ca, sb, cb = np.sin(a * t), np.cos(a * t), np.sin(b * t), np.cos(b * t)
+        return 0.8 * sa, sb, 0.8 * a * ca, b * cb, -0.8 * a * a * sa, -b * b * sb
+
+
+class Circle(Trajectory):
+    """The paper's circle: x_r = 1.5 cos(2 pi t / 30), y_r = 1.5 sin(2 pi t / 30) (Section 5.3)."""
+
+    name = "circle"
+    start_pose = (1.6, -0.5, math.pi / 6)
+
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        b = 2 * math.pi / 30
+        s, c = np.sin(b * t), np.cos(b * t)
+        return 1.5 * c, 1.5 * s, -1.5 * b * s, 1.5 * b * c, -1.5 * b * b * c, -1.5 * b * b * s
+
+
+class Line(Trajectory):
+    """A straight line from the origin at constant speed along a fixed heading."""
+
+    name = "line"
+    start_pose = (0.0, -0.2, 0.0)
+
+    def __init__(self, speed: float = 0.2, heading: float = 0.0, reverse: bool = False) -> None:
+        super().__init__(reverse)
+        self.vx, self.vy = speed * math.cos(heading), speed * math.sin(heading)
+
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        zeros = np.zeros_like(t)
+        return self.vx * t, self.vy * t, zeros + self.vx, zeros + self.vy, zeros, zeros
+
+
+class SplineTrajectory(Trajectory):
+    """A user path from a CSV of t,x,y, fitted with a smoothing spline (GCV-chosen smoothing).
+
+    Before the first and after the last sample the reference stands still.
+    """
+
+    name = "csv"
+    MIN_POINTS = 5
+
+    def __init__(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, reverse: bool = False) -> None:
+        super().__init__(reverse)
+        self.t0, self.t1 = float(t[0]), float(t[-1])
+        self._splines = [make_smoothing_spline(t, values) for values in (x, y)]
+        self._derivs = [(s, s.derivative(1), s.derivative(2)) for s in self._splines]
+        self.start_pose = (float(x[0]), float(y[0]), 0.0)
+
+    @classmethod
+    def from_csv(cls, path: str | Path, reverse: bool = False) -> SplineTrajectory:
+        """Read `t,x,y` rows (a header line is allowed); one-line errors name the bad line."""
+        path = Path(path)
+        try:
+            handle = path.open(newline="")
+        except OSError as exc:
+            raise TrajectoryError(f"{path}: cannot read: {exc.strerror}") from None
+        rows: list[tuple[float, float, float]] = []
+        with handle:
+            for line_no, row in enumerate(csv.reader(handle), start=1):
+                if not row or all(not cell.strip() for cell in row) or row[0].lstrip().startswith("#"):
+                    continue
+                if len(row) < 3:
+                    raise TrajectoryError(f"{path}:{line_no}: expected 3 columns t,x,y, got {len(row)}")
+                try:
+                    values = tuple(float(cell) for cell in row[:3])
+                except ValueError:
+                    if not rows and line_no == 1:
+                        continue  # header line
+                    raise TrajectoryError(f"{path}:{line_no}: not a number in {','.join(row[:3])!r}") from None
+                if not all(math.isfinite(v) for v in values):
+                    raise TrajectoryError(f"{path}:{line_no}: NaN or infinite value")
+                if rows and values[0] <= rows[-1][0]:
+                    raise TrajectoryError(
+                        f"{path}:{line_no}: time {values[0]} does not increase (previous {rows[-1][0]})")
+                rows.append(values)  # type: ignore[arg-type]
+        if len(rows) < cls.MIN_POINTS:
+            raise TrajectoryError(f"{path}: needs at least {cls.MIN_POINTS} points, has {len(rows)}")
+        data = np.array(rows)
+        return cls(data[:, 0], data[:, 1], data[:, 2], reverse=reverse)
+
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        inside = (t >= self.t0) & (t <= self.t1)
+        clamped = np.clip(t, self.t0, self.t1)
+        (sx, dsx, ddsx), (sy, dsy, ddsy) = self._derivs
+        return (
+            sx(clamped), sy(clamped),
+            np.where(inside, dsx(clamped), 0.0), np.where(inside, dsy(clamped), 0.0),
+            np.where(inside, ddsx(clamped), 0.0), np.where(inside, ddsy(clamped), 0.0),
+        )
+
+
+def make_trajectory(spec: str, reverse: bool = False) -> Trajectory:
+    """Build a trajectory from a name (eight, circle, line) or a CSV path."""
+    if spec == "eight":
+        return FigureEight(reverse)
+    if spec == "circle":
+        return Circle(reverse)
+    if spec == "line":
+        return Line(reverse=reverse)
+    if spec.lower().endswith(".csv") or Path(spec).exists():
+        return SplineTrajectory.from_csv(spec, reverse=reverse)
+    raise TrajectoryError(f"unknown trajectory {spec!r}: use eight, circle, line or a CSV file of t,x,y")

@@ -1,0 +1,1 @@
+"""The simulated motor driver and robot: dynamics and the firmware process."""

@@ -1,0 +1,107 @@
+"""Robot and wheel dynamics: Eq. 10 with the robot of Eq. 8, driven by per-wheel PI speed loops.
+
+For this robot Eq. 10 reduces to
+
+    m dv/dt = (tau_r + tau_l) / r - b_v v
+    I dw/dt = L (tau_r - tau_l) / (2 r) - b_w w
+
+(paper-notes), with viscous friction b_v, b_w standing in for F-bar. Each wheel has a PI
+speed loop with anti-windup whose torque is limited to +-torque_max, and whose target is
+limited to +-w~max. The pose follows the unicycle kinematics (Eq. 7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from controller.kinematics import body_speeds, integrate_unicycle, wheel_speeds
+from controller.params import Params
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """Wheel speed loop and friction. Defaults give about 60 rad/s of speed-loop bandwidth."""
+
+    kp: float = 0.15            # N m per rad/s of wheel speed error
+    ki: float = 2.0             # N m per rad of integrated error
+    torque_max: float = 0.5     # N m per wheel
+    viscous_v: float = 0.05     # N per m/s
+    viscous_w: float = 0.002    # N m per rad/s
+
+
+class DifferentialDrive:
+    """The simulated motor drivers and robot body, advanced by `step(dt)`."""
+
+    def __init__(self, params: Params, pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 drive: DriveParams | None = None) -> None:
+        self.robot = params.robot
+        self.wheel_limit = params.limits.wheel_speed_max
+        self.drive = drive or DriveParams()
+        self.x, self.y, self.theta = pose
+        self.v = 0.0
+        self.w = 0.0
+        self.target_left = 0.0
+        self.target_right = 0.0
+        self.torque_left = 0.0
+        self.torque_right = 0.0
+        self.position_left = 0.0   # wheel encoder angles, rad
+        self.position_right = 0.0
+        self._integral_left = 0.0
+        self._integral_right = 0.0
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, theta) of the robot."""
+        return self.x, self.y, self.theta
+
+    def wheel_speeds(self) -> tuple[float, float]:
+        """Measured wheel angular speeds (left, right), rad/s."""
+        return wheel_speeds(self.v, self.w, self.robot.track_width_m, self.robot.wheel_radius_m)
+
+    def set_wheel_targets(self, left: float, right: float) -> None:
+        """Set the wheel speed targets, clipped to +-w~max."""
+        limit = self.wheel_limit
+        self.target_left = min(max(left, -limit), limit)
+        self.target_right = min(max(right, -limit), limit)
+
+    def set_body_targets(self, v: float, w: float) -> None:
+        """Set the wheel targets that realise (v, w)."""
+        self.set_wheel_targets(*wheel_speeds(v, w, self.robot.track_width_m, self.robot.wheel_radius_m))
+
+    def _pi(self, target: float, measured: float, integral: float, dt: float) -> tuple[float, float]:
+        error = target - measured
+        drive = self.drive
+        torque = drive.kp * error + drive.ki * integral
+        limit = drive.torque_max
+        if torque > limit:
+            torque = limit
+        elif torque < -limit:
+            torque = -limit
+        else:
+            integral += error * dt  # integrate only when not saturated (anti-windup)
+        return torque, integral
+
+    def step(self, dt: float) -> None:
+        """Advance the PI loops, Eq. 10 and Eq. 7 by dt seconds (semi-implicit Euler)."""
+        rob = self.robot
+        left, right = self.wheel_speeds()
+        self.torque_left, self._integral_left = self._pi(self.target_left, left, self._integral_left, dt)
+        self.torque_right, self._integral_right = self._pi(self.target_right, right, self._integral_right, dt)
+        force = (self.torque_right + self.torque_left) / rob.wheel_radius_m - self.drive.viscous_v * self.v
+        moment = rob.track_width_m * (self.torque_right - self.torque_left) / (2 * rob.wheel_radius_m) \
+            - self.drive.viscous_w * self.w
+        self.v += dt * force / rob.mass_kg
+        self.w += dt * moment / rob.inertia_kg_m2
+        self.x, self.y, self.theta = integrate_unicycle(self.x, self.y, self.theta, self.v, self.w, dt)
+        left, right = self.wheel_speeds()
+        self.position_left += left * dt
+        self.position_right += right * dt
+
+    def stop_now(self) -> None:
+        """Zero the targets and the integrators (e-stop, watchdog)."""
+        self.target_left = self.target_right = 0.0
+        self._integral_left = self._integral_right = 0.0
+
+    def body_from_wheels(self, left: float, right: float) -> tuple[float, float]:
+        """(v, w) of a pair of wheel speeds."""
+        return body_speeds(left, right, self.robot.track_width_m, self.robot.wheel_radius_m)
