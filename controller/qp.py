@@ -196,7 +196,7 @@ class TrackingQp:
             self._setup()
         else:
             self._solver.update(q=self._q, l=self._lower, u=self._upper, Ax=self._a_csc)
-        result = self._solver.solve()
+        result = self._solver.solve(raise_error=False)
         info = result.info
         solved = info.status_val == osqp.SolverStatus.OSQP_SOLVED
         x = result.x
@@ -210,7 +210,7 @@ class TrackingQp:
         a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
         self._solver = osqp.OSQP()
         self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, verbose=False,
-                           polish=False, warm_starting=True, eps_abs=self.settings.eps_abs,
+                           polishing=False, warm_starting=True, eps_abs=self.settings.eps_abs,
                            eps_rel=self.settings.eps_rel, max_iter=self.settings.max_iter)
 
     def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:

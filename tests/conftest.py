@@ -1,0 +1,13 @@
+"""Shared fixtures for the test suite."""
+
+from __future__ import annotations
+
+import pytest
+
+from controller.params import Params, load_params
+
+
+@pytest.fixture(scope="session")
+def params() -> Params:
+    """The shipped defaults (Section 5.2 and Eq. 54)."""
+    return load_params()

@@ -1,0 +1,62 @@
+"""The exact fractional-delay discretisation against numerical integration of Eq. 24."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from controller.error_model import continuous_model, discretise, split_delay, tracking_error, wrap_angle
+
+# Tolerance of the issue: the closed form must match integration to <= 1e-9. The
+# integrator runs at rtol 1e-12 / atol 1e-14, so its own error is far below that.
+MATCH_TOL = 1e-9
+
+
+def integrate_eq24(v_r, w_r, ts, gamma, e0, u_old, u_new):
+    """e(Ts) of de/dt = A_c e + B_c u(t - D): u_old on [0, gamma), u_new on [gamma, Ts)."""
+    a_c, b_c = continuous_model(v_r, w_r)
+    state = np.array(e0, dtype=float)
+    for start, end, u in ((0.0, gamma, u_old), (gamma, ts, u_new)):
+        if end - start <= 0:
+            continue
+        sol = solve_ivp(lambda _t, e, u=u: a_c @ e + b_c @ u, (start, end), state, method="DOP853",
+                        rtol=1e-12, atol=1e-14)
+        state = sol.y[:, -1]
+    return state
+
+
+@pytest.mark.parametrize("v_r,w_r,ts,gamma_frac", list(itertools.product(
+    (-0.4, 0.0, 0.31), (-3.0, 0.0, 1e-7, 0.42, 2.5), (0.01, 0.1), (0.0, 0.3, 0.6, 1.0))))
+def test_discretisation_matches_integration(v_r, w_r, ts, gamma_frac):
+    gamma = gamma_frac * ts
+    rng = np.random.default_rng(7)
+    e0, u_old, u_new = rng.normal(size=3), rng.normal(size=2), rng.normal(size=2)
+    phi, gamma1, gamma0 = discretise(np.array([v_r]), np.array([w_r]), ts, gamma)
+    closed_form = phi[0] @ e0 + gamma1[0] @ u_old + gamma0[0] @ u_new
+    numeric = integrate_eq24(v_r, w_r, ts, gamma, e0, u_old, u_new)
+    assert np.max(np.abs(closed_form - numeric)) <= MATCH_TOL
+
+
+def test_small_turn_rate_branch_is_continuous():
+    # Either side of the series switch the matrices agree to rounding (1e-12 is 10^4 eps).
+    below, above = discretise(np.array([0.3, 0.3]), np.array([0.0999e-1 / 0.1, 0.1001e-1 / 0.1]), 0.1, 0.04)[0]
+    assert np.max(np.abs(below - above)) < 1e-3  # 0.0002 rad/s apart: entries move by ~1e-5
+
+
+@pytest.mark.parametrize("delay,ts,d,gamma", [
+    (0.56, 0.1, 6, 0.06), (0.0, 0.1, 1, 0.0), (0.3, 0.1, 4, 0.0), (0.05, 0.1, 1, 0.05), (0.1, 0.01, 11, 0.0)])
+def test_split_delay(delay, ts, d, gamma):
+    got_d, got_gamma = split_delay(delay, ts)
+    assert got_d == d
+    assert got_gamma == pytest.approx(gamma, abs=1e-12)
+    assert (got_d - 1) * ts + got_gamma == pytest.approx(delay, abs=1e-12)
+
+
+def test_tracking_error_is_in_robot_frame():
+    # Reference 1 m straight ahead of a robot facing +y: e1 = 1, e2 = 0.
+    e = tracking_error(np.array([0.0, 0.0, np.pi / 2]), np.array([0.0, 1.0, np.pi / 2]))
+    assert e == pytest.approx([1.0, 0.0, 0.0], abs=1e-12)
+    assert wrap_angle(3 * np.pi) == pytest.approx(-np.pi)

@@ -1,0 +1,127 @@
+"""The sparse OSQP problem against an independent dense (condensed) solve of Eq. 39."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from controller.error_model import discretise, transition
+from controller.rhc import RecedingHorizonController
+from controller.trajectory import make_trajectory
+
+AGREE_TOL = 1e-5  # the issue's bound; OSQP runs here at eps 1e-9 so its own error is ~1e-8
+
+
+def condensed_solution(e0, phi, g_old, g_new, ff, prev, q, r, a_r, lim, ts, two_input, pinned):
+    """Minimise Eq. 40 in the condensed form E = F e0 + G U (Eqs. 30-34) with dense SLSQP.
+
+    H = 2 (G' Qbar G + Rbar) and f = -2 G' Qbar (E_r - F e0) as in Eq. 41; the velocity,
+    wheel and acceleration limits are written as dense rows C U <= d.
+    """
+    h = phi.shape[0]
+    nu = h + 1 if two_input else h
+    n_u = 2 * nu
+    big_f = np.zeros((3 * h, 3))
+    big_g = np.zeros((3 * h, n_u))
+    state_map, input_map = np.eye(3), np.zeros((3, n_u))
+    for j in range(h):  # e(j+1) = Phi_j e(j) + input terms, by explicit recursion (Eq. 30)
+        state_map = phi[j] @ state_map
+        input_map = phi[j] @ input_map
+        if two_input:
+            input_map[:, 2 * j:2 * j + 2] += g_old[j]
+            input_map[:, 2 * j + 2:2 * j + 4] += g_new[j]
+        else:
+            input_map[:, 2 * j:2 * j + 2] += g_new[j]
+        big_f[3 * j:3 * j + 3] = state_map
+        big_g[3 * j:3 * j + 3] = input_map
+    e_ref = np.concatenate([np.asarray(a_r) ** (j + 1) * e0 for j in range(h)])
+    q_bar, r_bar = np.diag(np.tile(q, h)), np.diag(np.tile(r, nu))
+    hess = 2 * (big_g.T @ q_bar @ big_g + r_bar)
+    lin = -2 * big_g.T @ q_bar @ (e_ref - big_f @ e0)
+    rows, bounds = [], []
+    half = 0.5 * lim.track_width
+    for i in range(nu):
+        for coeffs, limit, offset in (((1, 0), lim.v_max, ff[i, 0]), ((0, 1), lim.w_max, ff[i, 1]),
+                                      ((1, half), lim.wheel_v_max, ff[i, 0] + half * ff[i, 1]),
+                                      ((1, -half), lim.wheel_v_max, ff[i, 0] - half * ff[i, 1])):
+            row = np.zeros(n_u)
+            row[2 * i:2 * i + 2] = coeffs
+            rows += [row, -row]
+            bounds += [limit - offset, limit + offset]
+        for k, step in ((0, lim.accel_max * ts), (1, lim.ang_accel_max * ts)):
+            row = np.zeros(n_u)
+            row[2 * i + k] = 1
+            if i == 0:
+                offset = ff[0, k] - prev[k]
+            else:
+                row[2 * (i - 1) + k] = -1
+                offset = ff[i, k] - ff[i - 1, k]
+            rows += [row, -row]
+            bounds += [step - offset, step + offset]
+    c, d = np.array(rows), np.array(bounds)
+    constraints = [{"type": "ineq", "fun": lambda u: d - c @ u, "jac": lambda u: -c}]
+    if pinned is not None:
+        pin = np.zeros((2, n_u))
+        pin[0, 0] = pin[1, 1] = 1
+        constraints.append({"type": "eq", "fun": lambda u: pin @ u - pinned, "jac": lambda u: pin})
+    res = minimize(lambda u: 0.5 * u @ hess @ u + lin @ u, np.zeros(n_u), jac=lambda u: hess @ u + lin,
+                   method="SLSQP", constraints=constraints, options={"ftol": 1e-15, "maxiter": 1000})
+    assert res.success, res.message
+    return res.x.reshape(nu, 2)
+
+
+@pytest.mark.parametrize("mode", ["predictor", "paper"])
+@pytest.mark.parametrize("pose", [(-0.4, 0.1, 0.0), (0.01, -0.005, 0.6)])
+def test_osqp_matches_dense_solve(params, mode, pose):
+    p = params.replace("osqp", eps_abs=1e-9, eps_rel=1e-9, max_iter=100000).replace("rhc", delay_s=0.56)
+    traj = make_trajectory("eight")
+    ctrl = RecedingHorizonController(p, traj, mode)
+    captured = {}
+    original_update = ctrl.qp.update
+
+    def capture(*args):
+        captured["args"] = [None if a is None else np.array(a, copy=True) for a in args]
+        original_update(*args)
+
+    ctrl.qp.update = capture
+    solution = {}
+    original_solve = ctrl.qp.solve
+
+    def keep():
+        solution["s"] = original_solve()
+        return solution["s"]
+
+    ctrl.qp.solve = keep
+    ctrl.step(0.0, pose)
+    e0, phi, g_a, g_b, ff, prev, pinned = captured["args"]
+    # Rebuild Phi and Gamma independently of the controller from the reference
+    t_pred = 0.0 + (0.56 if mode == "predictor" else 0.0)
+    ref = traj.sample(t_pred + np.arange(p.rhc.horizon) * p.rhc.sample_time_s)
+    gamma = 0.06 if mode == "paper" else 0.0
+    phi_i, g1, g0 = discretise(ref.v, ref.w, p.rhc.sample_time_s, gamma)
+    assert np.allclose(phi_i, phi) and np.allclose(transition(ref.v, ref.w, 0.1), phi)
+    dense = condensed_solution(e0, phi_i, g1, g0, ff, prev, np.array(p.rhc.q), np.array(p.rhc.r), p.rhc.a_r,
+                               ctrl.limits, p.rhc.sample_time_s, mode == "paper", pinned)
+    assert solution["s"].solved
+    assert np.max(np.abs(solution["s"].inputs - dense)) < AGREE_TOL
+
+
+def test_solver_failure_falls_back_and_is_counted(params):
+    p = params.replace("osqp", max_iter=1)  # one ADMM iteration never reaches "solved"
+    ctrl = RecedingHorizonController(p, make_trajectory("circle"), "predictor")
+    for k in range(5):
+        out = ctrl.step(k * 0.1, (1.6, -0.5, 0.5))
+        assert out.fallback in ("plan", "feedforward")
+        assert np.isfinite(out.v) and np.isfinite(out.w)
+        assert abs(out.v) <= p.limits.v_max and abs(out.w) <= p.limits.w_max
+    assert ctrl.solver_failures == 5
+
+
+def test_delay_can_change_between_steps(params):
+    ctrl = RecedingHorizonController(params, make_trajectory("eight"), "predictor")
+    for k, delay in enumerate([0.0, 0.3, 0.56, 0.1, 0.9]):
+        ctrl.set_delay(delay)
+        out = ctrl.step(k * 0.1, (0.0, 0.0, 0.5))
+        assert out.status == "solved"
+    assert (ctrl.d, ctrl.gamma) == (10, pytest.approx(0.0, abs=1e-9))
