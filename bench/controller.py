@@ -1,0 +1,229 @@
+"""Benchmark of the controller step: ours (OSQP, set up once), cvxpy (rebuilt every step),
+and a CasADi/IPOPT nonlinear MPC, all in one run and in the same closed loop.
+
+    python -m bench.controller [--quick]
+
+It prints a table and writes bench/results/controller.json. Timings are medians and p99
+over the steps of one closed-loop run on the figure-eight at D = 0.56 s, and the ratios
+are taken within this one run (the machine is shared and noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from controller.base import StepResult, TrackingController
+from controller.error_model import tracking_error
+from controller.params import load_params
+from controller.qp import QpSolution
+from controller.rhc import RecedingHorizonController
+from controller.trajectory import make_trajectory
+from rhc_hil.simulate import position_errors, simulate, tracking_stats
+
+RESULTS = Path(__file__).with_name("results") / "controller.json"
+DELAY_S = 0.56
+HORIZONS = (4, 10, 20, 50, 100)
+OTHER_HORIZONS = (4, 10, 20)  # cvxpy and IPOPT are run where they finish in reasonable time
+
+
+class CvxpyQp:
+    """The same QP written the way a cvxpy user would: rebuilt from scratch each step."""
+
+    def __init__(self, inner) -> None:
+        import cvxpy as cp
+
+        self.cp = cp
+        self.inner = inner
+        self.nu = inner.nu
+        self._args = None
+
+    def update(self, e0, phi, gamma_a, gamma_b, feedforward, prev, pinned) -> None:
+        """Keep the values; the problem is built in solve()."""
+        self._args = (e0.copy(), phi.copy(), gamma_a.copy(), feedforward.copy(), prev.copy())
+
+    def solve(self) -> QpSolution:
+        """Build and solve the cvxpy problem (Eq. 39 with the same limits)."""
+        cp, qp = self.cp, self.inner
+        e0, phi, gamma, ff, prev = self._args
+        h, lim, ts = qp.h, qp.limits, qp.ts
+        x = cp.Variable((h + 1, 3))
+        u = cp.Variable((h, 2))
+        v, w = ff[:, 0] + u[:, 0], ff[:, 1] + u[:, 1]
+        half = 0.5 * lim.track_width
+        cons = [x[0] == e0]
+        cost = 0
+        for j in range(h):
+            cons.append(x[j + 1] == phi[j] @ x[j] + gamma[j] @ u[j])
+            target = np.asarray(qp._q_target[j]) / (-2.0 * qp._q_diag) * e0
+            cost += cp.quad_form(x[j + 1] - target, np.diag(qp._q_diag)) + cp.quad_form(u[j], np.diag(qp._r_diag))
+        cons += [cp.abs(v) <= lim.v_max, cp.abs(w) <= lim.w_max, cp.abs(v + half * w) <= lim.wheel_v_max,
+                 cp.abs(v - half * w) <= lim.wheel_v_max,
+                 cp.abs(v[0] - prev[0]) <= lim.accel_max * ts, cp.abs(w[0] - prev[1]) <= lim.ang_accel_max * ts]
+        if h > 1:
+            cons += [cp.abs(cp.diff(v)) <= lim.accel_max * ts, cp.abs(cp.diff(w)) <= lim.ang_accel_max * ts]
+        problem = cp.Problem(cp.Minimize(cost), cons)
+        start = time.perf_counter()
+        problem.solve(solver=cp.OSQP, eps_abs=1e-5, eps_rel=1e-5, warm_start=False)
+        elapsed = time.perf_counter() - start
+        solved = problem.status == cp.OPTIMAL and u.value is not None
+        return QpSolution(inputs=u.value if solved else np.zeros((h, 2)), solved=solved, status=problem.status,
+                          iterations=0, solve_time_s=elapsed)
+
+
+class IpoptNmpc(TrackingController):
+    """Nonlinear MPC in CasADi/IPOPT: unicycle (RK4) over h steps from the predicted pose."""
+
+    mode = "casadi-ipopt"
+
+    def __init__(self, params, trajectory) -> None:
+        import casadi as ca
+
+        super().__init__(params, trajectory)
+        h, ts, lim = params.rhc.horizon, self.ts, self.limits
+        self.h = h
+        opti = ca.Opti()
+        x = opti.variable(3, h + 1)
+        u = opti.variable(2, h)
+        x0, ref, uref, prev = opti.parameter(3), opti.parameter(3, h + 1), opti.parameter(2, h), opti.parameter(2)
+
+        def f(state, inp):
+            return ca.vertcat(inp[0] * ca.cos(state[2]), inp[0] * ca.sin(state[2]), inp[1])
+
+        q, r = params.rhc.q, params.rhc.r
+        cost = 0
+        opti.subject_to(x[:, 0] == x0)
+        for j in range(h):
+            k1 = f(x[:, j], u[:, j])
+            k2 = f(x[:, j] + ts / 2 * k1, u[:, j])
+            k3 = f(x[:, j] + ts / 2 * k2, u[:, j])
+            k4 = f(x[:, j] + ts * k3, u[:, j])
+            opti.subject_to(x[:, j + 1] == x[:, j] + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+            dx, dy = ref[0, j + 1] - x[0, j + 1], ref[1, j + 1] - x[1, j + 1]
+            c, s = ca.cos(x[2, j + 1]), ca.sin(x[2, j + 1])
+            e1, e2 = c * dx + s * dy, -s * dx + c * dy
+            e3 = ca.atan2(ca.sin(ref[2, j + 1] - x[2, j + 1]), ca.cos(ref[2, j + 1] - x[2, j + 1]))
+            cost += q[0] * e1**2 + q[1] * e2**2 + q[2] * e3**2
+            cost += r[0] * (u[0, j] - uref[0, j]) ** 2 + r[1] * (u[1, j] - uref[1, j]) ** 2
+            half = 0.5 * lim.track_width
+            opti.subject_to(opti.bounded(-lim.v_max, u[0, j], lim.v_max))
+            opti.subject_to(opti.bounded(-lim.w_max, u[1, j], lim.w_max))
+            opti.subject_to(opti.bounded(-lim.wheel_v_max, u[0, j] + half * u[1, j], lim.wheel_v_max))
+            opti.subject_to(opti.bounded(-lim.wheel_v_max, u[0, j] - half * u[1, j], lim.wheel_v_max))
+            before = prev if j == 0 else u[:, j - 1]
+            opti.subject_to(opti.bounded(-lim.accel_max * ts, u[0, j] - before[0], lim.accel_max * ts))
+            opti.subject_to(opti.bounded(-lim.ang_accel_max * ts, u[1, j] - before[1], lim.ang_accel_max * ts))
+        opti.minimize(cost)
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-6})
+        self._opti, self._vars = opti, (x, u, x0, ref, uref, prev)
+        self._offsets = np.arange(h + 1) * self.ts
+
+    def _compute(self, t, pose) -> StepResult:
+        error_now, ref_now = self.measured_error(t, pose)
+        t_pred, pose_pred = self.predicted_pose(t, pose)
+        sample = self.trajectory.sample(t_pred + self._offsets)
+        x, u, x0, ref, uref, prev = self._vars
+        opti = self._opti
+        theta = np.unwrap(np.concatenate([[pose_pred[2]], sample.theta]))[1:]
+        opti.set_value(x0, pose_pred)
+        opti.set_value(ref, np.vstack([sample.x, sample.y, theta]))
+        opti.set_value(uref, np.vstack([sample.v[:-1], sample.w[:-1]]))
+        opti.set_value(prev, self.prev_command)
+        start = time.perf_counter()
+        try:
+            sol = opti.solve()
+            v, w = sol.value(u)[:, 0]
+            status = "solved"
+        except RuntimeError:
+            self.solver_failures += 1
+            v, w = self.prev_command
+            status = "failed"
+        elapsed = time.perf_counter() - start
+        e = tracking_error(np.asarray(pose_pred), np.array([sample.x[0], sample.y[0], sample.theta[0]]))
+        return StepResult(v=float(v), w=float(w), error=error_now, ref_pose=ref_now, status=status,
+                          solve_time_s=elapsed, extra={"e_pred": e})
+
+
+def closed_loop(controller, duration: float) -> dict:
+    """Run the eight at D = 0.56 s; return timing percentiles and tracking RMS."""
+    traj = controller.trajectory
+    result = simulate(controller, traj.start_pose, duration, DELAY_S)
+    t, err = position_errors(result)
+    step_us = result.column("step_time_us")[1:]  # the first step includes OSQP setup
+    solve_us = result.column("solve_time_us")[1:]
+    return {"steps": int(step_us.size), "step_us_p50": float(np.median(step_us)),
+            "step_us_p99": float(np.percentile(step_us, 99)), "solver_us_p50": float(np.median(solve_us)),
+            "rms_position_error_m": tracking_stats(t, err, 10.0)[0],
+            "solver_failures": controller.solver_failures}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, print the table, write the JSON."""
+    parser = argparse.ArgumentParser(prog="python -m bench.controller")
+    parser.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
+    args = parser.parse_args(argv)
+    duration, other_duration = (15.0, 12.0) if args.quick else (60.0, 20.0)
+    base = load_params().replace("rhc", delay_s=DELAY_S)
+    rows = []
+    console = Console()
+    for h in HORIZONS:
+        params = base.replace("rhc", horizon=h)
+        ours = closed_loop(RecedingHorizonController(params, make_trajectory("eight")), duration)
+        row = {"horizon": h, "ours": ours}
+        if h in OTHER_HORIZONS:
+            try:
+                ctrl = RecedingHorizonController(params, make_trajectory("eight"))
+                ctrl.qp = CvxpyQp(ctrl.qp)
+                row["cvxpy"] = closed_loop(ctrl, other_duration)
+            except ImportError:
+                row["cvxpy"] = None
+            try:
+                row["casadi_ipopt"] = closed_loop(IpoptNmpc(params, make_trajectory("eight")), other_duration)
+            except ImportError:
+                row["casadi_ipopt"] = None
+        rows.append(row)
+        console.print(f"h = {h} done", style="dim")
+    by_h = {r["horizon"]: r for r in rows}
+    targets = {
+        "step_h4_over_osqp_solve": by_h[4]["ours"]["step_us_p50"] / by_h[4]["ours"]["solver_us_p50"],
+        "step_h100_over_h10": by_h[100]["ours"]["step_us_p50"] / by_h[10]["ours"]["step_us_p50"],
+    }
+    for name in ("cvxpy", "casadi_ipopt"):
+        for h in OTHER_HORIZONS:
+            if by_h[h].get(name):
+                targets[f"{name}_over_ours_h{h}"] = by_h[h][name]["step_us_p50"] / by_h[h]["ours"]["step_us_p50"]
+    table = Table(title=f"controller step, eight, D = {DELAY_S} s (medians within one run)")
+    for col in ("h", "solver", "step p50 [us]", "step p99 [us]", "solver-reported p50 [us]", "RMS [mm]"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        for name in ("ours", "cvxpy", "casadi_ipopt"):
+            m = r.get(name)
+            if m:
+                table.add_row(str(r["horizon"]), name, f"{m['step_us_p50']:.0f}", f"{m['step_us_p99']:.0f}",
+                              f"{m['solver_us_p50']:.0f}", f"{m['rms_position_error_m'] * 1e3:.2f}")
+    console.print(table)
+    for key, value in targets.items():
+        console.print(f"{key}: {value:.2f}")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"delay_s": DELAY_S, "rows": rows, "ratios": targets,
+                                   "python": sys.version.split()[0]}, indent=2, default=_json_safe) + "\n")
+    console.print(f"wrote {RESULTS}")
+    return 0
+
+
+def _json_safe(value):
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return float(value)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
