@@ -10,6 +10,7 @@ import math
 import sys
 from pathlib import Path
 
+from bus.connect import BusError
 from controller.params import MODES, ConfigError, load_params
 from controller.trajectory import TrajectoryError
 
@@ -119,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, TrajectoryError, UsageError) as exc:
+    except (ConfigError, TrajectoryError, UsageError, BusError) as exc:
         print(f"rhc-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

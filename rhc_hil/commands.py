@@ -13,9 +13,97 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return int(module.main(args.rest) or 0)
 
 
+def cmd_firmware(args: argparse.Namespace) -> int:
+    """The simulated motor driver process."""
+    from firmware_sim.process import main
+
+    return main(args)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    """The controller process."""
+    from controller.process import main
+
+    return main(args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """The main job."""
+    from .run import cmd_run as run
+
+    return run(args)
+
+
+def cmd_bus_server(args: argparse.Namespace) -> int:
+    """Host the loopback fallback bus until Ctrl-C."""
+    import time
+
+    from bus.connect import start_fallback_server
+
+    server = start_fallback_server(args.port)
+    print(f"fallback bus on 127.0.0.1:{args.port}: use --interface remote --channel 127.0.0.1:{args.port}",
+          flush=True)
+    try:
+        while server.poll() is None:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.terminate()
+        server.wait(timeout=5)
+    return 0
+
+
+def cmd_record_bus(args: argparse.Namespace) -> int:
+    """Record the bus to a python-can log file (.log candump, .asc, .blf)."""
+    from bus.record import record
+
+    return record(args)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the subcommands of this module to the parser."""
+    from bus.connect import FALLBACK_PORT, add_bus_arguments
+    from controller.params import MODES
+    from controller.process import add_arguments as controller_arguments
+    from firmware_sim.process import add_arguments as firmware_arguments
+
+    from .cli import nonnegative_seconds, positive_seconds
+
+    run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
+    add_bus_arguments(run)
+    run.add_argument("--trajectory", default="eight")
+    run.add_argument("--mode", choices=MODES, default="predictor")
+    run.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="injected actuation delay, s")
+    run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
+    run.add_argument("--duration", type=positive_seconds, default=40.0)
+    run.add_argument("--ts", type=positive_seconds, default=0.1)
+    run.add_argument("--node", type=int, default=1)
+    run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
+    run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")
+    run.add_argument("--config", default=None)
+    run.add_argument("--out", default="out/run")
+    run.set_defaults(func=cmd_run)
+
+    firmware = sub.add_parser("firmware", help="the simulated motor driver / robot process")
+    firmware_arguments(firmware)
+    firmware.set_defaults(func=cmd_firmware)
+
+    controller = sub.add_parser("controller", help="the RHC controller process")
+    controller_arguments(controller)
+    controller.set_defaults(func=cmd_controller)
+
+    server = sub.add_parser("bus-server", help="host the loopback fallback CAN bus (python-can-remote)")
+    server.add_argument("--port", type=int, default=FALLBACK_PORT)
+    server.set_defaults(func=cmd_bus_server)
+
+    rec = sub.add_parser("record-bus", help="record the bus to a python-can log file")
+    add_bus_arguments(rec)
+    rec.add_argument("--out", required=True, help="FILE.log (candump -L), FILE.asc or FILE.blf")
+    rec.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: until Ctrl-C)")
+    rec.set_defaults(func=cmd_record_bus)
+
     bench = sub.add_parser("bench", help="run a benchmark from bench/ (needs the bench extra)")
-    bench.add_argument("name", choices=["controller"])
+    bench.add_argument("name", choices=["controller", "hil"])
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(func=cmd_bench)

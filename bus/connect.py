@@ -1,0 +1,103 @@
+"""Opening a bus the python-can way, and the loopback fallback bus.
+
+`open_bus` takes --interface/--channel when given; otherwise python-can's own
+configuration applies (CAN_INTERFACE / CAN_CHANNEL, then the config file). Failures are
+one-line `BusError`s.
+
+The fallback, for kernels without CAN: python-can-remote's server hosts python-can's
+`virtual` bus on 127.0.0.1 only, and every process opens interface `remote` with
+channel HOST:PORT. Nothing leaves the host and nothing multicasts.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+
+FALLBACK_HOST = "127.0.0.1"
+FALLBACK_PORT = 54701
+VCAN_UP = Path(__file__).with_name("vcan-up.sh")
+
+
+class BusError(RuntimeError):
+    """The bus cannot be opened or has gone; the message is one line."""
+
+
+def vcan_exists(channel: str = "vcan0") -> bool:
+    """True if the kernel has a network interface of that name (SocketCAN)."""
+    return Path("/sys/class/net", channel).exists()
+
+
+def open_bus(interface: str | None = None, channel: str | None = None, **kwargs) -> can.BusABC:
+    """Open a python-can bus; interface/channel default to python-can's configuration."""
+    config = {}
+    if interface:
+        config["interface"] = interface
+    if channel:
+        config["channel"] = channel
+    try:
+        resolved = can.util.load_config(config=config)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusError(f"CAN interface not available: {exc}") from None
+    except Exception as exc:
+        raise BusError(f"bad CAN configuration: {exc}") from None
+    iface, chan = resolved.get("interface"), resolved.get("channel")
+    if iface is None:
+        raise BusError("no CAN interface given: use --interface/--channel, CAN_INTERFACE/CAN_CHANNEL "
+                       "or a python-can config file")
+    if iface == "socketcan" and chan and not vcan_exists(str(chan)):
+        raise BusError(f"{chan} does not exist: run bus/vcan-up.sh {chan}")
+    try:
+        return can.Bus(interface=iface, channel=chan, **kwargs)
+    except (can.CanError, OSError, ValueError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        hint = " (is the fallback bus server running? rhc-hil bus-server)" if iface == "remote" else ""
+        raise BusError(f"cannot open CAN bus {iface}:{chan}: {first_line}{hint}") from None
+
+
+def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
+    """True if something accepts TCP connections at host:port."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST,
+                          wait_s: float = 10.0) -> subprocess.Popen:
+    """Start python-can-remote's server on host:port over a `virtual` bus; wait until it listens."""
+    if not host.startswith("127.") and host != "::1":
+        raise BusError(f"the fallback bus listens on loopback only, not {host}")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "rhc-hil", "-H", host, "-p", str(port), "-v"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise BusError(f"fallback bus server exited with code {proc.returncode} (port {port} in use?)")
+        if port_open(host, port):
+            return proc
+        time.sleep(0.05)
+    proc.kill()
+    raise BusError(f"fallback bus server did not listen on {host}:{port} within {wait_s:.0f} s")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as sock:
+        sock.bind((FALLBACK_HOST, 0))
+        return sock.getsockname()[1]
+
+
+def add_bus_arguments(parser) -> None:
+    """--interface and --channel, the python-can way."""
+    parser.add_argument("--interface", default=None,
+                        help="python-can interface (socketcan, remote, virtual, ...); default: python-can config")
+    parser.add_argument("--channel", default=None, help="channel, e.g. vcan0 or 127.0.0.1:54701 for remote")

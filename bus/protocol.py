@@ -1,0 +1,167 @@
+"""The rhc-hil CAN protocol: frames from bus/rhc.dbc, encoded and decoded with cantools,
+protected with AUTOSAR E2E Profile 1 (CRC-8 SAE J1850 over the data id and payload in
+byte 0, a 4-bit counter 0..14 in byte 1; the `autosar-e2e` package computes the CRC).
+
+Ids follow ODrive CANSimple: id = node << 5 | cmd. The DBC lists node 1; the data id of
+the E2E profile is the node's own 11-bit id, so a frame of one node never passes as
+another's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import cantools
+from e2e.p01 import e2e_p01_check, e2e_p01_protect
+
+DBC_PATH = Path(__file__).with_name("rhc.dbc")
+DBC_NODE = 1
+COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
+MAX_COUNTER_DELTA = 3     # accept up to 2 lost frames between two received (OK_SOME_LOST)
+RESYNC_RUN = 2            # consecutive in-order frames after a break that resynchronise
+REJECTION_KINDS = ("unknown_id", "dlc", "crc", "repeated", "wrong_sequence", "bad_counter", "decode")
+
+STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
+STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
+FAULT_WATCHDOG, FAULT_ESTOP, FAULT_BAD_FRAMES = 1, 2, 4
+
+_db = cantools.database.load_file(str(DBC_PATH))
+_by_cmd = {m.frame_id & 0x1F: m for m in _db.messages}
+_by_name = {m.name: m for m in _db.messages}
+
+
+def database() -> cantools.database.Database:
+    """The DBC database."""
+    return _db
+
+
+def frame_id(name: str, node: int) -> int:
+    """The 11-bit id of message `name` for `node` (node << 5 | cmd)."""
+    if not 0 <= node < 64:
+        raise ValueError(f"node id must be in 0..63, got {node}")
+    return (node << 5) | (_by_name[name].frame_id & 0x1F)
+
+
+def clamp_signal(name: str, signal: str, value: float) -> float:
+    """Clip `value` into the DBC range of the signal (NaN becomes 0)."""
+    sig = _by_name[name].get_signal_by_name(signal)
+    if not math.isfinite(value):
+        return 0.0
+    return min(max(value, sig.minimum), sig.maximum)
+
+
+class Encoder:
+    """Builds protected frames for one node, each message with its own rolling counter."""
+
+    def __init__(self, node: int) -> None:
+        self.node = node
+        self._counters: dict[str, int] = {}
+        self.sent = Counter()
+
+    def encode(self, name: str, **signals: float) -> can.Message:
+        """A CAN frame for `name` with the E2E header filled in."""
+        message = _by_name[name]
+        counter = self._counters.get(name, -1)
+        counter = (counter + 1) % COUNTER_MODULO
+        self._counters[name] = counter
+        values = {s.name: 0 for s in message.signals}
+        values.update({k: clamp_signal(name, k, float(v)) for k, v in signals.items()})
+        values["Crc"], values["Counter"] = 0, counter
+        data = bytearray(message.encode(values, scaling=True, strict=True))
+        arbitration_id = frame_id(name, self.node)
+        e2e_p01_protect(data, arbitration_id, increment_counter=False)
+        self.sent[name] += 1
+        return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+
+@dataclass
+class _CounterState:
+    last: int | None = None
+    candidate: int | None = None
+    run: int = 0
+
+
+@dataclass
+class Decoded:
+    """An accepted frame: the message name and its signals."""
+
+    name: str
+    signals: dict
+    lost: int = 0
+
+
+@dataclass
+class Decoder:
+    """Checks and decodes frames from one node; counts every rejection by kind.
+
+    A rejected frame is never returned. Counter rules (Profile 1): delta 0 is REPEATED,
+    delta 1..MAX_COUNTER_DELTA is OK (some lost), larger is WRONG_SEQUENCE. After a
+    break, RESYNC_RUN frames in order with each other resynchronise (a restarted peer).
+    """
+
+    node: int
+    accept: frozenset[str] | None = None
+    rejected: Counter = field(default_factory=Counter)
+    received: Counter = field(default_factory=Counter)
+    lost: int = 0
+    _states: dict = field(default_factory=dict)
+
+    def decode(self, msg: can.Message) -> Decoded | None:
+        """The decoded frame, or None (and a counted rejection)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+            return self._reject("unknown_id")
+        if msg.arbitration_id >> 5 != self.node:
+            return None  # another node's traffic: not ours, not an error
+        message = _by_cmd.get(msg.arbitration_id & 0x1F)
+        if message is None or (self.accept is not None and message.name not in self.accept):
+            return self._reject("unknown_id")
+        if msg.dlc != message.length or len(msg.data) != message.length:
+            return self._reject("dlc")
+        data = bytearray(msg.data)
+        if not e2e_p01_check(data, msg.arbitration_id):
+            return self._reject("crc")
+        counter = data[1] & 0x0F
+        if counter >= COUNTER_MODULO:
+            return self._reject("bad_counter")
+        state = self._states.setdefault(message.name, _CounterState())
+        lost = 0
+        if state.last is not None:
+            delta = (counter - state.last) % COUNTER_MODULO
+            if delta == 0:
+                return self._reject("repeated")
+            if delta > MAX_COUNTER_DELTA:
+                if state.candidate is not None and (counter - state.candidate) % COUNTER_MODULO == 1:
+                    state.run += 1
+                else:
+                    state.run = 1
+                state.candidate = counter
+                if state.run < RESYNC_RUN:
+                    return self._reject("wrong_sequence")
+            else:
+                lost = delta - 1
+        state.last, state.candidate, state.run = counter, None, 0
+        try:
+            signals = message.decode(bytes(data), decode_choices=False)
+        except Exception:  # cantools raises several types for malformed payloads
+            return self._reject("decode")
+        if not all(math.isfinite(float(v)) for v in signals.values()):
+            return self._reject("decode")
+        self.lost += lost
+        self.received[message.name] += 1
+        return Decoded(message.name, signals, lost)
+
+    def reset_sequence(self) -> None:
+        """Forget the counters (after the peer restarted, for example)."""
+        self._states.clear()
+
+    def _reject(self, kind: str) -> None:
+        self.rejected[kind] += 1
+        return None
+
+    def rejected_total(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejected.values())

@@ -1,0 +1,37 @@
+"""Record a bus to a python-can log file (candump .log, .asc or .blf)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import time
+
+import can
+
+from .connect import BusError, open_bus
+
+FORMATS = (".log", ".asc", ".blf")
+
+
+def record(args: argparse.Namespace) -> int:
+    """Write every frame seen until --duration or Ctrl-C/SIGTERM; print the count."""
+    if not args.out.endswith(FORMATS):
+        raise BusError(f"--out must end in one of {', '.join(FORMATS)}, got {args.out}")
+    bus = open_bus(args.interface, args.channel)
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    frames = 0
+    end = time.monotonic() + args.duration if args.duration else None
+    with can.Logger(args.out) as logger:
+        try:
+            while not stop["now"] and (end is None or time.monotonic() < end):
+                msg = bus.recv(timeout=0.1)
+                if msg is not None:
+                    logger(msg)
+                    frames += 1
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bus.shutdown()
+    print(f"recorded {frames} frames to {args.out}")
+    return 0

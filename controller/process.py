@@ -1,0 +1,281 @@
+"""`rhc-hil controller`: the RHC as its own OS process, talking to the firmware over CAN.
+
+Start-up waits for the firmware's heartbeat. Then, every Ts on absolute monotonic
+deadlines: take the freshest pose, run the controller, convert (v, w) to wheel speeds,
+send the command. The actuation latency is measured online: for each command the
+firmware reports its hold time (receive -> apply) in CmdTiming; the controller adds the
+one-way bus time, half of (round trip - hold), from its own monotonic clock. A median over
+a window drives D in the RHC when it drifts past a threshold. No pose for N periods: zero
+wheel speeds and hold until fresh feedback returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import statistics
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bus.connect import BusError, add_bus_arguments, open_bus
+from bus.protocol import STATE_NAMES, Decoder, Encoder
+
+from .factory import make_controller
+from .kinematics import wheel_speeds
+from .params import load_params
+from .trajectory import make_trajectory
+
+HEARTBEAT_WAIT_S = 10.0
+
+
+class Feedback:
+    """The latest feedback from the firmware, written by the receive thread."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.pose: tuple[float, float, float] | None = None
+        self.pose_time = 0.0
+        self.state: str | None = None
+        self.faults = 0
+        self.firmware_rejected = 0
+        self.timings: deque[tuple[int, float, float]] = deque(maxlen=1000)  # (seq, hold, recv time)
+
+
+class ControllerProcess:
+    """The control loop, its receive thread and its measurements."""
+
+    def __init__(self, args: argparse.Namespace, bus: can.BusABC) -> None:
+        self.args = args
+        self.bus = bus
+        params = load_params(args.config).replace("rhc", sample_time_s=args.ts, delay_s=args.initial_delay)
+        self.params = params
+        self.trajectory = make_trajectory(args.trajectory)
+        self.controller = make_controller(params, self.trajectory, args.mode)
+        self.encoder = Encoder(args.node)
+        self.decoder = Decoder(args.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
+                                                            "CmdTiming", "Torques"}))
+        self.feedback = Feedback()
+        self.stop_event = threading.Event()
+        self.sent_at: dict[int, float] = {}
+        self.latency_samples: deque[float] = deque(maxlen=args.latency_window)
+        self.all_latency: list[float] = []
+        self.delay_updates = 0
+        self.overruns = 0
+        self.stale_periods = 0
+        self.rows: list[dict] = []
+        self.period_jitter: list[float] = []
+        self.pose_to_cmd: list[float] = []
+
+    def rx_loop(self) -> None:
+        """Decode feedback frames; keep the freshest pose and the timing reports."""
+        fb = self.feedback
+        while not self.stop_event.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except (can.CanError, OSError):
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            now = time.monotonic()
+            frame = self.decoder.decode(msg)
+            if frame is None:
+                continue
+            s = frame.signals
+            with fb.lock:
+                if frame.name == "Pose":
+                    fb.pose, fb.pose_time = (s["X"], s["Y"], s["Theta"]), now
+                elif frame.name == "Heartbeat":
+                    fb.state, fb.faults = STATE_NAMES.get(int(s["State"]), "?"), int(s["Faults"])
+                    fb.firmware_rejected = int(s["RxRejected"])
+                elif frame.name == "CmdTiming" and s["Applied"]:
+                    fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now))
+
+    def wait_for_firmware(self) -> None:
+        """Block until a heartbeat arrives; clear a latched fault."""
+        deadline = time.monotonic() + self.args.heartbeat_timeout
+        while time.monotonic() < deadline and not self.stop_event.is_set():
+            with self.feedback.lock:
+                state = self.feedback.state
+            if state in ("READY", "RUNNING"):
+                return
+            if state in ("FAULT", "ESTOP"):
+                self._send("ClearErrors")
+            time.sleep(0.05)
+        if not self.stop_event.is_set():
+            raise BusError(f"no heartbeat from firmware node {self.args.node} within "
+                           f"{self.args.heartbeat_timeout:.0f} s: is `rhc-hil firmware` running on this bus?")
+
+    def _send(self, name: str, **signals: float) -> bool:
+        try:
+            self.bus.send(self.encoder.encode(name, **signals), timeout=0.02)
+            return True
+        except (can.CanError, OSError):
+            return False
+
+    def _update_latency(self) -> None:
+        """Fold new CmdTiming reports into the latency estimate; move D past the threshold."""
+        fb = self.feedback
+        with fb.lock:
+            reports = list(fb.timings)
+            fb.timings.clear()
+        for seq, hold, received in reports:
+            sent = self.sent_at.pop(seq, None)
+            if sent is None:
+                continue
+            one_way = max(0.0, (received - sent - hold) / 2)
+            sample = hold + one_way
+            self.latency_samples.append(sample)
+            self.all_latency.append(sample)
+        if len(self.latency_samples) >= 3:
+            estimate = statistics.median(self.latency_samples)
+            if abs(estimate - self.controller.delay) > self.args.latency_threshold:
+                self.controller.set_delay(estimate)
+                self.delay_updates += 1
+
+    def run(self) -> None:
+        """The control loop on absolute deadlines t0 + k Ts."""
+        ts = self.args.ts
+        robot = self.params.robot
+        start = time.monotonic()
+        steps = int(round(self.args.duration / ts)) if self.args.duration else None
+        seq = 0
+        k = 0
+        previous_tick = None
+        while not self.stop_event.is_set() and (steps is None or k <= steps):
+            deadline = start + k * ts
+            pause = deadline - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            tick = time.monotonic()
+            if previous_tick is not None:
+                self.period_jitter.append(tick - previous_tick - ts)
+            previous_tick = tick
+            self._update_latency()
+            with self.feedback.lock:
+                pose, pose_time, state = self.feedback.pose, self.feedback.pose_time, self.feedback.state
+            t = k * ts
+            stale = pose is None or tick - pose_time > self.args.stale_periods * ts
+            if stale:
+                self.stale_periods += 1
+                v = w = 0.0
+                self.controller.reset()
+                row = {"t": t, "stale": 1}
+            else:
+                result = self.controller.step(t, pose)
+                v, w = result.v, result.w
+                row = {"t": t, "x": pose[0], "y": pose[1], "theta": pose[2], "x_ref": result.ref_pose[0],
+                       "y_ref": result.ref_pose[1], "theta_ref": result.ref_pose[2], "e1": result.error[0],
+                       "e2": result.error[1], "e3": result.error[2], "qp_iterations": result.iterations,
+                       "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
+                       "fallback": result.fallback, "stale": 0}
+            left, right = wheel_speeds(v, w, robot.track_width_m, robot.wheel_radius_m)
+            seq = (seq + 1) % 65536
+            if state == "FAULT":
+                self._send("ClearErrors")
+            self._send("WheelCmd", LeftSpeed=left, RightSpeed=right, Seq=seq)
+            sent = time.monotonic()
+            self.sent_at[seq] = sent
+            if not stale:
+                self.pose_to_cmd.append(sent - pose_time)
+            if len(self.sent_at) > 4096:
+                self.sent_at.pop(next(iter(self.sent_at)))
+            row.update({"v": v, "w": w, "wheel_left": left, "wheel_right": right,
+                        "delay_used_s": self.controller.delay, "torque_left": 0.0, "torque_right": 0.0})
+            self.rows.append(row)
+            if time.monotonic() > start + (k + 1) * ts:
+                self.overruns += 1
+            k += 1
+            if self.args.progress and k % round(1 / ts) == 0:
+                print(json.dumps({"t": round(t, 2), "delay_est_s": round(self.controller.delay, 4)}), flush=True)
+        # leave the wheels still
+        for _ in range(3):
+            self._send("WheelCmd", LeftSpeed=0.0, RightSpeed=0.0, Seq=(seq + 1) % 65536)
+            seq += 1
+
+    def summary(self) -> dict:
+        """Latency, timing and frame counts, for the run summary."""
+        lat = np.array(self.all_latency) if self.all_latency else np.array([np.nan])
+        jitter = np.abs(np.array(self.period_jitter)) if self.period_jitter else np.array([np.nan])
+        p2c = np.array(self.pose_to_cmd) if self.pose_to_cmd else np.array([np.nan])
+        return {
+            "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.args.ts,
+            "latency_estimate_s": self.controller.delay,
+            "latency_s_p50": float(np.median(lat)), "latency_s_p99": float(np.percentile(lat, 99)),
+            "latency_samples": len(self.all_latency), "delay_updates": self.delay_updates,
+            "overruns": self.overruns, "stale_periods": self.stale_periods,
+            "period_jitter_us_p50": float(np.median(jitter) * 1e6),
+            "period_jitter_us_p99": float(np.percentile(jitter, 99) * 1e6),
+            "pose_to_command_us_p50": float(np.median(p2c) * 1e6),
+            "pose_to_command_us_p99": float(np.percentile(p2c, 99) * 1e6),
+            "solver_failures": self.controller.solver_failures,
+            "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
+            "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,
+        }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The controller's command-line options."""
+    from rhc_hil.cli import nonnegative_seconds, positive_seconds
+
+    from .params import MODES
+
+    add_bus_arguments(parser)
+    parser.add_argument("--node", type=int, default=1)
+    parser.add_argument("--trajectory", default="eight")
+    parser.add_argument("--mode", choices=MODES, default="predictor")
+    parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
+    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: run until stopped)")
+    parser.add_argument("--initial-delay", type=nonnegative_seconds, default=0.0,
+                        help="D to use until the first latency measurements arrive")
+    parser.add_argument("--latency-window", type=int, default=20, help="commands in the median")
+    parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
+                        help="move D when the estimate drifts by more than this, s")
+    parser.add_argument("--stale-periods", type=int, default=3, help="periods without a pose before holding")
+    parser.add_argument("--heartbeat-timeout", type=positive_seconds, default=HEARTBEAT_WAIT_S)
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
+    parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the controller until --duration, SIGTERM or SIGINT."""
+    if not 0.01 <= args.ts <= 0.1 + 1e-12:
+        print("rhc-hil controller: error: --ts must be between 0.01 and 0.1 s", flush=True)
+        return 2
+    try:
+        bus = open_bus(args.interface, args.channel)
+    except BusError as exc:
+        print(f"rhc-hil controller: error: {exc}", flush=True)
+        return 2
+    proc = ControllerProcess(args, bus)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: proc.stop_event.set())
+    rx = threading.Thread(target=proc.rx_loop, daemon=True)
+    rx.start()
+    code = 0
+    try:
+        proc.wait_for_firmware()
+        proc.run()
+    except BusError as exc:
+        print(f"rhc-hil controller: error: {exc}", flush=True)
+        code = 2
+    finally:
+        proc.stop_event.set()
+        rx.join(timeout=1.0)
+        bus.shutdown()
+        if args.out:
+            from rhc_hil.simulate import write_log
+
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            if proc.rows:
+                write_log(proc.rows, out / "log.csv")
+            (out / "controller.json").write_text(json.dumps(proc.summary(), indent=2) + "\n")
+    return code

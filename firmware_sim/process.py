@@ -1,0 +1,216 @@
+"""`rhc-hil firmware`: the simulated motor driver and robot as its own OS process.
+
+A fixed-rate loop (default 500 Hz) integrates the dynamics by measured elapsed time. Each
+valid wheel command is applied after an injected actuation delay (plus jitter), in real
+time, and a CmdTiming frame reports when it was received and applied. Wheel state,
+encoders, pose and torques go out at the feedback rate (default 100 Hz), a heartbeat at
+10 Hz. State machine: BOOT -> READY -> RUNNING -> FAULT (watchdog) or ESTOP.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import random
+import signal
+import statistics
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from bus.connect import BusError, add_bus_arguments, open_bus
+from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder
+from controller.params import load_params
+
+from .dynamics import DifferentialDrive
+
+BOOT_TIME_S = 0.2
+
+
+class Firmware:
+    """The driver's state machine, command queue and dynamics."""
+
+    def __init__(self, args: argparse.Namespace, bus: can.BusABC) -> None:
+        self.args = args
+        self.bus = bus
+        params = load_params(args.config)
+        self.drive = DifferentialDrive(params, tuple(args.start))
+        self.encoder = Encoder(args.node)
+        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "ClearErrors"}))
+        self.state = "BOOT"
+        self.faults = 0
+        self.queue: list[tuple[float, int, float, float, float]] = []  # (apply_at, seq, left, right, recv)
+        self.lock = threading.Lock()
+        self.last_valid_cmd = None
+        self.cleared = True
+        self.holds: list[float] = []
+        self.send_errors = 0
+        self.rng = random.Random(args.seed)
+        self.stop_event = threading.Event()
+        self.last_seq = 0
+
+    # ----- receive ------------------------------------------------------------
+    def rx_loop(self) -> None:
+        """Read frames, validate them and queue commands with their injected delay."""
+        while not self.stop_event.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except (can.CanError, OSError):
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            now = time.monotonic()
+            frame = self.decoder.decode(msg)
+            if frame is None:
+                continue
+            with self.lock:
+                if frame.name == "WheelCmd":
+                    self._on_command(frame.signals, now)
+                elif frame.name == "Estop":
+                    self.state = "ESTOP"
+                    self.faults |= FAULT_ESTOP
+                    self.queue.clear()
+                    self.drive.stop_now()
+                elif frame.name == "ClearErrors":
+                    if self.state in ("FAULT", "ESTOP"):
+                        self.state = "READY"
+                    self.faults = 0
+                    self.cleared = True
+
+    def _on_command(self, signals: dict, now: float) -> None:
+        if self.state in ("ESTOP", "BOOT") or (self.state == "FAULT" and not self.cleared):
+            return
+        delay = max(0.0, self.args.delay + (self.rng.uniform(-1, 1) * self.args.jitter if self.args.jitter else 0.0))
+        heapq.heappush(self.queue, (now + delay, int(signals["Seq"]), signals["LeftSpeed"],
+                                    signals["RightSpeed"], now))
+        self.last_valid_cmd = now
+        if self.state in ("READY", "FAULT"):
+            self.state = "RUNNING"
+
+    # ----- loop ---------------------------------------------------------------
+    def run(self) -> None:
+        """The fixed-rate loop on absolute monotonic deadlines."""
+        period = 1.0 / self.args.rate
+        feedback_every = max(1, round(self.args.rate / self.args.feedback_rate))
+        heartbeat_every = max(1, round(self.args.rate / 10))
+        start = time.monotonic()
+        last = start
+        tick = 0
+        end = start + self.args.duration if self.args.duration else None
+        while not self.stop_event.is_set():
+            tick += 1
+            deadline = start + tick * period
+            pause = deadline - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            dt, last = now - last, now
+            with self.lock:
+                if self.state == "BOOT" and now - start >= BOOT_TIME_S:
+                    self.state = "READY"
+                self._apply_due(now)
+                self._watchdog(now)
+            self.drive.step(min(dt, 0.05))
+            if tick % feedback_every == 0:
+                self._send_feedback()
+            if tick % heartbeat_every == 0:
+                self._send("Heartbeat", State=STATE_CODES[self.state], Faults=self.faults,
+                           RxRejected=min(self.decoder.rejected_total(), 65535))
+
+    def _apply_due(self, now: float) -> None:
+        while self.queue and self.queue[0][0] <= now:
+            _, seq, left, right, received = heapq.heappop(self.queue)
+            hold = now - received
+            if self.state == "RUNNING":
+                self.drive.set_wheel_targets(left, right)
+                self.holds.append(hold)
+                self.last_seq = seq
+                self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1)
+
+    def _watchdog(self, now: float) -> None:
+        if self.state != "RUNNING" or self.last_valid_cmd is None:
+            return
+        if now - self.last_valid_cmd > self.args.watchdog:
+            self.state = "FAULT"
+            self.faults |= FAULT_WATCHDOG
+            self.cleared = False
+            self.queue.clear()
+            self.drive.stop_now()  # PI loops brake to zero within the torque limit
+
+    def _send_feedback(self) -> None:
+        drive = self.drive
+        left, right = drive.wheel_speeds()
+        self._send("WheelState", LeftSpeed=left, RightSpeed=right, LastSeq=self.last_seq)
+        self._send("Encoder", LeftPosition=drive.position_left, RightPosition=drive.position_right)
+        x, y, theta = drive.pose
+        wrapped = (theta + 3.141592653589793) % 6.283185307179586 - 3.141592653589793
+        self._send("Pose", X=x, Y=y, Theta=wrapped)
+        self._send("Torques", LeftTorque=drive.torque_left, RightTorque=drive.torque_right)
+
+    def _send(self, name: str, **signals: float) -> None:
+        try:
+            self.bus.send(self.encoder.encode(name, **signals), timeout=0.01)
+        except (can.CanError, OSError):
+            self.send_errors += 1
+
+    def summary(self) -> dict:
+        """What the firmware measured, for the run summary."""
+        holds = sorted(self.holds)
+        return {
+            "node": self.args.node, "injected_delay_s": self.args.delay, "injected_jitter_s": self.args.jitter,
+            "applied_commands": len(holds),
+            "hold_delay_s_p50": statistics.median(holds) if holds else None,
+            "hold_delay_s_p99": holds[int(0.99 * (len(holds) - 1))] if holds else None,
+            "final_state": self.state, "faults": self.faults,
+            "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
+            "frames_rejected": dict(self.decoder.rejected), "send_errors": self.send_errors,
+        }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The firmware's command-line options."""
+    from rhc_hil.cli import nonnegative_seconds, parse_pose, positive_seconds
+
+    add_bus_arguments(parser)
+    parser.add_argument("--node", type=int, default=1)
+    parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
+    parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
+    parser.add_argument("--rate", type=positive_seconds, default=500.0, help="internal loop rate, Hz")
+    parser.add_argument("--feedback-rate", type=positive_seconds, default=100.0, help="feedback frames, Hz")
+    parser.add_argument("--watchdog", type=positive_seconds, default=0.3, help="command timeout, s (3 periods)")
+    parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
+    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--out", default=None, help="folder for firmware.json")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the firmware until --duration, SIGTERM or SIGINT."""
+    try:
+        bus = open_bus(args.interface, args.channel)
+    except BusError as exc:
+        print(f"rhc-hil firmware: error: {exc}", flush=True)
+        return 2
+    firmware = Firmware(args, bus)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: firmware.stop_event.set())
+    rx = threading.Thread(target=firmware.rx_loop, daemon=True)
+    rx.start()
+    try:
+        firmware.run()
+    finally:
+        firmware.stop_event.set()
+        firmware.drive.stop_now()
+        rx.join(timeout=1.0)
+        bus.shutdown()
+        if args.out:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            (Path(args.out) / "firmware.json").write_text(json.dumps(firmware.summary(), indent=2) + "\n")
+    return 0

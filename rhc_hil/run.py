@@ -1,0 +1,174 @@
+"""`rhc-hil run`: the main job. Pick a bus, start the firmware and the controller as
+separate OS processes, show progress, stop everything cleanly, summarise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
+from controller.trajectory import make_trajectory
+
+from .simulate import SETTLE_TIME_S
+
+STOP_GRACE_S = 5.0
+LAST_WINDOW_S = 10.0
+
+
+def choose_bus(args: argparse.Namespace) -> tuple[str, str, subprocess.Popen | None]:
+    """(interface, channel, server process or None): vcan0 if present, else the fallback."""
+    if args.interface:
+        return args.interface, args.channel or "", None
+    if os.environ.get("CAN_INTERFACE"):
+        return os.environ["CAN_INTERFACE"], os.environ.get("CAN_CHANNEL", ""), None
+    if vcan_exists("vcan0"):
+        return "socketcan", "vcan0", None
+    port = args.port or free_port()
+    if port_open(FALLBACK_HOST, port):
+        return "remote", f"{FALLBACK_HOST}:{port}", None
+    server = start_fallback_server(port)
+    return "remote", f"{FALLBACK_HOST}:{port}", server
+
+
+def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
+    handle = log_path.open("w")
+    return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], stdout=handle, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def stop_process(proc: subprocess.Popen | None, grace: float = STOP_GRACE_S) -> None:
+    """SIGTERM, wait, then SIGKILL: leave no process behind."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=grace)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
+    console = Console(stderr=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trajectory = make_trajectory(args.trajectory)
+    start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
+    interface, channel, server = choose_bus(args)
+    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else ""))
+    bus_args = ["--interface", interface, "--channel", channel]
+    config = ["--config", args.config] if args.config else []
+    firmware = controller = None
+    interrupted = False
+    try:
+        firmware = _spawn(["firmware", *bus_args, "--node", str(args.node), "--delay", str(args.delay),
+                           "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config],
+                          out / "firmware.out")
+        controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
+                             "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
+                             "--out", str(out), *config], out / "controller.out")
+        columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
+        with Progress(*columns, console=console, transient=True) as progress:
+            task = progress.add_task("HIL run", total=args.duration)
+            began = time.monotonic()
+            while controller.poll() is None:
+                if firmware.poll() is not None:
+                    console.print("firmware exited early; see firmware.out")
+                    break
+                progress.update(task, completed=min(time.monotonic() - began, args.duration))
+                time.sleep(0.2)
+    except KeyboardInterrupt:
+        interrupted = True
+        console.print("interrupted: stopping the processes")
+    finally:
+        stop_process(controller)
+        stop_process(firmware)
+        stop_process(server)
+    summary = write_run_summary(out, args)
+    if summary is None:
+        text = (out / "controller.out").read_text().strip().splitlines() if (out / "controller.out").exists() else []
+        raise BusError(text[-1] if text else "the controller wrote no summary")
+    print_summary(summary)
+    return 130 if interrupted else 0
+
+
+def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
+    """Merge controller.json and firmware.json, add tracking errors; figures from log.csv."""
+    try:
+        ctrl = json.loads((out / "controller.json").read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        fw = json.loads((out / "firmware.json").read_text())
+    except (OSError, ValueError):
+        fw = {}
+    rows = []
+    if (out / "log.csv").exists():
+        with (out / "log.csv").open() as handle:
+            rows = [r for r in csv.DictReader(handle) if r.get("stale") == "0"]
+    errors = [(float(r["t"]), math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"])))
+              for r in rows]
+    def stats(since: float) -> tuple[float | None, float | None]:
+        sel = [e for t, e in errors if t >= since]
+        if not sel:
+            return None, None
+        return math.sqrt(sum(e * e for e in sel) / len(sel)), max(sel)
+    t_end = errors[-1][0] if errors else 0.0
+    rms, worst = stats(SETTLE_TIME_S)
+    rms_last, worst_last = stats(t_end - LAST_WINDOW_S)
+    summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
+               "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
+               "injected_delay_s": args.delay, "firmware": fw,
+               "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if rows:
+        from .figures import plot_run
+
+        for r in rows:
+            r.setdefault("torque_left", 0.0)
+            r.setdefault("torque_right", 0.0)
+        plot_run(rows, out, f"HIL {ctrl.get('trajectory')} / {ctrl.get('mode')}")
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    """The run summary as a rich table."""
+    def mm(value):
+        return "n/a" if value is None else f"{value * 1e3:.2f} mm"
+    table = Table(title="rhc-hil run")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    table.add_row("tracking RMS / max (t >= 10 s)",
+                  f"{mm(summary['rms_position_error_m'])} / {mm(summary['max_position_error_m'])}")
+    table.add_row("tracking RMS (last 10 s)", mm(summary["rms_position_error_last10s_m"]))
+    table.add_row("latency p50 / p99 (controller)",
+                  f"{summary['latency_s_p50'] * 1e3:.1f} / {summary['latency_s_p99'] * 1e3:.1f} ms")
+    hold = summary.get("firmware_hold_delay_s_p50")
+    table.add_row("injected / firmware-measured delay",
+                  f"{summary['injected_delay_s'] * 1e3:.1f} / {'n/a' if hold is None else f'{hold * 1e3:.1f}'} ms")
+    table.add_row("D used at the end", f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
+    table.add_row("overruns", str(summary["overruns"]))
+    table.add_row("solver failures", str(summary["solver_failures"]))
+    fw = summary.get("firmware", {})
+    table.add_row("frames sent (controller / firmware)",
+                  f"{sum(summary['frames_sent'].values())} / {sum(fw.get('frames_sent', {}).values())}")
+    table.add_row("frames received (controller / firmware)",
+                  f"{sum(summary['frames_received'].values())} / {sum(fw.get('frames_received', {}).values())}")
+    rejected = {**{f"ctrl.{k}": v for k, v in summary["frames_rejected"].items()},
+                **{f"fw.{k}": v for k, v in fw.get("frames_rejected", {}).items()}}
+    table.add_row("frames rejected", ", ".join(f"{k}={v}" for k, v in rejected.items()) or "none")
+    Console().print(table)
