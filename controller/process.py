@@ -71,6 +71,7 @@ class ControllerProcess:
         self.rows: list[dict] = []
         self.period_jitter: list[float] = []
         self.pose_to_cmd: list[float] = []
+        self.round_trips: list[float] = []
 
     def rx_loop(self) -> None:
         """Decode feedback frames; keep the freshest pose and the timing reports."""
@@ -129,7 +130,9 @@ class ControllerProcess:
             sent = self.sent_at.pop(seq, None)
             if sent is None:
                 continue
-            one_way = max(0.0, (received - sent - hold) / 2)
+            round_trip = max(0.0, received - sent - hold)
+            self.round_trips.append(round_trip)
+            one_way = round_trip / 2
             sample = hold + one_way
             self.latency_samples.append(sample)
             self.all_latency.append(sample)
@@ -204,6 +207,7 @@ class ControllerProcess:
         lat = np.array(self.all_latency) if self.all_latency else np.array([np.nan])
         jitter = np.abs(np.array(self.period_jitter)) if self.period_jitter else np.array([np.nan])
         p2c = np.array(self.pose_to_cmd) if self.pose_to_cmd else np.array([np.nan])
+        rtt = np.array(self.round_trips) if self.round_trips else np.array([np.nan])
         return {
             "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.args.ts,
             "latency_estimate_s": self.controller.delay,
@@ -214,6 +218,8 @@ class ControllerProcess:
             "period_jitter_us_p99": float(np.percentile(jitter, 99) * 1e6),
             "pose_to_command_us_p50": float(np.median(p2c) * 1e6),
             "pose_to_command_us_p99": float(np.percentile(p2c, 99) * 1e6),
+            "bus_round_trip_us_p50": float(np.median(rtt) * 1e6),
+            "bus_round_trip_us_p99": float(np.percentile(rtt, 99) * 1e6),
             "solver_failures": self.controller.solver_failures,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,

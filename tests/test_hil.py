@@ -1,0 +1,100 @@
+"""HIL over the real fallback bus: separate OS processes, python-can, cantools, OSQP, no mocks."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+
+from bus.connect import free_port, open_bus, start_fallback_server
+from bus.protocol import FAULT_WATCHDOG, STATE_NAMES, Decoder
+from controller.params import load_params
+from tests.hil_helpers import processes_mentioning, rhc_hil
+
+pytestmark = pytest.mark.slow
+
+LATENCY_TOL_S = 0.010   # the issue: estimate within +-10 ms of what the firmware measured
+HIL_RMS_BOUND_M = 0.02  # offline bound 5 mm plus real timing noise (pose age up to 10 ms, loop jitter)
+
+
+def test_hil_run_tracks_and_measures_latency(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(["rhc-hil", "run", "--trajectory", "eight", "--delay", "0.56", "--duration", "22",
+                           "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert abs(summary["latency_estimate_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
+    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
+    assert sum(summary["frames_rejected"].values()) == 0
+    assert (out / "log.csv").exists() and (out / "path.png").exists()
+    assert processes_mentioning(str(out)) == []  # no orphan after a normal end
+
+
+def test_run_leaves_no_child_after_sigint(tmp_path):
+    out = tmp_path / "interrupted"
+    proc = rhc_hil("run", "--duration", "60", "--out", str(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (out / "controller.out").exists():
+        time.sleep(0.2)
+    time.sleep(4.0)
+    assert len(processes_mentioning(str(out))) >= 2  # firmware and controller are up
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+    assert proc.returncode == 130
+    time.sleep(0.5)
+    assert processes_mentioning(str(out)) == []
+
+
+def test_controller_sigkill_trips_the_watchdog(tmp_path):
+    params = load_params()
+    watchdog_s = 0.3
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    bus_args = ["--interface", "remote", "--channel", channel]
+    firmware = rhc_hil("firmware", *bus_args, "--delay", "0.1", "--watchdog", str(watchdog_s),
+                       "--start=-0.4,0.1,0", "--out", str(tmp_path))
+    controller = rhc_hil("controller", *bus_args, "--trajectory", "eight", "--initial-delay", "0.1")
+    listener = open_bus("remote", channel)
+    try:
+        decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState", "Pose", "Encoder", "CmdTiming",
+                                               "Torques"}))
+        end = time.monotonic() + 6.0
+        moving = False
+        while time.monotonic() < end:  # let it drive
+            msg = listener.recv(timeout=0.1)
+            frame = decoder.decode(msg) if msg else None
+            if frame and frame.name == "WheelState" and abs(frame.signals["LeftSpeed"]) > 1.0:
+                moving = True
+        assert moving, "the robot never moved before the kill"
+        controller.kill()
+        killed_at = time.monotonic()
+        stopped_at, watchdog_seen = None, False
+        while time.monotonic() < killed_at + 3.0:
+            msg = listener.recv(timeout=0.1)
+            frame = decoder.decode(msg) if msg else None
+            if frame is None:
+                continue
+            if frame.name == "WheelState" and stopped_at is None and \
+                    max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"])) < 0.05:
+                stopped_at = time.monotonic()
+            if frame.name == "Heartbeat" and frame.signals["Faults"] & FAULT_WATCHDOG:
+                watchdog_seen = STATE_NAMES[int(frame.signals["State"])] == "FAULT"
+        # Bound: watchdog timeout + braking from v_max at the torque limit (m v_max r / (2 tau_max))
+        # + 0.1 s for the 100 Hz feedback period, the bus and this test's own receive loop.
+        from firmware_sim.dynamics import DriveParams
+
+        braking = params.robot.mass_kg * params.limits.v_max * params.robot.wheel_radius_m / (
+            2 * DriveParams().torque_max)
+        assert stopped_at is not None
+        assert stopped_at - killed_at <= watchdog_s + braking + 0.1
+        assert watchdog_seen
+    finally:
+        listener.shutdown()
+        for proc in (controller, firmware, server):
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=10)

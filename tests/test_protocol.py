@@ -1,0 +1,115 @@
+"""The DBC codec and its E2E protection: round trips and every kind of rejection."""
+
+from __future__ import annotations
+
+import can
+import pytest
+from e2e.crc import calculate_crc8
+from e2e.p01 import e2e_p01_check
+
+from bus.protocol import COUNTER_MODULO, Decoder, Encoder, database, frame_id
+
+SAMPLES = {
+    "Heartbeat": {"State": 2, "Faults": 1, "RxRejected": 7},
+    "Estop": {"Reason": 3},
+    "WheelState": {"LeftSpeed": 3.25, "RightSpeed": -16.5, "LastSeq": 4242},
+    "Encoder": {"LeftPosition": -1234.567, "RightPosition": 8000.001},
+    "Pose": {"X": -0.4, "Y": 1.234, "Theta": -3.1415},
+    "WheelCmd": {"LeftSpeed": 16.666, "RightSpeed": -0.001, "Seq": 65535},
+    "CmdTiming": {"Seq": 17, "HoldDelay": 0.5614, "Applied": 1},
+    "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
+    "ClearErrors": {},
+}
+
+
+def test_sae_j1850_check_value():
+    # can-notes: CRC-8 SAE J1850 (init 0xFF, xorout 0xFF) of b"123456789" is 0x4B.
+    assert calculate_crc8(b"123456789") == 0x4B
+
+
+@pytest.mark.parametrize("name", [m.name for m in database().messages])
+def test_every_message_round_trips(name):
+    encoder, decoder = Encoder(3), Decoder(3)
+    frame = encoder.encode(name, **SAMPLES[name])
+    assert frame.arbitration_id == frame_id(name, 3) and frame.dlc == 8 and not frame.is_extended_id
+    assert e2e_p01_check(bytearray(frame.data), frame.arbitration_id)  # third-party check of the header
+    decoded = decoder.decode(frame)
+    assert decoded is not None and decoded.name == name
+    for key, value in SAMPLES[name].items():
+        scale = database().get_message_by_name(name).get_signal_by_name(key).scale
+        assert decoded.signals[key] == pytest.approx(value, abs=scale / 2 + 1e-12)  # one LSB of the DBC scaling
+
+
+def test_counter_cycles_through_0_to_14():
+    encoder = Encoder(1)
+    counters = [encoder.encode("Pose", X=0, Y=0, Theta=0).data[1] & 0x0F for _ in range(32)]
+    assert max(counters) == COUNTER_MODULO - 1 and counters[15] == 0
+
+
+def _fresh_pair():
+    return Encoder(1), Decoder(1)
+
+
+def test_wrong_crc_is_rejected_and_counted():
+    encoder, decoder = _fresh_pair()
+    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    frame.data[3] ^= 0x10  # one bit flipped in the payload
+    assert decoder.decode(frame) is None
+    assert decoder.rejected["crc"] == 1
+
+
+def test_repeated_counter_is_rejected():
+    encoder, decoder = _fresh_pair()
+    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    assert decoder.decode(frame) is not None
+    assert decoder.decode(frame) is None
+    assert decoder.rejected["repeated"] == 1
+
+
+def test_out_of_sequence_counter_is_rejected_and_a_genuine_stream_survives():
+    encoder, decoder = _fresh_pair()
+    frames = [encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=i) for i in range(12)]
+    assert decoder.decode(frames[10]) is not None
+    assert decoder.decode(frames[3]) is None  # a stale frame replayed
+    assert decoder.rejected["wrong_sequence"] == 1
+    assert decoder.decode(frames[11]) is not None  # the genuine next frame still passes
+
+
+def test_restarted_peer_resynchronises_after_two_frames_in_order():
+    _, decoder = _fresh_pair()
+    old = Encoder(1)
+    for _ in range(7):
+        assert decoder.decode(old.encode("Pose", X=0, Y=0, Theta=0))
+    restarted = Encoder(1)
+    restarted._counters["Pose"] = 12  # its next frames carry 13, 14: far from 6
+    assert decoder.decode(restarted.encode("Pose", X=0, Y=0, Theta=0)) is None
+    assert decoder.decode(restarted.encode("Pose", X=0, Y=0, Theta=0)) is not None
+
+
+def test_wrong_dlc_is_rejected():
+    encoder, decoder = _fresh_pair()
+    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    short = can.Message(arbitration_id=frame.arbitration_id, data=frame.data[:6], is_extended_id=False)
+    assert decoder.decode(short) is None
+    assert decoder.rejected["dlc"] == 1
+
+
+def test_unknown_id_is_rejected():
+    _, decoder = _fresh_pair()
+    assert decoder.decode(can.Message(arbitration_id=(1 << 5) | 0x1F, data=bytes(8), is_extended_id=False)) is None
+    assert decoder.decode(can.Message(arbitration_id=0x1234567, data=bytes(8), is_extended_id=True)) is None
+    assert decoder.rejected["unknown_id"] == 2
+
+
+def test_frame_of_another_message_id_fails_crc_masquerade():
+    # The data id is the frame id: the same bytes under another id do not pass.
+    encoder, decoder = _fresh_pair()
+    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    forged = can.Message(arbitration_id=frame_id("Pose", 1), data=frame.data, is_extended_id=False)
+    assert decoder.decode(forged) is None and decoder.rejected["crc"] == 1
+
+
+def test_non_finite_and_out_of_range_commands_are_clipped_not_sent_as_nan():
+    encoder, decoder = _fresh_pair()
+    decoded = decoder.decode(encoder.encode("WheelCmd", LeftSpeed=float("nan"), RightSpeed=1e9, Seq=1))
+    assert decoded.signals["LeftSpeed"] == 0.0 and decoded.signals["RightSpeed"] == pytest.approx(32.767)
