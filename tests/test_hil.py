@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -98,3 +99,29 @@ def test_controller_sigkill_trips_the_watchdog(tmp_path):
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=10)
+
+
+def test_record_bus_writes_a_candump_log_that_cantools_decodes(tmp_path):
+    import can
+
+    from bus.protocol import database
+
+    port = free_port()
+    server = start_fallback_server(port)
+    bus_args = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    firmware = rhc_hil("firmware", *bus_args, "--duration", "4")
+    log_path = tmp_path / "capture.log"
+    recorder = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "record-bus", *bus_args, "--duration", "2",
+                               "--out", str(log_path)], capture_output=True, text=True, timeout=60)
+    try:
+        assert recorder.returncode == 0, recorder.stderr
+        frames = list(can.LogReader(str(log_path)))
+        # 2 s of firmware output: 400 feedback frames/s and 10 heartbeats/s, less start-up.
+        assert len(frames) > 200
+        db = database()
+        for frame in frames:  # every frame decodes with the project's DBC (node 1 ids)
+            db.decode_message(frame.arbitration_id, frame.data)
+    finally:
+        firmware.wait(timeout=20)
+        server.terminate()
+        server.wait(timeout=10)
