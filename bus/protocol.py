@@ -165,3 +165,25 @@ class Decoder:
     def rejected_total(self) -> int:
         """All rejections so far."""
         return sum(self.rejected.values())
+
+
+def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float = 0.05):
+    """Yield (Decoded, monotonic receive time) for each accepted frame until stop_event is set.
+
+    Rejected frames are counted by the decoder and never yielded; a bus error pauses
+    briefly instead of ending the loop (the bus may come back).
+    """
+    import time
+
+    while not stop_event.is_set():
+        try:
+            msg = bus.recv(timeout=poll_s)
+        except (can.CanError, OSError):
+            time.sleep(poll_s)
+            continue
+        if msg is None:
+            continue
+        received = time.monotonic()
+        frame = decoder.decode(msg)
+        if frame is not None:
+            yield frame, received

@@ -24,7 +24,7 @@ import can
 import numpy as np
 
 from bus.connect import BusError, add_bus_arguments, open_bus
-from bus.protocol import STATE_NAMES, Decoder, Encoder
+from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames
 
 from .factory import make_controller
 from .kinematics import wheel_speeds
@@ -76,18 +76,7 @@ class ControllerProcess:
     def rx_loop(self) -> None:
         """Decode feedback frames; keep the freshest pose and the timing reports."""
         fb = self.feedback
-        while not self.stop_event.is_set():
-            try:
-                msg = self.bus.recv(timeout=0.05)
-            except (can.CanError, OSError):
-                time.sleep(0.05)
-                continue
-            if msg is None:
-                continue
-            now = time.monotonic()
-            frame = self.decoder.decode(msg)
-            if frame is None:
-                continue
+        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event):
             s = frame.signals
             with fb.lock:
                 if frame.name == "Pose":

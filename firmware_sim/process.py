@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 
 from bus.connect import BusError, add_bus_arguments, open_bus
-from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder
+from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames
 from controller.params import load_params
 
 from .dynamics import DifferentialDrive
@@ -55,18 +55,7 @@ class Firmware:
     # ----- receive ------------------------------------------------------------
     def rx_loop(self) -> None:
         """Read frames, validate them and queue commands with their injected delay."""
-        while not self.stop_event.is_set():
-            try:
-                msg = self.bus.recv(timeout=0.05)
-            except (can.CanError, OSError):
-                time.sleep(0.05)
-                continue
-            if msg is None:
-                continue
-            now = time.monotonic()
-            frame = self.decoder.decode(msg)
-            if frame is None:
-                continue
+        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event):
             with self.lock:
                 if frame.name == "WheelCmd":
                     self._on_command(frame.signals, now)

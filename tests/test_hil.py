@@ -23,6 +23,7 @@ HIL_RMS_BOUND_M = 0.02  # offline bound 5 mm plus real timing noise (pose age up
 
 def test_hil_run_tracks_and_measures_latency(tmp_path):
     out = tmp_path / "run"
+    servers_before = set(processes_mentioning("can_remote"))
     proc = subprocess.run(["rhc-hil", "run", "--trajectory", "eight", "--delay", "0.56", "--duration", "22",
                            "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + proc.stdout
@@ -32,10 +33,12 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert sum(summary["frames_rejected"].values()) == 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end
+    assert set(processes_mentioning("can_remote")) <= servers_before  # and no stale bus server
 
 
 def test_run_leaves_no_child_after_sigint(tmp_path):
     out = tmp_path / "interrupted"
+    servers_before = set(processes_mentioning("can_remote"))
     proc = rhc_hil("run", "--duration", "60", "--out", str(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and not (out / "controller.out").exists():
@@ -47,6 +50,7 @@ def test_run_leaves_no_child_after_sigint(tmp_path):
     assert proc.returncode == 130
     time.sleep(0.5)
     assert processes_mentioning(str(out)) == []
+    assert set(processes_mentioning("can_remote")) <= servers_before
 
 
 def test_controller_sigkill_trips_the_watchdog(tmp_path):
@@ -84,14 +88,17 @@ def test_controller_sigkill_trips_the_watchdog(tmp_path):
                 stopped_at = time.monotonic()
             if frame.name == "Heartbeat" and frame.signals["Faults"] & FAULT_WATCHDOG:
                 watchdog_seen = STATE_NAMES[int(frame.signals["State"])] == "FAULT"
-        # Bound: watchdog timeout + braking from v_max at the torque limit (m v_max r / (2 tau_max))
-        # + 0.1 s for the 100 Hz feedback period, the bus and this test's own receive loop.
+        # Bound: the watchdog timeout, plus braking from v_max at the torque limit
+        # (m v_max r / (2 tau_max)), plus the PI speed loop's tail below the 0.05 rad/s
+        # threshold (6 time constants J/kp, J = m r^2 / 2 per wheel), plus 0.1 s for the
+        # 100 Hz feedback period, the bus and this test's own receive loop on a loaded host.
         from firmware_sim.dynamics import DriveParams
 
-        braking = params.robot.mass_kg * params.limits.v_max * params.robot.wheel_radius_m / (
-            2 * DriveParams().torque_max)
+        drive, robot = DriveParams(), params.robot
+        braking = robot.mass_kg * params.limits.v_max * robot.wheel_radius_m / (2 * drive.torque_max)
+        pi_tail = 6 * (robot.mass_kg * robot.wheel_radius_m**2 / 2) / drive.kp
         assert stopped_at is not None
-        assert stopped_at - killed_at <= watchdog_s + braking + 0.1
+        assert stopped_at - killed_at <= watchdog_s + braking + pi_tail + 0.1
         assert watchdog_seen
     finally:
         listener.shutdown()
