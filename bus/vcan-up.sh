@@ -21,7 +21,7 @@ if [ -e "/sys/class/net/$channel" ]; then
 fi
 if [ ! -e /sys/module/vcan ]; then
   if ! modprobe vcan "echo=$echo_opt" 2>/dev/null; then
-    echo "vcan-up: this kernel has no vcan module (modprobe vcan failed); see bus/vm/vcan-vm" >&2; exit 2
+    echo "vcan-up: this kernel has no vcan module (modprobe vcan failed); use the loopback fallback bus (rhc-hil bus-server)" >&2; exit 2
   fi
 elif [ "$echo_opt" = 1 ] && [ "$(cat /sys/module/vcan/parameters/echo 2>/dev/null || echo N)" != "Y" ]; then
   echo "vcan-up: vcan is loaded without echo=1; remove every vcan interface and rmmod vcan first" >&2; exit 3

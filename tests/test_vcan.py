@@ -11,7 +11,7 @@ from bus.connect import vcan_exists
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
-                                                          "run bus/vcan-up.sh, or bus/vm/vcan-vm")]
+                                                          "run bus/vcan-up.sh")]
 
 
 def test_hil_over_socketcan_vcan0(tmp_path):
