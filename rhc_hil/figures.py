@@ -23,7 +23,7 @@ def plot_run(rows: list[dict], out_dir: Path, title: str) -> list[Path]:
     fig, ax = plt.subplots(figsize=(5.5, 5))
     ax.plot(_col(rows, "x_ref"), _col(rows, "y_ref"), "k--", lw=1, label="reference")
     ax.plot(_col(rows, "x"), _col(rows, "y"), "C0", lw=1.5, label="robot")
-    ax.plot(rows[0]["x"], rows[0]["y"], "C3o", label="start")
+    ax.plot(float(rows[0]["x"]), float(rows[0]["y"]), "C3o", label="start")
     ax.set(xlabel="x [m]", ylabel="y [m]", title=f"{title}: path (a)")
     ax.axis("equal")
     ax.legend(loc="best")
