@@ -12,9 +12,11 @@ channel HOST:PORT. Nothing leaves the host and nothing multicasts.
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -101,3 +103,12 @@ def add_bus_arguments(parser) -> None:
     parser.add_argument("--interface", default=None,
                         help="python-can interface (socketcan, remote, virtual, ...); default: python-can config")
     parser.add_argument("--channel", default=None, help="channel, e.g. vcan0 or 127.0.0.1:54701 for remote")
+
+
+def start_receiver(stop_event, rx_loop) -> threading.Thread:
+    """Make SIGTERM and SIGINT set stop_event, and run rx_loop on a daemon thread."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop_event.set())
+    thread = threading.Thread(target=rx_loop, daemon=True)
+    thread.start()
+    return thread

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import statistics
 import threading
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus.connect import BusError, add_bus_arguments, open_bus
+from bus.connect import BusError, add_bus_arguments, open_bus, start_receiver
 from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames
 
 from .factory import make_controller
@@ -250,10 +249,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"rhc-hil controller: error: {exc}", flush=True)
         return 2
     proc = ControllerProcess(args, bus)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: proc.stop_event.set())
-    rx = threading.Thread(target=proc.rx_loop, daemon=True)
-    rx.start()
+    rx = start_receiver(proc.stop_event, proc.rx_loop)
     code = 0
     try:
         proc.wait_for_firmware()

@@ -13,7 +13,6 @@ import argparse
 import heapq
 import json
 import random
-import signal
 import statistics
 import threading
 import time
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import can
 
-from bus.connect import BusError, add_bus_arguments, open_bus
+from bus.connect import BusError, add_bus_arguments, open_bus, start_receiver
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames
 from controller.params import load_params
 
@@ -188,10 +187,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"rhc-hil firmware: error: {exc}", flush=True)
         return 2
     firmware = Firmware(args, bus)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: firmware.stop_event.set())
-    rx = threading.Thread(target=firmware.rx_loop, daemon=True)
-    rx.start()
+    rx = start_receiver(firmware.stop_event, firmware.rx_loop)
     try:
         firmware.run()
     finally:
