@@ -112,3 +112,12 @@ def start_receiver(stop_event, rx_loop) -> threading.Thread:
     thread = threading.Thread(target=rx_loop, daemon=True)
     thread.start()
     return thread
+
+
+def open_bus_or_report(args, program: str) -> can.BusABC | None:
+    """open_bus from --interface/--channel; on failure print one line for `program`, return None."""
+    try:
+        return open_bus(args.interface, args.channel)
+    except BusError as exc:
+        print(f"rhc-hil {program}: error: {exc}", flush=True)
+        return None

@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus.connect import BusError, add_bus_arguments, open_bus, start_receiver
+from bus.connect import BusError, add_bus_arguments, open_bus_or_report, start_receiver
 from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames
 
 from .factory import make_controller
@@ -243,10 +243,8 @@ def main(args: argparse.Namespace) -> int:
     if not 0.01 <= args.ts <= 0.1 + 1e-12:
         print("rhc-hil controller: error: --ts must be between 0.01 and 0.1 s", flush=True)
         return 2
-    try:
-        bus = open_bus(args.interface, args.channel)
-    except BusError as exc:
-        print(f"rhc-hil controller: error: {exc}", flush=True)
+    bus = open_bus_or_report(args, "controller")
+    if bus is None:
         return 2
     proc = ControllerProcess(args, bus)
     rx = start_receiver(proc.stop_event, proc.rx_loop)

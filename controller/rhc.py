@@ -21,7 +21,7 @@ from .error_model import input_integral, tracking_error, transition
 from .limits import saturate
 from .params import Params
 from .qp import TrackingQp
-from .trajectory import Trajectory
+from .trajectory import ReferenceSample, Trajectory
 
 RHC_MODES = ("predictor", "paper", "none")
 
@@ -44,6 +44,7 @@ class RecedingHorizonController(TrackingController):
         input_step = np.maximum(np.arange(self.nu) - 1, 0) if mode == "paper" else np.arange(self.nu)
         self._input_step = input_step
         self._offsets = np.arange(self.h + 1) * self.ts
+        self._times = np.zeros(self.h + 2)
         self._feedforward = np.zeros((self.nu, 2))
         self._plan: np.ndarray | None = None  # absolute (v, w) plan of the last good solve
         self._plan_next = 0                    # index in _plan of the next fallback move
@@ -55,9 +56,14 @@ class RecedingHorizonController(TrackingController):
         self._plan = None
 
     def _compute(self, t: float, pose) -> StepResult:
-        error_now, ref_now = self.measured_error(t, pose)
         t_pred, pose_pred = self.predicted_pose(t, pose)
-        ref = self.trajectory.sample(t_pred + self._offsets)
+        times = self._times
+        times[0] = t
+        np.add(self._offsets, t_pred, out=times[1:])
+        both = self.trajectory.sample(times)  # [measurement instant, horizon grid]: one call
+        ref_now = np.array([both.x[0], both.y[0], both.theta[0]])
+        error_now = tracking_error(np.asarray(pose, dtype=float), ref_now)
+        ref = ReferenceSample(both.x[1:], both.y[1:], both.theta[1:], both.v[1:], both.w[1:])
         e0 = tracking_error(np.asarray(pose_pred, dtype=float), np.array([ref.x[0], ref.y[0], ref.theta[0]]))
         v_r, w_r = ref.v[:self.h], ref.w[:self.h]
         phi = transition(v_r, w_r, self.ts)

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import can
 
-from bus.connect import BusError, add_bus_arguments, open_bus, start_receiver
+from bus.connect import add_bus_arguments, open_bus_or_report, start_receiver
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames
+from controller.error_model import wrap_angle
 from controller.params import load_params
 
 from .dynamics import DifferentialDrive
@@ -137,8 +138,7 @@ class Firmware:
         self._send("WheelState", LeftSpeed=left, RightSpeed=right, LastSeq=self.last_seq)
         self._send("Encoder", LeftPosition=drive.position_left, RightPosition=drive.position_right)
         x, y, theta = drive.pose
-        wrapped = (theta + 3.141592653589793) % 6.283185307179586 - 3.141592653589793
-        self._send("Pose", X=x, Y=y, Theta=wrapped)
+        self._send("Pose", X=x, Y=y, Theta=float(wrap_angle(theta)))
         self._send("Torques", LeftTorque=drive.torque_left, RightTorque=drive.torque_right)
 
     def _send(self, name: str, **signals: float) -> None:
@@ -181,10 +181,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the firmware until --duration, SIGTERM or SIGINT."""
-    try:
-        bus = open_bus(args.interface, args.channel)
-    except BusError as exc:
-        print(f"rhc-hil firmware: error: {exc}", flush=True)
+    bus = open_bus_or_report(args, "firmware")
+    if bus is None:
         return 2
     firmware = Firmware(args, bus)
     rx = start_receiver(firmware.stop_event, firmware.rx_loop)

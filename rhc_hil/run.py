@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -22,7 +23,7 @@ from rich.table import Table
 from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
 from controller.trajectory import make_trajectory
 
-from .simulate import SETTLE_TIME_S
+from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
 LAST_WINDOW_S = 10.0
@@ -120,16 +121,11 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
     if (out / "log.csv").exists():
         with (out / "log.csv").open() as handle:
             rows = [r for r in csv.DictReader(handle) if r.get("stale") == "0"]
-    errors = [(float(r["t"]), math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"])))
-              for r in rows]
-    def stats(since: float) -> tuple[float | None, float | None]:
-        sel = [e for t, e in errors if t >= since]
-        if not sel:
-            return None, None
-        return math.sqrt(sum(e * e for e in sel) / len(sel)), max(sel)
-    t_end = errors[-1][0] if errors else 0.0
-    rms, worst = stats(SETTLE_TIME_S)
-    rms_last, worst_last = stats(t_end - LAST_WINDOW_S)
+    t = np.array([float(r["t"]) for r in rows])
+    err = np.array([math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"])) for r in rows])
+    t_end = float(t[-1]) if t.size else 0.0
+    rms, worst = (_none_if_nan(v) for v in tracking_stats(t, err, SETTLE_TIME_S))
+    rms_last, worst_last = (_none_if_nan(v) for v in tracking_stats(t, err, t_end - LAST_WINDOW_S))
     summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
                "injected_delay_s": args.delay, "firmware": fw,
@@ -143,6 +139,10 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
             r.setdefault("torque_right", 0.0)
         plot_run(rows, out, f"HIL {ctrl.get('trajectory')} / {ctrl.get('mode')}")
     return summary
+
+
+def _none_if_nan(value: float) -> float | None:
+    return None if math.isnan(value) else value
 
 
 def print_summary(summary: dict) -> None:
