@@ -24,7 +24,8 @@ HIL_RMS_BOUND_M = 0.02  # offline bound 5 mm plus real timing noise (pose age up
 def test_hil_run_tracks_and_measures_latency(tmp_path):
     out = tmp_path / "run"
     servers_before = set(processes_mentioning("can_remote"))
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--trajectory", "eight", "--delay", "0.56", "--duration", "22",
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run",
+                           "--trajectory", "eight", "--delay", "0.56", "--duration", "22",
                            "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())

@@ -16,7 +16,8 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
 
 
 def test_hil_over_socketcan_vcan0(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--interface", "socketcan", "--channel", "vcan0", "--delay", "0.3",
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run",
+                           "--interface", "socketcan", "--channel", "vcan0", "--delay", "0.3",
                            "--duration", "12", "--out", str(tmp_path)], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
