@@ -165,6 +165,25 @@ def closed_loop(controller, duration: float) -> dict:
             "solver_failures": controller.solver_failures}
 
 
+def osqp_call_floor(controller: RecedingHorizonController, repeats: int = 2000) -> dict:
+    """Wall time of the bare OSQP Python calls (update + solve) on the controller's last problem.
+
+    Nothing of ours runs in between: this is the floor that any Python caller of OSQP pays,
+    to compare with the solve time OSQP reports of itself.
+    """
+    qp = controller.qp
+    solver = qp._solver
+    walls, reported = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        solver.update(q=qp._q, l=qp._lower, u=qp._upper, Ax=qp._a_csc)
+        result = solver.solve(raise_error=False)
+        walls.append(time.perf_counter() - start)
+        reported.append(result.info.solve_time)
+    return {"update_plus_solve_wall_us_p50": float(np.median(walls) * 1e6),
+            "reported_solve_us_p50": float(np.median(reported) * 1e6)}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark, print the table, write the JSON."""
     parser = argparse.ArgumentParser(prog="python -m bench.controller")
@@ -176,8 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     console = Console()
     for h in HORIZONS:
         params = base.replace("rhc", horizon=h)
-        ours = closed_loop(RecedingHorizonController(params, make_trajectory("eight")), duration)
-        row = {"horizon": h, "ours": ours}
+        ctrl = RecedingHorizonController(params, make_trajectory("eight"))
+        ours = closed_loop(ctrl, duration)
+        row = {"horizon": h, "ours": ours, "osqp_floor": osqp_call_floor(ctrl)}
         if h in OTHER_HORIZONS:
             try:
                 ctrl = RecedingHorizonController(params, make_trajectory("eight"))
@@ -194,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     by_h = {r["horizon"]: r for r in rows}
     targets = {
         "step_h4_over_osqp_solve": by_h[4]["ours"]["step_us_p50"] / by_h[4]["ours"]["solver_us_p50"],
+        "osqp_python_floor_h4_over_reported_solve": by_h[4]["osqp_floor"]["update_plus_solve_wall_us_p50"]
+        / by_h[4]["osqp_floor"]["reported_solve_us_p50"],
         "step_h100_over_h10": by_h[100]["ours"]["step_us_p50"] / by_h[10]["ours"]["step_us_p50"],
     }
     for name in ("cvxpy", "casadi_ipopt"):
