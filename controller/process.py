@@ -24,6 +24,7 @@ import numpy as np
 
 from bus.connect import BusError, add_bus_arguments, open_bus_or_report, start_receiver
 from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames
+from rhc_hil.telemetry.args import add_telemetry_arguments
 
 from .factory import make_controller
 from .kinematics import wheel_speeds
@@ -71,6 +72,19 @@ class ControllerProcess:
         self.period_jitter: list[float] = []
         self.pose_to_cmd: list[float] = []
         self.round_trips: list[float] = []
+        from rhc_hil.telemetry.publisher import Telemetry
+
+        self.telemetry = Telemetry(args.robot or f"robot{args.node}", "controller", args.zenoh_config,
+                                   enabled=not args.no_telemetry, queryables={"config": self.active_config})
+        self.telemetry_every = max(1, round(1.0 / (args.ts * args.telemetry_rate))) if args.telemetry_rate else 1
+
+    def active_config(self) -> dict:
+        """The active parameters, for the rhc/<robot>/controller/config queryable."""
+        from .params import params_as_dict
+
+        return {"params": params_as_dict(self.params), "mode": self.controller.mode,
+                "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,
+                "trajectory": self.trajectory.name, "node": self.args.node}
 
     def rx_loop(self) -> None:
         """Decode feedback frames; keep the freshest pose and the timing reports."""
@@ -145,8 +159,9 @@ class ControllerProcess:
             if pause > 0:
                 time.sleep(pause)
             tick = time.monotonic()
+            previous_period = ts if previous_tick is None else tick - previous_tick
             if previous_tick is not None:
-                self.period_jitter.append(tick - previous_tick - ts)
+                self.period_jitter.append(previous_period - ts)
             previous_tick = tick
             self._update_latency()
             with self.feedback.lock:
@@ -182,6 +197,14 @@ class ControllerProcess:
             self.rows.append(row)
             if time.monotonic() > start + (k + 1) * ts:
                 self.overruns += 1
+            if k % self.telemetry_every == 0:
+                self._publish_state(row, stale, None if stale else result, tick, previous_period)
+            if k % max(1, round(1 / ts)) == 0:
+                self.telemetry.publish("health", {
+                    "t": tick, "frames_rejected": dict(self.decoder.rejected),
+                    "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
+                    "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
+                    "stale_periods": self.stale_periods})
             k += 1
             if self.args.progress and k % round(1 / ts) == 0:
                 print(json.dumps({"t": round(t, 2), "delay_est_s": round(self.controller.delay, 4)}), flush=True)
@@ -189,6 +212,15 @@ class ControllerProcess:
         for _ in range(3):
             self._send("WheelCmd", LeftSpeed=0.0, RightSpeed=0.0, Seq=(seq + 1) % 65536)
             seq += 1
+
+    def _publish_state(self, row: dict, stale: bool, result, tick: float, period: float) -> None:
+        """Queue one controller/state sample: raw values only; the worker builds the payload."""
+        c = self.controller
+        measured = None if result is None else (
+            row["x_ref"], row["y_ref"], row["theta_ref"], row["x"], row["y"], row["theta"], result.error,
+            result.status, result.iterations, result.solve_time_s)
+        self.telemetry.publish("state", controller_state_payload, tick, stale, self.overruns, period, row["v"],
+                               row["w"], row["wheel_left"], row["wheel_right"], c.delay, c.d, c.gamma, measured)
 
     def summary(self) -> dict:
         """Latency, timing and frame counts, for the run summary."""
@@ -211,7 +243,21 @@ class ControllerProcess:
             "solver_failures": self.controller.solver_failures,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,
+            "telemetry_published": self.telemetry.published, "telemetry_dropped": self.telemetry.dropped,
         }
+
+
+def controller_state_payload(tick, stale, overruns, period, v, w, left, right, delay, d, gamma, measured) -> dict:
+    """The controller/state payload (schema rhc-hil.controller.state.v1), built off the loop."""
+    payload = {"t": tick, "stale": stale, "overruns": overruns, "loop_rate_hz": 1.0 / period if period > 0 else 0.0,
+               "cmd": {"v": v, "w": w}, "wheels": {"left": left, "right": right},
+               "latency": {"estimate_s": delay, "d": d, "gamma_s": gamma}}
+    if measured is not None:
+        x_ref, y_ref, theta_ref, x, y, theta, error, status, iterations, solve_time_s = measured
+        payload.update({"ref": {"x": x_ref, "y": y_ref, "theta": theta_ref}, "pose": {"x": x, "y": y, "theta": theta},
+                        "error": [float(e) for e in error],
+                        "qp": {"status": status, "iterations": iterations, "solve_time_us": solve_time_s * 1e6}})
+    return payload
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -236,6 +282,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
     parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+    add_telemetry_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -257,6 +304,7 @@ def main(args: argparse.Namespace) -> int:
         code = 2
     finally:
         proc.stop_event.set()
+        proc.telemetry.close()
         rx.join(timeout=1.0)
         bus.shutdown()
         if args.out:

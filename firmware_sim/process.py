@@ -24,6 +24,7 @@ from bus.connect import add_bus_arguments, open_bus_or_report, start_receiver
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames
 from controller.error_model import wrap_angle
 from controller.params import load_params
+from rhc_hil.telemetry.args import add_telemetry_arguments
 
 from .dynamics import DifferentialDrive
 
@@ -51,6 +52,10 @@ class Firmware:
         self.rng = random.Random(args.seed)
         self.stop_event = threading.Event()
         self.last_seq = 0
+        from rhc_hil.telemetry.publisher import Telemetry
+
+        self.telemetry = Telemetry(args.robot or f"robot{args.node}", "firmware", args.zenoh_config,
+                                   enabled=not args.no_telemetry)
 
     # ----- receive ------------------------------------------------------------
     def rx_loop(self) -> None:
@@ -86,6 +91,7 @@ class Firmware:
         period = 1.0 / self.args.rate
         feedback_every = max(1, round(self.args.rate / self.args.feedback_rate))
         heartbeat_every = max(1, round(self.args.rate / 10))
+        telemetry_every = max(1, round(self.args.rate / (self.args.telemetry_rate or 10.0)))
         start = time.monotonic()
         last = start
         tick = 0
@@ -108,6 +114,8 @@ class Firmware:
             self.drive.step(min(dt, 0.05))
             if tick % feedback_every == 0:
                 self._send_feedback()
+            if tick % telemetry_every == 0:
+                self._publish_state(now)
             if tick % heartbeat_every == 0:
                 self._send("Heartbeat", State=STATE_CODES[self.state], Faults=self.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535))
@@ -131,6 +139,20 @@ class Firmware:
             self.cleared = False
             self.queue.clear()
             self.drive.stop_now()  # PI loops brake to zero within the torque limit
+
+    def _publish_state(self, now: float) -> None:
+        drive = self.drive
+        left, right = drive.wheel_speeds()
+        x, y, theta = drive.pose
+        self.telemetry.publish("state", {
+            "t": now, "pose": {"x": x, "y": y, "theta": theta}, "wheels": {"left": left, "right": right},
+            "torques": {"left": drive.torque_left, "right": drive.torque_right}, "state": self.state,
+            "faults": self.faults, "applied_delay_s": self.holds[-1] if self.holds else None})
+        if len(self.holds) % 10 == 0 or self.state != "RUNNING":
+            self.telemetry.publish("health", {
+                "t": now, "frames_rejected": dict(self.decoder.rejected),
+                "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
+                "send_errors": self.send_errors})
 
     def _send_feedback(self) -> None:
         drive = self.drive
@@ -177,6 +199,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for firmware.json")
+    add_telemetry_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -190,6 +213,7 @@ def main(args: argparse.Namespace) -> int:
         firmware.run()
     finally:
         firmware.stop_event.set()
+        firmware.telemetry.close()
         firmware.drive.stop_now()
         rx.join(timeout=1.0)
         bus.shutdown()

@@ -13,6 +13,7 @@ from pathlib import Path
 from bus.connect import BusError
 from controller.params import MODES, ConfigError, load_params
 from controller.trajectory import TrajectoryError
+from rhc_hil.telemetry.session import TelemetryConfigError
 
 
 class UsageError(ValueError):
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, TrajectoryError, UsageError, BusError) as exc:
+    except (ConfigError, TrajectoryError, UsageError, BusError, TelemetryConfigError) as exc:
         print(f"rhc-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -61,6 +61,27 @@ def cmd_record_bus(args: argparse.Namespace) -> int:
     return record(args)
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    """Live dashboard of the telemetry."""
+    from .telemetry.monitor import cmd_monitor as monitor
+
+    return monitor(args)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Record telemetry to MCAP."""
+    from .telemetry.record import cmd_record as record
+
+    return record(args)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Figures from an MCAP recording."""
+    from .telemetry.record import cmd_plot as plot
+
+    return plot(args)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the subcommands of this module to the parser."""
     from bus.connect import FALLBACK_PORT, add_bus_arguments
@@ -69,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from firmware_sim.process import add_arguments as firmware_arguments
 
     from .cli import nonnegative_seconds, positive_seconds
+    from .telemetry.args import add_telemetry_arguments
 
     run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
     add_bus_arguments(run)
@@ -83,7 +105,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
+    add_telemetry_arguments(run)
     run.set_defaults(func=cmd_run)
+
+    monitor = sub.add_parser("monitor", help="live dashboard of every robot on Zenoh")
+    monitor.add_argument("--json", action="store_true", help="print a machine-readable summary at the end")
+    monitor.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: until Ctrl-C)")
+    add_telemetry_arguments(monitor, publisher=False)
+    monitor.set_defaults(func=cmd_monitor)
+
+    record = sub.add_parser("record", help="record all telemetry to an MCAP file")
+    record.add_argument("--out", required=True, help="FILE.mcap")
+    record.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: until Ctrl-C)")
+    add_telemetry_arguments(record, publisher=False)
+    record.set_defaults(func=cmd_record)
+
+    plot = sub.add_parser("plot", help="figures from an MCAP recording")
+    plot.add_argument("file")
+    plot.add_argument("--out", default=None, help="folder for the PNGs (default: next to the file)")
+    plot.set_defaults(func=cmd_plot)
 
     firmware = sub.add_parser("firmware", help="the simulated motor driver / robot process")
     firmware_arguments(firmware)
@@ -104,6 +144,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.set_defaults(func=cmd_record_bus)
 
     bench = sub.add_parser("bench", help="run a benchmark from bench/ (needs the bench extra)")
-    bench.add_argument("name", choices=["controller", "hil"])
+    bench.add_argument("name", choices=["controller", "hil", "telemetry"])
     bench.add_argument("rest", nargs=argparse.REMAINDER)
     bench.set_defaults(func=cmd_bench)

@@ -62,6 +62,10 @@ def stop_process(proc: subprocess.Popen | None, grace: float = STOP_GRACE_S) -> 
         proc.wait(timeout=grace)
 
 
+def _raise_interrupt(*_) -> None:
+    raise KeyboardInterrupt
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
     console = Console(stderr=True)
@@ -73,8 +77,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else ""))
     bus_args = ["--interface", interface, "--channel", channel]
     config = ["--config", args.config] if args.config else []
+    config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
+    config += ["--robot", args.robot] if args.robot else []
+    config += ["--no-telemetry"] if args.no_telemetry else []
     firmware = controller = None
     interrupted = False
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     try:
         firmware = _spawn(["firmware", *bus_args, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config],

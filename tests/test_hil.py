@@ -37,7 +37,8 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert set(processes_mentioning("can_remote")) <= servers_before  # and no stale bus server
 
 
-def test_run_leaves_no_child_after_sigint(tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
     out = tmp_path / "interrupted"
     servers_before = set(processes_mentioning("can_remote"))
     proc = rhc_hil("run", "--duration", "60", "--out", str(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -46,7 +47,7 @@ def test_run_leaves_no_child_after_sigint(tmp_path):
         time.sleep(0.2)
     time.sleep(4.0)
     assert len(processes_mentioning(str(out))) >= 2  # firmware and controller are up
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop_signal)
     proc.wait(timeout=30)
     assert proc.returncode == 130
     time.sleep(0.5)

@@ -1,0 +1,1 @@
+"""Zenoh telemetry: publishers for the processes, the live monitor, and MCAP recording."""

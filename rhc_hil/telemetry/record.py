@@ -1,0 +1,140 @@
+"""`rhc-hil record --out FILE.mcap`: every telemetry message, with JSON schemas, for Foxglove.
+
+`rhc-hil plot FILE.mcap` redraws the figures of a run (path, inputs, errors, torques)
+from such a recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+from rhc_hil.cli import UsageError
+
+from .schemas import SCHEMAS
+
+
+class McapRecorder:
+    """Writes Zenoh samples to MCAP: one channel per key expression, JSON with a schema."""
+
+    def __init__(self, path: Path) -> None:
+        from mcap.writer import Writer
+
+        self._handle = path.open("wb")
+        self._writer = Writer(self._handle)
+        self._writer.start(profile="", library="rhc-hil")
+        self._lock = threading.Lock()
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+
+    def _channel(self, key: str) -> int:
+        channel = self._channels.get(key)
+        if channel is not None:
+            return channel
+        parts = key.split("/")
+        process, topic = (parts[2], parts[3]) if len(parts) == 4 else ("unknown", "unknown")
+        schema = SCHEMAS.get((process, topic), {"type": "object"})
+        schema_id = self._schemas.get((process, topic))
+        if schema_id is None:
+            schema_id = self._writer.register_schema(name=schema.get("title", f"{process}.{topic}"),
+                                                     encoding="jsonschema", data=json.dumps(schema).encode())
+            self._schemas[(process, topic)] = schema_id
+        channel = self._writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id)
+        self._channels[key] = channel
+        return channel
+
+    def on_sample(self, sample) -> None:
+        """Write one sample (called on Zenoh's threads)."""
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        now = time.time_ns()
+        with self._lock:
+            if self._handle.closed:
+                return
+            self._writer.add_message(channel_id=self._channel(key), log_time=now, data=data, publish_time=now)
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def close(self) -> None:
+        """Finish the file (summary, statistics) and close it."""
+        with self._lock:
+            self._writer.finish()
+            self._handle.close()
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Record rhc/** until --duration, Ctrl-C or SIGTERM."""
+    from .session import open_session
+
+    out = Path(args.out)
+    if out.suffix != ".mcap":
+        raise UsageError(f"--out must end in .mcap, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    recorder = McapRecorder(out)
+    session = open_session(args.zenoh_config)
+    sub = session.declare_subscriber("rhc/**", recorder.on_sample)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    end = time.monotonic() + args.duration if args.duration else None
+    try:
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sub.undeclare()
+        session.close()
+        recorder.close()
+    print(json.dumps({"file": str(out), "messages": recorder.counts}))
+    return 0
+
+
+def rows_from_mcap(path: Path) -> list[dict]:
+    """Controller state messages as log rows (the columns plot_run needs); torques from the firmware."""
+    from mcap.reader import make_reader
+
+    rows, torques = [], []
+    with path.open("rb") as handle:
+        for _, channel, message in make_reader(handle).iter_messages():
+            parts = channel.topic.split("/")
+            if len(parts) != 4 or parts[3] != "state":
+                continue
+            payload = json.loads(message.data)
+            if parts[2] == "firmware":
+                torques.append((message.log_time, payload["torques"]["left"], payload["torques"]["right"]))
+            elif parts[2] == "controller" and "pose" in payload:
+                rows.append({"log_time": message.log_time, "x": payload["pose"]["x"], "y": payload["pose"]["y"],
+                             "x_ref": payload["ref"]["x"], "y_ref": payload["ref"]["y"],
+                             "e1": payload["error"][0], "e2": payload["error"][1], "e3": payload["error"][2],
+                             "v": payload["cmd"]["v"], "w": payload["cmd"]["w"]})
+    if not rows:
+        return rows
+    start = rows[0]["log_time"]
+    index = 0
+    for row in rows:
+        while index + 1 < len(torques) and torques[index + 1][0] <= row["log_time"]:
+            index += 1
+        row["torque_left"], row["torque_right"] = (torques[index][1:] if torques else (0.0, 0.0))
+        row["t"] = (row.pop("log_time") - start) * 1e-9
+    return rows
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Draw the run figures from a recording."""
+    from rhc_hil.figures import plot_run
+
+    path = Path(args.file)
+    if not path.exists():
+        raise UsageError(f"{path} does not exist")
+    rows = rows_from_mcap(path)
+    if not rows:
+        raise UsageError(f"{path} holds no controller state messages")
+    out = Path(args.out or path.with_suffix(""))
+    out.mkdir(parents=True, exist_ok=True)
+    for figure in plot_run(rows, out, f"recording {path.name}"):
+        print(figure)
+    return 0

@@ -1,0 +1,62 @@
+"""Telemetry key expressions and the JSON schemas of their payloads.
+
+Keys: rhc/<robot>/<process>/<topic>. Every payload is a JSON object with the
+application/json encoding and a "schema" field naming the schema and its version.
+"""
+
+from __future__ import annotations
+
+SCHEMA_VERSION = 1
+
+
+def key(robot: str, process: str, topic: str) -> str:
+    """The key expression of a topic."""
+    return f"rhc/{robot}/{process}/{topic}"
+
+
+def liveliness_key(robot: str, process: str) -> str:
+    """The key of a process's liveliness token."""
+    return f"rhc/{robot}/{process}"
+
+
+def schema_name(process: str, topic: str) -> str:
+    """The value of the payload's "schema" field."""
+    return f"rhc-hil.{process}.{topic}.v{SCHEMA_VERSION}"
+
+
+_NUMBER = {"type": "number"}
+_POSE = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER, "theta": _NUMBER},
+         "required": ["x", "y", "theta"]}
+_COUNTS = {"type": "object", "additionalProperties": {"type": "integer"}}
+
+
+def _schema(process: str, topic: str, properties: dict) -> dict:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": schema_name(process, topic),
+            "type": "object", "properties": {"schema": {"const": schema_name(process, topic)}, "t": _NUMBER,
+                                             **properties},
+            "required": ["schema", "t", *properties.keys()]}
+
+
+SCHEMAS = {
+    ("controller", "state"): _schema("controller", "state", {
+        "ref": _POSE, "pose": _POSE, "error": {"type": "array", "items": _NUMBER, "minItems": 3, "maxItems": 3},
+        "cmd": {"type": "object", "properties": {"v": _NUMBER, "w": _NUMBER}},
+        "wheels": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
+        "qp": {"type": "object", "properties": {"status": {"type": "string"}, "iterations": {"type": "integer"},
+                                                "solve_time_us": _NUMBER}},
+        "latency": {"type": "object", "properties": {"estimate_s": _NUMBER, "d": {"type": "integer"},
+                                                     "gamma_s": _NUMBER}},
+        "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER}),
+    ("controller", "health"): _schema("controller", "health", {
+        "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
+        "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},
+        "stale_periods": {"type": "integer"}}),
+    ("firmware", "state"): _schema("firmware", "state", {
+        "pose": _POSE, "wheels": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
+        "torques": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
+        "state": {"type": "string"}, "faults": {"type": "integer"},
+        "applied_delay_s": {"type": ["number", "null"]}}),
+    ("firmware", "health"): _schema("firmware", "health", {
+        "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
+        "send_errors": {"type": "integer"}}),
+}

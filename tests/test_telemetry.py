@@ -1,0 +1,149 @@
+"""Zenoh telemetry during real HIL runs: separate OS processes, real Zenoh, no mocks."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bus.connect import free_port, start_fallback_server
+from tests.hil_helpers import rhc_hil
+
+pytestmark = pytest.mark.slow
+HERE = Path(__file__).parent
+NOMINAL_RATE_HZ = 10.0   # default telemetry rate = the control rate 1/Ts (controller), 10 Hz (firmware)
+RATE_TOL = 0.2           # +-20 %: the rate is counted from payload timestamps over a few seconds on a loaded host
+LOST_WITHIN_S = 1.0      # the issue's bound for marking a process lost
+
+
+def _run_args(out: Path, duration: float, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--out", str(out), *extra]
+
+
+def _rate(samples: list[dict]) -> float:
+    times = sorted(s["payload"]["t"] for s in samples)
+    return (len(times) - 1) / (times[-1] - times[0])
+
+
+def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
+    report = tmp_path / "plain.json"
+    checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "11", str(report)])
+    time.sleep(1.0)
+    run = subprocess.run(_run_args(tmp_path / "run", 12), capture_output=True, text=True, timeout=120)
+    checker.wait(timeout=60)
+    assert run.returncode == 0, run.stderr
+    data = json.loads(report.read_text())
+    by_key: dict[str, list] = {}
+    for sample in data["samples"]:
+        by_key.setdefault(sample["key"], []).append(sample)
+    assert {"rhc/robot1/controller/state", "rhc/robot1/firmware/state", "rhc/robot1/controller/health",
+            "rhc/robot1/firmware/health"} <= set(by_key)
+    assert all(s["encoding"] == "application/json" for s in data["samples"])
+    ctrl = [s for s in by_key["rhc/robot1/controller/state"] if not s["payload"]["stale"]]
+    for sample in ctrl:
+        p = sample["payload"]
+        assert p["schema"] == "rhc-hil.controller.state.v1"
+        assert all(isinstance(p["pose"][k], float) for k in ("x", "y", "theta"))
+        assert all(isinstance(p["ref"][k], float) for k in ("x", "y", "theta"))
+        assert len(p["error"]) == 3 and all(isinstance(e, float) for e in p["error"])
+        assert isinstance(p["cmd"]["v"], float) and isinstance(p["wheels"]["left"], float)
+        assert isinstance(p["qp"]["status"], str) and isinstance(p["qp"]["iterations"], int)
+        assert isinstance(p["latency"]["estimate_s"], float) and isinstance(p["latency"]["d"], int)
+        assert isinstance(p["overruns"], int)
+    fw = by_key["rhc/robot1/firmware/state"]
+    for sample in fw:
+        p = sample["payload"]
+        assert p["schema"] == "rhc-hil.firmware.state.v1" and isinstance(p["state"], str)
+        assert isinstance(p["torques"]["left"], float) and isinstance(p["faults"], int)
+    for samples in (ctrl, fw):
+        assert abs(_rate(samples) - NOMINAL_RATE_HZ) <= RATE_TOL * NOMINAL_RATE_HZ
+    assert {"rhc/robot1/controller", "rhc/robot1/firmware"} <= {t["key"] for t in data["tokens"]}
+    assert data["config"] and data["config"][0]["params"]["rhc"]["horizon"] == 4
+
+
+def test_monitor_marks_killed_firmware_lost_and_controller_holds(tmp_path):
+    port = free_port()
+    server = start_fallback_server(port)
+    bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    monitor = rhc_hil("monitor", "--json", "--duration", "12", stdout=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    firmware = rhc_hil("firmware", *bus, "--start=-0.4,0.1,0")
+    controller = rhc_hil("controller", *bus, "--trajectory", "eight", "--out", str(tmp_path))
+    try:
+        time.sleep(7.0)
+        firmware.kill()
+        killed_at = time.time()
+        report = json.loads(monitor.communicate(timeout=60)[0])
+        time.sleep(0.5)
+        controller.send_signal(signal.SIGTERM)
+        controller.wait(timeout=30)
+    finally:
+        for proc in (firmware, controller, server):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    lost = [e for e in report["events"] if e["process"] == "firmware" and not e["alive"]]
+    assert lost and lost[0]["time"] - killed_at <= LOST_WITHIN_S
+    assert report["robots"]["robot1"]["controller"]["alive"]
+    summary = json.loads((tmp_path / "controller.json").read_text())
+    assert summary["stale_periods"] > 0  # no pose: the controller held with zero wheel speeds
+    rows = (tmp_path / "log.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    last = dict(zip(header, rows[-1].split(","), strict=False))
+    assert last["stale"] == "1" and float(last["v"]) == 0.0 and float(last["w"]) == 0.0
+
+
+def test_without_any_zenoh_peer_tracking_and_timing_are_unchanged(tmp_path):
+    with_telemetry = subprocess.run(_run_args(tmp_path / "on", 20), capture_output=True, text=True, timeout=120)
+    without = subprocess.run(_run_args(tmp_path / "off", 20, "--no-telemetry"), capture_output=True, text=True,
+                             timeout=120)
+    assert with_telemetry.returncode == 0 and without.returncode == 0
+    on = json.loads((tmp_path / "on" / "summary.json").read_text())
+    off = json.loads((tmp_path / "off" / "summary.json").read_text())
+    # 20 s runs, so the last 10 s are past the start-up transient. Run-to-run noise of that
+    # RMS on this host is ~0.3 mm (1.26 vs 0.94 mm in two
+    # identical runs); 1 mm is three times that. Timing: no overruns either way, and the
+    # p99 period jitter stays within the 2 ms a loaded 2-core host shows without telemetry.
+    assert abs(on["rms_position_error_last10s_m"] - off["rms_position_error_last10s_m"]) < 0.001
+    assert on["overruns"] == off["overruns"] == 0
+    assert on["period_jitter_us_p99"] < 2000 and off["period_jitter_us_p99"] < 2000
+    assert on["telemetry_published"] > 0 and off["telemetry_published"] == 0
+
+
+def test_mcap_recording_reads_back_and_plots(tmp_path):
+    from mcap.reader import make_reader
+
+    mcap_path = tmp_path / "telemetry.mcap"
+    recorder = rhc_hil("record", "--out", str(mcap_path), "--duration", "13", stdout=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    run = subprocess.run(_run_args(tmp_path / "run", 10), capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    counts = json.loads(recorder.communicate(timeout=60)[0])["messages"]
+    with mcap_path.open("rb") as handle:
+        reader = make_reader(handle)
+        summary = reader.get_summary()
+        by_topic = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+        assert by_topic == counts
+        for channel in summary.channels.values():
+            assert channel.message_encoding == "json"
+            assert summary.schemas[channel.schema_id].encoding == "jsonschema"
+        read = sum(1 for _ in reader.iter_messages())
+    assert read == sum(counts.values())
+    plot = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path), "--out",
+                           str(tmp_path / "plots")], capture_output=True, text=True, timeout=120)
+    assert plot.returncode == 0, plot.stderr
+    assert (tmp_path / "plots" / "path.png").stat().st_size > 1000
+
+
+def test_bad_zenoh_config_is_one_line(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', listen: { endpoints: [ 12 ] }")
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "monitor", "--json", "--duration", "1",
+                           "--zenoh-config", str(bad)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "zenoh config" in proc.stderr
