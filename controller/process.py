@@ -32,6 +32,7 @@ from .params import load_params
 from .trajectory import make_trajectory
 
 HEARTBEAT_WAIT_S = 10.0
+RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
 
 
 class Feedback:
@@ -44,7 +45,8 @@ class Feedback:
         self.state: str | None = None
         self.faults = 0
         self.firmware_rejected = 0
-        self.timings: deque[tuple[int, float, float]] = deque(maxlen=1000)  # (seq, hold, recv time)
+        # (seq, hold, receive time here, firmware receive time modulo RECV_TIME_WRAP_S)
+        self.timings: deque[tuple[int, float, float, float]] = deque(maxlen=1000)
 
 
 class ControllerProcess:
@@ -98,7 +100,7 @@ class ControllerProcess:
                     fb.state, fb.faults = STATE_NAMES.get(int(s["State"]), "?"), int(s["Faults"])
                     fb.firmware_rejected = int(s["RxRejected"])
                 elif frame.name == "CmdTiming" and s["Applied"]:
-                    fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now))
+                    fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now, float(s["RecvTime"])))
 
     def wait_for_firmware(self) -> None:
         """Block until a heartbeat arrives; clear a latched fault."""
@@ -128,13 +130,16 @@ class ControllerProcess:
         with fb.lock:
             reports = list(fb.timings)
             fb.timings.clear()
-        for seq, hold, received in reports:
+        for seq, hold, received, firmware_received in reports:
             sent = self.sent_at.pop(seq, None)
             if sent is None:
                 continue
             round_trip = max(0.0, received - sent - hold)
             self.round_trips.append(round_trip)
-            one_way = round_trip / 2
+            if self.args.clock == "shared":  # same host: both ends read one CLOCK_MONOTONIC
+                one_way = (firmware_received - sent) % RECV_TIME_WRAP_S
+            else:  # a remote firmware: assume the two directions are alike
+                one_way = round_trip / 2
             sample = hold + one_way
             self.latency_samples.append(sample)
             self.all_latency.append(sample)
@@ -278,6 +283,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
                         help="move D when the estimate drifts by more than this, s")
     parser.add_argument("--stale-periods", type=int, default=3, help="periods without a pose before holding")
+    parser.add_argument("--clock", choices=("shared", "separate"), default="shared",
+                        help="shared: firmware on this host (vcan, fallback bus): one-way latency from its "
+                             "receive time; separate: a remote firmware: half the round trip")
     parser.add_argument("--heartbeat-timeout", type=positive_seconds, default=HEARTBEAT_WAIT_S)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")

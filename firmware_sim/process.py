@@ -29,6 +29,7 @@ from rhc_hil.telemetry.args import add_telemetry_arguments
 from .dynamics import DifferentialDrive
 
 BOOT_TIME_S = 0.2
+RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
 
 
 class Firmware:
@@ -128,7 +129,7 @@ class Firmware:
                 self.drive.set_wheel_targets(left, right)
                 self.holds.append(hold)
                 self.last_seq = seq
-                self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1)
+                self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1, RecvTime=received % RECV_TIME_WRAP_S)
 
     def _watchdog(self, now: float) -> None:
         if self.state != "RUNNING" or self.last_valid_cmd is None:

@@ -82,6 +82,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return plot(args)
 
 
+def cmd_inject(args: argparse.Namespace) -> int:
+    """The latency and fault injection gateway."""
+    from bus.gateway import run_gateway
+
+    return run_gateway(args)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the subcommands of this module to the parser."""
     from bus.connect import FALLBACK_PORT, add_bus_arguments
@@ -105,8 +112,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
+    run.add_argument("--gateway", default=None, metavar="INJECT_OPTIONS",
+                     help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
     add_telemetry_arguments(run)
     run.set_defaults(func=cmd_run)
+
+    inject = sub.add_parser("inject", help="latency and fault injection gateway between two buses")
+    from bus.gateway import add_arguments as gateway_arguments
+
+    gateway_arguments(inject)
+    inject.set_defaults(func=cmd_inject)
 
     monitor = sub.add_parser("monitor", help="live dashboard of every robot on Zenoh")
     monitor.add_argument("--json", action="store_true", help="print a machine-readable summary at the end")

@@ -9,6 +9,7 @@ import csv
 import json
 import math
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -44,6 +45,18 @@ def choose_bus(args: argparse.Namespace) -> tuple[str, str, subprocess.Popen | N
     return "remote", f"{FALLBACK_HOST}:{port}", server
 
 
+def second_bus(interface: str) -> tuple[str, str, subprocess.Popen | None]:
+    """The firmware's side of a gateway run: vcan1 next to vcan0, or a second fallback server."""
+    if interface == "socketcan":
+        if not vcan_exists("vcan1"):
+            raise BusError("--gateway on SocketCAN needs vcan1 too: run bus/vcan-up.sh vcan1")
+        return "socketcan", "vcan1", None
+    if interface == "remote":
+        port = free_port()
+        return "remote", f"{FALLBACK_HOST}:{port}", start_fallback_server(port)
+    raise BusError(f"--gateway needs SocketCAN or the fallback bus, not {interface}")
+
+
 def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
     handle = log_path.open("w")
     return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], stdout=handle, stderr=subprocess.STDOUT,
@@ -74,17 +87,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     trajectory = make_trajectory(args.trajectory)
     start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
     interface, channel, server = choose_bus(args)
+    servers = [server]
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else ""))
-    bus_args = ["--interface", interface, "--channel", channel]
+    bus_args = firmware_bus = ["--interface", interface, "--channel", channel]
+    gateway_argv = None
+    if args.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
+        second_interface, second_channel, second_server = second_bus(interface)
+        servers.append(second_server)
+        firmware_bus = ["--interface", second_interface, "--channel", second_channel]
+        console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {args.gateway}")
+        gateway_argv = ["inject", "--from", f"{interface}:{channel}", "--to", f"{second_interface}:{second_channel}",
+                        "--report", str(out / "gateway.json"), *shlex.split(args.gateway)]
     config = ["--config", args.config] if args.config else []
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--robot", args.robot] if args.robot else []
     config += ["--no-telemetry"] if args.no_telemetry else []
-    firmware = controller = None
+    firmware = controller = gateway = None
     interrupted = False
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     try:
-        firmware = _spawn(["firmware", *bus_args, "--node", str(args.node), "--delay", str(args.delay),
+        if gateway_argv:
+            gateway = _spawn(gateway_argv, out / "gateway.out")
+        firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config],
                           out / "firmware.out")
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
@@ -106,7 +130,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         stop_process(controller)
         stop_process(firmware)
-        stop_process(server)
+        stop_process(gateway)
+        for server in servers:
+            stop_process(server)
     summary = write_run_summary(out, args)
     if summary is None:
         text = (out / "controller.out").read_text().strip().splitlines() if (out / "controller.out").exists() else []
@@ -125,6 +151,10 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
         fw = json.loads((out / "firmware.json").read_text())
     except (OSError, ValueError):
         fw = {}
+    try:
+        gateway = json.loads((out / "gateway.json").read_text())
+    except (OSError, ValueError):
+        gateway = None
     rows = []
     if (out / "log.csv").exists():
         with (out / "log.csv").open() as handle:
@@ -137,7 +167,7 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
     summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
                "injected_delay_s": args.delay, "firmware": fw,
-               "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50")}
+               "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if rows:
         from .figures import plot_run
