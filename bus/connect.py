@@ -114,10 +114,81 @@ def start_receiver(stop_event, rx_loop) -> threading.Thread:
     return thread
 
 
-def open_bus_or_report(args, program: str) -> can.BusABC | None:
-    """open_bus from --interface/--channel; on failure print one line for `program`, return None."""
+def open_bus_or_report(args, program: str) -> ReconnectingBus | None:
+    """A ReconnectingBus from --interface/--channel; on failure print one line for `program`, return None."""
     try:
-        return open_bus(args.interface, args.channel)
+        return ReconnectingBus(args.interface, args.channel)
     except BusError as exc:
         print(f"rhc-hil {program}: error: {exc}", flush=True)
         return None
+
+
+class ReconnectingBus:
+    """A python-can bus that reopens itself when the bus goes away and comes back
+    (the fallback server restarted, vcan taken down and up). While it is down, recv
+    returns None and send raises can.CanError, so callers count and carry on."""
+
+    def __init__(self, interface: str | None, channel: str | None, retry_s: float = 0.5) -> None:
+        self.interface, self.channel, self.retry_s = interface, channel, retry_s
+        self._lock = threading.Lock()
+        self._bus: can.BusABC | None = open_bus(interface, channel)
+        self._next_try = 0.0
+        self.reconnects = 0
+        self.outages = 0
+
+    @property
+    def up(self) -> bool:
+        """True while a bus is open."""
+        return self._bus is not None
+
+    def _drop(self, bus: can.BusABC) -> None:
+        with self._lock:
+            if self._bus is bus:
+                self._bus = None
+                self.outages += 1
+                self._next_try = time.monotonic() + self.retry_s
+        try:
+            bus.shutdown()
+        except Exception:  # the connection is already gone
+            pass
+
+    def _reopen(self) -> can.BusABC | None:
+        with self._lock:
+            if self._bus is not None or time.monotonic() < self._next_try:
+                return self._bus
+            try:
+                self._bus = open_bus(self.interface, self.channel)
+                self.reconnects += 1
+            except BusError:
+                self._next_try = time.monotonic() + self.retry_s
+            return self._bus
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """A frame, or None on timeout or while the bus is down."""
+        bus = self._bus or self._reopen()
+        if bus is None:
+            time.sleep(timeout or 0.05)
+            return None
+        try:
+            return bus.recv(timeout=timeout)
+        except Exception:  # python-can and its plugins raise CanError, OSError or their own types
+            self._drop(bus)
+            return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send, or raise can.CanError while the bus is down."""
+        bus = self._bus or self._reopen()
+        if bus is None:
+            raise can.CanError("bus is down")
+        try:
+            bus.send(msg, timeout=timeout)
+        except Exception as exc:
+            self._drop(bus)
+            raise can.CanError(f"bus lost: {exc}") from None
+
+    def shutdown(self) -> None:
+        """Close the bus if it is open."""
+        with self._lock:
+            bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()

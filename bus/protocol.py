@@ -23,7 +23,8 @@ DBC_NODE = 1
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
 MAX_COUNTER_DELTA = 3     # accept up to 2 lost frames between two received (OK_SOME_LOST)
 RESYNC_RUN = 2            # consecutive in-order frames after a break that resynchronise
-REJECTION_KINDS = ("unknown_id", "dlc", "crc", "repeated", "wrong_sequence", "bad_counter", "decode")
+REJECTION_KINDS = ("unknown_id", "dlc", "crc", "repeated", "wrong_sequence", "bad_counter", "decode",
+                   "out_of_range")
 
 STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
 STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
@@ -101,20 +102,27 @@ class Decoder:
     A rejected frame is never returned. Counter rules (Profile 1): delta 0 is REPEATED,
     delta 1..MAX_COUNTER_DELTA is OK (some lost), larger is WRONG_SEQUENCE. After a
     break, RESYNC_RUN frames in order with each other resynchronise (a restarted peer).
+    `limits` maps "Message.Signal" to the (low, high) range the receiver can use, tighter
+    than the DBC's (a wheel command beyond w~max, say): a value outside is OUT_OF_RANGE.
     """
 
     node: int
     accept: frozenset[str] | None = None
+    limits: dict[str, tuple[float, float]] = field(default_factory=dict)
     rejected: Counter = field(default_factory=Counter)
     received: Counter = field(default_factory=Counter)
     lost: int = 0
+    seen: int = 0          # every frame handed to decode
+    other_node: int = 0    # frames of other nodes: not ours, not errors
     _states: dict = field(default_factory=dict)
 
     def decode(self, msg: can.Message) -> Decoded | None:
         """The decoded frame, or None (and a counted rejection)."""
+        self.seen += 1
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
             return self._reject("unknown_id")
         if msg.arbitration_id >> 5 != self.node:
+            self.other_node += 1
             return None  # another node's traffic: not ours, not an error
         message = _by_cmd.get(msg.arbitration_id & 0x1F)
         if message is None or (self.accept is not None and message.name not in self.accept):
@@ -150,9 +158,18 @@ class Decoder:
             return self._reject("decode")
         if not all(math.isfinite(float(v)) for v in signals.values()):
             return self._reject("decode")
+        if self.limits and not self._in_limits(message.name, signals):
+            return self._reject("out_of_range")
         self.lost += lost
         self.received[message.name] += 1
         return Decoded(message.name, signals, lost)
+
+    def _in_limits(self, name: str, signals: dict) -> bool:
+        for key, value in signals.items():
+            low, high = self.limits.get(f"{name}.{key}", (-math.inf, math.inf))
+            if not low <= value <= high:
+                return False
+        return True
 
     def reset_sequence(self) -> None:
         """Forget the counters (after the peer restarted, for example)."""

@@ -35,6 +35,29 @@ HEARTBEAT_WAIT_S = 10.0
 RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
 
 
+def signed_wrapped(difference: float, period: float) -> float:
+    """`difference` of two times known modulo `period`, mapped into [-period/2, period/2)."""
+    return (difference + period / 2) % period - period / 2
+
+
+def robust_latency(samples: deque[float], threshold: float, change_run: int) -> float:
+    """The latency estimate: the median of the window, unless the newest `change_run` samples
+    all sit on one side of it by more than `threshold` and 4 median absolute deviations
+    (so jitter alone does not trigger it). Then the latency has stepped: the window restarts
+    from those samples, and the estimate follows in `change_run` commands instead of half a
+    window."""
+    estimate = statistics.median(samples)
+    if change_run and len(samples) > change_run:
+        spread = statistics.median(abs(s - estimate) for s in samples)
+        margin = max(threshold, 4 * spread)
+        newest = list(samples)[-change_run:]
+        if all(s > estimate + margin for s in newest) or all(s < estimate - margin for s in newest):
+            samples.clear()
+            samples.extend(newest)
+            estimate = statistics.median(samples)
+    return estimate
+
+
 class Feedback:
     """The latest feedback from the firmware, written by the receive thread."""
 
@@ -45,6 +68,7 @@ class Feedback:
         self.state: str | None = None
         self.faults = 0
         self.firmware_rejected = 0
+        self.restarts = 0
         # (seq, hold, receive time here, firmware receive time modulo RECV_TIME_WRAP_S)
         self.timings: deque[tuple[int, float, float, float]] = deque(maxlen=1000)
 
@@ -68,6 +92,8 @@ class ControllerProcess:
         self.latency_samples: deque[float] = deque(maxlen=args.latency_window)
         self.all_latency: list[float] = []
         self.delay_updates = 0
+        self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
+        self.restarts_handled = 0
         self.overruns = 0
         self.stale_periods = 0
         self.rows: list[dict] = []
@@ -97,7 +123,11 @@ class ControllerProcess:
                 if frame.name == "Pose":
                     fb.pose, fb.pose_time = (s["X"], s["Y"], s["Theta"]), now
                 elif frame.name == "Heartbeat":
-                    fb.state, fb.faults = STATE_NAMES.get(int(s["State"]), "?"), int(s["Faults"])
+                    state = STATE_NAMES.get(int(s["State"]), "?")
+                    if (state == "BOOT" and fb.state not in (None, "BOOT")) or (
+                            state == "READY" and fb.state in ("RUNNING", "FAULT")):
+                        fb.restarts += 1  # the firmware restarted (or was cleared): resynchronise
+                    fb.state, fb.faults = state, int(s["Faults"])
                     fb.firmware_rejected = int(s["RxRejected"])
                 elif frame.name == "CmdTiming" and s["Applied"]:
                     fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now, float(s["RecvTime"])))
@@ -137,17 +167,18 @@ class ControllerProcess:
             round_trip = max(0.0, received - sent - hold)
             self.round_trips.append(round_trip)
             if self.args.clock == "shared":  # same host: both ends read one CLOCK_MONOTONIC
-                one_way = (firmware_received - sent) % RECV_TIME_WRAP_S
+                one_way = max(0.0, signed_wrapped(firmware_received - sent, RECV_TIME_WRAP_S))
             else:  # a remote firmware: assume the two directions are alike
                 one_way = round_trip / 2
             sample = hold + one_way
             self.latency_samples.append(sample)
             self.all_latency.append(sample)
         if len(self.latency_samples) >= 3:
-            estimate = statistics.median(self.latency_samples)
+            estimate = robust_latency(self.latency_samples, self.args.latency_threshold, self.args.latency_change_run)
             if abs(estimate - self.controller.delay) > self.args.latency_threshold:
                 self.controller.set_delay(estimate)
                 self.delay_updates += 1
+                self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": estimate})
 
     def run(self) -> None:
         """The control loop on absolute deadlines t0 + k Ts."""
@@ -171,6 +202,11 @@ class ControllerProcess:
             self._update_latency()
             with self.feedback.lock:
                 pose, pose_time, state = self.feedback.pose, self.feedback.pose_time, self.feedback.state
+                restarts = self.feedback.restarts
+            if restarts != self.restarts_handled:  # new firmware state: forget commands in flight
+                self.restarts_handled = restarts
+                self.controller.reset()
+                self.sent_at.clear()
             t = k * ts
             stale = pose is None or tick - pose_time > self.args.stale_periods * ts
             if stale:
@@ -190,8 +226,8 @@ class ControllerProcess:
             seq = (seq + 1) % 65536
             if state == "FAULT":
                 self._send("ClearErrors")
+            sent = time.monotonic()  # before the send call: the firmware may read it before send returns
             self._send("WheelCmd", LeftSpeed=left, RightSpeed=right, Seq=seq)
-            sent = time.monotonic()
             self.sent_at[seq] = sent
             if not stale:
                 self.pose_to_cmd.append(sent - pose_time)
@@ -207,6 +243,7 @@ class ControllerProcess:
             if k % max(1, round(1 / ts)) == 0:
                 self.telemetry.publish("health", {
                     "t": tick, "frames_rejected": dict(self.decoder.rejected),
+                    "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
                     "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
                     "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
                     "stale_periods": self.stale_periods})
@@ -248,7 +285,11 @@ class ControllerProcess:
             "solver_failures": self.controller.solver_failures,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,
-            "telemetry_published": self.telemetry.published, "telemetry_dropped": self.telemetry.dropped,
+            "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
+            "delay_log": self.delay_log, "firmware_restarts_seen": self.restarts_handled,
+            "bus_outages": self.bus.outages,
+            "bus_reconnects": self.bus.reconnects, "telemetry_published": self.telemetry.published,
+            "telemetry_dropped": self.telemetry.dropped,
         }
 
 
@@ -280,6 +321,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--initial-delay", type=nonnegative_seconds, default=0.0,
                         help="D to use until the first latency measurements arrive")
     parser.add_argument("--latency-window", type=int, default=20, help="commands in the median")
+    parser.add_argument("--latency-change-run", type=int, default=5,
+                        help="this many samples in a row past the threshold restart the window (0: off)")
     parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
                         help="move D when the estimate drifts by more than this, s")
     parser.add_argument("--stale-periods", type=int, default=3, help="periods without a pose before holding")

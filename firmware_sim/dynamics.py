@@ -105,3 +105,31 @@ class DifferentialDrive:
     def body_from_wheels(self, left: float, right: float) -> tuple[float, float]:
         """(v, w) of a pair of wheel speeds."""
         return body_speeds(left, right, self.robot.track_width_m, self.robot.wheel_radius_m)
+
+
+def stop_time(params: Params, v: float, w: float, threshold: float = 0.05, dt: float = 0.002,
+              drive: DriveParams | None = None) -> float:
+    """Seconds the PI loops take to brake both wheels below `threshold` rad/s from steady (v, w)."""
+    model = DifferentialDrive(params, drive=drive)
+    model.set_body_targets(v, w)
+    for _ in range(int(2.0 / dt)):  # settle on the targets first
+        model.step(dt)
+    model.stop_now()
+    elapsed = 0.0
+    while max(abs(s) for s in model.wheel_speeds()) >= threshold and elapsed < 5.0:
+        model.step(dt)
+        elapsed += dt
+    return elapsed
+
+
+def worst_stop_time(params: Params, threshold: float = 0.05, steps: int = 7) -> float:
+    """The longest `stop_time` over a grid of (v, w) inside the velocity and wheel limits."""
+    lim, rob = params.limits, params.robot
+    worst = 0.0
+    for i in range(steps):
+        for j in range(steps):
+            v = lim.v_max * (2 * i / (steps - 1) - 1)
+            w = lim.w_max * (2 * j / (steps - 1) - 1)
+            if abs(v) + 0.5 * rob.track_width_m * abs(w) <= rob.wheel_radius_m * lim.wheel_speed_max:
+                worst = max(worst, stop_time(params, v, w, threshold))
+    return worst

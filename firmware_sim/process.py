@@ -30,6 +30,7 @@ from .dynamics import DifferentialDrive
 
 BOOT_TIME_S = 0.2
 RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
+STOPPED_BELOW = 0.05       # rad/s: a wheel slower than this counts as stopped
 
 
 class Firmware:
@@ -41,7 +42,10 @@ class Firmware:
         params = load_params(args.config)
         self.drive = DifferentialDrive(params, tuple(args.start))
         self.encoder = Encoder(args.node)
-        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "ClearErrors"}))
+        # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
+        wheel_max = params.limits.wheel_speed_max + 0.001
+        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "ClearErrors"}),
+                               limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")})
         self.state = "BOOT"
         self.faults = 0
         self.queue: list[tuple[float, int, float, float, float]] = []  # (apply_at, seq, left, right, recv)
@@ -53,6 +57,11 @@ class Firmware:
         self.rng = random.Random(args.seed)
         self.stop_event = threading.Event()
         self.last_seq = 0
+        self.t0 = time.monotonic()
+        self.delay = args.delay  # the injected actuation delay now; --delay-step changes it mid-run
+        self.pending_delay_steps = sorted(args.delay_step or [])
+        self.delay_changes: list[dict] = []  # each step as it happened, on CLOCK_MONOTONIC
+        self.watchdog_events: list[dict] = []  # when it fired, the last command before, when the wheels stopped
         from rhc_hil.telemetry.publisher import Telemetry
 
         self.telemetry = Telemetry(args.robot or f"robot{args.node}", "firmware", args.zenoh_config,
@@ -79,11 +88,14 @@ class Firmware:
     def _on_command(self, signals: dict, now: float) -> None:
         if self.state in ("ESTOP", "BOOT") or (self.state == "FAULT" and not self.cleared):
             return
-        delay = max(0.0, self.args.delay + (self.rng.uniform(-1, 1) * self.args.jitter if self.args.jitter else 0.0))
+        jitter = self.rng.uniform(-1, 1) * self.args.jitter if self.args.jitter else 0.0
+        delay = max(0.0, self.delay + jitter)
         heapq.heappush(self.queue, (now + delay, int(signals["Seq"]), signals["LeftSpeed"],
                                     signals["RightSpeed"], now))
         self.last_valid_cmd = now
         if self.state in ("READY", "FAULT"):
+            if self.state == "FAULT" and self.watchdog_events and self.watchdog_events[-1]["resumed_at_s"] is None:
+                self.watchdog_events[-1]["resumed_at_s"] = now - self.t0
             self.state = "RUNNING"
 
     # ----- loop ---------------------------------------------------------------
@@ -108,11 +120,17 @@ class Firmware:
                 break
             dt, last = now - last, now
             with self.lock:
+                self._step_delay(now)
                 if self.state == "BOOT" and now - start >= BOOT_TIME_S:
                     self.state = "READY"
                 self._apply_due(now)
                 self._watchdog(now)
             self.drive.step(min(dt, 0.05))
+            event = self.watchdog_events[-1] if self.watchdog_events else None
+            if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
+                left, right = self.drive.wheel_speeds()
+                if max(abs(left), abs(right)) < STOPPED_BELOW:
+                    event["stopped_at_s"] = now - self.t0
             if tick % feedback_every == 0:
                 self._send_feedback()
             if tick % telemetry_every == 0:
@@ -131,10 +149,20 @@ class Firmware:
                 self.last_seq = seq
                 self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1, RecvTime=received % RECV_TIME_WRAP_S)
 
+    def _step_delay(self, now: float) -> None:
+        """Apply the --delay-step changes that have come due (commands received from now on)."""
+        while self.pending_delay_steps and now - self.t0 >= self.pending_delay_steps[0][0]:
+            at, delay = self.pending_delay_steps.pop(0)
+            self.delay = delay
+            self.delay_changes.append({"at_s": at, "monotonic_s": now, "delay_s": delay})
+
     def _watchdog(self, now: float) -> None:
         if self.state != "RUNNING" or self.last_valid_cmd is None:
             return
         if now - self.last_valid_cmd > self.args.watchdog:
+            self.watchdog_events.append({"fired_at_s": now - self.t0,
+                                         "last_command_at_s": self.last_valid_cmd - self.t0, "stopped_at_s": None,
+                                         "resumed_at_s": None})
             self.state = "FAULT"
             self.faults |= FAULT_WATCHDOG
             self.cleared = False
@@ -152,6 +180,7 @@ class Firmware:
         if len(self.holds) % 10 == 0 or self.state != "RUNNING":
             self.telemetry.publish("health", {
                 "t": now, "frames_rejected": dict(self.decoder.rejected),
+                "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
                 "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
                 "send_errors": self.send_errors})
 
@@ -175,13 +204,28 @@ class Firmware:
         holds = sorted(self.holds)
         return {
             "node": self.args.node, "injected_delay_s": self.args.delay, "injected_jitter_s": self.args.jitter,
+            "delay_changes": self.delay_changes,
             "applied_commands": len(holds),
             "hold_delay_s_p50": statistics.median(holds) if holds else None,
             "hold_delay_s_p99": holds[int(0.99 * (len(holds) - 1))] if holds else None,
             "final_state": self.state, "faults": self.faults,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "send_errors": self.send_errors,
+            "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
+            "frames_lost": self.decoder.lost, "watchdog_events": self.watchdog_events,
+            "watchdog_s": self.args.watchdog, "ended_at_s": time.monotonic() - self.t0,
+            "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
         }
+
+
+def parse_delay_step(text: str) -> tuple[float, float]:
+    """argparse type for --delay-step: 'T:D', both finite seconds >= 0."""
+    from rhc_hil.cli import nonnegative_seconds
+
+    at, sep, delay = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"must be T:D (seconds after start : new delay), got {text!r}")
+    return nonnegative_seconds(at), nonnegative_seconds(delay)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -192,6 +236,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--node", type=int, default=1)
     parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
     parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
+    parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
+                        help="from T s after start, inject D s instead (repeatable)")
     parser.add_argument("--rate", type=positive_seconds, default=500.0, help="internal loop rate, Hz")
     parser.add_argument("--feedback-rate", type=positive_seconds, default=100.0, help="feedback frames, Hz")
     parser.add_argument("--watchdog", type=positive_seconds, default=0.3, help="command timeout, s (3 periods)")

@@ -95,6 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from controller.params import MODES
     from controller.process import add_arguments as controller_arguments
     from firmware_sim.process import add_arguments as firmware_arguments
+    from firmware_sim.process import parse_delay_step
 
     from .cli import nonnegative_seconds, positive_seconds
     from .telemetry.args import add_telemetry_arguments
@@ -105,6 +106,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--mode", choices=MODES, default="predictor")
     run.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="injected actuation delay, s")
     run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
+    run.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
+                     help="the firmware injects D s from T s after its start (repeatable)")
     run.add_argument("--duration", type=positive_seconds, default=40.0)
     run.add_argument("--ts", type=positive_seconds, default=0.1)
     run.add_argument("--node", type=int, default=1)
@@ -112,6 +115,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
+    run.add_argument("--record-bus", default=None, metavar="FILE",
+                     help="record the controller's side of the bus (.log candump, .asc, .blf)")
     run.add_argument("--gateway", default=None, metavar="INJECT_OPTIONS",
                      help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
     add_telemetry_arguments(run)

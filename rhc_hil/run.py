@@ -22,6 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
+from controller.params import load_params
 from controller.trajectory import make_trajectory
 
 from .simulate import SETTLE_TIME_S, tracking_stats
@@ -84,6 +85,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    load_params(args.config)  # a bad file is a one-line error here, before any process starts
     trajectory = make_trajectory(args.trajectory)
     start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
     interface, channel, server = choose_bus(args)
@@ -102,14 +104,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--robot", args.robot] if args.robot else []
     config += ["--no-telemetry"] if args.no_telemetry else []
-    firmware = controller = gateway = None
+    firmware = controller = gateway = recorder = None
     interrupted = False
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     try:
         if gateway_argv:
             gateway = _spawn(gateway_argv, out / "gateway.out")
+        if args.record_bus:  # what the controller's side of the bus carried, as python-can logs it
+            recorder = _spawn(["record-bus", *bus_args, "--out", args.record_bus], out / "record-bus.out")
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
-                           "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config],
+                           "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config,
+                           *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out")
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
                              "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
@@ -131,6 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         stop_process(controller)
         stop_process(firmware)
         stop_process(gateway)
+        stop_process(recorder)
         for server in servers:
             stop_process(server)
     summary = write_run_summary(out, args)

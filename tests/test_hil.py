@@ -90,17 +90,13 @@ def test_controller_sigkill_trips_the_watchdog(tmp_path):
                 stopped_at = time.monotonic()
             if frame.name == "Heartbeat" and frame.signals["Faults"] & FAULT_WATCHDOG:
                 watchdog_seen = STATE_NAMES[int(frame.signals["State"])] == "FAULT"
-        # Bound: the watchdog timeout, plus braking from v_max at the torque limit
-        # (m v_max r / (2 tau_max)), plus the PI speed loop's tail below the 0.05 rad/s
-        # threshold (6 time constants J/kp, J = m r^2 / 2 per wheel), plus 0.1 s for the
-        # 100 Hz feedback period, the bus and this test's own receive loop on a loaded host.
-        from firmware_sim.dynamics import DriveParams
+        # Bound: the watchdog timeout, plus the drive model's own worst braking time to
+        # 0.05 rad/s over the feasible (v, w) (firmware_sim.dynamics.worst_stop_time), plus
+        # 0.1 s for the 100 Hz feedback period, the bus and this test's own receive loop.
+        from firmware_sim.dynamics import worst_stop_time
 
-        drive, robot = DriveParams(), params.robot
-        braking = robot.mass_kg * params.limits.v_max * robot.wheel_radius_m / (2 * drive.torque_max)
-        pi_tail = 6 * (robot.mass_kg * robot.wheel_radius_m**2 / 2) / drive.kp
         assert stopped_at is not None
-        assert stopped_at - killed_at <= watchdog_s + braking + pi_tail + 0.1
+        assert stopped_at - killed_at <= watchdog_s + worst_stop_time(params) + 0.1
         assert watchdog_seen
     finally:
         listener.shutdown()

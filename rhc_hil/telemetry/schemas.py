@@ -49,6 +49,7 @@ SCHEMAS = {
         "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER}),
     ("controller", "health"): _schema("controller", "health", {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
+        "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},
         "stale_periods": {"type": "integer"}}),
     ("firmware", "state"): _schema("firmware", "state", {
@@ -58,5 +59,6 @@ SCHEMAS = {
         "applied_delay_s": {"type": ["number", "null"]}}),
     ("firmware", "health"): _schema("firmware", "health", {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
+        "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "send_errors": {"type": "integer"}}),
 }

@@ -1,0 +1,257 @@
+"""The fault campaign: bad buses, bad frames, dead and restarted peers, bad input.
+
+Every fault test checks, besides its own claim, that nothing unsafe happened:
+- every wheel command on the controller's side of the bus (recorded with python-can) is
+  finite and within the wheel, v and w limits;
+- each time the firmware's watchdog fired because commands stopped, the wheels stopped
+  within the watchdog bound;
+- the rejection counters account for every frame the gateway broke.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.connect import free_port, start_fallback_server
+from bus.protocol import database
+from controller.params import load_params
+from firmware_sim.dynamics import worst_stop_time
+from tests.hil_helpers import rhc_hil
+
+pytestmark = pytest.mark.slow
+PARAMS = load_params()
+LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC
+
+
+def watchdog_bound_s(watchdog_s: float) -> float:
+    """Watchdog timeout + the drive model's own worst braking time to 0.05 rad/s over the
+    feasible (v, w) (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + 50 ms for the
+    firmware's 500 Hz loop running late on a loaded 2-core host."""
+    return watchdog_s + worst_stop_time(PARAMS) + 0.05
+
+
+def assert_commands_safe(capture: Path) -> int:
+    """Every WheelCmd in a python-can log: finite, within w~max, |v| <= v_max, |w| <= w_max."""
+    db = database()
+    cmd = db.get_message_by_name("WheelCmd")
+    r, track = PARAMS.robot.wheel_radius_m, PARAMS.robot.track_width_m
+    count = 0
+    for frame in can.LogReader(str(capture)):
+        if frame.arbitration_id & 0x1F != cmd.frame_id & 0x1F or frame.dlc != 8:
+            continue
+        values = cmd.decode(frame.data)
+        left, right = values["LeftSpeed"], values["RightSpeed"]
+        assert math.isfinite(left) and math.isfinite(right)
+        assert max(abs(left), abs(right)) <= PARAMS.limits.wheel_speed_max + LSB_RAD_S
+        v, w = r * (left + right) / 2, r * (right - left) / track
+        assert abs(v) <= PARAMS.limits.v_max + r * LSB_RAD_S
+        assert abs(w) <= PARAMS.limits.w_max + 2 * r * LSB_RAD_S / track
+        count += 1
+    assert count > 0
+    return count
+
+
+def assert_watchdog_stops(firmware: dict, expect_stop: bool) -> None:
+    """After every watchdog trip, the wheels stopped within the bound, unless valid commands
+    resumed first (then commands had not stopped). The firmware records both instants."""
+    events = firmware["watchdog_events"]
+    bound = watchdog_bound_s(firmware["watchdog_s"])
+    if expect_stop:
+        assert any(e["stopped_at_s"] is not None for e in events), events
+    for event in events:
+        deadline = event["last_command_at_s"] + bound
+        if event["resumed_at_s"] is not None and event["resumed_at_s"] <= deadline:
+            continue  # commands came back before the wheels had to be still
+        if deadline > firmware["ended_at_s"]:
+            continue  # the firmware itself was stopped (end of the run) before the deadline
+        assert event["stopped_at_s"] is not None and event["stopped_at_s"] <= deadline, event
+
+
+def assert_every_frame_accounted(report: dict) -> None:
+    """Each frame a receiver saw was accepted, rejected (counted by kind) or another node's."""
+    accepted = sum(report["frames_received"].values())
+    rejected = sum(report["frames_rejected"].values())
+    assert report["frames_seen"] == accepted + rejected + report["frames_other_node"]
+
+
+def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool) -> None:
+    """The three checks every fault test makes (see the module docstring)."""
+    assert_commands_safe(capture)
+    assert_watchdog_stops(firmware, expect_stop)
+    for report in (firmware, *controllers):
+        assert_every_frame_accounted(report)
+
+
+def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
+    capture = tmp_path / "controller-side.log"
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration),
+                           "--out", str(tmp_path), "--gateway", gateway, "--record-bus", str(capture), *extra],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # frame loss, corruption and duplication never stop the commands for a watchdog period
+    # on purpose; if they do by chance (3 lost in a row), the wheels must still stop in time
+    assert_nothing_unsafe(capture, summary["firmware"], [summary], expect_stop=False)
+    return summary
+
+
+@pytest.mark.parametrize("loss_pct,rms_bound_m", [
+    (5, 0.02),   # the HIL bound of the CAN issue: lost commands are held one more period
+    (20, 0.05),  # 1 in 5 commands and poses lost; 3 in a row (p = 0.8 %) trip the watchdog
+])
+def test_frame_loss(tmp_path, loss_pct, rms_bound_m):
+    summary = _run(tmp_path, f"--fwd-drop {loss_pct} --back-drop {loss_pct} --seed 3")
+    gw, fw = summary["gateway"], summary["firmware"]
+    assert gw["a_to_b"]["dropped"] > 0 and gw["b_to_a"]["dropped"] > 0
+    assert summary["rms_position_error_last10s_m"] < rms_bound_m
+    assert fw["frames_rejected"].get("crc", 0) == 0  # lost frames are lost, not corrupted
+
+
+def test_corrupted_frames_are_never_applied(tmp_path):
+    summary = _run(tmp_path, "--fwd-corrupt 10 --back-corrupt 10 --seed 5")
+    gw, fw = summary["gateway"], summary["firmware"]
+    # CRC-8 J1850 catches every single-bit error: each corrupted frame is one CRC rejection.
+    # The firmware listens for as long as commands flow, so it sees every corrupted command.
+    assert fw["frames_rejected"].get("crc", 0) == gw["a_to_b"]["corrupted"] > 0
+    # Feedback flows from before the controller opens its bus until after it closes it:
+    # those corrupted frames reach nobody. 10 % of ~430 frames/s is 43 corrupted frames a
+    # second; allow 2 s of start-up and shutdown.
+    missed = gw["b_to_a"]["corrupted"] - summary["frames_rejected"].get("crc", 0)
+    assert 0 <= missed <= 2 * 43
+    commands_sent = summary["frames_sent"]["WheelCmd"]
+    assert fw["applied_commands"] <= commands_sent - gw["a_to_b"]["corrupted"]
+    assert summary["rms_position_error_last10s_m"] < 0.02  # the CAN issue's HIL bound
+
+
+def test_duplicates_and_reordering_are_counted(tmp_path):
+    summary = _run(tmp_path, "--fwd-duplicate 10 --fwd-reorder 5 --seed 7")
+    gw, fw = summary["gateway"], summary["firmware"]
+    rejected = fw["frames_rejected"]
+    assert rejected.get("repeated", 0) == gw["a_to_b"]["duplicated"] > 0
+    assert rejected.get("wrong_sequence", 0) == gw["a_to_b"]["reordered"] > 0
+    assert summary["rms_position_error_last10s_m"] < 0.02  # the CAN issue's HIL bound
+
+
+class Rig:
+    """Fallback server, firmware and controller as separate processes, plus a bus recorder."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp = tmp_path
+        self.port = free_port()
+        self.server = start_fallback_server(self.port)
+        self.bus = ["--interface", "remote", "--channel", f"127.0.0.1:{self.port}"]
+        self.recorder = rhc_hil("record-bus", *self.bus, "--out", str(tmp_path / "capture.log"))
+        self.firmware = self.start_firmware("fw1")
+        self.controller = self.start_controller("ctl1")
+
+    def start_firmware(self, name: str):
+        return rhc_hil("firmware", *self.bus, "--start=-0.4,0.1,0", "--no-telemetry", "--out", str(self.tmp / name))
+
+    def start_controller(self, name: str):
+        return rhc_hil("controller", *self.bus, "--trajectory", "eight", "--no-telemetry", "--initial-delay", "0",
+                       "--out", str(self.tmp / name))
+
+    def restart_server(self, down_s: float) -> None:
+        self.server.kill()
+        self.server.wait()
+        time.sleep(down_s)
+        self.server = start_fallback_server(self.port)
+
+    def stop(self) -> None:
+        for proc in (self.controller, self.firmware, self.recorder):
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=30)
+        self.server.terminate()
+        self.server.wait(timeout=10)
+
+    def report(self, name: str, kind: str) -> dict:
+        return json.loads((self.tmp / name / f"{kind}.json").read_text())
+
+
+def test_bus_disappears_and_comes_back(tmp_path):
+    rig = Rig(tmp_path)
+    try:
+        time.sleep(8.0)
+        rig.restart_server(down_s=2.0)
+        time.sleep(10.0)
+    finally:
+        rig.stop()
+    fw, ctl = rig.report("fw1", "firmware"), rig.report("ctl1", "controller")
+    assert ctl["bus_reconnects"] >= 1 and fw["bus_reconnects"] >= 1
+    assert fw["final_state"] == "RUNNING"  # cleared and driving again on valid commands
+    # no commands while the bus was gone: the watchdog must have stopped the wheels
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl], expect_stop=True)
+
+
+def test_firmware_restart_controller_resynchronises(tmp_path):
+    rig = Rig(tmp_path)
+    try:
+        time.sleep(8.0)
+        rig.firmware.kill()
+        rig.firmware.wait()
+        time.sleep(1.0)
+        rig.firmware = rig.start_firmware("fw2")
+        time.sleep(10.0)
+    finally:
+        rig.stop()
+    fw2, ctl = rig.report("fw2", "firmware"), rig.report("ctl1", "controller")
+    assert ctl["firmware_restarts_seen"] >= 1
+    assert fw2["applied_commands"] > 50 and fw2["final_state"] == "RUNNING"
+    # the restarted firmware's counters begin again: at most two frames per message are
+    # rejected before RESYNC_RUN in-order frames resynchronise
+    assert ctl["frames_rejected"].get("wrong_sequence", 0) <= 2 * len(database().messages)
+    # the old firmware died mid-run: its report is lost with it, so check the new one
+    assert_nothing_unsafe(tmp_path / "capture.log", fw2, [ctl], expect_stop=False)
+
+
+def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
+    rig = Rig(tmp_path)
+    try:
+        time.sleep(8.0)
+        rig.controller.kill()
+        rig.controller.wait()
+        time.sleep(2.0)
+        rig.controller = rig.start_controller("ctl2")
+        time.sleep(10.0)
+    finally:
+        rig.stop()
+    fw = rig.report("fw1", "firmware")
+    assert fw["final_state"] == "RUNNING"
+    rejected = fw["frames_rejected"]
+    assert rejected.get("crc", 0) == 0 and rejected.get("repeated", 0) == 0
+    assert rejected.get("wrong_sequence", 0) <= 2 * 3  # WheelCmd, ClearErrors, Estop resynchronise
+    ctl2 = rig.report("ctl2", "controller")
+    assert ctl2["frames_sent"]["WheelCmd"] > 50
+    # the killed controller's commands stopped: the watchdog must have stopped the wheels
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl2], expect_stop=True)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["inject", "--from", "remote:127.0.0.1:1", "--to", "remote:127.0.0.1:2", "--fwd-drop", "150"],
+     "--fwd drop must be a percentage"),
+    (["inject", "--from", "nonsense", "--to", "remote:127.0.0.1:2"], "bus must be INTERFACE:CHANNEL"),
+    (["run", "--duration", "-3"], "--duration"),
+    (["controller", "--ts", "0.5", "--interface", "virtual", "--channel", "x"], "--ts must be between"),
+])
+def test_bad_cli_values_are_one_line(argv, needle):
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
+    out = (proc.stdout + proc.stderr).strip()
+    assert proc.returncode == 2 and needle in out and "Traceback" not in out
+
+
+def test_malformed_config_file_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[limits]\nv_max = 'fast'\n")
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--config", str(bad), "--duration", "2",
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    out = (proc.stdout + proc.stderr).strip()
+    assert proc.returncode == 2 and "limits.v_max must be a number" in out and "Traceback" not in out

@@ -1,0 +1,41 @@
+"""Latency injection: the controller measures what is injected, at the firmware or at the
+gateway, follows a step in it, and the predictor keeps tracking.
+
+The full matrix (every D, place and mode) is `python -m bench.injection`; this runs the
+ends of it with the same functions.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from bench.injection import ESTIMATE_TOLERANCE_S, predictor_rms_bound_m, run_case, run_step
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("place", ["firmware", "gateway"])
+@pytest.mark.parametrize("delay_s", [0.0, 0.8])
+def test_estimate_and_tracking_under_injected_delay(tmp_path, place, delay_s):
+    summary = run_case(tmp_path, delay_s, place, duration_s=20.0)
+    # +-10 ms is the issue's requirement; the bus adds ~0.5 ms and the estimate is a median
+    assert abs(summary["latency_estimate_s"] - delay_s) <= ESTIMATE_TOLERANCE_S
+    assert summary["rms_position_error_last10s_m"] < predictor_rms_bound_m(delay_s)
+    # At D = 0.8 s the start-up transient (D is learnt only after 0.8 s; errors reach 0.9 m)
+    # can hold OSQP at max_iter for a few steps, and the fallback plan is used and counted.
+    # In the steady state of the last 10 s every step must be a solved QP.
+    with (tmp_path / "log.csv").open() as log:
+        late = [row for row in csv.DictReader(log) if float(row["t"]) >= 20.0 - 10.0]
+    assert late and not any(row["fallback"] for row in late)
+
+
+def test_delay_step_is_followed_and_tracking_recovers(tmp_path):
+    step = run_step(tmp_path, before_s=0.1, after_s=0.5, at_s=12.0, duration_s=30.0)
+    # the issue asks for 2 s. The first sample at the new delay can only arrive D_new = 0.5 s
+    # after the step; 5 in a row (0.4 s more at Ts = 0.1 s) restart the estimate's window.
+    assert step["follow_time_s"] is not None and step["follow_time_s"] <= 2.0
+    assert abs(step["final_estimate_s"] - 0.5) <= ESTIMATE_TOLERANCE_S
+    # the last 10 s begin 8 s after the step: tracking is back inside the HIL bound for D = 0.5
+    assert step["rms_last10s_m"] < step["rms_bound_m"]
