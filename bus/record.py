@@ -8,16 +8,18 @@ import time
 
 import can
 
-from .connect import BusError, open_bus
+from .connect import BusError, ReconnectingBus
 
 FORMATS = (".log", ".asc", ".blf")
 
 
 def record(args: argparse.Namespace) -> int:
-    """Write every frame seen until --duration or Ctrl-C/SIGTERM; print the count."""
+    """Write every frame seen until --duration or Ctrl-C/SIGTERM; print the count.
+
+    The recording survives the bus going away and coming back (it reopens it)."""
     if not args.out.endswith(FORMATS):
         raise BusError(f"--out must end in one of {', '.join(FORMATS)}, got {args.out}")
-    bus = open_bus(args.interface, args.channel)
+    bus = ReconnectingBus(args.interface, args.channel)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     frames = 0
@@ -33,5 +35,6 @@ def record(args: argparse.Namespace) -> int:
             pass
         finally:
             bus.shutdown()
-    print(f"recorded {frames} frames to {args.out}")
+    outages = f", {bus.outages} bus outage(s)" if bus.outages else ""
+    print(f"recorded {frames} frames to {args.out}{outages}")
     return 0

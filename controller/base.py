@@ -49,6 +49,7 @@ class TrackingController(ABC):
         self.history = CommandHistory()
         self.prev_command = np.zeros(2)
         self.steps = 0
+        self.pose_age = 0.0  # s: how old the pose of the current step is (set by step)
         self.solver_failures = 0
         self.guard_activations = 0
         self.set_delay(params.rhc.delay_s)
@@ -65,9 +66,11 @@ class TrackingController(ABC):
         self.history.clear()
         self.prev_command[:] = 0.0
 
-    def step(self, t: float, pose: tuple[float, float, float]) -> StepResult:
-        """Compute, guard and record the command to send at time t for the measured pose."""
+    def step(self, t: float, pose: tuple[float, float, float], pose_age: float = 0.0) -> StepResult:
+        """Compute, guard and record the command to send at time t for the pose measured
+        `pose_age` seconds before t (the age of the freshest feedback frame on a real bus)."""
         start = time.perf_counter()
+        self.pose_age = max(0.0, pose_age)
         result = self._compute(t, pose)
         v, w, changed = guard_command(result.v, result.w, self.prev_command[0], self.prev_command[1],
                                       self.ts, self.limits)
@@ -80,10 +83,11 @@ class TrackingController(ABC):
         return result
 
     def predicted_pose(self, t: float, pose: tuple[float, float, float]) -> tuple[float, tuple[float, float, float]]:
-        """(t + D, pose at t + D) through the inputs in flight, or (t, pose) without prediction."""
-        if not self.uses_prediction or self.delay == 0.0:
+        """(t + D, pose at t + D) through the inputs in flight, from the pose measured at
+        t - pose_age; or (t, pose) without prediction."""
+        if not self.uses_prediction or (self.delay == 0.0 and self.pose_age == 0.0):
             return t, tuple(pose)
-        return t + self.delay, self.history.predict(t, pose, self.delay)
+        return t + self.delay, self.history.predict(t - self.pose_age, pose, self.delay, until=t + self.delay)
 
     def measured_error(self, t: float, pose) -> tuple[np.ndarray, np.ndarray]:
         """(e(k), reference pose) at the measurement instant t (Eq. 12)."""

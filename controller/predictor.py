@@ -32,8 +32,10 @@ class CommandHistory:
     def __len__(self) -> int:
         return len(self._entries)
 
-    def predict(self, t: float, pose: tuple[float, float, float], delay: float) -> tuple[float, float, float]:
-        """Pose at t + delay from the pose measured at t and the commands in flight."""
+    def predict(self, t: float, pose: tuple[float, float, float], delay: float,
+                until: float | None = None) -> tuple[float, float, float]:
+        """Pose at `until` (default t + delay) from the pose measured at t, each command
+        acting from its send time + delay."""
         entries = self._entries
         # Drop commands that were superseded before t - delay: they can no longer act.
         while len(entries) >= 2 and entries[1][0] + delay <= t:
@@ -42,7 +44,7 @@ class CommandHistory:
         x, y, theta = pose
         v, w = self._before
         seg_start = t
-        end = t + delay
+        end = t + delay if until is None else until
         for t_sent, v_next, w_next in entries:
             start = t_sent + delay
             if start <= t:

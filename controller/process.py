@@ -82,6 +82,7 @@ class ControllerProcess:
         params = load_params(args.config).replace("rhc", sample_time_s=args.ts, delay_s=args.initial_delay)
         self.params = params
         self.trajectory = make_trajectory(args.trajectory)
+        self.logged_reference = make_trajectory(args.trajectory)  # its own copy: sampling has a heading memory
         self.controller = make_controller(params, self.trajectory, args.mode)
         self.encoder = Encoder(args.node)
         self.decoder = Decoder(args.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
@@ -215,10 +216,14 @@ class ControllerProcess:
                 self.controller.reset()
                 row = {"t": t, "stale": 1}
             else:
-                result = self.controller.step(t, pose)
+                pose_age = tick - pose_time  # the feedback frame's age (up to one feedback period)
+                result = self.controller.step(t, pose, pose_age=pose_age)
                 v, w = result.v, result.w
-                row = {"t": t, "x": pose[0], "y": pose[1], "theta": pose[2], "x_ref": result.ref_pose[0],
-                       "y_ref": result.ref_pose[1], "theta_ref": result.ref_pose[2], "e1": result.error[0],
+                # the log compares the pose with the reference at the instant the pose was measured
+                ref = self.logged_reference.sample(t - pose_age)
+                row = {"t": t, "x": pose[0], "y": pose[1], "theta": pose[2], "x_ref": float(ref.x[0]),
+                       "y_ref": float(ref.y[0]), "theta_ref": float(ref.theta[0]), "pose_age_s": pose_age,
+                       "e1": result.error[0],
                        "e2": result.error[1], "e3": result.error[2], "qp_iterations": result.iterations,
                        "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
                        "fallback": result.fallback, "stale": 0}

@@ -94,7 +94,7 @@ class Firmware:
                                     signals["RightSpeed"], now))
         self.last_valid_cmd = now
         if self.state in ("READY", "FAULT"):
-            if self.state == "FAULT" and self.watchdog_events and self.watchdog_events[-1]["resumed_at_s"] is None:
+            if self.watchdog_events and self.watchdog_events[-1]["resumed_at_s"] is None:  # after a trip
                 self.watchdog_events[-1]["resumed_at_s"] = now - self.t0
             self.state = "RUNNING"
 

@@ -110,6 +110,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="the firmware injects D s from T s after its start (repeatable)")
     run.add_argument("--duration", type=positive_seconds, default=40.0)
     run.add_argument("--ts", type=positive_seconds, default=0.1)
+    run.add_argument("--firmware-rate", type=positive_seconds, default=500.0,
+                     help="the firmware's internal loop, Hz (lower it on a slow or emulated host)")
+    run.add_argument("--feedback-rate", type=positive_seconds, default=100.0,
+                     help="the firmware's wheel-state/pose/encoder/torque frames, Hz")
     run.add_argument("--node", type=int, default=1)
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")

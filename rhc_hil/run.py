@@ -113,7 +113,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.record_bus:  # what the controller's side of the bus carried, as python-can logs it
             recorder = _spawn(["record-bus", *bus_args, "--out", args.record_bus], out / "record-bus.out")
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
-                           "--jitter", str(args.jitter), f"--start={start}", "--out", str(out), *config,
+                           "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
+                           "--feedback-rate", str(args.feedback_rate), f"--start={start}",
+                           "--out", str(out), *config,
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out")
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,

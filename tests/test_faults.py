@@ -6,90 +6,26 @@ Every fault test checks, besides its own claim, that nothing unsafe happened:
 - each time the firmware's watchdog fired because commands stopped, the wheels stopped
   within the watchdog bound;
 - the rejection counters account for every frame the gateway broke.
+
+The checks live in tests/fault_checks.py; the vcan lane uses them too.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import can
 import pytest
 
 from bus.connect import free_port, start_fallback_server
 from bus.protocol import database
-from controller.params import load_params
-from firmware_sim.dynamics import worst_stop_time
+from tests.fault_checks import assert_nothing_unsafe
 from tests.hil_helpers import rhc_hil
 
 pytestmark = pytest.mark.slow
-PARAMS = load_params()
-LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC
-
-
-def watchdog_bound_s(watchdog_s: float) -> float:
-    """Watchdog timeout + the drive model's own worst braking time to 0.05 rad/s over the
-    feasible (v, w) (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + 50 ms for the
-    firmware's 500 Hz loop running late on a loaded 2-core host."""
-    return watchdog_s + worst_stop_time(PARAMS) + 0.05
-
-
-def assert_commands_safe(capture: Path) -> int:
-    """Every WheelCmd in a python-can log: finite, within w~max, |v| <= v_max, |w| <= w_max."""
-    db = database()
-    cmd = db.get_message_by_name("WheelCmd")
-    r, track = PARAMS.robot.wheel_radius_m, PARAMS.robot.track_width_m
-    count = 0
-    for frame in can.LogReader(str(capture)):
-        if frame.arbitration_id & 0x1F != cmd.frame_id & 0x1F or frame.dlc != 8:
-            continue
-        values = cmd.decode(frame.data)
-        left, right = values["LeftSpeed"], values["RightSpeed"]
-        assert math.isfinite(left) and math.isfinite(right)
-        assert max(abs(left), abs(right)) <= PARAMS.limits.wheel_speed_max + LSB_RAD_S
-        v, w = r * (left + right) / 2, r * (right - left) / track
-        assert abs(v) <= PARAMS.limits.v_max + r * LSB_RAD_S
-        assert abs(w) <= PARAMS.limits.w_max + 2 * r * LSB_RAD_S / track
-        count += 1
-    assert count > 0
-    return count
-
-
-def assert_watchdog_stops(firmware: dict, expect_stop: bool) -> None:
-    """After every watchdog trip, the wheels stopped within the bound, unless valid commands
-    resumed first (then commands had not stopped). The firmware records both instants."""
-    events = firmware["watchdog_events"]
-    bound = watchdog_bound_s(firmware["watchdog_s"])
-    if expect_stop:
-        assert any(e["stopped_at_s"] is not None for e in events), events
-    for event in events:
-        deadline = event["last_command_at_s"] + bound
-        if event["resumed_at_s"] is not None and event["resumed_at_s"] <= deadline:
-            continue  # commands came back before the wheels had to be still
-        if deadline > firmware["ended_at_s"]:
-            continue  # the firmware itself was stopped (end of the run) before the deadline
-        assert event["stopped_at_s"] is not None and event["stopped_at_s"] <= deadline, event
-
-
-def assert_every_frame_accounted(report: dict) -> None:
-    """Each frame a receiver saw was accepted, rejected (counted by kind) or another node's."""
-    accepted = sum(report["frames_received"].values())
-    rejected = sum(report["frames_rejected"].values())
-    assert report["frames_seen"] == accepted + rejected + report["frames_other_node"]
-
-
-def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool) -> None:
-    """The three checks every fault test makes (see the module docstring)."""
-    assert_commands_safe(capture)
-    assert_watchdog_stops(firmware, expect_stop)
-    for report in (firmware, *controllers):
-        assert_every_frame_accounted(report)
-
-
 def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
     capture = tmp_path / "controller-side.log"
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration),
@@ -159,11 +95,29 @@ class Rig:
         return rhc_hil("controller", *self.bus, "--trajectory", "eight", "--no-telemetry", "--initial-delay", "0",
                        "--out", str(self.tmp / name))
 
+    def restart(self, which: str, down_s: float, new_name: str) -> None:
+        """SIGKILL the firmware or the controller, wait, and start a fresh one as `new_name`."""
+        old = getattr(self, which)
+        old.kill()
+        old.wait()
+        time.sleep(down_s)
+        start = self.start_firmware if which == "firmware" else self.start_controller
+        setattr(self, which, start(new_name))
+
     def restart_server(self, down_s: float) -> None:
         self.server.kill()
         self.server.wait()
         time.sleep(down_s)
         self.server = start_fallback_server(self.port)
+
+    def around(self, fault) -> None:
+        """8 s of tracking, then `fault()`, then 10 s more; everything stopped at the end."""
+        try:
+            time.sleep(8.0)
+            fault()
+            time.sleep(10.0)
+        finally:
+            self.stop()
 
     def stop(self) -> None:
         for proc in (self.controller, self.firmware, self.recorder):
@@ -179,12 +133,7 @@ class Rig:
 
 def test_bus_disappears_and_comes_back(tmp_path):
     rig = Rig(tmp_path)
-    try:
-        time.sleep(8.0)
-        rig.restart_server(down_s=2.0)
-        time.sleep(10.0)
-    finally:
-        rig.stop()
+    rig.around(lambda: rig.restart_server(down_s=2.0))
     fw, ctl = rig.report("fw1", "firmware"), rig.report("ctl1", "controller")
     assert ctl["bus_reconnects"] >= 1 and fw["bus_reconnects"] >= 1
     assert fw["final_state"] == "RUNNING"  # cleared and driving again on valid commands
@@ -194,15 +143,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
 
 def test_firmware_restart_controller_resynchronises(tmp_path):
     rig = Rig(tmp_path)
-    try:
-        time.sleep(8.0)
-        rig.firmware.kill()
-        rig.firmware.wait()
-        time.sleep(1.0)
-        rig.firmware = rig.start_firmware("fw2")
-        time.sleep(10.0)
-    finally:
-        rig.stop()
+    rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"))
     fw2, ctl = rig.report("fw2", "firmware"), rig.report("ctl1", "controller")
     assert ctl["firmware_restarts_seen"] >= 1
     assert fw2["applied_commands"] > 50 and fw2["final_state"] == "RUNNING"
@@ -215,15 +156,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
 
 def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
     rig = Rig(tmp_path)
-    try:
-        time.sleep(8.0)
-        rig.controller.kill()
-        rig.controller.wait()
-        time.sleep(2.0)
-        rig.controller = rig.start_controller("ctl2")
-        time.sleep(10.0)
-    finally:
-        rig.stop()
+    rig.around(lambda: rig.restart("controller", down_s=2.0, new_name="ctl2"))
     fw = rig.report("fw1", "firmware")
     assert fw["final_state"] == "RUNNING"
     rejected = fw["frames_rejected"]

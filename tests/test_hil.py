@@ -11,7 +11,7 @@ import time
 import pytest
 
 from bus.connect import free_port, open_bus, start_fallback_server
-from bus.protocol import FAULT_WATCHDOG, STATE_NAMES, Decoder
+from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
 from controller.params import load_params
 from tests.hil_helpers import processes_mentioning, rhc_hil
 
@@ -55,7 +55,10 @@ def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
     assert set(processes_mentioning("can_remote")) <= servers_before
 
 
-def test_controller_sigkill_trips_the_watchdog(tmp_path):
+@pytest.mark.parametrize("stop_by", ["controller_sigkill", "estop_frame"])
+def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
+    """A SIGKILLed controller trips the watchdog (FAULT); an Estop frame stops the robot at
+    once (ESTOP) and keeps it still while the live controller goes on commanding."""
     params = load_params()
     watchdog_s = 0.3
     port = free_port()
@@ -76,28 +79,36 @@ def test_controller_sigkill_trips_the_watchdog(tmp_path):
             frame = decoder.decode(msg) if msg else None
             if frame and frame.name == "WheelState" and abs(frame.signals["LeftSpeed"]) > 1.0:
                 moving = True
-        assert moving, "the robot never moved before the kill"
-        controller.kill()
-        killed_at = time.monotonic()
-        stopped_at, watchdog_seen = None, False
-        while time.monotonic() < killed_at + 3.0:
+        assert moving, "the robot never moved before the stop"
+        if stop_by == "controller_sigkill":
+            controller.kill()
+        else:
+            listener.send(Encoder(1).encode("Estop", Reason=1))
+        stop_at = time.monotonic()
+        stopped_at, state_seen, moved_after_stop = None, None, False
+        while time.monotonic() < stop_at + 3.0:
             msg = listener.recv(timeout=0.1)
             frame = decoder.decode(msg) if msg else None
             if frame is None:
                 continue
-            if frame.name == "WheelState" and stopped_at is None and \
-                    max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"])) < 0.05:
-                stopped_at = time.monotonic()
-            if frame.name == "Heartbeat" and frame.signals["Faults"] & FAULT_WATCHDOG:
-                watchdog_seen = STATE_NAMES[int(frame.signals["State"])] == "FAULT"
-        # Bound: the watchdog timeout, plus the drive model's own worst braking time to
-        # 0.05 rad/s over the feasible (v, w) (firmware_sim.dynamics.worst_stop_time), plus
-        # 0.1 s for the 100 Hz feedback period, the bus and this test's own receive loop.
+            if frame.name == "WheelState":
+                speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
+                if stopped_at is None and speed < 0.05:
+                    stopped_at = time.monotonic()
+                moved_after_stop |= stopped_at is not None and speed >= 0.05
+            if frame.name == "Heartbeat" and frame.signals["Faults"] & (FAULT_WATCHDOG | FAULT_ESTOP):
+                state_seen = STATE_NAMES[int(frame.signals["State"])]
+        # Bound: the drive model's own worst braking time to 0.05 rad/s over the feasible
+        # (v, w) (firmware_sim.dynamics.worst_stop_time), plus the watchdog timeout when it is
+        # the watchdog that stops it, plus 0.1 s for the 100 Hz feedback period, the bus and
+        # this test's own receive loop.
         from firmware_sim.dynamics import worst_stop_time
 
+        timeout = watchdog_s if stop_by == "controller_sigkill" else 0.0
         assert stopped_at is not None
-        assert stopped_at - killed_at <= watchdog_s + worst_stop_time(params) + 0.1
-        assert watchdog_seen
+        assert stopped_at - stop_at <= timeout + worst_stop_time(params) + 0.1
+        assert state_seen == ("FAULT" if stop_by == "controller_sigkill" else "ESTOP")
+        assert not moved_after_stop  # the e-stop latches: the controller's commands are ignored
     finally:
         listener.shutdown()
         for proc in (controller, firmware, server):

@@ -1,0 +1,42 @@
+"""The state prediction through the inputs in flight, from a pose of a given age."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controller.kinematics import integrate_unicycle
+from controller.predictor import CommandHistory
+
+DELAY = 0.3
+
+
+def _history() -> CommandHistory:
+    history = CommandHistory()
+    for k in range(10):  # a command every 0.1 s: v grows, w alternates
+        history.record(0.1 * k, 0.05 * k, 0.4 if k % 2 else -0.4)
+    return history
+
+
+def _piecewise(pose, t_from: float, t_to: float) -> tuple[float, float, float]:
+    """Integrate the unicycle over [t_from, t_to] with command k acting on [0.1 k + D, 0.1 (k + 1) + D)."""
+    x, y, theta = pose
+    t = t_from
+    while t < t_to - 1e-12:
+        k = math.floor((t - DELAY) / 0.1 + 1e-9)
+        v, w = (0.05 * k, 0.4 if k % 2 else -0.4) if k >= 0 else (0.0, 0.0)
+        step_end = min(t_to, 0.1 * (k + 1) + DELAY)
+        x, y, theta = integrate_unicycle(x, y, theta, v, w, step_end - t)
+        t = step_end
+    return x, y, theta
+
+
+@pytest.mark.parametrize("age", [0.0, 0.01, 0.04, 0.15])
+def test_prediction_from_an_aged_pose_integrates_the_commands_that_acted_since(age):
+    t = 0.9
+    pose = (0.2, -0.1, 0.3)
+    predicted = _history().predict(t - age, pose, DELAY, until=t + DELAY)
+    expected = _piecewise(pose, t - age, t + DELAY)
+    # both sides are the same exact unicycle arcs: equal to rounding
+    assert predicted == pytest.approx(expected, abs=1e-12)
