@@ -24,7 +24,6 @@ from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id
 from tests.fault_checks import assert_nothing_unsafe
 
 ROOT = Path(__file__).resolve().parents[1]
-HIL_RMS_BOUND_M = 0.02   # offline 5 mm plus real timing noise, as on the fallback bus
 LATENCY_TOL_S = 0.010    # the issue's +-10 ms
 STARTUP_S = 60.0         # how long a process may take to come up under emulation
 VM_LATE_S = 0.5          # the firmware's 500 Hz loop may run this late under emulation (natively 50 ms)
@@ -36,6 +35,11 @@ EMULATED = bool(os.environ.get("RHC_VM_OUT"))
 LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
 LIGHT_RUN = [*LIGHT, "--firmware-rate", "200"] if EMULATED else []
 LIGHT_FIRMWARE = [*LIGHT, "--rate", "200"] if EMULATED else ["--no-telemetry"]
+# Natively the fallback bus's bound: offline 5 mm plus real timing noise. Under emulation the
+# controller misses deadlines now and then (4-8 overruns in 140 periods) and the RMS over
+# the last 10 s measured 0.1 to 2.5 cm over four VM runs: the bound there is 5 cm, 2x the
+# worst seen. A lost track is 0.8 m or more (bench/results/injection.json).
+HIL_RMS_BOUND_M = 0.05 if EMULATED else 0.02
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
