@@ -69,6 +69,7 @@ class Feedback:
         self.faults = 0
         self.firmware_rejected = 0
         self.restarts = 0
+        self.feedback_one_way: deque[float] = deque(maxlen=20)  # s, firmware send -> our receive
         # (seq, hold, receive time here, firmware receive time modulo RECV_TIME_WRAP_S)
         self.timings: deque[tuple[int, float, float, float]] = deque(maxlen=1000)
 
@@ -130,6 +131,9 @@ class ControllerProcess:
                         fb.restarts += 1  # the firmware restarted (or was cleared): resynchronise
                     fb.state, fb.faults = state, int(s["Faults"])
                     fb.firmware_rejected = int(s["RxRejected"])
+                    # the feedback's own one-way time (the Pose frames take the same path)
+                    fb.feedback_one_way.append(max(0.0, signed_wrapped(now - float(s["SendTime"]),
+                                                                       RECV_TIME_WRAP_S)))
                 elif frame.name == "CmdTiming" and s["Applied"]:
                     fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now, float(s["RecvTime"])))
 
@@ -154,6 +158,16 @@ class ControllerProcess:
             return True
         except (can.CanError, OSError):
             return False
+
+    def _feedback_latency(self) -> float:
+        """Firmware -> controller one-way time: from the heartbeat's send time where the
+        clocks are shared, else half the command round trip."""
+        if self.args.clock == "shared":
+            with self.feedback.lock:
+                samples = list(self.feedback.feedback_one_way)
+            return statistics.median(samples) if samples else 0.0
+        recent = self.round_trips[-self.args.latency_window:]
+        return statistics.median(recent) / 2 if recent else 0.0
 
     def _update_latency(self) -> None:
         """Fold new CmdTiming reports into the latency estimate; move D past the threshold."""
@@ -216,7 +230,8 @@ class ControllerProcess:
                 self.controller.reset()
                 row = {"t": t, "stale": 1}
             else:
-                pose_age = tick - pose_time  # the feedback frame's age (up to one feedback period)
+                # the pose's age: since its frame arrived, plus the frame's own time on the way
+                pose_age = tick - pose_time + self._feedback_latency()
                 result = self.controller.step(t, pose, pose_age=pose_age)
                 v, w = result.v, result.w
                 # the log compares the pose with the reference at the instant the pose was measured
@@ -291,7 +306,8 @@ class ControllerProcess:
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
-            "delay_log": self.delay_log, "firmware_restarts_seen": self.restarts_handled,
+            "feedback_latency_s": self._feedback_latency(), "delay_log": self.delay_log,
+            "firmware_restarts_seen": self.restarts_handled,
             "bus_outages": self.bus.outages,
             "bus_reconnects": self.bus.reconnects, "telemetry_published": self.telemetry.published,
             "telemetry_dropped": self.telemetry.dropped,

@@ -137,7 +137,8 @@ class Firmware:
                 self._publish_state(now)
             if tick % heartbeat_every == 0:
                 self._send("Heartbeat", State=STATE_CODES[self.state], Faults=self.faults,
-                           RxRejected=min(self.decoder.rejected_total(), 65535))
+                           RxRejected=min(self.decoder.rejected_total(), 65535),
+                           SendTime=time.monotonic() % RECV_TIME_WRAP_S)
 
     def _apply_due(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:

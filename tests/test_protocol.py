@@ -10,7 +10,7 @@ from e2e.p01 import e2e_p01_check
 from bus.protocol import COUNTER_MODULO, Decoder, Encoder, database, frame_id
 
 SAMPLES = {
-    "Heartbeat": {"State": 2, "Faults": 1, "RxRejected": 7},
+    "Heartbeat": {"State": 2, "Faults": 1, "RxRejected": 7, "SendTime": 6.5535},
     "Estop": {"Reason": 3},
     "WheelState": {"LeftSpeed": 3.25, "RightSpeed": -16.5, "LastSeq": 4242},
     "Encoder": {"LeftPosition": -1234.567, "RightPosition": 8000.001},
