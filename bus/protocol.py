@@ -93,6 +93,7 @@ class Decoded:
     name: str
     signals: dict
     lost: int = 0
+    resynced: bool = False  # accepted after a counter break: the sender restarted, say
 
 
 @dataclass
@@ -136,7 +137,7 @@ class Decoder:
         if counter >= COUNTER_MODULO:
             return self._reject("bad_counter")
         state = self._states.setdefault(message.name, _CounterState())
-        lost = 0
+        lost, resynced = 0, False
         if state.last is not None:
             delta = (counter - state.last) % COUNTER_MODULO
             if delta == 0:
@@ -149,6 +150,7 @@ class Decoder:
                 state.candidate = counter
                 if state.run < RESYNC_RUN:
                     return self._reject("wrong_sequence")
+                resynced = True
             else:
                 lost = delta - 1
         state.last, state.candidate, state.run = counter, None, 0
@@ -162,7 +164,7 @@ class Decoder:
             return self._reject("out_of_range")
         self.lost += lost
         self.received[message.name] += 1
-        return Decoded(message.name, signals, lost)
+        return Decoded(message.name, signals, lost, resynced)
 
     def _in_limits(self, name: str, signals: dict) -> bool:
         for key, value in signals.items():

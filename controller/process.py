@@ -58,6 +58,17 @@ def robust_latency(samples: deque[float], threshold: float, change_run: int) -> 
     return estimate
 
 
+def firmware_dropped_commands(previous: str | None, state: str, resynced: bool) -> bool:
+    """Whether a heartbeat shows the firmware dropped the commands it held: it restarted
+    (BOOT, a counter resynchronisation, READY straight after RUNNING) or it stopped on a
+    fault or an e-stop (FAULT, ESTOP clear its queue)."""
+    if previous is None:
+        return False
+    if resynced or (state == "READY" and previous == "RUNNING"):
+        return True
+    return state in ("BOOT", "FAULT", "ESTOP") and previous != state
+
+
 class Feedback:
     """The latest feedback from the firmware, written by the receive thread."""
 
@@ -126,9 +137,8 @@ class ControllerProcess:
                     fb.pose, fb.pose_time = (s["X"], s["Y"], s["Theta"]), now
                 elif frame.name == "Heartbeat":
                     state = STATE_NAMES.get(int(s["State"]), "?")
-                    if (state == "BOOT" and fb.state not in (None, "BOOT")) or (
-                            state == "READY" and fb.state in ("RUNNING", "FAULT")):
-                        fb.restarts += 1  # the firmware restarted (or was cleared): resynchronise
+                    if firmware_dropped_commands(fb.state, state, frame.resynced):
+                        fb.restarts += 1  # the commands in flight are gone: resynchronise
                     fb.state, fb.faults = state, int(s["Faults"])
                     fb.firmware_rejected = int(s["RxRejected"])
                     # the feedback's own one-way time (the Pose frames take the same path)

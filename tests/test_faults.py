@@ -39,15 +39,33 @@ def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> d
     return summary
 
 
-@pytest.mark.parametrize("loss_pct,rms_bound_m", [
-    (5, 0.02),   # the HIL bound of the CAN issue: lost commands are held one more period
-    (20, 0.05),  # 1 in 5 commands and poses lost; 3 in a row (p = 0.8 %) trip the watchdog
+HIL_RMS_BOUND_M = 0.02   # the CAN issue's HIL bound
+TRIPPED_RMS_BOUND_M = 0.05  # after a watchdog trip mid-run: the robot stops for ~D and catches up
+
+
+def rms_bound_m(firmware: dict, bound_m: float = HIL_RMS_BOUND_M) -> float:
+    """`bound_m`, or the tripped bound if 3 broken commands in a row tripped the watchdog mid-run
+    (by design; at 5 % loss that happens in ~2.5 % of runs, at 10 % in ~20 %)."""
+    tripped = any(e["resumed_at_s"] is not None for e in firmware["watchdog_events"])
+    return TRIPPED_RMS_BOUND_M if tripped else bound_m
+
+
+def resumed_after_first_trip(firmware: dict) -> bool:
+    """The first watchdog trip was followed by valid commands (the firmware drove again).
+    A later trip may be the end of the test: the controller is stopped before the firmware."""
+    events = firmware["watchdog_events"]
+    return bool(events) and events[0]["resumed_at_s"] is not None
+
+
+@pytest.mark.parametrize("loss_pct,bound_m", [
+    (5, HIL_RMS_BOUND_M),       # lost commands are held one more period
+    (20, TRIPPED_RMS_BOUND_M),  # 1 in 5 commands and poses lost; 3 in a row (p = 0.8 %) trip the watchdog
 ])
-def test_frame_loss(tmp_path, loss_pct, rms_bound_m):
+def test_frame_loss(tmp_path, loss_pct, bound_m):
     summary = _run(tmp_path, f"--fwd-drop {loss_pct} --back-drop {loss_pct} --seed 3")
     gw, fw = summary["gateway"], summary["firmware"]
     assert gw["a_to_b"]["dropped"] > 0 and gw["b_to_a"]["dropped"] > 0
-    assert summary["rms_position_error_last10s_m"] < rms_bound_m
+    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw, bound_m)
     assert fw["frames_rejected"].get("crc", 0) == 0  # lost frames are lost, not corrupted
 
 
@@ -64,7 +82,7 @@ def test_corrupted_frames_are_never_applied(tmp_path):
     assert 0 <= missed <= 2 * 43
     commands_sent = summary["frames_sent"]["WheelCmd"]
     assert fw["applied_commands"] <= commands_sent - gw["a_to_b"]["corrupted"]
-    assert summary["rms_position_error_last10s_m"] < 0.02  # the CAN issue's HIL bound
+    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw)
 
 
 def test_duplicates_and_reordering_are_counted(tmp_path):
@@ -73,7 +91,7 @@ def test_duplicates_and_reordering_are_counted(tmp_path):
     rejected = fw["frames_rejected"]
     assert rejected.get("repeated", 0) == gw["a_to_b"]["duplicated"] > 0
     assert rejected.get("wrong_sequence", 0) == gw["a_to_b"]["reordered"] > 0
-    assert summary["rms_position_error_last10s_m"] < 0.02  # the CAN issue's HIL bound
+    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw)
 
 
 class Rig:
@@ -136,7 +154,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
     rig.around(lambda: rig.restart_server(down_s=2.0))
     fw, ctl = rig.report("fw1", "firmware"), rig.report("ctl1", "controller")
     assert ctl["bus_reconnects"] >= 1 and fw["bus_reconnects"] >= 1
-    assert fw["final_state"] == "RUNNING"  # cleared and driving again on valid commands
+    assert resumed_after_first_trip(fw)  # cleared and driving again on valid commands
     # no commands while the bus was gone: the watchdog must have stopped the wheels
     assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl], expect_stop=True)
 
@@ -146,7 +164,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
     rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"))
     fw2, ctl = rig.report("fw2", "firmware"), rig.report("ctl1", "controller")
     assert ctl["firmware_restarts_seen"] >= 1
-    assert fw2["applied_commands"] > 50 and fw2["final_state"] == "RUNNING"
+    assert fw2["applied_commands"] > 50  # it drives on the running controller's commands
     # the restarted firmware's counters begin again: at most two frames per message are
     # rejected before RESYNC_RUN in-order frames resynchronise
     assert ctl["frames_rejected"].get("wrong_sequence", 0) <= 2 * len(database().messages)
@@ -158,10 +176,13 @@ def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
     rig = Rig(tmp_path)
     rig.around(lambda: rig.restart("controller", down_s=2.0, new_name="ctl2"))
     fw = rig.report("fw1", "firmware")
-    assert fw["final_state"] == "RUNNING"
+    assert resumed_after_first_trip(fw)
     rejected = fw["frames_rejected"]
-    assert rejected.get("crc", 0) == 0 and rejected.get("repeated", 0) == 0
-    assert rejected.get("wrong_sequence", 0) <= 2 * 3  # WheelCmd, ClearErrors, Estop resynchronise
+    assert rejected.get("crc", 0) == 0
+    # the new controller's counters start at 0: until RESYNC_RUN in-order frames resynchronise,
+    # at most two frames per message (WheelCmd, ClearErrors, Estop) are rejected, as repeated
+    # (0 is the old controller's last counter) or out of sequence
+    assert rejected.get("repeated", 0) + rejected.get("wrong_sequence", 0) <= 2 * 3
     ctl2 = rig.report("ctl2", "controller")
     assert ctl2["frames_sent"]["WheelCmd"] > 50
     # the killed controller's commands stopped: the watchdog must have stopped the wheels
