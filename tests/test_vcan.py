@@ -36,9 +36,10 @@ LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
 LIGHT_RUN = [*LIGHT, "--firmware-rate", "200"] if EMULATED else []
 LIGHT_FIRMWARE = [*LIGHT, "--rate", "200"] if EMULATED else ["--no-telemetry"]
 # Natively the fallback bus's bound: offline 5 mm plus real timing noise. Under emulation the
-# controller misses deadlines now and then (4-8 overruns in 140 periods) and the RMS over
-# the last 10 s measured 0.1 to 2.5 cm over four VM runs: the bound there is 5 cm, 2x the
-# worst seen. A lost track is 0.8 m or more (bench/results/injection.json).
+# controller misses deadlines now and then (6-25 overruns in 140 periods). The RMS over the
+# last 10 s measured 0.2-0.3 cm in the CI run after the feedback-latency fix, and 0.1-2.5 cm
+# in four VM runs before it. So the bound there is 5 cm, 2x the worst seen. A lost track is
+# 0.8 m or more (bench/results/injection.json).
 HIL_RMS_BOUND_M = 0.05 if EMULATED else 0.02
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
