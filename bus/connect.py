@@ -136,11 +136,6 @@ class ReconnectingBus:
         self.reconnects = 0
         self.outages = 0
 
-    @property
-    def up(self) -> bool:
-        """True while a bus is open."""
-        return self._bus is not None
-
     def _drop(self, bus: can.BusABC) -> None:
         with self._lock:
             if self._bus is bus:

@@ -35,6 +35,26 @@ _by_cmd = {m.frame_id & 0x1F: m for m in _db.messages}
 _by_name = {m.name: m for m in _db.messages}
 
 
+_recv_time = _by_name["CmdTiming"].get_signal_by_name("RecvTime")
+TIME_WRAP_S = _recv_time.scale * 2 ** _recv_time.length  # 6.5536 s: the period of the time stamps in frames
+
+
+def wrapped_time(t: float) -> float:
+    """A monotonic time as the frames carry it (CmdTiming.RecvTime, Heartbeat.SendTime)."""
+    return t % TIME_WRAP_S
+
+
+def signed_wrapped(difference: float, period: float = TIME_WRAP_S) -> float:
+    """`difference` of two times known modulo `period`, mapped into [-period/2, period/2)."""
+    return (difference + period / 2) % period - period / 2
+
+
+def clock_difference(later: float, earlier: float) -> float:
+    """later - earlier, either of them a wrapped time stamp, on one shared clock; never negative
+    (a stamp read a hair before the other end's counts as zero)."""
+    return max(0.0, signed_wrapped(later - earlier))
+
+
 def database() -> cantools.database.Database:
     """The DBC database."""
     return _db
@@ -116,6 +136,13 @@ class Decoder:
     seen: int = 0          # every frame handed to decode
     other_node: int = 0    # frames of other nodes: not ours, not errors
     _states: dict = field(default_factory=dict)
+    _limits_by_message: dict = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # "Message.Signal" -> per message [(signal, low, high)], so decode looks up nothing per signal
+        for key, (low, high) in self.limits.items():
+            name, _, signal = key.partition(".")
+            self._limits_by_message.setdefault(name, []).append((signal, low, high))
 
     def decode(self, msg: can.Message) -> Decoded | None:
         """The decoded frame, or None (and a counted rejection)."""
@@ -160,18 +187,12 @@ class Decoder:
             return self._reject("decode")
         if not all(math.isfinite(float(v)) for v in signals.values()):
             return self._reject("decode")
-        if self.limits and not self._in_limits(message.name, signals):
-            return self._reject("out_of_range")
+        for signal, low, high in self._limits_by_message.get(message.name, ()):
+            if not low <= signals[signal] <= high:
+                return self._reject("out_of_range")
         self.lost += lost
         self.received[message.name] += 1
         return Decoded(message.name, signals, lost, resynced)
-
-    def _in_limits(self, name: str, signals: dict) -> bool:
-        for key, value in signals.items():
-            low, high = self.limits.get(f"{name}.{key}", (-math.inf, math.inf))
-            if not low <= value <= high:
-                return False
-        return True
 
     def reset_sequence(self) -> None:
         """Forget the counters (after the peer restarted, for example)."""

@@ -23,7 +23,7 @@ import can
 import numpy as np
 
 from bus.connect import BusError, add_bus_arguments, open_bus_or_report, start_receiver
-from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames
+from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames, clock_difference
 from rhc_hil.telemetry.args import add_telemetry_arguments
 
 from .factory import make_controller
@@ -32,12 +32,9 @@ from .params import load_params
 from .trajectory import make_trajectory
 
 HEARTBEAT_WAIT_S = 10.0
-RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
-
-
-def signed_wrapped(difference: float, period: float) -> float:
-    """`difference` of two times known modulo `period`, mapped into [-period/2, period/2)."""
-    return (difference + period / 2) % period - period / 2
+def _all_beyond(values: list[float], centre: float, margin: float) -> bool:
+    """Every value more than `margin` above `centre`, or every value more than `margin` below."""
+    return all(v > centre + margin for v in values) or all(v < centre - margin for v in values)
 
 
 def robust_latency(samples: deque[float], threshold: float, change_run: int) -> float:
@@ -47,15 +44,17 @@ def robust_latency(samples: deque[float], threshold: float, change_run: int) -> 
     from those samples, and the estimate follows in `change_run` commands instead of half a
     window."""
     estimate = statistics.median(samples)
-    if change_run and len(samples) > change_run:
-        spread = statistics.median(abs(s - estimate) for s in samples)
-        margin = max(threshold, 4 * spread)
-        newest = list(samples)[-change_run:]
-        if all(s > estimate + margin for s in newest) or all(s < estimate - margin for s in newest):
-            samples.clear()
-            samples.extend(newest)
-            estimate = statistics.median(samples)
-    return estimate
+    if not change_run or len(samples) <= change_run:
+        return estimate
+    newest = [samples[i] for i in range(-change_run, 0)]
+    if not _all_beyond(newest, estimate, threshold):  # a steady latency: no spread to compute
+        return estimate
+    spread = statistics.median(abs(s - estimate) for s in samples)
+    if not _all_beyond(newest, estimate, max(threshold, 4 * spread)):
+        return estimate
+    samples.clear()
+    samples.extend(newest)
+    return statistics.median(samples)
 
 
 def firmware_dropped_commands(previous: str | None, state: str, resynced: bool) -> bool:
@@ -79,9 +78,9 @@ class Feedback:
         self.state: str | None = None
         self.faults = 0
         self.firmware_rejected = 0
-        self.restarts = 0
+        self.resyncs = 0  # heartbeats showing the firmware dropped the commands it held
         self.feedback_one_way: deque[float] = deque(maxlen=20)  # s, firmware send -> our receive
-        # (seq, hold, receive time here, firmware receive time modulo RECV_TIME_WRAP_S)
+        # (seq, hold, receive time here, firmware receive time as a wrapped time stamp)
         self.timings: deque[tuple[int, float, float, float]] = deque(maxlen=1000)
 
 
@@ -106,7 +105,8 @@ class ControllerProcess:
         self.all_latency: list[float] = []
         self.delay_updates = 0
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
-        self.restarts_handled = 0
+        self.resyncs_handled = 0
+        self.feedback_latency = 0.0  # s, firmware -> controller, updated with the command latency
         self.overruns = 0
         self.stale_periods = 0
         self.rows: list[dict] = []
@@ -138,12 +138,11 @@ class ControllerProcess:
                 elif frame.name == "Heartbeat":
                     state = STATE_NAMES.get(int(s["State"]), "?")
                     if firmware_dropped_commands(fb.state, state, frame.resynced):
-                        fb.restarts += 1  # the commands in flight are gone: resynchronise
+                        fb.resyncs += 1  # the commands in flight are gone: resynchronise
                     fb.state, fb.faults = state, int(s["Faults"])
                     fb.firmware_rejected = int(s["RxRejected"])
                     # the feedback's own one-way time (the Pose frames take the same path)
-                    fb.feedback_one_way.append(max(0.0, signed_wrapped(now - float(s["SendTime"]),
-                                                                       RECV_TIME_WRAP_S)))
+                    fb.feedback_one_way.append(clock_difference(now, float(s["SendTime"])))
                 elif frame.name == "CmdTiming" and s["Applied"]:
                     fb.timings.append((int(s["Seq"]), float(s["HoldDelay"]), now, float(s["RecvTime"])))
 
@@ -180,7 +179,8 @@ class ControllerProcess:
         return statistics.median(recent) / 2 if recent else 0.0
 
     def _update_latency(self) -> None:
-        """Fold new CmdTiming reports into the latency estimate; move D past the threshold."""
+        """Fold new CmdTiming reports into the latency estimate; move D past the threshold;
+        refresh the feedback's own latency."""
         fb = self.feedback
         with fb.lock:
             reports = list(fb.timings)
@@ -192,7 +192,7 @@ class ControllerProcess:
             round_trip = max(0.0, received - sent - hold)
             self.round_trips.append(round_trip)
             if self.args.clock == "shared":  # same host: both ends read one CLOCK_MONOTONIC
-                one_way = max(0.0, signed_wrapped(firmware_received - sent, RECV_TIME_WRAP_S))
+                one_way = clock_difference(firmware_received, sent)
             else:  # a remote firmware: assume the two directions are alike
                 one_way = round_trip / 2
             sample = hold + one_way
@@ -204,6 +204,7 @@ class ControllerProcess:
                 self.controller.set_delay(estimate)
                 self.delay_updates += 1
                 self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": estimate})
+        self.feedback_latency = self._feedback_latency()
 
     def run(self) -> None:
         """The control loop on absolute deadlines t0 + k Ts."""
@@ -227,9 +228,9 @@ class ControllerProcess:
             self._update_latency()
             with self.feedback.lock:
                 pose, pose_time, state = self.feedback.pose, self.feedback.pose_time, self.feedback.state
-                restarts = self.feedback.restarts
-            if restarts != self.restarts_handled:  # new firmware state: forget commands in flight
-                self.restarts_handled = restarts
+                resyncs = self.feedback.resyncs
+            if resyncs != self.resyncs_handled:  # new firmware state: forget commands in flight
+                self.resyncs_handled = resyncs
                 self.controller.reset()
                 self.sent_at.clear()
             t = k * ts
@@ -241,7 +242,7 @@ class ControllerProcess:
                 row = {"t": t, "stale": 1}
             else:
                 # the pose's age: since its frame arrived, plus the frame's own time on the way
-                pose_age = tick - pose_time + self._feedback_latency()
+                pose_age = tick - pose_time + self.feedback_latency
                 result = self.controller.step(t, pose, pose_age=pose_age)
                 v, w = result.v, result.w
                 # the log compares the pose with the reference at the instant the pose was measured
@@ -316,8 +317,8 @@ class ControllerProcess:
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_lost": self.decoder.lost,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
-            "feedback_latency_s": self._feedback_latency(), "delay_log": self.delay_log,
-            "firmware_restarts_seen": self.restarts_handled,
+            "feedback_latency_s": self.feedback_latency, "delay_log": self.delay_log,
+            "firmware_restarts_seen": self.resyncs_handled,
             "bus_outages": self.bus.outages,
             "bus_reconnects": self.bus.reconnects, "telemetry_published": self.telemetry.published,
             "telemetry_dropped": self.telemetry.dropped,

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from controller.kinematics import body_speeds, integrate_unicycle, wheel_speeds
 from controller.params import Params
 
+STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
+
 
 @dataclass(frozen=True)
 class DriveParams:
@@ -107,7 +109,7 @@ class DifferentialDrive:
         return body_speeds(left, right, self.robot.track_width_m, self.robot.wheel_radius_m)
 
 
-def stop_time(params: Params, v: float, w: float, threshold: float = 0.05, dt: float = 0.002,
+def stop_time(params: Params, v: float, w: float, threshold: float = STOPPED_BELOW_RAD_S, dt: float = 0.002,
               drive: DriveParams | None = None) -> float:
     """Seconds the PI loops take to brake both wheels below `threshold` rad/s from steady (v, w)."""
     model = DifferentialDrive(params, drive=drive)
@@ -122,7 +124,7 @@ def stop_time(params: Params, v: float, w: float, threshold: float = 0.05, dt: f
     return elapsed
 
 
-def worst_stop_time(params: Params, threshold: float = 0.05, steps: int = 7) -> float:
+def worst_stop_time(params: Params, threshold: float = STOPPED_BELOW_RAD_S, steps: int = 7) -> float:
     """The longest `stop_time` over a grid of (v, w) inside the velocity and wheel limits."""
     lim, rob = params.limits, params.robot
     worst = 0.0

@@ -21,16 +21,14 @@ from pathlib import Path
 import can
 
 from bus.connect import add_bus_arguments, open_bus_or_report, start_receiver
-from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames
+from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_CODES, Decoder, Encoder, accepted_frames, wrapped_time
 from controller.error_model import wrap_angle
 from controller.params import load_params
 from rhc_hil.telemetry.args import add_telemetry_arguments
 
-from .dynamics import DifferentialDrive
+from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 
 BOOT_TIME_S = 0.2
-RECV_TIME_WRAP_S = 6.5536  # CmdTiming.RecvTime: 16 bits of 0.1 ms
-STOPPED_BELOW = 0.05       # rad/s: a wheel slower than this counts as stopped
 
 
 class Firmware:
@@ -129,7 +127,7 @@ class Firmware:
             event = self.watchdog_events[-1] if self.watchdog_events else None
             if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
                 left, right = self.drive.wheel_speeds()
-                if max(abs(left), abs(right)) < STOPPED_BELOW:
+                if max(abs(left), abs(right)) < STOPPED_BELOW_RAD_S:
                     event["stopped_at_s"] = now - self.t0
             if tick % feedback_every == 0:
                 self._send_feedback()
@@ -138,7 +136,7 @@ class Firmware:
             if tick % heartbeat_every == 0:
                 self._send("Heartbeat", State=STATE_CODES[self.state], Faults=self.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535),
-                           SendTime=time.monotonic() % RECV_TIME_WRAP_S)
+                           SendTime=wrapped_time(time.monotonic()))
 
     def _apply_due(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:
@@ -148,7 +146,7 @@ class Firmware:
                 self.drive.set_wheel_targets(left, right)
                 self.holds.append(hold)
                 self.last_seq = seq
-                self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1, RecvTime=received % RECV_TIME_WRAP_S)
+                self._send("CmdTiming", Seq=seq, HoldDelay=hold, Applied=1, RecvTime=wrapped_time(received))
 
     def _step_delay(self, now: float) -> None:
         """Apply the --delay-step changes that have come due (commands received from now on)."""

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+HIL_RMS_BOUND_M = 0.02  # offline bound 5 mm plus real timing noise (pose age, loop jitter)
+
 
 def processes_mentioning(marker: str) -> list[int]:
     """PIDs of live processes whose command line contains `marker`."""

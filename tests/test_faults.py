@@ -23,7 +23,7 @@ import pytest
 from bus.connect import free_port, start_fallback_server
 from bus.protocol import database
 from tests.fault_checks import assert_nothing_unsafe
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import HIL_RMS_BOUND_M, rhc_hil
 
 pytestmark = pytest.mark.slow
 def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
@@ -39,7 +39,6 @@ def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> d
     return summary
 
 
-HIL_RMS_BOUND_M = 0.02   # the CAN issue's HIL bound
 TRIPPED_RMS_BOUND_M = 0.05  # after a watchdog trip mid-run: the robot stops for ~D and catches up
 
 

@@ -13,12 +13,12 @@ import pytest
 from bus.connect import free_port, open_bus, start_fallback_server
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
 from controller.params import load_params
-from tests.hil_helpers import processes_mentioning, rhc_hil
+from firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from tests.hil_helpers import HIL_RMS_BOUND_M, processes_mentioning, rhc_hil
 
 pytestmark = pytest.mark.slow
 
 LATENCY_TOL_S = 0.010   # the issue: estimate within +-10 ms of what the firmware measured
-HIL_RMS_BOUND_M = 0.02  # offline bound 5 mm plus real timing noise (pose age up to 10 ms, loop jitter)
 
 
 def test_hil_run_tracks_and_measures_latency(tmp_path):
@@ -93,17 +93,15 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
                 continue
             if frame.name == "WheelState":
                 speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
-                if stopped_at is None and speed < 0.05:
+                if stopped_at is None and speed < STOPPED_BELOW_RAD_S:
                     stopped_at = time.monotonic()
-                moved_after_stop |= stopped_at is not None and speed >= 0.05
+                moved_after_stop |= stopped_at is not None and speed >= STOPPED_BELOW_RAD_S
             if frame.name == "Heartbeat" and frame.signals["Faults"] & (FAULT_WATCHDOG | FAULT_ESTOP):
                 state_seen = STATE_NAMES[int(frame.signals["State"])]
         # Bound: the drive model's own worst braking time to 0.05 rad/s over the feasible
         # (v, w) (firmware_sim.dynamics.worst_stop_time), plus the watchdog timeout when it is
         # the watchdog that stops it, plus 0.1 s for the 100 Hz feedback period, the bus and
         # this test's own receive loop.
-        from firmware_sim.dynamics import worst_stop_time
-
         timeout = watchdog_s if stop_by == "controller_sigkill" else 0.0
         assert stopped_at is not None
         assert stopped_at - stop_at <= timeout + worst_stop_time(params) + 0.1

@@ -5,7 +5,8 @@ from __future__ import annotations
 import random
 from collections import deque
 
-from controller.process import robust_latency, signed_wrapped
+from bus.protocol import signed_wrapped
+from controller.process import robust_latency
 
 WINDOW, THRESHOLD, RUN = 20, 0.005, 5  # the controller's defaults
 
