@@ -22,11 +22,10 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus.connect import BusError, add_bus_arguments, open_bus_or_report, start_receiver
+from bus.connect import BusError, ReconnectingBus, add_bus_arguments, open_bus_or_report, start_receiver
 from bus.protocol import STATE_NAMES, Decoder, Encoder, accepted_frames, clock_difference
 from rhc_hil.telemetry.args import add_telemetry_arguments
 
-from .factory import make_controller
 from .kinematics import wheel_speeds
 from .params import load_params
 from .trajectory import make_trajectory
@@ -87,13 +86,16 @@ class Feedback:
 class ControllerProcess:
     """The control loop, its receive thread and its measurements."""
 
-    def __init__(self, args: argparse.Namespace, bus: can.BusABC) -> None:
+    def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.bus = bus
+        self.bus: ReconnectingBus | None = None  # opened once the slow set-up is done (see main)
         params = load_params(args.config).replace("rhc", sample_time_s=args.ts, delay_s=args.initial_delay)
         self.params = params
         self.trajectory = make_trajectory(args.trajectory)
         self.logged_reference = make_trajectory(args.trajectory)  # its own copy: sampling has a heading memory
+        # imported here: the solver stack is slow to import, and every command parses our flags
+        from .factory import make_controller
+
         self.controller = make_controller(params, self.trajectory, args.mode)
         self.encoder = Encoder(args.node)
         self.decoder = Decoder(args.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
@@ -373,10 +375,14 @@ def main(args: argparse.Namespace) -> int:
     if not 0.01 <= args.ts <= 0.1 + 1e-12:
         print("rhc-hil controller: error: --ts must be between 0.01 and 0.1 s", flush=True)
         return 2
-    bus = open_bus_or_report(args, "controller")
-    if bus is None:
+    # Set up first, then open the bus: frames arriving at an open socket that nobody reads
+    # pile up until the kernel drops the newest, and the first poses read would be stale.
+    # (The solver set-up takes 1 s here, and 20 s under emulation.)
+    proc = ControllerProcess(args)
+    proc.bus = open_bus_or_report(args, "controller")
+    if proc.bus is None:
+        proc.telemetry.close()
         return 2
-    proc = ControllerProcess(args, bus)
     rx = start_receiver(proc.stop_event, proc.rx_loop)
     code = 0
     try:
@@ -389,7 +395,7 @@ def main(args: argparse.Namespace) -> int:
         proc.stop_event.set()
         proc.telemetry.close()
         rx.join(timeout=1.0)
-        bus.shutdown()
+        proc.bus.shutdown()
         if args.out:
             from rhc_hil.simulate import write_log
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import make_smoothing_spline
 
 SPEED_EPS = 1e-9  # m/s: below this the reference is treated as standing still
 
@@ -131,6 +130,8 @@ class SplineTrajectory(Trajectory):
     def __init__(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, reverse: bool = False) -> None:
         super().__init__(reverse)
         self.t0, self.t1 = float(t[0]), float(t[-1])
+        from scipy.interpolate import make_smoothing_spline  # here: it is slow to import, and only CSVs need it
+
         self._splines = [make_smoothing_spline(t, values) for values in (x, y)]
         self._derivs = [(s, s.derivative(1), s.derivative(2)) for s in self._splines]
         self.start_pose = (float(x[0]), float(y[0]), 0.0)

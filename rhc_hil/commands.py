@@ -35,11 +35,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bus_server(args: argparse.Namespace) -> int:
-    """Host the loopback fallback bus until Ctrl-C."""
+    """Host the loopback fallback bus until Ctrl-C or SIGTERM."""
+    import signal
     import time
 
     from bus.connect import start_fallback_server
 
+    from .run import raise_interrupt
+
+    signal.signal(signal.SIGTERM, raise_interrupt)  # so the finally below stops the server process too
     server = start_fallback_server(args.port)
     print(f"fallback bus on 127.0.0.1:{args.port}: use --interface remote --channel 127.0.0.1:{args.port}",
           flush=True)

@@ -76,7 +76,8 @@ def stop_process(proc: subprocess.Popen | None, grace: float = STOP_GRACE_S) -> 
         proc.wait(timeout=grace)
 
 
-def _raise_interrupt(*_) -> None:
+def raise_interrupt(*_) -> None:
+    """A signal handler that stops as Ctrl-C does (SIGTERM: the finally blocks run)."""
     raise KeyboardInterrupt
 
 
@@ -106,7 +107,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--no-telemetry"] if args.no_telemetry else []
     firmware = controller = gateway = recorder = None
     interrupted = False
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
+    signal.signal(signal.SIGTERM, raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     try:
         if gateway_argv:
             gateway = _spawn(gateway_argv, out / "gateway.out")
@@ -122,7 +123,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                              "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
                              "--out", str(out), *config], out / "controller.out")
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
-        with Progress(*columns, console=console, transient=True) as progress:
+        # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
+        with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
             task = progress.add_task("HIL run", total=args.duration)
             began = time.monotonic()
             while controller.poll() is None:
@@ -130,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                     console.print("firmware exited early; see firmware.out")
                     break
                 progress.update(task, completed=min(time.monotonic() - began, args.duration))
-                time.sleep(0.2)
+                time.sleep(0.5)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the processes")

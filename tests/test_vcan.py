@@ -24,23 +24,36 @@ from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id
 from tests.fault_checks import assert_nothing_unsafe
 
 ROOT = Path(__file__).resolve().parents[1]
+EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
 LATENCY_TOL_S = 0.010    # the issue's +-10 ms
-STARTUP_S = 60.0         # how long a process may take to come up under emulation
+# How long a process may take to come up. Under emulation the imports alone take 10-30 s
+# per process, and a loaded CI host once took more than 60 s to bring up the controller.
+STARTUP_S = 180.0 if EMULATED else 30.0
 VM_LATE_S = 0.5          # the firmware's 500 Hz loop may run this late under emulation (natively 50 ms)
 # Inside bus/vm/vcan-vm every process shares two emulated CPUs, and decoding 400 feedback
-# frames/s in Python alone takes more than one of them. There the HIL runs turn Zenoh
-# telemetry off (tested on the fallback bus), run the firmware's loop at 200 Hz, not 500,
-# and send feedback at 25 Hz, not 100 (poses up to 40 ms old instead of 10).
-EMULATED = bool(os.environ.get("RHC_VM_OUT"))
+# frames/s in Python alone takes more than one of them. Floating point is emulated too: a
+# controller step takes 12-19 ms there (0.5 ms natively). So the HIL runs there turn Zenoh
+# telemetry off (tested on the fallback bus), run the firmware's loop at 100 Hz, not 500
+# (it tracks alike: 0.59 mm RMS at 100 and 200 Hz, `rhc-hil run --delay 0.3 --duration 22
+# --no-telemetry --feedback-rate 25 --firmware-rate N`), and send feedback at 25 Hz, not
+# 100 (poses up to 40 ms old instead of 10).
 LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
-LIGHT_RUN = [*LIGHT, "--firmware-rate", "200"] if EMULATED else []
-LIGHT_FIRMWARE = [*LIGHT, "--rate", "200"] if EMULATED else ["--no-telemetry"]
+LIGHT_RUN = [*LIGHT, "--firmware-rate", "100"] if EMULATED else []
+LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
 # Natively the fallback bus's bound: offline 5 mm plus real timing noise. Under emulation the
 # controller misses deadlines now and then (6-25 overruns in 140 periods). The RMS over the
 # last 10 s measured 0.2-0.3 cm in the CI run after the feedback-latency fix, and 0.1-2.5 cm
 # in four VM runs before it. So the bound there is 5 cm, 2x the worst seen. A lost track is
 # 0.8 m or more (bench/results/injection.json).
 HIL_RMS_BOUND_M = 0.05 if EMULATED else 0.02
+# A latency the test injects (netem, the gateway) arrives on top of the bus's own time to
+# deliver a frame to a Python process that must be scheduled first: natively well under
+# 1 ms, so the issue's +-10 ms holds. Under emulation that time is the VM's scheduling
+# latency. It measured 5-13 ms in quiet VM runs and 20 ms in a CI run whose VM was so
+# loaded that the controller overran 141 of 140 periods. So above the injected latency the
+# allowance there is 40 ms, 2x the worst seen. Below it stays 10 ms: a frame can never
+# arrive before its injected delay, so an estimate that missed the injection fails anyway.
+LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
@@ -51,7 +64,7 @@ def _report(name: str, summary: dict) -> None:
     """Keep the measured figures: appended to $RHC_VM_OUT/vcan-report.json inside the VM."""
     keys = ("rms_position_error_last10s_m", "latency_estimate_s", "firmware_hold_delay_s_p50",
             "latency_s_p99", "overruns", "period_jitter_us_p99", "bus_round_trip_us_p50", "gateway_lateness_us_p50",
-            "bus_outages", "bus_reconnects", "watchdog_events")
+            "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected", "watchdog_events")
     entry = {"test": name, **{k: summary[k] for k in keys if k in summary}}
     print(json.dumps(entry))
     if os.environ.get("RHC_VM_OUT"):
@@ -120,8 +133,10 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
     summary = json.loads((tmp_path / "summary.json").read_text())
     _report("hil_socketcan", summary)
     assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
-    assert abs(summary["latency_estimate_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
-    assert sum(summary["frames_rejected"].values()) == 0
+    # no latency injected on the bus: the estimate is the hold plus the bus's own time
+    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - summary["firmware_hold_delay_s_p50"] \
+        <= LATENCY_ABOVE_TOL_S
+    assert sum(summary["frames_rejected"].values()) == 0, (summary["frames_rejected"], summary["frames_lost"])
     lines = capture.read_text().splitlines()
     assert len(lines) > 1000  # ~430 frames/s for ~14 s
     decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
@@ -178,7 +193,7 @@ def test_netem_latency_is_seen_by_the_controller_and_it_still_tracks(tmp_path):
     # netem delays each frame once on its way out of vcan0: the command by netem_s on its
     # way to the firmware. The estimate is the firmware's hold plus that one-way time.
     expected = summary["firmware_hold_delay_s_p50"] + netem_s
-    assert abs(summary["latency_estimate_s"] - expected) <= LATENCY_TOL_S
+    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected <= LATENCY_ABOVE_TOL_S
     assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
 
 
@@ -213,11 +228,9 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     # the estimate is the firmware's hold, plus the gateway's delay and its own lateness in
     # releasing frames, which it measures (both far larger under emulation than natively)
     expected = firmware["hold_delay_s_p50"] + gateway_delay_s + gateway["a_to_b"]["added_latency_us_p50"] * 1e-6
-    # Natively +-10 ms. Under emulation the two Python hops on vcan (controller -> gateway ->
-    # firmware) take several ms each (measured: 13 ms over `expected`; the VM's bus round
-    # trip p50 is 15-20 ms), so there the tolerance is 25 ms.
-    tolerance = 0.025 if EMULATED else LATENCY_TOL_S
-    assert abs(summary["latency_estimate_s"] - expected) <= tolerance
+    # Under emulation the two Python hops (controller -> gateway -> firmware) each wait to be
+    # scheduled (measured: 13 ms over `expected`): LATENCY_ABOVE_TOL_S.
+    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected <= LATENCY_ABOVE_TOL_S
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
     assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False, late_s=VM_LATE_S)
 
