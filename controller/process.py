@@ -106,6 +106,7 @@ class ControllerProcess:
         self.latency_samples: deque[float] = deque(maxlen=args.latency_window)
         self.all_latency: list[float] = []
         self.delay_updates = 0
+        self.latency_measured: float | None = None  # the window's estimate; D follows it past the threshold
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
         self.resyncs_handled = 0
         self.feedback_latency = 0.0  # s, firmware -> controller, updated with the command latency
@@ -202,6 +203,7 @@ class ControllerProcess:
             self.all_latency.append(sample)
         if len(self.latency_samples) >= 3:
             estimate = robust_latency(self.latency_samples, self.args.latency_threshold, self.args.latency_change_run)
+            self.latency_measured = estimate
             if abs(estimate - self.controller.delay) > self.args.latency_threshold:
                 self.controller.set_delay(estimate)
                 self.delay_updates += 1
@@ -305,7 +307,7 @@ class ControllerProcess:
         rtt = np.array(self.round_trips) if self.round_trips else np.array([np.nan])
         return {
             "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.args.ts,
-            "latency_estimate_s": self.controller.delay,
+            "latency_estimate_s": self.controller.delay, "latency_measured_s": self.latency_measured,
             "latency_s_p50": float(np.median(lat)), "latency_s_p99": float(np.percentile(lat, 99)),
             "latency_samples": len(self.all_latency), "delay_updates": self.delay_updates,
             "overruns": self.overruns, "stale_periods": self.stale_periods,

@@ -208,7 +208,10 @@ def print_summary(summary: dict) -> None:
     hold = summary.get("firmware_hold_delay_s_p50")
     table.add_row("injected / firmware-measured delay",
                   f"{summary['injected_delay_s'] * 1e3:.1f} / {'n/a' if hold is None else f'{hold * 1e3:.1f}'} ms")
-    table.add_row("D used at the end", f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
+    measured = summary.get("latency_measured_s")
+    table.add_row("latency measured / D used at the end",
+                  f"{'n/a' if measured is None else f'{measured * 1e3:.1f}'} / "
+                  f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
     table.add_row("overruns", str(summary["overruns"]))
     table.add_row("solver failures", str(summary["solver_failures"]))
     fw = summary.get("firmware", {})

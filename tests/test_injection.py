@@ -22,6 +22,11 @@ def test_estimate_and_tracking_under_injected_delay(tmp_path, place, delay_s):
     summary = run_case(tmp_path, delay_s, place, duration_s=20.0)
     # +-10 ms is the requirement; the bus adds ~0.5 ms and the estimate is a median
     assert abs(summary["latency_estimate_s"] - delay_s) <= ESTIMATE_TOLERANCE_S
+    # What was measured, even below the 5 ms threshold that moves D: the firmware's hold
+    # (less 2 ms: its 500 Hz loop tick makes holds vary, and the run's median of them need
+    # not be the last window's), plus the bus's own time, well under the same +-10 ms.
+    measured = summary["latency_measured_s"]
+    assert summary["firmware_hold_delay_s_p50"] - 0.002 <= measured <= delay_s + ESTIMATE_TOLERANCE_S
     assert summary["rms_position_error_last10s_m"] < predictor_rms_bound_m(delay_s)
     # At D = 0.8 s the start-up transient (D is learnt only after 0.8 s; errors reach 0.9 m)
     # can hold OSQP at max_iter for a few steps, and the fallback plan is used and counted.

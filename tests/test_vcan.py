@@ -1,10 +1,10 @@
 """The vcan lane: SocketCAN on a real kernel (natively, or inside bus/vm/vcan-vm).
 
 Every test here needs vcan0 and root. Where the kernel has no CAN they are skipped with
-the reason; .ci/run then runs them inside the VM. Tolerances allow for the emulation:
-Python runs several times slower under qemu's TCG, so HIL bounds are those of the
-fallback-bus tests (2 cm, +-10 ms), which already include real timing noise, and the
-waits for a process to come up are generous.
+the reason; .ci/run then runs them inside the VM. Natively the bounds are those of the
+fallback-bus tests (2 cm, +-10 ms). Under qemu's TCG Python runs 25-35x slower, so there
+the bounds below are wider, each with the figures it comes from, and the waits for a
+process to come up are long.
 """
 
 from __future__ import annotations
