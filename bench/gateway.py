@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -30,11 +31,6 @@ from bus.connect import free_port, open_bus, start_fallback_server
 
 RESULTS = Path(__file__).with_name("results") / "gateway.json"
 BENCH_ID = 0x7F0  # a node no robot uses (node 63, cmd 0x10): the firmware never runs here
-
-
-def _percentile(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[int(q * (len(ordered) - 1))]
 
 
 def _listen(bus: can.BusABC, arrivals: dict[int, float], stop: threading.Event) -> None:
@@ -86,7 +82,7 @@ def measure(frames: int, rate_hz: float) -> dict:
     row = {"frames_sent": frames, "frames_through_both": len(both), "rate_hz": rate_hz}
     for name, values in (("direct_us", direct), ("through_gateway_us", through), ("gateway_adds_us", added)):
         row[f"{name}_p50"] = statistics.median(values)
-        row[f"{name}_p99"] = _percentile(values, 0.99)
+        row[f"{name}_p99"] = float(np.percentile(values, 99))
     return row
 
 

@@ -87,11 +87,15 @@ class TrackingController(ABC):
         t - pose_age; or (t, pose) without prediction."""
         if not self.uses_prediction or (self.delay == 0.0 and self.pose_age == 0.0):
             return t, tuple(pose)
-        return t + self.delay, self.history.predict(t - self.pose_age, pose, self.delay, until=t + self.delay)
+        return t + self.delay, self.history.predict(self.measured_at(t), pose, self.delay, until=t + self.delay)
+
+    def measured_at(self, t: float) -> float:
+        """The instant the pose of the step at t was measured: t - pose_age."""
+        return t - self.pose_age
 
     def measured_error(self, t: float, pose) -> tuple[np.ndarray, np.ndarray]:
-        """(e(k), reference pose) at the measurement instant t (Eq. 12)."""
-        ref = self.trajectory.sample(t)
+        """(e(k), reference pose) at the instant the pose was measured (Eq. 12)."""
+        ref = self.trajectory.sample(self.measured_at(t))
         ref_pose = np.array([ref.x[0], ref.y[0], ref.theta[0]])
         return tracking_error(np.asarray(pose, dtype=float), ref_pose), ref_pose
 

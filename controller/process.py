@@ -31,6 +31,8 @@ from .params import load_params
 from .trajectory import make_trajectory
 
 HEARTBEAT_WAIT_S = 10.0
+
+
 def _all_beyond(values: list[float], centre: float, margin: float) -> bool:
     """Every value more than `margin` above `centre`, or every value more than `margin` below."""
     return all(v > centre + margin for v in values) or all(v < centre - margin for v in values)
@@ -92,7 +94,6 @@ class ControllerProcess:
         params = load_params(args.config).replace("rhc", sample_time_s=args.ts, delay_s=args.initial_delay)
         self.params = params
         self.trajectory = make_trajectory(args.trajectory)
-        self.logged_reference = make_trajectory(args.trajectory)  # its own copy: sampling has a heading memory
         # imported here: the solver stack is slow to import, and every command parses our flags
         from .factory import make_controller
 
@@ -249,11 +250,10 @@ class ControllerProcess:
                 pose_age = tick - pose_time + self.feedback_latency
                 result = self.controller.step(t, pose, pose_age=pose_age)
                 v, w = result.v, result.w
-                # the log compares the pose with the reference at the instant the pose was measured
-                ref = self.logged_reference.sample(t - pose_age)
-                row = {"t": t, "x": pose[0], "y": pose[1], "theta": pose[2], "x_ref": float(ref.x[0]),
-                       "y_ref": float(ref.y[0]), "theta_ref": float(ref.theta[0]), "pose_age_s": pose_age,
-                       "e1": result.error[0],
+                # ref_pose and error are at the instant the pose was measured, t - pose_age
+                ref = result.ref_pose
+                row = {"t": t, "x": pose[0], "y": pose[1], "theta": pose[2], "x_ref": ref[0], "y_ref": ref[1],
+                       "theta_ref": ref[2], "pose_age_s": pose_age, "e1": result.error[0],
                        "e2": result.error[1], "e3": result.error[2], "qp_iterations": result.iterations,
                        "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
                        "fallback": result.fallback, "stale": 0}

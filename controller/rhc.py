@@ -58,7 +58,7 @@ class RecedingHorizonController(TrackingController):
     def _compute(self, t: float, pose) -> StepResult:
         t_pred, pose_pred = self.predicted_pose(t, pose)
         times = self._times
-        times[0] = t
+        times[0] = self.measured_at(t)
         np.add(self._offsets, t_pred, out=times[1:])
         both = self.trajectory.sample(times)  # [measurement instant, horizon grid]: one call
         ref_now = np.array([both.x[0], both.y[0], both.theta[0]])

@@ -20,6 +20,11 @@ class UsageError(ValueError):
     """A bad command-line value; the message is one line."""
 
 
+def raise_interrupt(*_) -> None:
+    """A signal handler that stops as Ctrl-C does (for SIGTERM: the finally blocks run)."""
+    raise KeyboardInterrupt
+
+
 def parse_pose(text: str) -> tuple[float, float, float]:
     """Parse 'X,Y,THETA' into three finite floats."""
     parts = text.split(",")

@@ -41,7 +41,7 @@ def cmd_bus_server(args: argparse.Namespace) -> int:
 
     from bus.connect import start_fallback_server
 
-    from .run import raise_interrupt
+    from .cli import raise_interrupt
 
     signal.signal(signal.SIGTERM, raise_interrupt)  # so the finally below stops the server process too
     server = start_fallback_server(args.port)

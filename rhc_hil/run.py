@@ -25,6 +25,7 @@ from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fal
 from controller.params import load_params
 from controller.trajectory import make_trajectory
 
+from .cli import raise_interrupt
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -74,11 +75,6 @@ def stop_process(proc: subprocess.Popen | None, grace: float = STOP_GRACE_S) -> 
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(timeout=grace)
-
-
-def raise_interrupt(*_) -> None:
-    """A signal handler that stops as Ctrl-C does (SIGTERM: the finally blocks run)."""
-    raise KeyboardInterrupt
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -12,8 +12,8 @@ import pytest
 
 from bus.connect import free_port, open_bus, start_fallback_server
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
-from controller.params import load_params
-from firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from firmware_sim.dynamics import STOPPED_BELOW_RAD_S
+from tests.fault_checks import watchdog_bound_s
 from tests.hil_helpers import HIL_RMS_BOUND_M, processes_mentioning, rhc_hil
 
 pytestmark = pytest.mark.slow
@@ -59,7 +59,6 @@ def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
 def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
     """A SIGKILLed controller trips the watchdog (FAULT); an Estop frame stops the robot at
     once (ESTOP) and keeps it still while the live controller goes on commanding."""
-    params = load_params()
     watchdog_s = 0.3
     port = free_port()
     server = start_fallback_server(port)
@@ -98,13 +97,12 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
                 moved_after_stop |= stopped_at is not None and speed >= STOPPED_BELOW_RAD_S
             if frame.name == "Heartbeat" and frame.signals["Faults"] & (FAULT_WATCHDOG | FAULT_ESTOP):
                 state_seen = STATE_NAMES[int(frame.signals["State"])]
-        # Bound: the drive model's own worst braking time to 0.05 rad/s over the feasible
-        # (v, w) (firmware_sim.dynamics.worst_stop_time), plus the watchdog timeout when it is
-        # the watchdog that stops it, plus 0.1 s for the 100 Hz feedback period, the bus and
-        # this test's own receive loop.
+        # Bound (tests/fault_checks.watchdog_bound_s): the watchdog timeout when it is the
+        # watchdog that stops it, plus the drive model's own worst braking time, plus 0.1 s
+        # for the 100 Hz feedback period, the bus and this test's own receive loop.
         timeout = watchdog_s if stop_by == "controller_sigkill" else 0.0
         assert stopped_at is not None
-        assert stopped_at - stop_at <= timeout + worst_stop_time(params) + 0.1
+        assert stopped_at - stop_at <= watchdog_bound_s(timeout, late_s=0.1)
         assert state_seen == ("FAULT" if stop_by == "controller_sigkill" else "ESTOP")
         assert not moved_after_stop  # the e-stop latches: the controller's commands are ignored
     finally:

@@ -22,6 +22,7 @@ import pytest
 from bus.connect import vcan_exists
 from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id
 from tests.fault_checks import assert_nothing_unsafe
+from tests.hil_helpers import HIL_RMS_BOUND_M as NATIVE_HIL_RMS_BOUND_M
 
 ROOT = Path(__file__).resolve().parents[1]
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
@@ -29,7 +30,7 @@ LATENCY_TOL_S = 0.010    # the issue's +-10 ms
 # How long a process may take to come up. Under emulation the imports alone take 10-30 s
 # per process, and a loaded CI host once took more than 60 s to bring up the controller.
 STARTUP_S = 180.0 if EMULATED else 30.0
-VM_LATE_S = 0.5          # the firmware's 500 Hz loop may run this late under emulation (natively 50 ms)
+VM_LATE_S = 0.5          # the firmware's loop may run this late under emulation (natively 50 ms)
 # Inside bus/vm/vcan-vm every process shares two emulated CPUs, and decoding 400 feedback
 # frames/s in Python alone takes more than one of them. Floating point is emulated too: a
 # controller step takes 12-19 ms there (0.5 ms natively). So the HIL runs there turn Zenoh
@@ -45,7 +46,7 @@ LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
 # last 10 s measured 0.2-0.3 cm in the CI run after the feedback-latency fix, and 0.1-2.5 cm
 # in four VM runs before it. So the bound there is 5 cm, 2x the worst seen. A lost track is
 # 0.8 m or more (bench/results/injection.json).
-HIL_RMS_BOUND_M = 0.05 if EMULATED else 0.02
+HIL_RMS_BOUND_M = 0.05 if EMULATED else NATIVE_HIL_RMS_BOUND_M
 # A latency the test injects (netem, the gateway) arrives on top of the bus's own time to
 # deliver a frame to a Python process that must be scheduled first: natively well under
 # 1 ms, so the issue's +-10 ms holds. Under emulation that time is the VM's scheduling
@@ -54,6 +55,12 @@ HIL_RMS_BOUND_M = 0.05 if EMULATED else 0.02
 # allowance there is 40 ms, 2x the worst seen. Below it stays 10 ms: a frame can never
 # arrive before its injected delay, so an estimate that missed the injection fails anyway.
 LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
+
+
+def _assert_latency_seen(summary: dict, expected_s: float) -> None:
+    """The controller's estimate against the latency on the path: at most LATENCY_TOL_S below,
+    at most LATENCY_ABOVE_TOL_S above."""
+    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected_s <= LATENCY_ABOVE_TOL_S
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
@@ -134,8 +141,7 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
     _report("hil_socketcan", summary)
     assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
     # no latency injected on the bus: the estimate is the hold plus the bus's own time
-    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - summary["firmware_hold_delay_s_p50"] \
-        <= LATENCY_ABOVE_TOL_S
+    _assert_latency_seen(summary, summary["firmware_hold_delay_s_p50"])
     assert sum(summary["frames_rejected"].values()) == 0, (summary["frames_rejected"], summary["frames_lost"])
     lines = capture.read_text().splitlines()
     assert len(lines) > 1000  # ~430 frames/s for ~14 s
@@ -193,7 +199,7 @@ def test_netem_latency_is_seen_by_the_controller_and_it_still_tracks(tmp_path):
     # netem delays each frame once on its way out of vcan0: the command by netem_s on its
     # way to the firmware. The estimate is the firmware's hold plus that one-way time.
     expected = summary["firmware_hold_delay_s_p50"] + netem_s
-    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected <= LATENCY_ABOVE_TOL_S
+    _assert_latency_seen(summary, expected)
     assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
 
 
@@ -230,7 +236,7 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     expected = firmware["hold_delay_s_p50"] + gateway_delay_s + gateway["a_to_b"]["added_latency_us_p50"] * 1e-6
     # Under emulation the two Python hops (controller -> gateway -> firmware) each wait to be
     # scheduled (measured: 13 ms over `expected`): LATENCY_ABOVE_TOL_S.
-    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected <= LATENCY_ABOVE_TOL_S
+    _assert_latency_seen(summary, expected)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
     assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False, late_s=VM_LATE_S)
 
