@@ -239,7 +239,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="from T s after start, inject D s instead (repeatable)")
     parser.add_argument("--rate", type=positive_seconds, default=500.0, help="internal loop rate, Hz")
     parser.add_argument("--feedback-rate", type=positive_seconds, default=100.0, help="feedback frames, Hz")
-    parser.add_argument("--watchdog", type=positive_seconds, default=0.3, help="command timeout, s (3 periods)")
+    # 3.5 periods at the default Ts = 0.1 s: 3 lost commands in a row trip it. At exactly 3
+    # periods, 2 lost ones would too whenever the next was a hair late (it arrives 0.3 s
+    # after the last valid one): a coin toss on every lost pair.
+    parser.add_argument("--watchdog", type=positive_seconds, default=0.35,
+                        help="command timeout, s (3 lost commands at Ts = 0.1 s)")
     parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
     parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
     parser.add_argument("--seed", type=int, default=1)
