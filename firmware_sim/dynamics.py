@@ -12,12 +12,15 @@ limited to +-w~max. The pose follows the unicycle kinematics (Eq. 7).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from controller.kinematics import body_speeds, integrate_unicycle, wheel_speeds
 from controller.params import Params
 
 STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
+MAX_STEP_S = 0.005          # the longest single integration step (the PI loops' bandwidth is ~60 rad/s)
+MAX_CATCH_UP_S = 2.0        # a longer stall (the process stopped) stalls the simulated world with it
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,15 @@ class DifferentialDrive:
         left, right = self.wheel_speeds()
         self.position_left += left * dt
         self.position_right += right * dt
+
+    def advance(self, elapsed: float) -> None:
+        """Integrate `elapsed` seconds of wall-clock time in equal steps of at most MAX_STEP_S,
+        so the simulated robot keeps real time even when its loop was not scheduled for a
+        while (capped at MAX_CATCH_UP_S)."""
+        elapsed = min(max(elapsed, 0.0), MAX_CATCH_UP_S)
+        steps = max(1, math.ceil(elapsed / MAX_STEP_S))
+        for _ in range(steps):
+            self.step(elapsed / steps)
 
     def stop_now(self) -> None:
         """Zero the targets and the integrators (e-stop, watchdog)."""

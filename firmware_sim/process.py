@@ -60,6 +60,9 @@ class Firmware:
         self.pending_delay_steps = sorted(args.delay_step or [])
         self.delay_changes: list[dict] = []  # each step as it happened, on CLOCK_MONOTONIC
         self.watchdog_events: list[dict] = []  # when it fired, the last command before, when the wheels stopped
+        self.loop_gap_max_s = 0.0  # the longest time between two loop iterations
+        self.loop_late = 0  # iterations that came more than two periods after the one before
+        self.gap_since_command_s = 0.0
         from rhc_hil.telemetry.publisher import Telemetry
 
         self.telemetry = Telemetry(args.robot or f"robot{args.node}", "firmware", args.zenoh_config,
@@ -91,6 +94,7 @@ class Firmware:
         heapq.heappush(self.queue, (now + delay, int(signals["Seq"]), signals["LeftSpeed"],
                                     signals["RightSpeed"], now))
         self.last_valid_cmd = now
+        self.gap_since_command_s = 0.0
         if self.state in ("READY", "FAULT"):
             if self.watchdog_events and self.watchdog_events[-1]["resumed_at_s"] is None:  # after a trip
                 self.watchdog_events[-1]["resumed_at_s"] = now - self.t0
@@ -116,19 +120,18 @@ class Firmware:
             now = time.monotonic()
             if end is not None and now >= end:
                 break
-            dt, last = now - last, now
+            gap, last = now - last, now
+            # the targets in force since the last iteration act over the whole gap, then this
+            # iteration's commands and watchdog take effect: a late loop acts late, as it would
+            self.drive.advance(gap)
             with self.lock:
+                self._note_gap(gap, period)
                 self._step_delay(now)
                 if self.state == "BOOT" and now - start >= BOOT_TIME_S:
                     self.state = "READY"
                 self._apply_due(now)
                 self._watchdog(now)
-            self.drive.step(min(dt, 0.05))
-            event = self.watchdog_events[-1] if self.watchdog_events else None
-            if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
-                left, right = self.drive.wheel_speeds()
-                if max(abs(left), abs(right)) < STOPPED_BELOW_RAD_S:
-                    event["stopped_at_s"] = now - self.t0
+                self._note_stop(now)
             if tick % feedback_every == 0:
                 self._send_feedback()
             if tick % telemetry_every == 0:
@@ -137,6 +140,24 @@ class Firmware:
                 self._send("Heartbeat", State=STATE_CODES[self.state], Faults=self.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535),
                            SendTime=wrapped_time(time.monotonic()))
+
+    def _note_gap(self, gap: float, period: float) -> None:
+        """Keep how late the loop ran: overall, and since the last valid command for the
+        watchdog event that may follow (the firmware cannot act while it is not scheduled)."""
+        self.loop_gap_max_s = max(self.loop_gap_max_s, gap)
+        self.loop_late += gap > 2 * period
+        self.gap_since_command_s = max(self.gap_since_command_s, gap)
+        event = self.watchdog_events[-1] if self.watchdog_events else None
+        if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
+            event["loop_gap_max_s"] = max(event["loop_gap_max_s"], gap)
+
+    def _note_stop(self, now: float) -> None:
+        """Record when the wheels came to a stop after the latest watchdog trip."""
+        event = self.watchdog_events[-1] if self.watchdog_events else None
+        if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
+            left, right = self.drive.wheel_speeds()
+            if max(abs(left), abs(right)) < STOPPED_BELOW_RAD_S:
+                event["stopped_at_s"] = now - self.t0
 
     def _apply_due(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:
@@ -161,7 +182,7 @@ class Firmware:
         if now - self.last_valid_cmd > self.args.watchdog:
             self.watchdog_events.append({"fired_at_s": now - self.t0,
                                          "last_command_at_s": self.last_valid_cmd - self.t0, "stopped_at_s": None,
-                                         "resumed_at_s": None})
+                                         "resumed_at_s": None, "loop_gap_max_s": self.gap_since_command_s})
             self.state = "FAULT"
             self.faults |= FAULT_WATCHDOG
             self.cleared = False
@@ -213,6 +234,7 @@ class Firmware:
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "frames_lost": self.decoder.lost, "watchdog_events": self.watchdog_events,
             "watchdog_s": self.args.watchdog, "ended_at_s": time.monotonic() - self.t0,
+            "loop_gap_max_s": self.loop_gap_max_s, "loop_late": self.loop_late,
             "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
         }
 

@@ -21,11 +21,13 @@ PARAMS = load_params()
 LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC
 
 
-def watchdog_bound_s(watchdog_s: float, late_s: float = 0.05) -> float:
+def watchdog_bound_s(watchdog_s: float, loop_gap_s: float = 0.0, margin_s: float = 0.05) -> float:
     """Watchdog timeout + the drive model's own worst braking time to 0.05 rad/s over the
-    feasible (v, w) (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + `late_s` for the
-    firmware's 500 Hz loop running late (50 ms on a loaded 2-core host)."""
-    return watchdog_s + worst_stop_time(PARAMS) + late_s
+    feasible (v, w) (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + twice the longest gap
+    the firmware measured between two of its loop iterations (the trip and the stop are each
+    seen one iteration late at most; a process that is not scheduled cannot act) + `margin_s`
+    (natively the gap is 2-5 ms at 500 Hz; 50 ms leaves room for the bus and the reader)."""
+    return watchdog_s + worst_stop_time(PARAMS) + 2 * loop_gap_s + margin_s
 
 
 def assert_commands_safe(capture: Path) -> int:
@@ -49,15 +51,15 @@ def assert_commands_safe(capture: Path) -> int:
     return count
 
 
-def assert_watchdog_stops(firmware: dict, expect_stop: bool, late_s: float = 0.05) -> None:
+def assert_watchdog_stops(firmware: dict, expect_stop: bool) -> None:
     """After every watchdog trip, the wheels stopped within the bound, unless valid commands
-    resumed first (then commands had not stopped). The firmware records both instants."""
+    resumed first (then commands had not stopped). The firmware records both instants, and
+    the longest gap in its own loop from the last command to the stop."""
     events = firmware["watchdog_events"]
-    bound = watchdog_bound_s(firmware["watchdog_s"], late_s)
     if expect_stop:
         assert any(e["stopped_at_s"] is not None for e in events), events
     for event in events:
-        deadline = event["last_command_at_s"] + bound
+        deadline = event["last_command_at_s"] + watchdog_bound_s(firmware["watchdog_s"], event["loop_gap_max_s"])
         if event["resumed_at_s"] is not None and event["resumed_at_s"] <= deadline:
             continue  # commands came back before the wheels had to be still
         if deadline > firmware["ended_at_s"]:
@@ -72,10 +74,9 @@ def assert_every_frame_accounted(report: dict) -> None:
     assert report["frames_seen"] == accepted + rejected + report["frames_other_node"]
 
 
-def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool,
-                          late_s: float = 0.05) -> None:
+def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool) -> None:
     """The three checks every fault test makes (see the module docstring)."""
     assert_commands_safe(capture)
-    assert_watchdog_stops(firmware, expect_stop, late_s)
+    assert_watchdog_stops(firmware, expect_stop)
     for report in (firmware, *controllers):
         assert_every_frame_accounted(report)

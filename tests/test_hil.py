@@ -102,7 +102,7 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
         # for the 100 Hz feedback period, the bus and this test's own receive loop.
         timeout = watchdog_s if stop_by == "controller_sigkill" else 0.0
         assert stopped_at is not None
-        assert stopped_at - stop_at <= watchdog_bound_s(timeout, late_s=0.1)
+        assert stopped_at - stop_at <= watchdog_bound_s(timeout, margin_s=0.1)
         assert state_seen == ("FAULT" if stop_by == "controller_sigkill" else "ESTOP")
         assert not moved_after_stop  # the e-stop latches: the controller's commands are ignored
     finally:

@@ -30,7 +30,6 @@ LATENCY_TOL_S = 0.010    # the issue's +-10 ms
 # How long a process may take to come up. Under emulation the imports alone take 10-30 s
 # per process, and a loaded CI host once took more than 60 s to bring up the controller.
 STARTUP_S = 180.0 if EMULATED else 30.0
-VM_LATE_S = 0.5          # the firmware's loop may run this late under emulation (natively 50 ms)
 # Inside bus/vm/vcan-vm every process shares two emulated CPUs, and decoding 400 feedback
 # frames/s in Python alone takes more than one of them. Floating point is emulated too: a
 # controller step takes 12-19 ms there (0.5 ms natively). So the HIL runs there turn Zenoh
@@ -238,7 +237,7 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     # scheduled (measured: 13 ms over `expected`): LATENCY_ABOVE_TOL_S.
     _assert_latency_seen(summary, expected)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
-    assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False, late_s=VM_LATE_S)
+    assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False)
 
 
 def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
@@ -270,4 +269,4 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
     # the first watchdog trip is the outage; valid commands after it put the firmware back
     # to RUNNING (a later trip is the end of the test: the controller is stopped first)
     assert fw["watchdog_events"] and fw["watchdog_events"][0]["resumed_at_s"] is not None
-    assert_nothing_unsafe(capture, fw, [ctl], expect_stop=True, late_s=VM_LATE_S)
+    assert_nothing_unsafe(capture, fw, [ctl], expect_stop=True)
