@@ -310,7 +310,7 @@ class ControllerProcess:
             "latency_estimate_s": self.controller.delay, "latency_measured_s": self.latency_measured,
             "latency_s_p50": float(np.median(lat)), "latency_s_p99": float(np.percentile(lat, 99)),
             "latency_samples": len(self.all_latency), "delay_updates": self.delay_updates,
-            "overruns": self.overruns, "stale_periods": self.stale_periods,
+            "periods": len(self.rows), "overruns": self.overruns, "stale_periods": self.stale_periods,
             "period_jitter_us_p50": float(np.median(jitter) * 1e6),
             "period_jitter_us_p99": float(np.percentile(jitter, 99) * 1e6),
             "pose_to_command_us_p50": float(np.median(p2c) * 1e6),

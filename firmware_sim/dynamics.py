@@ -19,7 +19,7 @@ from controller.kinematics import body_speeds, integrate_unicycle, wheel_speeds
 from controller.params import Params
 
 STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
-MAX_STEP_S = 0.005          # the longest single integration step (the PI loops' bandwidth is ~60 rad/s)
+MAX_STEP_S = 0.01           # the longest single step: 0.6 rad at the PI loops' ~60 rad/s bandwidth
 MAX_CATCH_UP_S = 2.0        # a longer stall (the process stopped) stalls the simulated world with it
 
 

@@ -208,7 +208,7 @@ def print_summary(summary: dict) -> None:
     table.add_row("latency measured / D used at the end",
                   f"{'n/a' if measured is None else f'{measured * 1e3:.1f}'} / "
                   f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
-    table.add_row("overruns", str(summary["overruns"]))
+    table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods")
     table.add_row("solver failures", str(summary["solver_failures"]))
     fw = summary.get("firmware", {})
     table.add_row("frames sent (controller / firmware)",

@@ -18,7 +18,7 @@ def _moving_drive() -> DifferentialDrive:
 
 
 def test_one_late_iteration_integrates_like_many_punctual_ones():
-    """A loop that ran 0.8 s late advances the robot as far as 160 punctual 5 ms steps."""
+    """A loop that ran 0.8 s late advances the robot as far as punctual steps of MAX_STEP_S."""
     late, punctual = _moving_drive(), _moving_drive()
     late.advance(0.8)
     for _ in range(round(0.8 / MAX_STEP_S)):
@@ -39,5 +39,5 @@ def test_a_late_loop_still_brakes_in_the_worst_stop_time():
     """stop_now, then one late iteration of the worst stop time: the wheels are still."""
     drive = _moving_drive()
     drive.stop_now()
-    drive.advance(worst_stop_time(PARAMS) + MAX_STEP_S)  # one step of slack: the grid is coarser than 5 ms
+    drive.advance(worst_stop_time(PARAMS) + MAX_STEP_S)  # one step of slack: worst_stop_time integrates in 2 ms steps
     assert max(abs(s) for s in drive.wheel_speeds()) < STOPPED_BELOW_RAD_S

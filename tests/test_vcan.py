@@ -54,12 +54,39 @@ HIL_RMS_BOUND_M = 0.05 if EMULATED else NATIVE_HIL_RMS_BOUND_M
 # allowance there is 40 ms, 2x the worst seen. Below it stays 10 ms: a frame can never
 # arrive before its injected delay, so an estimate that missed the injection fails anyway.
 LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
+# A loaded host can starve the VM of CPU. With two busy loops beside it (and in two CI runs)
+# the controller overran 99-260 of its periods in a 140-period run, and then tracked at up
+# to 60 cm; quiet VM runs overran 0-25. No real-time claim can be judged in such a run. It
+# still asserts every check that holds however late a process runs (the safety checks, the
+# counters, no latency estimate below what was injected), then is skipped with its figures
+# instead of judged on tracking and on the latency's upper bound. Natively nothing is skipped.
+STARVED_OVERRUN_FRACTION = 1 / 3
+
+
+def _starved(summary: dict) -> bool:
+    """True inside the VM when the controller overran more than STARVED_OVERRUN_FRACTION of its periods."""
+    return EMULATED and summary["overruns"] > STARVED_OVERRUN_FRACTION * max(1, summary["periods"])
+
+
+def _skip_if_starved(summary: dict) -> None:
+    if _starved(summary):
+        pytest.skip(f"the VM was starved of CPU ({summary['overruns']} of {summary['periods']} periods "
+                    f"overran): tracking {summary.get('rms_position_error_last10s_m', float('nan')) * 100:.1f} cm "
+                    "and the latency's upper bound not judged; the checks that hold regardless passed")
 
 
 def _assert_latency_seen(summary: dict, expected_s: float) -> None:
     """The controller's estimate against the latency on the path: at most LATENCY_TOL_S below,
-    at most LATENCY_ABOVE_TOL_S above."""
-    assert -LATENCY_TOL_S <= summary["latency_estimate_s"] - expected_s <= LATENCY_ABOVE_TOL_S
+    at most LATENCY_ABOVE_TOL_S above (that one only when the run was not starved)."""
+    assert summary["latency_estimate_s"] - expected_s >= -LATENCY_TOL_S
+    if not _starved(summary):
+        assert summary["latency_estimate_s"] - expected_s <= LATENCY_ABOVE_TOL_S
+
+
+def _assert_tracks(summary: dict) -> None:
+    """Tracking within HIL_RMS_BOUND_M over the last 10 s, unless the VM was starved (skipped)."""
+    _skip_if_starved(summary)
+    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
@@ -69,8 +96,9 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
 def _report(name: str, summary: dict) -> None:
     """Keep the measured figures: appended to $RHC_VM_OUT/vcan-report.json inside the VM."""
     keys = ("rms_position_error_last10s_m", "latency_estimate_s", "firmware_hold_delay_s_p50",
-            "latency_s_p99", "overruns", "period_jitter_us_p99", "bus_round_trip_us_p50", "gateway_lateness_us_p50",
-            "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected", "watchdog_events")
+            "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "bus_round_trip_us_p50",
+            "gateway_lateness_us_p50", "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected",
+            "watchdog_events")
     entry = {"test": name, **{k: summary[k] for k in keys if k in summary}}
     print(json.dumps(entry))
     if os.environ.get("RHC_VM_OUT"):
@@ -138,7 +166,6 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     _report("hil_socketcan", summary)
-    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
     # no latency injected on the bus: the estimate is the hold plus the bus's own time
     _assert_latency_seen(summary, summary["firmware_hold_delay_s_p50"])
     assert sum(summary["frames_rejected"].values()) == 0, (summary["frames_rejected"], summary["frames_lost"])
@@ -150,6 +177,7 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
     out_lines = [line for line in decoded.stdout.splitlines() if line.strip()]
     assert len(out_lines) == len(lines)
     assert not [line for line in out_lines if "Unknown frame id" in line]
+    _assert_tracks(summary)
 
 
 def test_cansend_injections_are_rejected_counted_and_never_applied(tmp_path):
@@ -199,7 +227,7 @@ def test_netem_latency_is_seen_by_the_controller_and_it_still_tracks(tmp_path):
     # way to the firmware. The estimate is the firmware's hold plus that one-way time.
     expected = summary["firmware_hold_delay_s_p50"] + netem_s
     _assert_latency_seen(summary, expected)
-    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
+    _assert_tracks(summary)
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="vcan-up.sh needs root")
@@ -238,6 +266,7 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     _assert_latency_seen(summary, expected)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
     assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False)
+    _skip_if_starved(summary)  # the latency's upper bound was not judged: say so
 
 
 def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
