@@ -41,11 +41,11 @@ LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
 LIGHT_RUN = [*LIGHT, "--firmware-rate", "100"] if EMULATED else []
 LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
 # Natively the fallback bus's bound: offline 5 mm plus real timing noise. Under emulation the
-# controller misses deadlines now and then (6-25 overruns in 140 periods). The RMS over the
-# last 10 s measured 0.2-0.3 cm in the CI run after the feedback-latency fix, and 0.1-2.5 cm
-# in four VM runs before it. So the bound there is 5 cm, 2x the worst seen. A lost track is
-# 0.8 m or more (bench/results/injection.json).
-HIL_RMS_BOUND_M = 0.05 if EMULATED else NATIVE_HIL_RMS_BOUND_M
+# controller misses deadlines now and then (0-26 overruns in 141 periods when not starved).
+# The RMS over the last 10 s of the D = 0.3 s run measured 0.1-2.5 cm in VM runs of earlier
+# stops, and 1.1 and 3.2 cm (16 and 22 overruns) in this stop's two CI runs. So the bound
+# there is 6.5 cm, 2x the worst seen. A lost track is 0.8 m or more (bench/results/injection.json).
+HIL_RMS_BOUND_M = 0.065 if EMULATED else NATIVE_HIL_RMS_BOUND_M
 # A latency the test injects (netem, the gateway) arrives on top of the bus's own time to
 # deliver a frame to a Python process that must be scheduled first: natively well under
 # 1 ms, so the issue's +-10 ms holds. Under emulation that time is the VM's scheduling
