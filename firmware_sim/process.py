@@ -141,23 +141,27 @@ class Firmware:
                            RxRejected=min(self.decoder.rejected_total(), 65535),
                            SendTime=wrapped_time(time.monotonic()))
 
+    def _open_trip(self) -> dict | None:
+        """The latest watchdog event while the wheels have neither stopped nor resumed."""
+        event = self.watchdog_events[-1] if self.watchdog_events else None
+        return event if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None else None
+
     def _note_gap(self, gap: float, period: float) -> None:
         """Keep how late the loop ran: overall, and since the last valid command for the
-        watchdog event that may follow (the firmware cannot act while it is not scheduled)."""
+        watchdog event that may follow (the firmware cannot act while it is not scheduled).
+        No command is accepted while a trip is open, so its gap is the one since the command."""
         self.loop_gap_max_s = max(self.loop_gap_max_s, gap)
         self.loop_late += gap > 2 * period
         self.gap_since_command_s = max(self.gap_since_command_s, gap)
-        event = self.watchdog_events[-1] if self.watchdog_events else None
-        if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
-            event["loop_gap_max_s"] = max(event["loop_gap_max_s"], gap)
+        trip = self._open_trip()
+        if trip:
+            trip["loop_gap_max_s"] = self.gap_since_command_s
 
     def _note_stop(self, now: float) -> None:
         """Record when the wheels came to a stop after the latest watchdog trip."""
-        event = self.watchdog_events[-1] if self.watchdog_events else None
-        if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None:
-            left, right = self.drive.wheel_speeds()
-            if max(abs(left), abs(right)) < STOPPED_BELOW_RAD_S:
-                event["stopped_at_s"] = now - self.t0
+        trip = self._open_trip()
+        if trip and max(abs(s) for s in self.drive.wheel_speeds()) < STOPPED_BELOW_RAD_S:
+            trip["stopped_at_s"] = now - self.t0
 
     def _apply_due(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:
