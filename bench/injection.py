@@ -58,9 +58,9 @@ def run_case(out: Path, delay_s: float, place: str, mode: str = "predictor", dur
 
 def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
     """The matrix row of one run."""
-    estimate = summary["latency_estimate_s"]
+    estimate = summary["latency_measured_s"]
     return {
-        "place": place, "delay_s": delay_s, "mode": mode, "latency_estimate_s": estimate,
+        "place": place, "delay_s": delay_s, "mode": mode, "latency_measured_s": estimate,
         "estimate_error_ms": None if estimate is None else (estimate - delay_s) * 1e3,
         "rms_last10s_m": summary["rms_position_error_last10s_m"],
         "max_last10s_m": summary["max_position_error_last10s_m"],
@@ -78,7 +78,7 @@ def step_follow_time(summary: dict, new_delay_s: float) -> float | None:
         return None
     stepped_at = changes[0]["monotonic_s"]
     for update in summary.get("delay_log", []):
-        if update["monotonic_s"] >= stepped_at and abs(update["delay_s"] - new_delay_s) <= ESTIMATE_TOLERANCE_S:
+        if update["monotonic_s"] >= stepped_at and abs(update["latency_s"] - new_delay_s) <= ESTIMATE_TOLERANCE_S:
             return update["monotonic_s"] - stepped_at
     return None
 
@@ -88,7 +88,7 @@ def run_step(out: Path, before_s: float = 0.1, after_s: float = 0.5, at_s: float
     """D steps from `before_s` to `after_s` at `at_s` s after the firmware starts."""
     summary = run_case(out, before_s, "firmware", duration_s=duration_s, extra=(f"--delay-step={at_s}:{after_s}",))
     return {"before_s": before_s, "after_s": after_s, "at_s": at_s,
-            "follow_time_s": step_follow_time(summary, after_s), "final_estimate_s": summary["latency_estimate_s"],
+            "follow_time_s": step_follow_time(summary, after_s), "final_estimate_s": summary["latency_measured_s"],
             "rms_last10s_m": summary["rms_position_error_last10s_m"],
             "rms_bound_m": predictor_rms_bound_m(after_s)}
 

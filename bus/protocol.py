@@ -35,13 +35,26 @@ _by_cmd = {m.frame_id & 0x1F: m for m in _db.messages}
 _by_name = {m.name: m for m in _db.messages}
 
 
-_recv_time = _by_name["CmdTiming"].get_signal_by_name("RecvTime")
-TIME_WRAP_S = _recv_time.scale * 2 ** _recv_time.length  # 6.5536 s: the period of the time stamps in frames
+_act_at = _by_name["WheelCmd"].get_signal_by_name("ActAt")
+TIME_LSB_S = _act_at.scale                        # 0.1 ms: the resolution of the time stamps in frames
+TIME_STEPS = 2 ** _act_at.length
+TIME_WRAP_S = TIME_LSB_S * TIME_STEPS             # 6.5536 s: their period
 
 
 def wrapped_time(t: float) -> float:
-    """A monotonic time as the frames carry it (CmdTiming.RecvTime, Heartbeat.SendTime)."""
-    return t % TIME_WRAP_S
+    """A monotonic time as the frames carry it (WheelCmd.ActAt, CmdTiming, PoseTime, Heartbeat.SendTime):
+    rounded to the stamp's resolution, modulo TIME_WRAP_S."""
+    return (round(t / TIME_LSB_S) % TIME_STEPS) * TIME_LSB_S
+
+
+def stamp_key(stamp: float) -> int:
+    """A wrapped time stamp as an exact integer (its count of 0.1 ms), to match stamps for equality."""
+    return round(stamp / TIME_LSB_S) % TIME_STEPS
+
+
+def unwrap_time(stamp: float, near: float) -> float:
+    """The full time whose wrapped stamp is `stamp`, nearest to the full time `near`."""
+    return near + signed_wrapped(stamp - near % TIME_WRAP_S)
 
 
 def signed_wrapped(difference: float, period: float = TIME_WRAP_S) -> float:
@@ -68,12 +81,15 @@ def frame_id(name: str, node: int) -> int:
 
 
 _signal_ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals} for m in _db.messages}
+_payload_signals = {m.name: frozenset(s.name for s in m.signals) - {"Crc", "Counter"} for m in _db.messages}
+
+
+class SignalError(ValueError):
+    """A frame cannot be built: a signal is missing, unknown or not a finite number."""
 
 
 def clamp_signal(name: str, signal: str, value: float) -> float:
-    """Clip `value` into the DBC range of the signal (NaN becomes 0)."""
-    if not math.isfinite(value):
-        return 0.0
+    """Clip a finite `value` into the DBC range of the signal."""
     low, high = _signal_ranges[name][signal]
     return min(max(value, low), high)
 
@@ -85,15 +101,33 @@ class Encoder:
         self.node = node
         self._counters: dict[str, int] = {}
         self.sent = Counter()
+        self.refused = Counter()  # frames not built: a missing, unknown or non-finite signal
+
+    def last_counter(self, name: str) -> int | None:
+        """The E2E counter of the last `name` frame built (PoseTime pairs with its Pose by it)."""
+        return self._counters.get(name)
 
     def encode(self, name: str, **signals: float) -> can.Message:
-        """A CAN frame for `name` with the E2E header filled in."""
+        """A CAN frame for `name` with the E2E header filled in. Every payload signal must be
+        given as a finite number: anything else raises SignalError and is counted, so no
+        frame ever carries a substitute value."""
         message = _by_name[name]
-        counter = self._counters.get(name, -1)
-        counter = (counter + 1) % COUNTER_MODULO
+        given = frozenset(signals)
+        if given != _payload_signals[name]:
+            self.refused[name] += 1
+            missing, unknown = _payload_signals[name] - given, given - _payload_signals[name]
+            raise SignalError(f"{name}: " + "; ".join(
+                part for part in (f"missing {sorted(missing)}" if missing else "",
+                                  f"unknown {sorted(unknown)}" if unknown else "") if part))
+        values = {}
+        for key, value in signals.items():
+            value = float(value)
+            if not math.isfinite(value):
+                self.refused[name] += 1
+                raise SignalError(f"{name}.{key} is not a finite number: {value!r}")
+            values[key] = clamp_signal(name, key, value)
+        counter = (self._counters.get(name, -1) + 1) % COUNTER_MODULO
         self._counters[name] = counter
-        values = {s.name: 0 for s in message.signals}
-        values.update({k: clamp_signal(name, k, float(v)) for k, v in signals.items()})
         values["Crc"], values["Counter"] = 0, counter
         # strict=False: every value was just clipped into its DBC range, so cantools' own
         # range check would only repeat that, at twice the cost of the packing itself

@@ -32,7 +32,12 @@ class StepResult:
     solve_time_s: float = 0.0
     step_time_s: float = 0.0
     guarded: bool = False        # the last guard changed the command
+    later_moves: list[tuple[float, float]] = field(default_factory=list)  # the plan after (v, w), one Ts apart
     extra: dict = field(default_factory=dict)
+
+    def plan(self) -> list[tuple[float, float]]:
+        """Every move of the plan, (v, w) first, each one Ts after the one before."""
+        return [(self.v, self.w), *self.later_moves]
 
 
 class TrackingController(ABC):
@@ -77,7 +82,11 @@ class TrackingController(ABC):
         result.v, result.w, result.guarded = v, w, changed
         self.guard_activations += changed
         self.prev_command[0], self.prev_command[1] = v, w
-        self.history.record(t, v, w)
+        self.history.record(t + self.delay, v, w)
+        prev_v, prev_w = v, w
+        for i, (later_v, later_w) in enumerate(result.later_moves):  # the same guard, move after move
+            prev_v, prev_w, _ = guard_command(later_v, later_w, prev_v, prev_w, self.ts, self.limits)
+            result.later_moves[i] = (prev_v, prev_w)
         self.steps += 1
         result.step_time_s = time.perf_counter() - start
         return result
@@ -87,7 +96,14 @@ class TrackingController(ABC):
         t - pose_age; or (t, pose) without prediction."""
         if not self.uses_prediction or (self.delay == 0.0 and self.pose_age == 0.0):
             return t, tuple(pose)
-        return t + self.delay, self.history.predict(self.measured_at(t), pose, self.delay, until=t + self.delay)
+        return t + self.delay, self.history.predict(self.measured_at(t), pose, until=t + self.delay)
+
+    def record_later_moves(self, t: float, result: StepResult) -> None:
+        """Put the rest of a step's plan on the timeline, one Ts apart after (v, w) at t + D:
+        over CAN the drive follows it while no newer plan has arrived."""
+        first_at = t + self.delay
+        for j, (v, w) in enumerate(result.later_moves, start=1):
+            self.history.record(first_at + j * self.ts, v, w)
 
     def measured_at(self, t: float) -> float:
         """The instant the pose of the step at t was measured: t - pose_age."""

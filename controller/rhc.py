@@ -91,6 +91,7 @@ class RecedingHorizonController(TrackingController):
             plan = ff + solution.inputs
             self._plan, self._plan_next = plan, self.sent_index + 1
             result.v, result.w = plan[self.sent_index]
+            result.later_moves = [(float(v), float(w)) for v, w in plan[self.sent_index + 1:]]
             return result
         self.solver_failures += 1
         if self._plan is not None and self._plan_next < self.nu:

@@ -4,6 +4,19 @@ from __future__ import annotations
 
 import argparse
 
+STALL_TARGETS = ("controller", "firmware")
+
+
+def parse_stall(text: str) -> tuple[str, float, float]:
+    """argparse type for --stall: 'PROCESS:T:S', PROCESS controller or firmware, T >= 0, S > 0."""
+    from .cli import nonnegative_seconds, positive_seconds
+
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in STALL_TARGETS:
+        raise argparse.ArgumentTypeError(f"must be PROCESS:T:S with PROCESS one of {', '.join(STALL_TARGETS)}, "
+                                         f"got {text!r}")
+    return parts[0], nonnegative_seconds(parts[1]), positive_seconds(parts[2])
+
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run a benchmark module from bench/."""
@@ -127,6 +140,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="record the controller's side of the bus (.log candump, .asc, .blf)")
     run.add_argument("--gateway", default=None, metavar="INJECT_OPTIONS",
                      help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
+    run.add_argument("--stall", type=parse_stall, action="append", metavar="PROCESS:T:S",
+                     help="freeze PROCESS (controller or firmware) for S s from T s after it started, "
+                          "with SIGSTOP/SIGCONT (repeatable)")
     add_telemetry_arguments(run)
     run.set_defaults(func=cmd_run)
 

@@ -13,6 +13,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fal
 from controller.params import load_params
 from controller.trajectory import make_trajectory
 
-from .cli import raise_interrupt
+from .cli import UsageError, raise_interrupt
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -59,27 +60,85 @@ def second_bus(interface: str) -> tuple[str, str, subprocess.Popen | None]:
     raise BusError(f"--gateway needs SocketCAN or the fallback bus, not {interface}")
 
 
-def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
+def _spawn(argv: list[str], log_path: Path, module: bool = False) -> subprocess.Popen:
     handle = log_path.open("w")
-    return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], stdout=handle, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+    command = [sys.executable, *argv] if module else [sys.executable, "-m", "rhc_hil.cli", *argv]
+    return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+class Staller(threading.Thread):
+    """Freezes processes with SIGSTOP and thaws them with SIGCONT, at times after each started."""
+
+    def __init__(self, stalls: list[tuple[str, float, float]], processes: dict[str, tuple[subprocess.Popen, float]]):
+        super().__init__(daemon=True)
+        self.stalls = sorted(stalls, key=lambda s: processes[s[0]][1] + s[1])
+        self.processes = processes
+        self.done: list[dict] = []
+        self.cancel = threading.Event()
+
+    def run(self) -> None:
+        """Each stall in time order; a process that has exited is not stalled."""
+        for name, at, length in self.stalls:
+            proc, started = self.processes[name]
+            if self.cancel.wait(max(0.0, started + at - time.monotonic())) or proc.poll() is not None:
+                return
+            stopped = time.monotonic()
+            proc.send_signal(signal.SIGSTOP)
+            try:
+                self.cancel.wait(length)
+            finally:
+                proc.send_signal(signal.SIGCONT)
+            self.done.append({"process": name, "at_s": at, "duration_s": length, "stopped_monotonic_s": stopped,
+                              "resumed_monotonic_s": time.monotonic()})
+
+    def stop(self) -> None:
+        """Cancel what is still to come; a frozen process is thawed."""
+        self.cancel.set()
+        self.join(timeout=5)
+
+
+def child_failure(name: str, proc: subprocess.Popen | None, log_path: Path, stopped_by_us: bool) -> str | None:
+    """One line naming what failed, if the child `name` did; None if it ended as it should.
+    Our own SIGTERM ends a child with code 0; anything else is its failure."""
+    if proc is None:
+        return None
+    code = proc.returncode
+    if code == 0 or (stopped_by_us and code == -signal.SIGTERM):
+        return None
+    lines = log_path.read_text(errors="replace").strip().splitlines() if log_path.exists() else []
+    how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
+    return f"{name} {how}" + (f": {lines[-1].strip()}" if lines else "")
 
 
 def stop_process(proc: subprocess.Popen | None, grace: float = STOP_GRACE_S) -> None:
     """SIGTERM, wait, then SIGKILL: leave no process behind."""
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    stop_processes([proc], grace)
+
+
+def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRACE_S) -> None:
+    """SIGTERM to all at once, wait up to `grace` for all of them together, then SIGKILL the
+    rest: however many there are, stopping takes at most about 2 x grace."""
+    live = [p for p in procs if p is not None and p.poll() is None]
+    for proc in live:
+        proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for proc in live:
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    for proc in live:
         proc.wait(timeout=grace)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
     console = Console(stderr=True)
+    if not 0.01 <= args.ts <= 0.1 + 1e-12:
+        raise UsageError(f"--ts must be between 0.01 and 0.1 s, got {args.ts:g}")
+    if not 0 <= args.node < 64:
+        raise UsageError(f"--node must be in 0..63, got {args.node}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     load_params(args.config)  # a bad file is a one-line error here, before any process starts
@@ -101,8 +160,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--robot", args.robot] if args.robot else []
     config += ["--no-telemetry"] if args.no_telemetry else []
-    firmware = controller = gateway = recorder = None
+    firmware = controller = gateway = recorder = staller = None
     interrupted = False
+    ended_early: set[str] = set()
+    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
+                      out / "sentinel.out", module=True)
     signal.signal(signal.SIGTERM, raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     try:
         if gateway_argv:
@@ -115,9 +177,14 @@ def cmd_run(args: argparse.Namespace) -> int:
                            "--out", str(out), *config,
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out")
+        firmware_started = time.monotonic()
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
                              "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
                              "--out", str(out), *config], out / "controller.out")
+        if args.stall:
+            staller = Staller(args.stall, {"controller": (controller, time.monotonic()),
+                                           "firmware": (firmware, firmware_started)})
+            staller.start()
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
@@ -125,7 +192,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             began = time.monotonic()
             while controller.poll() is None:
                 if firmware.poll() is not None:
-                    console.print("firmware exited early; see firmware.out")
+                    ended_early.add("firmware")
                     break
                 progress.update(task, completed=min(time.monotonic() - began, args.duration))
                 time.sleep(0.5)
@@ -133,21 +200,43 @@ def cmd_run(args: argparse.Namespace) -> int:
         interrupted = True
         console.print("interrupted: stopping the processes")
     finally:
+        if staller is not None:
+            staller.stop()
+        # the controller first, so that its last move (a stop) reaches a live firmware
         stop_process(controller)
-        stop_process(firmware)
-        stop_process(gateway)
-        stop_process(recorder)
-        for server in servers:
-            stop_process(server)
-    summary = write_run_summary(out, args)
-    if summary is None:
+        stop_processes([firmware, gateway, recorder, sentinel])
+        stop_processes(servers)
+    failures = [f for f in (
+        child_failure("controller", controller, out / "controller.out", stopped_by_us=interrupted),
+        child_failure("firmware", firmware, out / "firmware.out", stopped_by_us="firmware" not in ended_early),
+        child_failure("gateway", gateway, out / "gateway.out", stopped_by_us=True)) if f]
+    if "firmware" in ended_early and not failures:
+        failures.append("firmware ended before the controller")
+    summary = write_run_summary(out, args, staller.done if staller else [])
+    if summary is None and not failures:
         text = (out / "controller.out").read_text().strip().splitlines() if (out / "controller.out").exists() else []
-        raise BusError(text[-1] if text else "the controller wrote no summary")
-    print_summary(summary)
-    return 130 if interrupted else 0
+        failures.append("controller wrote no summary" + (f": {text[-1]}" if text else ""))
+    if summary is not None:
+        if not summary.get("latency_samples"):
+            failures.append("the firmware never reported a move it applied")
+        print_summary(summary)
+    if interrupted:
+        return 130
+    if failures:
+        for failure in failures:
+            print(f"rhc-hil run: error: {failure}", file=sys.stderr)
+        return 1
+    return 0
 
 
-def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
+def _stalls_on_trajectory_time(stalls: list[dict], ctrl: dict) -> list[dict]:
+    """Each stall with where it fell in the log's time t (seconds since the control loop began)."""
+    start = ctrl.get("start_monotonic_s") or 0.0
+    return [{**s, "t_start": s["stopped_monotonic_s"] - start, "t_end": s["resumed_monotonic_s"] - start}
+            for s in stalls]
+
+
+def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = ()) -> dict | None:
     """Merge controller.json and firmware.json, add tracking errors; figures from log.csv."""
     try:
         ctrl = json.loads((out / "controller.json").read_text())
@@ -161,6 +250,10 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
         gateway = json.loads((out / "gateway.json").read_text())
     except (OSError, ValueError):
         gateway = None
+    try:
+        host = json.loads((out / "sentinel.json").read_text())
+    except (OSError, ValueError):
+        host = None
     rows = []
     if (out / "log.csv").exists():
         with (out / "log.csv").open() as handle:
@@ -173,7 +266,9 @@ def write_run_summary(out: Path, args: argparse.Namespace) -> dict | None:
     summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
                "injected_delay_s": args.delay, "firmware": fw,
-               "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway}
+               "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
+               "stalls": _stalls_on_trajectory_time(list(stalls), ctrl),
+               "watchdog_trips": len(fw.get("watchdog_events", []))}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if rows:
         from .figures import plot_run
@@ -199,8 +294,9 @@ def print_summary(summary: dict) -> None:
     table.add_row("tracking RMS / max (t >= 10 s)",
                   f"{mm(summary['rms_position_error_m'])} / {mm(summary['max_position_error_m'])}")
     table.add_row("tracking RMS (last 10 s)", mm(summary["rms_position_error_last10s_m"]))
+    p50, p99 = summary.get("latency_s_p50"), summary.get("latency_s_p99")
     table.add_row("latency p50 / p99 (controller)",
-                  f"{summary['latency_s_p50'] * 1e3:.1f} / {summary['latency_s_p99'] * 1e3:.1f} ms")
+                  "n/a" if p50 is None else f"{p50 * 1e3:.1f} / {p99 * 1e3:.1f} ms")
     hold = summary.get("firmware_hold_delay_s_p50")
     table.add_row("injected / firmware-measured delay",
                   f"{summary['injected_delay_s'] * 1e3:.1f} / {'n/a' if hold is None else f'{hold * 1e3:.1f}'} ms")
@@ -208,7 +304,19 @@ def print_summary(summary: dict) -> None:
     table.add_row("latency measured / D used at the end",
                   f"{'n/a' if measured is None else f'{measured * 1e3:.1f}'} / "
                   f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
-    table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods")
+    host = summary.get("host") or {}
+    host_overruns = f" (sentinel {host['overruns']} of {host['periods']})" if host else ""
+    table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods{host_overruns}")
+    late, host_late = summary.get("lateness_s_p99"), host.get("lateness_s_p99")
+    table.add_row("wake-up lateness p99 (controller / sentinel)",
+                  f"{'n/a' if late is None else f'{late * 1e3:.2f}'} / "
+                  f"{'n/a' if host_late is None else f'{host_late * 1e3:.2f}'} ms")
+    if host:
+        table.add_row("host stalls (longest gap, gaps > 20 ms)",
+                      f"{host['gap_max_s'] * 1e3:.1f} ms, {host['stalls_over_20ms']}")
+    table.add_row("watchdog trips", str(summary.get("watchdog_trips", 0)))
+    for stall in summary.get("stalls", []):
+        table.add_row(f"stall of {stall['process']}", f"{stall['duration_s']:g} s at t = {stall['t_start']:.2f} s")
     table.add_row("solver failures", str(summary["solver_failures"]))
     fw = summary.get("firmware", {})
     table.add_row("frames sent (controller / firmware)",

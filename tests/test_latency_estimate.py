@@ -6,7 +6,7 @@ import random
 from collections import deque
 
 from bus.protocol import signed_wrapped
-from controller.process import robust_latency
+from controller.latency import robust_latency
 
 WINDOW, THRESHOLD, RUN = 20, 0.005, 5  # the controller's defaults
 

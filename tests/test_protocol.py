@@ -7,16 +7,30 @@ import pytest
 from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check
 
-from bus.protocol import COUNTER_MODULO, Decoder, Encoder, database, frame_id
+from bus.protocol import (
+    COUNTER_MODULO,
+    TIME_WRAP_S,
+    Decoder,
+    Encoder,
+    SignalError,
+    database,
+    frame_id,
+    stamp_key,
+    unwrap_time,
+    wrapped_time,
+)
 
 SAMPLES = {
     "Heartbeat": {"State": 2, "Faults": 1, "RxRejected": 7, "SendTime": 6.5535},
     "Estop": {"Reason": 3},
-    "WheelState": {"LeftSpeed": 3.25, "RightSpeed": -16.5, "LastSeq": 4242},
+    "WheelState": {"LeftSpeed": 3.25, "RightSpeed": -16.5, "AppliedAt": 4.2421},
     "Encoder": {"LeftPosition": -1234.567, "RightPosition": 8000.001},
     "Pose": {"X": -0.4, "Y": 1.234, "Theta": -3.1415},
-    "WheelCmd": {"LeftSpeed": 16.666, "RightSpeed": -0.001, "Seq": 65535},
-    "CmdTiming": {"Seq": 17, "HoldDelay": 0.5614, "Applied": 1},
+    "PoseTime": {"PoseCounter": 14, "SampleTime": 0.0001},
+    "WheelCmd": {"Index": 15, "LeftSpeed": 16.666, "RightSpeed": -0.001, "ActAt": 6.5535},
+    "CmdTiming": {"Index": 3, "ActAt": 1.7, "AvailTime": 0.5614, "ApplyTime": 6.5},
+    "ClockSync": {"ReqTime": 3.2768},
+    "ClockEcho": {"ReqTime": 3.2768, "RecvTime": 0.0, "SendTime": 6.5535},
     "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
     "ClearErrors": {},
 }
@@ -52,7 +66,7 @@ def _fresh_pair():
 
 def test_wrong_crc_is_rejected_and_counted():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     frame.data[3] ^= 0x10  # one bit flipped in the payload
     assert decoder.decode(frame) is None
     assert decoder.rejected["crc"] == 1
@@ -60,7 +74,7 @@ def test_wrong_crc_is_rejected_and_counted():
 
 def test_repeated_counter_is_rejected():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     assert decoder.decode(frame) is not None
     assert decoder.decode(frame) is None
     assert decoder.rejected["repeated"] == 1
@@ -68,7 +82,7 @@ def test_repeated_counter_is_rejected():
 
 def test_out_of_sequence_counter_is_rejected_and_a_genuine_stream_survives():
     encoder, decoder = _fresh_pair()
-    frames = [encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=i) for i in range(12)]
+    frames = [encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=i) for i in range(12)]
     assert decoder.decode(frames[10]) is not None
     assert decoder.decode(frames[3]) is None  # a stale frame replayed
     assert decoder.rejected["wrong_sequence"] == 1
@@ -88,7 +102,7 @@ def test_restarted_peer_resynchronises_after_two_frames_in_order():
 
 def test_wrong_dlc_is_rejected():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     short = can.Message(arbitration_id=frame.arbitration_id, data=frame.data[:6], is_extended_id=False)
     assert decoder.decode(short) is None
     assert decoder.rejected["dlc"] == 1
@@ -104,12 +118,28 @@ def test_unknown_id_is_rejected():
 def test_frame_of_another_message_id_fails_crc_masquerade():
     # The data id is the frame id: the same bytes under another id do not pass.
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", LeftSpeed=1, RightSpeed=1, Seq=1)
+    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     forged = can.Message(arbitration_id=frame_id("Pose", 1), data=frame.data, is_extended_id=False)
     assert decoder.decode(forged) is None and decoder.rejected["crc"] == 1
 
 
-def test_non_finite_and_out_of_range_commands_are_clipped_not_sent_as_nan():
+def test_non_finite_or_missing_signals_are_refused_and_counted_never_sent():
     encoder, decoder = _fresh_pair()
-    decoded = decoder.decode(encoder.encode("WheelCmd", LeftSpeed=float("nan"), RightSpeed=1e9, Seq=1))
-    assert decoded.signals["LeftSpeed"] == 0.0 and decoded.signals["RightSpeed"] == pytest.approx(32.767)
+    with pytest.raises(SignalError, match="not a finite number"):
+        encoder.encode("WheelCmd", Index=0, LeftSpeed=float("nan"), RightSpeed=1.0, ActAt=1.0)
+    with pytest.raises(SignalError, match="missing"):
+        encoder.encode("Pose", X=0.0, Y=0.0)
+    with pytest.raises(SignalError, match="unknown"):
+        encoder.encode("Pose", X=0.0, Y=0.0, Theta=0.0, Z=1.0)
+    assert encoder.refused == {"WheelCmd": 1, "Pose": 2} and sum(encoder.sent.values()) == 0
+    # a finite value beyond the DBC range is clipped to it (the receiver's own limits refuse it)
+    decoded = decoder.decode(encoder.encode("WheelCmd", Index=0, LeftSpeed=1e9, RightSpeed=-1.0, ActAt=1.0))
+    assert decoded.signals["LeftSpeed"] == pytest.approx(32.767)
+
+
+def test_time_stamps_wrap_and_unwrap_near_a_reference():
+    for t in (0.0, 1.23456, 6.55355, 6.5536, 1e4 + 0.00004):
+        stamp = wrapped_time(t)
+        assert 0.0 <= stamp < TIME_WRAP_S and stamp_key(stamp) < 2 ** 16
+        assert unwrap_time(stamp, t + 1.0) == pytest.approx(t, abs=0.5e-4 + 1e-9)
+        assert unwrap_time(stamp, t - 3.0) == pytest.approx(t, abs=0.5e-4 + 1e-9)

@@ -20,7 +20,7 @@ import can
 import pytest
 
 from bus.connect import vcan_exists
-from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id
+from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 from tests.fault_checks import assert_nothing_unsafe
 from tests.hil_helpers import HIL_RMS_BOUND_M as NATIVE_HIL_RMS_BOUND_M
 
@@ -78,9 +78,9 @@ def _skip_if_starved(summary: dict) -> None:
 def _assert_latency_seen(summary: dict, expected_s: float) -> None:
     """The controller's estimate against the latency on the path: at most LATENCY_TOL_S below,
     at most LATENCY_ABOVE_TOL_S above (that one only when the run was not starved)."""
-    assert summary["latency_estimate_s"] - expected_s >= -LATENCY_TOL_S
+    assert summary["latency_measured_s"] - expected_s >= -LATENCY_TOL_S
     if not _starved(summary):
-        assert summary["latency_estimate_s"] - expected_s <= LATENCY_ABOVE_TOL_S
+        assert summary["latency_measured_s"] - expected_s <= LATENCY_ABOVE_TOL_S
 
 
 def _assert_tracks(summary: dict) -> None:
@@ -120,8 +120,8 @@ def _script(name: str, *argv: str, as_user: bool = False) -> subprocess.Complete
 def _wait_for_heartbeat(channel: str = "vcan0", node: int = 1, states: tuple[str, ...] = ("READY", "RUNNING")) -> None:
     """Block until the firmware's heartbeat shows one of `states` (RUNNING: a controller drives it)."""
     bus = can.Bus(interface="socketcan", channel=channel)
-    decoder = Decoder(node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "Torques",
-                                              "CmdTiming"}))
+    decoder = Decoder(node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "PoseTime", "Torques",
+                                              "CmdTiming", "ClockEcho"}))
     try:
         deadline = time.monotonic() + STARTUP_S
         while time.monotonic() < deadline:
@@ -186,7 +186,9 @@ def test_cansend_injections_are_rejected_counted_and_never_applied(tmp_path):
     try:
         _wait_for_heartbeat()
         encoder = Encoder(1)
-        genuine = encoder.encode("WheelCmd", LeftSpeed=2.0, RightSpeed=2.0, Seq=1)
+        # one move, to act at once (the firmware and this test share the VM's CLOCK_MONOTONIC)
+        genuine = encoder.encode("WheelCmd", Index=0, LeftSpeed=2.0, RightSpeed=2.0,
+                                 ActAt=wrapped_time(time.monotonic()))
         cmd_id = f"{frame_id('WheelCmd', 1):03X}"
         good = genuine.data.hex().upper()
         bad_crc = f"{genuine.data[0] ^ 0xFF:02X}" + good[2:]

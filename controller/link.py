@@ -1,0 +1,79 @@
+"""The command link: plans out as time-stamped WheelCmd frames, and what comes back about
+them (when each frame reached the drive, when each move acted) turned into latency
+samples and actual instants on the controller's clock."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import can
+
+from bus.protocol import Encoder, SignalError, clock_difference, stamp_key, unwrap_time, wrapped_time
+
+from .clock import ClockOffset
+
+SENT_KEPT = 4096  # moves remembered for matching their reports
+
+
+@dataclass(frozen=True)
+class MoveReport:
+    """One move that took effect, on the controller's clock."""
+
+    planned_at: float   # the instant it was sent for
+    acted_at: float     # the instant the drive applied it
+    latency_s: float    # its frame's send -> the drive had it
+    round_trip_s: float  # its send -> this report's arrival
+
+
+class CommandLink:
+    """Sends plans; matches the firmware's reports to the moves sent."""
+
+    def __init__(self, bus, encoder: Encoder, clock: ClockOffset) -> None:
+        self.bus = bus
+        self.encoder = encoder
+        self.clock = clock
+        # (instant stamp, index) -> (sent at, planned at): plan k's move 1 and plan k+1's move 0 share an instant
+        self._sent: OrderedDict[tuple[int, int], tuple[float, float]] = OrderedDict()
+        self.unmatched_reports = 0
+        self.send_failures = 0
+
+    def send(self, name: str, **signals: float) -> bool:
+        """One frame; False (and counted) if the bus refused it or a signal was not finite."""
+        try:
+            self.bus.send(self.encoder.encode(name, **signals), timeout=0.02)
+            return True
+        except (can.CanError, OSError, SignalError):
+            self.send_failures += 1
+            return False
+
+    def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float,
+                  now: float) -> int:
+        """Each (left, right) move j to act from first_at + j step_s (controller's monotonic
+        clock), in order. Returns how many frames went out."""
+        sent = 0
+        for index, (left, right) in enumerate(wheel_moves):
+            planned = first_at + index * step_s
+            stamp = wrapped_time(self.clock.to_firmware(planned))
+            if self.send("WheelCmd", Index=index, LeftSpeed=left, RightSpeed=right, ActAt=stamp):
+                self._sent[stamp_key(stamp), index] = (now, planned)
+                sent += 1
+        while len(self._sent) > SENT_KEPT:
+            self._sent.popitem(last=False)
+        return sent
+
+    def report(self, act_at: float, index: int, avail_time: float, apply_time: float,
+               received: float) -> MoveReport | None:
+        """A CmdTiming report on the controller's clock; None if the move is not ours."""
+        entry = self._sent.pop((stamp_key(act_at), index), None)
+        if entry is None:
+            self.unmatched_reports += 1
+            return None
+        sent, planned = entry
+        latency = clock_difference(self.clock.from_firmware(avail_time), sent)
+        acted = unwrap_time(self.clock.from_firmware(apply_time), planned)
+        return MoveReport(planned, acted, latency, received - sent)
+
+    def forget(self) -> None:
+        """The firmware dropped its plan: no report will come for the moves in flight."""
+        self._sent.clear()

@@ -1,0 +1,171 @@
+"""The simulated motor driver's logic: its state machine, the injected transport delay, the
+plan buffer and the watchdog. No I/O and no clock of its own: every call takes `now`
+(the firmware's monotonic time, in seconds), so the logic is tested without a bus.
+
+States (the Heartbeat's State):
+- BOOT: just started; READY after BOOT_TIME_S.
+- READY: still, waiting for a plan. The first valid move makes it RUNNING.
+- RUNNING: follows the buffered plan, each move from its own instant.
+- FAULT: the plan ran out and no move came for `watchdog_s` after its end. The wheels brake
+  to a stop; moves are ignored until a ClearErrors, then the next valid move runs again.
+- ESTOP: an Estop frame stopped the wheels at once; moves are ignored until a ClearErrors.
+
+The injected delay models the transport to the drive: a frame received at r reaches the
+drive at r + delay (+ uniform jitter), in the order it was received.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import deque
+from dataclasses import dataclass
+
+from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, unwrap_time
+
+from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
+from .schedule import Move, PlanSchedule
+
+BOOT_TIME_S = 0.2
+HOLD_WINDOW = 20000  # applied-move holds kept for the summary's percentiles
+
+
+@dataclass
+class DriverConfig:
+    """What the driver needs to know of its options."""
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    watchdog_s: float = 0.1
+    delay_steps: tuple[tuple[float, float], ...] = ()  # (seconds after start, new delay)
+    seed: int = 1
+
+
+class Driver:
+    """State machine, transport delay, plan buffer and watchdog of one drive."""
+
+    def __init__(self, drive: DifferentialDrive, config: DriverConfig, started: float) -> None:
+        self.drive = drive
+        self.config = config
+        self.started = started
+        self.state = "BOOT"
+        self.faults = 0
+        self.cleared = True
+        self.delay_s = config.delay_s
+        self._pending_steps = sorted(config.delay_steps)
+        self.delay_changes: list[dict] = []
+        self._rng = random.Random(config.seed)
+        self._inbox: deque[Move] = deque()   # received, not yet at the drive
+        self._last_available = 0.0
+        self.schedule = PlanSchedule()
+        self.in_force: Move | None = None
+        self.last_move_received: float | None = None
+        self.holds: deque[float] = deque(maxlen=HOLD_WINDOW)
+        self.applied_moves = 0
+        self.watchdog_events: list[dict] = []
+        self.gap_since_command_s = 0.0
+
+    # ----- frames -------------------------------------------------------------
+    def receive_move(self, signals: dict, now: float) -> bool:
+        """A valid WheelCmd frame arrived at `now`. Returns whether it was taken."""
+        if self.state in ("ESTOP", "BOOT") or (self.state == "FAULT" and not self.cleared):
+            return False
+        jitter = self._rng.uniform(-1, 1) * self.config.jitter_s if self.config.jitter_s else 0.0
+        # a FIFO: jitter delays a frame, it never overtakes the one before
+        available = max(self._last_available, now + max(0.0, self.delay_s + jitter))
+        self._last_available = available
+        stamp = float(signals["ActAt"])
+        self._inbox.append(Move(act_at=unwrap_time(stamp, now), left=float(signals["LeftSpeed"]),
+                                right=float(signals["RightSpeed"]), index=int(signals["Index"]), stamp=stamp,
+                                received=now, available=available))
+        self.last_move_received = now
+        self.gap_since_command_s = 0.0
+        if self.state in ("READY", "FAULT"):
+            trip = self.watchdog_events[-1] if self.watchdog_events else None
+            if trip and trip["resumed_at_s"] is None:
+                trip["resumed_at_s"] = now - self.started
+            self.state = "RUNNING"
+        return True
+
+    def estop(self) -> None:
+        """Stop at once and latch ESTOP; every buffered move is dropped."""
+        self.state = "ESTOP"
+        self.faults |= FAULT_ESTOP
+        self._drop_plan()
+        self.drive.stop_now()
+
+    def clear_errors(self) -> None:
+        """ClearErrors: FAULT or ESTOP back to READY; the wheels stay still until a new plan."""
+        if self.state in ("FAULT", "ESTOP"):
+            self.state = "READY"
+        self.faults = 0
+        self.cleared = True
+
+    # ----- time ---------------------------------------------------------------
+    def tick(self, now: float, loop_gap: float) -> list[Move]:
+        """Advance the logic to `now` (the dynamics were already advanced to it). Returns the
+        moves that took effect now, oldest first; the last of them is in force."""
+        self._note_gap(loop_gap)
+        self._step_delay(now)
+        if self.state == "BOOT" and now - self.started >= BOOT_TIME_S:
+            self.state = "READY"
+        inbox = self._inbox
+        while inbox and inbox[0].available <= now:
+            move = inbox.popleft()
+            if self.state == "RUNNING":
+                self.schedule.add(move)
+        applied = self.schedule.due(now) if self.state == "RUNNING" else []
+        if applied:
+            move = applied[-1]
+            self.drive.set_wheel_targets(move.left, move.right)
+            self.in_force = move
+            self.applied_moves += len(applied)
+            self.holds.extend(m.available - m.received for m in applied)
+        self._watchdog(now)
+        self._note_stop(now)
+        return applied
+
+    def _watchdog(self, now: float) -> None:
+        plan_end = self.schedule.plan_end
+        if self.state != "RUNNING" or plan_end is None or self.schedule or self._inbox:
+            return
+        if now - plan_end > self.config.watchdog_s:
+            self.watchdog_events.append({
+                "fired_at_s": now - self.started, "plan_end_at_s": plan_end - self.started,
+                "last_command_at_s": None if self.last_move_received is None
+                else self.last_move_received - self.started,
+                "stopped_at_s": None, "resumed_at_s": None, "loop_gap_max_s": self.gap_since_command_s})
+            self.state = "FAULT"
+            self.faults |= FAULT_WATCHDOG
+            self.cleared = False
+            self._drop_plan()
+            self.drive.stop_now()  # the PI loops brake to zero within the torque limit
+
+    def _drop_plan(self) -> None:
+        self._inbox.clear()
+        self.schedule.clear()
+        self.in_force = None
+
+    def open_trip(self) -> dict | None:
+        """The latest watchdog event while the wheels have neither stopped nor resumed."""
+        event = self.watchdog_events[-1] if self.watchdog_events else None
+        return event if event and event["stopped_at_s"] is None and event["resumed_at_s"] is None else None
+
+    def _note_gap(self, gap: float) -> None:
+        """The longest loop gap since the last valid move, for the watchdog event that may
+        follow (a firmware that is not scheduled cannot act)."""
+        self.gap_since_command_s = max(self.gap_since_command_s, gap)
+        trip = self.open_trip()
+        if trip:
+            trip["loop_gap_max_s"] = self.gap_since_command_s
+
+    def _note_stop(self, now: float) -> None:
+        trip = self.open_trip()
+        if trip and max(abs(s) for s in self.drive.wheel_speeds()) < STOPPED_BELOW_RAD_S:
+            trip["stopped_at_s"] = now - self.started
+
+    def _step_delay(self, now: float) -> None:
+        """The --delay-step changes that have come due apply to frames received from now on."""
+        while self._pending_steps and now - self.started >= self._pending_steps[0][0]:
+            at, delay = self._pending_steps.pop(0)
+            self.delay_s = delay
+            self.delay_changes.append({"at_s": at, "monotonic_s": now, "delay_s": delay})

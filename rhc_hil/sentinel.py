@@ -1,0 +1,108 @@
+"""A bare timing sentinel: how late this host lets a plain Python loop run.
+
+It runs beside a HIL run as its own OS process, with nothing of ours in it. It wakes on
+absolute deadlines t0 + k Ts, exactly as the controller does, and in between at least every
+`POLL_S`, so a host stall shows even in the middle of a long period. A reader can then tell
+a stall of the host from a fault of ours: the controller's lateness and overruns are judged
+against the sentinel's in the same run.
+
+`python -m rhc_hil.sentinel --ts 0.1 --out sentinel.json` runs until SIGTERM or SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+POLL_S = 0.002            # the longest sleep between two wake-ups
+STALL_S = 0.020           # a gap this much longer than asked for is a host stall
+WINDOW = 20000            # lateness samples kept for the percentiles (a fixed-size window)
+
+
+@dataclass
+class SentinelStats:
+    """Lateness at each deadline and gaps between wake-ups, kept in bounded memory."""
+
+    ts: float
+    periods: int = 0
+    overruns: int = 0                  # woke after the next deadline had passed too
+    stalls: int = 0                    # gaps more than STALL_S longer than the sleep asked for
+    gap_max_s: float = 0.0
+    lateness_s: list[float] = field(default_factory=list)
+
+    def note_deadline(self, lateness: float) -> None:
+        """One deadline, reached `lateness` seconds late."""
+        self.periods += 1
+        self.overruns += lateness > self.ts
+        if len(self.lateness_s) < WINDOW:
+            self.lateness_s.append(lateness)
+        else:
+            self.lateness_s[self.periods % WINDOW] = lateness
+
+    def note_gap(self, gap: float, asked: float) -> None:
+        """A wake-up `gap` seconds after the one before, when `asked` was asked for."""
+        self.gap_max_s = max(self.gap_max_s, gap)
+        self.stalls += gap - asked > STALL_S
+
+    def summary(self) -> dict:
+        """The figures every run summary carries."""
+        late = sorted(self.lateness_s)
+
+        def pct(q: float) -> float | None:
+            return late[min(len(late) - 1, int(math.ceil(q * len(late))) - 1)] if late else None
+
+        return {"sample_time_s": self.ts, "periods": self.periods, "overruns": self.overruns,
+                "overrun_fraction": self.overruns / self.periods if self.periods else None,
+                "lateness_s_p50": pct(0.5), "lateness_s_p99": pct(0.99), "gap_max_s": self.gap_max_s,
+                "stalls_over_20ms": self.stalls}
+
+
+def run_sentinel(ts: float, duration: float, stop) -> SentinelStats:
+    """Wake at t0 + k ts (and at least every POLL_S) until `duration` (0: on) or stop()."""
+    stats = SentinelStats(ts)
+    start = time.monotonic()
+    k = 1
+    last = start
+    while not stop() and (not duration or last - start < duration):
+        deadline = start + k * ts
+        asked = max(0.0, min(deadline, last + POLL_S) - last)
+        time.sleep(asked)
+        now = time.monotonic()
+        stats.note_gap(now - last, asked)
+        last = now
+        if now >= deadline:
+            stats.note_deadline(now - deadline)
+            k += 1  # as the controller does: a late deadline is caught up, not skipped
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run until --duration, SIGTERM or SIGINT; write the summary to --out (or stdout)."""
+    parser = argparse.ArgumentParser(prog="python -m rhc_hil.sentinel", description=__doc__.splitlines()[0])
+    parser.add_argument("--ts", type=float, default=0.1, help="period, s")
+    parser.add_argument("--duration", type=float, default=0.0, help="s (0: until stopped)")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.ts) and 0 < args.ts <= 10) or not (math.isfinite(args.duration) and args.duration >= 0):
+        print("rhc_hil.sentinel: error: --ts must be in (0, 10] s and --duration >= 0", file=sys.stderr)
+        return 2
+    stopped = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stopped.append(True))
+    stats = run_sentinel(args.ts, args.duration, lambda: bool(stopped))
+    text = json.dumps(stats.summary(), indent=2) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""The drive's logic with its clock passed in: time-stamped plans, the injected transport
+delay, the watchdog on a plan that ran out, and the e-stop latch. No bus, no processes."""
+
+from __future__ import annotations
+
+import pytest
+
+from bus.protocol import wrapped_time
+from firmware_sim.driver import BOOT_TIME_S, Driver, DriverConfig
+from firmware_sim.dynamics import DifferentialDrive
+
+T0 = 100.0      # the firmware's start on its monotonic clock
+TICK = 0.002    # the firmware's 500 Hz loop
+STEP = 0.1      # plan step (Ts)
+
+
+def _driver(params, **config) -> Driver:
+    driver = Driver(DifferentialDrive(params, (0.0, 0.0, 0.0)), DriverConfig(**config), started=T0)
+    driver.tick(T0 + BOOT_TIME_S, TICK)
+    assert driver.state == "READY"
+    return driver
+
+
+def _send_plan(driver: Driver, now: float, first_at: float, speeds: list[float]) -> None:
+    for index, speed in enumerate(speeds):
+        driver.receive_move({"Index": index, "LeftSpeed": speed, "RightSpeed": speed,
+                             "ActAt": wrapped_time(first_at + index * STEP)}, now)
+
+
+def _run(driver: Driver, start: float, end: float) -> list[tuple[float, float]]:
+    """Tick from start to end; (instant, left speed) of every move that took effect."""
+    acted = []
+    n = round((end - start) / TICK)
+    for i in range(1, n + 1):
+        now = start + i * TICK
+        acted += [(now, m.left) for m in driver.tick(now, TICK)]
+    return acted
+
+
+def test_each_move_acts_at_its_own_instant_not_on_arrival(params):
+    driver = _driver(params)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.05, [1.0, 2.0, 3.0, 4.0])
+    acted = _run(driver, now, now + 0.6)
+    assert [speed for _, speed in acted] == [1.0, 2.0, 3.0, 4.0]
+    for j, (instant, _) in enumerate(acted):  # at the first loop tick at or after its instant
+        assert 0.0 <= instant - (now + 0.05 + j * STEP) < TICK + 1e-4  # + the stamp's 0.1 ms
+
+
+def test_no_move_acts_before_the_injected_delay_allows(params):
+    driver = _driver(params, delay_s=0.25)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.1, [1.0, 2.0, 3.0, 4.0])  # asks for 0.1 s: the drive has it at 0.25 s
+    acted = _run(driver, now, now + 0.6)
+    first_instant, first_speed = acted[0]
+    # moves 0 and 1 were both due when the frames arrived: the later one is in force
+    assert first_instant == pytest.approx(now + 0.25, abs=TICK)
+    assert driver.holds[0] == pytest.approx(0.25)
+    assert [speed for _, speed in acted] == [1.0, 2.0, 3.0, 4.0]
+    assert [t for t, _ in acted][:2] == [first_instant, first_instant]
+
+
+def test_a_newer_plan_supersedes_the_older_from_its_first_instant_on(params):
+    driver = _driver(params)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [1.0, 2.0, 3.0, 4.0])
+    _send_plan(driver, now + 0.1, now + 0.11, [5.0, 6.0, 7.0, 8.0])  # from the old move 1's instant
+    acted = _run(driver, now, now + 0.6)
+    assert [speed for _, speed in acted] == [1.0, 5.0, 6.0, 7.0, 8.0]
+
+
+def test_jitter_delays_frames_but_never_reorders_them(params):
+    driver = _driver(params, delay_s=0.05, jitter_s=0.04, seed=3)
+    now = T0 + 1.0
+    for k in range(20):  # frames 1 ms apart: jitter of +-40 ms would reorder them if it could
+        driver.receive_move({"Index": 0, "LeftSpeed": float(k), "RightSpeed": float(k),
+                             "ActAt": wrapped_time(now + 0.2 + k * 0.01)}, now + k * 0.001)
+    acted = _run(driver, now, now + 0.6)
+    assert [speed for _, speed in acted] == [float(k) for k in range(20)]
+
+
+def test_a_stalled_controller_is_followed_until_the_plan_runs_out_then_the_watchdog_brakes(params):
+    watchdog_s = 0.1
+    driver = _driver(params, watchdog_s=watchdog_s)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [10.0, 10.0, 10.0, 10.0])
+    plan_end = now + 0.01 + 4 * STEP
+    _run(driver, now, plan_end + watchdog_s - 0.01)
+    assert driver.state == "RUNNING" and not driver.watchdog_events  # the last move still holds
+    _run(driver, plan_end + watchdog_s - 0.01, plan_end + watchdog_s + 0.01)
+    assert driver.state == "FAULT"
+    event = driver.watchdog_events[0]
+    assert event["plan_end_at_s"] == pytest.approx(plan_end - T0, abs=1e-4)
+    assert event["fired_at_s"] - event["plan_end_at_s"] == pytest.approx(watchdog_s, abs=TICK + 1e-4)
+    # moves are refused until the fault is cleared; then the next valid move runs again
+    assert not driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0, "ActAt": 0.0}, plan_end + 0.2)
+    driver.clear_errors()
+    assert driver.state == "READY"
+    assert driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0,
+                                "ActAt": wrapped_time(plan_end + 0.2)}, plan_end + 0.2)
+    assert driver.state == "RUNNING" and event["resumed_at_s"] is not None
+
+
+def test_an_estop_drops_the_plan_and_latches(params):
+    driver = _driver(params)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [10.0, 10.0, 10.0, 10.0])
+    _run(driver, now, now + 0.05)
+    driver.estop()
+    assert driver.state == "ESTOP" and len(driver.schedule) == 0
+    assert not driver.receive_move({"Index": 0, "LeftSpeed": 5.0, "RightSpeed": 5.0,
+                                    "ActAt": wrapped_time(now + 0.1)}, now + 0.06)
+    assert _run(driver, now + 0.05, now + 0.6) == []
