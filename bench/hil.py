@@ -22,7 +22,7 @@ from rich.table import Table
 
 RESULTS = Path(__file__).with_name("results") / "hil.json"
 FIELDS = ("period_jitter_us_p50", "period_jitter_us_p99", "overruns", "pose_to_command_us_p50",
-          "pose_to_command_us_p99", "bus_round_trip_us_p50", "bus_round_trip_us_p99", "rms_position_error_m")
+          "pose_to_command_us_p99", "report_delay_us_p50", "report_delay_us_p99", "rms_position_error_m")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or not args.duration > 0:
         print("bench.repeat: error: --runs must be >= 1 and --duration > 0", file=sys.stderr)
         return 2
-    console = Console()
+    console = Console(width=max(160, Console().width))  # every column whole
     rows = []
     began = time.monotonic()
     try:

@@ -246,6 +246,16 @@ class Decoder:
         return sum(self.rejected.values())
 
 
+def send_frame(bus: can.BusABC, encoder: Encoder, name: str, timeout: float, **signals: float) -> bool:
+    """Build and send one frame; False if the bus refused it or a signal was refused
+    (the encoder counts those), so a sender counts its failures and carries on."""
+    try:
+        bus.send(encoder.encode(name, **signals), timeout=timeout)
+        return True
+    except (can.CanError, OSError, SignalError):
+        return False
+
+
 def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float = 0.05):
     """Yield (Decoded, monotonic receive time) for each accepted frame until stop_event is set.
 

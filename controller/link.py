@@ -7,9 +7,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
-import can
-
-from bus.protocol import Encoder, SignalError, clock_difference, stamp_key, unwrap_time, wrapped_time
+from bus.protocol import Encoder, clock_difference, send_frame, stamp_key, unwrap_time, wrapped_time
 
 from .clock import ClockOffset
 
@@ -23,7 +21,7 @@ class MoveReport:
     planned_at: float   # the instant it was sent for
     acted_at: float     # the instant the drive applied it
     latency_s: float    # its frame's send -> the drive had it
-    round_trip_s: float  # its send -> this report's arrival
+    report_delay_s: float  # it acted -> its report arrived here (the feedback path)
 
 
 class CommandLink:
@@ -40,12 +38,9 @@ class CommandLink:
 
     def send(self, name: str, **signals: float) -> bool:
         """One frame; False (and counted) if the bus refused it or a signal was not finite."""
-        try:
-            self.bus.send(self.encoder.encode(name, **signals), timeout=0.02)
-            return True
-        except (can.CanError, OSError, SignalError):
-            self.send_failures += 1
-            return False
+        sent = send_frame(self.bus, self.encoder, name, 0.02, **signals)
+        self.send_failures += not sent
+        return sent
 
     def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float,
                   now: float) -> int:
@@ -72,7 +67,7 @@ class CommandLink:
         sent, planned = entry
         latency = clock_difference(self.clock.from_firmware(avail_time), sent)
         acted = unwrap_time(self.clock.from_firmware(apply_time), planned)
-        return MoveReport(planned, acted, latency, received - sent)
+        return MoveReport(planned, acted, latency, received - acted)
 
     def forget(self) -> None:
         """The firmware dropped its plan: no report will come for the moves in flight."""

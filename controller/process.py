@@ -73,7 +73,7 @@ class ControllerProcess:
         self.stale_periods = 0
         self.retimed = 0
         self.start_monotonic = 0.0
-        self.stats = {name: Window() for name in ("latency", "lateness", "period", "pose_to_cmd", "round_trip",
+        self.stats = {name: Window() for name in ("latency", "lateness", "period", "pose_to_cmd", "report_delay",
                                                    "pose_age", "feedback_one_way", "act_late", "step_time")}
         self.log = LogWriter(Path(args.out) / "log.csv" if args.out else None)
         from rhc_hil.telemetry.publisher import Telemetry
@@ -139,7 +139,7 @@ class ControllerProcess:
                 continue
             self.latency.add(report.latency_s)
             self.stats["latency"].add(report.latency_s)
-            self.stats["round_trip"].add(report.round_trip_s)
+            self.stats["report_delay"].add(report.report_delay_s)
             self.stats["act_late"].add(report.acted_at - report.planned_at)
             self.retimed += history.retime(report.planned_at - start, report.acted_at - start)
         new_latency = self.latency.update(self.controller.delay - self.args.plan_lead)
@@ -270,7 +270,7 @@ class ControllerProcess:
             "step_time_us_p50": us("step_time", 50), "step_time_us_p99": us("step_time", 99),
             "pose_age_s_p50": st["pose_age"].percentile(50), "pose_age_s_p99": st["pose_age"].percentile(99),
             "pose_to_command_us_p50": us("pose_to_cmd", 50), "pose_to_command_us_p99": us("pose_to_cmd", 99),
-            "bus_round_trip_us_p50": us("round_trip", 50), "bus_round_trip_us_p99": us("round_trip", 99),
+            "report_delay_us_p50": us("report_delay", 50), "report_delay_us_p99": us("report_delay", 99),
             "acted_late_us_p50": us("act_late", 50), "acted_late_us_p99": us("act_late", 99),
             "moves_retimed": self.retimed, "unmatched_reports": self.link.unmatched_reports if self.link else 0,
             "unpaired_poses": self.feedback.unpaired_poses,

@@ -21,7 +21,7 @@ from pathlib import Path
 import can
 
 from bus.connect import add_bus_arguments, open_bus_or_report, start_receiver
-from bus.protocol import STATE_CODES, Decoder, Encoder, SignalError, accepted_frames, wrapped_time
+from bus.protocol import STATE_CODES, Decoder, Encoder, accepted_frames, send_frame, wrapped_time
 from controller.params import load_params
 from rhc_hil.telemetry.args import add_telemetry_arguments
 
@@ -154,12 +154,9 @@ class Firmware:
         self._send("Torques", LeftTorque=drive.torque_left, RightTorque=drive.torque_right)
 
     def _send(self, name: str, **signals: float) -> bool:
-        try:
-            self.bus.send(self.encoder.encode(name, **signals), timeout=0.01)
-            return True
-        except (can.CanError, OSError, SignalError):
-            self.send_errors += 1
-            return False
+        sent = send_frame(self.bus, self.encoder, name, 0.01, **signals)
+        self.send_errors += not sent
+        return sent
 
     def summary(self) -> dict:
         """What the firmware measured, for the run summary."""

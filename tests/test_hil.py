@@ -14,7 +14,7 @@ from bus.connect import free_port, open_bus, start_fallback_server
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
 from firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 from tests.fault_checks import plan_buffer_s, watchdog_bound_s
-from tests.hil_helpers import HIL_RMS_BOUND_M, processes_mentioning, rhc_hil
+from tests.hil_helpers import CLEAN_HIL_RMS_BOUND_M, processes_mentioning, rhc_hil
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +32,8 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert abs(summary["latency_measured_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
     assert summary["latency_estimate_s"] == pytest.approx(summary["latency_measured_s"] + summary["plan_lead_s"],
                                                           abs=0.0051)  # D moves past a 5 ms drift
-    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
+    assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
+    assert summary["watchdog_trips"] == 0
     assert sum(summary["frames_rejected"].values()) == 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end

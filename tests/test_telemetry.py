@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from bus.connect import free_port, start_fallback_server
-from tests.hil_helpers import HIL_RMS_BOUND_M, rhc_hil
+from tests.hil_helpers import CLEAN_HIL_RMS_BOUND_M, rhc_hil
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
@@ -110,7 +110,7 @@ def test_without_any_zenoh_peer_control_runs_the_same(tmp_path):
     on = json.loads((tmp_path / "on" / "summary.json").read_text())
     off = json.loads((tmp_path / "off" / "summary.json").read_text())
     for summary in (on, off):
-        assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
+        assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
         assert summary["watchdog_trips"] == 0
     assert on["telemetry_published"] > 0 and off["telemetry_published"] == 0
 

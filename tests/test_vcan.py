@@ -40,12 +40,12 @@ STARTUP_S = 180.0 if EMULATED else 30.0
 LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
 LIGHT_RUN = [*LIGHT, "--firmware-rate", "100"] if EMULATED else []
 LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
-# Natively the fallback bus's bound: offline 5 mm plus real timing noise. Under emulation the
-# controller misses deadlines now and then (0-26 overruns in 141 periods when not starved).
-# The RMS over the last 10 s of the D = 0.3 s run measured 0.1-2.5 cm in VM runs of earlier
-# stops, and 1.1 and 3.2 cm (16 and 22 overruns) in this stop's two CI runs. So the bound
-# there is 6.5 cm, 2x the worst seen. A lost track is 0.8 m or more (bench/results/injection.json).
-HIL_RMS_BOUND_M = 0.065 if EMULATED else NATIVE_HIL_RMS_BOUND_M
+# The native bound holds under emulation too. The controller misses deadlines there now and
+# then (1-18 overruns in 140 periods when not starved), but the drive follows the buffered,
+# time-stamped plan through them: the RMS over the last 10 s measured 1.3 mm (D = 0.3 s over
+# socketcan) and 0.75 mm (netem) in the VM, against 0.1-3.2 cm when each command acted on
+# arrival. A lost track is 0.8 m or more (bench/results/injection.json).
+HIL_RMS_BOUND_M = NATIVE_HIL_RMS_BOUND_M
 # A latency the test injects (netem, the gateway) arrives on top of the bus's own time to
 # deliver a frame to a Python process that must be scheduled first: natively well under
 # 1 ms, so the issue's +-10 ms holds. Under emulation that time is the VM's scheduling
@@ -96,7 +96,7 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
 def _report(name: str, summary: dict) -> None:
     """Keep the measured figures: appended to $RHC_VM_OUT/vcan-report.json inside the VM."""
     keys = ("rms_position_error_last10s_m", "latency_estimate_s", "firmware_hold_delay_s_p50",
-            "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "bus_round_trip_us_p50",
+            "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "report_delay_us_p50", "latency_measured_s",
             "gateway_lateness_us_p50", "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected",
             "watchdog_events")
     entry = {"test": name, **{k: summary[k] for k in keys if k in summary}}
