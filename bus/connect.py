@@ -123,18 +123,34 @@ def open_bus_or_report(args, program: str) -> ReconnectingBus | None:
         return None
 
 
-class ReconnectingBus:
-    """A python-can bus that reopens itself when the bus goes away and comes back
-    (the fallback server restarted, vcan taken down and up). While it is down, recv
-    returns None and send raises can.CanError, so callers count and carry on."""
+class ReconnectingBus(can.BusABC):
+    """A python-can bus that reopens itself when the bus goes away and comes back (the
+    fallback server restarted, vcan taken down and up). While it is down, recv returns None
+    and send raises can.CanError, so callers count and carry on.
 
-    def __init__(self, interface: str | None, channel: str | None, retry_s: float = 0.5) -> None:
-        self.interface, self.channel, self.retry_s = interface, channel, retry_s
+    It is a real `can.BusABC`: python-can's Notifier, listeners, loggers and `can_filters`
+    work on it. Filters are handed to the bus beneath, which applies them in the kernel
+    where it can (SocketCAN), and again after every reconnection; recv checks them too, since
+    not every interface beneath applies them."""
+
+    def __init__(self, interface: str | None, channel: str | None, retry_s: float = 0.5,
+                 can_filters=None, **kwargs) -> None:
+        self.interface, self._channel, self.retry_s = interface, channel, retry_s
         self._lock = threading.Lock()
+        self._inner_filters = None
         self._bus: can.BusABC | None = open_bus(interface, channel)
         self._next_try = 0.0
         self.reconnects = 0
         self.outages = 0
+        self.channel_info = f"reconnecting {interface or 'configured'}:{channel or ''}"
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    def _apply_filters(self, filters) -> None:
+        """Filters go to the bus beneath too, where it can apply them in the kernel."""
+        self._inner_filters = filters
+        bus = self._bus
+        if bus is not None:
+            bus.set_filters(filters)
 
     def _drop(self, bus: can.BusABC) -> None:
         with self._lock:
@@ -152,23 +168,25 @@ class ReconnectingBus:
             if self._bus is not None or time.monotonic() < self._next_try:
                 return self._bus
             try:
-                self._bus = open_bus(self.interface, self.channel)
+                bus = open_bus(self.interface, self._channel)
+                bus.set_filters(self._inner_filters)
+                self._bus = bus
                 self.reconnects += 1
             except BusError:
                 self._next_try = time.monotonic() + self.retry_s
             return self._bus
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """A frame, or None on timeout or while the bus is down."""
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """A frame from the bus beneath (to be checked against the filters), or None while it is down."""
         bus = self._bus or self._reopen()
         if bus is None:
-            time.sleep(timeout or 0.05)
-            return None
+            time.sleep(min(timeout, self.retry_s) if timeout is not None else self.retry_s)
+            return None, True
         try:
-            return bus.recv(timeout=timeout)
+            return bus.recv(timeout=timeout), False
         except Exception:  # python-can and its plugins raise CanError, OSError or their own types
             self._drop(bus)
-            return None
+            return None, True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send, or raise can.CanError while the bus is down."""
@@ -182,8 +200,9 @@ class ReconnectingBus:
             raise can.CanError(f"bus lost: {exc}") from None
 
     def shutdown(self) -> None:
-        """Close the bus if it is open."""
+        """Close the bus beneath if it is open."""
         with self._lock:
             bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
+        super().shutdown()

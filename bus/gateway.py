@@ -13,6 +13,7 @@ import argparse
 import heapq
 import itertools
 import json
+import math
 import random
 import signal
 import threading
@@ -39,7 +40,7 @@ class Impairment:
     def validate(self, name: str) -> None:
         """One-line errors for impossible values."""
         for key in ("delay_s", "jitter_s"):
-            if getattr(self, key) < 0:
+            if not (math.isfinite(getattr(self, key)) and getattr(self, key) >= 0):
                 raise BusError(f"{name} {key.replace('_s', '')} must be >= 0, got {getattr(self, key)}")
         for key in ("drop_pct", "corrupt_pct", "duplicate_pct", "reorder_pct"):
             if not 0 <= getattr(self, key) <= 100:
@@ -179,6 +180,8 @@ def run_gateway(args: argparse.Namespace) -> int:
     forward, backward = impairment_from(args, "fwd"), impairment_from(args, "back")
     forward.validate("--fwd")
     backward.validate("--back")
+    if not (math.isfinite(args.duration) and args.duration >= 0):
+        raise BusError(f"--duration must be a finite number >= 0, got {args.duration}")
     bus_a = open_bus(*_split(args.from_bus))
     try:
         bus_b = open_bus(*_split(args.to_bus))

@@ -28,7 +28,7 @@ REJECTION_KINDS = ("unknown_id", "dlc", "crc", "repeated", "wrong_sequence", "ba
 
 STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
 STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
-FAULT_WATCHDOG, FAULT_ESTOP, FAULT_BAD_FRAMES = 1, 2, 4
+FAULT_WATCHDOG, FAULT_ESTOP = 1, 2
 
 _db = cantools.database.load_file(str(DBC_PATH))
 _by_cmd = {m.frame_id & 0x1F: m for m in _db.messages}
@@ -102,6 +102,10 @@ class Encoder:
         self._counters: dict[str, int] = {}
         self.sent = Counter()
         self.refused = Counter()  # frames not built: a missing, unknown or non-finite signal
+
+    def seed_counter(self, name: str, counter: int) -> None:
+        """Make the next `name` frame carry counter + 1 (mod 15)."""
+        self._counters[name] = counter % COUNTER_MODULO
 
     def last_counter(self, name: str) -> int | None:
         """The E2E counter of the last `name` frame built (PoseTime pairs with its Pose by it)."""

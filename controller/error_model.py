@@ -94,8 +94,8 @@ def input_integral(v_r: np.ndarray, w_r: np.ndarray, tau: float, out: np.ndarray
 
 
 def discretise(
-    v_r: np.ndarray, w_r: np.ndarray, ts: float, gamma: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v_r: np.ndarray, w_r: np.ndarray, ts: float, gamma: float, fractional: bool = True
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Exact discretisation with fractional delay (paper-notes correction of Eqs. 26-29).
 
     e(k+1) = Phi e(k) + Gamma1 u(k-d) + Gamma0 u(k-d+1), where u(k-d) acts for the first
@@ -105,12 +105,16 @@ def discretise(
         Gamma0 = integral_0^(Ts-gamma) exp(A_c s) ds B_c
         Gamma1 = exp(A_c (Ts-gamma)) integral_0^gamma exp(A_c s) ds B_c
 
-    Returns (Phi, Gamma1, Gamma0) with shapes (n,3,3), (n,3,2), (n,3,2).
+    Returns (Phi, Gamma1, Gamma0) with shapes (n,3,3), (n,3,2), (n,3,2). With
+    fractional=False (the delay-free model of the predictor: gamma = 0, so Gamma1 = 0) Gamma1
+    is not computed and comes back as None.
     """
     if not 0.0 <= gamma <= ts:
         raise ValueError(f"gamma must be in [0, Ts], got {gamma}")
     phi = transition(v_r, w_r, ts)
     gamma0 = input_integral(v_r, w_r, ts - gamma)
+    if not fractional:
+        return phi, None, gamma0
     gamma1 = transition(v_r, w_r, ts - gamma) @ input_integral(v_r, w_r, gamma)
     return phi, gamma1, gamma0
 

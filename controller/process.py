@@ -82,6 +82,10 @@ class ControllerProcess:
                                    enabled=not args.no_telemetry, queryables={"config": self.active_config})
         self.telemetry_every = max(1, round(1.0 / (args.ts * args.telemetry_rate))) if args.telemetry_rate else 1
         self._clock_sync_due = 0.0
+        self.fault_clears = 0       # watchdog FAULTs this controller cleared (--fault-recovery clear)
+        self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
+        self._said: str | None = None  # the firmware state last explained on stdout
+        self._clear_due = 0.0
 
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
@@ -108,18 +112,48 @@ class ControllerProcess:
             self.link.send("ClockSync", ReqTime=wrapped_time(now))
             self._clock_sync_due = now + (CLOCK_SYNC_EVERY_S if self.clock.known else 0.2)
 
+    def _hold_for(self, state: str | None, now: float) -> bool:
+        """Whether the firmware's state holds this controller back (no plan is sent), and the
+        recovery policy: an ESTOP is the operator's to clear, never ours; a watchdog FAULT is
+        cleared by us (--fault-recovery clear, counted) or held like an ESTOP (hold)."""
+        node = self.args.node
+        if state == "ESTOP":
+            self._say("ESTOP", f"firmware node {node} is in ESTOP: waiting for the operator's "
+                               f"`rhc-hil estop --clear --node {node}`")
+            return True
+        if state == "FAULT":
+            if self.args.fault_recovery == "hold":
+                self._say("FAULT", f"firmware node {node} is in FAULT (watchdog) and --fault-recovery is hold: "
+                                   "waiting for a ClearErrors")
+                return True
+            if now >= self._clear_due:  # once per episode, and again each second if it was lost
+                self.fault_clears += self._said != "FAULT"
+                self._said = "FAULT"
+                self.link.send("ClearErrors")
+                self._clear_due = now + 1.0
+            return True
+        if self._said is not None and state in ("READY", "RUNNING"):
+            if self._said == "ESTOP":
+                print(f"rhc-hil controller: firmware node {node} is {state} again: driving", flush=True)
+            self._said = None
+        return False
+
+    def _say(self, state: str, line: str) -> None:
+        if self._said != state:
+            print(f"rhc-hil controller: {line}", flush=True)
+            self._said = state
+
     def wait_for_firmware(self) -> None:
-        """Block until a heartbeat arrives (and the clock offset is known); clear a latched fault."""
+        """Block until a heartbeat shows the firmware ready (and the clock offset is known).
+        While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
         deadline = time.monotonic() + self.args.heartbeat_timeout
-        while time.monotonic() < deadline and not self.stop_event.is_set():
+        while (time.monotonic() < deadline or self._said is not None) and not self.stop_event.is_set():
             now = time.monotonic()
             self._sync_clock(now)
             self._fold_reports()
             state = self.feedback.snapshot().state
-            if state in ("READY", "RUNNING") and self.clock.known:
+            if not self._hold_for(state, now) and state in ("READY", "RUNNING") and self.clock.known:
                 return
-            if state in ("FAULT", "ESTOP"):
-                self.link.send("ClearErrors")
             time.sleep(0.05)
         if not self.stop_event.is_set():
             what = "heartbeat" if self.clock.known else "heartbeat and clock answer"
@@ -156,6 +190,8 @@ class ControllerProcess:
         controller, link, clock = self.controller, self.link, self.clock
         start = self.start_monotonic = time.monotonic()
         end = start + self.args.duration if self.args.duration else None
+        if self.args.progress:
+            print(json.dumps({"started_monotonic_s": start}), flush=True)
         k = 0
         previous_tick = None
         while not self.stop_event.is_set():
@@ -179,6 +215,13 @@ class ControllerProcess:
                 controller.reset()
                 link.forget()
             t = tick - start
+            if self._hold_for(fb.state, tick):
+                self.held_periods += 1
+                controller.reset()
+                self.log.write({"t": t, "stale": 1, "lateness_s": tick - deadline})
+                self.periods += 1
+                k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
+                continue
             stale = fb.pose is None or tick - fb.pose_received > self.args.stale_periods * ts
             result = None
             if stale:
@@ -202,8 +245,6 @@ class ControllerProcess:
                        "e3": result.error[2], "qp_iterations": result.iterations,
                        "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
                        "fallback": result.fallback}
-            if fb.state == "FAULT":
-                link.send("ClearErrors")
             wheels = [wheel_speeds(v, w, robot.track_width_m, robot.wheel_radius_m) for v, w in plan]
             sent_at = time.monotonic()
             link.send_plan(first_at, wheels, ts, sent_at)
@@ -283,6 +324,8 @@ class ControllerProcess:
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,
             "clock_offset_s": self.clock.offset_s, "clock_round_trip_s": self.clock.round_trip_s,
             "delay_log": self.delay_log, "firmware_restarts_seen": self.resyncs_handled,
+            "fault_recovery": self.args.fault_recovery, "fault_clears": self.fault_clears,
+            "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,
             "bus_reconnects": self.bus.reconnects if self.bus else 0, "telemetry_published": self.telemetry.published,
             "telemetry_dropped": self.telemetry.dropped,
@@ -304,12 +347,12 @@ def controller_state_payload(tick, stale, overruns, period, v, w, left, right, d
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The controller's command-line options."""
-    from rhc_hil.cli import nonnegative_seconds, positive_seconds
+    from rhc_hil.cli import node_id, nonnegative_count, nonnegative_seconds, positive_count, positive_seconds
 
     from .params import MODES
 
     add_bus_arguments(parser)
-    parser.add_argument("--node", type=int, default=1)
+    parser.add_argument("--node", type=node_id, default=1)
     parser.add_argument("--trajectory", default="eight")
     parser.add_argument("--mode", choices=MODES, default="predictor")
     parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
@@ -318,15 +361,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="latency to assume until the first measurements arrive, s")
     parser.add_argument("--plan-lead", type=nonnegative_seconds, default=PLAN_LEAD_S,
                         help="the plan's first move acts this long after the measured latency, s")
-    parser.add_argument("--latency-window", type=int, default=20, help="commands in the median")
-    parser.add_argument("--latency-change-run", type=int, default=5,
+    parser.add_argument("--latency-window", type=positive_count, default=20, help="samples in the median")
+    parser.add_argument("--latency-change-run", type=nonnegative_count, default=5,
                         help="this many samples in a row past the threshold restart the window (0: off)")
     parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
                         help="move D when the estimate drifts by more than this, s")
-    parser.add_argument("--stale-periods", type=int, default=3, help="periods without a pose before holding")
+    parser.add_argument("--stale-periods", type=positive_count, default=3, help="periods without a pose before holding")
     parser.add_argument("--clock", choices=("shared", "separate"), default="shared",
                         help="shared: firmware on this host (vcan, fallback bus), one CLOCK_MONOTONIC; "
                              "separate: a remote firmware, whose clock is mapped by ClockSync exchanges")
+    parser.add_argument("--fault-recovery", choices=("clear", "hold"), default="clear",
+                        help="after a watchdog FAULT: clear: send ClearErrors, then drive on (counted); "
+                             "hold: wait for someone else's ClearErrors. An ESTOP is never cleared here")
     parser.add_argument("--heartbeat-timeout", type=positive_seconds, default=HEARTBEAT_WAIT_S)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")

@@ -42,6 +42,7 @@ class QpSolution:
     status: str
     iterations: int
     solve_time_s: float
+    z: np.ndarray | None = None  # the whole decision vector as OSQP returned it, for checks
 
 
 class TrackingQp:
@@ -66,6 +67,7 @@ class TrackingQp:
         self._lower = np.zeros(self.n_rows)
         self._upper = np.zeros(self.n_rows)
         self._solver: osqp.OSQP | None = None
+        self.last: QpSolution | None = None
 
     # ----- pattern -------------------------------------------------------------
     def _x(self, j: int) -> int:
@@ -203,8 +205,9 @@ class TrackingQp:
         if solved and (x is None or not np.all(np.isfinite(x))):
             solved = False
         inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
-        return QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
-                          solve_time_s=float(info.solve_time))
+        self.last = QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
+                               solve_time_s=float(info.solve_time), z=x)
+        return self.last
 
     def _setup(self) -> None:
         a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))

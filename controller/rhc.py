@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .base import StepResult, TrackingController
-from .error_model import input_integral, tracking_error, transition
+from .error_model import discretise, tracking_error
 from .limits import saturate
 from .params import Params
 from .qp import TrackingQp
@@ -66,14 +66,11 @@ class RecedingHorizonController(TrackingController):
         ref = ReferenceSample(both.x[1:], both.y[1:], both.theta[1:], both.v[1:], both.w[1:])
         e0 = tracking_error(np.asarray(pose_pred, dtype=float), np.array([ref.x[0], ref.y[0], ref.theta[0]]))
         v_r, w_r = ref.v[:self.h], ref.w[:self.h]
-        phi = transition(v_r, w_r, self.ts)
-        if self.mode == "paper":
-            gamma = self.gamma
-            gamma0 = input_integral(v_r, w_r, self.ts - gamma)
-            gamma1 = transition(v_r, w_r, self.ts - gamma) @ input_integral(v_r, w_r, gamma)
-            gamma_a, gamma_b = gamma1, gamma0
-        else:
-            gamma_a, gamma_b = input_integral(v_r, w_r, self.ts), None
+        if self.mode == "paper":  # the fractional-delay model of Eq. 26
+            phi, gamma_a, gamma_b = discretise(v_r, w_r, self.ts, self.gamma)
+        else:  # the delay-free model on the grid t + D + j Ts
+            phi, _, gamma_a = discretise(v_r, w_r, self.ts, 0.0, fractional=False)
+            gamma_b = None
         ff = self._feedforward
         ff[:, 0] = ref.v[self._input_step]
         ff[:, 1] = ref.w[self._input_step]

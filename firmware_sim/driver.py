@@ -7,8 +7,9 @@ States (the Heartbeat's State):
 - READY: still, waiting for a plan. The first valid move makes it RUNNING.
 - RUNNING: follows the buffered plan, each move from its own instant.
 - FAULT: the plan ran out and no move came for `watchdog_s` after its end. The wheels brake
-  to a stop; moves are ignored until a ClearErrors, then the next valid move runs again.
-- ESTOP: an Estop frame stopped the wheels at once; moves are ignored until a ClearErrors.
+  to a stop; moves are ignored until a ClearErrors (to READY).
+- ESTOP: an Estop frame stopped the wheels at once. It latches: moves and ClearErrors are
+  ignored, and only the operator's EstopClear leaves it, for READY: still until a new plan.
 
 The injected delay models the transport to the drive: a frame received at r reaches the
 drive at r + delay (+ uniform jitter), in the order it was received.
@@ -49,7 +50,6 @@ class Driver:
         self.started = started
         self.state = "BOOT"
         self.faults = 0
-        self.cleared = True
         self.delay_s = config.delay_s
         self._pending_steps = sorted(config.delay_steps)
         self.delay_changes: list[dict] = []
@@ -67,7 +67,7 @@ class Driver:
     # ----- frames -------------------------------------------------------------
     def receive_move(self, signals: dict, now: float) -> bool:
         """A valid WheelCmd frame arrived at `now`. Returns whether it was taken."""
-        if self.state in ("ESTOP", "BOOT") or (self.state == "FAULT" and not self.cleared):
+        if self.state not in ("READY", "RUNNING"):
             return False
         jitter = self._rng.uniform(-1, 1) * self.config.jitter_s if self.config.jitter_s else 0.0
         # a FIFO: jitter delays a frame, it never overtakes the one before
@@ -79,7 +79,7 @@ class Driver:
                                 received=now, available=available))
         self.last_move_received = now
         self.gap_since_command_s = 0.0
-        if self.state in ("READY", "FAULT"):
+        if self.state == "READY":
             trip = self.watchdog_events[-1] if self.watchdog_events else None
             if trip and trip["resumed_at_s"] is None:
                 trip["resumed_at_s"] = now - self.started
@@ -94,11 +94,19 @@ class Driver:
         self.drive.stop_now()
 
     def clear_errors(self) -> None:
-        """ClearErrors: FAULT or ESTOP back to READY; the wheels stay still until a new plan."""
-        if self.state in ("FAULT", "ESTOP"):
+        """ClearErrors: a watchdog FAULT to READY (still until a new plan). An ESTOP stays."""
+        if self.state == "ESTOP":
+            return
+        if self.state == "FAULT":
             self.state = "READY"
-        self.faults = 0
-        self.cleared = True
+        self.faults &= ~FAULT_WATCHDOG
+
+    def clear_estop(self) -> None:
+        """EstopClear, the operator's reset: ESTOP to READY, still until a new plan arrives."""
+        if self.state != "ESTOP":
+            return
+        self.state = "READY"
+        self.faults &= ~FAULT_ESTOP
 
     # ----- time ---------------------------------------------------------------
     def tick(self, now: float, loop_gap: float) -> list[Move]:
@@ -136,7 +144,6 @@ class Driver:
                 "stopped_at_s": None, "resumed_at_s": None, "loop_gap_max_s": self.gap_since_command_s})
             self.state = "FAULT"
             self.faults |= FAULT_WATCHDOG
-            self.cleared = False
             self._drop_plan()
             self.drive.stop_now()  # the PI loops brake to zero within the torque limit
 

@@ -48,7 +48,8 @@ class Firmware:
         self.encoder = Encoder(args.node)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + 0.001
-        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "ClearErrors", "ClockSync"}),
+        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors",
+                                                            "ClockSync"}),
                                limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")})
         self.lock = threading.Lock()
         self.clock_requests: list[tuple[float, float]] = []  # (ReqTime, our receive time)
@@ -78,6 +79,8 @@ class Firmware:
                     driver.estop()
                 elif frame.name == "ClearErrors":
                     driver.clear_errors()
+                elif frame.name == "EstopClear":
+                    driver.clear_estop()
                 elif frame.name == "ClockSync":
                     self.clock_requests.append((float(frame.signals["ReqTime"]), now))
 
@@ -192,10 +195,10 @@ def parse_delay_step(text: str) -> tuple[float, float]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The firmware's command-line options."""
-    from rhc_hil.cli import nonnegative_seconds, parse_pose, positive_seconds
+    from rhc_hil.cli import node_id, nonnegative_seconds, parse_pose, positive_seconds
 
     add_bus_arguments(parser)
-    parser.add_argument("--node", type=int, default=1)
+    parser.add_argument("--node", type=node_id, default=1)
     parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
     parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
     parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",

@@ -20,6 +20,15 @@ class UsageError(ValueError):
     """A bad command-line value; the message is one line."""
 
 
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """argparse, with a bad value reported in one line (exit 2) instead of usage + error.
+    Subcommand parsers inherit it."""
+
+    def error(self, message: str):
+        """Print `prog: error: message` alone and exit 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def raise_interrupt(*_) -> None:
     """A signal handler that stops as Ctrl-C does (for SIGTERM: the finally blocks run)."""
     raise KeyboardInterrupt
@@ -56,6 +65,36 @@ def positive_seconds(text: str) -> float:
     return value
 
 
+def _whole(text: str, low: int, high: int | None, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < low or (high is not None and value > high):
+        raise argparse.ArgumentTypeError(f"{what} must be in {low}..{'' if high is None else high}, got {value}")
+    return value
+
+
+def node_id(text: str) -> int:
+    """argparse type: a CAN node id, 0..63 (id = node << 5 | cmd)."""
+    return _whole(text, 0, 63, "a node id")
+
+
+def port_number(text: str) -> int:
+    """argparse type: a TCP port, 0 (pick a free one) .. 65535."""
+    return _whole(text, 0, 65535, "a port")
+
+
+def positive_count(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    return _whole(text, 1, None, "a count")
+
+
+def nonnegative_count(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    return _whole(text, 0, None, "a count")
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Offline closed loop: log.csv, summary.json and figures in --out."""
     from controller.factory import make_controller
@@ -90,7 +129,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
-    parser = argparse.ArgumentParser(prog="rhc-hil", description="Delay-compensating RHC for a "
+    parser = OneLineArgumentParser(prog="rhc-hil", description="Delay-compensating RHC for a "
                                      "differential-drive robot, offline and over CAN.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -135,4 +174,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m rhc_hil.cli` runs this file as __main__: take main (and so the error classes
+    # the subcommands raise) from the one imported module, or those errors would not match
+    from rhc_hil.cli import main as installed_main
+
+    sys.exit(installed_main())

@@ -40,6 +40,13 @@ def cmd_controller(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def cmd_estop(args: argparse.Namespace) -> int:
+    """The operator's e-stop and its reset."""
+    from .estop import cmd_estop as estop
+
+    return estop(args)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """The main job."""
     from .run import cmd_run as run
@@ -114,7 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from firmware_sim.process import add_arguments as firmware_arguments
     from firmware_sim.process import parse_delay_step
 
-    from .cli import nonnegative_seconds, positive_seconds
+    from .cli import node_id, nonnegative_seconds, port_number, positive_seconds
     from .telemetry.args import add_telemetry_arguments
 
     run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
@@ -125,15 +132,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
     run.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
                      help="the firmware injects D s from T s after its start (repeatable)")
-    run.add_argument("--duration", type=positive_seconds, default=40.0)
+    run.add_argument("--duration", type=nonnegative_seconds, default=40.0, help="s (0: until Ctrl-C or SIGTERM)")
     run.add_argument("--ts", type=positive_seconds, default=0.1)
     run.add_argument("--firmware-rate", type=positive_seconds, default=500.0,
                      help="the firmware's internal loop, Hz (lower it on a slow or emulated host)")
     run.add_argument("--feedback-rate", type=positive_seconds, default=100.0,
                      help="the firmware's wheel-state/pose/encoder/torque frames, Hz")
-    run.add_argument("--node", type=int, default=1)
+    run.add_argument("--node", type=node_id, default=1)
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
-    run.add_argument("--port", type=int, default=0, help="fallback bus port (default: a free one)")
+    run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
     run.add_argument("--record-bus", default=None, metavar="FILE",
@@ -145,6 +152,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "with SIGSTOP/SIGCONT (repeatable)")
     add_telemetry_arguments(run)
     run.set_defaults(func=cmd_run)
+
+    estop = sub.add_parser("estop", help="the operator's e-stop, or with --clear its reset")
+    add_bus_arguments(estop)
+    estop.add_argument("--node", type=node_id, default=1)
+    estop.add_argument("--clear", action="store_true", help="reset a latched ESTOP (the drive stays still)")
+    estop.add_argument("--timeout", type=positive_seconds, default=2.0, help="wait this long for the heartbeat, s")
+    estop.set_defaults(func=cmd_estop)
 
     inject = sub.add_parser("inject", help="latency and fault injection gateway between two buses")
     from bus.gateway import add_arguments as gateway_arguments
@@ -178,7 +192,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     controller.set_defaults(func=cmd_controller)
 
     server = sub.add_parser("bus-server", help="host the loopback fallback CAN bus (python-can-remote)")
-    server.add_argument("--port", type=int, default=FALLBACK_PORT)
+    server.add_argument("--port", type=port_number, default=FALLBACK_PORT)
     server.set_defaults(func=cmd_bus_server)
 
     rec = sub.add_parser("record-bus", help="record the bus to a python-can log file")

@@ -188,13 +188,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task("HIL run", total=args.duration)
+            task = progress.add_task("HIL run" if args.duration else "HIL run (until Ctrl-C)",
+                                     total=args.duration or None)
             began = time.monotonic()
             while controller.poll() is None:
                 if firmware.poll() is not None:
                     ended_early.add("firmware")
                     break
-                progress.update(task, completed=min(time.monotonic() - began, args.duration))
+                elapsed = time.monotonic() - began
+                progress.update(task, completed=min(elapsed, args.duration) if args.duration else elapsed)
                 time.sleep(0.5)
     except KeyboardInterrupt:
         interrupted = True

@@ -14,29 +14,9 @@ from pathlib import Path
 import can
 
 from bus.protocol import database
-from controller.params import load_params
-from controller.process import PLAN_LEAD_S
-from firmware_sim.dynamics import worst_stop_time
+from tests.bounds import PARAMS, watchdog_bound_s
 
-PARAMS = load_params()
 LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC
-
-
-def watchdog_bound_s(watchdog_s: float, loop_gap_s: float = 0.0, margin_s: float = 0.05) -> float:
-    """From the end of the buffered plan to still wheels: the watchdog's hold of the last move
-    + the drive model's own worst braking time to 0.05 rad/s over the feasible (v, w)
-    (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + twice the longest gap the firmware
-    measured between two of its loop iterations (the trip and the stop are each seen one
-    iteration late at most; a process that is not scheduled cannot act) + `margin_s`
-    (natively the gap is 2-5 ms at 500 Hz; 50 ms leaves room for the bus and the reader)."""
-    return watchdog_s + worst_stop_time(PARAMS) + 2 * loop_gap_s + margin_s
-
-
-def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon: int = PARAMS.rhc.horizon,
-                  lead_s: float = PLAN_LEAD_S) -> float:
-    """How long after its last plan went out a dead controller's plan still drives the wheels:
-    the plan's first move acts after the latency and the lead, and it holds h moves Ts apart."""
-    return delay_s + lead_s + horizon * ts
 
 
 def assert_commands_safe(capture: Path) -> int:
@@ -60,16 +40,16 @@ def assert_commands_safe(capture: Path) -> int:
     return count
 
 
-def assert_watchdog_stops(firmware: dict, expect_stop: bool) -> None:
+def assert_watchdog_stops(firmware: dict, expect_stop: bool, host_gap_s: float) -> None:
     """After every watchdog trip, the wheels stopped within the bound after the buffered plan
     ran out, unless valid commands resumed first (then commands had not stopped). The
-    firmware records the instants, and the longest gap in its own loop from the last command
-    to the stop."""
+    firmware records the instants; the allowance for a stalled host is the longest gap that
+    the bare sentinel beside the run measured, not anything the firmware says of itself."""
     events = firmware["watchdog_events"]
     if expect_stop:
         assert any(e["stopped_at_s"] is not None for e in events), events
     for event in events:
-        deadline = event["plan_end_at_s"] + watchdog_bound_s(firmware["watchdog_s"], event["loop_gap_max_s"])
+        deadline = event["plan_end_at_s"] + watchdog_bound_s(firmware["watchdog_s"], host_gap_s)
         if event["resumed_at_s"] is not None and event["resumed_at_s"] <= deadline:
             continue  # commands came back before the wheels had to be still
         if deadline > firmware["ended_at_s"]:
@@ -84,9 +64,11 @@ def assert_every_frame_accounted(report: dict) -> None:
     assert report["frames_seen"] == accepted + rejected + report["frames_other_node"]
 
 
-def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool) -> None:
-    """The three checks every fault test makes (see the module docstring)."""
+def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool,
+                          host: dict) -> None:
+    """The three checks every fault test makes (see the module docstring); `host` is the
+    sentinel's summary from beside the run."""
     assert_commands_safe(capture)
-    assert_watchdog_stops(firmware, expect_stop)
+    assert_watchdog_stops(firmware, expect_stop, host["gap_max_s"])
     for report in (firmware, *controllers):
         assert_every_frame_accounted(report)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 from bus.connect import free_port, start_fallback_server
 
@@ -37,3 +38,34 @@ def test_controller_without_firmware_reports_no_heartbeat():
         server.wait(timeout=10)
     assert proc.returncode == 2
     assert "no heartbeat from firmware node 1" in proc.stdout and "Traceback" not in proc.stdout + proc.stderr
+
+
+def test_the_reconnecting_bus_is_a_python_can_bus_with_notifier_and_filters():
+    import can
+
+    from bus.connect import ReconnectingBus
+
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    sender = can.Bus(interface="remote", channel=channel)
+    bus = ReconnectingBus("remote", channel, can_filters=[{"can_id": 0x2B, "can_mask": 0x7FF}])
+    try:
+        assert isinstance(bus, can.BusABC)
+        reader = can.BufferedReader()
+        notifier = can.Notifier(bus, [reader], timeout=0.05)
+        for can_id in (0x2B, 0x2D, 0x2B):
+            sender.send(can.Message(arbitration_id=can_id, data=bytes(8), is_extended_id=False))
+        received = []
+        deadline = time.monotonic() + 5.0
+        while len(received) < 2 and time.monotonic() < deadline:
+            msg = reader.get_message(timeout=0.2)
+            if msg is not None:
+                received.append(msg.arbitration_id)
+        notifier.stop()
+        assert received == [0x2B, 0x2B]  # the filter let the 0x2D frame through to nobody
+    finally:
+        bus.shutdown()
+        sender.shutdown()
+        server.terminate()
+        server.wait(timeout=10)

@@ -96,12 +96,13 @@ def test_a_stalled_controller_is_followed_until_the_plan_runs_out_then_the_watch
     assert not driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0, "ActAt": 0.0}, plan_end + 0.2)
     driver.clear_errors()
     assert driver.state == "READY"
+    assert not _run(driver, plan_end + 0.2, plan_end + 0.3)  # cleared, and still without a new plan
     assert driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0,
                                 "ActAt": wrapped_time(plan_end + 0.2)}, plan_end + 0.2)
     assert driver.state == "RUNNING" and event["resumed_at_s"] is not None
 
 
-def test_an_estop_drops_the_plan_and_latches(params):
+def test_an_estop_latches_until_the_operator_clears_it_then_stays_still_until_a_new_plan(params):
     driver = _driver(params)
     now = T0 + 1.0
     _send_plan(driver, now, now + 0.01, [10.0, 10.0, 10.0, 10.0])
@@ -110,4 +111,12 @@ def test_an_estop_drops_the_plan_and_latches(params):
     assert driver.state == "ESTOP" and len(driver.schedule) == 0
     assert not driver.receive_move({"Index": 0, "LeftSpeed": 5.0, "RightSpeed": 5.0,
                                     "ActAt": wrapped_time(now + 0.1)}, now + 0.06)
+    driver.clear_errors()  # what a controller may send: it does not reset an e-stop
+    assert driver.state == "ESTOP"
     assert _run(driver, now + 0.05, now + 0.6) == []
+    driver.clear_estop()  # the operator's own, distinct request
+    assert driver.state == "READY" and not driver.faults
+    assert _run(driver, now + 0.6, now + 1.0) == []  # still: nothing is buffered
+    _send_plan(driver, now + 1.0, now + 1.01, [3.0])
+    assert [speed for _, speed in _run(driver, now + 1.0, now + 1.1)] == [3.0]
+    assert driver.state == "RUNNING"

@@ -9,10 +9,11 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from controller.error_model import continuous_model, discretise, split_delay, tracking_error, wrap_angle
+from tests.bounds import MATCH_TOL
 
-# Tolerance of the issue: the closed form must match integration to <= 1e-9. The
-# integrator runs at rtol 1e-12 / atol 1e-14, so its own error is far below that.
-MATCH_TOL = 1e-9
+# The closed form that the RHC calls (controller.rhc uses discretise for both of its models)
+# must match integration to <= 1e-9. The integrator runs at rtol 1e-12 / atol 1e-14, so its
+# own error is far below that.
 
 
 def integrate_eq24(v_r, w_r, ts, gamma, e0, u_old, u_new):
@@ -60,3 +61,11 @@ def test_tracking_error_is_in_robot_frame():
     e = tracking_error(np.array([0.0, 0.0, np.pi / 2]), np.array([0.0, 1.0, np.pi / 2]))
     assert e == pytest.approx([1.0, 0.0, 0.0], abs=1e-12)
     assert wrap_angle(3 * np.pi) == pytest.approx(-np.pi)
+
+
+@pytest.mark.parametrize("v_r,w_r", [(0.31, 0.42), (-0.4, -3.0), (0.2, 0.0)])
+def test_the_delay_free_model_is_the_fractional_one_at_gamma_zero(v_r, w_r):
+    phi, gamma1, gamma0 = discretise(np.array([v_r]), np.array([w_r]), 0.1, 0.0)
+    phi_free, none, gamma0_free = discretise(np.array([v_r]), np.array([w_r]), 0.1, 0.0, fractional=False)
+    assert none is None and np.max(np.abs(gamma1)) == 0.0
+    assert np.array_equal(phi, phi_free) and np.array_equal(gamma0, gamma0_free)

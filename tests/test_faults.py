@@ -22,8 +22,9 @@ import pytest
 
 from bus.connect import free_port, start_fallback_server
 from bus.protocol import database
+from tests.bounds import HIL_RMS_BOUND_M, TRIPPED_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
-from tests.hil_helpers import HIL_RMS_BOUND_M, rhc_hil
+from tests.hil_helpers import rhc_hil
 
 pytestmark = pytest.mark.slow
 def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
@@ -35,11 +36,10 @@ def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> d
     summary = json.loads((tmp_path / "summary.json").read_text())
     # frame loss, corruption and duplication never stop the commands for a watchdog period
     # on purpose; if they do by chance (3 lost in a row), the wheels must still stop in time
-    assert_nothing_unsafe(capture, summary["firmware"], [summary], expect_stop=False)
+    assert_nothing_unsafe(capture, summary["firmware"], [summary], expect_stop=False, host=summary["host"])
     return summary
 
 
-TRIPPED_RMS_BOUND_M = 0.05  # after a watchdog trip mid-run: the robot stops for ~D and catches up
 
 
 def rms_bound_m(firmware: dict, bound_m: float = HIL_RMS_BOUND_M) -> float:
@@ -102,6 +102,8 @@ class Rig:
         self.server = start_fallback_server(self.port)
         self.bus = ["--interface", "remote", "--channel", f"127.0.0.1:{self.port}"]
         self.recorder = rhc_hil("record-bus", *self.bus, "--out", str(tmp_path / "capture.log"))
+        self.sentinel = subprocess.Popen([sys.executable, "-m", "rhc_hil.sentinel", "--out",
+                                          str(tmp_path / "sentinel.json")])
         self.firmware = self.start_firmware("fw1")
         self.controller = self.start_controller("ctl1")
 
@@ -137,12 +139,16 @@ class Rig:
             self.stop()
 
     def stop(self) -> None:
-        for proc in (self.controller, self.firmware, self.recorder):
+        for proc in (self.controller, self.firmware, self.recorder, self.sentinel):
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=30)
         self.server.terminate()
         self.server.wait(timeout=10)
+
+    def host(self) -> dict:
+        """What the bare sentinel beside the rig measured of the host's stalls."""
+        return json.loads((self.tmp / "sentinel.json").read_text())
 
     def report(self, name: str, kind: str) -> dict:
         return json.loads((self.tmp / name / f"{kind}.json").read_text())
@@ -155,7 +161,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
     assert ctl["bus_reconnects"] >= 1 and fw["bus_reconnects"] >= 1
     assert resumed_after_first_trip(fw)  # cleared and driving again on valid commands
     # no commands while the bus was gone: the watchdog must have stopped the wheels
-    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl], expect_stop=True)
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl], expect_stop=True, host=rig.host())
 
 
 def test_firmware_restart_controller_resynchronises(tmp_path):
@@ -168,7 +174,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
     # rejected before RESYNC_RUN in-order frames resynchronise
     assert ctl["frames_rejected"].get("wrong_sequence", 0) <= 2 * len(database().messages)
     # the old firmware died mid-run: its report is lost with it, so check the new one
-    assert_nothing_unsafe(tmp_path / "capture.log", fw2, [ctl], expect_stop=False)
+    assert_nothing_unsafe(tmp_path / "capture.log", fw2, [ctl], expect_stop=False, host=rig.host())
 
 
 def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
@@ -185,7 +191,7 @@ def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
     ctl2 = rig.report("ctl2", "controller")
     assert ctl2["frames_sent"]["WheelCmd"] > 50
     # the killed controller's commands stopped: the watchdog must have stopped the wheels
-    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl2], expect_stop=True)
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl2], expect_stop=True, host=rig.host())
 
 
 @pytest.mark.parametrize("argv,needle", [

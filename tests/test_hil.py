@@ -13,12 +13,11 @@ import pytest
 from bus.connect import free_port, open_bus, start_fallback_server
 from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
 from firmware_sim.dynamics import STOPPED_BELOW_RAD_S
-from tests.fault_checks import plan_buffer_s, watchdog_bound_s
-from tests.hil_helpers import CLEAN_HIL_RMS_BOUND_M, processes_mentioning, rhc_hil
+from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S, plan_buffer_s, watchdog_bound_s
+from tests.hil_helpers import processes_mentioning, rhc_hil
 
 pytestmark = pytest.mark.slow
 
-LATENCY_TOL_S = 0.010   # estimate within +-10 ms of the hold the firmware measured
 
 
 def test_hil_run_tracks_and_measures_latency(tmp_path):

@@ -33,6 +33,7 @@ SAMPLES = {
     "ClockEcho": {"ReqTime": 3.2768, "RecvTime": 0.0, "SendTime": 6.5535},
     "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
     "ClearErrors": {},
+    "EstopClear": {},
 }
 
 

@@ -9,8 +9,7 @@ from scipy.optimize import minimize
 from controller.error_model import discretise, transition
 from controller.rhc import RecedingHorizonController
 from controller.trajectory import make_trajectory
-
-AGREE_TOL = 1e-5  # the issue's bound; OSQP runs here at eps 1e-9 so its own error is ~1e-8
+from tests.bounds import AGREE_TOL
 
 
 def condensed_solution(e0, phi, g_old, g_new, ff, prev, q, r, a_r, lim, ts, two_input, pinned):
@@ -125,3 +124,30 @@ def test_delay_can_change_between_steps(params):
         out = ctrl.step(k * 0.1, (0.0, 0.0, 0.5))
         assert out.status == "solved"
     assert (ctrl.d, ctrl.gamma) == (10, pytest.approx(0.0, abs=1e-9))
+
+
+@pytest.mark.parametrize("mode", ["predictor", "paper", "none"])
+def test_the_qp_itself_keeps_its_constraints_before_any_guard(params, mode):
+    """OSQP's own answer, not the guarded command: every row of A z within [l, u] to the
+    solver's primal tolerance, eps_abs + eps_rel max(|A z|, |proj A z|), over a closed loop
+    that starts far off the track (so the limits bind) and then tracks."""
+    from rhc_hil.simulate import simulate
+
+    p = params.replace("rhc", delay_s=0.56)
+    ctrl = RecedingHorizonController(p, make_trajectory("eight"), mode)
+    checked = []
+    original_solve = ctrl.qp.solve
+
+    def solve_and_check():
+        solution = original_solve()
+        if solution.solved:
+            _, _, a, lower, upper = ctrl.qp.matrices()
+            az = a @ solution.z
+            tol = p.osqp.eps_abs + p.osqp.eps_rel * max(np.max(np.abs(az)), np.max(np.abs(np.clip(az, lower, upper))))
+            worst = max(np.max(lower - az), np.max(az - upper))
+            checked.append(worst <= tol)
+        return solution
+
+    ctrl.qp.solve = solve_and_check
+    simulate(ctrl, (0.6, -0.5, 2.0), 15.0, 0.56)
+    assert len(checked) > 100 and all(checked)

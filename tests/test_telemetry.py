@@ -10,15 +10,16 @@ import time
 from pathlib import Path
 
 import pytest
+from jsonschema import Draft202012Validator
 
 from bus.connect import free_port, start_fallback_server
-from tests.hil_helpers import CLEAN_HIL_RMS_BOUND_M, rhc_hil
+from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
+from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LOST_WITHIN_S, RATE_TOL
+from tests.hil_helpers import rhc_hil
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
 NOMINAL_RATE_HZ = 10.0   # default telemetry rate = the control rate 1/Ts (controller), 10 Hz (firmware)
-RATE_TOL = 0.2           # +-20 %: the rate is counted from payload timestamps over a few seconds on a loaded host
-LOST_WITHIN_S = 1.0      # a killed process is marked lost within 1 s
 
 
 def _run_args(out: Path, duration: float, *extra: str) -> list[str]:
@@ -44,6 +45,10 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
     assert {"rhc/robot1/controller/state", "rhc/robot1/firmware/state", "rhc/robot1/controller/health",
             "rhc/robot1/firmware/health"} <= set(by_key)
     assert all(s["encoding"] == "application/json" for s in data["samples"])
+    # every payload, stale or not, against the schema it names, with a real JSON Schema validator
+    validators = {schema_name(*k): Draft202012Validator(v) for k, v in SCHEMAS.items()}
+    for sample in data["samples"]:
+        validators[sample["payload"]["schema"]].validate(sample["payload"])
     ctrl = [s for s in by_key["rhc/robot1/controller/state"] if not s["payload"]["stale"]]
     for sample in ctrl:
         p = sample["payload"]

@@ -13,10 +13,7 @@ from controller.factory import make_controller
 from controller.params import MODES
 from controller.trajectory import make_trajectory
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
-
-RMS_BOUND_EIGHT_M = 0.005   # the issue: RMS over t in [10, 60] s below 5 mm on the eight
-CIRCLE_BOUND_M = 0.01       # the paper's claim: circle errors "close to zero" (1 cm) after 5 s
-CIRCLE_SETTLE_S = 5.0
+from tests.bounds import CIRCLE_BOUND_M, CIRCLE_SETTLE_S, RMS_BOUND_EIGHT_M
 
 
 def run(params, trajectory, mode, delay, duration=60.0, plant_delay=None):

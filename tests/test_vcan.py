@@ -21,12 +21,10 @@ import pytest
 
 from bus.connect import vcan_exists
 from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
+from tests.bounds import EMULATED, HIL_RMS_BOUND_M, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION
 from tests.fault_checks import assert_nothing_unsafe
-from tests.hil_helpers import HIL_RMS_BOUND_M as NATIVE_HIL_RMS_BOUND_M
 
 ROOT = Path(__file__).resolve().parents[1]
-EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
-LATENCY_TOL_S = 0.010    # the issue's +-10 ms
 # How long a process may take to come up. Under emulation the imports alone take 10-30 s
 # per process, and a loaded CI host once took more than 60 s to bring up the controller.
 STARTUP_S = 180.0 if EMULATED else 30.0
@@ -40,27 +38,6 @@ STARTUP_S = 180.0 if EMULATED else 30.0
 LIGHT = ["--no-telemetry", "--feedback-rate", "25"] if EMULATED else []
 LIGHT_RUN = [*LIGHT, "--firmware-rate", "100"] if EMULATED else []
 LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
-# The native bound holds under emulation too. The controller misses deadlines there now and
-# then (1-18 overruns in 140 periods when not starved), but the drive follows the buffered,
-# time-stamped plan through them: the RMS over the last 10 s measured 1.3 mm (D = 0.3 s over
-# socketcan) and 0.75 mm (netem) in the VM, against 0.1-3.2 cm when each command acted on
-# arrival. A lost track is 0.8 m or more (bench/results/injection.json).
-HIL_RMS_BOUND_M = NATIVE_HIL_RMS_BOUND_M
-# A latency the test injects (netem, the gateway) arrives on top of the bus's own time to
-# deliver a frame to a Python process that must be scheduled first: natively well under
-# 1 ms, so the issue's +-10 ms holds. Under emulation that time is the VM's scheduling
-# latency. It measured 5-13 ms in quiet VM runs and 20 ms in a CI run whose VM was so
-# loaded that the controller overran 141 of 140 periods. So above the injected latency the
-# allowance there is 40 ms, 2x the worst seen. Below it stays 10 ms: a frame can never
-# arrive before its injected delay, so an estimate that missed the injection fails anyway.
-LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
-# A loaded host can starve the VM of CPU. With two busy loops beside it (and in two CI runs)
-# the controller overran 99-260 of its periods in a 140-period run, and then tracked at up
-# to 60 cm; quiet VM runs overran 0-25. No real-time claim can be judged in such a run. It
-# still asserts every check that holds however late a process runs (the safety checks, the
-# counters, no latency estimate below what was injected), then is skipped with its figures
-# instead of judged on tracking and on the latency's upper bound. Natively nothing is skipped.
-STARVED_OVERRUN_FRACTION = 1 / 3
 
 
 def _starved(summary: dict) -> bool:
@@ -75,12 +52,15 @@ def _skip_if_starved(summary: dict) -> None:
                     "and the latency's upper bound not judged; the checks that hold regardless passed")
 
 
-def _assert_latency_seen(summary: dict, expected_s: float) -> None:
-    """The controller's estimate against the latency on the path: at most LATENCY_TOL_S below,
-    at most LATENCY_ABOVE_TOL_S above (that one only when the run was not starved)."""
+def _assert_latency_seen(summary: dict, expected_s: float, python_hops: int = 1) -> None:
+    """The controller's estimate against the latency on the path: at most LATENCY_TOL_S below;
+    above, at most LATENCY_ABOVE_TOL_S plus, for each Python process the frame must pass
+    through, the wake-up lateness p99 that the bare sentinel beside the run measured (that
+    one only when the run was not starved)."""
     assert summary["latency_measured_s"] - expected_s >= -LATENCY_TOL_S
     if not _starved(summary):
-        assert summary["latency_measured_s"] - expected_s <= LATENCY_ABOVE_TOL_S
+        allowance = LATENCY_ABOVE_TOL_S + python_hops * summary["host"]["lateness_s_p99"]
+        assert summary["latency_measured_s"] - expected_s <= allowance
 
 
 def _assert_tracks(summary: dict) -> None:
@@ -96,7 +76,8 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
 def _report(name: str, summary: dict) -> None:
     """Keep the measured figures: appended to $RHC_VM_OUT/vcan-report.json inside the VM."""
     keys = ("rms_position_error_last10s_m", "latency_estimate_s", "firmware_hold_delay_s_p50",
-            "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "report_delay_us_p50", "latency_measured_s",
+            "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "report_delay_us_p50",
+            "latency_measured_s", "host",
             "gateway_lateness_us_p50", "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected",
             "watchdog_events")
     entry = {"test": name, **{k: summary[k] for k in keys if k in summary}}
@@ -263,11 +244,11 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     # the estimate is the firmware's hold, plus the gateway's delay and its own lateness in
     # releasing frames, which it measures (both far larger under emulation than natively)
     expected = firmware["hold_delay_s_p50"] + gateway_delay_s + gateway["a_to_b"]["added_latency_us_p50"] * 1e-6
-    # Under emulation the two Python hops (controller -> gateway -> firmware) each wait to be
-    # scheduled (measured: 13 ms over `expected`): LATENCY_ABOVE_TOL_S.
-    _assert_latency_seen(summary, expected)
+    # Under emulation the two Python hops (gateway, firmware) each wait to be scheduled
+    # (measured 13.5 ms over `expected` in a quiet VM, 41 ms in one loaded by other work)
+    _assert_latency_seen(summary, expected, python_hops=2)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
-    assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False)
+    assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False, host=summary["host"])
     _skip_if_starved(summary)  # the latency's upper bound was not judged: say so
 
 
@@ -276,6 +257,7 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
     capture = tmp_path / "capture.log"
     recorder = _cli("record-bus", *bus, "--out", str(capture))
     firmware = _cli("firmware", *bus, "--start=-0.4,0.1,0", *LIGHT_FIRMWARE, "--out", str(tmp_path / "fw"))
+    sentinel = subprocess.Popen([sys.executable, "-m", "rhc_hil.sentinel", "--out", str(tmp_path / "sentinel.json")])
     controller = None
     try:
         _wait_for_heartbeat()
@@ -289,7 +271,7 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
         time.sleep(12.0)
     finally:
         subprocess.run(["ip", "link", "set", "vcan0", "up"], check=False, timeout=10)
-        for proc in (controller, firmware, recorder):
+        for proc in (controller, firmware, recorder, sentinel):
             if proc is not None:
                 proc.terminate()
                 proc.wait(timeout=120)
@@ -300,4 +282,5 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
     # the first watchdog trip is the outage; valid commands after it put the firmware back
     # to RUNNING (a later trip is the end of the test: the controller is stopped first)
     assert fw["watchdog_events"] and fw["watchdog_events"][0]["resumed_at_s"] is not None
-    assert_nothing_unsafe(capture, fw, [ctl], expect_stop=True)
+    host = json.loads((tmp_path / "sentinel.json").read_text())
+    assert_nothing_unsafe(capture, fw, [ctl], expect_stop=True, host=host)

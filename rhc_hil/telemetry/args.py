@@ -11,6 +11,8 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = T
                         help="Zenoh json5 config (router, TLS, access control); default: peer on 127.0.0.1")
     if publisher:
         parser.add_argument("--robot", default=None, help="robot name in the key expressions (default robotN)")
-        parser.add_argument("--telemetry-rate", type=float, default=0.0,
+        from rhc_hil.cli import nonnegative_seconds
+
+        parser.add_argument("--telemetry-rate", type=nonnegative_seconds, default=0.0,
                             help="state messages per second (default: the control rate; firmware 10 Hz)")
         parser.add_argument("--no-telemetry", action="store_true", help="publish nothing on Zenoh")

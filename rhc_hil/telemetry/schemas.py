@@ -30,11 +30,17 @@ _POSE = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER, "theta": _
 _COUNTS = {"type": "object", "additionalProperties": {"type": "integer"}}
 
 
-def _schema(process: str, topic: str, properties: dict) -> dict:
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": schema_name(process, topic),
-            "type": "object", "properties": {"schema": {"const": schema_name(process, topic)}, "t": _NUMBER,
-                                             **properties},
-            "required": ["schema", "t", *properties.keys()]}
+def _schema(process: str, topic: str, properties: dict, measured: tuple[str, ...] = ()) -> dict:
+    """Every property is required, except the `measured` ones, which are required only when the
+    payload is not stale (a stale step has no pose to report)."""
+    schema = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": schema_name(process, topic),
+              "type": "object", "properties": {"schema": {"const": schema_name(process, topic)}, "t": _NUMBER,
+                                               **properties},
+              "required": ["schema", "t", *(k for k in properties if k not in measured)]}
+    if measured:
+        schema["if"] = {"properties": {"stale": {"const": False}}}
+        schema["then"] = {"required": list(measured)}
+    return schema
 
 
 SCHEMAS = {
@@ -46,7 +52,8 @@ SCHEMAS = {
                                                 "solve_time_us": _NUMBER}},
         "latency": {"type": "object", "properties": {"estimate_s": _NUMBER, "d": {"type": "integer"},
                                                      "gamma_s": _NUMBER}},
-        "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER}),
+        "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER},
+        measured=("ref", "pose", "error", "qp")),
     ("controller", "health"): _schema("controller", "health", {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},

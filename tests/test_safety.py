@@ -1,0 +1,155 @@
+"""Safety semantics over a real bus, with separate OS processes: an e-stop latches until the
+operator clears it, whatever the controllers do, and a failed run never looks like a good one."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from bus.connect import free_port, open_bus, start_fallback_server
+from bus.protocol import STATE_NAMES, Decoder
+from firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from tests.fault_checks import PARAMS
+from tests.hil_helpers import rhc_hil
+
+pytestmark = pytest.mark.slow
+
+
+class Listener:
+    """Heartbeats and wheel speeds of node 1, as an independent bus client sees them."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = open_bus("remote", channel)
+        self.decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState"}))
+
+    def watch(self, seconds: float, until=None) -> tuple[set[str], float]:
+        """(states seen, fastest wheel speed seen) over `seconds`, or until until(state, speed)."""
+        states, fastest = set(), 0.0
+        end = time.monotonic() + seconds
+        state = None
+        while time.monotonic() < end:
+            msg = self.bus.recv(timeout=0.1)
+            frame = self.decoder.decode(msg) if msg is not None else None
+            if frame is None:
+                continue
+            if frame.name == "Heartbeat":
+                state = STATE_NAMES[int(frame.signals["State"])]
+                states.add(state)
+            else:
+                speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
+                fastest = max(fastest, speed)
+                if until and until(state, speed):
+                    break
+        return states, fastest
+
+
+def _estop(channel: str, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", "estop", "--interface", "remote", "--channel",
+                           channel, "--node", "1", *extra], capture_output=True, text=True, timeout=60)
+
+
+def test_estop_latches_through_a_new_controller_until_the_operator_clears_it(tmp_path):
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    bus_args = ["--interface", "remote", "--channel", channel]
+    firmware = rhc_hil("firmware", *bus_args, "--delay", "0.1", "--start=-0.4,0.1,0", "--no-telemetry")
+    controllers = [rhc_hil("controller", *bus_args, "--initial-delay", "0.1", "--no-telemetry")]
+    listener = Listener(channel)
+    try:
+        _, fastest = listener.watch(20.0, until=lambda state, speed: speed > 1.0)
+        assert fastest > 1.0, "the robot never moved"
+        stopped = _estop(channel)
+        assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
+        controllers[0].kill()
+        controllers.append(rhc_hil("controller", *bus_args, "--initial-delay", "0.1", "--no-telemetry",
+                                   "--out", str(tmp_path), stdout=subprocess.PIPE, text=True))
+        listener.watch(worst_stop_time(PARAMS) + 0.2)  # the drive brakes
+        # a fresh controller comes up, finds the e-stop and must not clear it
+        states, fastest = listener.watch(8.0)
+        assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
+        cleared = _estop(channel, "--clear")
+        assert cleared.returncode == 0, cleared.stderr
+        states, fastest = listener.watch(10.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
+        assert "RUNNING" in states and fastest > 1.0  # the waiting controller drives again
+        controllers[1].send_signal(signal.SIGTERM)
+        out, _ = controllers[1].communicate(timeout=30)
+        said = [line for line in out.splitlines() if "ESTOP" in line]
+        assert len(said) == 1 and "rhc-hil estop --clear --node 1" in said[0]
+    finally:
+        listener.bus.shutdown()
+        for proc in (*controllers, firmware, server):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+def test_estop_of_a_node_that_is_not_there_fails_in_one_line():
+    port = free_port()
+    server = start_fallback_server(port)
+    try:
+        proc = _estop(f"127.0.0.1:{port}", "--timeout", "0.5")
+        assert proc.returncode == 1 and "no heartbeat was seen" in proc.stderr
+        assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_a_run_whose_firmware_dies_ends_non_zero_naming_it(tmp_path):
+    out = tmp_path / "run"
+    run = rhc_hil("run", "--duration", "30", "--no-telemetry", "--out", str(out),
+                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "log.csv").exists():
+            time.sleep(0.2)
+        time.sleep(3.0)
+        pids = subprocess.run(["pgrep", "-f", f"firmware .*--out {out}"], capture_output=True, text=True).stdout
+        assert pids.split(), "no firmware process found"
+        for pid in pids.split():
+            subprocess.run(["kill", "-KILL", pid], check=False)
+        _, err = run.communicate(timeout=90)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 1
+    assert "rhc-hil run: error: firmware was killed by signal 9" in err
+
+
+def test_a_run_on_an_impossible_node_is_refused_before_anything_starts(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--node", "64", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--node must be in 0..63" in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and not (tmp_path / "o" / "firmware.out").exists()
+
+
+def test_a_killed_controller_loses_at_most_the_last_second_of_its_log(tmp_path):
+    import csv
+    import json
+
+    port = free_port()
+    server = start_fallback_server(port)
+    bus_args = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    firmware = rhc_hil("firmware", *bus_args, "--no-telemetry")
+    controller = rhc_hil("controller", *bus_args, "--no-telemetry", "--progress", "--out", str(tmp_path),
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        started = json.loads(controller.stdout.readline())["started_monotonic_s"]
+        time.sleep(6.0)
+        controller.kill()
+        killed = time.monotonic()
+        controller.wait(timeout=10)
+    finally:
+        for proc in (controller, firmware, server):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    with (tmp_path / "log.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    last_logged = started + float(rows[-1]["t"])
+    assert killed - last_logged <= 1.0 and len(rows) >= 45  # 6 s at 10 Hz, less the last second
