@@ -18,15 +18,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rhc_hil.controller.base import StepResult, TrackingController
+from rhc_hil.controller.error_model import tracking_error
+from rhc_hil.controller.params import load_params
+from rhc_hil.controller.qp import QpSolution
+from rhc_hil.controller.rhc import RecedingHorizonController
+from rhc_hil.controller.trajectory_file import make_trajectory
 from rich.console import Console
 from rich.table import Table
 
-from controller.base import StepResult, TrackingController
-from controller.error_model import tracking_error
-from controller.params import load_params
-from controller.qp import QpSolution
-from controller.rhc import RecedingHorizonController
-from controller.trajectory import make_trajectory
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 
 RESULTS = Path(__file__).with_name("results") / "controller.json"

@@ -24,10 +24,9 @@ from pathlib import Path
 
 import can
 import numpy as np
+from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
 from rich.console import Console
 from rich.table import Table
-
-from bus.connect import free_port, open_bus, start_fallback_server
 
 RESULTS = Path(__file__).with_name("results") / "gateway.json"
 BENCH_ID = 0x7F0  # a node no robot uses (node 63, cmd 0x10): the firmware never runs here

@@ -24,7 +24,6 @@ import can
 
 FALLBACK_HOST = "127.0.0.1"
 FALLBACK_PORT = 54701
-VCAN_UP = Path(__file__).with_name("vcan-up.sh")
 
 
 class BusError(RuntimeError):
@@ -96,13 +95,6 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind((FALLBACK_HOST, 0))
         return sock.getsockname()[1]
-
-
-def add_bus_arguments(parser) -> None:
-    """--interface and --channel, the python-can way."""
-    parser.add_argument("--interface", default=None,
-                        help="python-can interface (socketcan, remote, virtual, ...); default: python-can config")
-    parser.add_argument("--channel", default=None, help="channel, e.g. vcan0 or 127.0.0.1:54701 for remote")
 
 
 def start_receiver(stop_event, rx_loop) -> threading.Thread:

@@ -9,7 +9,6 @@ at their due time on the monotonic clock. Counters per direction go to a JSON re
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import itertools
 import json
@@ -144,28 +143,17 @@ class Direction:
                 stats.send_errors += 1
 
 
-def impairment_from(args: argparse.Namespace, prefix: str) -> Impairment:
-    """The Impairment for one direction from --<prefix>-delay and friends."""
-    get = lambda key: getattr(args, f"{prefix}_{key}")  # noqa: E731
-    return Impairment(get("delay"), get("jitter"), get("drop"), get("corrupt"), get("duplicate"), get("reorder"))
+@dataclass(frozen=True)
+class GatewayConfig:
+    """What the gateway is told (rhc-hil inject's options)."""
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """--from/--to buses and the impairments of each direction."""
-    parser.add_argument("--from", dest="from_bus", required=True,
-                        help="INTERFACE:CHANNEL of side A (the controller's), e.g. remote:127.0.0.1:54701 or "
-                             "socketcan:vcan0")
-    parser.add_argument("--to", dest="to_bus", required=True, help="INTERFACE:CHANNEL of side B (the firmware's)")
-    for prefix, label in (("fwd", "A -> B (commands)"), ("back", "B -> A (feedback)")):
-        parser.add_argument(f"--{prefix}-delay", type=float, default=0.0, help=f"{label}: delay, s")
-        parser.add_argument(f"--{prefix}-jitter", type=float, default=0.0, help=f"{label}: +- uniform jitter, s")
-        parser.add_argument(f"--{prefix}-drop", type=float, default=0.0, help=f"{label}: drop %%")
-        parser.add_argument(f"--{prefix}-corrupt", type=float, default=0.0, help=f"{label}: one-bit flip %%")
-        parser.add_argument(f"--{prefix}-duplicate", type=float, default=0.0, help=f"{label}: duplicate %%")
-        parser.add_argument(f"--{prefix}-reorder", type=float, default=0.0, help=f"{label}: reorder %%")
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--duration", type=float, default=0.0, help="s (0: until stopped)")
-    parser.add_argument("--report", default=None, help="write the counters to this JSON file at the end")
+    from_bus: str                          # INTERFACE:CHANNEL of side A (the controller's)
+    to_bus: str                            # INTERFACE:CHANNEL of side B (the firmware's)
+    forward: Impairment = field(default_factory=Impairment)   # A -> B (commands)
+    backward: Impairment = field(default_factory=Impairment)  # B -> A (feedback)
+    seed: int = 1
+    duration: float = 0.0                  # 0: until stopped
+    report: str | None = None              # the counters as JSON, at the end
 
 
 def _split(spec: str) -> tuple[str, str]:
@@ -175,9 +163,9 @@ def _split(spec: str) -> tuple[str, str]:
     return interface, channel
 
 
-def run_gateway(args: argparse.Namespace) -> int:
-    """Forward both ways until --duration or SIGTERM/SIGINT; write the report."""
-    forward, backward = impairment_from(args, "fwd"), impairment_from(args, "back")
+def run_gateway(args: GatewayConfig) -> int:
+    """Forward both ways until the duration or SIGTERM/SIGINT; write the report."""
+    forward, backward = args.forward, args.backward
     forward.validate("--fwd")
     backward.validate("--back")
     if not (math.isfinite(args.duration) and args.duration >= 0):

@@ -19,12 +19,9 @@ import cantools
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 DBC_PATH = Path(__file__).with_name("rhc.dbc")
-DBC_NODE = 1
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
 MAX_COUNTER_DELTA = 3     # accept up to 2 lost frames between two received (OK_SOME_LOST)
 RESYNC_RUN = 2            # consecutive in-order frames after a break that resynchronise
-REJECTION_KINDS = ("unknown_id", "dlc", "crc", "repeated", "wrong_sequence", "bad_counter", "decode",
-                   "out_of_range")
 
 STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
 STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
@@ -236,10 +233,6 @@ class Decoder:
         self.lost += lost
         self.received[message.name] += 1
         return Decoded(message.name, signals, lost, resynced)
-
-    def reset_sequence(self) -> None:
-        """Forget the counters (after the peer restarted, for example)."""
-        self._states.clear()
 
     def _reject(self, kind: str) -> None:
         self.rejected[kind] += 1

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import signal
 import time
 
@@ -13,18 +12,18 @@ from .connect import BusError, ReconnectingBus
 FORMATS = (".log", ".asc", ".blf")
 
 
-def record(args: argparse.Namespace) -> int:
+def record(interface: str | None, channel: str | None, out: str, duration: float) -> int:
     """Write every frame seen until --duration or Ctrl-C/SIGTERM; print the count.
 
     The recording survives the bus going away and coming back (it reopens it)."""
-    if not args.out.endswith(FORMATS):
-        raise BusError(f"--out must end in one of {', '.join(FORMATS)}, got {args.out}")
-    bus = ReconnectingBus(args.interface, args.channel)
+    if not out.endswith(FORMATS):
+        raise BusError(f"--out must end in one of {', '.join(FORMATS)}, got {out}")
+    bus = ReconnectingBus(interface, channel)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     frames = 0
-    end = time.monotonic() + args.duration if args.duration else None
-    with can.Logger(args.out) as logger:
+    end = time.monotonic() + duration if duration else None
+    with can.Logger(out) as logger:
         try:
             while not stop["now"] and (end is None or time.monotonic() < end):
                 msg = bus.recv(timeout=0.1)
@@ -36,5 +35,5 @@ def record(args: argparse.Namespace) -> int:
         finally:
             bus.shutdown()
     outages = f", {bus.outages} bus outage(s)" if bus.outages else ""
-    print(f"recorded {frames} frames to {args.out}{outages}")
+    print(f"recorded {frames} frames to {out}{outages}")
     return 0

@@ -118,8 +118,3 @@ class TrackingController(ABC):
     @abstractmethod
     def _compute(self, t: float, pose: tuple[float, float, float]) -> StepResult:
         """The unguarded command for time t."""
-
-    def counters(self) -> dict[str, int]:
-        """Counters for summaries and telemetry."""
-        return {"steps": self.steps, "solver_failures": self.solver_failures,
-                "guard_activations": self.guard_activations}

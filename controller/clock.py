@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections import deque
 
-from bus.protocol import signed_wrapped
+from rhc_hil.bus.protocol import signed_wrapped
 
 FILTER = 8  # exchanges kept; the one with the shortest round trip gives the offset
 

@@ -7,7 +7,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
-from bus.protocol import STATE_NAMES, Decoded, clock_difference
+from rhc_hil.bus.protocol import STATE_NAMES, Decoded, clock_difference
 
 
 def firmware_dropped_commands(previous: str | None, state: str, resynced: bool) -> bool:

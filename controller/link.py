@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from bus.protocol import Encoder, clock_difference, send_frame, stamp_key, unwrap_time, wrapped_time
+from rhc_hil.bus.protocol import Encoder, clock_difference, send_frame, stamp_key, unwrap_time, wrapped_time
 
 from .clock import ClockOffset
 

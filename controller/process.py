@@ -13,18 +13,17 @@ feedback returns.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import statistics
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from bus.connect import BusError, ReconnectingBus, add_bus_arguments, open_bus_or_report, start_receiver
-from bus.protocol import Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
-from rhc_hil.telemetry.args import add_telemetry_arguments
+from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, start_receiver
+from rhc_hil.bus.protocol import Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
 
 from .clock import ClockOffset
 from .feedback import FeedbackListener
@@ -33,7 +32,7 @@ from .latency import LatencyEstimator
 from .link import CommandLink
 from .params import load_params
 from .runlog import LogWriter, Window
-from .trajectory import make_trajectory
+from .trajectory_file import make_trajectory
 
 HEARTBEAT_WAIT_S = 10.0
 CLOCK_SYNC_EVERY_S = 1.0
@@ -43,28 +42,57 @@ PLAN_LEAD_S = 0.005
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
 
 
+@dataclass(frozen=True)
+class ControllerConfig:
+    """What the controller process is told (rhc-hil controller's options)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    node: int = 1
+    trajectory: str = "eight"
+    mode: str = "predictor"
+    ts: float = 0.1
+    duration: float = 0.0                 # 0: run until stopped
+    initial_delay: float = 0.0            # latency assumed until it is measured
+    plan_lead: float = PLAN_LEAD_S
+    latency_window: int = 20
+    latency_change_run: int = 5
+    latency_threshold: float = 0.005
+    stale_periods: int = 3
+    clock: str = "shared"                 # shared | separate
+    fault_recovery: str = "clear"         # clear | hold
+    heartbeat_timeout: float = HEARTBEAT_WAIT_S
+    config: str | None = None             # TOML parameter file
+    out: str | None = None
+    progress: bool = False
+    zenoh_config: str | None = None
+    robot: str | None = None
+    telemetry_rate: float = 0.0
+    no_telemetry: bool = False
+
+
 class ControllerProcess:
     """The control loop, its receive thread and its measurements."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
-        self.args = args
+    def __init__(self, config: ControllerConfig) -> None:
+        self.config = config
         self.bus: ReconnectingBus | None = None  # opened once the slow set-up is done (see main)
-        params = load_params(args.config).replace("rhc", sample_time_s=args.ts,
-                                                  delay_s=args.initial_delay + args.plan_lead)
+        params = load_params(config.config).replace("rhc", sample_time_s=config.ts,
+                                                    delay_s=config.initial_delay + config.plan_lead)
         self.params = params
-        self.trajectory = make_trajectory(args.trajectory)
+        self.trajectory = make_trajectory(config.trajectory)
         # imported here: the solver stack is slow to import, and every command parses our flags
         from .factory import make_controller
 
-        self.controller = make_controller(params, self.trajectory, args.mode)
-        self.encoder = Encoder(args.node)
-        self.decoder = Decoder(args.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
+        self.controller = make_controller(params, self.trajectory, config.mode)
+        self.encoder = Encoder(config.node)
+        self.decoder = Decoder(config.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
                                                             "PoseTime", "CmdTiming", "Torques", "ClockEcho"}))
-        self.clock = ClockOffset(shared=args.clock == "shared")
-        self.feedback = FeedbackListener(shared_clock=args.clock == "shared")
+        self.clock = ClockOffset(shared=config.clock == "shared")
+        self.feedback = FeedbackListener(shared_clock=config.clock == "shared")
         self.link: CommandLink | None = None
         self.stop_event = threading.Event()
-        self.latency = LatencyEstimator(args.latency_window, args.latency_threshold, args.latency_change_run)
+        self.latency = LatencyEstimator(config.latency_window, config.latency_threshold, config.latency_change_run)
         self.delay_updates = 0
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
         self.resyncs_handled = 0
@@ -75,12 +103,12 @@ class ControllerProcess:
         self.start_monotonic = 0.0
         self.stats = {name: Window() for name in ("latency", "lateness", "period", "pose_to_cmd", "report_delay",
                                                    "pose_age", "feedback_one_way", "act_late", "step_time")}
-        self.log = LogWriter(Path(args.out) / "log.csv" if args.out else None)
+        self.log = LogWriter(Path(config.out) / "log.csv" if config.out else None)
         from rhc_hil.telemetry.publisher import Telemetry
 
-        self.telemetry = Telemetry(args.robot or f"robot{args.node}", "controller", args.zenoh_config,
-                                   enabled=not args.no_telemetry, queryables={"config": self.active_config})
-        self.telemetry_every = max(1, round(1.0 / (args.ts * args.telemetry_rate))) if args.telemetry_rate else 1
+        self.telemetry = Telemetry(config.robot or f"robot{config.node}", "controller", config.zenoh_config,
+                                   enabled=not config.no_telemetry, queryables={"config": self.active_config})
+        self.telemetry_every = max(1, round(1.0 / (config.ts * config.telemetry_rate))) if config.telemetry_rate else 1
         self._clock_sync_due = 0.0
         self.fault_clears = 0       # watchdog FAULTs this controller cleared (--fault-recovery clear)
         self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
@@ -98,7 +126,7 @@ class ControllerProcess:
 
         return {"params": params_as_dict(self.params), "mode": self.controller.mode,
                 "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,
-                "trajectory": self.trajectory.name, "node": self.args.node}
+                "trajectory": self.trajectory.name, "node": self.config.node}
 
     def rx_loop(self) -> None:
         """Hand every accepted feedback frame to the listener."""
@@ -116,13 +144,13 @@ class ControllerProcess:
         """Whether the firmware's state holds this controller back (no plan is sent), and the
         recovery policy: an ESTOP is the operator's to clear, never ours; a watchdog FAULT is
         cleared by us (--fault-recovery clear, counted) or held like an ESTOP (hold)."""
-        node = self.args.node
+        node = self.config.node
         if state == "ESTOP":
             self._say("ESTOP", f"firmware node {node} is in ESTOP: waiting for the operator's "
                                f"`rhc-hil estop --clear --node {node}`")
             return True
         if state == "FAULT":
-            if self.args.fault_recovery == "hold":
+            if self.config.fault_recovery == "hold":
                 self._say("FAULT", f"firmware node {node} is in FAULT (watchdog) and --fault-recovery is hold: "
                                    "waiting for a ClearErrors")
                 return True
@@ -146,7 +174,7 @@ class ControllerProcess:
     def wait_for_firmware(self) -> None:
         """Block until a heartbeat shows the firmware ready (and the clock offset is known).
         While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
-        deadline = time.monotonic() + self.args.heartbeat_timeout
+        deadline = time.monotonic() + self.config.heartbeat_timeout
         while (time.monotonic() < deadline or self._said is not None) and not self.stop_event.is_set():
             now = time.monotonic()
             self._sync_clock(now)
@@ -157,8 +185,8 @@ class ControllerProcess:
             time.sleep(0.05)
         if not self.stop_event.is_set():
             what = "heartbeat" if self.clock.known else "heartbeat and clock answer"
-            raise BusError(f"no {what} from firmware node {self.args.node} within "
-                           f"{self.args.heartbeat_timeout:.0f} s: is `rhc-hil firmware` running on this bus?")
+            raise BusError(f"no {what} from firmware node {self.config.node} within "
+                           f"{self.config.heartbeat_timeout:.0f} s: is `rhc-hil firmware` running on this bus?")
 
     def _fold_reports(self) -> None:
         """Clock answers into the offset; move reports into the latency estimate and the
@@ -176,21 +204,21 @@ class ControllerProcess:
             self.stats["report_delay"].add(report.report_delay_s)
             self.stats["act_late"].add(report.acted_at - report.planned_at)
             self.retimed += history.retime(report.planned_at - start, report.acted_at - start)
-        new_latency = self.latency.update(self.controller.delay - self.args.plan_lead)
+        new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
         if new_latency is not None:
-            self.controller.set_delay(new_latency + self.args.plan_lead)
+            self.controller.set_delay(new_latency + self.config.plan_lead)
             self.delay_updates += 1
             self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": self.controller.delay,
                                    "latency_s": new_latency})
 
     def run(self) -> None:
         """The control loop on absolute deadlines start + k Ts; a missed deadline is skipped."""
-        ts = self.args.ts
+        ts = self.config.ts
         robot = self.params.robot
         controller, link, clock = self.controller, self.link, self.clock
         start = self.start_monotonic = time.monotonic()
-        end = start + self.args.duration if self.args.duration else None
-        if self.args.progress:
+        end = start + self.config.duration if self.config.duration else None
+        if self.config.progress:
             print(json.dumps({"started_monotonic_s": start}), flush=True)
         k = 0
         previous_tick = None
@@ -222,7 +250,7 @@ class ControllerProcess:
                 self.periods += 1
                 k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
                 continue
-            stale = fb.pose is None or tick - fb.pose_received > self.args.stale_periods * ts
+            stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             result = None
             if stale:
                 self.stale_periods += 1
@@ -252,15 +280,15 @@ class ControllerProcess:
                 self.stats["pose_to_cmd"].add(sent_at - fb.pose_received)
             v, w = plan[0]
             row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
-                        "plan_moves": len(plan), "delay_used_s": controller.delay,
+                        "plan_moves": len(plan), "delay_s": controller.delay,
                         "torque_left": 0.0, "torque_right": 0.0})
             self.log.write(row)
             if k % self.telemetry_every == 0:
                 self._publish_state(row, stale, result, tick, period)
             if k % max(1, round(1 / ts)) == 0:
                 self._publish_health(tick)
-            if self.args.progress and k % max(1, round(1 / ts)) == 0:
-                print(json.dumps({"t": round(t, 2), "delay_est_s": round(controller.delay, 4)}), flush=True)
+            if self.config.progress and k % max(1, round(1 / ts)) == 0:
+                print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
             self.periods += 1
             next_k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
             self.overruns += next_k - (k + 1)  # deadlines that passed before this step was done
@@ -294,13 +322,13 @@ class ControllerProcess:
             value = st[name].percentile(q)
             return None if value is None else value * 1e6
 
-        period_jitter = [abs(p - self.args.ts) for p in st["period"].values()]
+        period_jitter = [abs(p - self.config.ts) for p in st["period"].values()]
         one_way = list(self.feedback.heartbeat_one_way)
         return {
-            "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.args.ts,
-            "start_monotonic_s": self.start_monotonic, "clock": self.args.clock,
-            "latency_estimate_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,
-            "plan_lead_s": self.args.plan_lead, "horizon": self.params.rhc.horizon,
+            "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.config.ts,
+            "start_monotonic_s": self.start_monotonic, "clock": self.config.clock,
+            "delay_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,
+            "plan_lead_s": self.config.plan_lead, "horizon": self.params.rhc.horizon,
             "latency_s_p50": st["latency"].percentile(50), "latency_s_p99": st["latency"].percentile(99),
             "latency_samples": st["latency"].count, "delay_updates": self.delay_updates,
             "periods": self.periods, "overruns": self.overruns, "stale_periods": self.stale_periods,
@@ -315,6 +343,8 @@ class ControllerProcess:
             "acted_late_us_p50": us("act_late", 50), "acted_late_us_p99": us("act_late", 99),
             "moves_retimed": self.retimed, "unmatched_reports": self.link.unmatched_reports if self.link else 0,
             "unpaired_poses": self.feedback.unpaired_poses,
+            "send_failures": self.link.send_failures if self.link else 0,
+            "firmware_rejected_reported": self.feedback.firmware_rejected,
             "solver_failures": self.controller.solver_failures,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
@@ -323,8 +353,8 @@ class ControllerProcess:
             "feedback_latency_s": st["feedback_one_way"].percentile(50),
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,
             "clock_offset_s": self.clock.offset_s, "clock_round_trip_s": self.clock.round_trip_s,
-            "delay_log": self.delay_log, "firmware_restarts_seen": self.resyncs_handled,
-            "fault_recovery": self.args.fault_recovery, "fault_clears": self.fault_clears,
+            "delay_log": self.delay_log, "firmware_plan_drops": self.resyncs_handled,
+            "fault_recovery": self.config.fault_recovery, "fault_clears": self.fault_clears,
             "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,
             "bus_reconnects": self.bus.reconnects if self.bus else 0, "telemetry_published": self.telemetry.published,
@@ -336,7 +366,7 @@ def controller_state_payload(tick, stale, overruns, period, v, w, left, right, d
     """The controller/state payload (schema rhc-hil.controller.state.v1), built off the loop."""
     payload = {"t": tick, "stale": stale, "overruns": overruns, "loop_rate_hz": 1.0 / period if period > 0 else 0.0,
                "cmd": {"v": v, "w": w}, "wheels": {"left": left, "right": right},
-               "latency": {"estimate_s": delay, "d": d, "gamma_s": gamma}}
+               "latency": {"delay_s": delay, "d": d, "gamma_s": gamma}}
     if measured is not None:
         x_ref, y_ref, theta_ref, x, y, theta, error, status, iterations, solve_time_s = measured
         payload.update({"ref": {"x": x_ref, "y": y_ref, "theta": theta_ref}, "pose": {"x": x, "y": y, "theta": theta},
@@ -345,55 +375,15 @@ def controller_state_payload(tick, stale, overruns, period, v, w, left, right, d
     return payload
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The controller's command-line options."""
-    from rhc_hil.cli import node_id, nonnegative_count, nonnegative_seconds, positive_count, positive_seconds
-
-    from .params import MODES
-
-    add_bus_arguments(parser)
-    parser.add_argument("--node", type=node_id, default=1)
-    parser.add_argument("--trajectory", default="eight")
-    parser.add_argument("--mode", choices=MODES, default="predictor")
-    parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
-    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: run until stopped)")
-    parser.add_argument("--initial-delay", type=nonnegative_seconds, default=0.0,
-                        help="latency to assume until the first measurements arrive, s")
-    parser.add_argument("--plan-lead", type=nonnegative_seconds, default=PLAN_LEAD_S,
-                        help="the plan's first move acts this long after the measured latency, s")
-    parser.add_argument("--latency-window", type=positive_count, default=20, help="samples in the median")
-    parser.add_argument("--latency-change-run", type=nonnegative_count, default=5,
-                        help="this many samples in a row past the threshold restart the window (0: off)")
-    parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
-                        help="move D when the estimate drifts by more than this, s")
-    parser.add_argument("--stale-periods", type=positive_count, default=3, help="periods without a pose before holding")
-    parser.add_argument("--clock", choices=("shared", "separate"), default="shared",
-                        help="shared: firmware on this host (vcan, fallback bus), one CLOCK_MONOTONIC; "
-                             "separate: a remote firmware, whose clock is mapped by ClockSync exchanges")
-    parser.add_argument("--fault-recovery", choices=("clear", "hold"), default="clear",
-                        help="after a watchdog FAULT: clear: send ClearErrors, then drive on (counted); "
-                             "hold: wait for someone else's ClearErrors. An ESTOP is never cleared here")
-    parser.add_argument("--heartbeat-timeout", type=positive_seconds, default=HEARTBEAT_WAIT_S)
-    parser.add_argument("--config", default=None)
-    parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
-    parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
-    add_telemetry_arguments(parser)
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the controller until --duration, SIGTERM or SIGINT."""
-    if not 0.01 <= args.ts <= 0.1 + 1e-12:
-        print("rhc-hil controller: error: --ts must be between 0.01 and 0.1 s", flush=True)
-        return 2
-    if not 0 <= args.node < 64:
-        print(f"rhc-hil controller: error: --node must be in 0..63, got {args.node}", flush=True)
-        return 2
+def main(config: ControllerConfig) -> int:
+    """Run the controller until its duration, SIGTERM or SIGINT. The command line checked
+    every value before this starts."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     # Set up first, then open the bus: frames arriving at an open socket that nobody reads
     # pile up until the kernel drops the newest, and the first poses read would be stale.
     # (The solver set-up takes 1 s here, and 20 s under emulation.)
-    proc = ControllerProcess(args)
-    bus = open_bus_or_report(args, "controller")
+    proc = ControllerProcess(config)
+    bus = open_bus_or_report(config, "controller")
     if bus is None:
         proc.telemetry.close()
         proc.log.close()
@@ -413,8 +403,8 @@ def main(args: argparse.Namespace) -> int:
         rx.join(timeout=1.0)
         proc.bus.shutdown()
         proc.log.close()
-        if args.out:
-            out = Path(args.out)
+        if config.out:
+            out = Path(config.out)
             out.mkdir(parents=True, exist_ok=True)
             (out / "controller.json").write_text(json.dumps(proc.summary(), indent=2) + "\n")
     return code

@@ -8,11 +8,9 @@ value instead of dividing by zero.
 
 from __future__ import annotations
 
-import csv
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -136,38 +134,6 @@ class SplineTrajectory(Trajectory):
         self._derivs = [(s, s.derivative(1), s.derivative(2)) for s in self._splines]
         self.start_pose = (float(x[0]), float(y[0]), 0.0)
 
-    @classmethod
-    def from_csv(cls, path: str | Path, reverse: bool = False) -> SplineTrajectory:
-        """Read `t,x,y` rows (a header line is allowed); one-line errors name the bad line."""
-        path = Path(path)
-        try:
-            handle = path.open(newline="")
-        except OSError as exc:
-            raise TrajectoryError(f"{path}: cannot read: {exc.strerror}") from None
-        rows: list[tuple[float, float, float]] = []
-        with handle:
-            for line_no, row in enumerate(csv.reader(handle), start=1):
-                if not row or all(not cell.strip() for cell in row) or row[0].lstrip().startswith("#"):
-                    continue
-                if len(row) < 3:
-                    raise TrajectoryError(f"{path}:{line_no}: expected 3 columns t,x,y, got {len(row)}")
-                try:
-                    values = tuple(float(cell) for cell in row[:3])
-                except ValueError:
-                    if not rows and line_no == 1:
-                        continue  # header line
-                    raise TrajectoryError(f"{path}:{line_no}: not a number in {','.join(row[:3])!r}") from None
-                if not all(math.isfinite(v) for v in values):
-                    raise TrajectoryError(f"{path}:{line_no}: NaN or infinite value")
-                if rows and values[0] <= rows[-1][0]:
-                    raise TrajectoryError(
-                        f"{path}:{line_no}: time {values[0]} does not increase (previous {rows[-1][0]})")
-                rows.append(values)  # type: ignore[arg-type]
-        if len(rows) < cls.MIN_POINTS:
-            raise TrajectoryError(f"{path}: needs at least {cls.MIN_POINTS} points, has {len(rows)}")
-        data = np.array(rows)
-        return cls(data[:, 0], data[:, 1], data[:, 2], reverse=reverse)
-
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         inside = (t >= self.t0) & (t <= self.t1)
         clamped = np.clip(t, self.t0, self.t1)
@@ -179,14 +145,11 @@ class SplineTrajectory(Trajectory):
         )
 
 
-def make_trajectory(spec: str, reverse: bool = False) -> Trajectory:
-    """Build a trajectory from a name (eight, circle, line) or a CSV path."""
-    if spec == "eight":
-        return FigureEight(reverse)
-    if spec == "circle":
-        return Circle(reverse)
-    if spec == "line":
-        return Line(reverse=reverse)
-    if spec.lower().endswith(".csv") or Path(spec).exists():
-        return SplineTrajectory.from_csv(spec, reverse=reverse)
-    raise TrajectoryError(f"unknown trajectory {spec!r}: use eight, circle, line or a CSV file of t,x,y")
+NAMED = {"eight": FigureEight, "circle": Circle, "line": Line}
+
+
+def named_trajectory(name: str, reverse: bool = False) -> Trajectory:
+    """One of the built-in paths: eight, circle or line."""
+    if name not in NAMED:
+        raise TrajectoryError(f"unknown trajectory {name!r}: use eight, circle, line or a CSV file of t,x,y")
+    return NAMED[name](reverse=reverse)

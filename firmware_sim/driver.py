@@ -21,7 +21,7 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
-from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, unwrap_time
+from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, unwrap_time
 
 from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 from .schedule import Move, PlanSchedule

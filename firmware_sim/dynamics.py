@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from controller.kinematics import body_speeds, integrate_unicycle, wheel_speeds
-from controller.params import Params
+from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
+from rhc_hil.controller.params import Params
 
 STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
 MAX_STEP_S = 0.01           # the longest single step: 0.6 rad at the PI loops' ~60 rad/s bandwidth
@@ -115,11 +115,6 @@ class DifferentialDrive:
         """Zero the targets and the integrators (e-stop, watchdog)."""
         self.target_left = self.target_right = 0.0
         self._integral_left = self._integral_right = 0.0
-
-    def body_from_wheels(self, left: float, right: float) -> tuple[float, float]:
-        """(v, w) of a pair of wheel speeds."""
-        return body_speeds(left, right, self.robot.track_width_m, self.robot.wheel_radius_m)
-
 
 def stop_time(params: Params, v: float, w: float, threshold: float = STOPPED_BELOW_RAD_S, dt: float = 0.002,
               drive: DriveParams | None = None) -> float:

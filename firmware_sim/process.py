@@ -10,20 +10,18 @@ ClockEcho on the next iteration.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import statistics
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
-
-from bus.connect import add_bus_arguments, open_bus_or_report, start_receiver
-from bus.protocol import STATE_CODES, Decoder, Encoder, accepted_frames, send_frame, wrapped_time
-from controller.params import load_params
-from rhc_hil.telemetry.args import add_telemetry_arguments
+from rhc_hil.bus.connect import open_bus_or_report, start_receiver
+from rhc_hil.bus.protocol import STATE_CODES, Decoder, Encoder, accepted_frames, send_frame, wrapped_time
+from rhc_hil.controller.params import load_params
 
 from .driver import Driver, DriverConfig
 from .dynamics import DifferentialDrive
@@ -34,21 +32,45 @@ from .dynamics import DifferentialDrive
 WATCHDOG_S = 0.1
 
 
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """What the firmware process is told (rhc-hil firmware's options)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    node: int = 1
+    delay: float = 0.0                    # injected transport delay to the drive, s
+    jitter: float = 0.0                   # uniform +- on it, s
+    delay_step: tuple[tuple[float, float], ...] | None = None  # (s after start, new delay)
+    rate: float = 500.0                   # internal loop, Hz
+    feedback_rate: float = 100.0          # Hz
+    watchdog: float = WATCHDOG_S
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration: float = 0.0                 # 0: run on
+    seed: int = 1
+    config: str | None = None             # TOML parameter file
+    out: str | None = None
+    zenoh_config: str | None = None
+    robot: str | None = None
+    telemetry_rate: float = 0.0
+    no_telemetry: bool = False
+
+
 class Firmware:
     """The process shell: bus, loop, feedback and summary around the Driver."""
 
-    def __init__(self, args: argparse.Namespace, bus: can.BusABC) -> None:
-        self.args = args
+    def __init__(self, config: FirmwareConfig, bus: can.BusABC) -> None:
+        self.config = config
         self.bus = bus
-        params = load_params(args.config)
+        params = load_params(config.config)
         self.t0 = time.monotonic()
-        config = DriverConfig(delay_s=args.delay, jitter_s=args.jitter, watchdog_s=args.watchdog,
-                              delay_steps=tuple(args.delay_step or ()), seed=args.seed)
-        self.driver = Driver(DifferentialDrive(params, tuple(args.start)), config, self.t0)
-        self.encoder = Encoder(args.node)
+        driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
+                              delay_steps=tuple(config.delay_step or ()), seed=config.seed)
+        self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
+        self.encoder = Encoder(config.node)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + 0.001
-        self.decoder = Decoder(args.node, accept=frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors",
+        self.decoder = Decoder(config.node, accept=frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors",
                                                             "ClockSync"}),
                                limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")})
         self.lock = threading.Lock()
@@ -59,8 +81,8 @@ class Firmware:
         self.loop_late = 0  # iterations that came more than two periods after the one before
         from rhc_hil.telemetry.publisher import Telemetry
 
-        self.telemetry = Telemetry(args.robot or f"robot{args.node}", "firmware", args.zenoh_config,
-                                   enabled=not args.no_telemetry)
+        self.telemetry = Telemetry(config.robot or f"robot{config.node}", "firmware", config.zenoh_config,
+                                   enabled=not config.no_telemetry)
 
     @property
     def drive(self) -> DifferentialDrive:
@@ -87,15 +109,15 @@ class Firmware:
     # ----- loop ---------------------------------------------------------------
     def run(self) -> None:
         """The fixed-rate loop on absolute monotonic deadlines."""
-        period = 1.0 / self.args.rate
-        feedback_every = max(1, round(self.args.rate / self.args.feedback_rate))
-        heartbeat_every = max(1, round(self.args.rate / 10))
-        telemetry_every = max(1, round(self.args.rate / (self.args.telemetry_rate or 10.0)))
+        period = 1.0 / self.config.rate
+        feedback_every = max(1, round(self.config.rate / self.config.feedback_rate))
+        heartbeat_every = max(1, round(self.config.rate / 10))
+        telemetry_every = max(1, round(self.config.rate / (self.config.telemetry_rate or 10.0)))
         driver = self.driver
         start = time.monotonic()
         last = start
         tick = 0
-        end = start + self.args.duration if self.args.duration else None
+        end = start + self.config.duration if self.config.duration else None
         while not self.stop_event.is_set():
             tick += 1
             pause = start + tick * period - time.monotonic()
@@ -166,7 +188,7 @@ class Firmware:
         driver = self.driver
         holds = sorted(driver.holds)
         return {
-            "node": self.args.node, "injected_delay_s": self.args.delay, "injected_jitter_s": self.args.jitter,
+            "node": self.config.node, "injected_delay_s": self.config.delay, "injected_jitter_s": self.config.jitter,
             "delay_changes": driver.delay_changes,
             "applied_commands": driver.applied_moves,
             "hold_delay_s_p50": statistics.median(holds) if holds else None,
@@ -177,53 +199,19 @@ class Firmware:
             "send_errors": self.send_errors,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "frames_lost": self.decoder.lost, "watchdog_events": driver.watchdog_events,
-            "watchdog_s": self.args.watchdog, "ended_at_s": time.monotonic() - self.t0,
+            "watchdog_s": self.config.watchdog, "ended_at_s": time.monotonic() - self.t0,
             "loop_gap_max_s": self.loop_gap_max_s, "loop_late": self.loop_late,
             "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
         }
 
 
-def parse_delay_step(text: str) -> tuple[float, float]:
-    """argparse type for --delay-step: 'T:D', both finite seconds >= 0."""
-    from rhc_hil.cli import nonnegative_seconds
-
-    at, sep, delay = text.partition(":")
-    if not sep:
-        raise argparse.ArgumentTypeError(f"must be T:D (seconds after start : new delay), got {text!r}")
-    return nonnegative_seconds(at), nonnegative_seconds(delay)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The firmware's command-line options."""
-    from rhc_hil.cli import node_id, nonnegative_seconds, parse_pose, positive_seconds
-
-    add_bus_arguments(parser)
-    parser.add_argument("--node", type=node_id, default=1)
-    parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
-    parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
-    parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
-                        help="from T s after start, inject D s instead (repeatable)")
-    parser.add_argument("--rate", type=positive_seconds, default=500.0, help="internal loop rate, Hz")
-    parser.add_argument("--feedback-rate", type=positive_seconds, default=100.0, help="feedback frames, Hz")
-    parser.add_argument("--watchdog", type=positive_seconds, default=WATCHDOG_S,
-                        help="how long the last move of a plan that ran out may hold before FAULT, s")
-    parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
-    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--config", default=None)
-    parser.add_argument("--out", default=None, help="folder for firmware.json")
-    add_telemetry_arguments(parser)
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the firmware until --duration, SIGTERM or SIGINT."""
-    if not 0 <= args.node < 64:
-        print(f"rhc-hil firmware: error: --node must be in 0..63, got {args.node}", flush=True)
-        return 2
-    bus = open_bus_or_report(args, "firmware")
+def main(config: FirmwareConfig) -> int:
+    """Run the firmware until its duration, SIGTERM or SIGINT. The command line checked every
+    value before this starts."""
+    bus = open_bus_or_report(config, "firmware")
     if bus is None:
         return 2
-    firmware = Firmware(args, bus)
+    firmware = Firmware(config, bus)
     rx = start_receiver(firmware.stop_event, firmware.rx_loop)
     try:
         firmware.run()
@@ -233,7 +221,7 @@ def main(args: argparse.Namespace) -> int:
         firmware.drive.stop_now()
         rx.join(timeout=1.0)
         bus.shutdown()
-        if args.out:
-            Path(args.out).mkdir(parents=True, exist_ok=True)
-            (Path(args.out) / "firmware.json").write_text(json.dumps(firmware.summary(), indent=2) + "\n")
+        if config.out:
+            Path(config.out).mkdir(parents=True, exist_ok=True)
+            (Path(config.out) / "firmware.json").write_text(json.dumps(firmware.summary(), indent=2) + "\n")
     return 0

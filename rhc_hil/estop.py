@@ -7,29 +7,25 @@ Both then watch the firmware's heartbeat and succeed only when it shows the new 
 
 from __future__ import annotations
 
-import argparse
 import random
 import sys
 import time
 
-from bus.connect import open_bus
-from bus.protocol import COUNTER_MODULO, STATE_NAMES, Decoder, Encoder, send_frame
+from rhc_hil.bus.connect import open_bus
+from rhc_hil.bus.protocol import COUNTER_MODULO, STATE_NAMES, Decoder, Encoder, send_frame
 
 REPEATS = 3  # consecutive E2E counters from a random start: one of them is always accepted
 OPERATOR_REASON = 1
 
 
-def cmd_estop(args: argparse.Namespace) -> int:
-    """Send Estop (or EstopClear), then wait for the heartbeat to confirm it."""
-    from .cli import UsageError
-
-    if not 0 <= args.node < 64:
-        raise UsageError(f"--node must be in 0..63, got {args.node}")
-    name = "EstopClear" if args.clear else "Estop"
-    signals = {} if args.clear else {"Reason": OPERATOR_REASON}
-    bus = open_bus(args.interface, args.channel)
+def estop(interface: str | None, channel: str | None, node: int, clear: bool, timeout: float) -> int:
+    """Send Estop (or with `clear` EstopClear) to `node`, then wait up to `timeout` for the
+    heartbeat to confirm it: 0 when it does, 1 (and one line) when it does not."""
+    name = "EstopClear" if clear else "Estop"
+    signals = {} if clear else {"Reason": OPERATOR_REASON}
+    bus = open_bus(interface, channel)
     try:
-        encoder = Encoder(args.node)
+        encoder = Encoder(node)
         # the firmware checks each sender's counter; a fresh tool does not know where it stands,
         # and the request is idempotent, so it goes out on REPEATS consecutive counters
         encoder.seed_counter(name, random.randrange(COUNTER_MODULO))
@@ -37,8 +33,8 @@ def cmd_estop(args: argparse.Namespace) -> int:
             if not send_frame(bus, encoder, name, 0.1, **signals):
                 print(f"rhc-hil estop: error: could not send {name} on the bus", file=sys.stderr)
                 return 1
-        decoder = Decoder(args.node, accept=frozenset({"Heartbeat"}))
-        deadline = time.monotonic() + args.timeout
+        decoder = Decoder(node, accept=frozenset({"Heartbeat"}))
+        deadline = time.monotonic() + timeout
         state = None
         while time.monotonic() < deadline:
             msg = bus.recv(timeout=0.1)
@@ -46,12 +42,12 @@ def cmd_estop(args: argparse.Namespace) -> int:
             if frame is None or frame.name != "Heartbeat":
                 continue
             state = STATE_NAMES.get(int(frame.signals["State"]), "?")
-            if (state == "ESTOP") != args.clear:
-                what = "cleared: READY, still until a controller sends a new plan" if args.clear else "ESTOP"
-                print(f"rhc-hil estop: node {args.node}: {what if state != 'RUNNING' else state}")
+            if (state == "ESTOP") != clear:
+                what = "cleared: READY, still until a controller sends a new plan" if clear else "ESTOP"
+                print(f"rhc-hil estop: node {node}: {what if state != 'RUNNING' else state}")
                 return 0
         seen = f"its state is {state}" if state else "no heartbeat was seen"
-        print(f"rhc-hil estop: error: node {args.node} did not confirm {name} within {args.timeout:g} s "
+        print(f"rhc-hil estop: error: node {node} did not confirm {name} within {timeout:g} s "
               f"({seen})", file=sys.stderr)
         return 1
     finally:

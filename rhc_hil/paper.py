@@ -16,16 +16,16 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
-from controller.error_model import split_delay
-from controller.factory import make_controller
-from controller.params import MODES, Params
-from controller.trajectory import make_trajectory
+from rhc_hil.controller.error_model import split_delay
+from rhc_hil.controller.factory import make_controller
+from rhc_hil.controller.params import MODES, Params
+from rhc_hil.controller.trajectory_file import make_trajectory
 
 from .simulate import position_errors, simulate, write_outputs
 
 PAPER_DELAY_S = 0.56
 DURATION_S = 60.0
-SETTLED_BELOW_M = 0.01  # "close to zero": the 1 cm bound of the issue
+SETTLED_BELOW_M = 0.01  # "close to zero" (Section 5.3): 1 cm
 
 
 @dataclass(frozen=True)

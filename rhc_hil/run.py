@@ -22,11 +22,11 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
-from controller.params import load_params
-from controller.trajectory import make_trajectory
+from rhc_hil.bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
+from rhc_hil.controller.params import load_params
+from rhc_hil.controller.trajectory_file import make_trajectory
 
-from .cli import UsageError, raise_interrupt
+from .argtypes import raise_interrupt
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -135,10 +135,6 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
     console = Console(stderr=True)
-    if not 0.01 <= args.ts <= 0.1 + 1e-12:
-        raise UsageError(f"--ts must be between 0.01 and 0.1 s, got {args.ts:g}")
-    if not 0 <= args.node < 64:
-        raise UsageError(f"--node must be in 0..63, got {args.node}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     load_params(args.config)  # a bad file is a one-line error here, before any process starts
@@ -305,7 +301,7 @@ def print_summary(summary: dict) -> None:
     measured = summary.get("latency_measured_s")
     table.add_row("latency measured / D used at the end",
                   f"{'n/a' if measured is None else f'{measured * 1e3:.1f}'} / "
-                  f"{summary['latency_estimate_s'] * 1e3:.1f} ms")
+                  f"{summary['delay_s'] * 1e3:.1f} ms")
     host = summary.get("host") or {}
     host_overruns = f" (sentinel {host['overruns']} of {host['periods']})" if host else ""
     table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods{host_overruns}")

@@ -16,16 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.base import TrackingController
-from controller.kinematics import integrate_unicycle, wheel_speeds
-from controller.limits import violations
-from controller.params import Params
-from firmware_sim.dynamics import DifferentialDrive
+from rhc_hil.controller.base import TrackingController
+from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
+from rhc_hil.controller.limits import violations
+from rhc_hil.controller.params import Params
+from rhc_hil.firmware_sim.dynamics import DifferentialDrive
 
 LOG_COLUMNS = ("t", "x", "y", "theta", "x_ref", "y_ref", "theta_ref", "e1", "e2", "e3", "v", "w",
                "wheel_left", "wheel_right", "torque_left", "torque_right", "qp_iterations",
                "solve_time_us", "step_time_us", "fallback")
-SETTLE_TIME_S = 10.0  # summary errors are over t >= this (the definition)
+SETTLE_TIME_S = 10.0  # summary errors are over t >= this: past the start-up transient
 DYNAMICS_DT = 1e-3    # s, integration step of the wheel-dynamics plant
 
 

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import os
 
-from controller.params import load_params
-from controller.process import PLAN_LEAD_S
-from firmware_sim.dynamics import worst_stop_time
+from rhc_hil.controller.params import load_params
+from rhc_hil.controller.process import PLAN_LEAD_S
+from rhc_hil.firmware_sim.dynamics import worst_stop_time
+
+from rhc_hil import campaign
 
 PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
@@ -33,6 +35,9 @@ CLEAN_HIL_RMS_BOUND_M = 0.005
 # (bench/results/injection.json). Inside the VM the same bound holds: its HIL runs read
 # 0.75-1.3 mm with 1-18 overruns in 140 periods, the drive following the buffered plan.
 HIL_RMS_BOUND_M = 0.02
+# Scaled for D: the predictor rolls the pose forward over D, so pose-age and loop-jitter
+# errors grow in proportion to the prediction length (rhc_hil.campaign.predictor_rms_bound_m).
+predictor_rms_bound_m = campaign.predictor_rms_bound_m
 # After a watchdog trip mid-run the robot stops, then catches up from behind the reference.
 TRIPPED_RMS_BOUND_M = 0.05
 

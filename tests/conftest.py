@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import pytest
-
-from controller.params import Params, load_params
+from rhc_hil.controller.params import Params, load_params
 
 
 @pytest.fixture(scope="session")

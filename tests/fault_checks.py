@@ -12,8 +12,8 @@ import math
 from pathlib import Path
 
 import can
+from rhc_hil.bus.protocol import database
 
-from bus.protocol import database
 from tests.bounds import PARAMS, watchdog_bound_s
 
 LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC

@@ -6,7 +6,7 @@ import subprocess
 import sys
 import time
 
-from bus.connect import free_port, start_fallback_server
+from rhc_hil.bus.connect import free_port, start_fallback_server
 
 
 def _run(*argv: str) -> subprocess.CompletedProcess:
@@ -42,8 +42,7 @@ def test_controller_without_firmware_reports_no_heartbeat():
 
 def test_the_reconnecting_bus_is_a_python_can_bus_with_notifier_and_filters():
     import can
-
-    from bus.connect import ReconnectingBus
+    from rhc_hil.bus.connect import ReconnectingBus
 
     port = free_port()
     server = start_fallback_server(port)

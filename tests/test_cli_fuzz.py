@@ -12,8 +12,8 @@ import tomllib
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from rhc_hil.controller.params import DEFAULTS_FILE, ConfigError, load_params
 
-from controller.params import DEFAULTS_FILE, ConfigError, load_params
 from rhc_hil.cli import build_parser, main
 
 BAD_TEXT = ["nan", "inf", "-inf", "-1", "-0.5", "abc", "", "1e999", "0x10", "9" * 40, "64", "70000", "1:2",

@@ -4,10 +4,9 @@ delay, the watchdog on a plan that ran out, and the e-stop latch. No bus, no pro
 from __future__ import annotations
 
 import pytest
-
-from bus.protocol import wrapped_time
-from firmware_sim.driver import BOOT_TIME_S, Driver, DriverConfig
-from firmware_sim.dynamics import DifferentialDrive
+from rhc_hil.bus.protocol import wrapped_time
+from rhc_hil.firmware_sim.driver import BOOT_TIME_S, Driver, DriverConfig
+from rhc_hil.firmware_sim.dynamics import DifferentialDrive
 
 T0 = 100.0      # the firmware's start on its monotonic clock
 TICK = 0.002    # the firmware's 500 Hz loop

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import pytest
-
-from controller.params import load_params
-from firmware_sim.dynamics import MAX_CATCH_UP_S, MAX_STEP_S, STOPPED_BELOW_RAD_S, DifferentialDrive, worst_stop_time
+from rhc_hil.controller.params import load_params
+from rhc_hil.firmware_sim.dynamics import (
+    MAX_CATCH_UP_S,
+    MAX_STEP_S,
+    STOPPED_BELOW_RAD_S,
+    DifferentialDrive,
+    worst_stop_time,
+)
 
 PARAMS = load_params()
 

@@ -6,9 +6,9 @@ import itertools
 
 import numpy as np
 import pytest
+from rhc_hil.controller.error_model import continuous_model, discretise, split_delay, tracking_error, wrap_angle
 from scipy.integrate import solve_ivp
 
-from controller.error_model import continuous_model, discretise, split_delay, tracking_error, wrap_angle
 from tests.bounds import MATCH_TOL
 
 # The closed form that the RHC calls (controller.rhc uses discretise for both of its models)

@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 import pytest
+from rhc_hil.bus.connect import free_port, start_fallback_server
+from rhc_hil.bus.protocol import database
 
-from bus.connect import free_port, start_fallback_server
-from bus.protocol import database
 from tests.bounds import HIL_RMS_BOUND_M, TRIPPED_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
 from tests.hil_helpers import rhc_hil
@@ -168,7 +168,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
     rig = Rig(tmp_path)
     rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"))
     fw2, ctl = rig.report("fw2", "firmware"), rig.report("ctl1", "controller")
-    assert ctl["firmware_restarts_seen"] >= 1
+    assert ctl["firmware_plan_drops"] >= 1
     assert fw2["applied_commands"] > 50  # it drives on the running controller's commands
     # the restarted firmware's counters begin again: at most two frames per message are
     # rejected before RESYNC_RUN in-order frames resynchronise

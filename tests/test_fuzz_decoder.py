@@ -15,8 +15,7 @@ import can
 from e2e.p01 import e2e_p01_check
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from bus.protocol import COUNTER_MODULO, Decoder, Encoder, database
+from rhc_hil.bus.protocol import COUNTER_MODULO, Decoder, Encoder, database
 
 NODE = 1
 EXAMPLES = 500

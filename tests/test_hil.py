@@ -9,10 +9,10 @@ import sys
 import time
 
 import pytest
+from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
+from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
-from bus.connect import free_port, open_bus, start_fallback_server
-from bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
-from firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S, plan_buffer_s, watchdog_bound_s
 from tests.hil_helpers import processes_mentioning, rhc_hil
 
@@ -29,7 +29,7 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert abs(summary["latency_measured_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
-    assert summary["latency_estimate_s"] == pytest.approx(summary["latency_measured_s"] + summary["plan_lead_s"],
+    assert summary["delay_s"] == pytest.approx(summary["latency_measured_s"] + summary["plan_lead_s"],
                                                           abs=0.0051)  # D moves past a 5 ms drift
     assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
     assert summary["watchdog_trips"] == 0
@@ -123,8 +123,7 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
 
 def test_record_bus_writes_a_candump_log_that_cantools_decodes(tmp_path):
     import can
-
-    from bus.protocol import database
+    from rhc_hil.bus.protocol import database
 
     port = free_port()
     server = start_fallback_server(port)

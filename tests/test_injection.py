@@ -11,7 +11,9 @@ import csv
 
 import pytest
 
-from bench.injection import ESTIMATE_TOLERANCE_S, predictor_rms_bound_m, run_case, run_step
+from rhc_hil.campaign import run_case, run_step
+from tests.bounds import LATENCY_TOL_S as ESTIMATE_TOLERANCE_S
+from tests.bounds import predictor_rms_bound_m
 
 pytestmark = pytest.mark.slow
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import random
 from collections import deque
 
-from bus.protocol import signed_wrapped
-from controller.latency import robust_latency
+from rhc_hil.bus.protocol import signed_wrapped
+from rhc_hil.controller.latency import robust_latency
 
 WINDOW, THRESHOLD, RUN = 20, 0.005, 5  # the controller's defaults
 

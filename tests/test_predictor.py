@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from controller.kinematics import integrate_unicycle
-from controller.predictor import CommandHistory
+from rhc_hil.controller.kinematics import integrate_unicycle
+from rhc_hil.controller.predictor import CommandHistory
 
 DELAY = 0.3
 

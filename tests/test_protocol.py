@@ -6,8 +6,7 @@ import can
 import pytest
 from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check
-
-from bus.protocol import (
+from rhc_hil.bus.protocol import (
     COUNTER_MODULO,
     TIME_WRAP_S,
     Decoder,

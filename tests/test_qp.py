@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rhc_hil.controller.error_model import discretise, transition
+from rhc_hil.controller.rhc import RecedingHorizonController
+from rhc_hil.controller.trajectory_file import make_trajectory
 from scipy.optimize import minimize
 
-from controller.error_model import discretise, transition
-from controller.rhc import RecedingHorizonController
-from controller.trajectory import make_trajectory
 from tests.bounds import AGREE_TOL
 
 

@@ -9,10 +9,10 @@ import sys
 import time
 
 import pytest
+from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
+from rhc_hil.bus.protocol import STATE_NAMES, Decoder
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
-from bus.connect import free_port, open_bus, start_fallback_server
-from bus.protocol import STATE_NAMES, Decoder
-from firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import rhc_hil
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 from jsonschema import Draft202012Validator
+from rhc_hil.bus.connect import free_port, start_fallback_server
 
-from bus.connect import free_port, start_fallback_server
 from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
 from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LOST_WITHIN_S, RATE_TOL
 from tests.hil_helpers import rhc_hil
@@ -52,18 +52,18 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
     ctrl = [s for s in by_key["rhc/robot1/controller/state"] if not s["payload"]["stale"]]
     for sample in ctrl:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.controller.state.v1"
+        assert p["schema"] == "rhc-hil.controller.state.v2"
         assert all(isinstance(p["pose"][k], float) for k in ("x", "y", "theta"))
         assert all(isinstance(p["ref"][k], float) for k in ("x", "y", "theta"))
         assert len(p["error"]) == 3 and all(isinstance(e, float) for e in p["error"])
         assert isinstance(p["cmd"]["v"], float) and isinstance(p["wheels"]["left"], float)
         assert isinstance(p["qp"]["status"], str) and isinstance(p["qp"]["iterations"], int)
-        assert isinstance(p["latency"]["estimate_s"], float) and isinstance(p["latency"]["d"], int)
+        assert isinstance(p["latency"]["delay_s"], float) and isinstance(p["latency"]["d"], int)
         assert isinstance(p["overruns"], int)
     fw = by_key["rhc/robot1/firmware/state"]
     for sample in fw:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.firmware.state.v1" and isinstance(p["state"], str)
+        assert p["schema"] == "rhc-hil.firmware.state.v2" and isinstance(p["state"], str)
         assert isinstance(p["torques"]["left"], float) and isinstance(p["faults"], int)
     for samples in (ctrl, fw):
         assert abs(_rate(samples) - NOMINAL_RATE_HZ) <= RATE_TOL * NOMINAL_RATE_HZ

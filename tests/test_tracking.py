@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from rhc_hil.controller.factory import make_controller
+from rhc_hil.controller.params import MODES
+from rhc_hil.controller.trajectory_file import make_trajectory
 
-from controller.factory import make_controller
-from controller.params import MODES
-from controller.trajectory import make_trajectory
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 from tests.bounds import CIRCLE_BOUND_M, CIRCLE_SETTLE_S, RMS_BOUND_EIGHT_M
 

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
-from controller.trajectory import Circle, FigureEight, Line, SplineTrajectory, TrajectoryError, make_trajectory
+from rhc_hil.controller.trajectory import Circle, FigureEight, Line, TrajectoryError
+from rhc_hil.controller.trajectory_file import make_trajectory, read_spline
 
 
 def test_figure_eight_matches_section_5():
@@ -36,7 +36,7 @@ def test_csv_spline_follows_points_and_holds_heading_when_stopped(tmp_path):
     t = np.linspace(0, 10, 51)
     path = tmp_path / "path.csv"
     path.write_text("t,x,y\n" + "".join(f"{a},{0.1 * a},{0.05 * a}\n" for a in t))
-    traj = SplineTrajectory.from_csv(path)
+    traj = read_spline(path)
     inside = traj.sample(np.array([2.0, 5.0]))
     assert inside.x == pytest.approx([0.2, 0.5], abs=1e-6)
     assert inside.theta == pytest.approx(np.arctan2(0.05, 0.1), abs=1e-6)

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import can
 import pytest
+from rhc_hil.bus.connect import vcan_exists
+from rhc_hil.bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 
-from bus.connect import vcan_exists
-from bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 from tests.bounds import EMULATED, HIL_RMS_BOUND_M, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION
 from tests.fault_checks import assert_nothing_unsafe
 
@@ -75,7 +75,7 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
 
 def _report(name: str, summary: dict) -> None:
     """Keep the measured figures: appended to $RHC_VM_OUT/vcan-report.json inside the VM."""
-    keys = ("rms_position_error_last10s_m", "latency_estimate_s", "firmware_hold_delay_s_p50",
+    keys = ("rms_position_error_last10s_m", "delay_s", "firmware_hold_delay_s_p50",
             "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "report_delay_us_p50",
             "latency_measured_s", "host",
             "gateway_lateness_us_p50", "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected",

@@ -8,7 +8,6 @@ machine-readable summary instead of the dashboard.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import threading
@@ -101,7 +100,7 @@ def _row(robot: str, processes: dict) -> list[str]:
     cstate, fstate = ctrl.get("last_state", {}), fw.get("last_state", {})
     error = cstate.get("error")
     err_mm = f"{math.hypot(error[0], error[1]) * 1e3:.1f}" if error else "-"
-    latency = cstate.get("latency", {}).get("estimate_s")
+    latency = cstate.get("latency", {}).get("delay_s")
 
     def status(entry):
         if not entry:
@@ -126,17 +125,18 @@ def render(snapshot: dict):
     return table
 
 
-def cmd_monitor(args: argparse.Namespace) -> int:
-    """Run the monitor until --duration or Ctrl-C."""
+def run_monitor(zenoh_config: str | None, duration: float, as_json: bool) -> int:
+    """Run the monitor until `duration` (0: on) or Ctrl-C: a live table, or with `as_json` a
+    machine-readable snapshot at the end."""
     from .session import open_session
 
     monitor = Monitor()
-    session = open_session(args.zenoh_config)
+    session = open_session(zenoh_config)
     sub = session.declare_subscriber("rhc/**", monitor.on_sample)
     live = session.liveliness().declare_subscriber("rhc/**", handler=monitor.on_liveliness, history=True)
-    end = time.monotonic() + args.duration if args.duration else None
+    end = time.monotonic() + duration if duration else None
     try:
-        if args.json:
+        if as_json:
             while end is None or time.monotonic() < end:
                 time.sleep(0.1)
             print(json.dumps(monitor.snapshot(), indent=2))
@@ -148,7 +148,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                     time.sleep(0.25)
                     screen.update(render(monitor.snapshot()))
     except KeyboardInterrupt:
-        if args.json:
+        if as_json:
             print(json.dumps(monitor.snapshot(), indent=2))
     finally:
         sub.undeclare()

@@ -6,14 +6,11 @@ from such a recording.
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
 import threading
 import time
 from pathlib import Path
-
-from rhc_hil.cli import UsageError
 
 from .schemas import SCHEMAS
 
@@ -66,20 +63,18 @@ class McapRecorder:
             self._handle.close()
 
 
-def cmd_record(args: argparse.Namespace) -> int:
-    """Record rhc/** until --duration, Ctrl-C or SIGTERM."""
+def record_telemetry(out: Path, duration: float, zenoh_config: str | None) -> dict:
+    """Record rhc/** into the MCAP file `out` until `duration` (0: on), Ctrl-C or SIGTERM;
+    the count of messages by key."""
     from .session import open_session
 
-    out = Path(args.out)
-    if out.suffix != ".mcap":
-        raise UsageError(f"--out must end in .mcap, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     recorder = McapRecorder(out)
-    session = open_session(args.zenoh_config)
+    session = open_session(zenoh_config)
     sub = session.declare_subscriber("rhc/**", recorder.on_sample)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    end = time.monotonic() + args.duration if args.duration else None
+    end = time.monotonic() + duration if duration else None
     try:
         while not stop.is_set() and (end is None or time.monotonic() < end):
             time.sleep(0.1)
@@ -89,8 +84,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         sub.undeclare()
         session.close()
         recorder.close()
-    print(json.dumps({"file": str(out), "messages": recorder.counts}))
-    return 0
+    return recorder.counts
 
 
 def rows_from_mcap(path: Path) -> list[dict]:
@@ -121,20 +115,3 @@ def rows_from_mcap(path: Path) -> list[dict]:
         row["torque_left"], row["torque_right"] = (torques[index][1:] if torques else (0.0, 0.0))
         row["t"] = (row.pop("log_time") - start) * 1e-9
     return rows
-
-
-def cmd_plot(args: argparse.Namespace) -> int:
-    """Draw the run figures from a recording."""
-    from rhc_hil.figures import plot_run
-
-    path = Path(args.file)
-    if not path.exists():
-        raise UsageError(f"{path} does not exist")
-    rows = rows_from_mcap(path)
-    if not rows:
-        raise UsageError(f"{path} holds no controller state messages")
-    out = Path(args.out or path.with_suffix(""))
-    out.mkdir(parents=True, exist_ok=True)
-    for figure in plot_run(rows, out, f"recording {path.name}"):
-        print(figure)
-    return 0

@@ -6,7 +6,7 @@ application/json encoding and a "schema" field naming the schema and its version
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def key(robot: str, process: str, topic: str) -> str:
@@ -50,7 +50,7 @@ SCHEMAS = {
         "wheels": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
         "qp": {"type": "object", "properties": {"status": {"type": "string"}, "iterations": {"type": "integer"},
                                                 "solve_time_us": _NUMBER}},
-        "latency": {"type": "object", "properties": {"estimate_s": _NUMBER, "d": {"type": "integer"},
+        "latency": {"type": "object", "properties": {"delay_s": _NUMBER, "d": {"type": "integer"},
                                                      "gamma_s": _NUMBER}},
         "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER},
         measured=("ref", "pose", "error", "qp")),

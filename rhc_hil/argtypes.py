@@ -1,0 +1,144 @@
+"""Command-line values and the option groups several subcommands share. Every parser here
+turns a bad value into one line (argparse.ArgumentTypeError), never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+class UsageError(ValueError):
+    """A bad command-line value; the message is one line."""
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """argparse, with a bad value reported in one line (exit 2) instead of usage + error.
+    Subcommand parsers inherit it."""
+
+    def error(self, message: str):
+        """Print `prog: error: message` alone and exit 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def raise_interrupt(*_) -> None:
+    """A signal handler that stops as Ctrl-C does (for SIGTERM: the finally blocks run)."""
+    raise KeyboardInterrupt
+
+
+def parse_pose(text: str) -> tuple[float, float, float]:
+    """Parse 'X,Y,THETA' into three finite floats."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--start must be X,Y,THETA numbers, got {text!r}") from None
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--start must be three finite numbers X,Y,THETA, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def nonnegative_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds > 0."""
+    value = nonnegative_seconds(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def _whole(text: str, low: int, high: int | None, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < low or (high is not None and value > high):
+        raise argparse.ArgumentTypeError(f"{what} must be in {low}..{'' if high is None else high}, got {value}")
+    return value
+
+
+def node_id(text: str) -> int:
+    """argparse type: a CAN node id, 0..63 (id = node << 5 | cmd)."""
+    return _whole(text, 0, 63, "a node id")
+
+
+def port_number(text: str) -> int:
+    """argparse type: a TCP port, 0 (pick a free one) .. 65535."""
+    return _whole(text, 0, 65535, "a port")
+
+
+def positive_count(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    return _whole(text, 1, None, "a count")
+
+
+def nonnegative_count(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    return _whole(text, 0, None, "a count")
+
+
+def parse_delay_step(text: str) -> tuple[float, float]:
+    """argparse type for --delay-step: 'T:D', both finite seconds >= 0."""
+    at, sep, delay = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"must be T:D (seconds after start : new delay), got {text!r}")
+    return nonnegative_seconds(at), nonnegative_seconds(delay)
+
+
+STALL_TARGETS = ("controller", "firmware")
+
+
+def parse_stall(text: str) -> tuple[str, float, float]:
+    """argparse type for --stall: 'PROCESS:T:S', PROCESS controller or firmware, T >= 0, S > 0."""
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in STALL_TARGETS:
+        raise argparse.ArgumentTypeError(f"must be PROCESS:T:S with PROCESS one of {', '.join(STALL_TARGETS)}, "
+                                         f"got {text!r}")
+    return parts[0], nonnegative_seconds(parts[1]), positive_seconds(parts[2])
+
+
+
+
+def positive_hz(text: str) -> float:
+    """argparse type: a finite rate > 0, in Hz."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite rate > 0 Hz, got {text!r}")
+    return value
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """--interface and --channel, the python-can way."""
+    parser.add_argument("--interface", default=None,
+                        help="python-can interface (socketcan, remote, virtual, ...); default: python-can config")
+    parser.add_argument("--channel", default=None, help="channel, e.g. vcan0 or 127.0.0.1:54701 for remote")
+
+
+def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = True) -> None:
+    """--zenoh-config (all); --robot, --telemetry-rate, --no-telemetry (publishing processes)."""
+    parser.add_argument("--zenoh-config", default=None,
+                        help="Zenoh json5 config (router, TLS, access control); default: peer on 127.0.0.1")
+    if publisher:
+        parser.add_argument("--robot", default=None, help="robot name in the key expressions (default robotN)")
+        parser.add_argument("--telemetry-rate", type=nonnegative_seconds, default=0.0,
+                            help="state messages per second (default: the control rate; firmware 10 Hz)")
+        parser.add_argument("--no-telemetry", action="store_true", help="publish nothing on Zenoh")
+
+
+def config_from(args: argparse.Namespace, config_type):
+    """A process's typed config dataclass from the parsed options of the same names."""
+    from dataclasses import fields
+
+    return config_type(**{f.name: getattr(args, f.name) for f in fields(config_type) if hasattr(args, f.name)})

@@ -1,0 +1,32 @@
+"""The subcommands of `rhc-hil`, one module each. Each module's `register(sub)` adds its
+parser; its `main(args)` turns the parsed options into the typed values the layer below
+takes. argparse lives only here, in rhc_hil.argtypes and in rhc_hil.cli."""
+
+from __future__ import annotations
+
+import argparse
+
+from . import (
+    bench,
+    bus_server,
+    controller,
+    estop,
+    firmware,
+    inject,
+    monitor,
+    paper,
+    plot,
+    record,
+    record_bus,
+    run,
+    simulate,
+)
+
+SUBCOMMANDS = (simulate, paper, run, estop, inject, monitor, record, plot, firmware, controller, bus_server,
+               record_bus, bench)
+
+
+def register_all(sub: argparse._SubParsersAction) -> None:
+    """Add every subcommand's parser."""
+    for module in SUBCOMMANDS:
+        module.register(sub)

@@ -1,0 +1,71 @@
+"""`rhc-hil controller`: the RHC controller process."""
+
+from __future__ import annotations
+
+import argparse
+
+from rhc_hil.argtypes import (
+    UsageError,
+    add_bus_arguments,
+    add_telemetry_arguments,
+    config_from,
+    node_id,
+    nonnegative_count,
+    nonnegative_seconds,
+    positive_count,
+    positive_seconds,
+)
+from rhc_hil.controller.params import MODES
+
+TS_RANGE_S = (0.01, 0.1)
+
+
+def check_ts(ts: float) -> None:
+    """The control periods the controller supports."""
+    low, high = TS_RANGE_S
+    if not low <= ts <= high + 1e-12:
+        raise UsageError(f"--ts must be between {low} and {high} s, got {ts:g}")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """The controller's options."""
+    from rhc_hil.controller.process import HEARTBEAT_WAIT_S, PLAN_LEAD_S
+
+    parser = sub.add_parser("controller", help="the RHC controller process")
+    add_bus_arguments(parser)
+    parser.add_argument("--node", type=node_id, default=1)
+    parser.add_argument("--trajectory", default="eight")
+    parser.add_argument("--mode", choices=MODES, default="predictor")
+    parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
+    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: run until stopped)")
+    parser.add_argument("--initial-delay", type=nonnegative_seconds, default=0.0,
+                        help="latency to assume until the first measurements arrive, s")
+    parser.add_argument("--plan-lead", type=nonnegative_seconds, default=PLAN_LEAD_S,
+                        help="the plan's first move acts this long after the measured latency, s")
+    parser.add_argument("--latency-window", type=positive_count, default=20, help="samples in the median")
+    parser.add_argument("--latency-change-run", type=nonnegative_count, default=5,
+                        help="this many samples in a row past the threshold restart the window (0: off)")
+    parser.add_argument("--latency-threshold", type=positive_seconds, default=0.005,
+                        help="move D when the estimate drifts by more than this, s")
+    parser.add_argument("--stale-periods", type=positive_count, default=3, help="periods without a pose before holding")
+    parser.add_argument("--clock", choices=("shared", "separate"), default="shared",
+                        help="shared: firmware on this host (vcan, fallback bus), one CLOCK_MONOTONIC; "
+                             "separate: a remote firmware, whose clock is mapped by ClockSync exchanges")
+    parser.add_argument("--fault-recovery", choices=("clear", "hold"), default="clear",
+                        help="after a watchdog FAULT: clear: send ClearErrors, then drive on (counted); "
+                             "hold: wait for someone else's ClearErrors. An ESTOP is never cleared here")
+    parser.add_argument("--heartbeat-timeout", type=positive_seconds, default=HEARTBEAT_WAIT_S)
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
+    parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+    add_telemetry_arguments(parser)
+    parser.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Check the values, then run the process."""
+    from rhc_hil.controller.process import ControllerConfig
+    from rhc_hil.controller.process import main as run_controller
+
+    check_ts(args.ts)
+    return run_controller(config_from(args, ControllerConfig))

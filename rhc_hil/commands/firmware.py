@@ -1,0 +1,49 @@
+"""`rhc-hil firmware`: the simulated motor driver / robot process."""
+
+from __future__ import annotations
+
+import argparse
+
+from rhc_hil.argtypes import (
+    add_bus_arguments,
+    add_telemetry_arguments,
+    config_from,
+    node_id,
+    nonnegative_seconds,
+    parse_delay_step,
+    parse_pose,
+    positive_hz,
+    positive_seconds,
+)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """The firmware's options."""
+    from rhc_hil.firmware_sim.process import WATCHDOG_S
+
+    parser = sub.add_parser("firmware", help="the simulated motor driver / robot process")
+    add_bus_arguments(parser)
+    parser.add_argument("--node", type=node_id, default=1)
+    parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
+    parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
+    parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
+                        help="from T s after start, inject D s instead (repeatable)")
+    parser.add_argument("--rate", type=positive_hz, default=500.0, help="internal loop rate, Hz")
+    parser.add_argument("--feedback-rate", type=positive_hz, default=100.0, help="feedback frames, Hz")
+    parser.add_argument("--watchdog", type=positive_seconds, default=WATCHDOG_S,
+                        help="how long the last move of a plan that ran out may hold before FAULT, s")
+    parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
+    parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--out", default=None, help="folder for firmware.json")
+    add_telemetry_arguments(parser)
+    parser.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the process."""
+    from rhc_hil.firmware_sim.process import FirmwareConfig
+    from rhc_hil.firmware_sim.process import main as run_firmware
+
+    return run_firmware(config_from(args, FirmwareConfig))

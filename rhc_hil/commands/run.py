@@ -1,0 +1,60 @@
+"""`rhc-hil run`: the main job, firmware and controller over CAN."""
+
+from __future__ import annotations
+
+import argparse
+
+from rhc_hil.argtypes import (
+    add_bus_arguments,
+    add_telemetry_arguments,
+    node_id,
+    nonnegative_seconds,
+    parse_delay_step,
+    parse_stall,
+    port_number,
+    positive_hz,
+    positive_seconds,
+)
+from rhc_hil.controller.params import MODES
+
+from .controller import check_ts
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """The main job's options."""
+    run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
+    add_bus_arguments(run)
+    run.add_argument("--trajectory", default="eight")
+    run.add_argument("--mode", choices=MODES, default="predictor")
+    run.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="injected actuation delay, s")
+    run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
+    run.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
+                     help="the firmware injects D s from T s after its start (repeatable)")
+    run.add_argument("--duration", type=nonnegative_seconds, default=40.0, help="s (0: until Ctrl-C or SIGTERM)")
+    run.add_argument("--ts", type=positive_seconds, default=0.1)
+    run.add_argument("--firmware-rate", type=positive_hz, default=500.0,
+                     help="the firmware's internal loop, Hz (lower it on a slow or emulated host)")
+    run.add_argument("--feedback-rate", type=positive_hz, default=100.0,
+                     help="the firmware's wheel-state/pose/encoder/torque frames, Hz")
+    run.add_argument("--node", type=node_id, default=1)
+    run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
+    run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
+    run.add_argument("--config", default=None)
+    run.add_argument("--out", default="out/run")
+    run.add_argument("--record-bus", default=None, metavar="FILE",
+                     help="record the controller's side of the bus (.log candump, .asc, .blf)")
+    run.add_argument("--gateway", default=None, metavar="INJECT_OPTIONS",
+                     help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
+    run.add_argument("--stall", type=parse_stall, action="append", metavar="PROCESS:T:S",
+                     help="freeze PROCESS (controller or firmware) for S s from T s after it started, "
+                          "with SIGSTOP/SIGCONT (repeatable)")
+    add_telemetry_arguments(run)
+    run.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Check the values that argparse cannot, then run."""
+    from rhc_hil.run import cmd_run
+
+    check_ts(args.ts)
+    return cmd_run(args)

@@ -1,0 +1,45 @@
+"""`rhc-hil simulate`: the offline closed loop with an exact input delay."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from rhc_hil.argtypes import nonnegative_seconds, parse_pose, positive_seconds
+from rhc_hil.controller.params import MODES
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """The simulation's options."""
+    sim = sub.add_parser("simulate", help="offline closed loop with an exact input delay")
+    sim.add_argument("--trajectory", default="eight", help="eight, circle, line or a CSV of t,x,y")
+    sim.add_argument("--reverse", action="store_true", help="drive the trajectory backwards (Eq. 19 sign)")
+    sim.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="input delay D, seconds")
+    sim.add_argument("--plant-delay", type=nonnegative_seconds, default=None,
+                     help="delay of the simulated plant if not D (e.g. gamma, for the paper's figures)")
+    sim.add_argument("--mode", choices=MODES, default="predictor")
+    sim.add_argument("--duration", type=positive_seconds, default=60.0)
+    sim.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
+    sim.add_argument("--wheel-dynamics", action="store_true", help="plant with Eq. 10 dynamics and PI wheel loops")
+    sim.add_argument("--config", default=None, help="TOML parameter file")
+    sim.add_argument("--out", default="out/simulate")
+    sim.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Offline closed loop: log.csv, summary.json and figures in --out."""
+    from rhc_hil.controller.factory import make_controller
+    from rhc_hil.controller.params import load_params
+    from rhc_hil.controller.trajectory_file import make_trajectory
+    from rhc_hil.simulate import simulate, write_outputs
+
+    params = load_params(args.config).replace("rhc", delay_s=args.delay, mode=args.mode)
+    trajectory = make_trajectory(args.trajectory, reverse=args.reverse)
+    start = parse_pose(args.start) if args.start else trajectory.start_pose
+    plant_delay = args.delay if args.plant_delay is None else args.plant_delay
+    controller = make_controller(params, trajectory, args.mode)
+    result = simulate(controller, start, args.duration, plant_delay, wheel_dynamics=args.wheel_dynamics)
+    write_outputs(result, Path(args.out))
+    print(json.dumps(result.summary, indent=2))
+    return 0
