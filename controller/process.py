@@ -19,56 +19,25 @@ import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, start_receiver
 from rhc_hil.bus.protocol import Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
 
 from .clock import ClockOffset
+from .config import ControllerConfig
 from .feedback import FeedbackListener
+from .firmware_policy import FirmwarePolicy
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
 from .link import CommandLink
 from .params import load_params
+from .report import controller_state_payload
 from .runlog import LogWriter, Window
 from .trajectory_file import make_trajectory
 
-HEARTBEAT_WAIT_S = 10.0
 CLOCK_SYNC_EVERY_S = 1.0
-# The plan's first move acts this long after the measured latency: room for the step's own
-# computation and the drive's loop tick, so that each move acts at the instant planned.
-PLAN_LEAD_S = 0.005
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """What the controller process is told (rhc-hil controller's options)."""
-
-    interface: str | None = None
-    channel: str | None = None
-    node: int = 1
-    trajectory: str = "eight"
-    mode: str = "predictor"
-    ts: float = 0.1
-    duration: float = 0.0                 # 0: run until stopped
-    initial_delay: float = 0.0            # latency assumed until it is measured
-    plan_lead: float = PLAN_LEAD_S
-    latency_window: int = 20
-    latency_change_run: int = 5
-    latency_threshold: float = 0.005
-    stale_periods: int = 3
-    clock: str = "shared"                 # shared | separate
-    fault_recovery: str = "clear"         # clear | hold
-    heartbeat_timeout: float = HEARTBEAT_WAIT_S
-    config: str | None = None             # TOML parameter file
-    out: str | None = None
-    progress: bool = False
-    zenoh_config: str | None = None
-    robot: str | None = None
-    telemetry_rate: float = 0.0
-    no_telemetry: bool = False
 
 
 class ControllerProcess:
@@ -110,10 +79,8 @@ class ControllerProcess:
                                    enabled=not config.no_telemetry, queryables={"config": self.active_config})
         self.telemetry_every = max(1, round(1.0 / (config.ts * config.telemetry_rate))) if config.telemetry_rate else 1
         self._clock_sync_due = 0.0
-        self.fault_clears = 0       # watchdog FAULTs this controller cleared (--fault-recovery clear)
+        self.policy = FirmwarePolicy(config.node, config.fault_recovery)
         self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
-        self._said: str | None = None  # the firmware state last explained on stdout
-        self._clear_due = 0.0
 
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
@@ -141,41 +108,19 @@ class ControllerProcess:
             self._clock_sync_due = now + (CLOCK_SYNC_EVERY_S if self.clock.known else 0.2)
 
     def _hold_for(self, state: str | None, now: float) -> bool:
-        """Whether the firmware's state holds this controller back (no plan is sent), and the
-        recovery policy: an ESTOP is the operator's to clear, never ours; a watchdog FAULT is
-        cleared by us (--fault-recovery clear, counted) or held like an ESTOP (hold)."""
-        node = self.config.node
-        if state == "ESTOP":
-            self._say("ESTOP", f"firmware node {node} is in ESTOP: waiting for the operator's "
-                               f"`rhc-hil estop --clear --node {node}`")
-            return True
-        if state == "FAULT":
-            if self.config.fault_recovery == "hold":
-                self._say("FAULT", f"firmware node {node} is in FAULT (watchdog) and --fault-recovery is hold: "
-                                   "waiting for a ClearErrors")
-                return True
-            if now >= self._clear_due:  # once per episode, and again each second if it was lost
-                self.fault_clears += self._said != "FAULT"
-                self._said = "FAULT"
-                self.link.send("ClearErrors")
-                self._clear_due = now + 1.0
-            return True
-        if self._said is not None and state in ("READY", "RUNNING"):
-            if self._said == "ESTOP":
-                print(f"rhc-hil controller: firmware node {node} is {state} again: driving", flush=True)
-            self._said = None
-        return False
-
-    def _say(self, state: str, line: str) -> None:
-        if self._said != state:
-            print(f"rhc-hil controller: {line}", flush=True)
-            self._said = state
+        """Carry out the safety policy for the firmware's state; whether to hold this period."""
+        action = self.policy.decide(state, now)
+        if action.say:
+            print(f"rhc-hil controller: {action.say}", flush=True)
+        if action.clear_errors:
+            self.link.send("ClearErrors")
+        return action.hold
 
     def wait_for_firmware(self) -> None:
         """Block until a heartbeat shows the firmware ready (and the clock offset is known).
         While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
         deadline = time.monotonic() + self.config.heartbeat_timeout
-        while (time.monotonic() < deadline or self._said is not None) and not self.stop_event.is_set():
+        while (time.monotonic() < deadline or self.policy.holding) and not self.stop_event.is_set():
             now = time.monotonic()
             self._sync_clock(now)
             self._fold_reports()
@@ -354,25 +299,12 @@ class ControllerProcess:
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,
             "clock_offset_s": self.clock.offset_s, "clock_round_trip_s": self.clock.round_trip_s,
             "delay_log": self.delay_log, "firmware_plan_drops": self.resyncs_handled,
-            "fault_recovery": self.config.fault_recovery, "fault_clears": self.fault_clears,
+            "fault_recovery": self.config.fault_recovery, "fault_clears": self.policy.fault_clears,
             "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,
             "bus_reconnects": self.bus.reconnects if self.bus else 0, "telemetry_published": self.telemetry.published,
             "telemetry_dropped": self.telemetry.dropped,
         }
-
-
-def controller_state_payload(tick, stale, overruns, period, v, w, left, right, delay, d, gamma, measured) -> dict:
-    """The controller/state payload (schema rhc-hil.controller.state.v1), built off the loop."""
-    payload = {"t": tick, "stale": stale, "overruns": overruns, "loop_rate_hz": 1.0 / period if period > 0 else 0.0,
-               "cmd": {"v": v, "w": w}, "wheels": {"left": left, "right": right},
-               "latency": {"delay_s": delay, "d": d, "gamma_s": gamma}}
-    if measured is not None:
-        x_ref, y_ref, theta_ref, x, y, theta, error, status, iterations, solve_time_s = measured
-        payload.update({"ref": {"x": x_ref, "y": y_ref, "theta": theta_ref}, "pose": {"x": x, "y": y, "theta": theta},
-                        "error": [float(e) for e in error],
-                        "qp": {"status": status, "iterations": iterations, "solve_time_us": solve_time_s * 1e6}})
-    return payload
 
 
 def main(config: ControllerConfig) -> int:

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import os
 
+from rhc_hil.controller.config import PLAN_LEAD_S
 from rhc_hil.controller.params import load_params
-from rhc_hil.controller.process import PLAN_LEAD_S
 from rhc_hil.firmware_sim.dynamics import worst_stop_time
 
 from rhc_hil import campaign

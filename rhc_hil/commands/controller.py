@@ -29,7 +29,7 @@ def check_ts(ts: float) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """The controller's options."""
-    from rhc_hil.controller.process import HEARTBEAT_WAIT_S, PLAN_LEAD_S
+    from rhc_hil.controller.config import HEARTBEAT_WAIT_S, PLAN_LEAD_S
 
     parser = sub.add_parser("controller", help="the RHC controller process")
     add_bus_arguments(parser)
@@ -64,7 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Check the values, then run the process."""
-    from rhc_hil.controller.process import ControllerConfig
+    from rhc_hil.controller.config import ControllerConfig
     from rhc_hil.controller.process import main as run_controller
 
     check_ts(args.ts)

@@ -1,0 +1,39 @@
+"""What the controller process is told: its typed configuration and its defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+HEARTBEAT_WAIT_S = 10.0
+# The plan's first move acts this long after the measured latency: room for the step's own
+# computation and the drive's loop tick, so that each move acts at the instant planned.
+PLAN_LEAD_S = 0.005
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """What the controller process is told (rhc-hil controller's options)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    node: int = 1
+    trajectory: str = "eight"
+    mode: str = "predictor"
+    ts: float = 0.1
+    duration: float = 0.0                 # 0: run until stopped
+    initial_delay: float = 0.0            # latency assumed until it is measured
+    plan_lead: float = PLAN_LEAD_S
+    latency_window: int = 20
+    latency_change_run: int = 5
+    latency_threshold: float = 0.005
+    stale_periods: int = 3
+    clock: str = "shared"                 # shared | separate
+    fault_recovery: str = "clear"         # clear | hold
+    heartbeat_timeout: float = HEARTBEAT_WAIT_S
+    config: str | None = None             # TOML parameter file
+    out: str | None = None
+    progress: bool = False
+    zenoh_config: str | None = None
+    robot: str | None = None
+    telemetry_rate: float = 0.0
+    no_telemetry: bool = False
