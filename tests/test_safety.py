@@ -124,7 +124,7 @@ def test_a_run_whose_firmware_dies_ends_non_zero_naming_it(tmp_path):
 def test_a_run_on_an_impossible_node_is_refused_before_anything_starts(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--node", "64", "--out", str(tmp_path / "o")],
                           capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "--node must be in 0..63" in proc.stderr
+    assert proc.returncode == 2 and "a node id must be in 0..63" in proc.stderr
     assert proc.stderr.strip().count("\n") == 0 and not (tmp_path / "o" / "firmware.out").exists()
 
 
