@@ -34,7 +34,7 @@ class PlanSchedule:
         self._moves: deque[Move] = deque()
         self._last_act_at: float | None = None
         self.step_s = 0.0           # the spacing of consecutive moves, as last seen
-        self.plan_end: float | None = None  # the last move's instant + one step
+        self.plan_end: float | None = None  # when the last move could act + one step
 
     def __len__(self) -> int:
         return len(self._moves)
@@ -48,7 +48,8 @@ class PlanSchedule:
         if self._last_act_at is not None and 0.0 < move.act_at - self._last_act_at <= MAX_STEP_S:
             self.step_s = move.act_at - self._last_act_at
         self._last_act_at = move.act_at
-        self.plan_end = move.act_at + self.step_s
+        # a move that reached the drive after its instant acts on arrival: the plan runs from then
+        self.plan_end = max(move.act_at, move.available) + self.step_s
 
     def due(self, now: float) -> list[Move]:
         """Pop every move whose instant has come, oldest first (the last of them is in force)."""

@@ -119,3 +119,18 @@ def test_an_estop_latches_until_the_operator_clears_it_then_stays_still_until_a_
     _send_plan(driver, now + 1.0, now + 1.01, [3.0])
     assert [speed for _, speed in _run(driver, now + 1.0, now + 1.1)] == [3.0]
     assert driver.state == "RUNNING"
+
+
+def test_a_plan_that_arrives_late_runs_from_its_arrival_for_the_watchdog(params):
+    """Before the latency is learnt, moves reach the drive after their instants: a one-move
+    plan then lasts a step from its arrival, not from the instant it asked for."""
+    watchdog_s = 0.1
+    driver = _driver(params, watchdog_s=watchdog_s)
+    now = T0 + 1.0
+    for k in range(5):  # one move a period, each arriving 0.15 s after the instant it asks for
+        arrival = now + k * STEP
+        _run(driver, arrival - STEP, arrival)
+        driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0,
+                             "ActAt": wrapped_time(arrival - 0.15)}, arrival)
+    _run(driver, now + 4 * STEP, now + 4 * STEP + STEP)
+    assert driver.state == "RUNNING" and not driver.watchdog_events
