@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--delays", default=",".join(f"{d:g}" for d in DELAYS_S))
     parser.add_argument("--places", default=",".join(PLACES))
     parser.add_argument("--no-step", action="store_true", help="skip the 0.1 -> 0.5 s step run")
+    parser.add_argument("--results", default=str(RESULTS), help="the JSON to write")
     args = parser.parse_args(argv)
     modes, places = args.modes.split(","), args.places.split(",")
     delays = [float(d) for d in args.delays.split(",")]
@@ -77,10 +78,11 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"step {step['before_s']} -> {step['after_s']} s at t = {step['at_s']} s: estimate within "
                       f"10 ms after {_fmt(step['follow_time_s'], '.2f')} s, RMS last 10 s "
                       f"{step['rms_last10s_m'] * 1e3:.1f} mm (bound {step['rms_bound_m'] * 1e3:.1f})")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"duration_s": args.duration, "wall_time_s": time.monotonic() - began,
+    results = Path(args.results)
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(json.dumps({"duration_s": args.duration, "wall_time_s": time.monotonic() - began,
                                    "rows": rows, "step": step}, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    print(f"wrote {results}")
     return 0
 
 
