@@ -149,6 +149,8 @@ class ControllerProcess:
             self.stats["report_delay"].add(report.report_delay_s)
             self.stats["act_late"].add(report.acted_at - report.planned_at)
             self.retimed += history.retime(report.planned_at - start, report.acted_at - start)
+        if not timings:
+            return  # no new sample: the estimate and D stand
         new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
         if new_latency is not None:
             self.controller.set_delay(new_latency + self.config.plan_lead)
@@ -192,8 +194,7 @@ class ControllerProcess:
                 self.held_periods += 1
                 controller.reset()
                 self.log.write({"t": t, "stale": 1, "lateness_s": tick - deadline})
-                self.periods += 1
-                k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
+                k = self._next_period(k, start, ts)
                 continue
             stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             result = None
@@ -234,13 +235,18 @@ class ControllerProcess:
                 self._publish_health(tick)
             if self.config.progress and k % max(1, round(1 / ts)) == 0:
                 print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
-            self.periods += 1
-            next_k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
-            self.overruns += next_k - (k + 1)  # deadlines that passed before this step was done
-            k = next_k
+            k = self._next_period(k, start, ts)
         # leave the wheels still: a zero move, as soon as the drive can act on it
         for _ in range(2):
             link.send_plan(time.monotonic(), [(0.0, 0.0)], ts, time.monotonic())
+
+    def _next_period(self, k: int, start: float, ts: float) -> int:
+        """The index of the next deadline still ahead: one missed while period k ran is skipped
+        and counted as an overrun."""
+        self.periods += 1
+        next_k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
+        self.overruns += next_k - (k + 1)
+        return next_k
 
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {

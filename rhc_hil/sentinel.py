@@ -20,9 +20,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rhc_hil.controller.runlog import Window
+
 POLL_S = 0.002            # the longest sleep between two wake-ups
 STALL_S = 0.020           # a gap this much longer than asked for is a host stall
-WINDOW = 20000            # lateness samples kept for the percentiles (a fixed-size window)
 
 
 @dataclass
@@ -34,16 +35,14 @@ class SentinelStats:
     overruns: int = 0                  # woke after the next deadline had passed too
     stalls: int = 0                    # gaps more than STALL_S longer than the sleep asked for
     gap_max_s: float = 0.0
-    lateness_s: list[float] = field(default_factory=list)
+    # the controller's own window, so both percentiles are computed the same way
+    lateness_s: Window = field(default_factory=Window)
 
     def note_deadline(self, lateness: float) -> None:
         """One deadline, reached `lateness` seconds late."""
         self.periods += 1
         self.overruns += lateness > self.ts
-        if len(self.lateness_s) < WINDOW:
-            self.lateness_s.append(lateness)
-        else:
-            self.lateness_s[self.periods % WINDOW] = lateness
+        self.lateness_s.add(lateness)
 
     def note_gap(self, gap: float, asked: float) -> None:
         """A wake-up `gap` seconds after the one before, when `asked` was asked for."""
@@ -52,14 +51,10 @@ class SentinelStats:
 
     def summary(self) -> dict:
         """The figures every run summary carries."""
-        late = sorted(self.lateness_s)
-
-        def pct(q: float) -> float | None:
-            return late[min(len(late) - 1, int(math.ceil(q * len(late))) - 1)] if late else None
-
         return {"sample_time_s": self.ts, "periods": self.periods, "overruns": self.overruns,
                 "overrun_fraction": self.overruns / self.periods if self.periods else None,
-                "lateness_s_p50": pct(0.5), "lateness_s_p99": pct(0.99), "gap_max_s": self.gap_max_s,
+                "lateness_s_p50": self.lateness_s.percentile(50), "lateness_s_p99": self.lateness_s.percentile(99),
+                "gap_max_s": self.gap_max_s,
                 "stalls_over_20ms": self.stalls}
 
 
