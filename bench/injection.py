@@ -1,6 +1,6 @@
 """The injection matrix: actuation delay D injected at the firmware and at the gateway.
 
-    python -m bench.injection [--duration 25] [--modes predictor,paper,none] [--delays 0,0.1,0.3,0.56,0.8]
+    python -m bench.injection [--duration 25] [--modes robust,predictor,paper,none] [--delays 0,0.1,0.3,0.56,0.8]
 
 For each place, D and mode it runs `rhc-hil run` (firmware and controller as separate
 processes over the fallback bus) and records the controller's latency estimate, the
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the matrix and the step, tabulate, and write the JSON."""
     parser = argparse.ArgumentParser(prog="python -m bench.injection")
     parser.add_argument("--duration", type=float, default=25.0, help="s per run (errors over its last 10 s)")
-    parser.add_argument("--modes", default="predictor,paper,none,kanayama,nonlinear")
+    parser.add_argument("--modes", default="robust,predictor,paper,none,kanayama,nonlinear")
     parser.add_argument("--delays", default=",".join(f"{d:g}" for d in DELAYS_S))
     parser.add_argument("--places", default=",".join(PLACES))
     parser.add_argument("--no-step", action="store_true", help="skip the 0.1 -> 0.5 s step run")

@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .delay_id import HiddenDelayEstimate
 from .error_model import split_delay, tracking_error
 from .limits import CommandLimits, guard_command
 from .params import Params
-from .predictor import CommandHistory
+from .predictor import CommandHistory, FilteredStart
 from .trajectory import Trajectory
 
 
@@ -52,6 +53,9 @@ class TrackingController(ABC):
         self.limits = CommandLimits.from_params(params)
         self.ts = params.rhc.sample_time_s
         self.history = CommandHistory()
+        self.start_filter: FilteredStart | None = None  # the robustness filter, where the mode has one
+        self.filter_ratio = 0.0  # its time constant / the delay
+        self.hidden_delay: HiddenDelayEstimate | None = None  # the hidden-delay estimate, where the mode has one
         self.prev_command = np.zeros(2)
         self.steps = 0
         self.pose_age = 0.0  # s: how old the pose of the current step is (set by step)
@@ -70,6 +74,10 @@ class TrackingController(ABC):
         """Forget the past commands: the robot is taken to be at rest."""
         self.history.clear()
         self.prev_command[:] = 0.0
+        if self.start_filter is not None:
+            self.start_filter.reset()
+        if self.hidden_delay is not None:
+            self.hidden_delay.forget_poses()
 
     def step(self, t: float, pose: tuple[float, float, float], pose_age: float = 0.0) -> StepResult:
         """Compute, guard and record the command to send at time t for the pose measured
@@ -96,7 +104,23 @@ class TrackingController(ABC):
         t - pose_age; or (t, pose) without prediction."""
         if not self.uses_prediction or (self.delay == 0.0 and self.pose_age == 0.0):
             return t, tuple(pose)
-        return t + self.delay, self.history.predict(self.measured_at(t), pose, until=t + self.delay)
+        measured_at, delta = self.measured_at(t), 0.0
+        if self.hidden_delay is not None:
+            self.hidden_delay.add(self.history, measured_at, tuple(pose), self.delay)
+            delta = self.hidden_delay.delta_s
+        # the pose reflects the moves up to delta before it was measured
+        if self.start_filter is not None:  # its time constant follows the delay it spans
+            self.start_filter.tau_s = self.filter_ratio * max(0.0, self.delay + delta)
+            pose = self.start_filter.start(self.history, measured_at - delta, pose)
+        return t + self.delay + delta, self.history.predict(measured_at - delta, pose, until=t + self.delay)
+
+    def hidden_delay_summary(self) -> dict:
+        """The hidden-delay estimate for a run summary: {} where the mode has none."""
+        if self.hidden_delay is None:
+            return {}
+        estimate = self.hidden_delay
+        return {"hidden_delay_s": estimate.delta_s, "hidden_delay_trusted": estimate.trusted,
+                "hidden_delay_poses_scored": estimate.scored, "hidden_delay_poses_unconfirmed": estimate.unconfirmed}
 
     def record_later_moves(self, t: float, result: StepResult) -> None:
         """Put the rest of a step's plan on the timeline, one Ts apart after (v, w) at t + D:

@@ -18,7 +18,7 @@ class ControllerConfig:
     channel: str | None = None
     node: int = 1
     trajectory: str = "eight"
-    mode: str = "predictor"
+    mode: str = "robust"
     ts: float = 0.1
     duration: float = 0.0                 # 0: run until stopped
     initial_delay: float = 0.0            # latency assumed until it is measured

@@ -1,5 +1,6 @@
 """The actuation latency estimate: a robust median over a window of measured samples, that
-restarts when the latency steps. Pure: samples come in as arguments, nothing is read here.
+restarts when the latency steps, with its spread and whether it is learnt yet. Pure: samples
+come in as arguments, nothing is read here.
 """
 
 from __future__ import annotations
@@ -33,8 +34,20 @@ def robust_latency(samples: deque[float], threshold: float, change_run: int) -> 
     return statistics.median(samples)
 
 
+def upper_spread(samples: deque[float], centre: float) -> float:
+    """How far the slow tail of the window sits above its centre: the 90th percentile less
+    the centre, never below 0."""
+    ordered = sorted(samples)
+    return max(0.0, ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))] - centre)
+
+
 class LatencyEstimator:
-    """The window of samples, its estimate, and the D that follows it past a threshold."""
+    """The window of samples, its estimate and spread, and the D that follows them.
+
+    Not learnt until MIN_SAMPLES samples came in: until then nothing is known of when a move
+    acts, and the controller does not drive. Once learnt, the latency to plan for is the
+    estimate plus the spread, so that nine moves in ten reach the drive before their instant
+    and act on time, instead of acting late by the jitter."""
 
     MIN_SAMPLES = 3
 
@@ -43,15 +56,28 @@ class LatencyEstimator:
         self.threshold_s = threshold_s
         self.change_run = change_run
         self.measured_s: float | None = None  # the window's estimate; None until learnt
+        self.spread_s: float | None = None    # its upper spread; None until learnt
+
+    @property
+    def learnt(self) -> bool:
+        """Enough samples came in to plan with."""
+        return self.measured_s is not None
+
+    @property
+    def planned_s(self) -> float | None:
+        """The latency to plan the moves for: the estimate plus its spread (None until learnt)."""
+        return None if self.measured_s is None else self.measured_s + self.spread_s
 
     def add(self, sample_s: float) -> None:
         """One measured latency (send -> the frame reached the drive), seconds."""
         self.samples.append(sample_s)
 
     def update(self, in_use_s: float) -> float | None:
-        """Re-estimate; the new D to use if the estimate drifted from `in_use_s` by more than
+        """Re-estimate; the new latency to plan for if it drifted from `in_use_s` by more than
         the threshold, else None."""
         if len(self.samples) < self.MIN_SAMPLES:
             return None
         self.measured_s = robust_latency(self.samples, self.threshold_s, self.change_run)
-        return self.measured_s if abs(self.measured_s - in_use_s) > self.threshold_s else None
+        self.spread_s = upper_spread(self.samples, self.measured_s)
+        planned = self.planned_s
+        return planned if abs(planned - in_use_s) > self.threshold_s else None

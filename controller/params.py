@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULTS_FILE = Path(__file__).with_name("defaults.toml")
-MODES = ("predictor", "paper", "none", "kanayama", "nonlinear")
+MODES = ("robust", "predictor", "paper", "none", "kanayama", "nonlinear")
 
 
 class ConfigError(ValueError):
@@ -54,11 +54,13 @@ class RhcParams:
 
     sample_time_s: float = 0.1
     horizon: int = 4
-    mode: str = "predictor"
+    mode: str = "robust"
     delay_s: float = 0.0
     a_r: tuple[float, float, float] = (0.65, 0.65, 0.65)
     q: tuple[float, float, float] = (4.0, 40.0, 0.1)
     r: tuple[float, float] = (0.001, 0.001)
+    prediction_filter_ratio: float = 1.0
+    hidden_delay_max_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,8 @@ def validate(params: Params) -> None:
         raise ConfigError(f"rhc.mode must be one of {', '.join(MODES)}, got {rhc.mode!r}")
     if not 0 <= rhc.delay_s <= 5.0:
         raise ConfigError(f"rhc.delay_s must be in [0, 5] s, got {rhc.delay_s}")
+    if not 0 <= rhc.prediction_filter_ratio <= 10.0:
+        raise ConfigError(f"rhc.prediction_filter_ratio must be in [0, 10], got {rhc.prediction_filter_ratio}")
     for i, a in enumerate(rhc.a_r):
         if not 0 < a < 1:
             raise ConfigError(f"rhc.a_r[{i}] must be in (0, 1) (Eq. 35), got {a}")

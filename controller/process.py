@@ -38,6 +38,7 @@ from .trajectory_file import make_trajectory
 
 CLOCK_SYNC_EVERY_S = 1.0
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
+MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 
 
 class ControllerProcess:
@@ -54,6 +55,7 @@ class ControllerProcess:
         from .factory import make_controller
 
         self.controller = make_controller(params, self.trajectory, config.mode)
+        self.controller.history.reports_expected = True  # a move is confirmed by the drive's report
         self.encoder = Encoder(config.node)
         self.decoder = Decoder(config.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
                                                             "PoseTime", "CmdTiming", "Torques", "ClockEcho"}))
@@ -81,6 +83,8 @@ class ControllerProcess:
         self._clock_sync_due = 0.0
         self.policy = FirmwarePolicy(config.node, config.fault_recovery)
         self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
+        self.learning_from = 0.0    # monotonic instant the first still move went out to learn the latency
+        self.learnt_at = 0.0        # monotonic instant the latency estimate was learnt
 
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
@@ -152,25 +156,52 @@ class ControllerProcess:
         if not timings:
             return  # no new sample: the estimate and D stand
         new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
+        if not self.learnt_at and self.latency.learnt:
+            self.learnt_at = time.monotonic()
         if new_latency is not None:
             self.controller.set_delay(new_latency + self.config.plan_lead)
             self.delay_updates += 1
             self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": self.controller.delay,
                                    "latency_s": new_latency})
 
+    def learn_latency(self) -> None:
+        """Hold the robot still until the latency is learnt: a zero move every Ts, to act at
+        once; each one the drive reports is a latency sample. Until then nothing is known of
+        when a move would act, so nothing is driven, and the reference has not started."""
+        ts = self.config.ts
+        began = self.learning_from = time.monotonic()
+        deadline = began + self.config.heartbeat_timeout + 2 * MAX_LATENCY_S
+        while not self.latency.learnt and not self.stop_event.is_set():
+            now = time.monotonic()
+            if now > deadline:
+                raise BusError(f"no move reports from firmware node {self.config.node} within "
+                               f"{deadline - began:.0f} s: its actuation latency cannot be measured")
+            self._sync_clock(now)
+            self._fold_reports()
+            if not self._hold_for(self.feedback.snapshot().state, now):
+                self.link.send_plan(now, [(0.0, 0.0)], ts, now)
+            self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
+        if self.latency.learnt and not self.config.progress:
+            print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "
+                  f"(spread {self.latency.spread_s * 1e3:.1f} ms) after {self.learnt_at - began:.2f} s", flush=True)
+
     def run(self) -> None:
         """The control loop on absolute deadlines start + k Ts; a missed deadline is skipped."""
         ts = self.config.ts
         robot = self.params.robot
         controller, link, clock = self.controller, self.link, self.clock
-        start = self.start_monotonic = time.monotonic()
+        # The reference starts (t = 0) when the first move can act, D after the first step:
+        # until then it stands at its start, and the robot is not asked to be where it cannot.
+        began = time.monotonic()
+        start = self.start_monotonic = began + controller.delay
         end = start + self.config.duration if self.config.duration else None
         if self.config.progress:
-            print(json.dumps({"started_monotonic_s": start}), flush=True)
+            print(json.dumps({"started_monotonic_s": start, "latency_measured_s": self.latency.measured_s,
+                              "latency_learnt_after_s": self.learnt_at - self.learning_from}), flush=True)
         k = 0
         previous_tick = None
         while not self.stop_event.is_set():
-            deadline = start + k * ts
+            deadline = began + k * ts
             if end is not None and deadline > end + 1e-9:
                 break
             pause = deadline - time.monotonic()
@@ -194,7 +225,7 @@ class ControllerProcess:
                 self.held_periods += 1
                 controller.reset()
                 self.log.write({"t": t, "stale": 1, "lateness_s": tick - deadline})
-                k = self._next_period(k, start, ts)
+                k = self._next_period(k, began, ts)
                 continue
             stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             result = None
@@ -218,7 +249,8 @@ class ControllerProcess:
                        "lateness_s": tick - deadline, "e1": result.error[0], "e2": result.error[1],
                        "e3": result.error[2], "qp_iterations": result.iterations,
                        "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
-                       "fallback": result.fallback}
+                       "fallback": result.fallback,
+                       "hidden_delay_s": controller.hidden_delay.delta_s if controller.hidden_delay else ""}
             wheels = [wheel_speeds(v, w, robot.track_width_m, robot.wheel_radius_m) for v, w in plan]
             sent_at = time.monotonic()
             link.send_plan(first_at, wheels, ts, sent_at)
@@ -235,7 +267,7 @@ class ControllerProcess:
                 self._publish_health(tick)
             if self.config.progress and k % max(1, round(1 / ts)) == 0:
                 print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
-            k = self._next_period(k, start, ts)
+            k = self._next_period(k, began, ts)
         # leave the wheels still: a zero move, as soon as the drive can act on it
         for _ in range(2):
             link.send_plan(time.monotonic(), [(0.0, 0.0)], ts, time.monotonic())
@@ -279,6 +311,8 @@ class ControllerProcess:
             "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.config.ts,
             "start_monotonic_s": self.start_monotonic, "clock": self.config.clock,
             "delay_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,
+            "latency_spread_s": self.latency.spread_s,
+            "latency_learnt_after_s": self.learnt_at - self.learning_from if self.learnt_at else None,
             "plan_lead_s": self.config.plan_lead, "horizon": self.params.rhc.horizon,
             "latency_s_p50": st["latency"].percentile(50), "latency_s_p99": st["latency"].percentile(99),
             "latency_samples": st["latency"].count, "delay_updates": self.delay_updates,
@@ -296,7 +330,7 @@ class ControllerProcess:
             "unpaired_poses": self.feedback.unpaired_poses,
             "send_failures": self.link.send_failures if self.link else 0,
             "firmware_rejected_reported": self.feedback.firmware_rejected,
-            "solver_failures": self.controller.solver_failures,
+            "solver_failures": self.controller.solver_failures, **self.controller.hidden_delay_summary(),
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
             "frames_lost": self.decoder.lost,
@@ -331,6 +365,7 @@ def main(config: ControllerConfig) -> int:
     code = 0
     try:
         proc.wait_for_firmware()
+        proc.learn_latency()
         proc.run()
     except BusError as exc:
         print(f"rhc-hil controller: error: {exc}", flush=True)

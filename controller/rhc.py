@@ -17,13 +17,20 @@ import math
 import numpy as np
 
 from .base import StepResult, TrackingController
+from .delay_id import HiddenDelayEstimate
 from .error_model import discretise, tracking_error
 from .limits import saturate
 from .params import Params
+from .predictor import FilteredStart
 from .qp import TrackingQp
 from .trajectory import ReferenceSample, Trajectory
 
-RHC_MODES = ("predictor", "paper", "none")
+RHC_MODES = ("robust", "predictor", "paper", "none")
+HIDDEN_DELAY_STEP_S = 0.02
+HIDDEN_SPAN_S = 1.0
+HIDDEN_MEMORY_S = 3.0
+HIDDEN_CONTRAST = 4.0
+HIDDEN_SETTLE_S = 2.0
 
 
 class RecedingHorizonController(TrackingController):
@@ -33,9 +40,18 @@ class RecedingHorizonController(TrackingController):
         if mode not in RHC_MODES:
             raise ValueError(f"RHC mode must be one of {RHC_MODES}, got {mode!r}")
         self.mode = mode
-        self.uses_prediction = mode == "predictor"
+        self.uses_prediction = mode in ("robust", "predictor")
         super().__init__(params, trajectory)
         rhc = params.rhc
+        if mode == "robust":
+            self.filter_ratio = rhc.prediction_filter_ratio
+            self.start_filter = FilteredStart(self.filter_ratio * self.delay)
+            if rhc.hidden_delay_max_s > 0:
+                step = HIDDEN_DELAY_STEP_S
+                count = int(round(rhc.hidden_delay_max_s / step))
+                self.hidden_delay = HiddenDelayEstimate(np.arange(-count, count + 1) * step, HIDDEN_SPAN_S,
+                                                        HIDDEN_MEMORY_S, HIDDEN_CONTRAST, HIDDEN_SETTLE_S)
+                self.history.retain_s = self.hidden_delay.retain_s
         self.h = rhc.horizon
         self.qp = TrackingQp(rhc.horizon, mode == "paper", rhc.q, rhc.r, rhc.a_r, self.limits, self.ts, params.osqp)
         self.nu = self.qp.nu

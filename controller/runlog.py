@@ -12,7 +12,8 @@ import numpy as np
 
 LOG_COLUMNS = ("t", "stale", "x", "y", "theta", "x_ref", "y_ref", "theta_ref", "pose_age_s", "lateness_s",
                "e1", "e2", "e3", "v", "w", "wheel_left", "wheel_right", "plan_moves", "delay_s",
-               "qp_iterations", "solve_time_us", "step_time_us", "fallback", "torque_left", "torque_right")
+               "hidden_delay_s", "qp_iterations", "solve_time_us", "step_time_us", "fallback", "torque_left",
+               "torque_right")
 FLUSH_EVERY_S = 0.9  # so that a killed process loses less than a second of rows
 WINDOW = 20000  # samples kept for each statistic
 

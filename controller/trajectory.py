@@ -3,7 +3,7 @@
 A trajectory supplies x_r(t), y_r(t) and their first two derivatives; the base
 class turns those into the reference pose and inputs (theta_r, v_r, w_r) with a
 forward/reverse sign. Where the speed is zero the heading is held at its last
-value instead of dividing by zero.
+value instead of dividing by zero. Before t = 0 a reference stands at its start.
 """
 
 from __future__ import annotations
@@ -47,9 +47,12 @@ class Trajectory(ABC):
         """Return x, y, dx, dy, ddx, ddy at times t."""
 
     def sample(self, t: np.ndarray | float) -> ReferenceSample:
-        """Reference pose and inputs at times t: Eq. 19 (v_r), Eq. 20 (theta_r), Eq. 21 (w_r)."""
+        """Reference pose and inputs at times t: Eq. 19 (v_r), Eq. 20 (theta_r), Eq. 21 (w_r).
+        Before t = 0 the reference stands at its start, heading as at t = 0, v_r = w_r = 0."""
         times = np.atleast_1d(np.asarray(t, dtype=float))
-        x, y, dx, dy, ddx, ddy = self.derivatives(times)
+        before = times < 0.0
+        waiting = bool(before.any())
+        x, y, dx, dy, ddx, ddy = self.derivatives(np.maximum(times, 0.0) if waiting else times)
         speed_sq = dx * dx + dy * dy
         speed = np.sqrt(speed_sq)
         moving = speed > SPEED_EPS
@@ -62,7 +65,10 @@ class Trajectory(ABC):
             self._heading_known = True
         with np.errstate(divide="ignore", invalid="ignore"):
             w = np.where(moving, (dx * ddy - dy * ddx) / np.where(moving, speed_sq, 1.0), 0.0)
-        return ReferenceSample(x=x, y=y, theta=heading, v=sign * speed, w=w)
+        v = sign * speed
+        if waiting:
+            v, w = np.where(before, 0.0, v), np.where(before, 0.0, w)
+        return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
 
     def _hold_heading(self, heading: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Replace headings where the reference stands still by the last valid one."""

@@ -22,7 +22,7 @@ def predictor_rms_bound_m(delay_s: float) -> float:
     return HIL_RMS_BOUND_M * max(1.0, delay_s / PAPER_DELAY_S)
 
 
-def run_case(out: Path, delay_s: float, place: str, mode: str = "predictor", duration_s: float = 25.0,
+def run_case(out: Path, delay_s: float, place: str, mode: str = "robust", duration_s: float = 25.0,
              extra: tuple[str, ...] = ()) -> dict:
     """One `rhc-hil run` with D injected at `place` ("firmware" or "gateway"); its summary."""
     argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--mode", mode, "--duration", str(duration_s),
@@ -47,7 +47,7 @@ def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
         "estimate_error_ms": None if estimate is None else (estimate - delay_s) * 1e3,
         "rms_last10s_m": summary["rms_position_error_last10s_m"],
         "max_last10s_m": summary["max_position_error_last10s_m"],
-        "rms_bound_m": predictor_rms_bound_m(delay_s) if mode == "predictor" else None,
+        "rms_bound_m": predictor_rms_bound_m(delay_s) if mode in ("robust", "predictor") else None,
         "overruns": summary["overruns"], "solver_failures": summary["solver_failures"],
         "watchdog_trips": len(summary["firmware"].get("watchdog_events", [])),
     }

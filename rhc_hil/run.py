@@ -316,6 +316,9 @@ def print_summary(summary: dict) -> None:
     for stall in summary.get("stalls", []):
         table.add_row(f"stall of {stall['process']}", f"{stall['duration_s']:g} s at t = {stall['t_start']:.2f} s")
     table.add_row("solver failures", str(summary["solver_failures"]))
+    if "hidden_delay_s" in summary:
+        trusted = "identified" if summary.get("hidden_delay_trusted") else "not identified now"
+        table.add_row("hidden delay (robust mode)", f"{summary['hidden_delay_s'] * 1e3:+.1f} ms ({trusted})")
     fw = summary.get("firmware", {})
     table.add_row("frames sent (controller / firmware)",
                   f"{sum(summary['frames_sent'].values())} / {sum(fw.get('frames_sent', {}).values())}")

@@ -175,6 +175,7 @@ def summarise(result: SimResult, controller: TrackingController, violation_count
         "constraint_violations": violation_count,
         "solver_failures": controller.solver_failures,
         "guard_activations": controller.guard_activations,
+        **controller.hidden_delay_summary(),
         "step_time_us_p50": float(np.percentile(step_us, 50)),
         "step_time_us_p99": float(np.percentile(step_us, 99)),
     }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -29,14 +30,42 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert abs(summary["latency_measured_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
-    assert summary["delay_s"] == pytest.approx(summary["latency_measured_s"] + summary["plan_lead_s"],
-                                                          abs=0.0051)  # D moves past a 5 ms drift
+    planned = summary["latency_measured_s"] + summary["latency_spread_s"] + summary["plan_lead_s"]
+    assert summary["delay_s"] == pytest.approx(planned, abs=0.0051)  # D moves past a 5 ms drift
     assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
     assert summary["watchdog_trips"] == 0
     assert sum(summary["frames_rejected"].values()) == 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end
     assert set(processes_mentioning("can_remote")) <= servers_before  # and no stale bus server
+
+
+EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"  # x_r, y_r, theta_r at t = 0
+
+
+@pytest.mark.parametrize("start,bound_m", [
+    (EIGHT_START_ON_PATH, 0.3),  # the bound; measured 42 mm (the robot reaching speed)
+    ("-0.4,0.1,0", 0.412 + 0.03),  # the paper's start, 0.41 m off: never much further (measured 0.42 m)
+])
+def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
+    # D = 0.8 s, and the controller starts knowing nothing of it (its --initial-delay is 0).
+    # It holds the robot still until it has measured the latency; the reference starts when
+    # the first move can act. Before that, the same start lost 0.33 m on the path and grew the
+    # paper start's error to 0.67 m.
+    import csv
+
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", "0.8", "--duration", "8",
+                           f"--start={start}", "--no-telemetry", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["solver_failures"] == 0
+    assert 0.8 <= summary["latency_learnt_after_s"] <= 0.8 + 1.0  # 3 samples after the first came back
+    with (out / "log.csv").open() as handle:
+        rows = [r for r in csv.DictReader(handle) if r["stale"] == "0"]
+    errors = [math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"])) for r in rows]
+    assert len(rows) >= 80 and max(errors) <= bound_m
 
 
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])

@@ -42,3 +42,42 @@ def test_signed_wrap_of_the_firmware_receive_time():
     period = 6.5536
     assert abs(signed_wrapped(0.0003, period) - 0.0003) < 1e-12
     assert abs(signed_wrapped(-0.0002 % period, period) + 0.0002) < 1e-9  # read just before send returned
+
+
+def test_nothing_is_planned_for_until_the_latency_is_learnt():
+    from rhc_hil.controller.latency import LatencyEstimator
+
+    estimate = LatencyEstimator(WINDOW, THRESHOLD, RUN)
+    for sample in (0.8, 0.8):
+        estimate.add(sample)
+        assert estimate.update(0.0) is None and not estimate.learnt and estimate.planned_s is None
+    estimate.add(0.8)
+    assert estimate.update(0.0) == 0.8 and estimate.learnt and estimate.spread_s == 0.0
+
+
+def test_the_latency_planned_for_covers_the_jitter():
+    from rhc_hil.controller.latency import LatencyEstimator
+
+    rng = random.Random(11)
+    estimate = LatencyEstimator(WINDOW, THRESHOLD, RUN)
+    late = 0
+    for _ in range(2000):
+        sample = 0.3 + rng.uniform(-0.02, 0.02)
+        if estimate.learnt:
+            late += sample > estimate.planned_s  # this move would reach the drive after its instant
+        estimate.add(sample)
+        estimate.update(0.0)
+    # uniform +-20 ms: the median is 0.3 s and the 90th percentile 16 ms above it; a window
+    # of 20 estimates it with its own sampling error, so about 1 move in 10 is late, not 1 in 2
+    assert 0.005 < estimate.spread_s < 0.03
+    assert 0.03 < late / 2000 < 0.2
+
+
+def test_a_steady_latency_has_no_spread_to_cover():
+    from rhc_hil.controller.latency import LatencyEstimator
+
+    estimate = LatencyEstimator(WINDOW, THRESHOLD, RUN)
+    for _ in range(30):
+        estimate.add(0.5605)
+        estimate.update(0.0)
+    assert estimate.spread_s == 0.0 and estimate.planned_s == 0.5605

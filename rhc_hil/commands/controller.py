@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--node", type=node_id, default=1)
     parser.add_argument("--trajectory", default="eight")
-    parser.add_argument("--mode", choices=MODES, default="predictor")
+    parser.add_argument("--mode", choices=MODES, default="robust")
     parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
     parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: run until stopped)")
     parser.add_argument("--initial-delay", type=nonnegative_seconds, default=0.0,

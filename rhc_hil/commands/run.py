@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
     add_bus_arguments(run)
     run.add_argument("--trajectory", default="eight")
-    run.add_argument("--mode", choices=MODES, default="predictor")
+    run.add_argument("--mode", choices=MODES, default="robust")
     run.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="injected actuation delay, s")
     run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
     run.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",

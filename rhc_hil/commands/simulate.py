@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="input delay D, seconds")
     sim.add_argument("--plant-delay", type=nonnegative_seconds, default=None,
                      help="delay of the simulated plant if not D (e.g. gamma, for the paper's figures)")
-    sim.add_argument("--mode", choices=MODES, default="predictor")
+    sim.add_argument("--mode", choices=MODES, default="robust")
     sim.add_argument("--duration", type=positive_seconds, default=60.0)
     sim.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     sim.add_argument("--wheel-dynamics", action="store_true", help="plant with Eq. 10 dynamics and PI wheel loops")
