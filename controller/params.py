@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULTS_FILE = Path(__file__).with_name("defaults.toml")
+HIDDEN_DELAY_GRID_S = 0.02  # the robust mode's hidden-delay candidates are this far apart
 MODES = ("robust", "predictor", "paper", "none", "kanayama", "nonlinear")
 
 
@@ -150,6 +151,9 @@ def validate(params: Params) -> None:
         raise ConfigError(f"rhc.delay_s must be in [0, 5] s, got {rhc.delay_s}")
     if not 0 <= rhc.prediction_filter_ratio <= 10.0:
         raise ConfigError(f"rhc.prediction_filter_ratio must be in [0, 10], got {rhc.prediction_filter_ratio}")
+    if not (rhc.hidden_delay_max_s == 0 or HIDDEN_DELAY_GRID_S * 2 <= rhc.hidden_delay_max_s <= 2.0):
+        raise ConfigError(f"rhc.hidden_delay_max_s must be 0 (off) or in [{HIDDEN_DELAY_GRID_S * 2:g}, 2] s, "
+                          f"got {rhc.hidden_delay_max_s}")
     for i, a in enumerate(rhc.a_r):
         if not 0 < a < 1:
             raise ConfigError(f"rhc.a_r[{i}] must be in (0, 1) (Eq. 35), got {a}")

@@ -64,6 +64,12 @@ class CommandHistory:
         self._before_confirmed = False
         self.known_from = math.inf
 
+    def doubt(self, until: float) -> None:
+        """The drive reported a move this timeline does not hold (an older plan's, left in
+        force by a lost or late frame): what acted is not known before `until`."""
+        if self.known_from != math.inf:
+            self.known_from = max(self.known_from, until)
+
     def confirmed(self, start: float, end: float) -> bool:
         """Every move acting at some instant of [start, end] is known to have acted."""
         entries = self._entries

@@ -38,6 +38,8 @@ from .trajectory_file import make_trajectory
 
 CLOCK_SYNC_EVERY_S = 1.0
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
+DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
+DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 
 
@@ -71,6 +73,7 @@ class ControllerProcess:
         self.periods = 0
         self.stale_periods = 0
         self.retimed = 0
+        self.moves_not_on_timeline = 0  # moves the drive reported acting that the timeline had superseded
         self.start_monotonic = 0.0
         self.stats = {name: Window() for name in ("latency", "lateness", "period", "pose_to_cmd", "report_delay",
                                                    "pose_age", "feedback_one_way", "act_late", "step_time")}
@@ -152,14 +155,24 @@ class ControllerProcess:
             self.stats["latency"].add(report.latency_s)
             self.stats["report_delay"].add(report.report_delay_s)
             self.stats["act_late"].add(report.acted_at - report.planned_at)
-            self.retimed += history.retime(report.planned_at - start, report.acted_at - start)
+            if history.retime(report.planned_at - start, report.acted_at - start):
+                self.retimed += 1
+            elif start and report.planned_at >= start - 1e-3:  # not one of the still moves before the loop
+                # a move the timeline had superseded acted: the timeline is wrong around it
+                self.moves_not_on_timeline += 1
+                history.doubt(report.acted_at - start + DOUBT_AFTER_S)
         if not timings:
             return  # no new sample: the estimate and D stand
         new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
         if not self.learnt_at and self.latency.learnt:
             self.learnt_at = time.monotonic()
         if new_latency is not None:
+            before = self.controller.delay
             self.controller.set_delay(new_latency + self.config.plan_lead)
+            if start and abs(self.controller.delay - before) > DOUBT_STEP_S:
+                # the latency stepped: moves sent before it reached the drive late, out of plan
+                # order; until plans sent at the new D act, what acted is not known for sure
+                history.doubt(time.monotonic() - start + self.controller.delay + DOUBT_AFTER_S)
             self.delay_updates += 1
             self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": self.controller.delay,
                                    "latency_s": new_latency})
@@ -169,16 +182,19 @@ class ControllerProcess:
         once; each one the drive reports is a latency sample. Until then nothing is known of
         when a move would act, so nothing is driven, and the reference has not started."""
         ts = self.config.ts
+        patience = self.config.heartbeat_timeout + 2 * MAX_LATENCY_S
         began = self.learning_from = time.monotonic()
-        deadline = began + self.config.heartbeat_timeout + 2 * MAX_LATENCY_S
+        deadline = began + patience
         while not self.latency.learnt and not self.stop_event.is_set():
             now = time.monotonic()
             if now > deadline:
                 raise BusError(f"no move reports from firmware node {self.config.node} within "
-                               f"{deadline - began:.0f} s: its actuation latency cannot be measured")
+                               f"{patience:.0f} s: its actuation latency cannot be measured")
             self._sync_clock(now)
             self._fold_reports()
-            if not self._hold_for(self.feedback.snapshot().state, now):
+            if self._hold_for(self.feedback.snapshot().state, now):
+                deadline = now + patience  # held (ESTOP, a held FAULT): the wait starts again after it
+            else:
                 self.link.send_plan(now, [(0.0, 0.0)], ts, now)
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
         if self.latency.learnt and not self.config.progress:
@@ -326,7 +342,8 @@ class ControllerProcess:
             "pose_to_command_us_p50": us("pose_to_cmd", 50), "pose_to_command_us_p99": us("pose_to_cmd", 99),
             "report_delay_us_p50": us("report_delay", 50), "report_delay_us_p99": us("report_delay", 99),
             "acted_late_us_p50": us("act_late", 50), "acted_late_us_p99": us("act_late", 99),
-            "moves_retimed": self.retimed, "unmatched_reports": self.link.unmatched_reports if self.link else 0,
+            "moves_retimed": self.retimed, "moves_not_on_timeline": self.moves_not_on_timeline,
+            "unmatched_reports": self.link.unmatched_reports if self.link else 0,
             "unpaired_poses": self.feedback.unpaired_poses,
             "send_failures": self.link.send_failures if self.link else 0,
             "firmware_rejected_reported": self.feedback.firmware_rejected,

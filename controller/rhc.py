@@ -20,13 +20,12 @@ from .base import StepResult, TrackingController
 from .delay_id import HiddenDelayEstimate
 from .error_model import discretise, tracking_error
 from .limits import saturate
-from .params import Params
+from .params import HIDDEN_DELAY_GRID_S, Params
 from .predictor import FilteredStart
 from .qp import TrackingQp
 from .trajectory import ReferenceSample, Trajectory
 
 RHC_MODES = ("robust", "predictor", "paper", "none")
-HIDDEN_DELAY_STEP_S = 0.02
 HIDDEN_SPAN_S = 1.0
 HIDDEN_MEMORY_S = 3.0
 HIDDEN_CONTRAST = 4.0
@@ -47,7 +46,7 @@ class RecedingHorizonController(TrackingController):
             self.filter_ratio = rhc.prediction_filter_ratio
             self.start_filter = FilteredStart(self.filter_ratio * self.delay)
             if rhc.hidden_delay_max_s > 0:
-                step = HIDDEN_DELAY_STEP_S
+                step = HIDDEN_DELAY_GRID_S
                 count = int(round(rhc.hidden_delay_max_s / step))
                 self.hidden_delay = HiddenDelayEstimate(np.arange(-count, count + 1) * step, HIDDEN_SPAN_S,
                                                         HIDDEN_MEMORY_S, HIDDEN_CONTRAST, HIDDEN_SETTLE_S)

@@ -73,4 +73,6 @@ def run_step(out: Path, before_s: float = 0.1, after_s: float = 0.5, at_s: float
     return {"before_s": before_s, "after_s": after_s, "at_s": at_s,
             "follow_time_s": step_follow_time(summary, after_s), "final_estimate_s": summary["latency_measured_s"],
             "rms_last10s_m": summary["rms_position_error_last10s_m"],
-            "rms_bound_m": predictor_rms_bound_m(after_s)}
+            "rms_bound_m": predictor_rms_bound_m(after_s), "hidden_delay_s": summary.get("hidden_delay_s"),
+            "moves_not_on_timeline": summary.get("moves_not_on_timeline"),
+            "watchdog_trips": summary.get("watchdog_trips"), "host_gap_max_s": summary.get("host", {}).get("gap_max_s")}

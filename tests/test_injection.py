@@ -44,4 +44,4 @@ def test_delay_step_is_followed_and_tracking_recovers(tmp_path):
     assert step["follow_time_s"] is not None and step["follow_time_s"] <= 2.0
     assert abs(step["final_estimate_s"] - 0.5) <= ESTIMATE_TOLERANCE_S
     # the last 10 s begin 8 s after the step: tracking is back inside the HIL bound for D = 0.5
-    assert step["rms_last10s_m"] < step["rms_bound_m"]
+    assert step["rms_last10s_m"] < step["rms_bound_m"], step  # the step's figures say why, if not
