@@ -23,6 +23,7 @@ from collections import deque
 
 import numpy as np
 
+from .error_model import wrap_angle
 from .predictor import CommandHistory
 
 REPORT_MARGIN_S = 0.1     # beyond the most negative candidate: for the drive's reports to come back
@@ -110,7 +111,7 @@ class HiddenDelayEstimate:
         average of the cost."""
         dx = (pose[0] - replayed[:, 0]) / POSITION_SCALE_M
         dy = (pose[1] - replayed[:, 1]) / POSITION_SCALE_M
-        dh = (np.remainder(pose[2] - replayed[:, 2] + math.pi, math.tau) - math.pi) / HEADING_SCALE_RAD
+        dh = wrap_angle(pose[2] - replayed[:, 2]) / HEADING_SCALE_RAD
         misfit = dx * dx + dy * dy + dh * dh
         dt = t1 - t0 if self._weight == 0.0 else min(t1 - self._last_t, self.memory_s)
         keep = math.exp(-dt / self.memory_s)

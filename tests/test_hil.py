@@ -44,7 +44,7 @@ EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30
 
 
 @pytest.mark.parametrize("start,bound_m", [
-    (EIGHT_START_ON_PATH, 0.3),  # the issue's bound; measured 42 mm (the robot reaching speed)
+    (EIGHT_START_ON_PATH, 0.3),  # the start-up bound (README, "Delay error"); measured 24-42 mm: reaching speed
     ("-0.4,0.1,0", 0.412 + 0.03),  # the paper's start, 0.41 m off: never much further (measured 0.42 m)
 ])
 def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
