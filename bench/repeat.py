@@ -78,17 +78,13 @@ def run_once(out: Path, args: argparse.Namespace) -> dict:
             ages.append(float(r["pose_age_s"]) * 1e3)
     t_arr, err_arr = np.array(t), np.array(err)
     settled = err_arr[t_arr >= SETTLED_S] if t_arr.size else err_arr
-    fw = summary.get("firmware", {})
-    ended = fw.get("ended_at_s", math.inf)
-    trips = [e for e in fw.get("watchdog_events", []) if e.get("resumed_at_s") is not None
-             or e.get("fired_at_s", ended) < ended - 1.0]
     late = summary.get("lateness_s_p99")
     row.update({
         "rms_mm": float(np.sqrt(np.mean(settled ** 2)) * 1e3) if settled.size else None,
         "max_mm": float(settled.max() * 1e3) if settled.size else None,
         "step_ms_p99": _percentile(steps, 99), "pose_age_ms_p99": _percentile(ages, 99),
         "overruns": summary.get("overruns"), "periods": summary.get("periods"),
-        "watchdog_trips_mid_run": len(trips),
+        "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
         "host_gap_max_ms": host["gap_max_s"] * 1e3, "host_stalls_over_20ms": host["stalls_over_20ms"],
         "sentinel_lateness_ms_p99": None if host["lateness_s_p99"] is None else host["lateness_s_p99"] * 1e3,
         "sentinel_overruns": host["overruns"], "sentinel_periods": host["periods"],

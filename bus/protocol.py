@@ -22,6 +22,13 @@ DBC_PATH = Path(__file__).with_name("rhc.dbc")
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
 MAX_COUNTER_DELTA = 3     # accept up to 2 lost frames between two received (OK_SOME_LOST)
 RESYNC_RUN = 2            # consecutive in-order frames after a break that resynchronise
+LATE_WINDOW = 8           # a self-ordered frame up to this many counts behind the newest is late, not wrong
+# Messages whose payload orders them: a plan move names its plan and instant, a timing report
+# names its move. Jitter on a real link reorders frames, so for these the counter guards
+# against repetition only: a frame up to LATE_WINDOW counts behind the newest is taken and
+# counted as late (the counter state stays with the newest), one further ahead is taken as
+# the newest (it overtook the frames before it, which will come late).
+SELF_ORDERED = frozenset({"WheelCmd", "CmdTiming"})
 
 STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
 STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
@@ -83,6 +90,16 @@ _payload_signals = {m.name: frozenset(s.name for s in m.signals) - {"Crc", "Coun
 
 class SignalError(ValueError):
     """A frame cannot be built: a signal is missing, unknown or not a finite number."""
+
+
+def signal_lsb(name: str, signal: str) -> float:
+    """The resolution of a signal as the DBC scales it (one least significant bit)."""
+    return _by_name[name].get_signal_by_name(signal).scale
+
+
+def signal_maximum(name: str, signal: str) -> int:
+    """The largest value the DBC lets a signal carry."""
+    return _signal_ranges[name][signal][1]
 
 
 def clamp_signal(name: str, signal: str, value: float) -> float:
@@ -154,6 +171,7 @@ class Decoded:
     signals: dict
     lost: int = 0
     resynced: bool = False  # accepted after a counter break: the sender restarted, say
+    late: bool = False      # a self-ordered frame that arrived behind a newer one
 
 
 @dataclass
@@ -163,6 +181,9 @@ class Decoder:
     A rejected frame is never returned. Counter rules (Profile 1): delta 0 is REPEATED,
     delta 1..MAX_COUNTER_DELTA is OK (some lost), larger is WRONG_SEQUENCE. After a
     break, RESYNC_RUN frames in order with each other resynchronise (a restarted peer).
+    A SELF_ORDERED message is never out of sequence: behind the newest it is late, ahead of
+    it by more than MAX_COUNTER_DELTA it is the newest.
+    A rejected or late frame leaves the counter state as it was.
     `limits` maps "Message.Signal" to the (low, high) range the receiver can use, tighter
     than the DBC's (a wheel command beyond w~max, say): a value outside is OUT_OF_RANGE.
     """
@@ -173,6 +194,7 @@ class Decoder:
     rejected: Counter = field(default_factory=Counter)
     received: Counter = field(default_factory=Counter)
     lost: int = 0
+    late: int = 0          # self-ordered frames accepted behind a newer one
     seen: int = 0          # every frame handed to decode
     other_node: int = 0    # frames of other nodes: not ours, not errors
     _states: dict = field(default_factory=dict)
@@ -204,23 +226,21 @@ class Decoder:
         if counter >= COUNTER_MODULO:
             return self._reject("bad_counter")
         state = self._states.setdefault(message.name, _CounterState())
-        lost, resynced = 0, False
+        lost, resynced, late = 0, False, False
         if state.last is not None:
             delta = (counter - state.last) % COUNTER_MODULO
             if delta == 0:
                 return self._reject("repeated")
             if delta > MAX_COUNTER_DELTA:
-                if state.candidate is not None and (counter - state.candidate) % COUNTER_MODULO == 1:
-                    state.run += 1
+                if message.name in SELF_ORDERED:
+                    # behind the newest: late; further ahead: it overtook the frames before it
+                    late = COUNTER_MODULO - delta <= LATE_WINDOW
                 else:
-                    state.run = 1
-                state.candidate = counter
-                if state.run < RESYNC_RUN:
-                    return self._reject("wrong_sequence")
-                resynced = True
+                    resynced = self._resync(state, counter)
+                    if not resynced:
+                        return self._reject("wrong_sequence")
             else:
                 lost = delta - 1
-        state.last, state.candidate, state.run = counter, None, 0
         try:
             signals = message.decode(bytes(data), decode_choices=False)
         except Exception:  # cantools raises several types for malformed payloads
@@ -230,9 +250,23 @@ class Decoder:
         for signal, low, high in self._limits_by_message.get(message.name, ()):
             if not low <= signals[signal] <= high:
                 return self._reject("out_of_range")
+        if late:
+            self.late += 1
+        else:
+            state.last, state.candidate, state.run = counter, None, 0
         self.lost += lost
         self.received[message.name] += 1
-        return Decoded(message.name, signals, lost, resynced)
+        return Decoded(message.name, signals, lost, resynced, late)
+
+    @staticmethod
+    def _resync(state: _CounterState, counter: int) -> bool:
+        """A counter break: whether RESYNC_RUN frames have now come in order with each other."""
+        if state.candidate is not None and (counter - state.candidate) % COUNTER_MODULO == 1:
+            state.run += 1
+        else:
+            state.run = 1
+        state.candidate = counter
+        return state.run >= RESYNC_RUN
 
     def _reject(self, kind: str) -> None:
         self.rejected[kind] += 1

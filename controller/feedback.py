@@ -48,7 +48,7 @@ class FeedbackListener:
         self.firmware_rejected = 0
         self.unpaired_poses = 0               # Pose frames whose PoseTime never came
         self.heartbeat_one_way: deque[float] = deque(maxlen=20)  # s, firmware send -> our receive
-        # (ActAt, Index, AvailTime, ApplyTime, our receive time): one per move that took effect
+        # (ActAt, Plan, AvailTime, ApplyTime, our receive time): one per move that took effect
         self._timings: deque[tuple[float, int, float, float, float]] = deque(maxlen=1000)
         # (ReqTime, RecvTime, SendTime, our receive time)
         self._clock_echoes: deque[tuple[float, float, float, float]] = deque(maxlen=16)
@@ -77,7 +77,7 @@ class FeedbackListener:
                 if self._shared:
                     self.heartbeat_one_way.append(clock_difference(now, float(s["SendTime"])))
             elif name == "CmdTiming":
-                self._timings.append((float(s["ActAt"]), int(s["Index"]), float(s["AvailTime"]),
+                self._timings.append((float(s["ActAt"]), int(s["Plan"]), float(s["AvailTime"]),
                                       float(s["ApplyTime"]), now))
             elif name == "ClockEcho":
                 self._clock_echoes.append((float(s["ReqTime"]), float(s["RecvTime"]), float(s["SendTime"]), now))

@@ -7,11 +7,21 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from rhc_hil.bus.protocol import Encoder, clock_difference, send_frame, stamp_key, unwrap_time, wrapped_time
+from rhc_hil.bus.protocol import (
+    Encoder,
+    clock_difference,
+    send_frame,
+    signal_maximum,
+    stamp_key,
+    unwrap_time,
+    wrapped_time,
+)
 
 from .clock import ClockOffset
 
 SENT_KEPT = 4096  # moves remembered for matching their reports
+PLAN_MODULO = signal_maximum("WheelCmd", "Plan") + 1     # plans are numbered modulo 16
+MAX_PLAN_MOVES = signal_maximum("WheelCmd", "Remaining") + 1  # a plan frame can say 15 moves follow
 
 
 @dataclass(frozen=True)
@@ -31,8 +41,9 @@ class CommandLink:
         self.bus = bus
         self.encoder = encoder
         self.clock = clock
-        # (instant stamp, index) -> (sent at, planned at): plan k's move 1 and plan k+1's move 0 share an instant
+        # (instant stamp, plan) -> (sent at, planned at): plan k's move 1 and plan k+1's move 0 share an instant
         self._sent: OrderedDict[tuple[int, int], tuple[float, float]] = OrderedDict()
+        self.plan = -1  # the number of the last plan sent
         self.unmatched_reports = 0
         self.send_failures = 0
 
@@ -45,22 +56,27 @@ class CommandLink:
     def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float,
                   now: float) -> int:
         """Each (left, right) move j to act from first_at + j step_s (controller's monotonic
-        clock), in order. Returns how many frames went out."""
+        clock), in order, as one numbered plan of at most MAX_PLAN_MOVES moves (the rest of a
+        longer horizon is not sent). Returns how many frames went out."""
+        self.plan = plan = (self.plan + 1) % PLAN_MODULO
+        count = min(len(wheel_moves), MAX_PLAN_MOVES)
         sent = 0
-        for index, (left, right) in enumerate(wheel_moves):
+        for index in range(count):
+            left, right = wheel_moves[index]
             planned = first_at + index * step_s
             stamp = wrapped_time(self.clock.to_firmware(planned))
-            if self.send("WheelCmd", Index=index, LeftSpeed=left, RightSpeed=right, ActAt=stamp):
-                self._sent[stamp_key(stamp), index] = (now, planned)
+            if self.send("WheelCmd", Plan=plan, Remaining=count - 1 - index, LeftSpeed=left, RightSpeed=right,
+                         ActAt=stamp):
+                self._sent[stamp_key(stamp), plan] = (now, planned)
                 sent += 1
         while len(self._sent) > SENT_KEPT:
             self._sent.popitem(last=False)
         return sent
 
-    def report(self, act_at: float, index: int, avail_time: float, apply_time: float,
+    def report(self, act_at: float, plan: int, avail_time: float, apply_time: float,
                received: float) -> MoveReport | None:
         """A CmdTiming report on the controller's clock; None if the move is not ours."""
-        entry = self._sent.pop((stamp_key(act_at), index), None)
+        entry = self._sent.pop((stamp_key(act_at), plan), None)
         if entry is None:
             self.unmatched_reports += 1
             return None

@@ -7,7 +7,7 @@ as time-stamped moves, u_0 to act at now + D. The drive follows the buffered pla
 late period costs nothing until it runs out. D is the measured latency (send -> the frame
 reached the drive, from the firmware's reports) plus a lead for the step's own time. The
 prediction integrates through the moves at the instants the drive reports they acted, and
-through the plan after that. No pose for N periods: a zero move, and hold until fresh
+through the plan after that. No pose for N periods: a still plan (zero moves), and hold until fresh
 feedback returns.
 """
 
@@ -30,7 +30,7 @@ from .feedback import FeedbackListener
 from .firmware_policy import FirmwarePolicy
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
-from .link import CommandLink
+from .link import MAX_PLAN_MOVES, CommandLink
 from .params import load_params
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
@@ -88,6 +88,10 @@ class ControllerProcess:
         self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
         self.learning_from = 0.0    # monotonic instant the first still move went out to learn the latency
         self.learnt_at = 0.0        # monotonic instant the latency estimate was learnt
+        self.loop_ended: float | None = None  # monotonic instant the control loop ended
+        # standing still is a plan of zero moves as long as the law's (two at least, so that
+        # the drive learns the plan step from it): a jittery next plan does not trip the watchdog
+        self.still_plan = [(0.0, 0.0)] * max(2, min(params.rhc.horizon, MAX_PLAN_MOVES))
 
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
@@ -147,8 +151,8 @@ class ControllerProcess:
         for req_time, fw_received, fw_sent, received in echoes:
             self.clock.add_exchange(unwrap_time(req_time, received), fw_received, fw_sent, received)
         history, start = self.controller.history, self.start_monotonic
-        for act_at, index, avail, applied, received in timings:
-            report = self.link.report(act_at, index, avail, applied, received)
+        for act_at, plan, avail, applied, received in timings:
+            report = self.link.report(act_at, plan, avail, applied, received)
             if report is None:
                 continue
             self.latency.add(report.latency_s)
@@ -178,7 +182,7 @@ class ControllerProcess:
                                    "latency_s": new_latency})
 
     def learn_latency(self) -> None:
-        """Hold the robot still until the latency is learnt: a zero move every Ts, to act at
+        """Hold the robot still until the latency is learnt: a still plan every Ts, to act at
         once; each one the drive reports is a latency sample. Until then nothing is known of
         when a move would act, so nothing is driven, and the reference has not started."""
         ts = self.config.ts
@@ -195,7 +199,7 @@ class ControllerProcess:
             if self._hold_for(self.feedback.snapshot().state, now):
                 deadline = now + patience  # held (ESTOP, a held FAULT): the wait starts again after it
             else:
-                self.link.send_plan(now, [(0.0, 0.0)], ts, now)
+                self.link.send_plan(now, self.still_plan, ts, now)
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
         if self.latency.learnt and not self.config.progress:
             print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "
@@ -248,7 +252,7 @@ class ControllerProcess:
             if stale:
                 self.stale_periods += 1
                 controller.reset()
-                plan, first_at = [(0.0, 0.0)], tick  # stop as soon as the drive can
+                plan, first_at = self.still_plan, tick  # stop as soon as the drive can
                 row = {"t": t, "stale": 1, "lateness_s": tick - deadline}
             else:
                 sampled = unwrap_time(clock.from_firmware(fb.pose_sampled), fb.pose_received)
@@ -284,9 +288,10 @@ class ControllerProcess:
             if self.config.progress and k % max(1, round(1 / ts)) == 0:
                 print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
             k = self._next_period(k, began, ts)
-        # leave the wheels still: a zero move, as soon as the drive can act on it
+        self.loop_ended = time.monotonic()
+        # leave the wheels still: a still plan, as soon as the drive can act on it
         for _ in range(2):
-            link.send_plan(time.monotonic(), [(0.0, 0.0)], ts, time.monotonic())
+            link.send_plan(time.monotonic(), self.still_plan, ts, time.monotonic())
 
     def _next_period(self, k: int, start: float, ts: float) -> int:
         """The index of the next deadline still ahead: one missed while period k ran is skipped
@@ -325,7 +330,8 @@ class ControllerProcess:
         one_way = list(self.feedback.heartbeat_one_way)
         return {
             "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.config.ts,
-            "start_monotonic_s": self.start_monotonic, "clock": self.config.clock,
+            "start_monotonic_s": self.start_monotonic, "loop_ended_monotonic_s": self.loop_ended,
+            "clock": self.config.clock,
             "delay_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,
             "latency_spread_s": self.latency.spread_s,
             "latency_learnt_after_s": self.learnt_at - self.learning_from if self.learnt_at else None,
@@ -350,7 +356,7 @@ class ControllerProcess:
             "solver_failures": self.controller.solver_failures, **self.controller.hidden_delay_summary(),
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
-            "frames_lost": self.decoder.lost,
+            "frames_lost": self.decoder.lost, "frames_late": self.decoder.late,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "feedback_latency_s": st["feedback_one_way"].percentile(50),
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,

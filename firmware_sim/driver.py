@@ -75,8 +75,9 @@ class Driver:
         self._last_available = available
         stamp = float(signals["ActAt"])
         self._inbox.append(Move(act_at=unwrap_time(stamp, now), left=float(signals["LeftSpeed"]),
-                                right=float(signals["RightSpeed"]), index=int(signals["Index"]), stamp=stamp,
-                                received=now, available=available))
+                                right=float(signals["RightSpeed"]), plan=int(signals["Plan"]),
+                                remaining=int(signals["Remaining"]), stamp=stamp, received=now,
+                                available=available))
         self.last_move_received = now
         self.gap_since_command_s = 0.0
         if self.state == "READY":

@@ -20,7 +20,15 @@ from pathlib import Path
 
 import can
 from rhc_hil.bus.connect import open_bus_or_report, start_receiver
-from rhc_hil.bus.protocol import STATE_CODES, Decoder, Encoder, accepted_frames, send_frame, wrapped_time
+from rhc_hil.bus.protocol import (
+    STATE_CODES,
+    Decoder,
+    Encoder,
+    accepted_frames,
+    send_frame,
+    signal_lsb,
+    wrapped_time,
+)
 from rhc_hil.controller.params import load_params
 
 from .driver import Driver, DriverConfig
@@ -69,7 +77,7 @@ class Firmware:
         self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
         self.encoder = Encoder(config.node)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
-        wheel_max = params.limits.wheel_speed_max + 0.001
+        wheel_max = params.limits.wheel_speed_max + signal_lsb("WheelCmd", "LeftSpeed")
         self.decoder = Decoder(config.node, accept=frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors",
                                                             "ClockSync"}),
                                limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")})
@@ -136,7 +144,7 @@ class Firmware:
                 applied = driver.tick(now, gap)
                 requests, self.clock_requests = self.clock_requests, []
             for move in applied:
-                self._send("CmdTiming", Index=move.index, ActAt=move.stamp, AvailTime=wrapped_time(move.available),
+                self._send("CmdTiming", Plan=move.plan, ActAt=move.stamp, AvailTime=wrapped_time(move.available),
                            ApplyTime=wrapped_time(now))
             for req_time, received in requests:
                 self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
@@ -188,7 +196,8 @@ class Firmware:
         driver = self.driver
         holds = sorted(driver.holds)
         return {
-            "node": self.config.node, "injected_delay_s": self.config.delay, "injected_jitter_s": self.config.jitter,
+            "node": self.config.node, "started_monotonic_s": self.t0, "injected_delay_s": self.config.delay,
+            "injected_jitter_s": self.config.jitter,
             "delay_changes": driver.delay_changes,
             "applied_commands": driver.applied_moves,
             "hold_delay_s_p50": statistics.median(holds) if holds else None,
@@ -198,8 +207,12 @@ class Firmware:
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
             "send_errors": self.send_errors,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
-            "frames_lost": self.decoder.lost, "watchdog_events": driver.watchdog_events,
-            "watchdog_s": self.config.watchdog, "ended_at_s": time.monotonic() - self.t0,
+            "frames_lost": self.decoder.lost, "frames_late": self.decoder.late,
+            "plan_moves_refused": {"older_plan": driver.schedule.refused_old,
+                                   "passed_in_plan": driver.schedule.refused_late,
+                                   "duplicate": driver.schedule.duplicates},
+            "watchdog_events": driver.watchdog_events, "watchdog_s": self.config.watchdog,
+            "ended_at_s": time.monotonic() - self.t0,
             "loop_gap_max_s": self.loop_gap_max_s, "loop_late": self.loop_late,
             "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
         }

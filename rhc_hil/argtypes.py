@@ -142,3 +142,13 @@ def config_from(args: argparse.Namespace, config_type):
     from dataclasses import fields
 
     return config_type(**{f.name: getattr(args, f.name) for f in fields(config_type) if hasattr(args, f.name)})
+
+
+def expectations(text: str):
+    """argparse type: an --expect expression (rhc_hil.verdict), as its list of bounds."""
+    from .verdict import parse_expectations
+
+    try:
+        return parse_expectations(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -224,7 +224,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         for failure in failures:
             print(f"rhc-hil run: error: {failure}", file=sys.stderr)
         return 1
+    if args.expect:
+        from .verdict import check
+
+        missed = check(args.expect, summary)
+        summary["expect"] = {"bounds": [b.text for b in args.expect], "missed": missed}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        for line in missed:
+            print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
+        if missed:
+            return 1
+        console.print(f"every expectation met: {', '.join(b.text for b in args.expect)}")
     return 0
+
+
+def split_watchdog_trips(firmware: dict, controller: dict) -> tuple[list[dict], list[dict]]:
+    """(mid-run trips, trips after the controller stopped). A trip is mid-run if it fired
+    before the controller's loop ended, or the drive was driven again after it; both
+    processes stamp CLOCK_MONOTONIC of one host."""
+    events = firmware.get("watchdog_events", [])
+    started, ended = firmware.get("started_monotonic_s"), controller.get("loop_ended_monotonic_s")
+    if started is None or ended is None:
+        return list(events), []
+    mid = [e for e in events if started + e["fired_at_s"] <= ended or e.get("resumed_at_s") is not None]
+    return mid, [e for e in events if e not in mid]
 
 
 def _stalls_on_trajectory_time(stalls: list[dict], ctrl: dict) -> list[dict]:
@@ -267,6 +290,8 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
                "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
                "stalls": _stalls_on_trajectory_time(list(stalls), ctrl),
                "watchdog_trips": len(fw.get("watchdog_events", []))}
+    mid_run, at_end = split_watchdog_trips(fw, ctrl)
+    summary["watchdog_trips_mid_run"], summary["watchdog_trips_at_end"] = len(mid_run), len(at_end)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if rows:
         from .figures import plot_run
@@ -312,7 +337,8 @@ def print_summary(summary: dict) -> None:
     if host:
         table.add_row("host stalls (longest gap, gaps > 20 ms)",
                       f"{host['gap_max_s'] * 1e3:.1f} ms, {host['stalls_over_20ms']}")
-    table.add_row("watchdog trips", str(summary.get("watchdog_trips", 0)))
+    table.add_row("watchdog trips (mid-run / after the controller stopped)",
+                  f"{summary.get('watchdog_trips_mid_run', 0)} / {summary.get('watchdog_trips_at_end', 0)}")
     for stall in summary.get("stalls", []):
         table.add_row(f"stall of {stall['process']}", f"{stall['duration_s']:g} s at t = {stall['t_start']:.2f} s")
     table.add_row("solver failures", str(summary["solver_failures"]))

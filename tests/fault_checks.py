@@ -16,7 +16,7 @@ from rhc_hil.bus.protocol import database
 
 from tests.bounds import PARAMS, watchdog_bound_s
 
-LSB_RAD_S = 0.001  # WheelCmd speed resolution in the DBC
+LSB_RAD_S = 0.0025  # WheelCmd speed resolution in the DBC (bus/rhc.dbc)
 
 
 def assert_commands_safe(capture: Path) -> int:

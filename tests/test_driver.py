@@ -20,10 +20,17 @@ def _driver(params, **config) -> Driver:
     return driver
 
 
+def _move(plan: int, remaining: int, speed: float, act_at: float) -> dict:
+    """A WheelCmd frame's signals."""
+    return {"Plan": plan % 16, "Remaining": remaining, "LeftSpeed": speed, "RightSpeed": speed,
+            "ActAt": wrapped_time(act_at)}
+
+
 def _send_plan(driver: Driver, now: float, first_at: float, speeds: list[float]) -> None:
+    plan = getattr(driver, "_test_plan", -1) + 1
+    driver._test_plan = plan
     for index, speed in enumerate(speeds):
-        driver.receive_move({"Index": index, "LeftSpeed": speed, "RightSpeed": speed,
-                             "ActAt": wrapped_time(first_at + index * STEP)}, now)
+        driver.receive_move(_move(plan, len(speeds) - 1 - index, speed, first_at + index * STEP), now)
 
 
 def _run(driver: Driver, start: float, end: float) -> list[tuple[float, float]]:
@@ -71,9 +78,8 @@ def test_a_newer_plan_supersedes_the_older_from_its_first_instant_on(params):
 def test_jitter_delays_frames_but_never_reorders_them(params):
     driver = _driver(params, delay_s=0.05, jitter_s=0.04, seed=3)
     now = T0 + 1.0
-    for k in range(20):  # frames 1 ms apart: jitter of +-40 ms would reorder them if it could
-        driver.receive_move({"Index": 0, "LeftSpeed": float(k), "RightSpeed": float(k),
-                             "ActAt": wrapped_time(now + 0.2 + k * 0.01)}, now + k * 0.001)
+    for k in range(20):  # one-move plans 10 ms apart: jitter of +-40 ms would reorder them if it could
+        driver.receive_move(_move(k, 0, float(k), now + 0.1 + k * 0.01), now + k * 0.01)
     acted = _run(driver, now, now + 0.6)
     assert [speed for _, speed in acted] == [float(k) for k in range(20)]
 
@@ -92,12 +98,11 @@ def test_a_stalled_controller_is_followed_until_the_plan_runs_out_then_the_watch
     assert event["plan_end_at_s"] == pytest.approx(plan_end - T0, abs=1e-4)
     assert event["fired_at_s"] - event["plan_end_at_s"] == pytest.approx(watchdog_s, abs=TICK + 1e-4)
     # moves are refused until the fault is cleared; then the next valid move runs again
-    assert not driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0, "ActAt": 0.0}, plan_end + 0.2)
+    assert not driver.receive_move(_move(1, 0, 1.0, 0.0), plan_end + 0.2)
     driver.clear_errors()
     assert driver.state == "READY"
     assert not _run(driver, plan_end + 0.2, plan_end + 0.3)  # cleared, and still without a new plan
-    assert driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0,
-                                "ActAt": wrapped_time(plan_end + 0.2)}, plan_end + 0.2)
+    assert driver.receive_move(_move(2, 0, 1.0, plan_end + 0.2), plan_end + 0.2)
     assert driver.state == "RUNNING" and event["resumed_at_s"] is not None
 
 
@@ -108,8 +113,7 @@ def test_an_estop_latches_until_the_operator_clears_it_then_stays_still_until_a_
     _run(driver, now, now + 0.05)
     driver.estop()
     assert driver.state == "ESTOP" and len(driver.schedule) == 0
-    assert not driver.receive_move({"Index": 0, "LeftSpeed": 5.0, "RightSpeed": 5.0,
-                                    "ActAt": wrapped_time(now + 0.1)}, now + 0.06)
+    assert not driver.receive_move(_move(1, 0, 5.0, now + 0.1), now + 0.06)
     driver.clear_errors()  # what a controller may send: it does not reset an e-stop
     assert driver.state == "ESTOP"
     assert _run(driver, now + 0.05, now + 0.6) == []
@@ -130,7 +134,6 @@ def test_a_plan_that_arrives_late_runs_from_its_arrival_for_the_watchdog(params)
     for k in range(5):  # one move a period, each arriving 0.15 s after the instant it asks for
         arrival = now + k * STEP
         _run(driver, arrival - STEP, arrival)
-        driver.receive_move({"Index": 0, "LeftSpeed": 1.0, "RightSpeed": 1.0,
-                             "ActAt": wrapped_time(arrival - 0.15)}, arrival)
+        driver.receive_move(_move(k, 0, 1.0, arrival - 0.15), arrival)
     _run(driver, now + 4 * STEP, now + 4 * STEP + STEP)
     assert driver.state == "RUNNING" and not driver.watchdog_events

@@ -26,8 +26,8 @@ SAMPLES = {
     "Encoder": {"LeftPosition": -1234.567, "RightPosition": 8000.001},
     "Pose": {"X": -0.4, "Y": 1.234, "Theta": -3.1415},
     "PoseTime": {"PoseCounter": 14, "SampleTime": 0.0001},
-    "WheelCmd": {"Index": 15, "LeftSpeed": 16.666, "RightSpeed": -0.001, "ActAt": 6.5535},
-    "CmdTiming": {"Index": 3, "ActAt": 1.7, "AvailTime": 0.5614, "ApplyTime": 6.5},
+    "WheelCmd": {"Plan": 15, "Remaining": 9, "LeftSpeed": 16.665, "RightSpeed": -0.0025, "ActAt": 6.5535},
+    "CmdTiming": {"Plan": 3, "ActAt": 1.7, "AvailTime": 0.5614, "ApplyTime": 6.5},
     "ClockSync": {"ReqTime": 3.2768},
     "ClockEcho": {"ReqTime": 3.2768, "RecvTime": 0.0, "SendTime": 6.5535},
     "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
@@ -66,7 +66,7 @@ def _fresh_pair():
 
 def test_wrong_crc_is_rejected_and_counted():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
+    frame = encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     frame.data[3] ^= 0x10  # one bit flipped in the payload
     assert decoder.decode(frame) is None
     assert decoder.rejected["crc"] == 1
@@ -74,7 +74,7 @@ def test_wrong_crc_is_rejected_and_counted():
 
 def test_repeated_counter_is_rejected():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
+    frame = encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     assert decoder.decode(frame) is not None
     assert decoder.decode(frame) is None
     assert decoder.rejected["repeated"] == 1
@@ -82,11 +82,49 @@ def test_repeated_counter_is_rejected():
 
 def test_out_of_sequence_counter_is_rejected_and_a_genuine_stream_survives():
     encoder, decoder = _fresh_pair()
-    frames = [encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=i) for i in range(12)]
+    frames = [encoder.encode("Pose", X=0, Y=0, Theta=i * 0.1) for i in range(12)]
     assert decoder.decode(frames[10]) is not None
     assert decoder.decode(frames[3]) is None  # a stale frame replayed
     assert decoder.rejected["wrong_sequence"] == 1
     assert decoder.decode(frames[11]) is not None  # the genuine next frame still passes
+
+
+def _moves(encoder, count):
+    return [encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=i * 0.01)
+            for i in range(count)]
+
+
+@pytest.mark.parametrize("behind", [1, 3, 8])
+def test_a_plan_move_behind_a_newer_one_is_late_not_wrong_and_leaves_the_counter(behind):
+    encoder, decoder = _fresh_pair()
+    frames = _moves(encoder, 12)
+    newest = 10
+    assert decoder.decode(frames[newest]) is not None
+    late = decoder.decode(frames[newest - behind])  # jitter let a newer frame overtake it
+    assert late is not None and late.late and decoder.late == 1 and not decoder.rejected
+    assert decoder.decode(frames[newest]) is None and decoder.rejected["repeated"] == 1  # the state stayed
+    assert decoder.decode(frames[newest + 1]).lost == 0
+
+
+def test_a_plan_move_that_overtook_the_ones_before_it_is_the_newest():
+    encoder, decoder = _fresh_pair()
+    frames = _moves(encoder, 12)
+    assert decoder.decode(frames[0]) is not None
+    assert not decoder.decode(frames[5]).late  # 4 ahead: frames 1..4 are still on their way
+    assert all(decoder.decode(frames[i]).late for i in (1, 2, 3, 4))
+    assert not decoder.rejected and decoder.lost == 0
+
+
+def test_a_frame_refused_for_its_content_does_not_move_the_counter():
+    encoder = Encoder(1)
+    decoder = Decoder(1, limits={"WheelCmd.LeftSpeed": (-16.7, 16.7)})
+    assert decoder.decode(encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=0))
+    assert decoder.decode(encoder.encode("WheelCmd", Plan=1, Remaining=0, LeftSpeed=20, RightSpeed=1, ActAt=0)) is None
+    assert decoder.rejected == {"out_of_range": 1}
+    # the genuine sender's next frame carries the counter after the one the refused frame took: 1 lost, in order
+    genuine = Encoder(1)
+    genuine.seed_counter("WheelCmd", 0)
+    assert decoder.decode(genuine.encode("WheelCmd", Plan=1, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=0))
 
 
 def test_restarted_peer_resynchronises_after_two_frames_in_order():
@@ -102,7 +140,7 @@ def test_restarted_peer_resynchronises_after_two_frames_in_order():
 
 def test_wrong_dlc_is_rejected():
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
+    frame = encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     short = can.Message(arbitration_id=frame.arbitration_id, data=frame.data[:6], is_extended_id=False)
     assert decoder.decode(short) is None
     assert decoder.rejected["dlc"] == 1
@@ -118,7 +156,7 @@ def test_unknown_id_is_rejected():
 def test_frame_of_another_message_id_fails_crc_masquerade():
     # The data id is the frame id: the same bytes under another id do not pass.
     encoder, decoder = _fresh_pair()
-    frame = encoder.encode("WheelCmd", Index=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
+    frame = encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1, RightSpeed=1, ActAt=1)
     forged = can.Message(arbitration_id=frame_id("Pose", 1), data=frame.data, is_extended_id=False)
     assert decoder.decode(forged) is None and decoder.rejected["crc"] == 1
 
@@ -126,15 +164,16 @@ def test_frame_of_another_message_id_fails_crc_masquerade():
 def test_non_finite_or_missing_signals_are_refused_and_counted_never_sent():
     encoder, decoder = _fresh_pair()
     with pytest.raises(SignalError, match="not a finite number"):
-        encoder.encode("WheelCmd", Index=0, LeftSpeed=float("nan"), RightSpeed=1.0, ActAt=1.0)
+        encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=float("nan"), RightSpeed=1.0, ActAt=1.0)
     with pytest.raises(SignalError, match="missing"):
         encoder.encode("Pose", X=0.0, Y=0.0)
     with pytest.raises(SignalError, match="unknown"):
         encoder.encode("Pose", X=0.0, Y=0.0, Theta=0.0, Z=1.0)
     assert encoder.refused == {"WheelCmd": 1, "Pose": 2} and sum(encoder.sent.values()) == 0
     # a finite value beyond the DBC range is clipped to it (the receiver's own limits refuse it)
-    decoded = decoder.decode(encoder.encode("WheelCmd", Index=0, LeftSpeed=1e9, RightSpeed=-1.0, ActAt=1.0))
-    assert decoded.signals["LeftSpeed"] == pytest.approx(32.767)
+    decoded = decoder.decode(encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=1e9, RightSpeed=-1.0,
+                                            ActAt=1.0))
+    assert decoded.signals["LeftSpeed"] == pytest.approx(20.4775)
 
 
 def test_time_stamps_wrap_and_unwrap_near_a_reference():

@@ -168,7 +168,7 @@ def test_cansend_injections_are_rejected_counted_and_never_applied(tmp_path):
         _wait_for_heartbeat()
         encoder = Encoder(1)
         # one move, to act at once (the firmware and this test share the VM's CLOCK_MONOTONIC)
-        genuine = encoder.encode("WheelCmd", Index=0, LeftSpeed=2.0, RightSpeed=2.0,
+        genuine = encoder.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=2.0, RightSpeed=2.0,
                                  ActAt=wrapped_time(time.monotonic()))
         cmd_id = f"{frame_id('WheelCmd', 1):03X}"
         good = genuine.data.hex().upper()

@@ -7,6 +7,7 @@ import argparse
 from rhc_hil.argtypes import (
     add_bus_arguments,
     add_telemetry_arguments,
+    expectations,
     node_id,
     nonnegative_seconds,
     parse_delay_step,
@@ -48,6 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--stall", type=parse_stall, action="append", metavar="PROCESS:T:S",
                      help="freeze PROCESS (controller or firmware) for S s from T s after it started, "
                           "with SIGSTOP/SIGCONT (repeatable)")
+    run.add_argument("--expect", type=expectations, default=None, metavar="BOUNDS",
+                     help='a verdict: exit 1 if the run misses a bound, e.g. "rms<=5mm,max<=1cm,trips==0" '
+                          "(quantities: rms max rms_last10s max_last10s trips latency latency_error overruns "
+                          "solver_failures rejected)")
     add_telemetry_arguments(run)
     run.set_defaults(func=main)
 
