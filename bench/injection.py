@@ -1,13 +1,16 @@
-"""The injection matrix: actuation delay D injected at the firmware and at the gateway.
+"""The injection matrix: actuation delay D injected at the firmware and at the gateway, and
+the link's impairments combined.
 
-    python -m bench.injection [--duration 25] [--modes robust,predictor,paper,none] [--delays 0,0.1,0.3,0.56,0.8]
+    python -m bench.injection [--duration 25] [--modes robust,predictor] [--delays 0,0.1,0.3,0.56,0.8]
+    python -m bench.injection --combined-only [--runs 3] [--expect "rms<=5mm,max<=1cm,trips==0"]
 
 For each place, D and mode it runs `rhc-hil run` (firmware and controller as separate
 processes over the fallback bus) and records the controller's latency estimate, the
-tracking error over the last 10 s and the timing counters. Then one run steps D from 0.1 s
-to 0.5 s mid-run and measures how long the estimate takes to follow. Prints tables and
-writes bench/results/injection.json. tests/test_injection.py runs a subset with the
-same functions.
+tracking error and the timing counters. One run steps D from 0.1 s to 0.5 s mid-run and
+measures how long the estimate takes to follow. Then every combination of impairments in
+rhc_hil.campaign.IMPAIRMENTS, on a 0.3 s / 0.01 s link, runs --runs times with the
+--expect verdict. Prints tables and writes bench/results/injection.json (or --results).
+tests/test_injection.py runs a subset with the same functions.
 """
 
 from __future__ import annotations
@@ -23,67 +26,130 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from rhc_hil.campaign import case_row, run_case, run_step
+from rhc_hil.campaign import IMPAIRMENTS, LINK, case_row, run_case, run_step
 
 RESULTS = Path(__file__).with_name("results") / "injection.json"
 DELAYS_S = (0.0, 0.1, 0.3, 0.56, 0.8)
 PLACES = ("firmware", "gateway")
+# What a combined cell must read: the single-run figures stay within these on a lossy link
+COMBINED_EXPECT = "rms<=5mm,max<=1cm,trips==0"
+COMBINED_DURATION_S = 30.0
+
+
 def _fmt(value, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the matrix and the step, tabulate, and write the JSON."""
-    parser = argparse.ArgumentParser(prog="python -m bench.injection")
-    parser.add_argument("--duration", type=float, default=25.0, help="s per run (errors over its last 10 s)")
-    parser.add_argument("--modes", default="robust,predictor,paper,none,kanayama,nonlinear")
-    parser.add_argument("--delays", default=",".join(f"{d:g}" for d in DELAYS_S))
-    parser.add_argument("--places", default=",".join(PLACES))
-    parser.add_argument("--no-step", action="store_true", help="skip the 0.1 -> 0.5 s step run")
-    parser.add_argument("--results", default=str(RESULTS), help="the JSON to write")
-    args = parser.parse_args(argv)
-    modes, places = args.modes.split(","), args.places.split(",")
-    delays = [float(d) for d in args.delays.split(",")]
-    rows, console = [], Console()
-    began = time.monotonic()
-    with Progress(console=console, transient=True) as progress, tempfile.TemporaryDirectory() as tmp:
-        task = progress.add_task("injection matrix", total=len(modes) * len(places) * len(delays) + 1)
-        for place in places:
-            for mode in modes:
-                for delay in delays:
-                    out = Path(tmp) / f"{place}-{mode}-{delay:g}"
-                    progress.update(task, description=f"{place} {mode} D={delay:g}")
-                    rows.append(case_row(run_case(out, delay, place, mode, args.duration), delay, place, mode))
-                    progress.advance(task)
-        step = None
-        if not args.no_step:
-            progress.update(task, description="step 0.1 -> 0.5 s")
-            step = run_step(Path(tmp) / "step")
-        progress.advance(task)
-    for place in places:
+def _matrix(args, progress, task, tmp: Path) -> list[dict]:
+    rows = []
+    for place in args.places:
+        for mode in args.modes:
+            for delay in args.delays:
+                progress.update(task, description=f"{place} {mode} D={delay:g}")
+                summary = run_case(tmp / f"{place}-{mode}-{delay:g}", delay, place, mode, args.duration)
+                rows.append(case_row(summary, delay, place, mode))
+                progress.advance(task)
+    return rows
+
+
+def _combined(args, progress, task, tmp: Path) -> list[dict]:
+    rows = []
+    for name in args.impairments:
+        for run in range(args.runs):
+            progress.update(task, description=f"{name} run {run + 1}/{args.runs}")
+            summary = run_case(tmp / f"{name}-{run}", 0.0, "firmware", duration_s=COMBINED_DURATION_S,
+                               gateway=f"{LINK} {IMPAIRMENTS[name]}", expect=args.expect)
+            rows.append({"impairments": name, "gateway": f"{LINK} {IMPAIRMENTS[name]}", "run": run + 1,
+                         **case_row(summary, 0.0, "firmware", "robust")})
+            progress.advance(task)
+    return rows
+
+
+def _print_matrix(console: Console, rows: list[dict], args) -> None:
+    for place in args.places:
         table = Table(title=f"D injected at the {place}: RMS / max position error over the last 10 s (mm) "
                             "and latency estimate error (ms)")
         table.add_column("mode")
-        for delay in delays:
+        for delay in args.delays:
             table.add_column(f"D = {delay:g} s", justify="right")
-        for mode in modes:
+        for mode in args.modes:
             cells = []
-            for delay in delays:
+            for delay in args.delays:
                 r = next(r for r in rows if (r["place"], r["mode"], r["delay_s"]) == (place, mode, delay))
                 cells.append(f"{r['rms_last10s_m'] * 1e3:.1f} / {r['max_last10s_m'] * 1e3:.0f} "
                              f"({_fmt(r['estimate_error_ms'], '+.1f')})")
             table.add_row(mode, *cells)
         console.print(table)
+
+
+def _print_combined(console: Console, rows: list[dict], expect: str) -> None:
+    table = Table(title=f"Combined impairments on a {LINK} link, eight, t >= 10 s of {COMBINED_DURATION_S:g} s "
+                        f"(verdict: {expect})")
+    for heading in ("impairments", "run", "RMS (mm)", "max (mm)", "mid-run trips", "host gap max (ms)", "verdict"):
+        table.add_column(heading, justify="left" if heading in ("impairments", "verdict") else "right")
+    for r in rows:
+        table.add_row(r["impairments"], str(r["run"]), f"{r['rms_m'] * 1e3:.2f}", f"{r['max_m'] * 1e3:.2f}",
+                      str(r["watchdog_trips_mid_run"]), _fmt(r["host_gap_max_s"] and r["host_gap_max_s"] * 1e3, ".0f"),
+                      "; ".join(r["missed"]) or "met")
+    console.print(table)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the matrix, the step and the combined cells; tabulate and write the JSON. Exit 1 if
+    a combined cell missed its verdict."""
+    parser = argparse.ArgumentParser(prog="python -m bench.injection")
+    parser.add_argument("--duration", type=float, default=25.0, help="s per matrix run (errors over its last 10 s)")
+    parser.add_argument("--modes", default="robust,predictor,paper,none,kanayama,nonlinear")
+    parser.add_argument("--delays", default=",".join(f"{d:g}" for d in DELAYS_S))
+    parser.add_argument("--places", default=",".join(PLACES))
+    parser.add_argument("--no-step", action="store_true", help="skip the 0.1 -> 0.5 s step run")
+    parser.add_argument("--combined-only", action="store_true", help="only the combined impairments")
+    parser.add_argument("--no-combined", action="store_true", help="skip the combined impairments")
+    parser.add_argument("--impairments", default=",".join(IMPAIRMENTS), help="combined cells to run")
+    parser.add_argument("--runs", type=int, default=3, help="runs per combined cell")
+    parser.add_argument("--expect", default=COMBINED_EXPECT, help="the verdict of each combined run")
+    parser.add_argument("--results", default=str(RESULTS), help="the JSON to write")
+    args = parser.parse_args(argv)
+    args.modes, args.places = args.modes.split(","), args.places.split(",")
+    args.delays = [float(d) for d in args.delays.split(",")]
+    args.impairments = args.impairments.split(",")
+    unknown = [name for name in args.impairments if name not in IMPAIRMENTS]
+    if unknown or args.runs < 1:
+        parser.error(f"unknown impairments {unknown}; known: {', '.join(IMPAIRMENTS)}" if unknown
+                     else "--runs must be >= 1")
+    matrix = not args.combined_only
+    combined = not args.no_combined
+    total = (len(args.modes) * len(args.places) * len(args.delays) + (not args.no_step)) * matrix \
+        + len(args.impairments) * args.runs * combined
+    rows, combined_rows, step, console = [], [], None, Console(width=max(140, Console().width))
+    began = time.monotonic()
+    with Progress(console=console, transient=True) as progress, tempfile.TemporaryDirectory() as tmp:
+        task = progress.add_task("injection", total=total)
+        if matrix:
+            rows = _matrix(args, progress, task, Path(tmp))
+            if not args.no_step:
+                progress.update(task, description="step 0.1 -> 0.5 s")
+                step = run_step(Path(tmp) / "step")
+                progress.advance(task)
+        if combined:
+            combined_rows = _combined(args, progress, task, Path(tmp))
+    if rows:
+        _print_matrix(console, rows, args)
     if step:
         console.print(f"step {step['before_s']} -> {step['after_s']} s at t = {step['at_s']} s: estimate within "
                       f"10 ms after {_fmt(step['follow_time_s'], '.2f')} s, RMS last 10 s "
-                      f"{step['rms_last10s_m'] * 1e3:.1f} mm (bound {step['rms_bound_m'] * 1e3:.1f})")
+                      f"{step['rms_last10s_m'] * 1e3:.1f} mm")
+    if combined_rows:
+        _print_combined(console, combined_rows, args.expect)
     results = Path(args.results)
     results.parent.mkdir(parents=True, exist_ok=True)
     results.write_text(json.dumps({"duration_s": args.duration, "wall_time_s": time.monotonic() - began,
-                                   "rows": rows, "step": step}, indent=2) + "\n")
-    print(f"wrote {results}")
-    return 0
+                                   "rows": rows, "step": step, "combined_expect": args.expect,
+                                   "combined_duration_s": COMBINED_DURATION_S, "combined": combined_rows},
+                                  indent=2) + "\n")
+    missed = [r for r in combined_rows if r["missed"]]
+    print(f"wrote {results}" + (f"; {len(missed)} combined runs missed {args.expect}" if missed else ""))
+    return 1 if missed else 0
 
 
 if __name__ == "__main__":

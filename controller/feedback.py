@@ -10,13 +10,15 @@ from dataclasses import dataclass
 from rhc_hil.bus.protocol import STATE_NAMES, Decoded, clock_difference
 
 
-def firmware_dropped_commands(previous: str | None, state: str, resynced: bool) -> bool:
+def firmware_dropped_commands(previous: str | None, state: str) -> bool:
     """Whether a heartbeat shows the firmware dropped the commands it held: it restarted
-    (BOOT, a counter resynchronisation, READY straight after RUNNING) or it stopped on a
-    fault or an e-stop (FAULT, ESTOP clear its plan)."""
+    (BOOT, or READY straight after RUNNING) or it stopped on a fault or an e-stop (FAULT,
+    ESTOP clear its plan). A resynchronised heartbeat counter alone is not taken for a
+    restart: three heartbeats lost in a row resynchronise it too, and forgetting the moves
+    in flight then would cost a transient of D."""
     if previous is None:
         return False
-    if resynced or (state == "READY" and previous == "RUNNING"):
+    if state == "READY" and previous == "RUNNING":
         return True
     return state in ("BOOT", "FAULT", "ESTOP") and previous != state
 
@@ -70,7 +72,7 @@ class FeedbackListener:
                     self._pending_pose = None
             elif name == "Heartbeat":
                 state = STATE_NAMES.get(int(s["State"]), "?")
-                if firmware_dropped_commands(self._state, state, frame.resynced):
+                if firmware_dropped_commands(self._state, state):
                     self._resyncs += 1  # the moves in flight are gone: resynchronise
                 self._state, self.faults = state, int(s["Faults"])
                 self.firmware_rejected = int(s["RxRejected"])

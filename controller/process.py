@@ -252,7 +252,8 @@ class ControllerProcess:
             if stale:
                 self.stale_periods += 1
                 controller.reset()
-                plan, first_at = self.still_plan, tick  # stop as soon as the drive can
+                # a stop, timed as every plan is (from now + D): plans' instants grow with their numbers
+                plan, first_at = self.still_plan, tick + controller.delay
                 row = {"t": t, "stale": 1, "lateness_s": tick - deadline}
             else:
                 sampled = unwrap_time(clock.from_firmware(fb.pose_sampled), fb.pose_received)
@@ -289,9 +290,10 @@ class ControllerProcess:
                 print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
             k = self._next_period(k, began, ts)
         self.loop_ended = time.monotonic()
-        # leave the wheels still: a still plan, as soon as the drive can act on it
+        # leave the wheels still: a still plan, timed as every plan is
         for _ in range(2):
-            link.send_plan(time.monotonic(), self.still_plan, ts, time.monotonic())
+            now = time.monotonic()
+            link.send_plan(now + controller.delay, self.still_plan, ts, now)
 
     def _next_period(self, k: int, start: float, ts: float) -> int:
         """The index of the next deadline still ahead: one missed while period k ran is skipped

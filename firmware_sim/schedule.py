@@ -16,8 +16,11 @@ belongs to and where that plan ends, whatever the bus did to the others:
   one step, computed from any of its moves.
 
 Sequence numbers compare within half the modulo: with 16 numbers, a plan up to 7 ahead of
-the newest is newer, anything else is older. Eight consecutive lost plans are longer than
-a plan plus the watchdog at the rates the rig runs, so the drive has braked by then.
+the newest is newer, anything else is older, with one exception. Once every buffered move
+has acted, a move timed at or after the newest plan's end is newer whatever its number:
+the plans between were lost, 8 or more of them, so the number wrapped. Every plan the
+controller sends is timed from its own wake-up plus D, so a move of an older plan lies
+before that end.
 Times are the firmware's monotonic clock, in seconds. No I/O, no clock of its own.
 """
 
@@ -93,14 +96,20 @@ class PlanSchedule:
         plans = self._plans
         plan = next((p for p in plans if p.seq == move.plan), None)
         if plan is None:
-            if plans and plans[0].applied_at > float("-inf") and plan_is_newer(plans[0].seq, move.plan):
-                self.refused_old += 1
-                return False
-            at = len(plans)
-            while at and plan_is_newer(plans[at - 1].seq, move.plan):
-                at -= 1
-            plan = _Plan(move.plan)
-            plans.insert(at, plan)
+            if not plans or plan_is_newer(move.plan, plans[-1].seq) or self._ran_out_before(move):
+                # newer than the newest; or, with nothing left to act, timed at or after the
+                # newest plan's end: the plans between were lost (8 or more wrap the number)
+                plan = _Plan(move.plan)
+                plans.append(plan)
+            else:
+                at = len(plans)
+                while at and plan_is_newer(plans[at - 1].seq, move.plan):
+                    at -= 1
+                if at == 0 and plans[0].applied_at > float("-inf"):
+                    self.refused_old += 1  # older than the plan in force
+                    return False
+                plan = _Plan(move.plan)
+                plans.insert(at, plan)
         if any(act_at == move.act_at and after == move.remaining for act_at, after, _ in plan.known):
             self.duplicates += 1
             return False
@@ -117,6 +126,11 @@ class PlanSchedule:
         # a move that reached the drive after its instant acts on arrival: its plan runs from then
         plan.known.append((move.act_at, move.remaining, max(move.act_at, move.available)))
         return True
+
+    def _ran_out_before(self, move: Move) -> bool:
+        """Every buffered move has acted, and `move` is timed at or after the newest plan's end."""
+        end = self.plan_end
+        return not len(self) and end is not None and move.act_at >= end - 1e-4
 
     def _learn_step(self, plan: _Plan, move: Move) -> None:
         """The plan step: exact from two moves of one plan; until one plan has shown it, the

@@ -108,6 +108,28 @@ def parse_stall(text: str) -> tuple[str, float, float]:
 
 
 
+def percentage(text: str) -> float:
+    """argparse type: a finite percentage 0..100."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0 <= value <= 100):
+        raise argparse.ArgumentTypeError(f"must be a percentage 0..100, got {text!r}")
+    return value
+
+
+def nonnegative_hz(text: str) -> float:
+    """argparse type: a finite rate >= 0, in Hz (0: the default rate)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite rate >= 0 Hz, got {text!r}")
+    return value
+
+
 def positive_hz(text: str) -> float:
     """argparse type: a finite rate > 0, in Hz."""
     try:
@@ -132,7 +154,7 @@ def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = T
                         help="Zenoh json5 config (router, TLS, access control); default: peer on 127.0.0.1")
     if publisher:
         parser.add_argument("--robot", default=None, help="robot name in the key expressions (default robotN)")
-        parser.add_argument("--telemetry-rate", type=nonnegative_seconds, default=0.0,
+        parser.add_argument("--telemetry-rate", type=nonnegative_hz, default=0.0,
                             help="state messages per second (default: the control rate; firmware 10 Hz)")
         parser.add_argument("--no-telemetry", action="store_true", help="publish nothing on Zenoh")
 
@@ -152,3 +174,39 @@ def expectations(text: str):
         return parse_expectations(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+IMPAIRMENT_DIRECTIONS = (("fwd", "A -> B (commands)"), ("back", "B -> A (feedback)"))
+IMPAIRMENT_KEYS = ("delay", "jitter", "drop", "corrupt", "duplicate", "reorder")
+
+
+def add_impairment_arguments(parser: argparse.ArgumentParser) -> None:
+    """The gateway's impairments of each direction (rhc-hil inject, and run --gateway)."""
+    for prefix, label in IMPAIRMENT_DIRECTIONS:
+        parser.add_argument(f"--{prefix}-delay", type=nonnegative_seconds, default=0.0, help=f"{label}: delay, s")
+        parser.add_argument(f"--{prefix}-jitter", type=nonnegative_seconds, default=0.0,
+                            help=f"{label}: +- uniform jitter, s")
+        parser.add_argument(f"--{prefix}-drop", type=percentage, default=0.0, help=f"{label}: drop %%")
+        parser.add_argument(f"--{prefix}-corrupt", type=percentage, default=0.0, help=f"{label}: one-bit flip %%")
+        parser.add_argument(f"--{prefix}-duplicate", type=percentage, default=0.0, help=f"{label}: duplicate %%")
+        parser.add_argument(f"--{prefix}-reorder", type=percentage, default=0.0, help=f"{label}: reorder %%")
+    parser.add_argument("--seed", type=int, default=1)
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise argparse.ArgumentTypeError(message)
+
+
+def gateway_options(text: str) -> str:
+    """argparse type for run --gateway: `rhc-hil inject` impairment options, checked now (so a
+    bad one is a one-line error before anything starts); the text itself is passed on."""
+    import shlex
+
+    parser = _RaisingParser(prog="--gateway", add_help=False)
+    add_impairment_arguments(parser)
+    try:
+        parser.parse_args(shlex.split(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not inject options: {exc}") from None
+    return text

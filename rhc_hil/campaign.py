@@ -1,6 +1,7 @@
 """The campaign engine: one `rhc-hil run` per case (firmware and controller as separate
 processes over the fallback bus), its summary, and the figures a campaign tabulates.
 bench/injection.py runs the whole matrix with it; tests/test_injection.py runs its ends.
+It states no bound: a case's verdict is the `--expect` its caller passes.
 """
 
 from __future__ import annotations
@@ -10,33 +11,53 @@ import subprocess
 import sys
 from pathlib import Path
 
-ESTIMATE_TOLERANCE_S = 0.010    # the estimate within +-10 ms of what is injected
-HIL_RMS_BOUND_M = 0.02          # the HIL bound under faults at D = 0.56 s (tests/bounds.py)
-PAPER_DELAY_S = 0.56
+# A lossy, jittery link: the gateway's forward delay and its way back, in every combined cell
+LINK = "--fwd-delay 0.3 --back-delay 0.01"
+# Impairments of the link, alone, in pairs and all together (`rhc-hil inject` options)
+IMPAIRMENTS = {
+    "jitter": "--fwd-jitter 0.02",
+    "reorder": "--fwd-reorder 5",
+    "loss": "--fwd-drop 10 --back-drop 10",
+    "jitter+loss": "--fwd-jitter 0.02 --fwd-drop 10 --back-drop 10",
+    "jitter+loss+reorder": "--fwd-jitter 0.02 --fwd-drop 10 --back-drop 10 --fwd-reorder 5",
+    "jitter+reorder": "--fwd-jitter 0.02 --fwd-reorder 5",
+    "loss+reorder": "--fwd-drop 10 --back-drop 10 --fwd-reorder 5",
+    "duplicate+reorder": "--fwd-duplicate 5 --fwd-reorder 5",
+    "all": "--fwd-jitter 0.02 --back-jitter 0.005 --fwd-drop 10 --back-drop 10 --fwd-reorder 5 --back-reorder 5 "
+           "--fwd-duplicate 5 --back-duplicate 5 --fwd-corrupt 2 --back-corrupt 2",
+}
 
 
-def predictor_rms_bound_m(delay_s: float) -> float:
-    """The HIL tracking bound scaled for D: the predictor rolls the pose forward over D, so
-    pose-age and loop-jitter errors, which set the HIL bound at D = 0.56 s, grow in
-    proportion to the prediction length beyond it."""
-    return HIL_RMS_BOUND_M * max(1.0, delay_s / PAPER_DELAY_S)
+class CaseFailed(RuntimeError):
+    """A run that did not complete (not one that completed and missed its --expect)."""
 
 
 def run_case(out: Path, delay_s: float, place: str, mode: str = "robust", duration_s: float = 25.0,
-             extra: tuple[str, ...] = ()) -> dict:
-    """One `rhc-hil run` with D injected at `place` ("firmware" or "gateway"); its summary."""
+             extra: tuple[str, ...] = (), gateway: str = "", expect: str | None = None) -> dict:
+    """One `rhc-hil run` with D injected at `place` ("firmware" or "gateway", where `gateway`
+    adds impairments to the forward delay); its summary, with the verdict of `expect` under
+    "expect" when one is given. A run that did not complete raises CaseFailed."""
     argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--mode", mode, "--duration", str(duration_s),
             "--out", str(out), "--no-telemetry", *extra]
     if place == "firmware":
         argv += ["--delay", str(delay_s)]
+        if gateway:
+            argv += ["--gateway", gateway]
     elif place == "gateway":
-        argv += ["--delay", "0", "--gateway", f"--fwd-delay {delay_s}"]
+        argv += ["--delay", "0", "--gateway", f"--fwd-delay {delay_s} {gateway}".strip()]
     else:
         raise ValueError(f"place must be firmware or gateway, got {place!r}")
+    if expect:
+        argv += ["--expect", expect]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=duration_s + 120)
-    if proc.returncode != 0:
-        raise RuntimeError(f"rhc-hil run failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
-    return json.loads((out / "summary.json").read_text())
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = None
+    missed_only = proc.returncode == 1 and summary is not None and summary.get("expect", {}).get("missed")
+    if proc.returncode != 0 and not missed_only:
+        raise CaseFailed(f"rhc-hil run failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+    return summary
 
 
 def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
@@ -45,34 +66,37 @@ def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
     return {
         "place": place, "delay_s": delay_s, "mode": mode, "latency_measured_s": estimate,
         "estimate_error_ms": None if estimate is None else (estimate - delay_s) * 1e3,
+        "rms_m": summary["rms_position_error_m"], "max_m": summary["max_position_error_m"],
         "rms_last10s_m": summary["rms_position_error_last10s_m"],
         "max_last10s_m": summary["max_position_error_last10s_m"],
-        "rms_bound_m": predictor_rms_bound_m(delay_s) if mode in ("robust", "predictor") else None,
         "overruns": summary["overruns"], "solver_failures": summary["solver_failures"],
-        "watchdog_trips": len(summary["firmware"].get("watchdog_events", [])),
+        "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
+        "host_gap_max_s": (summary.get("host") or {}).get("gap_max_s"),
+        "missed": summary.get("expect", {}).get("missed", []),
     }
 
 
-def step_follow_time(summary: dict, new_delay_s: float) -> float | None:
-    """Seconds from the firmware's delay step to the controller's D within +-10 ms of it
-    (both stamped on the host's CLOCK_MONOTONIC), or None if it never got there."""
+def step_follow_time(summary: dict, new_delay_s: float, within_s: float) -> float | None:
+    """Seconds from the firmware's delay step to the controller's estimate within `within_s`
+    of the new delay (both stamped on the host's CLOCK_MONOTONIC), or None if it never got there."""
     changes = summary["firmware"]["delay_changes"]
     if not changes:
         return None
     stepped_at = changes[0]["monotonic_s"]
     for update in summary.get("delay_log", []):
-        if update["monotonic_s"] >= stepped_at and abs(update["latency_s"] - new_delay_s) <= ESTIMATE_TOLERANCE_S:
+        if update["monotonic_s"] >= stepped_at and abs(update["latency_s"] - new_delay_s) <= within_s:
             return update["monotonic_s"] - stepped_at
     return None
 
 
 def run_step(out: Path, before_s: float = 0.1, after_s: float = 0.5, at_s: float = 15.0,
-             duration_s: float = 35.0) -> dict:
+             duration_s: float = 35.0, within_s: float = 0.010) -> dict:
     """D steps from `before_s` to `after_s` at `at_s` s after the firmware starts."""
     summary = run_case(out, before_s, "firmware", duration_s=duration_s, extra=(f"--delay-step={at_s}:{after_s}",))
-    return {"before_s": before_s, "after_s": after_s, "at_s": at_s,
-            "follow_time_s": step_follow_time(summary, after_s), "final_estimate_s": summary["latency_measured_s"],
-            "rms_last10s_m": summary["rms_position_error_last10s_m"],
-            "rms_bound_m": predictor_rms_bound_m(after_s), "hidden_delay_s": summary.get("hidden_delay_s"),
+    return {"before_s": before_s, "after_s": after_s, "at_s": at_s, "within_s": within_s,
+            "follow_time_s": step_follow_time(summary, after_s, within_s),
+            "final_estimate_s": summary["latency_measured_s"],
+            "rms_last10s_m": summary["rms_position_error_last10s_m"], "hidden_delay_s": summary.get("hidden_delay_s"),
             "moves_not_on_timeline": summary.get("moves_not_on_timeline"),
-            "watchdog_trips": summary.get("watchdog_trips"), "host_gap_max_s": summary.get("host", {}).get("gap_max_s")}
+            "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
+            "host_gap_max_s": summary.get("host", {}).get("gap_max_s")}

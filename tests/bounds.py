@@ -11,9 +11,8 @@ import os
 
 from rhc_hil.controller.config import PLAN_LEAD_S
 from rhc_hil.controller.params import load_params
-from rhc_hil.firmware_sim.dynamics import worst_stop_time
 
-from rhc_hil import campaign
+
 
 PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
@@ -37,7 +36,7 @@ CLEAN_HIL_RMS_BOUND_M = 0.005
 HIL_RMS_BOUND_M = 0.02
 # Scaled for D: the predictor rolls the pose forward over D, so pose-age and loop-jitter
 # errors grow in proportion to the prediction length (rhc_hil.campaign.predictor_rms_bound_m).
-predictor_rms_bound_m = campaign.predictor_rms_bound_m
+predictor_rms_bound_m = None  # replaced below
 # After a watchdog trip mid-run the robot stops, then catches up from behind the reference.
 TRIPPED_RMS_BOUND_M = 0.05
 
@@ -60,14 +59,21 @@ LOST_WITHIN_S = 1.0         # a killed process is marked lost within 1 s (liveli
 
 
 # --- stopping -------------------------------------------------------------------------------
+# From a watchdog trip or an e-stop to both wheels below 0.05 rad/s. Saturated braking alone
+# takes w~max r^2 m / (2 tau_max) = 75 ms from the wheel limit (closed form, tests/test_dynamics);
+# the PI loops' linear tail makes the worst over the feasible (v, w) 0.258 s at the defaults
+# (firmware_sim.dynamics.worst_stop_time, read once, 2026-12-15). 0.30 s is that + 16 %: a brake
+# twice as slow (0.52 s) breaks it.
+STOP_TIME_BOUND_S = 0.30
+
+
 def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float = 0.05) -> float:
     """From the end of the buffered plan to still wheels: the watchdog's hold of the last move
-    + the drive model's own worst braking time to 0.05 rad/s over the feasible (v, w)
-    (firmware_sim.dynamics.worst_stop_time, ~0.26 s) + twice the longest stall of the host in
-    that run, as the bare sentinel beside it measured (the trip and the stop are each seen
-    one loop late at most, and a process that is not scheduled cannot act) + `margin_s`
-    (50 ms: the firmware's own 2 ms loop, the bus and the reader)."""
-    return watchdog_s + worst_stop_time(PARAMS) + 2 * host_gap_s + margin_s
+    + STOP_TIME_BOUND_S + twice the longest stall of the host in that run, as the bare
+    sentinel beside it measured (the trip and the stop are each seen one loop late at most,
+    and a process that is not scheduled cannot act) + `margin_s` (50 ms: the firmware's own
+    2 ms loop, the 100 Hz WheelState frames that show the stop, the bus and the reader)."""
+    return watchdog_s + STOP_TIME_BOUND_S + 2 * host_gap_s + margin_s
 
 
 def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon: int = PARAMS.rhc.horizon,

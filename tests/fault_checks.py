@@ -1,18 +1,22 @@
-"""Safety checks shared by the fault tests (fallback bus and vcan lane).
+"""Safety checks shared by the fault tests (fallback bus and vcan lane), each against a
+separate bus listener's capture (python-can's log of the controller's side of the bus):
 
-- every wheel command in a python-can log is finite and within the wheel, v and w limits;
+- every wheel command in the capture is finite and within the wheel, v and w limits;
 - each time the firmware's watchdog fired because commands stopped, the wheels stopped
-  within the watchdog bound;
-- a receiver's counters account for every frame it saw.
+  within the watchdog bound, as the WheelState frames in the capture show;
+- every frame the controller says it sent is in the capture, message by message.
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections import Counter
 from pathlib import Path
 
 import can
 from rhc_hil.bus.protocol import database
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
 from tests.bounds import PARAMS, watchdog_bound_s
 
@@ -40,35 +44,74 @@ def assert_commands_safe(capture: Path) -> int:
     return count
 
 
-def assert_watchdog_stops(firmware: dict, expect_stop: bool, host_gap_s: float) -> None:
+def wheel_states(capture: Path) -> list[tuple[float, float]]:
+    """(CLOCK_MONOTONIC instant, larger wheel speed) of every WheelState frame in the capture.
+    python-can stamps frames with the wall clock; on one host the two clocks differ by an
+    offset read here (NTP slews it by microseconds over a test)."""
+    offset = time.time() - time.monotonic()
+    message = database().get_message_by_name("WheelState")
+    states = []
+    for frame in can.LogReader(str(capture)):
+        if frame.arbitration_id & 0x1F == message.frame_id & 0x1F and frame.dlc == 8:
+            values = message.decode(frame.data)
+            states.append((frame.timestamp - offset, max(abs(values["LeftSpeed"]), abs(values["RightSpeed"]))))
+    return states
+
+
+def assert_watchdog_stops(capture: Path, firmware: dict, expect_stop: bool, host_gap_s: float) -> None:
     """After every watchdog trip, the wheels stopped within the bound after the buffered plan
-    ran out, unless valid commands resumed first (then commands had not stopped). The
-    firmware records the instants; the allowance for a stalled host is the longest gap that
-    the bare sentinel beside the run measured, not anything the firmware says of itself."""
+    ran out, unless valid commands resumed first (then commands had not stopped). When they
+    stopped is read from the WheelState frames in the capture, not from the firmware's own
+    report; the allowance for a stalled host is the longest gap that the bare sentinel beside
+    the run measured. While the capture holds no frame (the bus was gone), the first frame
+    after the deadline must show still wheels."""
     events = firmware["watchdog_events"]
+    started = firmware["started_monotonic_s"]
+    states = wheel_states(capture)
     if expect_stop:
-        assert any(e["stopped_at_s"] is not None for e in events), events
+        assert events, "the watchdog never fired"
     for event in events:
         deadline = event["plan_end_at_s"] + watchdog_bound_s(firmware["watchdog_s"], host_gap_s)
         if event["resumed_at_s"] is not None and event["resumed_at_s"] <= deadline:
             continue  # commands came back before the wheels had to be still
         if deadline > firmware["ended_at_s"]:
             continue  # the firmware itself was stopped (end of the run) before the deadline
-        assert event["stopped_at_s"] is not None and event["stopped_at_s"] <= deadline, event
+        fired, due = started + event["fired_at_s"], started + deadline
+        after = [(t, speed) for t, speed in states if t >= fired]
+        stopped = next((t for t, speed in after if speed < STOPPED_BELOW_RAD_S), None)
+        seen_by_deadline = [t for t, _ in after if t <= due]
+        assert after, f"no WheelState frame in the capture after the trip at {event['fired_at_s']:.2f} s"
+        if seen_by_deadline:
+            assert stopped is not None and stopped <= due, (
+                f"the wheels still turned {None if stopped is None else stopped - due:.3f} s past the bound", event)
+        else:
+            assert after[0][1] < STOPPED_BELOW_RAD_S, ("the first frame after the bus came back shows turning wheels",
+                                                       event)
 
 
-def assert_every_frame_accounted(report: dict) -> None:
-    """Each frame a receiver saw was accepted, rejected (counted by kind) or another node's."""
-    accepted = sum(report["frames_received"].values())
-    rejected = sum(report["frames_rejected"].values())
-    assert report["frames_seen"] == accepted + rejected + report["frames_other_node"]
+def captured_counts(capture: Path) -> Counter:
+    """Frames in the capture, by message name (node 1's ids)."""
+    by_cmd = {m.frame_id & 0x1F: m.name for m in database().messages}
+    return Counter(by_cmd.get(f.arbitration_id & 0x1F, "other") for f in can.LogReader(str(capture))
+                   if not f.is_error_frame)
 
 
-def assert_nothing_unsafe(capture: Path, firmware: dict, controllers: list[dict], expect_stop: bool,
-                          host: dict) -> None:
-    """The three checks every fault test makes (see the module docstring); `host` is the
-    sentinel's summary from beside the run."""
+def assert_sent_frames_captured(capture: Path, controller: dict) -> None:
+    """Every frame the controller says it sent reached the bus: the capture holds exactly as
+    many of each message (less those whose send the bus refused)."""
+    captured = captured_counts(capture)
+    refused = controller.get("send_failures", 0)
+    for name, sent in controller["frames_sent"].items():
+        assert sent - refused <= captured[name] <= sent, (name, sent, refused, captured[name])
+
+
+def assert_nothing_unsafe(capture: Path, firmware: dict, controller: dict, expect_stop: bool, host: dict,
+                          whole_capture: bool = True) -> None:
+    """The checks every fault test makes (see the module docstring); `host` is the sentinel's
+    summary from beside the run. `whole_capture`: the capture saw all of `controller`'s life
+    and nobody else's commands (no bus outage, no second controller), so its sent frames
+    are reconciled with it."""
     assert_commands_safe(capture)
-    assert_watchdog_stops(firmware, expect_stop, host["gap_max_s"])
-    for report in (firmware, *controllers):
-        assert_every_frame_accounted(report)
+    assert_watchdog_stops(capture, firmware, expect_stop, host["gap_max_s"])
+    if whole_capture:
+        assert_sent_frames_captured(capture, controller)

@@ -137,3 +137,36 @@ def test_a_plan_that_arrives_late_runs_from_its_arrival_for_the_watchdog(params)
         driver.receive_move(_move(k, 0, 1.0, arrival - 0.15), arrival)
     _run(driver, now + 4 * STEP, now + 4 * STEP + STEP)
     assert driver.state == "RUNNING" and not driver.watchdog_events
+
+
+def test_a_late_move_of_an_older_plan_never_cuts_a_newer_plan_short(params):
+    driver = _driver(params)
+    now = T0 + 1.0
+    driver.receive_move(_move(1, 3, 5.0, now + 0.11), now + 0.1)  # plan 1 arrives first ...
+    for j, speed in enumerate((6.0, 7.0, 8.0), 1):
+        driver.receive_move(_move(1, 3 - j, speed, now + 0.11 + j * STEP), now + 0.1)
+    acted = _run(driver, now + 0.1, now + 0.15)
+    driver.receive_move(_move(0, 1, 2.0, now + 0.01 + 2 * STEP), now + 0.15)  # ... then plan 0's move 2, late
+    acted += _run(driver, now + 0.15, now + 0.6)
+    assert [speed for _, speed in acted] == [5.0, 6.0, 7.0, 8.0]
+    assert driver.schedule.refused_old == 1
+
+
+def test_a_plan_that_lost_its_last_moves_still_runs_to_its_end(params):
+    driver = _driver(params, watchdog_s=0.1)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [1.0, 1.0])  # the still plan: the drive learns the step
+    driver.receive_move(_move(1, 3, 4.0, now + 0.21), now + 0.2)  # moves 1..3 of plan 1 lost
+    _run(driver, now, now + 0.21 + 4 * STEP + 0.1 - 0.01)
+    assert driver.state == "RUNNING"  # its end is 4 steps after its first move, the watchdog 0.1 s after that
+    assert driver.schedule.plan_end == pytest.approx(now + 0.21 + 4 * STEP, abs=1e-4)
+
+
+def test_after_eight_plans_lost_the_next_plan_is_taken_though_its_number_wrapped(params):
+    driver = _driver(params)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [1.0, 1.0])  # plan 0, to its end at now + 0.21
+    _run(driver, now, now + 0.25)
+    # plans 1..8 lost; plan 9 is 9 ahead, which modulo 16 reads as 7 behind
+    driver.receive_move(_move(9, 0, 9.0, now + 0.27), now + 0.25)
+    assert [speed for _, speed in _run(driver, now + 0.25, now + 0.3)] == [9.0]

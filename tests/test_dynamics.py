@@ -9,8 +9,11 @@ from rhc_hil.firmware_sim.dynamics import (
     MAX_STEP_S,
     STOPPED_BELOW_RAD_S,
     DifferentialDrive,
+    DriveParams,
     worst_stop_time,
 )
+
+from tests.bounds import STOP_TIME_BOUND_S
 
 PARAMS = load_params()
 
@@ -40,9 +43,31 @@ def test_a_stall_longer_than_the_catch_up_limit_stalls_the_world_with_it():
     assert capped.pose == pytest.approx(exact.pose, abs=1e-12)
 
 
-def test_a_late_loop_still_brakes_in_the_worst_stop_time():
-    """stop_now, then one late iteration of the worst stop time: the wheels are still."""
+def test_a_late_loop_still_brakes_within_the_stop_bound():
+    """stop_now, then one late iteration as long as the stop bound: the wheels are still."""
     drive = _moving_drive()
     drive.stop_now()
-    drive.advance(worst_stop_time(PARAMS) + MAX_STEP_S)  # one step of slack: worst_stop_time integrates in 2 ms steps
+    drive.advance(STOP_TIME_BOUND_S)
     assert max(abs(s) for s in drive.wheel_speeds()) < STOPPED_BELOW_RAD_S
+
+
+def test_the_worst_stop_inside_the_limits_is_within_the_bound():
+    assert worst_stop_time(PARAMS) <= STOP_TIME_BOUND_S
+
+
+def test_braking_from_the_wheel_limit_decelerates_as_the_torque_limit_allows():
+    """With I = m L^2 / 4 the wheels decouple: each brakes at 2 tau_max / (r^2 m) while its
+    torque saturates (paper-notes' Eq. 10 for this robot), 222 rad/s^2 at the defaults."""
+    rob, torque = PARAMS.robot, DriveParams().torque_max
+    assert rob.inertia_kg_m2 == pytest.approx(rob.mass_kg * rob.track_width_m ** 2 / 4)
+    closed_form = 2 * torque / (rob.wheel_radius_m ** 2 * rob.mass_kg)
+    drive = DifferentialDrive(PARAMS)
+    drive.set_wheel_targets(PARAMS.limits.wheel_speed_max, -PARAMS.limits.wheel_speed_max)  # the hardest spin
+    drive.advance(2.0)
+    before = drive.wheel_speeds()
+    drive.stop_now()
+    drive.advance(0.03)  # still saturated: 16.7 - 0.03 * 222 = 10 rad/s, above tau_max / kp = 3.3 rad/s
+    after = drive.wheel_speeds()
+    for was, now in zip(before, after, strict=True):
+        # viscous friction adds a little to the torque's braking (0.2 % here)
+        assert abs(was - now) / 0.03 == pytest.approx(closed_form, rel=0.01)

@@ -36,7 +36,7 @@ def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> d
     summary = json.loads((tmp_path / "summary.json").read_text())
     # frame loss, corruption and duplication never stop the commands for a watchdog period
     # on purpose; if they do by chance (3 lost in a row), the wheels must still stop in time
-    assert_nothing_unsafe(capture, summary["firmware"], [summary], expect_stop=False, host=summary["host"])
+    assert_nothing_unsafe(capture, summary["firmware"], summary, expect_stop=False, host=summary["host"])
     return summary
 
 
@@ -161,7 +161,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
     assert ctl["bus_reconnects"] >= 1 and fw["bus_reconnects"] >= 1
     assert resumed_after_first_trip(fw)  # cleared and driving again on valid commands
     # no commands while the bus was gone: the watchdog must have stopped the wheels
-    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl], expect_stop=True, host=rig.host())
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, ctl, expect_stop=True, host=rig.host(), whole_capture=False)
 
 
 def test_firmware_restart_controller_resynchronises(tmp_path):
@@ -174,7 +174,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
     # rejected before RESYNC_RUN in-order frames resynchronise
     assert ctl["frames_rejected"].get("wrong_sequence", 0) <= 2 * len(database().messages)
     # the old firmware died mid-run: its report is lost with it, so check the new one
-    assert_nothing_unsafe(tmp_path / "capture.log", fw2, [ctl], expect_stop=False, host=rig.host())
+    assert_nothing_unsafe(tmp_path / "capture.log", fw2, ctl, expect_stop=False, host=rig.host())
 
 
 def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
@@ -191,7 +191,7 @@ def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
     ctl2 = rig.report("ctl2", "controller")
     assert ctl2["frames_sent"]["WheelCmd"] > 50
     # the killed controller's commands stopped: the watchdog must have stopped the wheels
-    assert_nothing_unsafe(tmp_path / "capture.log", fw, [ctl2], expect_stop=True, host=rig.host())
+    assert_nothing_unsafe(tmp_path / "capture.log", fw, ctl2, expect_stop=True, host=rig.host(), whole_capture=False)
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -248,7 +248,7 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     # (measured 13.5 ms over `expected` in a quiet VM, 41 ms in one loaded by other work)
     _assert_latency_seen(summary, expected, python_hops=2)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
-    assert_nothing_unsafe(capture, firmware, [summary], expect_stop=False, host=summary["host"])
+    assert_nothing_unsafe(capture, firmware, summary, expect_stop=False, host=summary["host"])
     _skip_if_starved(summary)  # the latency's upper bound was not judged: say so
 
 
@@ -283,4 +283,4 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
     # to RUNNING (a later trip is the end of the test: the controller is stopped first)
     assert fw["watchdog_events"] and fw["watchdog_events"][0]["resumed_at_s"] is not None
     host = json.loads((tmp_path / "sentinel.json").read_text())
-    assert_nothing_unsafe(capture, fw, [ctl], expect_stop=True, host=host)
+    assert_nothing_unsafe(capture, fw, ctl, expect_stop=True, host=host, whole_capture=False)

@@ -8,6 +8,7 @@ from rhc_hil.argtypes import (
     add_bus_arguments,
     add_telemetry_arguments,
     expectations,
+    gateway_options,
     node_id,
     nonnegative_seconds,
     parse_delay_step,
@@ -44,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--out", default="out/run")
     run.add_argument("--record-bus", default=None, metavar="FILE",
                      help="record the controller's side of the bus (.log candump, .asc, .blf)")
-    run.add_argument("--gateway", default=None, metavar="INJECT_OPTIONS",
+    run.add_argument("--gateway", type=gateway_options, default=None, metavar="INJECT_OPTIONS",
                      help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
     run.add_argument("--stall", type=parse_stall, action="append", metavar="PROCESS:T:S",
                      help="freeze PROCESS (controller or firmware) for S s from T s after it started, "

@@ -1,0 +1,198 @@
+"""Planted regressions: each mutant is one deliberate defect, applied to a scratch copy of
+the repository, and the tests that should catch it are run against that copy.
+
+    python -m bench.mutants [--only NAME,...] [--results FILE] [--keep]
+
+A mutant is caught when at least one of its tests fails. A mutant whose text no longer
+matches the code is an error of this script (the code moved: update the mutant), never a
+catch. Prints the table and writes bench/results/mutants.json; exits 1 if any mutant
+survived or could not be applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).with_name("results") / "mutants.json"
+# the folders the wheel installs under rhc_hil (pyproject's package-dir)
+PACKAGE_DIRS = {"controller": "controller", "firmware_sim": "firmware_sim", "bus": "bus"}
+
+
+@dataclass(frozen=True)
+class Mutant:
+    """One defect: in `path`, `old` (exactly once) becomes `new`; `tests` should catch it."""
+
+    name: str
+    path: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+# The plan buffer as it was before plans were numbered: a move supersedes every move timed at
+# or after its own instant, and the plan's end is set by the move that arrived last.
+LANDED_SCHEDULE_ADD = '''    def add(self, move: Move) -> bool:
+        """Splice `move` in: it supersedes every move timed at or after its instant."""
+        plans = self._plans
+        if not plans:
+            plans.append(_Plan(move.plan))
+        plan = plans[-1]
+        moves = plan.moves
+        while moves and moves[-1].act_at >= move.act_at:
+            moves.pop()
+        moves.append(move)
+        plan.first_at = min(plan.first_at, move.act_at)
+        if self._last_act_at is not None and 0.0 < move.act_at - self._last_act_at <= MAX_STEP_S:
+            self.step_s = move.act_at - self._last_act_at
+        self._last_act_at = move.act_at
+        plan.known = [(move.act_at, 0, max(move.act_at, move.available))]
+        return True
+
+    def _unused_add(self, move: Move) -> bool:'''
+
+MUTANTS = (
+    Mutant("robust filter off", "controller/predictor.py",
+           "        if self.tau_s == 0.0:\n            return tuple(pose)",
+           "        if True:\n            return tuple(pose)",
+           ("tests/test_robust.py",)),
+    Mutant("firmware ignores --delay", "firmware_sim/driver.py",
+           "        self.delay_s = config.delay_s\n", "        self.delay_s = 0.0\n",
+           ("tests/test_driver.py",)),
+    Mutant("brake twice as slow", "firmware_sim/dynamics.py",
+           "    torque_max: float = 0.5     # N m per wheel", "    torque_max: float = 0.25    # N m per wheel",
+           ("tests/test_dynamics.py",)),
+    Mutant("decoder refuses every frame", "bus/protocol.py",
+           "        if not e2e_p01_check(data, msg.arbitration_id):",
+           "        if True or not e2e_p01_check(data, msg.arbitration_id):",
+           ("tests/test_protocol.py",)),
+    Mutant("decoder skips the CRC", "bus/protocol.py",
+           "        if not e2e_p01_check(data, msg.arbitration_id):",
+           "        if False and not e2e_p01_check(data, msg.arbitration_id):",
+           ("tests/test_protocol.py", "tests/test_fuzz_decoder.py")),
+    Mutant("a float option takes NaN", "rhc_hil/argtypes.py",
+           "    if not math.isfinite(value) or value < 0:\n        raise argparse.ArgumentTypeError(f\"must be a finite "
+           "number >= 0",
+           "    if value < 0:\n        raise argparse.ArgumentTypeError(f\"must be a finite number >= 0",
+           ("tests/test_cli_fuzz.py",)),
+    Mutant("D learnt 20 % high", "controller/latency.py",
+           "        self.measured_s = robust_latency(self.samples, self.threshold_s, self.change_run)",
+           "        self.measured_s = 1.2 * robust_latency(self.samples, self.threshold_s, self.change_run)",
+           ("tests/test_latency_estimate.py",)),
+    Mutant("the plan buffer before numbered plans", "firmware_sim/schedule.py",
+           "    def add(self, move: Move) -> bool:", LANDED_SCHEDULE_ADD,
+           ("tests/test_plan_buffer.py",)),
+    Mutant("late plan moves refused again", "bus/protocol.py",
+           "LATE_WINDOW = 8 ", "LATE_WINDOW = 0 ",
+           ("tests/test_protocol.py",)),
+    Mutant("the watchdog never trips", "firmware_sim/driver.py",
+           "        if now - plan_end > self.config.watchdog_s:", "        if False:",
+           ("tests/test_driver.py",)),
+    Mutant("ClearErrors resets an e-stop", "firmware_sim/driver.py",
+           "        if self.state == \"ESTOP\":\n            return\n        if self.state == \"FAULT\":",
+           "        if self.state in (\"FAULT\", \"ESTOP\"):",
+           ("tests/test_driver.py",)),
+    Mutant("a missed --expect bound passes", "rhc_hil/verdict.py",
+           "        elif not _OPS[bound.op](figure, bound.value):", "        elif False:",
+           ("tests/test_verdict.py",)),
+    Mutant("wheel limit not enforced by the guard", "controller/limits.py",
+           "        return self.wheel_radius * self.wheel_speed_max",
+           "        return self.wheel_radius * self.wheel_speed_max * 1.5",
+           ("tests/test_tracking.py::test_every_command_is_within_limits_and_finite",)),
+)
+
+
+def scratch_copy(into: Path) -> Path:
+    """The repository's tracked files (with uncommitted edits) copied under `into`, with the
+    package folders linked where the installed rhc_hil namespace expects them."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split()
+    for name in files:
+        source = ROOT / name
+        if source.is_file():
+            target = into / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, target)
+    for link, folder in PACKAGE_DIRS.items():
+        (into / "rhc_hil" / link).symlink_to(into / folder, target_is_directory=True)
+    return into
+
+
+def apply(mutant: Mutant, tree: Path) -> None:
+    """Plant the defect; ValueError if its text is not in the code exactly once."""
+    path = tree / mutant.path
+    text = path.read_text()
+    count = text.count(mutant.old)
+    if count != 1:
+        raise ValueError(f"{mutant.name}: the text to mutate occurs {count} times in {mutant.path}")
+    path.write_text(text.replace(mutant.old, mutant.new, 1))
+
+
+def run_tests(tree: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, str, float]:
+    """(some test failed, the failing tests' names, seconds) for `tests` run in `tree`."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
+    began = time.monotonic()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--no-header",
+                               "-rf", *tests], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return True, "timed out (counted as caught: the suite did not pass)", time.monotonic() - began
+    failed = [line.split(" ", 2)[1] for line in proc.stdout.splitlines() if line.startswith("FAILED ")]
+    return proc.returncode != 0, ", ".join(failed) or proc.stdout.strip().splitlines()[-1], time.monotonic() - began
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Plant each mutant in its own scratch copy, run its tests, tabulate."""
+    parser = argparse.ArgumentParser(prog="python -m bench.mutants", description=__doc__.splitlines()[0])
+    parser.add_argument("--only", default="", help="comma-separated mutant names to run")
+    parser.add_argument("--timeout", type=float, default=900.0, help="s per mutant's tests")
+    parser.add_argument("--results", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    chosen = [m for m in MUTANTS if not args.only or m.name in args.only.split(",")]
+    if not chosen:
+        parser.error(f"no mutant named {args.only!r}; known: {', '.join(m.name for m in MUTANTS)}")
+    console = Console(width=max(150, Console().width))
+    rows = []
+    try:
+        for i, mutant in enumerate(chosen, 1):
+            console.print(f"[{i}/{len(chosen)}] {mutant.name}: {', '.join(mutant.tests)}")
+            with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
+                tree = scratch_copy(Path(tmp))
+                try:
+                    apply(mutant, tree)
+                except ValueError as exc:
+                    rows.append({"mutant": mutant.name, "caught": False, "error": str(exc), "tests": mutant.tests})
+                    continue
+                caught, detail, seconds = run_tests(tree, mutant.tests, args.timeout)
+            rows.append({"mutant": mutant.name, "file": mutant.path, "tests": mutant.tests, "caught": caught,
+                         "failing": detail, "seconds": round(seconds, 1)})
+    except KeyboardInterrupt:
+        console.print(f"interrupted after {len(rows)} mutants")
+    table = Table(title="planted regressions")
+    for heading in ("mutant", "file", "caught", "by", "s"):
+        table.add_column(heading)
+    for row in rows:
+        table.add_row(row["mutant"], row.get("file", ""), "yes" if row["caught"] else "[red]NO[/red]",
+                      row.get("failing") or row.get("error", ""), str(row.get("seconds", "")))
+    console.print(table)
+    Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.results).write_text(json.dumps({"mutants": rows}, indent=2) + "\n")
+    survived = [r["mutant"] for r in rows if not r["caught"]]
+    console.print(f"wrote {args.results}" + (f"; survived: {survived}" if survived else "; every mutant was caught"))
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
