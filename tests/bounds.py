@@ -12,37 +12,57 @@ import os
 from rhc_hil.controller.config import PLAN_LEAD_S
 from rhc_hil.controller.params import load_params
 
-
-
 PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
 
 # --- offline (deterministic: the law on an exact plant) -----------------------------------
-RMS_BOUND_EIGHT_M = 0.005   # RMS over t in [10, 60] s on the eight (measured 0.69-0.75 mm)
+# The exact figures of tests/test_tracking.py's runs (t in [10, 60] s, 30 s for the paper
+# mode), read 2026-12-15 with osqp 1.x and numpy 2.x. A run is held to its figure within
+# 3 %: the last digits move with library versions, a change of the law moves more.
+OFFLINE_REL_TOL = 0.03
+OFFLINE_FIGURES_M = {
+    ("eight", "predictor", 0.0): 0.0007501,   # RMS
+    ("eight", "predictor", 0.56): 0.0006887,
+    ("eight", "robust", 0.56): 0.0006883,
+    ("circle", "predictor", 0.0): 0.001126,   # the worst error after the settle time
+    ("circle", "predictor", 0.56): 0.001728,
+    ("circle", "robust", 0.56): 0.001730,
+    ("eight", "paper-gamma", 0.56): 0.001125,  # the literal scheme, plant delayed by gamma only
+    ("eight", "paper", 0.0): 0.0007543,
+}
+# "Almost as good as the time-free one" (Section 5.3): the figures read 1.125 / 0.754 = 1.49
+PAPER_DELAYED_OVER_FREE_MAX = 1.6
 CIRCLE_BOUND_M = 0.01       # the paper's claim: circle errors "close to zero" (1 cm) after 5 s
 CIRCLE_SETTLE_S = 5.0
 MATCH_TOL = 1e-9            # closed-form discretisation vs an integrator at rtol 1e-12
 AGREE_TOL = 1e-5            # OSQP at eps 1e-9 vs a dense solve (its own error is ~1e-8)
 
-# --- HIL tracking, RMS over the last 10 s, fallback bus ------------------------------------
-# Ten runs in a row of the main job (`python -m bench.repeat --runs 10`, D = 0.56 s) read
-# 0.78-0.92 mm RMS, with host stalls of up to 111 ms among them; with two CPU hogs beside it
-# 0.84 mm. A fault-free run is held to 5 mm, over 5x the worst of those.
-CLEAN_HIL_RMS_BOUND_M = 0.005
-# Under injected faults (frame loss, corruption, reordering, a restarted peer) runs have read
-# up to 2.6 mm; 2 cm leaves room for a lost plan now and then. A lost track is 0.8 m or more
-# (bench/results/injection.json). Inside the VM the same bound holds: its HIL runs read
-# 0.75-1.3 mm with 1-18 overruns in 140 periods, the drive following the buffered plan.
-HIL_RMS_BOUND_M = 0.02
-# Scaled for D: the predictor rolls the pose forward over D, so pose-age and loop-jitter
-# errors grow in proportion to the prediction length (rhc_hil.campaign.predictor_rms_bound_m).
-predictor_rms_bound_m = None  # replaced below
-# After a watchdog trip mid-run the robot stops, then catches up from behind the reference.
-TRIPPED_RMS_BOUND_M = 0.05
+# --- HIL tracking over the last 10 s, fallback bus -----------------------------------------
+# Every figure below is from `python -m bench.spread --runs 10` (bench/results/spread.json):
+# each scenario is the `rhc-hil run` of the test that uses the bound, run 10 times in a row on
+# this 2-core shared host. A bound is the worst run plus a stated margin, at most 3x it.
+# Fault-free runs ("clean" at D = 0.56 s, and D = 0 / 0.8 s injected at the firmware and at
+# the gateway): PROVISIONAL
+CLEAN_HIL_RMS_BOUND_M = 0.002
+CLEAN_HIL_MAX_BOUND_M = 0.004
+# Runs through a lossy gateway (5 % and 20 % loss each way, 10 % corruption, 10 %
+# duplication with 5 % reordering): PROVISIONAL
+FAULTED_HIL_RMS_BOUND_M = 0.003
+FAULTED_HIL_MAX_BOUND_M = 0.008
+# D steps 0.1 -> 0.5 s at 12 s of a 30 s run: PROVISIONAL
+STEP_RMS_BOUND_M = 0.003
+STEP_FOLLOW_S = 2.0
+# Start-up at D = 0.8 s with the latency unknown, the worst error of the whole 8 s run:
+# PROVISIONAL
+STARTUP_ON_PATH_MAX_M = 0.1
+STARTUP_PAPER_MAX_M = 0.45
+LEARNT_AFTER_S = (0.8, 1.8)  # from the first still plan to the latency learnt
+# Inside the VM (bus/vm/vcan-vm, qemu TCG) runs read 0.75-1.3 mm with 1-18 overruns in 140
+# periods, the drive following the buffered plan; 2 cm is the bound there.
+VM_HIL_RMS_BOUND_M = 0.02
 
 # --- latency --------------------------------------------------------------------------------
-# Natively the estimate sits within +0.0..+3.4 ms of what is injected (bench.injection, every
-# D at either place): +-10 ms.
+# The estimate against the injected delay: PROVISIONAL
 LATENCY_TOL_S = 0.010
 # Under emulation a frame also waits for its process to be scheduled: 5-13 ms in quiet VM runs
 # and 20 ms in a CI run whose VM was heavily loaded; 40 ms is 2x the worst seen. Below the

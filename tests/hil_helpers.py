@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import math
 import os
 import subprocess
 import sys
@@ -27,3 +29,32 @@ def processes_mentioning(marker: str) -> list[int]:
 def rhc_hil(*argv: str, **kwargs) -> subprocess.Popen:
     """Start `rhc-hil ARGV` as a separate OS process."""
     return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], **kwargs)
+
+
+def eight_reference(t: float) -> tuple[float, float]:
+    """The paper's figure-eight in closed form (Section 5): x_r = 0.8 sin(4 pi t / 30),
+    y_r = sin(2 pi t / 30); before t = 0 it stands at its start."""
+    t = max(t, 0.0)
+    return 0.8 * math.sin(4 * math.pi * t / 30), math.sin(2 * math.pi * t / 30)
+
+
+def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0) -> dict:
+    """Tracking errors of a run on the eight, computed here from its log.csv: each pose the
+    controller received against the closed-form reference at the instant that pose was
+    measured (t - pose_age_s), not against the x_ref the controller logged."""
+    rows = []
+    with (out / "log.csv").open() as handle:
+        for r in csv.DictReader(handle):
+            if r["stale"] == "0":
+                t_pose = float(r["t"]) - float(r["pose_age_s"])
+                x_r, y_r = eight_reference(t_pose)
+                rows.append((float(r["t"]), math.hypot(float(r["x"]) - x_r, float(r["y"]) - y_r)))
+    t_end = rows[-1][0]
+
+    def rms_max(since: float) -> tuple[float, float]:
+        errors = [e for t, e in rows if t >= since]
+        return math.sqrt(sum(e * e for e in errors) / len(errors)), max(errors)
+
+    (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
+    return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last,
+            "run_max_m": max(e for _, e in rows)}

@@ -44,7 +44,8 @@ OPTION_KINDS = {
     "--latency-change-run": "count>=0", "--node": "node", "--port": "port", "--seed": "seed",
     "--duration": "seconds>=0", **IMPAIRMENT,
 }
-COMMAND_KINDS = {("simulate", "--duration"): "seconds>0"}  # an offline run needs a length; the others: 0 is "until stopped"
+# an offline run needs a length; for the others 0 is "until stopped"
+COMMAND_KINDS = {("simulate", "--duration"): "seconds>0"}
 
 
 def kind_of(command: str, flag: str) -> str:

@@ -22,31 +22,26 @@ import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import database
 
-from tests.bounds import HIL_RMS_BOUND_M, TRIPPED_RMS_BOUND_M
+from tests.bounds import FAULTED_HIL_MAX_BOUND_M, FAULTED_HIL_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
+    """A main-job run through the gateway, judged by its own --expect (no mid-run watchdog
+    trip: loss, corruption, duplication and reordering never run the buffered plan out),
+    then by the tracking against the closed-form eight and the shared safety checks."""
     capture = tmp_path / "controller-side.log"
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration),
-                           "--out", str(tmp_path), "--gateway", gateway, "--record-bus", str(capture), *extra],
-                          capture_output=True, text=True, timeout=180)
+                           "--out", str(tmp_path), "--gateway", gateway, "--record-bus", str(capture),
+                           "--expect", "trips==0", *extra], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
-    # frame loss, corruption and duplication never stop the commands for a watchdog period
-    # on purpose; if they do by chance (3 lost in a row), the wheels must still stop in time
+    tracking = tracking_from_log(tmp_path)
+    assert tracking["rms_last10s_m"] <= FAULTED_HIL_RMS_BOUND_M, tracking
+    assert tracking["max_last10s_m"] <= FAULTED_HIL_MAX_BOUND_M, tracking
     assert_nothing_unsafe(capture, summary["firmware"], summary, expect_stop=False, host=summary["host"])
     return summary
-
-
-
-
-def rms_bound_m(firmware: dict, bound_m: float = HIL_RMS_BOUND_M) -> float:
-    """`bound_m`, or the tripped bound if 3 broken commands in a row tripped the watchdog mid-run
-    (by design; at 5 % loss that happens in ~2.5 % of runs, at 10 % in ~20 %)."""
-    tripped = any(e["resumed_at_s"] is not None for e in firmware["watchdog_events"])
-    return TRIPPED_RMS_BOUND_M if tripped else bound_m
 
 
 def resumed_after_first_trip(firmware: dict) -> bool:
@@ -56,15 +51,11 @@ def resumed_after_first_trip(firmware: dict) -> bool:
     return bool(events) and events[0]["resumed_at_s"] is not None
 
 
-@pytest.mark.parametrize("loss_pct,bound_m", [
-    (5, HIL_RMS_BOUND_M),       # lost commands are held one more period
-    (20, TRIPPED_RMS_BOUND_M),  # 1 in 5 commands and poses lost; 3 in a row (p = 0.8 %) trip the watchdog
-])
-def test_frame_loss(tmp_path, loss_pct, bound_m):
+@pytest.mark.parametrize("loss_pct", [5, 20])
+def test_frame_loss(tmp_path, loss_pct):
     summary = _run(tmp_path, f"--fwd-drop {loss_pct} --back-drop {loss_pct} --seed 3")
     gw, fw = summary["gateway"], summary["firmware"]
     assert gw["a_to_b"]["dropped"] > 0 and gw["b_to_a"]["dropped"] > 0
-    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw, bound_m)
     assert fw["frames_rejected"].get("crc", 0) == 0  # lost frames are lost, not corrupted
 
 
@@ -81,16 +72,16 @@ def test_corrupted_frames_are_never_applied(tmp_path):
     assert 0 <= missed <= 2 * 43
     commands_sent = summary["frames_sent"]["WheelCmd"]
     assert fw["applied_commands"] <= commands_sent - gw["a_to_b"]["corrupted"]
-    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw)
 
 
 def test_duplicates_and_reordering_are_counted(tmp_path):
     summary = _run(tmp_path, "--fwd-duplicate 10 --fwd-reorder 5 --seed 7")
     gw, fw = summary["gateway"], summary["firmware"]
-    rejected = fw["frames_rejected"]
-    assert rejected.get("repeated", 0) == gw["a_to_b"]["duplicated"] > 0
-    assert rejected.get("wrong_sequence", 0) == gw["a_to_b"]["reordered"] > 0
-    assert summary["rms_position_error_last10s_m"] < rms_bound_m(fw)
+    # the gateway's own counts, frame for frame: a copy is repeated; a frame held back behind
+    # the next one arrives late, and a plan move that arrives late is still taken
+    assert fw["frames_rejected"].get("repeated", 0) == gw["a_to_b"]["duplicated"] > 0
+    assert fw["frames_late"] == gw["a_to_b"]["reordered"] > 0
+    assert not fw["frames_rejected"].get("wrong_sequence", 0)
 
 
 class Rig:
@@ -196,7 +187,7 @@ def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
 
 @pytest.mark.parametrize("argv,needle", [
     (["inject", "--from", "remote:127.0.0.1:1", "--to", "remote:127.0.0.1:2", "--fwd-drop", "150"],
-     "--fwd drop must be a percentage"),
+     "--fwd-drop: must be a percentage"),
     (["inject", "--from", "nonsense", "--to", "remote:127.0.0.1:2"], "bus must be INTERFACE:CHANNEL"),
     (["run", "--duration", "-3"], "--duration"),
     (["controller", "--ts", "0.5", "--interface", "virtual", "--channel", "x"], "--ts must be between"),

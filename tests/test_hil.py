@@ -14,8 +14,17 @@ from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
 from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
-from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S, plan_buffer_s, watchdog_bound_s
-from tests.hil_helpers import processes_mentioning, rhc_hil
+from tests.bounds import (
+    CLEAN_HIL_MAX_BOUND_M,
+    CLEAN_HIL_RMS_BOUND_M,
+    LATENCY_TOL_S,
+    LEARNT_AFTER_S,
+    STARTUP_ON_PATH_MAX_M,
+    STARTUP_PAPER_MAX_M,
+    plan_buffer_s,
+    watchdog_bound_s,
+)
+from tests.hil_helpers import processes_mentioning, rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 
@@ -24,36 +33,47 @@ pytestmark = pytest.mark.slow
 def test_hil_run_tracks_and_measures_latency(tmp_path):
     out = tmp_path / "run"
     servers_before = set(processes_mentioning("can_remote"))
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run",
-                           "--trajectory", "eight", "--delay", "0.56", "--duration", "22",
-                           "--out", str(out)], capture_output=True, text=True, timeout=120)
+    injected_s = 0.56
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--trajectory", "eight",
+                           "--delay", str(injected_s), "--duration", "22", "--out", str(out),
+                           "--expect", f"trips==0,latency_error<={LATENCY_TOL_S}s"],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())
-    assert abs(summary["latency_measured_s"] - summary["firmware_hold_delay_s_p50"]) <= LATENCY_TOL_S
+    assert abs(summary["latency_measured_s"] - injected_s) <= LATENCY_TOL_S  # against what was injected
     planned = summary["latency_measured_s"] + summary["latency_spread_s"] + summary["plan_lead_s"]
     assert summary["delay_s"] == pytest.approx(planned, abs=0.0051)  # D moves past a 5 ms drift
-    assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
-    assert summary["watchdog_trips"] == 0
+    tracking = tracking_from_log(out)  # against the closed-form eight, not the logged reference
+    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    assert summary["watchdog_trips_mid_run"] == 0
     assert sum(summary["frames_rejected"].values()) == 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end
     assert set(processes_mentioning("can_remote")) <= servers_before  # and no stale bus server
 
 
+def test_a_missed_expectation_exits_1_naming_the_bound(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", "0", "--duration", "3",
+                           "--no-telemetry", "--out", str(tmp_path), "--expect", "latency<=1us,trips==0"],
+                          capture_output=True, text=True, timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if "expectation not met" in line]
+    assert proc.returncode == 1, proc.stderr
+    assert lines == [lines[0]] and "latency<=1us missed: latency = " in lines[0]  # trips==0 was met
+    assert json.loads((tmp_path / "summary.json").read_text())["expect"]["missed"]
+
+
 EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"  # x_r, y_r, theta_r at t = 0
 
 
 @pytest.mark.parametrize("start,bound_m", [
-    (EIGHT_START_ON_PATH, 0.3),  # the start-up bound (README, "Delay error"); measured 24-42 mm: reaching speed
-    ("-0.4,0.1,0", 0.412 + 0.03),  # the paper's start, 0.41 m off: never much further (measured 0.42 m)
+    (EIGHT_START_ON_PATH, STARTUP_ON_PATH_MAX_M),
+    ("-0.4,0.1,0", STARTUP_PAPER_MAX_M),  # the paper's start, 0.41 m off
 ])
 def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
     # D = 0.8 s, and the controller starts knowing nothing of it (its --initial-delay is 0).
     # It holds the robot still until it has measured the latency; the reference starts when
-    # the first move can act. Before that, the same start lost 0.33 m on the path and grew the
-    # paper start's error to 0.67 m.
-    import csv
-
+    # the first move can act.
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", "0.8", "--duration", "8",
                            f"--start={start}", "--no-telemetry", "--out", str(out)],
@@ -61,11 +81,9 @@ def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solver_failures"] == 0
-    assert 0.8 <= summary["latency_learnt_after_s"] <= 0.8 + 1.0  # 3 samples after the first came back
-    with (out / "log.csv").open() as handle:
-        rows = [r for r in csv.DictReader(handle) if r["stale"] == "0"]
-    errors = [math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"])) for r in rows]
-    assert len(rows) >= 80 and max(errors) <= bound_m
+    low, high = LEARNT_AFTER_S
+    assert low <= summary["latency_learnt_after_s"] <= high
+    assert tracking_from_log(out)["run_max_m"] <= bound_m
 
 
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])

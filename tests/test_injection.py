@@ -12,8 +12,14 @@ import csv
 import pytest
 
 from rhc_hil.campaign import run_case, run_step
-from tests.bounds import LATENCY_TOL_S as ESTIMATE_TOLERANCE_S
-from tests.bounds import predictor_rms_bound_m
+from tests.bounds import (
+    CLEAN_HIL_MAX_BOUND_M,
+    CLEAN_HIL_RMS_BOUND_M,
+    LATENCY_TOL_S,
+    STEP_FOLLOW_S,
+    STEP_RMS_BOUND_M,
+)
+from tests.hil_helpers import tracking_from_log
 
 pytestmark = pytest.mark.slow
 
@@ -21,14 +27,17 @@ pytestmark = pytest.mark.slow
 @pytest.mark.parametrize("place", ["firmware", "gateway"])
 @pytest.mark.parametrize("delay_s", [0.0, 0.8])
 def test_estimate_and_tracking_under_injected_delay(tmp_path, place, delay_s):
-    summary = run_case(tmp_path, delay_s, place, duration_s=20.0)
-    # The estimate within +-10 ms; the bus adds ~0.5 ms and the estimate is a median. At
-    # least the firmware's hold (less 2 ms: its 500 Hz loop tick makes holds vary, and the
-    # run's median of them need not be the last window's).
+    summary = run_case(tmp_path, delay_s, place, duration_s=20.0, expect="trips==0")
+    assert not summary["expect"]["missed"]
+    # The estimate against what was injected; the bus adds ~0.5 ms and the estimate is a
+    # median. At least the firmware's hold (less 2 ms: its 500 Hz loop tick makes holds vary,
+    # and the run's median of them need not be the last window's).
     measured = summary["latency_measured_s"]
-    assert abs(measured - delay_s) <= ESTIMATE_TOLERANCE_S
+    assert abs(measured - delay_s) <= LATENCY_TOL_S
     assert summary["firmware_hold_delay_s_p50"] - 0.002 <= measured
-    assert summary["rms_position_error_last10s_m"] < predictor_rms_bound_m(delay_s)
+    tracking = tracking_from_log(tmp_path)  # against the closed-form eight
+    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
     # At D = 0.8 s the start-up transient (D is learnt only after 0.8 s; errors reach 0.9 m)
     # can hold OSQP at max_iter for a few steps, and the fallback plan is used and counted.
     # In the steady state of the last 10 s every step must be a solved QP.
@@ -38,10 +47,10 @@ def test_estimate_and_tracking_under_injected_delay(tmp_path, place, delay_s):
 
 
 def test_delay_step_is_followed_and_tracking_recovers(tmp_path):
-    step = run_step(tmp_path, before_s=0.1, after_s=0.5, at_s=12.0, duration_s=30.0)
-    # Within 2 s. The first sample at the new delay can only arrive D_new = 0.5 s
-    # after the step; 5 in a row (0.4 s more at Ts = 0.1 s) restart the estimate's window.
-    assert step["follow_time_s"] is not None and step["follow_time_s"] <= 2.0
-    assert abs(step["final_estimate_s"] - 0.5) <= ESTIMATE_TOLERANCE_S
-    # the last 10 s begin 8 s after the step: tracking is back inside the HIL bound for D = 0.5
-    assert step["rms_last10s_m"] < step["rms_bound_m"], step  # the step's figures say why, if not
+    step = run_step(tmp_path, before_s=0.1, after_s=0.5, at_s=12.0, duration_s=30.0, within_s=LATENCY_TOL_S)
+    # The first sample at the new delay can only arrive D_new = 0.5 s after the step; 5 in a
+    # row (0.4 s more at Ts = 0.1 s) restart the estimate's window.
+    assert step["follow_time_s"] is not None and step["follow_time_s"] <= STEP_FOLLOW_S
+    assert abs(step["final_estimate_s"] - 0.5) <= LATENCY_TOL_S
+    # the last 10 s begin 8 s after the step: tracking is back
+    assert tracking_from_log(tmp_path)["rms_last10s_m"] <= STEP_RMS_BOUND_M, step

@@ -13,7 +13,13 @@ from rhc_hil.controller.params import MODES
 from rhc_hil.controller.trajectory_file import make_trajectory
 
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
-from tests.bounds import CIRCLE_BOUND_M, CIRCLE_SETTLE_S, RMS_BOUND_EIGHT_M
+from tests.bounds import (
+    CIRCLE_BOUND_M,
+    CIRCLE_SETTLE_S,
+    OFFLINE_FIGURES_M,
+    OFFLINE_REL_TOL,
+    PAPER_DELAYED_OVER_FREE_MAX,
+)
 
 
 def run(params, trajectory, mode, delay, duration=60.0, plant_delay=None):
@@ -32,19 +38,21 @@ def circle_settle_bound(params, delay: float) -> float:
     return CIRCLE_SETTLE_S + delay * (1 + v_r / margin)
 
 
-@pytest.mark.parametrize("mode,delay", [("predictor", 0.0), ("predictor", 0.56)])
-def test_eight_rms_below_5mm(params, mode, delay):
+@pytest.mark.parametrize("mode,delay", [("predictor", 0.0), ("predictor", 0.56), ("robust", 0.56)])
+def test_eight_rms_is_its_exact_figure(params, mode, delay):
     result, (t, err) = run(params, "eight", mode, delay)
     rms, _ = tracking_stats(t, err, 10.0)
-    assert rms < RMS_BOUND_EIGHT_M
+    assert rms == pytest.approx(OFFLINE_FIGURES_M[("eight", mode, delay)], rel=OFFLINE_REL_TOL)
     assert result.summary["constraint_violations"] == 0
 
 
-@pytest.mark.parametrize("mode,delay", [("predictor", 0.0), ("predictor", 0.56)])
+@pytest.mark.parametrize("mode,delay", [("predictor", 0.0), ("predictor", 0.56), ("robust", 0.56)])
 def test_circle_within_1cm_after_settling(params, mode, delay):
     result, (t, err) = run(params, "circle", mode, delay)
     bound_time = circle_settle_bound(params, delay)
-    assert np.max(err[t > bound_time]) < CIRCLE_BOUND_M
+    worst = np.max(err[t > bound_time])
+    assert worst < CIRCLE_BOUND_M  # the paper's claim
+    assert worst == pytest.approx(OFFLINE_FIGURES_M[("circle", mode, delay)], rel=OFFLINE_REL_TOL)
     assert result.summary["constraint_violations"] == 0
 
 
@@ -55,10 +63,15 @@ def test_delay_blind_loses_the_track_where_the_predictor_does_not(params):
     assert tracking_stats(t, err_none, 10.0)[0] > 20 * tracking_stats(t, err_pred, 10.0)[0]
 
 
-def test_paper_mode_reproduces_the_figures_with_gamma_plant_delay(params):
-    # paper-notes: the literal scheme tracks when the plant is delayed by gamma only.
+def test_paper_mode_against_a_gamma_plant_is_almost_as_good_as_time_free(params):
+    # paper-notes: the literal scheme tracks when the plant is delayed by gamma only, and the
+    # paper claims the delayed case is "almost as good as the time-free one" (Section 5.3)
     _, (t, err) = run(params, "eight", "paper", 0.56, duration=30.0, plant_delay=0.06)
-    assert tracking_stats(t, err, 10.0)[0] < RMS_BOUND_EIGHT_M
+    _, (t0, err0) = run(params, "eight", "paper", 0.0, duration=30.0)
+    delayed, free = tracking_stats(t, err, 10.0)[0], tracking_stats(t0, err0, 10.0)[0]
+    assert delayed == pytest.approx(OFFLINE_FIGURES_M[("eight", "paper-gamma", 0.56)], rel=OFFLINE_REL_TOL)
+    assert free == pytest.approx(OFFLINE_FIGURES_M[("eight", "paper", 0.0)], rel=OFFLINE_REL_TOL)
+    assert delayed / free <= PAPER_DELAYED_OVER_FREE_MAX
 
 
 def _reference_pose(trajectory, t):

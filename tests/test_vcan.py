@@ -21,7 +21,7 @@ import pytest
 from rhc_hil.bus.connect import vcan_exists
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 
-from tests.bounds import EMULATED, HIL_RMS_BOUND_M, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION
+from tests.bounds import EMULATED, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION, VM_HIL_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,9 +64,9 @@ def _assert_latency_seen(summary: dict, expected_s: float, python_hops: int = 1)
 
 
 def _assert_tracks(summary: dict) -> None:
-    """Tracking within HIL_RMS_BOUND_M over the last 10 s, unless the VM was starved (skipped)."""
+    """Tracking within VM_HIL_RMS_BOUND_M over the last 10 s, unless the VM was starved (skipped)."""
     _skip_if_starved(summary)
-    assert summary["rms_position_error_last10s_m"] < HIL_RMS_BOUND_M
+    assert summary["rms_position_error_last10s_m"] < VM_HIL_RMS_BOUND_M
 
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not vcan_exists("vcan0"),
                                                    reason="vcan0 does not exist (no SocketCAN here): "
