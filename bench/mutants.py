@@ -107,6 +107,18 @@ MUTANTS = (
     Mutant("a missed --expect bound passes", "rhc_hil/verdict.py",
            "        elif not _OPS[bound.op](figure, bound.value):", "        elif False:",
            ("tests/test_verdict.py",)),
+    Mutant("lost heartbeats taken for a firmware restart", "controller/feedback.py",
+           "    if state == \"READY\" and previous == \"RUNNING\":",
+           "    if previous != state or state == \"RUNNING\":",
+           ("tests/test_feedback.py",)),
+    Mutant("a frame refused for its content moves the counter", "bus/protocol.py",
+           "        try:\n            signals = message.decode(bytes(data), decode_choices=False)",
+           "        state.last = counter\n        try:\n            signals = message.decode(bytes(data), "
+           "decode_choices=False)",
+           ("tests/test_protocol.py",)),
+    Mutant("the counter drops its late-frame rule for every message", "bus/protocol.py",
+           "                if message.name in SELF_ORDERED:", "                if True:",
+           ("tests/test_protocol.py",)),
     Mutant("wheel limit not enforced by the guard", "controller/limits.py",
            "        return self.wheel_radius * self.wheel_speed_max",
            "        return self.wheel_radius * self.wheel_speed_max * 1.5",
@@ -153,6 +165,22 @@ def run_tests(tree: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[boo
     return proc.returncode != 0, ", ".join(failed) or proc.stdout.strip().splitlines()[-1], time.monotonic() - began
 
 
+def preflight(console: Console) -> str | None:
+    """Why the mutants cannot be judged, or None: a scratch copy must import its own code
+    (not the installed rhc_hil), and its tests must pass before any defect is planted."""
+    with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
+        tree = scratch_copy(Path(tmp))
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        where = subprocess.run([sys.executable, "-c", "import rhc_hil.bus.protocol as p; print(p.__file__)"],
+                               cwd=tree, env=env, capture_output=True, text=True).stdout.strip()
+        if not where.startswith(str(tree)):
+            return f"the scratch copy imports rhc_hil from {where or 'nowhere'}, not from itself"
+        tests = sorted({t for m in MUTANTS for t in m.tests})
+        console.print(f"control: the unmutated copy against {len(tests)} test targets")
+        failed, detail, _ = run_tests(tree, tuple(tests), 1800)
+        return f"the unmutated copy fails its tests: {detail}" if failed else None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Plant each mutant in its own scratch copy, run its tests, tabulate."""
     parser = argparse.ArgumentParser(prog="python -m bench.mutants", description=__doc__.splitlines()[0])
@@ -164,6 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     if not chosen:
         parser.error(f"no mutant named {args.only!r}; known: {', '.join(m.name for m in MUTANTS)}")
     console = Console(width=max(150, Console().width))
+    problem = preflight(console)
+    if problem:
+        console.print(f"bench.mutants: error: {problem}")
+        return 2
     rows = []
     try:
         for i, mutant in enumerate(chosen, 1):

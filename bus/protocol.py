@@ -45,6 +45,10 @@ TIME_STEPS = 2 ** _act_at.length
 TIME_WRAP_S = TIME_LSB_S * TIME_STEPS             # 6.5536 s: their period
 
 
+PLAN_MODULO = 2 ** _by_name["WheelCmd"].get_signal_by_name("Plan").length          # plans are numbered mod 16
+MAX_PLAN_MOVES = 2 ** _by_name["WheelCmd"].get_signal_by_name("Remaining").length  # 15 can follow a move
+
+
 def wrapped_time(t: float) -> float:
     """A monotonic time as the frames carry it (WheelCmd.ActAt, CmdTiming, PoseTime, Heartbeat.SendTime):
     rounded to the stamp's resolution, modulo TIME_WRAP_S."""
@@ -95,11 +99,6 @@ class SignalError(ValueError):
 def signal_lsb(name: str, signal: str) -> float:
     """The resolution of a signal as the DBC scales it (one least significant bit)."""
     return _by_name[name].get_signal_by_name(signal).scale
-
-
-def signal_maximum(name: str, signal: str) -> int:
-    """The largest value the DBC lets a signal carry."""
-    return _signal_ranges[name][signal][1]
 
 
 def clamp_signal(name: str, signal: str, value: float) -> float:

@@ -8,10 +8,11 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 from rhc_hil.bus.protocol import (
+    MAX_PLAN_MOVES,
+    PLAN_MODULO,
     Encoder,
     clock_difference,
     send_frame,
-    signal_maximum,
     stamp_key,
     unwrap_time,
     wrapped_time,
@@ -20,8 +21,6 @@ from rhc_hil.bus.protocol import (
 from .clock import ClockOffset
 
 SENT_KEPT = 4096  # moves remembered for matching their reports
-PLAN_MODULO = signal_maximum("WheelCmd", "Plan") + 1     # plans are numbered modulo 16
-MAX_PLAN_MOVES = signal_maximum("WheelCmd", "Remaining") + 1  # a plan frame can say 15 moves follow
 
 
 @dataclass(frozen=True)

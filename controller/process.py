@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, start_receiver
-from rhc_hil.bus.protocol import Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
+from rhc_hil.bus.protocol import MAX_PLAN_MOVES, Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
 
 from .clock import ClockOffset
 from .config import ControllerConfig
@@ -30,7 +30,7 @@ from .feedback import FeedbackListener
 from .firmware_policy import FirmwarePolicy
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
-from .link import MAX_PLAN_MOVES, CommandLink
+from .link import CommandLink
 from .params import load_params
 from .report import controller_state_payload
 from .runlog import LogWriter, Window

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-PLAN_MODULO = 16       # WheelCmd.Plan is 4 bits
+from rhc_hil.bus.protocol import PLAN_MODULO
+
 MAX_STEP_S = 1.0       # a spacing between two moves longer than this is not a plan step
 
 

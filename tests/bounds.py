@@ -85,6 +85,7 @@ LOST_WITHIN_S = 1.0         # a killed process is marked lost within 1 s (liveli
 # (firmware_sim.dynamics.worst_stop_time, read once, 2026-12-15). 0.30 s is that + 16 %: a brake
 # twice as slow (0.52 s) breaks it.
 STOP_TIME_BOUND_S = 0.30
+DRIVE_TORQUE_MAX_NM = 0.5   # the simulated drive's rated torque per wheel: the closed form's tau_max
 
 
 def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float = 0.05) -> float:

@@ -9,11 +9,10 @@ from rhc_hil.firmware_sim.dynamics import (
     MAX_STEP_S,
     STOPPED_BELOW_RAD_S,
     DifferentialDrive,
-    DriveParams,
     worst_stop_time,
 )
 
-from tests.bounds import STOP_TIME_BOUND_S
+from tests.bounds import DRIVE_TORQUE_MAX_NM, STOP_TIME_BOUND_S
 
 PARAMS = load_params()
 
@@ -57,8 +56,9 @@ def test_the_worst_stop_inside_the_limits_is_within_the_bound():
 
 def test_braking_from_the_wheel_limit_decelerates_as_the_torque_limit_allows():
     """With I = m L^2 / 4 the wheels decouple: each brakes at 2 tau_max / (r^2 m) while its
-    torque saturates (paper-notes' Eq. 10 for this robot), 222 rad/s^2 at the defaults."""
-    rob, torque = PARAMS.robot, DriveParams().torque_max
+    torque saturates (Eq. 10 for this robot, docs/control-law.md), 222 rad/s^2 for the drive's
+    rated 0.5 N m."""
+    rob, torque = PARAMS.robot, DRIVE_TORQUE_MAX_NM
     assert rob.inertia_kg_m2 == pytest.approx(rob.mass_kg * rob.track_width_m ** 2 / 4)
     closed_form = 2 * torque / (rob.wheel_radius_m ** 2 * rob.mass_kg)
     drive = DifferentialDrive(PARAMS)
