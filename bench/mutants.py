@@ -83,9 +83,7 @@ MUTANTS = (
            "        if False and not e2e_p01_check(data, msg.arbitration_id):",
            ("tests/test_protocol.py", "tests/test_fuzz_decoder.py")),
     Mutant("a float option takes NaN", "rhc_hil/argtypes.py",
-           "    if not math.isfinite(value) or value < 0:\n        raise argparse.ArgumentTypeError(f\"must be a "
-           "finite number >= 0",
-           "    if value < 0:\n        raise argparse.ArgumentTypeError(f\"must be a finite number >= 0",
+           "    if not math.isfinite(value) or value < low", "    if value < low",
            ("tests/test_cli_fuzz.py",)),
     Mutant("D learnt 20 % high", "controller/latency.py",
            "        self.measured_s = robust_latency(self.samples, self.threshold_s, self.change_run)",

@@ -37,23 +37,25 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
-def nonnegative_seconds(text: str) -> float:
-    """argparse type: a finite number of seconds >= 0."""
+def _finite(text: str, what: str, low: float = 0.0, high: float = math.inf, above: bool = False) -> float:
+    """A finite float in [low, high] (or (low, high] with `above`), else a one-line error."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    if not math.isfinite(value) or value < low or (above and value == low) or value > high:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
     return value
+
+
+def nonnegative_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds >= 0."""
+    return _finite(text, "a finite number >= 0")
 
 
 def positive_seconds(text: str) -> float:
     """argparse type: a finite number of seconds > 0."""
-    value = nonnegative_seconds(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("must be > 0")
-    return value
+    return _finite(text, "a finite number > 0", above=True)
 
 
 def _whole(text: str, low: int, high: int | None, what: str) -> int:
@@ -110,35 +112,17 @@ def parse_stall(text: str) -> tuple[str, float, float]:
 
 def percentage(text: str) -> float:
     """argparse type: a finite percentage 0..100."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and 0 <= value <= 100):
-        raise argparse.ArgumentTypeError(f"must be a percentage 0..100, got {text!r}")
-    return value
+    return _finite(text, "a percentage 0..100", high=100.0)
 
 
 def nonnegative_hz(text: str) -> float:
     """argparse type: a finite rate >= 0, in Hz (0: the default rate)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite rate >= 0 Hz, got {text!r}")
-    return value
+    return _finite(text, "a finite rate >= 0 Hz")
 
 
 def positive_hz(text: str) -> float:
     """argparse type: a finite rate > 0, in Hz."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite rate > 0 Hz, got {text!r}")
-    return value
+    return _finite(text, "a finite rate > 0 Hz", above=True)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

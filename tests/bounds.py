@@ -29,6 +29,7 @@ OFFLINE_FIGURES_M = {
     ("circle", "robust", 0.56): 0.001730,
     ("eight", "paper-gamma", 0.56): 0.001125,  # the literal scheme, plant delayed by gamma only
     ("eight", "paper", 0.0): 0.0007543,
+    ("eight-wheel-dynamics", "robust", 0.0): 0.0007643,  # simulate --wheel-dynamics, 20 s, RMS t >= 10 s
 }
 # "Almost as good as the time-free one" (Section 5.3): the figures read 1.125 / 0.754 = 1.49
 PAPER_DELAYED_OVER_FREE_MAX = 1.6

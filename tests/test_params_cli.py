@@ -11,6 +11,7 @@ import pytest
 from rhc_hil.controller.params import ConfigError, load_params
 
 from rhc_hil.cli import main
+from tests.bounds import OFFLINE_FIGURES_M, OFFLINE_REL_TOL
 
 REQUIRED_COLUMNS = "t,x,y,theta,x_ref,y_ref,theta_ref,e1,e2,e3,v,w,wheel_left,wheel_right".split(",")
 REQUIRED_SUMMARY = ["rms_position_error_m", "max_position_error_m", "constraint_violations", "solver_failures",
@@ -80,5 +81,7 @@ def test_simulate_with_wheel_dynamics_still_tracks(tmp_path):
     assert main(["simulate", "--trajectory", "eight", "--duration", "20", "--wheel-dynamics",
                  "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
-    # PI wheel loops (~60 rad/s bandwidth) lag the kinematic plant slightly: 2 cm allows for it.
-    assert summary["rms_position_error_m"] < 0.02
+    # PI wheel loops (~60 rad/s bandwidth) lag the kinematic plant slightly: deterministic, so
+    # held to its exact figure
+    assert summary["rms_position_error_m"] == pytest.approx(OFFLINE_FIGURES_M[("eight-wheel-dynamics", "robust", 0.0)],
+                                                            rel=OFFLINE_REL_TOL)

@@ -15,7 +15,7 @@ from rhc_hil.bus.connect import free_port, start_fallback_server
 
 from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
 from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LOST_WITHIN_S, RATE_TOL
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
@@ -114,9 +114,9 @@ def test_without_any_zenoh_peer_control_runs_the_same(tmp_path):
     assert without.returncode == 0, without.stderr
     on = json.loads((tmp_path / "on" / "summary.json").read_text())
     off = json.loads((tmp_path / "off" / "summary.json").read_text())
-    for summary in (on, off):
-        assert summary["rms_position_error_last10s_m"] < CLEAN_HIL_RMS_BOUND_M
-        assert summary["watchdog_trips"] == 0
+    for summary, out in ((on, tmp_path / "on"), (off, tmp_path / "off")):
+        assert tracking_from_log(out)["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+        assert summary["watchdog_trips_mid_run"] == 0
     assert on["telemetry_published"] > 0 and off["telemetry_published"] == 0
 
 

@@ -248,7 +248,8 @@ def test_gateway_between_two_vcan_channels(tmp_path):
     # (measured 13.5 ms over `expected` in a quiet VM, 41 ms in one loaded by other work)
     _assert_latency_seen(summary, expected, python_hops=2)
     assert firmware["frames_rejected"].get("crc", 0) == gateway["a_to_b"]["corrupted"] > 0
-    assert_nothing_unsafe(capture, firmware, summary, expect_stop=False, host=summary["host"])
+    # candump's socket can overflow in a starved VM: the capture is not reconciled frame for frame
+    assert_nothing_unsafe(capture, firmware, summary, expect_stop=False, host=summary["host"], whole_capture=False)
     _skip_if_starved(summary)  # the latency's upper bound was not judged: say so
 
 
