@@ -42,32 +42,43 @@ AGREE_TOL = 1e-5            # OSQP at eps 1e-9 vs a dense solve (its own error i
 # Every figure below is from `python -m bench.spread --runs 10` (bench/results/spread.json):
 # each scenario is the `rhc-hil run` of the test that uses the bound, run 10 times in a row on
 # this 2-core shared host. A bound is the worst run plus a stated margin, at most 3x it.
-# Fault-free runs ("clean" at D = 0.56 s, and D = 0 / 0.8 s injected at the firmware and at
-# the gateway): PROVISIONAL
-CLEAN_HIL_RMS_BOUND_M = 0.002
-CLEAN_HIL_MAX_BOUND_M = 0.004
-# Runs through a lossy gateway (5 % and 20 % loss each way, 10 % corruption, 10 %
-# duplication with 5 % reordering): PROVISIONAL
-FAULTED_HIL_RMS_BOUND_M = 0.003
-FAULTED_HIL_MAX_BOUND_M = 0.008
+# Fault-free runs, 40 of them: "clean" (the main job at D = 0.56 s, 22 s) 10 runs read
+# 0.85-1.26 mm RMS and 1.54-2.50 mm max; D = 0 and 0.8 s at the firmware 10 runs each,
+# 0.52-0.66 / 0.87-2.05 mm RMS and 0.99-1.38 / 1.61-4.71 mm max; at the gateway 5 runs each,
+# 0.56-0.64 / 0.89-1.00 mm RMS and 1.06-1.51 / 1.53-1.86 mm max. The worst, 2.05 / 4.71 mm
+# (D = 0.8 s, beside a 27 ms host stall), x 2:
+CLEAN_HIL_RMS_BOUND_M = 0.004
+CLEAN_HIL_MAX_BOUND_M = 0.0095
+# Runs through a lossy gateway, 20 of them (5 each): 5 % loss each way 0.87-0.92 mm RMS,
+# 20 % loss 1.91-2.24 mm, 10 % corruption 1.41-1.78 mm, 10 % duplication with 5 % reordering
+# 0.78-1.19 mm; max 1.60-4.11 mm; no mid-run watchdog trip in any. The worst, 2.24 / 4.11 mm,
+# x 2:
+FAULTED_HIL_RMS_BOUND_M = 0.0045
+FAULTED_HIL_MAX_BOUND_M = 0.0085
 # D steps 0.1 -> 0.5 s at 12 s of a 30 s run: PROVISIONAL
 STEP_RMS_BOUND_M = 0.003
 STEP_FOLLOW_S = 2.0
-# Start-up at D = 0.8 s with the latency unknown, the worst error of the whole 8 s run:
-# PROVISIONAL
-STARTUP_ON_PATH_MAX_M = 0.1
-STARTUP_PAPER_MAX_M = 0.45
-LEARNT_AFTER_S = (0.8, 1.8)  # from the first still plan to the latency learnt
+# Start-up at D = 0.8 s with the latency unknown, the worst error of the whole 8 s run, 10
+# runs each. From on the path: 23.8-24.7 mm (the robot reaching speed); x 2. From the paper's
+# start, 0.412 m off: 422.2-423.8 mm, so it never moves more than 11.5 mm further off; the
+# offset + 2 x that:
+STARTUP_ON_PATH_MAX_M = 0.050
+STARTUP_PAPER_MAX_M = 0.436
+# From the first still plan to the latency learnt: 0.901-0.903 s in those 20 runs. No sample
+# can come back before D = 0.8 s; above, the worst + a third
+LEARNT_AFTER_S = (0.8, 1.2)
 # Inside the VM (bus/vm/vcan-vm, qemu TCG) runs read 0.75-1.3 mm with 1-18 overruns in 140
 # periods, the drive following the buffered plan; 2 cm is the bound there.
 VM_HIL_RMS_BOUND_M = 0.02
 
 # --- latency --------------------------------------------------------------------------------
-# The estimate against the injected delay: PROVISIONAL
-LATENCY_TOL_S = 0.010
+# The estimate against the injected delay, over all 60 runs above: +0.66..+7.71 ms (the
+# bus and the drive's loop add to every sample; the 7.71 ms run had a 48 ms host stall).
+# The worst x 2:
+LATENCY_TOL_S = 0.015
 # Under emulation a frame also waits for its process to be scheduled: 5-13 ms in quiet VM runs
 # and 20 ms in a CI run whose VM was heavily loaded; 40 ms is 2x the worst seen. Below the
-# injection it stays 10 ms: a frame cannot arrive before its injected delay.
+# injection it stays LATENCY_TOL_S: a frame cannot arrive before its injected delay.
 LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
 # A loaded host can starve the VM: with two busy loops beside it the controller overran
 # 99-260 of 140 periods and tracked at up to 60 cm; quiet VM runs overran 0-25. Beyond a
