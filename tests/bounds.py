@@ -1,8 +1,10 @@
 """Every bound the tests hold the rig to, in one place, each with the figures it comes from.
 
-Timing-derived bounds are set from the measured spread of repeated runs on this kind of
-2-core shared host; a figure that has no honest bound there is a benchmark's (bench/),
-not a test's.
+HIL bounds come from `python -m bench.spread` (bench/results/spread.json): each test's own
+run, repeated, on this kind of 2-core shared host; a bound is the worst run plus a stated
+margin, at most 3x it. Deterministic offline runs are held to their exact figures. A figure
+that has no honest bound on a shared host is a benchmark's (bench/), not a test's. No bound
+here is computed by the code under test.
 """
 
 from __future__ import annotations
@@ -55,8 +57,11 @@ CLEAN_HIL_MAX_BOUND_M = 0.0095
 # x 2:
 FAULTED_HIL_RMS_BOUND_M = 0.0045
 FAULTED_HIL_MAX_BOUND_M = 0.0085
-# D steps 0.1 -> 0.5 s at 12 s of a 30 s run: PROVISIONAL
-STEP_RMS_BOUND_M = 0.003
+# D steps 0.1 -> 0.5 s at 12 s of a 30 s run, 10 runs: 0.83-0.92 mm RMS over the last 10 s
+# (8 s after the step); x 2. Following it takes at least D_new = 0.5 s (no sample at the new
+# delay comes back before) plus 5 samples in a row at Ts = 0.1 s to restart the estimate's
+# window, 1.0 s by construction; 2 s leaves a second for lost reports and a stalled host.
+STEP_RMS_BOUND_M = 0.00185
 STEP_FOLLOW_S = 2.0
 # Start-up at D = 0.8 s with the latency unknown, the worst error of the whole 8 s run, 10
 # runs each. From on the path: 23.8-24.7 mm (the robot reaching speed); x 2. From the paper's
@@ -94,8 +99,9 @@ LOST_WITHIN_S = 1.0         # a killed process is marked lost within 1 s (liveli
 # From a watchdog trip or an e-stop to both wheels below 0.05 rad/s. Saturated braking alone
 # takes w~max r^2 m / (2 tau_max) = 75 ms from the wheel limit (closed form, tests/test_dynamics);
 # the PI loops' linear tail makes the worst over the feasible (v, w) 0.258 s at the defaults
-# (firmware_sim.dynamics.worst_stop_time, read once, 2026-12-15). 0.30 s is that + 16 %: a brake
-# twice as slow (0.52 s) breaks it.
+# (firmware_sim.dynamics.worst_stop_time, read once, 2026-12-15). 0.30 s is that + 16 %. A
+# brake with half the torque doubles the saturated phase, which tests/test_dynamics catches
+# against the closed form (that tail, oddly, gets shorter).
 STOP_TIME_BOUND_S = 0.30
 DRIVE_TORQUE_MAX_NM = 0.5   # the simulated drive's rated torque per wheel: the closed form's tau_max
 
