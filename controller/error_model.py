@@ -1,6 +1,6 @@
 """Tracking-error model: Eq. 12 (error in the robot frame), Eq. 22 (its linearisation)
 and the exact discretisation with a fractional input delay (Eqs. 24-29, as corrected
-in paper-notes).
+in docs/control-law.md).
 
 With x = w_r t the matrix exponential of A_c (Eq. 22) is, in closed form,
 
@@ -96,7 +96,7 @@ def input_integral(v_r: np.ndarray, w_r: np.ndarray, tau: float, out: np.ndarray
 def discretise(
     v_r: np.ndarray, w_r: np.ndarray, ts: float, gamma: float, fractional: bool = True
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Exact discretisation with fractional delay (paper-notes correction of Eqs. 26-29).
+    """Exact discretisation with fractional delay (the correction of Eqs. 26-29 in docs/control-law.md).
 
     e(k+1) = Phi e(k) + Gamma1 u(k-d) + Gamma0 u(k-d+1), where u(k-d) acts for the first
     gamma seconds of the interval and u(k-d+1) for the remaining Ts - gamma:

@@ -5,7 +5,7 @@ For this robot Eq. 10 reduces to
     m dv/dt = (tau_r + tau_l) / r - b_v v
     I dw/dt = L (tau_r - tau_l) / (2 r) - b_w w
 
-(paper-notes), with viscous friction b_v, b_w standing in for F-bar. Each wheel has a PI
+(docs/control-law.md), with viscous friction b_v, b_w standing in for F-bar. Each wheel has a PI
 speed loop with anti-windup whose torque is limited to +-torque_max, and whose target is
 limited to +-w~max. The pose follows the unicycle kinematics (Eq. 7).
 """

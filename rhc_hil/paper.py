@@ -1,7 +1,7 @@
 """`rhc-hil paper`: rerun every scenario of the paper's Section 5 and tabulate them.
 
 Both trajectories, time-free (D = 0) and time-delayed (D = 0.56 s), in every mode. The
-literal `paper` mode is run twice at D = 0.56 s (paper-notes): against a plant whose
+literal `paper` mode is run twice at D = 0.56 s (docs/control-law.md): against a plant whose
 delay is the true D, and against one delayed only by gamma, which is what applying the
 QP's moves at once (Figs. 4-5) amounts to.
 """

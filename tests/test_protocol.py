@@ -37,7 +37,7 @@ SAMPLES = {
 
 
 def test_sae_j1850_check_value():
-    # can-notes: CRC-8 SAE J1850 (init 0xFF, xorout 0xFF) of b"123456789" is 0x4B.
+    # The SAE J1850 check value: CRC-8 SAE J1850 (init 0xFF, xorout 0xFF) of b"123456789" is 0x4B.
     assert calculate_crc8(b"123456789") == 0x4B
 
 

@@ -57,14 +57,14 @@ def test_circle_within_1cm_after_settling(params, mode, delay):
 
 
 def test_delay_blind_loses_the_track_where_the_predictor_does_not(params):
-    # paper-notes: a delay-blind RHC loses the track at D = 0.56 s. "Loses" here: RMS 20x worse.
+    # docs/control-law.md: a delay-blind RHC loses the track at D = 0.56 s. "Loses" here: RMS 20x worse.
     _, (t, err_none) = run(params, "eight", "none", 0.56, duration=30.0)
     _, (_, err_pred) = run(params, "eight", "predictor", 0.56, duration=30.0)
     assert tracking_stats(t, err_none, 10.0)[0] > 20 * tracking_stats(t, err_pred, 10.0)[0]
 
 
 def test_paper_mode_against_a_gamma_plant_is_almost_as_good_as_time_free(params):
-    # paper-notes: the literal scheme tracks when the plant is delayed by gamma only, and the
+    # docs/control-law.md: the literal scheme tracks when the plant is delayed by gamma only, and the
     # paper claims the delayed case is "almost as good as the time-free one" (Section 5.3)
     _, (t, err) = run(params, "eight", "paper", 0.56, duration=30.0, plant_delay=0.06)
     _, (t0, err0) = run(params, "eight", "paper", 0.0, duration=30.0)
