@@ -350,6 +350,10 @@ def print_summary(summary: dict) -> None:
                   f"{sum(summary['frames_sent'].values())} / {sum(fw.get('frames_sent', {}).values())}")
     table.add_row("frames received (controller / firmware)",
                   f"{sum(summary['frames_received'].values())} / {sum(fw.get('frames_received', {}).values())}")
+    refused = fw.get("plan_moves_refused", {})
+    table.add_row("frames late, taken (controller / firmware)",
+                  f"{summary.get('frames_late', 0)} / {fw.get('frames_late', 0)}")
+    table.add_row("plan moves refused by the drive", ", ".join(f"{k}={v}" for k, v in refused.items() if v) or "none")
     rejected = {**{f"ctrl.{k}": v for k, v in summary["frames_rejected"].items()},
                 **{f"fw.{k}": v for k, v in fw.get("frames_rejected", {}).items()}}
     table.add_row("frames rejected", ", ".join(f"{k}={v}" for k, v in rejected.items()) or "none")
