@@ -80,7 +80,10 @@ def test_duplicates_and_reordering_are_counted(tmp_path):
     # the gateway's own counts, frame for frame: a copy is repeated; a frame held back behind
     # the next one arrives late, and a plan move that arrives late is still taken
     assert fw["frames_rejected"].get("repeated", 0) == gw["a_to_b"]["duplicated"] > 0
-    assert fw["frames_late"] == gw["a_to_b"]["reordered"] > 0
+    # (the gateway holds a frame back until the next one comes: if it held the last one the
+    # controller sent, that frame never left it)
+    assert fw["frames_late"] <= gw["a_to_b"]["reordered"] <= fw["frames_late"] + 1
+    assert fw["frames_late"] > 0
     assert not fw["frames_rejected"].get("wrong_sequence", 0)
 
 
