@@ -53,6 +53,8 @@ def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0) -
 
     def rms_max(since: float) -> tuple[float, float]:
         errors = [e for t, e in rows if t >= since]
+        if not errors:  # a run shorter than the window
+            return math.nan, math.nan
         return math.sqrt(sum(e * e for e in errors) / len(errors)), max(errors)
 
     (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
