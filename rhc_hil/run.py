@@ -162,6 +162,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
                       out / "sentinel.out", module=True)
     signal.signal(signal.SIGTERM, raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
+    # Ctrl-C stops the run even where it was started with SIGINT ignored (a background job)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         if gateway_argv:
             gateway = _spawn(gateway_argv, out / "gateway.out")

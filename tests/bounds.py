@@ -90,6 +90,12 @@ LATENCY_ABOVE_TOL_S = 0.040 if EMULATED else LATENCY_TOL_S
 # third, the run is reported, not judged on tracking and on the latency's upper bound.
 STARVED_OVERRUN_FRACTION = 1 / 3
 
+# --- the run log ---------------------------------------------------------------------------
+# A killed controller loses the rows since the last flush: one at least every 0.9 s
+# (controller.runlog.FLUSH_EVERY_S) when a row is written, a row every Ts = 0.1 s, so 1.0 s by
+# design; + 0.1 s for the wake-up a host stall delays (bench.spread saw stalls up to 51 ms).
+LOG_LOSS_BOUND_S = 1.1
+
 # --- telemetry ------------------------------------------------------------------------------
 RATE_TOL = 0.2              # +-20 %: the rate counted from payload time stamps over ~10 s
 LOST_WITHIN_S = 1.0         # a killed process is marked lost within 1 s (liveliness)

@@ -13,6 +13,7 @@ from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
+from tests.bounds import LOG_LOSS_BOUND_S
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import rhc_hil
 
@@ -152,4 +153,4 @@ def test_a_killed_controller_loses_at_most_the_last_second_of_its_log(tmp_path):
     with (tmp_path / "log.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     last_logged = started + float(rows[-1]["t"])
-    assert killed - last_logged <= 1.0 and len(rows) >= 45  # 6 s at 10 Hz, less the last second
+    assert killed - last_logged <= LOG_LOSS_BOUND_S and len(rows) >= 45  # 6 s at 10 Hz, less the last second
