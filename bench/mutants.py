@@ -163,7 +163,7 @@ def run_tests(tree: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[boo
     return proc.returncode != 0, ", ".join(failed) or proc.stdout.strip().splitlines()[-1], time.monotonic() - began
 
 
-def preflight(console: Console) -> str | None:
+def preflight(console: Console, mutants: list[Mutant]) -> str | None:
     """Why the mutants cannot be judged, or None: a scratch copy must import its own code
     (not the installed rhc_hil), and its tests must pass before any defect is planted."""
     with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
@@ -173,7 +173,7 @@ def preflight(console: Console) -> str | None:
                                cwd=tree, env=env, capture_output=True, text=True).stdout.strip()
         if not where.startswith(str(tree)):
             return f"the scratch copy imports rhc_hil from {where or 'nowhere'}, not from itself"
-        tests = sorted({t for m in MUTANTS for t in m.tests})
+        tests = sorted({t for m in mutants for t in m.tests})
         console.print(f"control: the unmutated copy against {len(tests)} test targets")
         failed, detail, _ = run_tests(tree, tuple(tests), 1800)
         return f"the unmutated copy fails its tests: {detail}" if failed else None
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     if not chosen:
         parser.error(f"no mutant named {args.only!r}; known: {', '.join(m.name for m in MUTANTS)}")
     console = Console(width=max(150, Console().width))
-    problem = preflight(console)
+    problem = preflight(console, chosen)
     if problem:
         console.print(f"bench.mutants: error: {problem}")
         return 2
