@@ -1,6 +1,8 @@
 """The rhc-hil CAN protocol: frames from bus/rhc.dbc, encoded and decoded with cantools,
 protected with AUTOSAR E2E Profile 1 (CRC-8 SAE J1850 over the data id and payload in
 byte 0, a 4-bit counter 0..14 in byte 1; the `autosar-e2e` package computes the CRC).
+With a key, the messages marked Secured in the DBC are also authenticated (bus/secoc.py):
+an authenticated frame's freshness value takes the place of its E2E counter check.
 
 Ids follow ODrive CANSimple: id = node << 5 | cmd. The DBC lists node 1; the data id of
 the E2E profile is the node's own 11-bit id, so a frame of one node never passes as
@@ -10,6 +12,7 @@ another's.
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +20,8 @@ from pathlib import Path
 import can
 import cantools
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
+
+from .secoc import AUTH_MESSAGE, ROLE_OF_AUTH, Authenticator, Released, Verifier
 
 DBC_PATH = Path(__file__).with_name("rhc.dbc")
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
@@ -30,13 +35,51 @@ LATE_WINDOW = 8           # a self-ordered frame up to this many counts behind t
 # the newest (it overtook the frames before it, which will come late).
 SELF_ORDERED = frozenset({"WheelCmd", "CmdTiming"})
 
-STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP"}
+STATE_NAMES = {0: "BOOT", 1: "READY", 2: "RUNNING", 3: "FAULT", 4: "ESTOP", 5: "HELD"}
 STATE_CODES = {name: code for code, name in STATE_NAMES.items()}
-FAULT_WATCHDOG, FAULT_ESTOP = 1, 2
+FAULT_WATCHDOG, FAULT_ESTOP, FAULT_INTRUSION = 1, 2, 4
+ESTOP_REASON_OPERATOR, ESTOP_REASON_INTRUSION = 1, 2
 
 _db = cantools.database.load_file(str(DBC_PATH))
 _by_cmd = {m.frame_id & 0x1F: m for m in _db.messages}
 _by_name = {m.name: m for m in _db.messages}
+
+
+def _secured(message) -> bool:
+    attribute = message.dbc.attributes.get("Secured") if message.dbc else None
+    return bool(attribute and attribute.value)
+
+
+SECURED = frozenset(m.name for m in _db.messages if _secured(m))  # authenticated when there is a key
+AUTH_NAMES = frozenset(ROLE_OF_AUTH)
+SECOC_NAMES = AUTH_NAMES | {"FvSync"}
+CMD_NAMES = {cmd: m.name for cmd, m in _by_cmd.items()}
+_E2E = frozenset(m.name for m in _db.messages if any(s.name == "Crc" for s in m.signals))
+# what each cause of refusal is, for the summaries and the health telemetry
+REFUSAL_CAUSES = {"unknown_id": "id", "auth_without_key": "id", "dlc": "length", "format": "length",
+                  "crc": "e2e", "bad_counter": "e2e", "repeated": "e2e", "wrong_sequence": "e2e",
+                  "decode": "range", "out_of_range": "range", "mac": "mac", "unauthenticated": "unauthenticated",
+                  "freshness": "freshness", "rate": "rate"}
+
+
+def refusals_by_cause(rejected: dict) -> dict[str, int]:
+    """Rejection counts grouped by cause (id, length, e2e, range, mac, unauthenticated,
+    freshness, rate)."""
+    causes: Counter = Counter()
+    for kind, count in rejected.items():
+        causes[REFUSAL_CAUSES.get(kind, kind)] += count
+    return dict(causes)
+
+
+def peer_streams(own_role: str, accept: frozenset[str]) -> dict[str, frozenset[str]]:
+    """The secured streams a receiver of role `own_role` takes: per sender role (from the
+    DBC's transmitters), the messages of `accept` it sends, and its FvSync."""
+    streams: dict[str, set[str]] = {}
+    for name in accept & SECURED:
+        for role in _by_name[name].senders:
+            if role != own_role:
+                streams.setdefault(role, {"FvSync"}).add(name)
+    return {role: frozenset(names) for role, names in streams.items()}
 
 
 _act_at = _by_name["WheelCmd"].get_signal_by_name("ActAt")
@@ -108,10 +151,12 @@ def clamp_signal(name: str, signal: str, value: float) -> float:
 
 
 class Encoder:
-    """Builds protected frames for one node, each message with its own rolling counter."""
+    """Builds protected frames for one node, each message with its own rolling counter;
+    with an authenticator, a secured message also gets its authenticator frame."""
 
-    def __init__(self, node: int) -> None:
+    def __init__(self, node: int, authenticator: Authenticator | None = None) -> None:
         self.node = node
+        self.authenticator = authenticator
         self._counters: dict[str, int] = {}
         self.sent = Counter()
         self.refused = Counter()  # frames not built: a missing, unknown or non-finite signal
@@ -129,6 +174,9 @@ class Encoder:
         given as a finite number: anything else raises SignalError and is counted, so no
         frame ever carries a substitute value."""
         message = _by_name[name]
+        if name not in _E2E:
+            self.refused[name] += 1
+            raise SignalError(f"{name} has no E2E header: an authenticator builds it")
         given = frozenset(signals)
         if given != _payload_signals[name]:
             self.refused[name] += 1
@@ -153,6 +201,31 @@ class Encoder:
         e2e_p01_protect(data, arbitration_id, increment_counter=False)
         self.sent[name] += 1
         return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+    def frames(self, name: str, now: float, **signals: float) -> list[can.Message]:
+        """The frames that carry one `name` message at `now`, in sending order: the frame
+        itself, and with an authenticator for a secured message its authenticator frame,
+        after an FvSync pair when the stream's sync is due."""
+        msg = self.encode(name, **signals)
+        auth = self.authenticator
+        if auth is None or name not in SECURED:
+            return [msg]
+        out = []
+        if auth.sync_due(name, now):
+            fv = auth.next_fv(name)
+            sync = self.encode("FvSync", **auth.sync_signals(msg.arbitration_id & 0x1F, fv))
+            out += [sync, self._authenticator_frame(sync, name, fv)]
+        out += [msg, self._authenticator_frame(msg, name, auth.next_fv(name))]
+        return out
+
+    def _authenticator_frame(self, frame: can.Message, stream: str, fv: int) -> can.Message:
+        auth = self.authenticator
+        signals = auth.tag_signals(stream, frame.arbitration_id & 0x1F, frame.arbitration_id, frame.data,
+                                   frame.data[1] & 0x0F, fv)
+        name = AUTH_MESSAGE[auth.role]
+        self.sent[name] += 1
+        return can.Message(arbitration_id=frame_id(name, self.node), data=_by_name[name].encode(signals),
+                           is_extended_id=False)
 
 
 @dataclass
@@ -182,7 +255,8 @@ class Decoder:
     break, RESYNC_RUN frames in order with each other resynchronise (a restarted peer).
     A SELF_ORDERED message is never out of sequence: behind the newest it is late, ahead of
     it by more than MAX_COUNTER_DELTA it is the newest.
-    A rejected or late frame leaves the counter state as it was.
+    A rejected or late frame leaves the counter state as it was: every check of content
+    comes before the counter's.
     `limits` maps "Message.Signal" to the (low, high) range the receiver can use, tighter
     than the DBC's (a wheel command beyond w~max, say): a value outside is OUT_OF_RANGE.
     """
@@ -190,6 +264,7 @@ class Decoder:
     node: int
     accept: frozenset[str] | None = None
     limits: dict[str, tuple[float, float]] = field(default_factory=dict)
+    verifier: Verifier | None = None   # with a key: secured messages are taken only once authenticated
     rejected: Counter = field(default_factory=Counter)
     received: Counter = field(default_factory=Counter)
     lost: int = 0
@@ -204,9 +279,13 @@ class Decoder:
         for key, (low, high) in self.limits.items():
             name, _, signal = key.partition(".")
             self._limits_by_message.setdefault(name, []).append((signal, low, high))
+        if self.verifier is not None:
+            self.verifier.refused = self.rejected  # one count of refusals, whoever refused
 
-    def decode(self, msg: can.Message) -> Decoded | None:
-        """The decoded frame, or None (and a counted rejection)."""
+    def decode(self, msg: can.Message, now: float = 0.0) -> Decoded | None:
+        """The decoded frame, or None (and a counted rejection). With a verifier, a secured
+        frame comes out when its MAC verifies: on the frame or on its authenticator,
+        whichever of the two arrived second. `now` is the arrival time (monotonic)."""
         self.seen += 1
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
             return self._reject("unknown_id")
@@ -214,32 +293,33 @@ class Decoder:
             self.other_node += 1
             return None  # another node's traffic: not ours, not an error
         message = _by_cmd.get(msg.arbitration_id & 0x1F)
-        if message is None or (self.accept is not None and message.name not in self.accept):
+        name = message.name if message is not None else None
+        if name in SECOC_NAMES:
+            if self.verifier is None:
+                return self._reject("auth_without_key")  # the peer authenticates; we have no key
+            if name in AUTH_NAMES and ROLE_OF_AUTH[name] not in self.verifier.streams:
+                return self._reject("unknown_id")
+        elif message is None or (self.accept is not None and name not in self.accept):
             return self._reject("unknown_id")
         if msg.dlc != message.length or len(msg.data) != message.length:
             return self._reject("dlc")
         data = bytearray(msg.data)
-        if not e2e_p01_check(data, msg.arbitration_id):
+        if name in AUTH_NAMES:  # no E2E header: the MAC is its integrity
+            return self._released(self.verifier.on_tag(ROLE_OF_AUTH[name], message.decode(bytes(data)), now))
+        signals = self._content(message, data, msg.arbitration_id)
+        if signals is None:
+            return None
+        if self.verifier is not None and name in SECURED:
+            return self._released(self.verifier.on_frame(name, msg.arbitration_id & 0x1F, msg.arbitration_id,
+                                                         bytes(data), signals, now))
+        return self._sequenced(name, data[1] & 0x0F, signals)
+
+    def _content(self, message, data: bytearray, arbitration_id: int) -> dict | None:
+        """The checks that need no state: CRC, counter value, decoding, ranges."""
+        if not e2e_p01_check(data, arbitration_id):
             return self._reject("crc")
-        counter = data[1] & 0x0F
-        if counter >= COUNTER_MODULO:
+        if data[1] & 0x0F >= COUNTER_MODULO:
             return self._reject("bad_counter")
-        state = self._states.setdefault(message.name, _CounterState())
-        lost, resynced, late = 0, False, False
-        if state.last is not None:
-            delta = (counter - state.last) % COUNTER_MODULO
-            if delta == 0:
-                return self._reject("repeated")
-            if delta > MAX_COUNTER_DELTA:
-                if message.name in SELF_ORDERED:
-                    # behind the newest: late; further ahead: it overtook the frames before it
-                    late = COUNTER_MODULO - delta <= LATE_WINDOW
-                else:
-                    resynced = self._resync(state, counter)
-                    if not resynced:
-                        return self._reject("wrong_sequence")
-            else:
-                lost = delta - 1
         try:
             signals = message.decode(bytes(data), decode_choices=False)
         except Exception:  # cantools raises several types for malformed payloads
@@ -249,13 +329,43 @@ class Decoder:
         for signal, low, high in self._limits_by_message.get(message.name, ()):
             if not low <= signals[signal] <= high:
                 return self._reject("out_of_range")
+        return signals
+
+    def _sequenced(self, name: str, counter: int, signals: dict) -> Decoded | None:
+        """The E2E counter rules for a frame whose content passed; the state moves only
+        for a frame that is taken, and not for a late one."""
+        state = self._states.setdefault(name, _CounterState())
+        lost, resynced, late = 0, False, False
+        if state.last is not None:
+            delta = (counter - state.last) % COUNTER_MODULO
+            if delta == 0:
+                return self._reject("repeated")
+            if delta > MAX_COUNTER_DELTA:
+                if name in SELF_ORDERED:
+                    # behind the newest: late; further ahead: it overtook the frames before it
+                    late = COUNTER_MODULO - delta <= LATE_WINDOW
+                else:
+                    resynced = self._resync(state, counter)
+                    if not resynced:
+                        return self._reject("wrong_sequence")
+            else:
+                lost = delta - 1
         if late:
             self.late += 1
         else:
             state.last, state.candidate, state.run = counter, None, 0
         self.lost += lost
-        self.received[message.name] += 1
-        return Decoded(message.name, signals, lost, resynced, late)
+        self.received[name] += 1
+        return Decoded(name, signals, lost, resynced, late)
+
+    def _released(self, released: Released | None) -> Decoded | None:
+        """An authenticated frame: its freshness value did what the E2E counter does."""
+        if released is None:
+            return None
+        self.lost += released.lost
+        self.late += released.late
+        self.received[released.name] += 1
+        return Decoded(released.name, released.signals, released.lost, False, released.late)
 
     @staticmethod
     def _resync(state: _CounterState, counter: int) -> bool:
@@ -277,24 +387,27 @@ class Decoder:
 
 
 def send_frame(bus: can.BusABC, encoder: Encoder, name: str, timeout: float, **signals: float) -> bool:
-    """Build and send one frame; False if the bus refused it or a signal was refused
-    (the encoder counts those), so a sender counts its failures and carries on."""
+    """Build and send one message (with its authenticator frames, if any); False if the bus
+    refused a frame or a signal was refused (the encoder counts those), so a sender counts
+    its failures and carries on."""
     try:
-        bus.send(encoder.encode(name, **signals), timeout=timeout)
+        for frame in encoder.frames(name, time.monotonic(), **signals):
+            bus.send(frame, timeout=timeout)
         return True
     except (can.CanError, OSError, SignalError):
         return False
 
 
-def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float = 0.05):
+def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float = 0.05, housekeeping=None):
     """Yield (Decoded, monotonic receive time) for each accepted frame until stop_event is set.
 
     Rejected frames are counted by the decoder and never yielded; a bus error pauses
-    briefly instead of ending the loop (the bus may come back).
+    briefly instead of ending the loop (the bus may come back). `housekeeping(now)`, if
+    given, runs on this thread between frames (the authentication state is this thread's).
     """
-    import time
-
     while not stop_event.is_set():
+        if housekeeping is not None:
+            housekeeping(time.monotonic())
         try:
             msg = bus.recv(timeout=poll_s)
         except (can.CanError, OSError):
@@ -303,6 +416,6 @@ def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float
         if msg is None:
             continue
         received = time.monotonic()
-        frame = decoder.decode(msg)
+        frame = decoder.decode(msg, received)
         if frame is not None:
             yield frame, received

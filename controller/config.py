@@ -37,3 +37,5 @@ class ControllerConfig:
     robot: str | None = None
     telemetry_rate: float = 0.0
     no_telemetry: bool = False
+    key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
+    on_intrusion: str = "stop"            # stop | count

@@ -2,6 +2,8 @@
 in and no I/O. The process carries out the returned action.
 
 - ESTOP: hold (send no plan) and say once that the operator must clear it. Never cleared here.
+- HELD (an ESTOP reset): hold and say once that the operator's resume restarts it. Never
+  resumed here: a restart is the operator's deliberate act.
 - FAULT (watchdog): with recovery "clear", send ClearErrors once per episode (again each
   second if it was lost) and count it; with "hold", hold and say so, like an e-stop.
 - READY / RUNNING: drive; after an e-stop, say once that it drives again.
@@ -43,7 +45,11 @@ class FirmwarePolicy:
         node = self.node
         if state == "ESTOP":
             return Action(True, say=self._enter("ESTOP", f"firmware node {node} is in ESTOP: waiting for the "
-                                                         f"operator's `rhc-hil estop --clear --node {node}`"))
+                                                         f"operator's `rhc-hil estop --clear --node {node}`, "
+                                                         "then `rhc-hil resume`"))
+        if state == "HELD":
+            return Action(True, say=self._enter("HELD", f"firmware node {node} is HELD (reset, still): waiting for "
+                                                        f"the operator's `rhc-hil resume --node {node}`"))
         if state == "FAULT":
             if self.fault_recovery == "hold":
                 return Action(True, say=self._enter("FAULT", f"firmware node {node} is in FAULT (watchdog) and "
@@ -58,7 +64,7 @@ class FirmwarePolicy:
             return Action(True, clear_errors=clear)
         said = None
         if self._episode is not None and state in ("READY", "RUNNING"):
-            if self._episode == "ESTOP":
+            if self._episode in ("ESTOP", "HELD"):
                 said = f"firmware node {node} is {state} again: driving"
             self._episode = None
         return Action(False, say=said)

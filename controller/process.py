@@ -22,7 +22,18 @@ import time
 from pathlib import Path
 
 from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, start_receiver
-from rhc_hil.bus.protocol import MAX_PLAN_MOVES, Decoder, Encoder, accepted_frames, unwrap_time, wrapped_time
+from rhc_hil.bus.keys import open_security
+from rhc_hil.bus.protocol import (
+    ESTOP_REASON_INTRUSION,
+    MAX_PLAN_MOVES,
+    Decoder,
+    Encoder,
+    accepted_frames,
+    refusals_by_cause,
+    unwrap_time,
+    wrapped_time,
+)
+from rhc_hil.bus.secoc import SYNC_PERIOD_S
 
 from .clock import ClockOffset
 from .config import ControllerConfig
@@ -41,6 +52,8 @@ SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for 
 DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
+UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
+ACCEPTED = frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "PoseTime", "CmdTiming", "Torques", "ClockEcho"})
 
 
 class ControllerProcess:
@@ -58,9 +71,12 @@ class ControllerProcess:
 
         self.controller = make_controller(params, self.trajectory, config.mode)
         self.controller.history.reports_expected = True  # a move is confirmed by the drive's report
-        self.encoder = Encoder(config.node)
-        self.decoder = Decoder(config.node, accept=frozenset({"Heartbeat", "WheelState", "Encoder", "Pose",
-                                                            "PoseTime", "CmdTiming", "Torques", "ClockEcho"}))
+        self.security = open_security(config.key, config.node, "Controller", ACCEPTED)
+        security = self.security
+        self.encoder = Encoder(config.node, security.authenticator if security else None)
+        self.decoder = Decoder(config.node, accept=ACCEPTED, verifier=security.verifier if security else None)
+        self.intrusion: dict | None = None
+        self.reference_paused_s = 0.0  # how long the reference clock stood still while the robot was held
         self.clock = ClockOffset(shared=config.clock == "shared")
         self.feedback = FeedbackListener(shared_clock=config.clock == "shared")
         self.link: CommandLink | None = None
@@ -109,8 +125,44 @@ class ControllerProcess:
     def rx_loop(self) -> None:
         """Hand every accepted feedback frame to the listener."""
         on_frame = self.feedback.on_frame
-        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event):
+        housekeeping = self.security.housekeeping if self.security else None
+        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event, housekeeping=housekeeping):
             on_frame(frame, now)
+
+    def _check_peer_security(self, waited_s: float) -> None:
+        """Before driving: the firmware's key setting must match ours, and no burst of
+        authentication failures may have come. A mismatch is a one-line error."""
+        node, rejected = self.config.node, self.decoder.rejected
+        if self.security is None:
+            if rejected["auth_without_key"]:
+                raise BusError(f"firmware node {node} authenticates its frames, but this controller has no --key: "
+                               "give both sides the same key")
+            return
+        verifier = self.security.verifier
+        if verifier.intrusion_at is not None:
+            raise BusError(f"authentication failures on the frames of firmware node {node}: it has a different "
+                           "key, or an intruder is on the bus")
+        if (waited_s > 2 * SYNC_PERIOD_S and rejected["unauthenticated"] >= UNAUTHENTICATED_PEER_AFTER
+                and not verifier.verified and not verifier.unpaired_tags):
+            raise BusError(f"firmware node {node} sends frames without authenticators: start it with the same --key")
+
+    def _watch_intrusion(self, now: float) -> bool:
+        """React once to an intrusion on the feedback by the policy; whether to stop the run."""
+        if self.security is None or self.security.verifier.intrusion_at is None:
+            return False
+        if self.intrusion is None:
+            verifier = self.security.verifier
+            self.intrusion = {"detected_monotonic_s": verifier.intrusion_at, "policy": self.config.on_intrusion,
+                              "failures": verifier.failures_total}
+            if self.config.on_intrusion == "stop":
+                # the drive stops at once and latches it; the operator clears it
+                self.link.send("Estop", Reason=ESTOP_REASON_INTRUSION)
+                print(f"rhc-hil controller: INTRUSION: a burst of authentication failures on the feedback of node "
+                      f"{self.config.node}: the drive is stopped, and this run ends", flush=True)
+            else:
+                print("rhc-hil controller: INTRUSION: a burst of authentication failures on the feedback; "
+                      "--on-intrusion count: driving on the authenticated frames", flush=True)
+        return self.config.on_intrusion == "stop"
 
     def _sync_clock(self, now: float) -> None:
         """With separate clocks, a ClockSync request now and then."""
@@ -130,9 +182,11 @@ class ControllerProcess:
     def wait_for_firmware(self) -> None:
         """Block until a heartbeat shows the firmware ready (and the clock offset is known).
         While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
-        deadline = time.monotonic() + self.config.heartbeat_timeout
+        began = time.monotonic()
+        deadline = began + self.config.heartbeat_timeout
         while (time.monotonic() < deadline or self.policy.holding) and not self.stop_event.is_set():
             now = time.monotonic()
+            self._check_peer_security(now - began)
             self._sync_clock(now)
             self._fold_reports()
             state = self.feedback.snapshot().state
@@ -220,6 +274,7 @@ class ControllerProcess:
                               "latency_learnt_after_s": self.learnt_at - self.learning_from}), flush=True)
         k = 0
         previous_tick = None
+        held_since = None  # while the robot is held, the reference clock stands still
         while not self.stop_event.is_set():
             deadline = began + k * ts
             if end is not None and deadline > end + 1e-9:
@@ -240,13 +295,23 @@ class ControllerProcess:
                 self.resyncs_handled = fb.resyncs
                 controller.reset()
                 link.forget()
-            t = tick - start
+            if self._watch_intrusion(tick):
+                break
             if self._hold_for(fb.state, tick):
+                held_since = tick if held_since is None else held_since
                 self.held_periods += 1
                 controller.reset()
-                self.log.write({"t": t, "stale": 1, "lateness_s": tick - deadline})
+                self.log.write({"t": held_since - start, "stale": 1, "lateness_s": tick - deadline})
                 k = self._next_period(k, began, ts)
                 continue
+            if held_since is not None:
+                # the reference goes on from where it stood when the hold began: the robot
+                # rejoins its path from where it stopped, without a sprint to catch up
+                start += tick - held_since
+                self.start_monotonic = start
+                self.reference_paused_s += tick - held_since
+                held_since = None
+            t = tick - start
             stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             result = None
             if stale:
@@ -306,6 +371,7 @@ class ControllerProcess:
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {
             "t": tick, "frames_rejected": dict(self.decoder.rejected),
+            "refusals_by_cause": refusals_by_cause(self.decoder.rejected), "intrusion": self.intrusion is not None,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
             "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
@@ -358,6 +424,9 @@ class ControllerProcess:
             "solver_failures": self.controller.solver_failures, **self.controller.hidden_delay_summary(),
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
+            "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
+            "authentication": self.security.summary() if self.security else None, "intrusion": self.intrusion,
+            "reference_paused_s": self.reference_paused_s,
             "frames_lost": self.decoder.lost, "frames_late": self.decoder.late,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "feedback_latency_s": st["feedback_one_way"].percentile(50),
@@ -386,12 +455,17 @@ def main(config: ControllerConfig) -> int:
         proc.log.close()
         return 2
     proc.attach(bus)
+    if proc.security is None:
+        print("rhc-hil controller: unauthenticated (no --key): E2E only, any node on the bus can drive the robot",
+              flush=True)
     rx = start_receiver(proc.stop_event, proc.rx_loop)
     code = 0
     try:
         proc.wait_for_firmware()
         proc.learn_latency()
         proc.run()
+        if proc.intrusion is not None and proc.config.on_intrusion == "stop":
+            code = 1
     except BusError as exc:
         print(f"rhc-hil controller: error: {exc}", flush=True)
         code = 2
@@ -401,6 +475,8 @@ def main(config: ControllerConfig) -> int:
         rx.join(timeout=1.0)
         proc.bus.shutdown()
         proc.log.close()
+        if proc.security is not None:
+            proc.security.housekeeping(time.monotonic(), final=True)
         if config.out:
             out = Path(config.out)
             out.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,12 @@ States (the Heartbeat's State):
 - RUNNING: follows the buffered plan, each move from its own instant.
 - FAULT: the plan ran out and no move came for `watchdog_s` after its end. The wheels brake
   to a stop; moves are ignored until a ClearErrors (to READY).
-- ESTOP: an Estop frame stopped the wheels at once. It latches: moves and ClearErrors are
-  ignored, and only the operator's EstopClear leaves it, for READY: still until a new plan.
+- ESTOP: an Estop frame (or an intrusion, with --on-intrusion stop) stopped the wheels at
+  once. It latches: moves and ClearErrors are ignored, and only the operator's EstopClear
+  leaves it, for HELD.
+- HELD: reset but still. Moves are refused (and counted) until the operator's Resume, a
+  deliberate act of its own, which makes it READY. Resetting a stop restarts nothing by
+  itself (ISO 13850). A Resume also restarts a watchdog FAULT.
 
 The injected delay models the transport to the drive: a frame received at r reaches the
 drive at r + delay (+ uniform jitter), in the order it was received.
@@ -21,7 +25,7 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
-from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, unwrap_time
+from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, unwrap_time
 
 from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 from .schedule import Move, PlanSchedule
@@ -63,11 +67,14 @@ class Driver:
         self.applied_moves = 0
         self.watchdog_events: list[dict] = []
         self.gap_since_command_s = 0.0
+        self.moves_refused_held = 0  # moves that came while HELD (or ESTOP, FAULT)
+        self.resumes = 0
 
     # ----- frames -------------------------------------------------------------
     def receive_move(self, signals: dict, now: float) -> bool:
         """A valid WheelCmd frame arrived at `now`. Returns whether it was taken."""
         if self.state not in ("READY", "RUNNING"):
+            self.moves_refused_held += self.state != "BOOT"
             return False
         jitter = self._rng.uniform(-1, 1) * self.config.jitter_s if self.config.jitter_s else 0.0
         # a FIFO: jitter delays a frame, it never overtakes the one before
@@ -87,10 +94,11 @@ class Driver:
             self.state = "RUNNING"
         return True
 
-    def estop(self) -> None:
-        """Stop at once and latch ESTOP; every buffered move is dropped."""
+    def estop(self, intrusion: bool = False) -> None:
+        """Stop at once and latch ESTOP (for an intrusion, with its fault bit); every
+        buffered move is dropped."""
         self.state = "ESTOP"
-        self.faults |= FAULT_ESTOP
+        self.faults |= FAULT_INTRUSION if intrusion else FAULT_ESTOP
         self._drop_plan()
         self.drive.stop_now()
 
@@ -103,11 +111,21 @@ class Driver:
         self.faults &= ~FAULT_WATCHDOG
 
     def clear_estop(self) -> None:
-        """EstopClear, the operator's reset: ESTOP to READY, still until a new plan arrives."""
+        """EstopClear, the operator's reset: ESTOP to HELD, still until a Resume."""
         if self.state != "ESTOP":
             return
+        self.state = "HELD"
+        self.faults &= ~(FAULT_ESTOP | FAULT_INTRUSION)
+
+    def resume(self) -> None:
+        """Resume, the operator's deliberate restart: HELD or a watchdog FAULT to READY, from
+        where a new plan may drive it. Anything else is left as it is (an ESTOP needs its
+        reset first)."""
+        if self.state not in ("HELD", "FAULT"):
+            return
         self.state = "READY"
-        self.faults &= ~FAULT_ESTOP
+        self.faults &= ~FAULT_WATCHDOG
+        self.resumes += 1
 
     # ----- time ---------------------------------------------------------------
     def tick(self, now: float, loop_gap: float) -> list[Move]:

@@ -20,11 +20,14 @@ from pathlib import Path
 
 import can
 from rhc_hil.bus.connect import open_bus_or_report, start_receiver
+from rhc_hil.bus.keys import open_security
 from rhc_hil.bus.protocol import (
+    ESTOP_REASON_INTRUSION,
     STATE_CODES,
     Decoder,
     Encoder,
     accepted_frames,
+    refusals_by_cause,
     send_frame,
     signal_lsb,
     wrapped_time,
@@ -62,6 +65,10 @@ class FirmwareConfig:
     robot: str | None = None
     telemetry_rate: float = 0.0
     no_telemetry: bool = False
+    key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
+    on_intrusion: str = "stop"            # stop | count
+
+ACCEPTED = frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors", "ClockSync", "Resume"})
 
 
 class Firmware:
@@ -75,12 +82,16 @@ class Firmware:
         driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
                               delay_steps=tuple(config.delay_step or ()), seed=config.seed)
         self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
-        self.encoder = Encoder(config.node)
+        self.security = open_security(config.key, config.node, "Firmware", ACCEPTED)
+        security = self.security
+        self.encoder = Encoder(config.node, security.authenticator if security else None)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + signal_lsb("WheelCmd", "LeftSpeed")
-        self.decoder = Decoder(config.node, accept=frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors",
-                                                            "ClockSync"}),
-                               limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")})
+        self.decoder = Decoder(config.node, accept=ACCEPTED,
+                               limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")},
+                               verifier=security.verifier if security else None)
+        self.intrusion: dict | None = None  # when and how an intrusion was met
+        self._said: set[str] = set()
         self.lock = threading.Lock()
         self.clock_requests: list[tuple[float, float]] = []  # (ReqTime, our receive time)
         self.send_errors = 0
@@ -101,16 +112,19 @@ class Firmware:
     def rx_loop(self) -> None:
         """Read frames, validate them and hand them to the driver."""
         driver = self.driver
-        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event):
+        housekeeping = self.security.housekeeping if self.security else None
+        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event, housekeeping=housekeeping):
             with self.lock:
                 if frame.name == "WheelCmd":
                     driver.receive_move(frame.signals, now)
                 elif frame.name == "Estop":
-                    driver.estop()
+                    driver.estop(intrusion=int(frame.signals["Reason"]) == ESTOP_REASON_INTRUSION)
                 elif frame.name == "ClearErrors":
                     driver.clear_errors()
                 elif frame.name == "EstopClear":
                     driver.clear_estop()
+                elif frame.name == "Resume":
+                    driver.resume()
                 elif frame.name == "ClockSync":
                     self.clock_requests.append((float(frame.signals["ReqTime"]), now))
 
@@ -154,9 +168,41 @@ class Firmware:
             if tick % telemetry_every == 0:
                 self._publish_state(now)
             if tick % heartbeat_every == 0:
+                self._watch_security(now)
                 self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535),
                            SendTime=wrapped_time(time.monotonic()))
+
+    def _say(self, key: str, line: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            print(f"rhc-hil firmware: {line}", flush=True)
+
+    def _watch_security(self, now: float) -> None:
+        """Ten times a second: react to an intrusion by the policy, and say once if the other
+        side's key setting differs."""
+        rejected = self.decoder.rejected
+        if self.security is None:
+            if rejected["auth_without_key"]:
+                self._say("one-sided", "frames on the bus carry authenticators, but this firmware has no --key: "
+                                       "they are refused (give both sides the same key)")
+            return
+        with self.lock:
+            verifier = self.security.verifier
+            if rejected["unauthenticated"] >= 20 and not verifier.verified and not verifier.unpaired_tags:
+                self._say("one-sided", "frames arrive without authenticators: is the controller running "
+                                       "without --key? They are refused")
+            if verifier.intrusion_at is not None and self.intrusion is None:
+                self.intrusion = {"detected_monotonic_s": verifier.intrusion_at,
+                                  "detected_at_s": verifier.intrusion_at - self.t0, "policy": self.config.on_intrusion,
+                                  "failures_in_window": verifier.failures_total}
+                if self.config.on_intrusion == "stop":
+                    self.driver.estop(intrusion=True)
+                    self._say("intrusion", "INTRUSION: a burst of authentication failures; the drive is stopped "
+                                           "and latched until the operator's `rhc-hil estop --clear`")
+                else:
+                    self._say("intrusion", "INTRUSION: a burst of authentication failures; --on-intrusion count: "
+                                           "driving on the authenticated frames")
 
     def _publish_state(self, now: float) -> None:
         drive, driver = self.drive, self.driver
@@ -171,7 +217,8 @@ class Firmware:
                 "t": now, "frames_rejected": dict(self.decoder.rejected),
                 "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
                 "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
-                "send_errors": self.send_errors})
+                "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
+                "intrusion": self.intrusion is not None, "send_errors": self.send_errors})
 
     def _send_feedback(self, now: float) -> None:
         """One feedback sample, all of it as the robot was at `now`."""
@@ -205,6 +252,9 @@ class Firmware:
             "final_state": driver.state, "faults": driver.faults,
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
+            "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
+            "authentication": self.security.summary() if self.security else None, "intrusion": self.intrusion,
+            "moves_refused_held": driver.moves_refused_held, "resumes": driver.resumes,
             "send_errors": self.send_errors,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "frames_lost": self.decoder.lost, "frames_late": self.decoder.late,
@@ -225,6 +275,8 @@ def main(config: FirmwareConfig) -> int:
     if bus is None:
         return 2
     firmware = Firmware(config, bus)
+    if firmware.security is None:
+        print("rhc-hil firmware: unauthenticated (no --key): E2E only, any node on the bus can drive it", flush=True)
     rx = start_receiver(firmware.stop_event, firmware.rx_loop)
     try:
         firmware.run()
@@ -234,6 +286,8 @@ def main(config: FirmwareConfig) -> int:
         firmware.drive.stop_now()
         rx.join(timeout=1.0)
         bus.shutdown()
+        if firmware.security is not None:
+            firmware.security.housekeeping(time.monotonic(), final=True)
         if config.out:
             Path(config.out).mkdir(parents=True, exist_ok=True)
             (Path(config.out) / "firmware.json").write_text(json.dumps(firmware.summary(), indent=2) + "\n")

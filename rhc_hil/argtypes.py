@@ -132,6 +132,28 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", default=None, help="channel, e.g. vcan0 or 127.0.0.1:54701 for remote")
 
 
+def key_file(text: str) -> str:
+    """--key: a key file that loads (16 bytes as hex, mode 0600); the path."""
+    from rhc_hil.bus.keys import KeyFileError, load_key
+
+    try:
+        load_key(text)
+    except KeyFileError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def add_security_arguments(parser: argparse.ArgumentParser, intrusion: bool = True) -> None:
+    """--key (and --on-intrusion for the processes that receive frames they act on)."""
+    parser.add_argument("--key", type=key_file, default=None, metavar="FILE",
+                        help="authenticate frames with this master key (0600; `rhc-hil keygen`); "
+                             "default: the RHC_HIL_KEY environment variable, else unauthenticated")
+    if intrusion:
+        parser.add_argument("--on-intrusion", choices=("stop", "count"), default="stop",
+                            help="a burst of authentication failures: stop latches an intrusion stop "
+                                 "(the operator clears it); count drives on and reports it")
+
+
 def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = True) -> None:
     """--zenoh-config (all); --robot, --telemetry-rate, --no-telemetry (publishing processes)."""
     parser.add_argument("--zenoh-config", default=None,

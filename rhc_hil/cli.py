@@ -9,6 +9,8 @@ import sys
 
 from rhc_hil.argtypes import OneLineArgumentParser, UsageError
 from rhc_hil.bus.connect import BusError
+from rhc_hil.bus.keys import KeyFileError
+from rhc_hil.bus.secoc import SecOCError
 from rhc_hil.controller.params import ConfigError
 from rhc_hil.controller.trajectory import TrajectoryError
 from rhc_hil.telemetry.session import TelemetryConfigError
@@ -30,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, TrajectoryError, UsageError, BusError, TelemetryConfigError) as exc:
+    except (ConfigError, TrajectoryError, UsageError, BusError, TelemetryConfigError, KeyFileError,
+            SecOCError) as exc:
         print(f"rhc-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -156,6 +156,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--robot", args.robot] if args.robot else []
     config += ["--no-telemetry"] if args.no_telemetry else []
+    config += ["--key", args.key] if args.key else []
+    config += ["--on-intrusion", args.on_intrusion]
+    from rhc_hil.bus.keys import load_key
+
+    if load_key(args.key) is None:
+        console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY): any node on the bus can drive the robot")
     firmware = controller = gateway = recorder = staller = None
     interrupted = False
     ended_early: set[str] = set()
@@ -220,6 +226,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not summary.get("latency_samples"):
             failures.append("the firmware never reported a move it applied")
         print_summary(summary)
+        for line in intrusion_lines(summary):
+            if args.on_intrusion == "stop":
+                failures.append(line)
+            else:
+                console.print(f"{line} (--on-intrusion count: it drove on)")
     if interrupted:
         return 130
     if failures:
@@ -309,6 +320,18 @@ def _none_if_nan(value: float) -> float | None:
     return None if math.isnan(value) else value
 
 
+def intrusion_lines(summary: dict) -> list[str]:
+    """One line per process that met an intrusion (a burst of authentication failures)."""
+    lines = []
+    for who, part in (("firmware", summary.get("firmware") or {}), ("controller", summary)):
+        intrusion = part.get("intrusion")
+        if intrusion:
+            auth = part.get("authentication") or {}
+            lines.append(f"INTRUSION seen by the {who}: {auth.get('authentication_failures', '?')} authentication "
+                         f"failures, refusals {part.get('refusals_by_cause', {})}")
+    return lines
+
+
 def print_summary(summary: dict) -> None:
     """The run summary as a rich table."""
     def mm(value):
@@ -359,4 +382,18 @@ def print_summary(summary: dict) -> None:
     rejected = {**{f"ctrl.{k}": v for k, v in summary["frames_rejected"].items()},
                 **{f"fw.{k}": v for k, v in fw.get("frames_rejected", {}).items()}}
     table.add_row("frames rejected", ", ".join(f"{k}={v}" for k, v in rejected.items()) or "none")
+    auth, fw_auth = summary.get("authentication"), fw.get("authentication")
+    if auth or fw_auth:
+        table.add_row("authenticated frames verified (controller / firmware)",
+                      f"{sum((auth or {}).get('verified', {}).values())} / "
+                      f"{sum((fw_auth or {}).get('verified', {}).values())}")
+        table.add_row("authentication failures (controller / firmware)",
+                      f"{(auth or {}).get('authentication_failures', 0)} / "
+                      f"{(fw_auth or {}).get('authentication_failures', 0)}")
+        table.add_row("intrusion", ", ".join(w for w, p in (("controller", summary), ("firmware", fw))
+                                             if p.get("intrusion")) or "none")
+    else:
+        table.add_row("authentication", "none (no --key): E2E only")
+    if summary.get("reference_paused_s"):
+        table.add_row("reference paused while held", f"{summary['reference_paused_s']:.2f} s")
     Console().print(table)

@@ -106,7 +106,22 @@ def test_a_stalled_controller_is_followed_until_the_plan_runs_out_then_the_watch
     assert driver.state == "RUNNING" and event["resumed_at_s"] is not None
 
 
-def test_an_estop_latches_until_the_operator_clears_it_then_stays_still_until_a_new_plan(params):
+def test_an_intrusion_stop_latches_like_an_estop_with_its_own_fault_bit(params):
+    from rhc_hil.bus.protocol import FAULT_INTRUSION
+
+    driver = _driver(params)
+    now = T0 + 1.0
+    _send_plan(driver, now, now + 0.01, [10.0, 10.0])
+    _run(driver, now, now + 0.05)
+    driver.estop(intrusion=True)
+    assert driver.state == "ESTOP" and driver.faults == FAULT_INTRUSION
+    driver.clear_errors()
+    assert driver.state == "ESTOP"
+    driver.clear_estop()
+    assert driver.state == "HELD" and not driver.faults
+
+
+def test_an_estop_latches_until_cleared_then_holds_every_plan_until_a_deliberate_resume(params):
     driver = _driver(params)
     now = T0 + 1.0
     _send_plan(driver, now, now + 0.01, [10.0, 10.0, 10.0, 10.0])
@@ -117,9 +132,18 @@ def test_an_estop_latches_until_the_operator_clears_it_then_stays_still_until_a_
     driver.clear_errors()  # what a controller may send: it does not reset an e-stop
     assert driver.state == "ESTOP"
     assert _run(driver, now + 0.05, now + 0.6) == []
+    driver.resume()  # a Resume before the reset does nothing
+    assert driver.state == "ESTOP"
     driver.clear_estop()  # the operator's own, distinct request
-    assert driver.state == "READY" and not driver.faults
-    assert _run(driver, now + 0.6, now + 1.0) == []  # still: nothing is buffered
+    assert driver.state == "HELD" and not driver.faults
+    # a controller's plan that comes now is refused, however long it waits
+    assert not driver.receive_move(_move(2, 0, 5.0, now + 0.7), now + 0.65)
+    assert _run(driver, now + 0.6, now + 1.0) == [] and driver.moves_refused_held == 2
+    driver.clear_errors()
+    assert driver.state == "HELD"
+    driver.resume()  # the separate, deliberate restart
+    assert driver.state == "READY"
+    assert _run(driver, now + 1.0, now + 1.0) == []  # still: nothing is buffered
     _send_plan(driver, now + 1.0, now + 1.01, [3.0])
     assert [speed for _, speed in _run(driver, now + 1.0, now + 1.1)] == [3.0]
     assert driver.state == "RUNNING"

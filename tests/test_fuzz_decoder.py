@@ -15,13 +15,13 @@ import can
 from e2e.p01 import e2e_p01_check
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rhc_hil.bus.protocol import COUNTER_MODULO, Decoder, Encoder, database
+from rhc_hil.bus.protocol import AUTH_NAMES, COUNTER_MODULO, Decoder, Encoder, database
 
 NODE = 1
 EXAMPLES = 500
 FRAMES_PER_STREAM_MIN = 20  # 500 streams x >= 20 frames >= 10^4 frames
 WHEEL_LIMIT = 16.67         # rad/s: the receiver's own range for wheel commands
-MESSAGES = [m.name for m in database().messages]
+MESSAGES = [m.name for m in database().messages if m.name not in AUTH_NAMES]  # those come from an authenticator
 
 random_frames = st.builds(
     lambda arb, data, dlc, ext, rtr, err: ("random", arb, data, dlc, ext, rtr, err),

@@ -8,6 +8,7 @@ from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check
 from rhc_hil.bus.protocol import (
     COUNTER_MODULO,
+    SECOC_NAMES,
     TIME_WRAP_S,
     Decoder,
     Encoder,
@@ -33,6 +34,7 @@ SAMPLES = {
     "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
     "ClearErrors": {},
     "EstopClear": {},
+    "Resume": {},
 }
 
 
@@ -41,7 +43,7 @@ def test_sae_j1850_check_value():
     assert calculate_crc8(b"123456789") == 0x4B
 
 
-@pytest.mark.parametrize("name", [m.name for m in database().messages])
+@pytest.mark.parametrize("name", [m.name for m in database().messages if m.name not in SECOC_NAMES])
 def test_every_message_round_trips(name):
     encoder, decoder = Encoder(3), Decoder(3)
     frame = encoder.encode(name, **SAMPLES[name])
@@ -148,7 +150,7 @@ def test_wrong_dlc_is_rejected():
 
 def test_unknown_id_is_rejected():
     _, decoder = _fresh_pair()
-    assert decoder.decode(can.Message(arbitration_id=(1 << 5) | 0x1F, data=bytes(8), is_extended_id=False)) is None
+    assert decoder.decode(can.Message(arbitration_id=(1 << 5) | 0x1B, data=bytes(8), is_extended_id=False)) is None
     assert decoder.decode(can.Message(arbitration_id=0x1234567, data=bytes(8), is_extended_id=True)) is None
     assert decoder.rejected["unknown_id"] == 2
 

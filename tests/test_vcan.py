@@ -177,7 +177,7 @@ def test_cansend_injections_are_rejected_counted_and_never_applied(tmp_path):
                       f"{cmd_id}#{good}",            # the same counter again: repeated
                       f"{cmd_id}#{bad_crc}",         # wrong CRC
                       f"{cmd_id}#{good[:12]}",       # wrong DLC (6 bytes)
-                      f"{(1 << 5) | 0x1F:03X}#{good}"]  # unknown id of node 1
+                      f"{(1 << 5) | 0x1B:03X}#{good}"]  # unknown id of node 1
         for frame in injections:
             subprocess.run(["cansend", "vcan0", frame], check=True, timeout=10)
             time.sleep(0.05)

@@ -13,17 +13,19 @@ from . import (
     estop,
     firmware,
     inject,
+    keygen,
     monitor,
     paper,
     plot,
     record,
     record_bus,
+    resume,
     run,
     simulate,
 )
 
-SUBCOMMANDS = (simulate, paper, run, estop, inject, monitor, record, plot, firmware, controller, bus_server,
-               record_bus, bench)
+SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
+               bus_server, record_bus, bench)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:

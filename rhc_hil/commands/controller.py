@@ -7,6 +7,7 @@ import argparse
 from rhc_hil.argtypes import (
     UsageError,
     add_bus_arguments,
+    add_security_arguments,
     add_telemetry_arguments,
     config_from,
     node_id,
@@ -58,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
     parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+    add_security_arguments(parser)
     add_telemetry_arguments(parser)
     parser.set_defaults(func=main)
 

@@ -6,6 +6,7 @@ import argparse
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_security_arguments,
     add_telemetry_arguments,
     config_from,
     node_id,
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for firmware.json")
+    add_security_arguments(parser)
     add_telemetry_arguments(parser)
     parser.set_defaults(func=main)
 

@@ -6,6 +6,7 @@ import argparse
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_security_arguments,
     add_telemetry_arguments,
     expectations,
     gateway_options,
@@ -54,6 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help='a verdict: exit 1 if the run misses a bound, e.g. "rms<=5mm,max<=1cm,trips==0" '
                           "(quantities: rms max rms_last10s max_last10s trips latency latency_error overruns "
                           "solver_failures rejected)")
+    add_security_arguments(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=main)
 
