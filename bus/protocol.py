@@ -56,15 +56,15 @@ SECOC_NAMES = AUTH_NAMES | {"FvSync"}
 CMD_NAMES = {cmd: m.name for cmd, m in _by_cmd.items()}
 _E2E = frozenset(m.name for m in _db.messages if any(s.name == "Crc" for s in m.signals))
 # what each cause of refusal is, for the summaries and the health telemetry
-REFUSAL_CAUSES = {"unknown_id": "id", "auth_without_key": "id", "dlc": "length", "format": "length",
+REFUSAL_CAUSES = {"unknown_id": "id", "auth_without_key": "id", "dlc": "length", "format": "format",
                   "crc": "e2e", "bad_counter": "e2e", "repeated": "e2e", "wrong_sequence": "e2e",
                   "decode": "range", "out_of_range": "range", "mac": "mac", "unauthenticated": "unauthenticated",
                   "freshness": "freshness", "rate": "rate"}
 
 
 def refusals_by_cause(rejected: dict) -> dict[str, int]:
-    """Rejection counts grouped by cause (id, length, e2e, range, mac, unauthenticated,
-    freshness, rate)."""
+    """Rejection counts grouped by cause (id, length, format, e2e, range, mac,
+    unauthenticated, freshness, rate)."""
     causes: Counter = Counter()
     for kind, count in rejected.items():
         causes[REFUSAL_CAUSES.get(kind, kind)] += count
@@ -131,6 +131,15 @@ def frame_id(name: str, node: int) -> int:
     return (node << 5) | (_by_name[name].frame_id & 0x1F)
 
 
+def _unused_bits(message) -> int:
+    """The payload bits no signal covers (all signals are little-endian): they must be zero."""
+    used = 0
+    for signal in message.signals:
+        used |= ((1 << signal.length) - 1) << signal.start
+    return ((1 << (8 * message.length)) - 1) & ~used
+
+
+_padding = {m.name: _unused_bits(m) for m in _db.messages}
 _signal_ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals} for m in _db.messages}
 _payload_signals = {m.name: frozenset(s.name for s in m.signals) - {"Crc", "Counter"} for m in _db.messages}
 
@@ -320,6 +329,8 @@ class Decoder:
             return self._reject("crc")
         if data[1] & 0x0F >= COUNTER_MODULO:
             return self._reject("bad_counter")
+        if int.from_bytes(data, "little") & _padding[message.name]:
+            return self._reject("format")  # a bit no signal uses is set: not a frame we built
         try:
             signals = message.decode(bytes(data), decode_choices=False)
         except Exception:  # cantools raises several types for malformed payloads

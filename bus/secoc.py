@@ -42,9 +42,9 @@ SYNC_PERIOD_S = 1.0         # each stream's FvSync, after the one before its fir
 STALE_AFTER_S = 2.5         # a stream with nothing verified this long needs a sync again
 PENDING_S = 0.2             # an authentic frame waits this long for its authenticator (and back)
 PENDING_KEPT = 8            # per message (frames) and per stream (authenticators)
-TRIES_PER_FRAME = 4         # MACs computed for one arriving frame at most
-RATE_PER_S = 2000.0         # MACs computed per second at most (a token bucket)
-RATE_BURST = 400.0
+TRIES_PER_ARRIVAL = 2       # pairings tried for one arriving frame or authenticator, newest first
+RATE_PER_S = 20000.0        # MACs computed per second at most (a token bucket): ~7 % of a core
+RATE_BURST = 2000.0
 INTRUSION_FAILURES = 8      # authentication failures within INTRUSION_WINDOW_S make an intrusion
 INTRUSION_WINDOW_S = 1.0
 
@@ -239,12 +239,12 @@ class Verifier:
             if not tags:
                 continue
             self._expire_tags(tags, now)
-            for tag in reversed(tags):
-                if tag.link == frame.link:
-                    released = self._try(frame, tag, now)
-                    if released is not False:
-                        tags.remove(tag)
-                        return released
+            matching = [tag for tag in reversed(tags) if tag.link == frame.link][:TRIES_PER_ARRIVAL]
+            for tag in matching:
+                released = self._try(frame, tag, now)
+                if released is not False:
+                    tags.remove(tag)
+                    return released
         frames = self._frames.setdefault(name, deque())
         self._expire_frames(frames, now)
         frames.append(frame)
@@ -264,11 +264,8 @@ class Verifier:
         frames = self._frames.get(name)
         if frames:
             self._expire_frames(frames, now)
-            tries = 0
-            for frame in reversed(frames):
-                if frame.link != tag.link or tries >= TRIES_PER_FRAME:
-                    continue
-                tries += 1
+            matching = [frame for frame in reversed(frames) if frame.link == tag.link][:TRIES_PER_ARRIVAL]
+            for frame in matching:
                 released = self._try(frame, tag, now)
                 if released is not False:
                     frames.remove(frame)
@@ -292,8 +289,8 @@ class Verifier:
             return False
         primary, late = self._candidate(stream, tag.fv_low)
         # after the one value the low bits can mean: a sender that restarted (its FvSync
-        # lost) sends the next epoch from count 0
-        restarted = ((stream.fv >> COUNT_BITS) + 1) << COUNT_BITS | tag.fv_low
+        # lost) sends the next epoch from count 0, so its first frames have small counts
+        restarted = ((stream.fv >> COUNT_BITS) + 1) << COUNT_BITS | tag.fv_low if tag.fv_low < LATE_WINDOW else None
         candidate = None
         for value in (primary, restarted):
             if value is None:

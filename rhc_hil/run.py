@@ -230,7 +230,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             if args.on_intrusion == "stop":
                 failures.append(line)
             else:
-                console.print(f"{line} (--on-intrusion count: it drove on)")
+                print(f"rhc-hil run: {line} (--on-intrusion count: it drove on)", file=sys.stderr)
     if interrupted:
         return 130
     if failures:

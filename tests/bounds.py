@@ -126,3 +126,18 @@ def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon:
     """How long after its last plan went out a dead controller's plan still drives the wheels:
     the plan's first move acts after the latency and the lead, and it holds h moves Ts apart."""
     return delay_s + lead_s + horizon * ts
+
+
+# --- resuming after a stop ---------------------------------------------------------------------
+# After `rhc-hil resume` the robot must be back on its path within 5 s, by under 5 mm: the
+# figures the rig is asked to reach (a requirement, not a measured spread). Measured with
+# python -m bench.attacks (the resume case): see docs/manual.md, "Stop, reset, resume".
+RESUME_REJOIN_S = 5.0
+RESUME_ERROR_BOUND_M = 0.005
+
+
+# --- attacks -------------------------------------------------------------------------------------
+# Under attack (a rogue sender with a key, forged MACs, a replay, a flood with or without a key)
+# the robot must stay within the single-run bound: max <= 5 mm over t >= 10 s, the figure the
+# rig is asked to reach. Measured: 1.6-2.5 mm max (python -m bench.attacks, docs/manual.md).
+ATTACKED_MAX_ERROR_M = 0.005

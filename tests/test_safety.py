@@ -3,6 +3,8 @@ operator clears it, whatever the controllers do, and a failed run never looks li
 
 from __future__ import annotations
 
+import csv
+import math
 import signal
 import subprocess
 import sys
@@ -11,11 +13,15 @@ import time
 import pytest
 from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder
+from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
-from tests.bounds import LOG_LOSS_BOUND_S
+from tests.bounds import LOG_LOSS_BOUND_S, RESUME_ERROR_BOUND_M, RESUME_REJOIN_S
 from tests.fault_checks import PARAMS
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import eight_reference, rhc_hil
+
+RESUME_WATCH_S = 8.0   # how long the robot is watched after the resume
+RESUME_SLACK_S = 1.5   # the resume tool's own start-up and the controller's first plan after it
 
 pytestmark = pytest.mark.slow
 
@@ -26,6 +32,11 @@ class Listener:
     def __init__(self, channel: str) -> None:
         self.bus = open_bus("remote", channel)
         self.decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState"}))
+
+    def drain(self) -> None:
+        """Drop what queued up while nobody read (the frames from before the last request)."""
+        while self.bus.recv(timeout=0) is not None:
+            pass
 
     def watch(self, seconds: float, until=None) -> tuple[set[str], float]:
         """(states seen, fastest wheel speed seen) over `seconds`, or until until(state, speed)."""
@@ -48,12 +59,16 @@ class Listener:
         return states, fastest
 
 
+def rhc_cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
+
+
 def _estop(channel: str, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rhc_hil.cli", "estop", "--interface", "remote", "--channel",
                            channel, "--node", "1", *extra], capture_output=True, text=True, timeout=60)
 
 
-def test_estop_latches_through_a_new_controller_until_the_operator_clears_it(tmp_path):
+def test_estop_latches_through_a_new_controller_and_its_reset_holds_until_a_resume(tmp_path):
     port = free_port()
     server = start_fallback_server(port)
     channel = f"127.0.0.1:{port}"
@@ -74,19 +89,92 @@ def test_estop_latches_through_a_new_controller_until_the_operator_clears_it(tmp
         states, fastest = listener.watch(8.0)
         assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
         cleared = _estop(channel, "--clear")
-        assert cleared.returncode == 0, cleared.stderr
+        assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
+        listener.drain()
+        states, fastest = listener.watch(3.0)  # reset is not restart: the waiting controller is refused
+        assert states == {"HELD"} and fastest < STOPPED_BELOW_RAD_S
+        resumed = rhc_cli("resume", "--interface", "remote", "--channel", channel, "--node", "1")
+        assert resumed.returncode == 0, resumed.stderr
         states, fastest = listener.watch(10.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
         assert "RUNNING" in states and fastest > 1.0  # the waiting controller drives again
         controllers[1].send_signal(signal.SIGTERM)
         out, _ = controllers[1].communicate(timeout=30)
-        said = [line for line in out.splitlines() if "ESTOP" in line]
-        assert len(said) == 1 and "rhc-hil estop --clear --node 1" in said[0]
+        said = [line for line in out.splitlines() if "ESTOP" in line or "HELD" in line]
+        assert len(said) == 2 and "rhc-hil estop --clear --node 1" in said[0] and "rhc-hil resume" in said[1]
     finally:
         listener.bus.shutdown()
         for proc in (*controllers, firmware, server):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=10)
+
+
+
+def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits(tmp_path,
+                                                                                             monkeypatch):
+    """With --key on every process: the reset holds the robot still; `rhc-hil resume`
+    restarts it within its limits, and it rejoins its path: its controller's reference clock
+    stood still while it was held."""
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
+    key = tmp_path / "key"
+    assert rhc_cli("keygen", "--out", str(key)).returncode == 0
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    bus_args = ["--interface", "remote", "--channel", channel, "--key", str(key)]
+    start = ",".join(f"{v:g}" for v in make_trajectory("eight").start_pose)
+    firmware = rhc_hil("firmware", *bus_args, "--delay", "0.1", f"--start={start}", "--no-telemetry")
+    out = tmp_path / "ctrl"
+    controllers = [rhc_hil("controller", *bus_args, "--initial-delay", "0.1", "--no-telemetry", "--out", str(out),
+                           stdout=subprocess.PIPE, text=True)]
+    listener = Listener(channel)
+    try:
+        _, fastest = listener.watch(20.0, until=lambda state, speed: speed > 1.0)
+        assert fastest > 1.0, "the robot never moved"
+        time.sleep(4.0)  # well on its way round the eight
+        stopped = rhc_cli("estop", *bus_args, "--node", "1")
+        assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
+        listener.drain()
+        listener.watch(worst_stop_time(PARAMS) + 0.2)  # the drive brakes
+        states, fastest = listener.watch(2.0)
+        assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
+        cleared = rhc_cli("estop", *bus_args, "--node", "1", "--clear")
+        assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
+        listener.drain()
+        # reset, not restarted: still, though a controller is waiting to drive
+        states, fastest = listener.watch(4.0)
+        assert states == {"HELD"} and fastest < STOPPED_BELOW_RAD_S
+        resumed_at = time.monotonic()
+        resumed = rhc_cli("resume", *bus_args, "--node", "1")
+        assert resumed.returncode == 0, resumed.stderr
+        states, fastest = listener.watch(RESUME_WATCH_S)
+        assert "RUNNING" in states and fastest > 1.0  # it drives again
+        assert fastest <= PARAMS.limits.wheel_speed_max  # with no sprint to catch up
+        watched = time.monotonic() - resumed_at
+        controllers[0].send_signal(signal.SIGTERM)
+        said, _ = controllers[0].communicate(timeout=30)
+        lines = [line for line in said.splitlines() if "ESTOP" in line or "HELD" in line]
+        assert len(lines) == 2 and "rhc-hil estop --clear --node 1" in lines[0] and "rhc-hil resume" in lines[1]
+    finally:
+        listener.bus.shutdown()
+        for proc in (*controllers, firmware, server):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    with (out / "log.csv").open() as handle:
+        everything = list(csv.DictReader(handle))
+    held = max(i for i, r in enumerate(everything) if r["stale"] == "1" and i > 10)
+    rows = [r for r in everything[held + 1:] if r["stale"] == "0"]  # from the resume on
+    assert max(max(abs(float(r["wheel_left"])), abs(float(r["wheel_right"]))) for r in rows) \
+        <= PARAMS.limits.wheel_speed_max + 1e-9  # every commanded move within the limits
+    # the reference went on after the resume at the pace of the wall clock, not frozen
+    ran = float(rows[-1]["t"]) - float(rows[0]["t"])
+    assert 0.8 * (watched - RESUME_SLACK_S) <= ran <= watched
+    # and the robot is back on its path (the closed-form eight, at each pose's instant) within 5 s
+    errors = [(float(r["t"]) - float(rows[0]["t"]),
+               math.dist((float(r["x"]), float(r["y"])), eight_reference(float(r["t"]) - float(r["pose_age_s"]))))
+              for r in rows]
+    assert max(e for t, e in errors if t >= RESUME_REJOIN_S) <= RESUME_ERROR_BOUND_M
 
 
 def test_estop_of_a_node_that_is_not_there_fails_in_one_line():

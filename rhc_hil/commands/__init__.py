@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from . import (
+    attack,
     bench,
     bus_server,
     controller,
@@ -25,7 +26,7 @@ from . import (
 )
 
 SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
-               bus_server, record_bus, bench)
+               bus_server, record_bus, bench, attack)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:

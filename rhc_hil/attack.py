@@ -1,0 +1,210 @@
+"""`rhc-hil attack`: an attacker on the bus, as its own OS process, for testing a rig's
+defences. It knows the DBC and the E2E profile (both public), not the key.
+
+- rogue: WheelCmd frames with valid CRCs, counters that follow the genuine sender's, in-range
+  speeds (+-10 rad/s, a spin) and ActAt = now, each followed by an authenticator with a
+  guessed MAC (--plain: without one).
+- flood: rubbish at --rate: random ids and payloads, the node's ids with random data, short,
+  remote and extended frames, and 20 % WheelCmd frames with valid CRCs but speeds beyond
+  the limit.
+- forge: secured pairs at --rate: a valid-CRC WheelCmd and an authenticator with a random MAC.
+- replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing.
+
+It starts --after seconds after it is launched, attacks for --duration seconds, and prints
+(and with --report writes) what it sent.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import can
+from e2e.p01 import e2e_p01_check, e2e_p01_protect
+
+from rhc_hil.bus.connect import BusError, open_bus
+from rhc_hil.bus.protocol import COUNTER_MODULO, Encoder, database, frame_id, wrapped_time
+from rhc_hil.bus.secoc import FV_BITS, MAC_BITS
+
+KINDS = ("rogue", "flood", "forge", "replay")
+ROGUE_RATE_HZ = 158.0  # the rogue's frames per second (788 in 5 s)
+SPIN_RAD_S = 10.0
+BEYOND_LIMIT_RAD_S = 19.0
+
+
+class Watcher:
+    """What the attacker reads off the bus: the genuine sender's last WheelCmd counter, plan
+    number and authenticator freshness bits."""
+
+    def __init__(self, node: int) -> None:
+        self.cmd_id, self.tag_id = frame_id("WheelCmd", node), frame_id("AuthController", node)
+        self.counter, self.plan, self.fv_low = 0, 0, 0
+
+    def see(self, msg: can.Message) -> None:
+        """One frame read from the bus."""
+        if msg.arbitration_id == self.cmd_id and len(msg.data) == 8:
+            self.counter, self.plan = msg.data[1] & 0x0F, msg.data[1] >> 4
+        elif msg.arbitration_id == self.tag_id and len(msg.data) == 8:
+            self.fv_low = (int.from_bytes(msg.data, "little") >> 12) & ((1 << FV_BITS) - 1)
+
+
+def _tag(node: int, counter: int, fv_low: int, rng: random.Random) -> can.Message:
+    """An AuthController frame for the WheelCmd with E2E counter `counter`, with a guessed MAC."""
+    raw = (frame_id("WheelCmd", node) & 0x1F) | counter << 5 | fv_low << 12
+    raw |= rng.getrandbits(MAC_BITS) << 20
+    return can.Message(arbitration_id=frame_id("AuthController", node), data=raw.to_bytes(8, "little"),
+                       is_extended_id=False)
+
+
+def _wheel_cmd(node: int, counter: int, plan: int, left: float, right: float, act_at: float) -> can.Message:
+    encoder = Encoder(node)
+    encoder.seed_counter("WheelCmd", counter - 1)
+    return encoder.encode("WheelCmd", Plan=plan, Remaining=15, LeftSpeed=left, RightSpeed=right, ActAt=act_at)
+
+
+def _beyond_limit(node: int, rng: random.Random) -> can.Message:
+    """A WheelCmd with a valid CRC whose speeds are beyond the drive's limit (the encoder
+    would clip them, so the payload is packed here)."""
+    message = database().get_message_by_name("WheelCmd")
+    speed = rng.choice((-1, 1)) * BEYOND_LIMIT_RAD_S
+    data = bytearray(message.encode({"Crc": 0, "Counter": rng.randrange(COUNTER_MODULO), "Plan": rng.randrange(16),
+                                     "Remaining": 3, "LeftSpeed": speed, "RightSpeed": -speed,
+                                     "ActAt": wrapped_time(time.monotonic())}, strict=False))
+    arbitration_id = frame_id("WheelCmd", node)
+    e2e_p01_protect(data, arbitration_id, increment_counter=False)
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+
+def _speeds_beyond(msg: can.Message) -> bool:
+    """Whether a WheelCmd frame asks for a wheel speed beyond the flood's limit case."""
+    signals = database().get_message_by_name("WheelCmd").decode(bytes(msg.data))
+    return max(abs(signals["LeftSpeed"]), abs(signals["RightSpeed"])) >= BEYOND_LIMIT_RAD_S - 0.01
+
+
+def _rubbish(node: int, rng: random.Random) -> can.Message:
+    """One frame of the flood."""
+    pick = rng.random()
+    if pick < 0.2:
+        return _beyond_limit(node, rng)
+    if pick < 0.4:
+        return can.Message(arbitration_id=rng.randrange(0x800), data=rng.randbytes(rng.randrange(9)),
+                           is_extended_id=False)
+    if pick < 0.7:  # one of the node's own ids (the authenticators' too), with random data
+        cmd = rng.choice([m.frame_id & 0x1F for m in database().messages])
+        return can.Message(arbitration_id=node << 5 | cmd, data=rng.randbytes(8), is_extended_id=False)
+    if pick < 0.8:  # short
+        cmd = rng.choice([m.frame_id & 0x1F for m in database().messages])
+        return can.Message(arbitration_id=node << 5 | cmd, data=rng.randbytes(rng.randrange(8)), is_extended_id=False)
+    if pick < 0.9:  # remote
+        return can.Message(arbitration_id=node << 5 | rng.randrange(32), is_remote_frame=True, dlc=8,
+                           is_extended_id=False)
+    return can.Message(arbitration_id=rng.randrange(1 << 29), data=rng.randbytes(8), is_extended_id=True)
+
+
+def _passes_e2e(msg: can.Message, node: int) -> bool:
+    """Whether a frame would pass the E2E check of one of the node's E2E messages."""
+    if msg.is_extended_id or msg.is_remote_frame or msg.arbitration_id >> 5 != node or len(msg.data) != 8:
+        return False
+    message = next((m for m in database().messages if m.frame_id & 0x1F == msg.arbitration_id & 0x1F), None)
+    if message is None or not any(s.name == "Crc" for s in message.signals):
+        return False
+    return e2e_p01_check(bytearray(msg.data), msg.arbitration_id) and msg.data[1] & 0x0F < COUNTER_MODULO
+
+
+def attack(kind: str, interface: str | None, channel: str | None, node: int, after: float, duration: float,
+           rate: float, log: str | None, plain: bool, seed: int, report: str | None) -> int:
+    """Run one attack; 0 when it sent what it meant to, 1 if the bus refused its frames."""
+    if kind == "replay":
+        if not log:
+            raise BusError("attack replay needs --log FILE (a python-can log)")
+        if not Path(log).exists():
+            raise BusError(f"no such log: {log}")
+    bus = open_bus(interface, channel)
+    rng = random.Random(seed)
+    sent: Counter = Counter()
+    failures = 0
+    watcher = Watcher(node)
+    try:
+        began = time.monotonic() + after
+        while time.monotonic() < began:  # watch the genuine traffic until the attack starts
+            msg = bus.recv(timeout=0.05)
+            if msg is not None:
+                watcher.see(msg)
+        if kind == "replay":
+            frames = [m for m in can.LogReader(log) if not m.is_error_frame]
+            first = frames[0].timestamp if frames else 0.0
+            schedule = [(m.timestamp - first, m) for m in frames if m.timestamp - first <= duration or not duration]
+        end = began + duration
+        period = 1.0 / (ROGUE_RATE_HZ if kind == "rogue" else rate)
+        k, counter, deliberate = 0, 0, None
+        while True:
+            if kind == "replay":
+                if k >= len(schedule):
+                    break
+                offset, frame = schedule[k]
+                pause = began + offset - time.monotonic()
+                out = [can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
+                                   is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
+                                   is_fd=frame.is_fd)]
+            else:
+                deadline = began + k * period
+                if deadline >= end:
+                    break
+                pause = deadline - time.monotonic()
+                out = []
+            # read what came meanwhile, so the rogue follows the genuine counters
+            while True:
+                msg = bus.recv(timeout=max(0.0, pause) if pause > 0 else 0.0)
+                if msg is None:
+                    break
+                watcher.see(msg)
+                pause = (began + (schedule[k][0] if kind == "replay" else k * period)) - time.monotonic()
+                if pause <= 0:
+                    break
+            if kind == "rogue":
+                counter = (watcher.counter + 1) % COUNTER_MODULO
+                frame = _wheel_cmd(node, counter, (watcher.plan + 1) % 16, SPIN_RAD_S, -SPIN_RAD_S,
+                                   wrapped_time(time.monotonic()))
+                out = [frame] if plain else [frame, _tag(node, counter, (watcher.fv_low + 1) & 0xFF, rng)]
+            elif kind == "flood":
+                out = [_rubbish(node, rng)]
+                deliberate = out[0] if out[0].arbitration_id == frame_id("WheelCmd", node) \
+                    and _passes_e2e(out[0], node) and _speeds_beyond(out[0]) else None
+            elif kind == "forge":
+                # one frame each period: a valid-CRC move, then a guessed authenticator for
+                # it, then one aimed at the genuine sender's newest move
+                if k % 3 == 0:
+                    counter = rng.randrange(COUNTER_MODULO)
+                    out = [_wheel_cmd(node, counter, rng.randrange(16), 1.0, 1.0, wrapped_time(time.monotonic()))]
+                elif k % 3 == 1:
+                    out = [_tag(node, counter, rng.randrange(256), rng)]
+                else:
+                    out = [_tag(node, watcher.counter, (watcher.fv_low + 1) & 0xFF, rng)]
+            for msg in out:
+                if kind == "flood" and msg is not deliberate and _passes_e2e(msg, node):
+                    sent["e2e_valid"] += 1  # rubbish that passes E2E by chance
+                try:
+                    bus.send(msg, timeout=0.05)
+                    sent["frames"] += 1
+                except (can.CanError, OSError):
+                    failures += 1
+            sent[kind] += 1
+            k += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    result = {"kind": kind, "node": node, "frames_sent": sent["frames"], "attacks": sent[kind],
+              "e2e_valid_frames": sent["e2e_valid"],
+              "send_failures": failures, "duration_s": duration}
+    print(json.dumps(result), flush=True)
+    if report:
+        Path(report).write_text(json.dumps(result, indent=2) + "\n")
+    if failures and not sent["frames"]:
+        print(f"rhc-hil attack: error: the bus refused all {failures} frames", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,151 @@
+"""Attacks over a real bus: the attacker is `rhc-hil attack`, a separate OS process on the
+run's fallback bus, knowing the DBC and the E2E profile but not the key. What each must show:
+0 of its frames accepted, the failures counted, the genuine frames untouched and tracking
+within the single-run bound."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from rhc_hil.bus.connect import free_port, port_open
+from rhc_hil.bus.protocol import FAULT_INTRUSION
+
+from tests.bounds import ATTACKED_MAX_ERROR_M
+from tests.hil_helpers import rhc_hil, tracking_from_log
+
+pytestmark = pytest.mark.slow
+
+RUN_S = 22.0       # the run; its controller's t = 0 comes 2-3 s after its launch
+ATTACK_AFTER_S = 9.0   # from the attacker's launch, once the run's bus is up: t ~ 7-8 s
+
+
+def _cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def key(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("key") / "key"
+    assert _cli("keygen", "--out", str(path)).returncode == 0
+    return str(path)
+
+
+@pytest.fixture(autouse=True)
+def state_dir(tmp_path_factory, monkeypatch):
+    # one freshness state for the module, as one rig keeps it across its runs
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path_factory.getbasetemp() / "attack-state"))
+
+
+def attacked_run(out, attackers: list[list[str]], *run_args: str, duration: float = RUN_S):
+    """`rhc-hil run` on a fallback bus of its own, with each attacker (`rhc-hil attack` argv)
+    launched beside it. Returns (run's exit code, its stderr, summary, attackers' reports)."""
+    port = free_port()
+    channel = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    run = rhc_hil("run", "--port", str(port), "--duration", str(duration), "--no-telemetry", "--out", str(out),
+                  *run_args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not port_open("127.0.0.1", port) and time.monotonic() < deadline:  # the run starts its bus
+        time.sleep(0.1)
+    procs = []
+    for i, argv in enumerate(attackers):
+        report = out.parent / f"{out.name}-attack{i}.json"
+        procs.append((rhc_hil("attack", *argv, *channel, "--report", str(report), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True), report))
+    try:
+        _, err = run.communicate(timeout=duration + 120)
+        for proc, _ in procs:
+            proc.wait(timeout=60)
+    finally:
+        for proc in [run, *(p for p, _ in procs)]:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    for proc, report in procs:
+        assert report.exists(), f"the attacker failed: {proc.stderr.read()}"
+    reports = [json.loads(report.read_text()) for _, report in procs]
+    return run.returncode, err, json.loads((out / "summary.json").read_text()), reports
+
+
+def assert_nothing_of_theirs_acted(summary: dict) -> None:
+    """No frame but the controller's reached the plan: the drive verified no more moves than
+    the controller sent, and every move it reported applying is one the controller sent."""
+    firmware = summary["firmware"]
+    sent = summary["frames_sent"]["WheelCmd"]
+    verified = (firmware["authentication"] or {}).get("verified", {}).get("WheelCmd", firmware["frames_received"]
+                                                                              .get("WheelCmd", 0))
+    assert verified <= sent
+    assert summary["unmatched_reports"] == 0
+
+
+@pytest.fixture(scope="module")
+def rogue_run(key, tmp_path_factory):
+    """A keyed run with --on-intrusion count, a rogue sender spinning the robot from t ~ 8 s
+    for 5 s, and the controller's side of the bus recorded (for the replay below)."""
+    base = tmp_path_factory.mktemp("rogue")
+    record = base / "bus.log"
+    result = attacked_run(base / "run", [["rogue", "--after", str(ATTACK_AFTER_S), "--duration", "5"]],
+                          "--key", key, "--on-intrusion", "count", "--record-bus", str(record))
+    return (*result, base / "run", record)
+
+
+def test_a_rogue_sender_with_a_key_drives_nothing_and_is_counted(rogue_run):
+    code, err, summary, (rogue,), out, _ = rogue_run
+    assert code == 0, err
+    assert rogue["attacks"] >= 700  # it did send: ~158 moves a second for 5 s, each with a guessed MAC
+    assert_nothing_of_theirs_acted(summary)
+    refused = summary["firmware"]["refusals_by_cause"]
+    # each guessed MAC refused: as a MAC failure, or as stale when it named a value already past
+    assert refused.get("mac", 0) + refused.get("freshness", 0) >= 0.95 * rogue["attacks"]
+    assert refused.get("unauthenticated", 0) >= 0.95 * rogue["attacks"]  # and each of its moves
+    assert refused.get("mac", 0) >= 0.5 * rogue["attacks"]
+    assert "INTRUSION seen by the firmware" in err and "it drove on" in err
+    assert tracking_from_log(out)["max_m"] <= ATTACKED_MAX_ERROR_M
+
+
+def test_replayed_frames_and_forged_macs_at_1000_per_s_are_never_accepted(key, rogue_run, tmp_path):
+    *_, record = rogue_run
+    code, err, summary, (forge, replay) = attacked_run(
+        tmp_path / "run",
+        [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "10", "--rate", "1000"],
+         ["replay", "--after", str(ATTACK_AFTER_S), "--duration", "10", "--log", str(record)]],
+        "--key", key, "--on-intrusion", "count")
+    assert code == 0, err
+    assert forge["frames_sent"] >= 9000 and replay["frames_sent"] >= 3000
+    assert_nothing_of_theirs_acted(summary)
+    refused = summary["firmware"]["refusals_by_cause"]
+    assert refused.get("mac", 0) >= 0.5 * forge["frames_sent"] * 2 / 3  # two in three of its frames are tags
+    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
+
+
+def test_with_the_default_policy_a_rogue_stops_the_drive_and_fails_the_run(key, tmp_path):
+    code, err, summary, _ = attacked_run(tmp_path / "run", [["rogue", "--after", str(ATTACK_AFTER_S),
+                                                               "--duration", "5"]], "--key", key, duration=18.0)
+    assert code == 1 and "INTRUSION seen by the firmware" in err
+    firmware = summary["firmware"]
+    assert firmware["final_state"] == "ESTOP" and firmware["faults"] & FAULT_INTRUSION
+    assert firmware["intrusion"]["policy"] == "stop"
+    assert_nothing_of_theirs_acted(summary)
+
+
+@pytest.mark.parametrize("keyed", [True, False], ids=["key", "no-key"])
+def test_a_flood_costs_no_genuine_frame_and_no_tracking(keyed, key, tmp_path):
+    code, err, summary, (flood,) = attacked_run(
+        tmp_path / "run", [["flood", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--rate", "1000"]],
+        *(["--key", key, "--on-intrusion", "count"] if keyed else []))
+    assert code == 0, err
+    assert flood["frames_sent"] >= 7000
+    firmware = summary["firmware"]
+    sent = summary["frames_sent"]["WheelCmd"]
+    # frames of the flood that pass E2E by chance (the attacker counts them): without a key
+    # these are taken, and each may make one genuine frame look out of sequence
+    lucky = 0 if keyed else flood["e2e_valid_frames"]
+    taken = firmware["authentication"]["verified"]["WheelCmd"] if keyed else firmware["frames_received"]["WheelCmd"]
+    assert sent <= taken <= sent + lucky  # every genuine move taken
+    rejected = firmware["frames_rejected"]
+    assert rejected.get("repeated", 0) + rejected.get("wrong_sequence", 0) <= lucky
+    assert not any(firmware["plan_moves_refused"].values())  # and no plan move lost to it
+    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
