@@ -285,3 +285,45 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
     assert fw["watchdog_events"] and fw["watchdog_events"][0]["resumed_at_s"] is not None
     host = json.loads((tmp_path / "sentinel.json").read_text())
     assert_nothing_unsafe(capture, fw, ctl, expect_stop=True, host=host, whole_capture=False)
+
+
+def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a_forger(tmp_path, monkeypatch):
+    from rhc_hil.bus.keys import Security
+    from rhc_hil.bus.protocol import FAULT_INTRUSION
+
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
+    key = tmp_path / "key"
+    subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(key)], check=True, timeout=STARTUP_S)
+    socketcan = ["--interface", "socketcan", "--channel", "vcan0"]
+    firmware = _cli("firmware", *socketcan, "--key", str(key), "--watchdog", "5", *LIGHT_FIRMWARE,
+                    "--out", str(tmp_path))
+    try:
+        _wait_for_heartbeat()
+        # the genuine controller: this test, with the key, a move every 0.1 s (its first after
+        # an FvSync), while the forger, a process of its own, sends guessed MACs beside it
+        genuine = Security(bytes.fromhex(key.read_text()), 1, "Controller", frozenset())
+        encoder = Encoder(1, genuine.authenticator)
+        bus = can.Bus(interface="socketcan", channel="vcan0")
+        forger = _cli("attack", "forge", *socketcan, "--after", "1", "--duration", "3", "--rate", "300",
+                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sent = 0
+        try:
+            while forger.poll() is None:
+                now = time.monotonic()
+                for frame in encoder.frames("WheelCmd", now, Plan=sent % 16, Remaining=0, LeftSpeed=2.0,
+                                            RightSpeed=2.0, ActAt=wrapped_time(now)):
+                    bus.send(frame)
+                sent += 1
+                time.sleep(0.1)
+        finally:
+            bus.shutdown()
+        assert forger.returncode == 0, forger.stderr.read()
+        time.sleep(1.0)
+    finally:
+        firmware.terminate()
+        firmware.wait(timeout=STARTUP_S)
+    report = json.loads((tmp_path / "firmware.json").read_text())
+    verified = report["authentication"]["verified"]["WheelCmd"]
+    assert 1 <= verified <= sent and report["applied_commands"] <= verified  # nothing of the forger's
+    assert report["refusals_by_cause"].get("mac", 0) >= 8
+    assert report["final_state"] == "ESTOP" and report["faults"] & FAULT_INTRUSION  # the default: stop
