@@ -41,6 +41,10 @@ LATE_WINDOW = 16            # up to this far behind, and not seen before, as lat
 SYNC_PERIOD_S = 1.0         # each stream's FvSync, after the one before its first frame
 STALE_AFTER_S = 2.5         # a stream with nothing verified this long needs a sync again
 PENDING_S = 0.2             # an authentic frame waits this long for its authenticator (and back)
+# only a frame and an authenticator this close in time are paired: well within the 150 ms in
+# which a 100 Hz stream's E2E counter (the link) comes round again, so an old authenticator
+# never meets a newer frame with the same link (and, for a robot standing still, the same payload)
+PAIR_WINDOW_S = 0.1
 PENDING_KEPT = 8            # per message (frames) and per stream (authenticators)
 TRIES_PER_ARRIVAL = 2       # pairings tried for one arriving frame or authenticator, newest first
 RATE_PER_S = 20000.0        # MACs computed per second at most (a token bucket): ~7 % of a core
@@ -239,7 +243,8 @@ class Verifier:
             if not tags:
                 continue
             self._expire_tags(tags, now)
-            matching = [tag for tag in reversed(tags) if tag.link == frame.link][:TRIES_PER_ARRIVAL]
+            matching = [tag for tag in reversed(tags)
+                        if tag.link == frame.link and now - tag.arrived <= PAIR_WINDOW_S][:TRIES_PER_ARRIVAL]
             for tag in matching:
                 released = self._try(frame, tag, now)
                 if released is not False:
@@ -264,7 +269,8 @@ class Verifier:
         frames = self._frames.get(name)
         if frames:
             self._expire_frames(frames, now)
-            matching = [frame for frame in reversed(frames) if frame.link == tag.link][:TRIES_PER_ARRIVAL]
+            matching = [frame for frame in reversed(frames)
+                        if frame.link == tag.link and now - frame.arrived <= PAIR_WINDOW_S][:TRIES_PER_ARRIVAL]
             for frame in matching:
                 released = self._try(frame, tag, now)
                 if released is not False:

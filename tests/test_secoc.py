@@ -174,3 +174,17 @@ def test_forged_macs_at_random_are_never_accepted():
         forged = can.Message(arbitration_id=auth_id, is_extended_id=False, data=rng.randbytes(8))
         accepted += len(feed(decoder, [frame, forged], 0.001 * i))
     assert accepted == 0
+
+
+def test_an_old_authenticator_never_pairs_with_a_newer_frame_of_the_same_payload():
+    # a robot standing still sends the same pose again and again; its E2E counter (the link)
+    # comes round every 15 frames. A tag whose frame was lost must not verify the frame 15 on.
+    encoder, decoder = sender(), receiver()
+    taken = []
+    for i in range(40):
+        frames = move(encoder, 0.01 * i, speed=2.0)
+        if i == 5:
+            frames = [f for f in frames if f.arbitration_id != frame_id("WheelCmd", NODE)]  # its frame lost
+        taken += feed(decoder, frames, 0.01 * i)
+    assert len(taken) == 39 and not any(d.late for d in taken)
+    assert sum(d.lost for d in taken) == 1

@@ -1,0 +1,135 @@
+"""What authentication (--key) costs: per frame, on the bus, and in the HIL run.
+
+    python -m bench.secoc [--runs 3] [--duration 20] [--frames 20000]
+
+1. Per message, in this process: building (Encoder.frames) and checking (Decoder.decode) one
+   WheelCmd and one Pose, with and without a key, as the median of --frames.
+2. HIL runs (`rhc-hil run --duration T`, fallback bus), with and without --key, alternated so
+   that both see the same host: frames and bits per second on the bus (from the processes'
+   sent counts; a classic 8-byte frame is 111 bits before stuffing, 135 at worst), the
+   controller's step p50/p99 and pose-to-command p50/p99 (which includes signing the plan),
+   the firmware's late loops and longest loop gap, and tracking.
+
+Prints tables and writes bench/results/secoc.json (or --results FILE).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+RESULTS = Path(__file__).with_name("results") / "secoc.json"
+BITS_NOMINAL, BITS_WORST = 47 + 64, 55 + 80  # a classic 8-byte data frame with its interframe space
+BITRATE = 500_000
+
+
+def per_frame(frames: int) -> dict:
+    """Median µs to build and to check one message, with and without a key."""
+    from rhc_hil.bus.protocol import CMD_NAMES, Decoder, Encoder, peer_streams
+    from rhc_hil.bus.secoc import Authenticator, Verifier
+
+    key = os.urandom(16)
+    cases = {"WheelCmd": ("Controller", "Firmware", {"Plan": 1, "Remaining": 3, "LeftSpeed": 2.5, "RightSpeed": -1.0,
+                                                      "ActAt": 1.0}),
+             "Pose": ("Firmware", "Controller", {"X": 0.1, "Y": -0.2, "Theta": 0.3})}
+    out = {}
+    for name, (sender, receiver, signals) in cases.items():
+        for keyed in (False, True):
+            encoder = Encoder(1, Authenticator(key, sender, 0) if keyed else None)
+            verifier = Verifier(key, peer_streams(receiver, frozenset({name})), CMD_NAMES) if keyed else None
+            decoder = Decoder(1, accept=frozenset({name}), verifier=verifier)
+            build, check = [], []
+            for i in range(frames):
+                now = i * 0.01
+                t0 = time.perf_counter()
+                msgs = encoder.frames(name, now, **signals)
+                t1 = time.perf_counter()
+                got = [decoder.decode(m, now) for m in msgs]
+                t2 = time.perf_counter()
+                assert any(got)
+                build.append(t1 - t0)
+                check.append(t2 - t1)
+            out[f"{name} {'key' if keyed else 'no key'}"] = {"build_us_p50": statistics.median(build) * 1e6,
+                                                             "check_us_p50": statistics.median(check) * 1e6,
+                                                             "frames_per_message": len(msgs)}
+    return out
+
+
+def hil_run(keyed: bool, duration: float, key: str, folder: Path) -> dict:
+    """One `rhc-hil run`, and what it cost."""
+    out = folder / ("key" if keyed else "plain")
+    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--no-telemetry",
+            "--out", str(out)]
+    if keyed:
+        argv += ["--key", key]
+    subprocess.run(argv, capture_output=True, text=True, timeout=duration + 180)
+    summary = json.loads((out / "summary.json").read_text())
+    firmware = summary["firmware"]
+    frames = sum(summary["frames_sent"].values()) + sum(firmware["frames_sent"].values())
+    seconds = firmware["ended_at_s"]
+    per_s = frames / seconds
+    return {"keyed": keyed, "frames_per_s": per_s, "bus_load_pct_nominal": 100 * per_s * BITS_NOMINAL / BITRATE,
+            "bus_load_pct_worst": 100 * per_s * BITS_WORST / BITRATE,
+            "step_us_p50": summary["step_time_us_p50"], "step_us_p99": summary["step_time_us_p99"],
+            "pose_to_command_us_p50": summary["pose_to_command_us_p50"],
+            "pose_to_command_us_p99": summary["pose_to_command_us_p99"],
+            "firmware_loop_late": firmware["loop_late"], "firmware_loop_gap_max_ms": firmware["loop_gap_max_s"] * 1e3,
+            "host_gap_max_ms": (summary.get("host") or {}).get("gap_max_s", 0.0) * 1e3,
+            "rms_mm": summary["rms_position_error_m"] * 1e3, "max_mm": summary["max_position_error_m"] * 1e3}
+
+
+def main() -> int:
+    """Measure, print, write."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=3, help="HIL runs with and without a key, each")
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--frames", type=int, default=20000)
+    parser.add_argument("--results", default=str(RESULTS))
+    args = parser.parse_args()
+    console = Console()
+    frame_costs = per_frame(args.frames)
+    table = Table(title="per message (median)")
+    for column in ("message", "frames on the bus", "build µs", "check µs"):
+        table.add_column(column, justify="right")
+    for case, row in frame_costs.items():
+        table.add_row(case, str(row["frames_per_message"]), f"{row['build_us_p50']:.1f}", f"{row['check_us_p50']:.1f}")
+    console.print(table)
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["RHC_HIL_STATE_DIR"] = str(Path(tmp) / "state")
+        key = str(Path(tmp) / "key")
+        subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", key], check=True, capture_output=True)
+        for i in range(args.runs):
+            for keyed in ((False, True) if i % 2 == 0 else (True, False)):
+                console.print(f"run {len(runs) + 1} of {2 * args.runs}: {'with' if keyed else 'without'} --key")
+                runs.append(hil_run(keyed, args.duration, key, Path(tmp) / f"run{len(runs)}"))
+    columns = [k for k in runs[0] if k != "keyed"]
+    table = Table(title=f"HIL runs of {args.duration:g} s, alternated (medians of {args.runs})")
+    table.add_column("quantity")
+    table.add_column("no key", justify="right")
+    table.add_column("--key", justify="right")
+    medians = {}
+    for keyed in (False, True):
+        medians["key" if keyed else "no key"] = {c: statistics.median(r[c] for r in runs if r["keyed"] == keyed)
+                                                 for c in columns}
+    for c in columns:
+        table.add_row(c, f"{medians['no key'][c]:.2f}", f"{medians['key'][c]:.2f}")
+    console.print(table)
+    Path(args.results).write_text(json.dumps({"per_message": frame_costs, "runs": runs, "medians": medians,
+                                              "command": " ".join(sys.argv)}, indent=2) + "\n")
+    console.print(f"wrote {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
