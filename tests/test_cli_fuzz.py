@@ -52,7 +52,7 @@ def kind_of(command: str, flag: str) -> str:
     """What the value of `flag` means for `command`."""
     return COMMAND_KINDS.get((command, flag), OPTION_KINDS[flag])
 REQUIRED = {"inject": ["--from", "remote:127.0.0.1:1", "--to", "remote:127.0.0.1:2"],
-            "record": ["--out", "x.mcap"], "record-bus": ["--out", "x.log"]}
+            "record": ["--out", "x.mcap"], "record-bus": ["--out", "x.log"], "attack": ["rogue"]}
 NUMBERS = ["nan", "NaN", "inf", "-inf", "1e999", "-1", "-0.5", "-0", "0", "0.5", "1", "2", "63", "64", "100",
            "100.5", "65535", "65536", "1e-9", "abc", "", "0x10", "1,5", "9" * 30]
 
