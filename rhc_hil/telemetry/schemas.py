@@ -58,7 +58,7 @@ SCHEMAS = {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},
-        "stale_periods": {"type": "integer"}}),
+        "stale_periods": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"}}),
     ("firmware", "state"): _schema("firmware", "state", {
         "pose": _POSE, "wheels": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
         "torques": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
@@ -67,5 +67,5 @@ SCHEMAS = {
     ("firmware", "health"): _schema("firmware", "health", {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
-        "send_errors": {"type": "integer"}}),
+        "send_errors": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"}}),
 }
