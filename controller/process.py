@@ -456,8 +456,9 @@ def main(config: ControllerConfig) -> int:
         return 2
     proc.attach(bus)
     if proc.security is None:
+        # on stderr: with --progress, stdout carries JSON lines only
         print("rhc-hil controller: unauthenticated (no --key): E2E only, any node on the bus can drive the robot",
-              flush=True)
+              file=sys.stderr, flush=True)
     rx = start_receiver(proc.stop_event, proc.rx_loop)
     code = 0
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -276,7 +277,8 @@ def main(config: FirmwareConfig) -> int:
         return 2
     firmware = Firmware(config, bus)
     if firmware.security is None:
-        print("rhc-hil firmware: unauthenticated (no --key): E2E only, any node on the bus can drive it", flush=True)
+        print("rhc-hil firmware: unauthenticated (no --key): E2E only, any node on the bus can drive it",
+              file=sys.stderr, flush=True)
     rx = start_receiver(firmware.stop_event, firmware.rx_loop)
     try:
         firmware.run()
