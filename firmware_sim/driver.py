@@ -3,7 +3,7 @@ plan buffer and the watchdog. No I/O and no clock of its own: every call takes `
 (the firmware's monotonic time, in seconds), so the logic is tested without a bus.
 
 States (the Heartbeat's State):
-- BOOT: just started; READY after BOOT_TIME_S.
+- BOOT: just started (its loop began); READY after BOOT_TIME_S.
 - READY: still, waiting for a plan. The first valid move makes it RUNNING.
 - RUNNING: follows the buffered plan, each move from its own instant.
 - FAULT: the plan ran out and no move came for `watchdog_s` after its end. The wheels brake
@@ -30,7 +30,10 @@ from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, u
 from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 from .schedule import Move, PlanSchedule
 
-BOOT_TIME_S = 0.2
+# BOOT lasts long enough for four 10 Hz heartbeats: a controller whose E2E counter state
+# belongs to the firmware before a restart rejects at most two of them (one out of sequence,
+# one that repeats the old counter), so it always sees BOOT and drops the moves in flight
+BOOT_TIME_S = 0.45
 HOLD_WINDOW = 20000  # applied-move holds kept for the summary's percentiles
 
 

@@ -138,6 +138,8 @@ class Firmware:
         telemetry_every = max(1, round(self.config.rate / (self.config.telemetry_rate or 10.0)))
         driver = self.driver
         start = time.monotonic()
+        # BOOT and every time in the summary count from the loop's start, not from the set-up
+        self.t0 = driver.started = start
         last = start
         tick = 0
         end = start + self.config.duration if self.config.duration else None
