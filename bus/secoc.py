@@ -159,6 +159,11 @@ class _Stream:
     verified_at: float | None = None
 
 
+def _in_sync(stream: _Stream, now: float) -> bool:
+    """Whether a value of `stream` verified within STALE_AFTER_S."""
+    return stream.verified_at is not None and now - stream.verified_at < STALE_AFTER_S
+
+
 @dataclass
 class _Frame:
     """An authentic frame waiting for its authenticator."""
@@ -243,13 +248,9 @@ class Verifier:
             if not tags:
                 continue
             self._expire_tags(tags, now)
-            matching = [tag for tag in reversed(tags)
-                        if tag.link == frame.link and now - tag.arrived <= PAIR_WINDOW_S][:TRIES_PER_ARRIVAL]
-            for tag in matching:
-                released = self._try(frame, tag, now)
-                if released is not False:
-                    tags.remove(tag)
-                    return released
+            paired, released = self._pair(tags, frame.link, now, lambda tag: self._try(frame, tag, now))
+            if paired:
+                return released
         frames = self._frames.setdefault(name, deque())
         self._expire_frames(frames, now)
         frames.append(frame)
@@ -269,19 +270,29 @@ class Verifier:
         frames = self._frames.get(name)
         if frames:
             self._expire_frames(frames, now)
-            matching = [frame for frame in reversed(frames)
-                        if frame.link == tag.link and now - frame.arrived <= PAIR_WINDOW_S][:TRIES_PER_ARRIVAL]
-            for frame in matching:
-                released = self._try(frame, tag, now)
-                if released is not False:
-                    frames.remove(frame)
-                    return released
+            paired, released = self._pair(frames, tag.link, now, lambda frame: self._try(frame, tag, now))
+            if paired:
+                return released
         tags = self._tags.setdefault((role, name), deque())
         self._expire_tags(tags, now)
         tags.append(tag)
         if len(tags) > PENDING_KEPT:
             self._drop_tag(tags.popleft(), now)
         return None
+
+    @staticmethod
+    def _pair(waiting: deque, link: int, now: float, attempt) -> tuple[bool, Released | None]:
+        """Try the newest TRIES_PER_ARRIVAL of `waiting` (frames or authenticators) with this
+        E2E link and within PAIR_WINDOW_S; the first that `attempt` does not refuse is taken off
+        `waiting`. Returns (paired, what attempt released)."""
+        matching = [item for item in reversed(waiting)
+                    if item.link == link and now - item.arrived <= PAIR_WINDOW_S][:TRIES_PER_ARRIVAL]
+        for item in matching:
+            released = attempt(item)
+            if released is not False:
+                waiting.remove(item)
+                return True, released
+        return False, None
 
     # ----- verification ------------------------------------------------------
     def _try(self, frame: _Frame, tag: _Tag, now: float) -> Released | None | bool:
@@ -312,8 +323,7 @@ class Verifier:
             # stream it may be a sender whose sync has not come yet. For a value behind the
             # newest it may be an old authenticator meeting a newer frame with the same
             # link (the E2E counter repeats every 15 frames). With no value to try, a replay.
-            in_sync = stream.verified_at is not None and now - stream.verified_at < STALE_AFTER_S
-            evidence = in_sync and primary is not None and not late
+            evidence = _in_sync(stream, now) and primary is not None and not late
             tag.failed = "mac" if evidence else tag.failed or "freshness"
             return False
         lost = 0 if late else candidate - stream.fv - 1 if candidate >> COUNT_BITS == stream.fv >> COUNT_BITS else 0
@@ -427,8 +437,7 @@ class Verifier:
 
     def synced_streams(self, now: float) -> set[str]:
         """The streams with a value verified within STALE_AFTER_S."""
-        return {f"{role}/{message}" for (role, message), s in self._state.items()
-                if s.verified_at is not None and now - s.verified_at < STALE_AFTER_S}
+        return {f"{role}/{message}" for (role, message), s in self._state.items() if _in_sync(s, now)}
 
     def summary(self) -> dict:
         """Counts for the summaries."""

@@ -68,6 +68,20 @@ def _estop(channel: str, *extra: str) -> subprocess.CompletedProcess:
                            channel, "--node", "1", *extra], capture_output=True, text=True, timeout=60)
 
 
+def _shut_down(listener: Listener, *procs: subprocess.Popen) -> None:
+    listener.bus.shutdown()
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def _assert_told_how_to_clear_and_resume(stdout: str) -> None:
+    """A waiting controller says once what clears the e-stop and once what resumes the drive."""
+    lines = [line for line in stdout.splitlines() if "ESTOP" in line or "HELD" in line]
+    assert len(lines) == 2 and "rhc-hil estop --clear --node 1" in lines[0] and "rhc-hil resume" in lines[1]
+
+
 def test_estop_latches_through_a_new_controller_and_its_reset_holds_until_a_resume(tmp_path):
     port = free_port()
     server = start_fallback_server(port)
@@ -99,15 +113,9 @@ def test_estop_latches_through_a_new_controller_and_its_reset_holds_until_a_resu
         assert "RUNNING" in states and fastest > 1.0  # the waiting controller drives again
         controllers[1].send_signal(signal.SIGTERM)
         out, _ = controllers[1].communicate(timeout=30)
-        said = [line for line in out.splitlines() if "ESTOP" in line or "HELD" in line]
-        assert len(said) == 2 and "rhc-hil estop --clear --node 1" in said[0] and "rhc-hil resume" in said[1]
+        _assert_told_how_to_clear_and_resume(out)
     finally:
-        listener.bus.shutdown()
-        for proc in (*controllers, firmware, server):
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
-
+        _shut_down(listener, *controllers, firmware, server)
 
 
 def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits(tmp_path,
@@ -153,14 +161,9 @@ def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within
         watched = time.monotonic() - resumed_at
         controllers[0].send_signal(signal.SIGTERM)
         said, _ = controllers[0].communicate(timeout=30)
-        lines = [line for line in said.splitlines() if "ESTOP" in line or "HELD" in line]
-        assert len(lines) == 2 and "rhc-hil estop --clear --node 1" in lines[0] and "rhc-hil resume" in lines[1]
+        _assert_told_how_to_clear_and_resume(said)
     finally:
-        listener.bus.shutdown()
-        for proc in (*controllers, firmware, server):
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+        _shut_down(listener, *controllers, firmware, server)
     with (out / "log.csv").open() as handle:
         everything = list(csv.DictReader(handle))
     held = max(i for i, r in enumerate(everything) if r["stale"] == "1" and i > 10)
