@@ -10,7 +10,8 @@ defences. It knows the DBC and the E2E profile (both public), not the key.
 - forge: secured pairs at --rate: a valid-CRC WheelCmd and an authenticator with a random MAC.
 - replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing.
 
-It starts --after seconds after it is launched, attacks for --duration seconds, and prints
+It starts --after seconds after it is launched, attacks --rate times a second for --duration
+seconds (a replay keeps the log's own timing), and prints
 (and with --report writes) what it sent.
 """
 
@@ -31,7 +32,8 @@ from rhc_hil.bus.protocol import COUNTER_MODULO, Encoder, database, frame_id, wr
 from rhc_hil.bus.secoc import FV_BITS, MAC_BITS
 
 KINDS = ("rogue", "flood", "forge", "replay")
-ROGUE_RATE_HZ = 158.0  # the rogue's frames per second (788 in 5 s)
+ROGUE_RATE_HZ = 158.0  # the rogue's moves per second by default (788 in 5 s)
+FLOOD_RATE_HZ = 1000.0  # the flood's and the forger's frames per second by default
 SPIN_RAD_S = 10.0
 BEYOND_LIMIT_RAD_S = 19.0
 
@@ -116,7 +118,7 @@ def _passes_e2e(msg: can.Message, node: int) -> bool:
 
 
 def attack(kind: str, interface: str | None, channel: str | None, node: int, after: float, duration: float,
-           rate: float, log: str | None, plain: bool, seed: int, report: str | None) -> int:
+           rate: float | None, log: str | None, plain: bool, seed: int, report: str | None) -> int:
     """Run one attack; 0 when it sent what it meant to, 1 if the bus refused its frames."""
     if kind == "replay":
         if not log:
@@ -139,7 +141,7 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
             first = frames[0].timestamp if frames else 0.0
             schedule = [(m.timestamp - first, m) for m in frames if m.timestamp - first <= duration or not duration]
         end = began + duration
-        period = 1.0 / (ROGUE_RATE_HZ if kind == "rogue" else rate)
+        period = 1.0 / (rate or (ROGUE_RATE_HZ if kind == "rogue" else FLOOD_RATE_HZ))
         k, counter, deliberate = 0, 0, None
         while True:
             if kind == "replay":

@@ -327,3 +327,75 @@ def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a
     assert 1 <= verified <= sent and report["applied_commands"] <= verified  # nothing of the forger's
     assert report["refusals_by_cause"].get("mac", 0) >= 8
     assert report["final_state"] == "ESTOP" and report["faults"] & FAULT_INTRUSION  # the default: stop
+
+
+def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_flood_and_a_replay(tmp_path,
+                                                                                                  monkeypatch):
+    """The attacks of tests/test_attacks.py at once on vcan0, each its own process, against a
+    keyed drive under --on-intrusion count: every genuine move verifies, nothing of theirs
+    does. The rates are below the fallback-bus tests' (rogue 40/s, flood 100/s) because
+    inside the VM the drive's Python decodes each frame 25-35x slower, and a drive that
+    falls behind by more than its socket's receive buffer loses genuine frames to the
+    kernel, not to its checks."""
+    from rhc_hil.bus.keys import Security
+
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
+    key = tmp_path / "key"
+    subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(key)], check=True, timeout=STARTUP_S)
+    socketcan = ["--interface", "socketcan", "--channel", "vcan0"]
+    firmware = _cli("firmware", *socketcan, "--key", str(key), "--on-intrusion", "count", "--watchdog", "5",
+                    *LIGHT_FIRMWARE, "--out", str(tmp_path))
+    recording = tmp_path / "genuine.log"
+    attackers: list[subprocess.Popen] = []
+    try:
+        _wait_for_heartbeat()
+        genuine = Security(bytes.fromhex(key.read_text()), 1, "Controller", frozenset())
+        encoder = Encoder(1, genuine.authenticator)
+        bus = can.Bus(interface="socketcan", channel="vcan0")
+        logger = can.Logger(str(recording))
+        sent = 0
+
+        def move(record: bool) -> None:
+            nonlocal sent
+            now = time.monotonic()
+            for frame in encoder.frames("WheelCmd", now, Plan=sent % 16, Remaining=0, LeftSpeed=2.0,
+                                        RightSpeed=2.0, ActAt=wrapped_time(now)):
+                bus.send(frame)
+                if record:
+                    frame.timestamp = time.time()
+                    logger(frame)
+            sent += 1
+            time.sleep(0.1)
+
+        try:
+            for _ in range(30):  # 3 s of genuine moves alone: the recording the replay plays back
+                move(record=True)
+            logger.stop()
+            attackers = [_cli("attack", kind, *socketcan, "--after", "1", "--duration", "4", *extra,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         for kind, extra in (("rogue", ["--rate", "40"]), ("flood", ["--rate", "100"]),
+                                             ("replay", ["--log", str(recording)]))]
+            deadline = time.monotonic() + STARTUP_S
+            while any(a.poll() is None for a in attackers) and time.monotonic() < deadline:
+                move(record=False)
+            for _ in range(10):
+                move(record=False)
+        finally:
+            bus.shutdown()
+        for attacker in attackers:
+            assert attacker.wait(timeout=STARTUP_S) == 0, attacker.stderr.read()
+        reports = [json.loads(a.stdout.read().splitlines()[-1]) for a in attackers]
+        assert all(r["attacks"] > 0 for r in reports), reports
+        time.sleep(1.0)
+    finally:
+        for attacker in attackers:
+            if attacker.poll() is None:
+                attacker.kill()
+        firmware.terminate()
+        firmware.wait(timeout=STARTUP_S)
+    report = json.loads((tmp_path / "firmware.json").read_text())
+    assert report["authentication"]["verified"]["WheelCmd"] == sent  # every genuine move, nothing else
+    assert report["applied_commands"] <= sent
+    assert report["refusals_by_cause"].get("mac", 0) >= 8  # the rogue's guessed MACs, counted
+    assert report["intrusion"] and report["intrusion"]["policy"] == "count"
+    assert report["final_state"] == "RUNNING"  # count: it kept driving on the genuine moves

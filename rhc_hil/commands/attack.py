@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--node", type=node_id, default=1, help="the node attacked")
     parser.add_argument("--after", type=nonnegative_seconds, default=0.0, help="start this long after launch, s")
     parser.add_argument("--duration", type=nonnegative_seconds, default=5.0, help="attack for this long, s")
-    parser.add_argument("--rate", type=positive_hz, default=1000.0, help="frames per second (flood, forge)")
+    parser.add_argument("--rate", type=positive_hz, default=None,
+                        help="attacks per second (default: rogue 158, flood and forge 1000)")
     parser.add_argument("--log", default=None, help="replay: the python-can log to play back")
     parser.add_argument("--plain", action="store_true", help="rogue: send no authenticators")
     parser.add_argument("--seed", type=int, default=1)
