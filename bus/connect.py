@@ -71,14 +71,27 @@ def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
         return False
 
 
-def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST,
-                          wait_s: float = 10.0) -> subprocess.Popen:
-    """Start python-can-remote's server on host:port over a `virtual` bus; wait until it listens."""
+def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST, wait_s: float = 10.0,
+                          bitrate: int | None = None, data_bitrate: int | None = None, tx_queue: int | None = None,
+                          report: str | None = None) -> subprocess.Popen:
+    """Start python-can-remote's server on host:port; wait until it listens.
+
+    Without `bitrate` its bus is python-can's `virtual` one: every frame at once, at any
+    load. With it, a bit-timed wire (bus/wire_bus.py): each frame its exact time at
+    `bitrate` (`data_bitrate` for FD data phases), lowest id first, each client a node
+    with a `tx_queue`-frame transmit queue; `report` names the JSON file of its load and
+    queueing delays."""
     if not host.startswith("127.") and host != "::1":
         raise BusError(f"the fallback bus listens on loopback only, not {host}")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "rhc-hil", "-H", host, "-p", str(port), "-v"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    if bitrate is None:
+        argv = ["-m", "can_remote", "-i", "virtual", "-c", "rhc-hil", "-H", host, "-p", str(port), "-v"]
+    else:
+        argv = ["-m", "rhc_hil.bus.wire_server", "--host", host, "--port", str(port), "--bitrate", str(bitrate)]
+        for flag, value in (("--data-bitrate", data_bitrate), ("--tx-queue", tx_queue), ("--report", report)):
+            if value is not None:
+                argv += [flag, str(value)]
+    proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:

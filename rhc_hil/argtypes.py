@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 
 class UsageError(ValueError):
@@ -123,6 +124,36 @@ def nonnegative_hz(text: str) -> float:
 def positive_hz(text: str) -> float:
     """argparse type: a finite rate > 0, in Hz."""
     return _finite(text, "a finite rate > 0 Hz", above=True)
+
+
+def bit_rate(text: str) -> int:
+    """argparse type: a CAN bit rate, 10 kbit/s .. 8 Mbit/s (written 500000, 500k or 2M)."""
+    scale = {"k": 1_000, "m": 1_000_000}.get(text[-1:].lower(), 1)
+    value = _finite(text[:-1] if scale > 1 else text, "a bit rate in bit/s (e.g. 500000, 500k, 2M)", above=True)
+    if not 10_000 <= value * scale <= 8_000_000 or value * scale != int(value * scale):
+        raise argparse.ArgumentTypeError(f"a bit rate is a whole number of bit/s from 10k to 8M, not {text!r}")
+    return int(value * scale)
+
+
+def add_wire_arguments(parser: argparse.ArgumentParser) -> None:
+    """--bitrate, --data-bitrate and --tx-queue: the fallback bus as a bit-timed wire."""
+    parser.add_argument("--bitrate", type=bit_rate, default=None,
+                        help="time the fallback bus at this bit rate: exact frame times, lowest id first, "
+                             "bounded transmit queues (default: untimed)")
+    parser.add_argument("--data-bitrate", type=bit_rate, default=None, help="the CAN FD data phase's bit rate")
+    parser.add_argument("--tx-queue", type=positive_count, default=None,
+                        help="frames each node's transmit queue holds before it drops the oldest (default 32)")
+
+
+def check_wire_arguments(args: argparse.Namespace, program: str) -> None:
+    """The combinations argparse cannot check; a one-line error and exit 2."""
+    if args.bitrate is None and (args.data_bitrate is not None or args.tx_queue is not None):
+        print(f"{program}: error: --data-bitrate and --tx-queue need --bitrate", file=sys.stderr)
+        raise SystemExit(2)
+    if args.data_bitrate is not None and args.data_bitrate < args.bitrate:
+        print(f"{program}: error: --data-bitrate ({args.data_bitrate}) is below --bitrate ({args.bitrate})",
+              file=sys.stderr)
+        raise SystemExit(2)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

@@ -34,7 +34,16 @@ LAST_WINDOW_S = 10.0
 
 
 def choose_bus(args: argparse.Namespace) -> tuple[str, str, subprocess.Popen | None]:
-    """(interface, channel, server process or None): vcan0 if present, else the fallback."""
+    """(interface, channel, server process or None): vcan0 if present, else the fallback;
+    with --bitrate always a fallback bus of its own, bit-timed (vcan has no bit timing)."""
+    if args.bitrate is not None:
+        if args.interface:
+            raise BusError(f"--bitrate times a fallback bus that the run starts itself; drop --interface "
+                           f"{args.interface} (vcan and a server already running have no bit timing)")
+        port = args.port or free_port()
+        return "remote", f"{FALLBACK_HOST}:{port}", start_fallback_server(
+            port, bitrate=args.bitrate, data_bitrate=args.data_bitrate, tx_queue=args.tx_queue,
+            report=str(Path(args.out) / "bus.json"))
     if args.interface:
         return args.interface, args.channel or "", None
     if os.environ.get("CAN_INTERFACE"):
@@ -288,6 +297,10 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
         host = json.loads((out / "sentinel.json").read_text())
     except (OSError, ValueError):
         host = None
+    try:
+        bus = json.loads((out / "bus.json").read_text()) if args.bitrate else None
+    except (OSError, ValueError):
+        bus = None
     rows = []
     if (out / "log.csv").exists():
         with (out / "log.csv").open() as handle:
@@ -301,6 +314,7 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
                "injected_delay_s": args.delay, "firmware": fw,
                "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
+               "bus": bus,
                "stalls": _stalls_on_trajectory_time(list(stalls), ctrl),
                "watchdog_trips": len(fw.get("watchdog_events", []))}
     mid_run, at_end = split_watchdog_trips(fw, ctrl)
@@ -396,4 +410,20 @@ def print_summary(summary: dict) -> None:
         table.add_row("authentication", "none (no --key): E2E only")
     if summary.get("reference_paused_s"):
         table.add_row("reference paused while held", f"{summary['reference_paused_s']:.2f} s")
+    bus = summary.get("bus")
+    if bus:
+        for row in bus_rows(bus):
+            table.add_row(*row)
     Console().print(table)
+
+
+def bus_rows(bus: dict) -> list[tuple[str, str]]:
+    """The bit-timed bus's figures as table rows: its load, its worst queueing delay, its drops."""
+    rate = f"{bus['bitrate'] / 1e3:g} kbit/s" + (f", data {bus['data_bitrate'] / 1e3:g}" if bus["data_bitrate"] else "")
+    worst = max(bus["per_id"].items(), key=lambda kv: kv[1]["queue_delay_us_p99"] or 0.0, default=None)
+    windows = f"{bus['load_pct_window_p50'] or 0:.1f} / {bus['load_pct_window_max'] or 0:.1f}"
+    rows = [(f"bus load ({rate}): whole run / per 100 ms p50 / max", f"{bus['load_pct']:.1f} / {windows} %")]
+    if worst:
+        rows.append(("bus queueing delay p99 (worst id)", f"{worst[1]['queue_delay_us_p99']:.0f} us ({worst[0]})"))
+    rows.append(("frames dropped by the bus (transmit queues full)", str(bus["dropped"])))
+    return rows

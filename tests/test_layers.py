@@ -23,7 +23,8 @@ TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.
 # no I/O, no bus, no telemetry, no command line in the law
 LAW_FORBIDS_EXTERNAL = {"argparse", "can", "cantools", "zenoh", "socket", "subprocess", "threading", "signal",
                         "rich", "matplotlib", "e2e", "csv", "json"}
-ARGPARSE_ONLY_IN = TOP_PREFIXES
+# and the bus server that `python -m` starts in a process of its own
+ARGPARSE_ONLY_IN = (*TOP_PREFIXES, "rhc_hil.bus.wire_server")
 
 
 def layer(module: str) -> str:

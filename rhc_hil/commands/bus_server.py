@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import time
 
-from rhc_hil.argtypes import port_number, raise_interrupt
+from rhc_hil.argtypes import add_wire_arguments, check_wire_arguments, port_number, raise_interrupt
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,6 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     parser = sub.add_parser("bus-server", help="host the loopback fallback CAN bus (python-can-remote)")
     parser.add_argument("--port", type=port_number, default=FALLBACK_PORT)
+    add_wire_arguments(parser)
+    parser.add_argument("--report", default=None, metavar="FILE",
+                        help="with --bitrate: write the bus's load and queueing delays here (JSON, each second)")
     parser.set_defaults(func=main)
 
 
@@ -22,9 +26,16 @@ def main(args: argparse.Namespace) -> int:
     """Host the bus until Ctrl-C or SIGTERM."""
     from rhc_hil.bus.connect import start_fallback_server
 
+    check_wire_arguments(args, "rhc-hil bus-server")
+    if args.report and args.bitrate is None:
+        print("rhc-hil bus-server: error: --report needs --bitrate (an untimed bus has no load to report)",
+              file=sys.stderr)
+        return 2
     signal.signal(signal.SIGTERM, raise_interrupt)  # so the finally below stops the server process too
-    server = start_fallback_server(args.port)
-    print(f"fallback bus on 127.0.0.1:{args.port}: use --interface remote --channel 127.0.0.1:{args.port}",
+    server = start_fallback_server(args.port, bitrate=args.bitrate, data_bitrate=args.data_bitrate,
+                                   tx_queue=args.tx_queue, report=args.report)
+    timed = f", timed at {args.bitrate} bit/s" if args.bitrate else ""
+    print(f"fallback bus on 127.0.0.1:{args.port}{timed}: use --interface remote --channel 127.0.0.1:{args.port}",
           flush=True)
     try:
         while server.poll() is None:

@@ -8,6 +8,8 @@ from rhc_hil.argtypes import (
     add_bus_arguments,
     add_security_arguments,
     add_telemetry_arguments,
+    add_wire_arguments,
+    check_wire_arguments,
     expectations,
     gateway_options,
     node_id,
@@ -42,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--node", type=node_id, default=1)
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
+    add_wire_arguments(run)
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
     run.add_argument("--record-bus", default=None, metavar="FILE",
@@ -65,4 +68,5 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.run import cmd_run
 
     check_ts(args.ts)
+    check_wire_arguments(args, "rhc-hil run")
     return cmd_run(args)

@@ -1,0 +1,197 @@
+"""The bit-timed bus as a python-can interface: `can.Bus(interface="rhc-wire", bitrate=...)`.
+
+Every `WiredBus` opened on one channel in one process is a node on one shared bus
+(bus/arbiter.py: exact frame times, lowest id first, bounded transmit queues). Hosted in
+the fallback bus server (`rhc-hil bus-server --bitrate 500000`), every process of a run is
+a node on it, as on a real bus.
+
+The timing is exact in the bus's own time: a frame starts when the wire comes free or when
+it was queued, whichever is later, however the host schedules this thread. A frame reaches
+the other nodes when its last bit is sent and this thread has woken to hand it on, so a
+stalled host adds its stall to what the receivers see, as a late interrupt would. `report`
+names a JSON file written every second and when the bus closes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from queue import Empty, SimpleQueue
+
+import can
+from rhc_hil.bus.arbiter import Arbiter
+
+DEFAULT_TX_QUEUE = 32        # frames a node's controller holds before it drops the oldest
+REPORT_EVERY_S = 1.0
+
+
+class Wire:
+    """One shared bus in this process: an Arbiter, the thread that runs it, and its nodes."""
+
+    def __init__(self, channel: str, bitrate: float, data_bitrate: float | None, tx_queue: int,
+                 report: str | None) -> None:
+        self.channel, self.report_path = channel, report
+        self.arbiter = Arbiter(bitrate, data_bitrate, tx_queue)
+        self.condition = threading.Condition()
+        self.nodes: dict[int, WiredBus] = {}
+        self.held = False             # kept open with no node on it (a bus server's wire)
+        self._open = True
+        self._wall_minus_mono = time.time() - time.monotonic()
+        self._thread = threading.Thread(target=self._run, name=f"rhc-wire {channel}", daemon=True)
+        self._thread.start()
+
+    def attach(self, node: WiredBus) -> int:
+        with self.condition:
+            number = self.arbiter.add_node()
+            self.nodes[number] = node
+            return number
+
+    def detach(self, number: int) -> None:
+        with self.condition:
+            self._step(time.monotonic())
+            self.arbiter.remove_node(number)
+            self.nodes.pop(number, None)
+            last = not self.nodes and not self.held
+        self.write_report()
+        if last:
+            _close_wire(self)
+
+    def enqueue(self, number: int, msg: can.Message) -> None:
+        with self.condition:
+            now = time.monotonic()
+            self._step(now)
+            self.arbiter.enqueue(number, msg, now)
+            self.condition.notify()
+
+    def _step(self, now: float) -> float | None:
+        """Advance the bus to `now` and hand on what finished (hold the condition)."""
+        finished, due = self.arbiter.advance(now)
+        for sent in finished:
+            stamp = sent.end + self._wall_minus_mono
+            msg = sent.msg
+            for number, node in self.nodes.items():
+                if number == sent.node and not node.receive_own_messages:
+                    continue
+                node.rx.put(can.Message(
+                    timestamp=stamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                    is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, is_fd=msg.is_fd,
+                    bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator,
+                    is_rx=number != sent.node, channel=self.channel))
+        return due
+
+    def _run(self) -> None:
+        reported_at = time.monotonic()
+        with self.condition:
+            while self._open:
+                now = time.monotonic()
+                due = self._step(now)
+                if now - reported_at >= REPORT_EVERY_S:
+                    reported_at = now
+                    self.condition.release()
+                    try:
+                        self.write_report()
+                    finally:
+                        self.condition.acquire()
+                    continue
+                wait = REPORT_EVERY_S if due is None else min(REPORT_EVERY_S, max(0.0, due - now))
+                self.condition.wait(timeout=wait)
+
+    def close(self) -> None:
+        with self.condition:
+            self._open = False
+            self.condition.notify()
+        self._thread.join(timeout=2.0)
+
+    def report(self) -> dict:
+        """The bus's figures so far (see Arbiter.report), with its channel."""
+        with self.condition:
+            now = time.monotonic()
+            self._step(now)
+            return {"channel": self.channel, **self.arbiter.report(now)}
+
+    def write_report(self) -> None:
+        if not self.report_path:
+            return
+        path = Path(self.report_path)
+        partial = path.with_name(path.name + ".part")
+        partial.write_text(json.dumps(self.report(), indent=1) + "\n")
+        os.replace(partial, path)
+
+
+_wires: dict[str, Wire] = {}
+_wires_lock = threading.Lock()
+
+
+def _wire_for(channel: str, bitrate: float, data_bitrate: float | None, tx_queue: int, report: str | None) -> Wire:
+    with _wires_lock:
+        wire = _wires.get(channel)
+        if wire is None:
+            wire = _wires[channel] = Wire(channel, bitrate, data_bitrate, tx_queue, report)
+        elif (wire.arbiter.bitrate, wire.arbiter.data_bitrate) != (float(bitrate), data_bitrate):
+            raise can.CanInitializationError(
+                f"rhc-wire channel {channel} runs at {wire.arbiter.bitrate:g}/{wire.arbiter.data_bitrate} bit/s, "
+                f"not {bitrate}/{data_bitrate}")
+        return wire
+
+
+def hold_wire(channel: str, bitrate: float, data_bitrate: float | None = None, tx_queue: int = DEFAULT_TX_QUEUE,
+              report: str | None = None) -> Wire:
+    """Open the wire of `channel` and keep it open with no node on it, so that its counts
+    run for as long as the caller (a bus server) lives; release it with `release_wire`."""
+    wire = _wire_for(channel, bitrate, data_bitrate, tx_queue, report)
+    wire.held = True
+    return wire
+
+
+def release_wire(wire: Wire) -> None:
+    """Write the held wire's last report and close it."""
+    wire.held = False
+    wire.write_report()
+    _close_wire(wire)
+
+
+def _close_wire(wire: Wire) -> None:
+    with _wires_lock:
+        if _wires.get(wire.channel) is wire:
+            del _wires[wire.channel]
+    wire.close()
+
+
+class WiredBus(can.BusABC):
+    """One node on a bit-timed wire (see the module's docstring)."""
+
+    def __init__(self, channel: str = "rhc-wire", bitrate: int = 500_000, data_bitrate: int | None = None,
+                 fd: bool = False, tx_queue: int = DEFAULT_TX_QUEUE, report: str | None = None,
+                 receive_own_messages: bool = False, **kwargs) -> None:
+        data = f", data {data_bitrate}" if data_bitrate else ""
+        self.channel_info = f"rhc-wire {channel} at {bitrate} bit/s{data}"
+        self.fd = bool(fd or data_bitrate)
+        self.receive_own_messages = receive_own_messages
+        self.rx: SimpleQueue[can.Message] = SimpleQueue()
+        try:
+            self.wire = _wire_for(str(channel), bitrate, data_bitrate, int(tx_queue), report)
+        except ValueError as error:
+            raise can.CanInitializationError(str(error)) from error
+        self.number = self.wire.attach(self)
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Queue `msg` for the wire; it never blocks (a full queue drops its oldest frame)."""
+        if msg.is_fd and not self.fd:
+            raise can.CanOperationError("an FD frame on a classic rhc-wire bus (give it a data_bitrate)")
+        self.wire.enqueue(self.number, msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            return (self.rx.get_nowait() if timeout == 0 else self.rx.get(timeout=timeout)), False
+        except Empty:
+            return None, False
+
+    def shutdown(self) -> None:
+        if getattr(self, "_is_shutdown", False):
+            return
+        self.wire.detach(self.number)
+        super().shutdown()
