@@ -54,6 +54,11 @@ def open_bus(interface: str | None = None, channel: str | None = None, **kwargs)
                        "or a python-can config file")
     if iface == "socketcan" and chan and not vcan_exists(str(chan)):
         raise BusError(f"{chan} does not exist: run bus/vcan-up.sh {chan}")
+    if iface == "socketcan" and chan and kwargs.get("fd"):
+        mtu = Path(f"/sys/class/net/{chan}/mtu")
+        if mtu.exists() and int(mtu.read_text()) < 72:
+            raise BusError(f"{chan} carries classic frames only (mtu {int(mtu.read_text())}); CAN FD needs mtu 72: "
+                           f"run bus/vcan-up.sh {chan} --fd")
     try:
         return can.Bus(interface=iface, channel=chan, **kwargs)
     except (can.CanError, OSError, ValueError) as exc:
@@ -119,10 +124,10 @@ def start_receiver(stop_event, rx_loop) -> threading.Thread:
     return thread
 
 
-def open_bus_or_report(args, program: str) -> ReconnectingBus | None:
+def open_bus_or_report(args, program: str, can_filters=None, fd: bool = False) -> ReconnectingBus | None:
     """A ReconnectingBus from --interface/--channel; on failure print one line for `program`, return None."""
     try:
-        return ReconnectingBus(args.interface, args.channel)
+        return ReconnectingBus(args.interface, args.channel, can_filters=can_filters, fd=fd)
     except BusError as exc:
         print(f"rhc-hil {program}: error: {exc}", flush=True)
         return None
@@ -134,21 +139,29 @@ class ReconnectingBus(can.BusABC):
     and send raises can.CanError, so callers count and carry on.
 
     It is a real `can.BusABC`: python-can's Notifier, listeners, loggers and `can_filters`
-    work on it. Filters are handed to the bus beneath, which applies them in the kernel
-    where it can (SocketCAN), and again after every reconnection; recv checks them too, since
-    not every interface beneath applies them."""
+    work on it. Filters are handed to the bus beneath when it opens (SocketCAN applies them
+    in the kernel; python-can-remote hands them to the server's bus, which drops the other
+    frames before they cross the socket), and again after every reconnection; recv checks
+    them too, since not every interface beneath applies them."""
 
     def __init__(self, interface: str | None, channel: str | None, retry_s: float = 0.5,
-                 can_filters=None, **kwargs) -> None:
+                 can_filters=None, fd: bool = False, **kwargs) -> None:
         self.interface, self._channel, self.retry_s = interface, channel, retry_s
+        self.fd = fd
         self._lock = threading.Lock()
-        self._inner_filters = None
-        self._bus: can.BusABC | None = open_bus(interface, channel)
+        self._inner_filters = can_filters
+        self._bus: can.BusABC | None = open_bus(interface, channel, **self._open_kwargs())
         self._next_try = 0.0
         self.reconnects = 0
         self.outages = 0
         self.channel_info = f"reconnecting {interface or 'configured'}:{channel or ''}"
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    def _open_kwargs(self) -> dict:
+        kwargs = {"can_filters": self._inner_filters} if self._inner_filters else {}
+        if self.fd:
+            kwargs["fd"] = True  # SocketCAN: take and send FD frames (the interface needs mtu 72)
+        return kwargs
 
     def _apply_filters(self, filters) -> None:
         """Filters go to the bus beneath too, where it can apply them in the kernel."""
@@ -173,7 +186,7 @@ class ReconnectingBus(can.BusABC):
             if self._bus is not None or time.monotonic() < self._next_try:
                 return self._bus
             try:
-                bus = open_bus(self.interface, self._channel)
+                bus = open_bus(self.interface, self._channel, **self._open_kwargs())
                 bus.set_filters(self._inner_filters)
                 self._bus = bus
                 self.reconnects += 1

@@ -131,6 +131,21 @@ def frame_id(name: str, node: int) -> int:
     return (node << 5) | (_by_name[name].frame_id & 0x1F)
 
 
+def cycle_time_s(name: str) -> float | None:
+    """The DBC's cycle time of a periodic message (attribute GenMsgCycleTime), None if it is
+    sent on events."""
+    cycle = _by_name[name].cycle_time
+    return cycle / 1000.0 if cycle else None
+
+
+def node_filters(node: int) -> list[dict]:
+    """python-can filters that pass the 32 standard ids of `node` and nothing else: applied in
+    the kernel on SocketCAN and by the bus server on the fallback bus, so that a process on a
+    shared bus never handles the other nodes' frames."""
+    frame_id("Heartbeat", node)  # checks the node id
+    return [{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]
+
+
 def _unused_bits(message) -> int:
     """The payload bits no signal covers (all signals are little-endian): they must be zero."""
     used = 0
@@ -161,11 +176,14 @@ def clamp_signal(name: str, signal: str, value: float) -> float:
 
 class Encoder:
     """Builds protected frames for one node, each message with its own rolling counter;
-    with an authenticator, a secured message also gets its authenticator frame."""
+    with an authenticator, a secured message also gets its authenticator frame. With `fd`
+    every frame goes out as a CAN FD frame with bit rate switching, and the DBC's FD-only
+    messages (PoseSample) can be built."""
 
-    def __init__(self, node: int, authenticator: Authenticator | None = None) -> None:
+    def __init__(self, node: int, authenticator: Authenticator | None = None, fd: bool = False) -> None:
         self.node = node
         self.authenticator = authenticator
+        self.fd = fd
         self._counters: dict[str, int] = {}
         self.sent = Counter()
         self.refused = Counter()  # frames not built: a missing, unknown or non-finite signal
@@ -186,6 +204,9 @@ class Encoder:
         if name not in _E2E:
             self.refused[name] += 1
             raise SignalError(f"{name} has no E2E header: an authenticator builds it")
+        if message.is_fd and not self.fd:
+            self.refused[name] += 1
+            raise SignalError(f"{name} is a CAN FD frame: it goes only on an FD bus (--fd)")
         given = frozenset(signals)
         if given != _payload_signals[name]:
             self.refused[name] += 1
@@ -209,7 +230,8 @@ class Encoder:
         arbitration_id = frame_id(name, self.node)
         e2e_p01_protect(data, arbitration_id, increment_counter=False)
         self.sent[name] += 1
-        return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=self.fd,
+                           bitrate_switch=self.fd)
 
     def frames(self, name: str, now: float, **signals: float) -> list[can.Message]:
         """The frames that carry one `name` message at `now`, in sending order: the frame
@@ -234,7 +256,7 @@ class Encoder:
         name = AUTH_MESSAGE[auth.role]
         self.sent[name] += 1
         return can.Message(arbitration_id=frame_id(name, self.node), data=_by_name[name].encode(signals),
-                           is_extended_id=False)
+                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
 
 
 @dataclass
@@ -274,6 +296,7 @@ class Decoder:
     accept: frozenset[str] | None = None
     limits: dict[str, tuple[float, float]] = field(default_factory=dict)
     verifier: Verifier | None = None   # with a key: secured messages are taken only once authenticated
+    fd: bool = False       # on a CAN FD bus: FD frames are taken too (and the FD-only messages)
     rejected: Counter = field(default_factory=Counter)
     received: Counter = field(default_factory=Counter)
     lost: int = 0
@@ -296,7 +319,7 @@ class Decoder:
         frame comes out when its MAC verifies: on the frame or on its authenticator,
         whichever of the two arrived second. `now` is the arrival time (monotonic)."""
         self.seen += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or (msg.is_fd and not self.fd):
             return self._reject("unknown_id")
         if msg.arbitration_id >> 5 != self.node:
             self.other_node += 1
@@ -310,7 +333,7 @@ class Decoder:
                 return self._reject("unknown_id")
         elif message is None or (self.accept is not None and name not in self.accept):
             return self._reject("unknown_id")
-        if msg.dlc != message.length or len(msg.data) != message.length:
+        if msg.dlc != message.length or len(msg.data) != message.length or (message.is_fd and not msg.is_fd):
             return self._reject("dlc")
         data = bytearray(msg.data)
         if name in AUTH_NAMES:  # no E2E header: the MAC is its integrity

@@ -12,7 +12,6 @@ id 0, 8 x 0x00: 127; 0x7FF, 8 x 0xFF: 126; 0x123, 8 x 0x55: 112; 29-bit 0x123456
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
 import can
@@ -55,7 +54,6 @@ def _crc15_table() -> tuple[int, ...]:
 
 
 _CRC15 = _crc15_table()
-_LONG_RUNS = re.compile(f"0{{{STUFF_RUN - 1},}}|1{{{STUFF_RUN - 1},}}")
 
 
 def crc15(bits: str) -> int:
@@ -69,24 +67,49 @@ def crc15(bits: str) -> int:
     return crc
 
 
-def stuff_bit_positions(bits: str) -> list[int]:
-    """Indices into `bits` after which the transmitter inserts a stuff bit: after every run of
-    STUFF_RUN equal bits, the stuff bit (opposite) starting the next run.
+def _stuff_step(state: int, bit: str) -> tuple[int, bool]:
+    """One bit through the stuffing rule. A state is 0 (nothing sent yet) or the run so far:
+    1..4 zeros, or 5..8 for 1..4 ones. Returns the new state and whether a stuff bit follows
+    this bit (the stuff bit, opposite, then starts a run of one)."""
+    zero = bit == "0"
+    run = (state if 1 <= state <= 4 else 0) if zero else (state - 4 if state >= 5 else 0)
+    run += 1
+    if run == STUFF_RUN:
+        return (5 if zero else 1), True
+    return (run if zero else run + 4), False
 
-    Worked per run of equal bits. A stuff bit that ends a run is the first bit of the next
-    run, so a run takes one stuff bit per STUFF_RUN of its length plus that carried bit;
-    runs shorter than STUFF_RUN - 1 can take none and carry none, and are skipped."""
-    positions: list[int] = []
-    carried_to = -1  # where the run that a carried stuff bit belongs to begins
-    for run in _LONG_RUNS.finditer(bits):
-        begin, end = run.span()
-        carry = 1 if begin == carried_to else 0
-        count = (end - begin + carry) // STUFF_RUN
-        first = begin + STUFF_RUN - carry - 1
-        positions.extend(range(first, first + STUFF_RUN * count, STUFF_RUN))
-        if count and (end - begin + carry) % STUFF_RUN == 0:
-            carried_to = end
-    return positions
+
+def _stuff_tables() -> list[dict[str, tuple[int, int, bool]]]:
+    """Per state, every chunk of 1..8 bits: (stuff bits in it, the state after it, whether a
+    stuff bit follows its last bit)."""
+    tables = []
+    for state in range(9):
+        table = {}
+        for width in range(1, 9):
+            for value in range(1 << width):
+                chunk = format(value, f"0{width}b")
+                current, count, last = state, 0, False
+                for bit in chunk:
+                    current, last = _stuff_step(current, bit)
+                    count += last
+                table[chunk] = (count, current, last)
+        tables.append(table)
+    return tables
+
+
+_STUFF = _stuff_tables()
+
+
+def stuff_bits(bits: str, state: int = 0) -> tuple[int, int, bool]:
+    """How many stuff bits the transmitter inserts into `bits` ("0"/"1"): after every run of
+    STUFF_RUN equal bits, one opposite bit, which starts the next run. Returns (count, the
+    state to carry into the bits that follow, whether a stuff bit follows the last bit).
+    Worked 8 bits at a time through precomputed tables."""
+    count, last = 0, False
+    for start in range(0, len(bits), 8):
+        added, state, last = _STUFF[state][bits[start:start + 8]]
+        count += added
+    return count, state, last
 
 
 def dlc_of(length: int, fd: bool) -> int:
@@ -129,23 +152,21 @@ def frame_bits(msg: can.Message) -> FrameBits:
     if not msg.is_fd:
         unstuffed = _header(msg, False) + _payload(msg, False)
         unstuffed += _bits(crc15(unstuffed), 15)
-        return FrameBits(len(unstuffed) + len(stuff_bit_positions(unstuffed)) + TRAILER_BITS)
+        return FrameBits(len(unstuffed) + stuff_bits(unstuffed)[0] + TRAILER_BITS)
     header = _header(msg, True)
     payload = _payload(msg, True)
-    dynamic = header + payload
-    stuffed_at = stuff_bit_positions(dynamic)
+    brs_end = len(header) - 5  # SOF .. BRS: ESI and the DLC are sent at the data rate with BRS
+    before_switch, state, _ = stuff_bits(header[:brs_end])
+    after_switch, _, last = stuff_bits(header[brs_end:] + payload, state)
     # A stuff bit due after the last data bit is not sent: the fixed stuff bit that opens the
     # stuff count is opposite to that bit anyway.
-    if stuffed_at and stuffed_at[-1] == len(dynamic) - 1:
-        stuffed_at.pop()
+    after_switch -= last
     crc_width = 17 if len(payload) <= 16 * 8 else 21
     # stuff count (3 Gray-coded bits and parity), the CRC, and a fixed stuff bit before the
     # stuff count and after every 4 bits from there on
     crc_field = 4 + crc_width + (4 + crc_width + 3) // 4
-    brs_end = len(header) - 5  # SOF .. BRS: ESI and the DLC are sent at the data rate with BRS
-    stuffed_before_switch = sum(1 for i in stuffed_at if i < brs_end)
-    nominal_head = brs_end + stuffed_before_switch
-    rest = len(dynamic) - brs_end + len(stuffed_at) - stuffed_before_switch + crc_field
+    nominal_head = brs_end + before_switch
+    rest = len(header) - brs_end + len(payload) + after_switch + crc_field
     # the CRC delimiter is where the data phase ends; the ACK, EOF and interframe space are nominal
     if msg.bitrate_switch:
         return FrameBits(nominal_head + TRAILER_BITS - 1, rest + 1)

@@ -15,6 +15,7 @@ names a JSON file written every second and when the bus closes.
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -26,6 +27,10 @@ from rhc_hil.bus.arbiter import Arbiter
 
 DEFAULT_TX_QUEUE = 32        # frames a node's controller holds before it drops the oldest
 REPORT_EVERY_S = 1.0
+# The thread that hands frames on wakes at most this often: a frame reaches its receivers up
+# to this late (its time stamp stays its last bit's), and the host is spared a wake-up per
+# frame. A classic 8-byte frame takes 0.25 ms at 500 kbit/s.
+WAKE_GRANULARITY_S = 0.0005
 
 
 class Wire:
@@ -39,6 +44,7 @@ class Wire:
         self.nodes: dict[int, WiredBus] = {}
         self.held = False             # kept open with no node on it (a bus server's wire)
         self._open = True
+        self._wakes_at = math.inf     # when the bus's thread wakes next by itself
         self._wall_minus_mono = time.time() - time.monotonic()
         self._thread = threading.Thread(target=self._run, name=f"rhc-wire {channel}", daemon=True)
         self._thread.start()
@@ -64,7 +70,9 @@ class Wire:
             now = time.monotonic()
             self._step(now)
             self.arbiter.enqueue(number, msg, now)
-            self.condition.notify()
+            due = self._step(now)  # on the wire at once if it is idle
+            if due is not None and due < self._wakes_at:
+                self.condition.notify()  # else the thread wakes in time for it anyway
 
     def _step(self, now: float) -> float | None:
         """Advance the bus to `now` and hand on what finished (hold the condition)."""
@@ -73,8 +81,8 @@ class Wire:
             stamp = sent.end + self._wall_minus_mono
             msg = sent.msg
             for number, node in self.nodes.items():
-                if number == sent.node and not node.receive_own_messages:
-                    continue
+                if (number == sent.node and not node.receive_own_messages) or not node.wants(msg):
+                    continue  # the filters of a node's controller drop the rest in hardware
                 node.rx.put(can.Message(
                     timestamp=stamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                     is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, is_fd=msg.is_fd,
@@ -96,8 +104,11 @@ class Wire:
                     finally:
                         self.condition.acquire()
                     continue
-                wait = REPORT_EVERY_S if due is None else min(REPORT_EVERY_S, max(0.0, due - now))
+                # frames that end within WAKE_GRANULARITY_S of each other are handed on together
+                wait = REPORT_EVERY_S if due is None else min(REPORT_EVERY_S, max(WAKE_GRANULARITY_S, due - now))
+                self._wakes_at = now + wait
                 self.condition.wait(timeout=wait)
+                self._wakes_at = math.inf
 
     def close(self) -> None:
         with self.condition:
@@ -177,6 +188,18 @@ class WiredBus(can.BusABC):
             raise can.CanInitializationError(str(error)) from error
         self.number = self.wire.attach(self)
         super().__init__(channel=channel, **kwargs)
+
+    def _apply_filters(self, filters) -> None:
+        self._wanted = [(f["can_id"] & f["can_mask"], f["can_mask"], f.get("extended")) for f in filters or ()]
+
+    def wants(self, msg: can.Message) -> bool:
+        """Whether this node's filters pass `msg` (all pass without filters)."""
+        wanted = getattr(self, "_wanted", None)
+        if not wanted:
+            return True
+        ident = msg.arbitration_id
+        return any(ident & mask == can_id and (extended is None or extended == msg.is_extended_id)
+                   for can_id, mask, extended in wanted)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Queue `msg` for the wire; it never blocks (a full queue drops its oldest frame)."""

@@ -18,6 +18,7 @@ class ControllerConfig:
     channel: str | None = None
     node: int = 1
     trajectory: str = "eight"
+    offset: tuple[float, float] = (0.0, 0.0)   # the trajectory moved by (dx, dy), m (a fleet's robots)
     mode: str = "robust"
     ts: float = 0.1
     duration: float = 0.0                 # 0: run until stopped
@@ -39,3 +40,4 @@ class ControllerConfig:
     no_telemetry: bool = False
     key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
     on_intrusion: str = "stop"            # stop | count
+    fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample

@@ -64,6 +64,9 @@ class FeedbackListener:
                 if self._pending_pose is not None:
                     self.unpaired_poses += 1
                 self._pending_pose = (int(s["Counter"]), (s["X"], s["Y"], s["Theta"]), now)
+            elif name == "PoseSample":  # an FD bus: the pose and its instant in one frame
+                self._pose, self._pose_received = (s["X"], s["Y"], s["Theta"]), now
+                self._pose_sampled = float(s["SampleTime"])
             elif name == "PoseTime":
                 pending = self._pending_pose
                 if pending is not None and pending[0] == int(s["PoseCounter"]):

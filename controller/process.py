@@ -29,6 +29,7 @@ from rhc_hil.bus.protocol import (
     Decoder,
     Encoder,
     accepted_frames,
+    node_filters,
     refusals_by_cause,
     unwrap_time,
     wrapped_time,
@@ -45,6 +46,7 @@ from .link import CommandLink
 from .params import load_params
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
+from .trajectory import Shifted
 from .trajectory_file import make_trajectory
 
 CLOCK_SYNC_EVERY_S = 1.0
@@ -53,7 +55,8 @@ DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a dr
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
-ACCEPTED = frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "PoseTime", "CmdTiming", "Torques", "ClockEcho"})
+ACCEPTED = frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "PoseTime", "PoseSample", "CmdTiming", "Torques",
+                      "ClockEcho"})
 
 
 class ControllerProcess:
@@ -66,6 +69,8 @@ class ControllerProcess:
                                                     delay_s=config.initial_delay + config.plan_lead)
         self.params = params
         self.trajectory = make_trajectory(config.trajectory)
+        if config.offset != (0.0, 0.0):
+            self.trajectory = Shifted(self.trajectory, *config.offset)
         # imported here: the solver stack is slow to import, and every command parses our flags
         from .factory import make_controller
 
@@ -73,8 +78,9 @@ class ControllerProcess:
         self.controller.history.reports_expected = True  # a move is confirmed by the drive's report
         self.security = open_security(config.key, config.node, "Controller", ACCEPTED)
         security = self.security
-        self.encoder = Encoder(config.node, security.authenticator if security else None)
-        self.decoder = Decoder(config.node, accept=ACCEPTED, verifier=security.verifier if security else None)
+        self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
+        self.decoder = Decoder(config.node, accept=ACCEPTED, verifier=security.verifier if security else None,
+                               fd=config.fd)
         self.intrusion: dict | None = None
         self.reference_paused_s = 0.0  # how long the reference clock stood still while the robot was held
         self.clock = ClockOffset(shared=config.clock == "shared")
@@ -120,7 +126,8 @@ class ControllerProcess:
 
         return {"params": params_as_dict(self.params), "mode": self.controller.mode,
                 "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,
-                "trajectory": self.trajectory.name, "node": self.config.node}
+                "trajectory": self.trajectory.name, "node": self.config.node,
+                "offset_m": list(self.config.offset)}
 
     def rx_loop(self) -> None:
         """Hand every accepted feedback frame to the listener."""
@@ -398,6 +405,7 @@ class ControllerProcess:
         one_way = list(self.feedback.heartbeat_one_way)
         return {
             "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.config.ts,
+            "node": self.config.node, "offset_m": list(self.config.offset),
             "start_monotonic_s": self.start_monotonic, "loop_ended_monotonic_s": self.loop_ended,
             "clock": self.config.clock,
             "delay_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,
@@ -449,7 +457,7 @@ def main(config: ControllerConfig) -> int:
     # pile up until the kernel drops the newest, and the first poses read would be stale.
     # (The solver set-up takes 1 s here, and 20 s under emulation.)
     proc = ControllerProcess(config)
-    bus = open_bus_or_report(config, "controller")
+    bus = open_bus_or_report(config, "controller", can_filters=node_filters(config.node), fd=config.fd)
     if bus is None:
         proc.telemetry.close()
         proc.log.close()

@@ -151,6 +151,24 @@ class SplineTrajectory(Trajectory):
         )
 
 
+class Shifted(Trajectory):
+    """Another trajectory moved by a constant (dx, dy): a fleet's robots each follow their own
+    copy of one path, side by side. Its inputs (v_r, w_r) are the original's."""
+
+    def __init__(self, inner: Trajectory, dx: float, dy: float) -> None:
+        super().__init__(inner.reverse)
+        if not (math.isfinite(dx) and math.isfinite(dy)):
+            raise TrajectoryError(f"a trajectory offset must be finite, not ({dx}, {dy})")
+        self.inner, self.dx, self.dy = inner, float(dx), float(dy)
+        self.name = inner.name
+        x, y, theta = inner.start_pose
+        self.start_pose = (x + dx, y + dy, theta)
+
+    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        x, y, *rest = self.inner.derivatives(t)
+        return (x + self.dx, y + self.dy, *rest)
+
+
 NAMED = {"eight": FigureEight, "circle": Circle, "line": Line}
 
 

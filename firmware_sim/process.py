@@ -2,10 +2,10 @@
 
 A thin shell around firmware_sim.driver: a fixed-rate loop (default 500 Hz) integrates the
 dynamics over the measured elapsed time, then lets the driver apply the moves of the
-buffered plan whose instants have come, and reports each in a CmdTiming frame. Wheel state,
-encoders, pose (with its sampling instant in PoseTime) and torques go out at the feedback
-rate (default 100 Hz), a heartbeat at 10 Hz; a ClockSync request is answered with a
-ClockEcho on the next iteration.
+buffered plan whose instants have come, and reports each in a CmdTiming frame. The pose
+(with its sampling instant in PoseTime) goes out at the feedback rate (default 100 Hz); wheel
+speeds, encoders, torques and the heartbeat at their DBC cycle times (GenMsgCycleTime), never
+faster than the pose; a ClockSync request is answered with a ClockEcho on the next iteration.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from rhc_hil.bus.protocol import (
     Decoder,
     Encoder,
     accepted_frames,
+    cycle_time_s,
+    node_filters,
     refusals_by_cause,
     send_frame,
     signal_lsb,
@@ -68,8 +70,11 @@ class FirmwareConfig:
     no_telemetry: bool = False
     key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
     on_intrusion: str = "stop"            # stop | count
+    fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
 
 ACCEPTED = frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors", "ClockSync", "Resume"})
+# the feedback for observers, each at its DBC cycle time (the pose has a rate of its own)
+PERIODIC_FEEDBACK = ("WheelState", "Encoder", "Torques")
 
 
 class Firmware:
@@ -85,12 +90,12 @@ class Firmware:
         self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
         self.security = open_security(config.key, config.node, "Firmware", ACCEPTED)
         security = self.security
-        self.encoder = Encoder(config.node, security.authenticator if security else None)
+        self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + signal_lsb("WheelCmd", "LeftSpeed")
         self.decoder = Decoder(config.node, accept=ACCEPTED,
                                limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")},
-                               verifier=security.verifier if security else None)
+                               verifier=security.verifier if security else None, fd=config.fd)
         self.intrusion: dict | None = None  # when and how an intrusion was met
         self._said: set[str] = set()
         self.lock = threading.Lock()
@@ -131,10 +136,14 @@ class Firmware:
 
     # ----- loop ---------------------------------------------------------------
     def run(self) -> None:
-        """The fixed-rate loop on absolute monotonic deadlines."""
+        """The fixed-rate loop on absolute monotonic deadlines; a deadline missed by more than a
+        period is skipped, not made up in a burst (the dynamics integrate over the real gap)."""
         period = 1.0 / self.config.rate
-        feedback_every = max(1, round(self.config.rate / self.config.feedback_rate))
-        heartbeat_every = max(1, round(self.config.rate / 10))
+        rate = self.config.rate
+        pose_every = max(1, round(rate / self.config.feedback_rate))
+        # every periodic frame at its DBC cycle time, and none faster than the pose
+        every = {name: max(pose_every, round(rate * cycle_time_s(name))) for name in PERIODIC_FEEDBACK}
+        heartbeat_every = max(1, round(rate * cycle_time_s("Heartbeat")))
         telemetry_every = max(1, round(self.config.rate / (self.config.telemetry_rate or 10.0)))
         driver = self.driver
         start = time.monotonic()
@@ -148,6 +157,8 @@ class Firmware:
             pause = start + tick * period - time.monotonic()
             if pause > 0:
                 time.sleep(pause)
+            else:  # late by more than a period: the ticks missed are gone, as on a real drive
+                tick = max(tick, int((time.monotonic() - start) / period))
             now = time.monotonic()
             if end is not None and now >= end:
                 break
@@ -166,8 +177,11 @@ class Firmware:
             for req_time, received in requests:
                 self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
                            SendTime=wrapped_time(time.monotonic()))
-            if tick % feedback_every == 0:
-                self._send_feedback(now)
+            if tick % pose_every == 0:
+                self._send_pose(now)
+            for name, due_every in every.items():
+                if tick % due_every == 0:
+                    self._send_periodic(name)
             if tick % telemetry_every == 0:
                 self._publish_state(now)
             if tick % heartbeat_every == 0:
@@ -223,18 +237,26 @@ class Firmware:
                 "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
                 "intrusion": self.intrusion is not None, "send_errors": self.send_errors})
 
-    def _send_feedback(self, now: float) -> None:
-        """One feedback sample, all of it as the robot was at `now`."""
-        drive = self.drive
-        left, right = drive.wheel_speeds()
-        in_force = self.driver.in_force
-        self._send("WheelState", LeftSpeed=left, RightSpeed=right,
-                   AppliedAt=in_force.stamp if in_force else 0.0)
-        self._send("Encoder", LeftPosition=drive.position_left, RightPosition=drive.position_right)
-        x, y, theta = drive.pose
-        if self._send("Pose", X=x, Y=y, Theta=math.remainder(theta, math.tau)):
+    def _send_pose(self, now: float) -> None:
+        """The pose as the robot was at `now`, then the instant it was sampled (on an FD bus
+        both in one PoseSample frame)."""
+        x, y, theta = self.drive.pose
+        if self.config.fd:
+            self._send("PoseSample", X=x, Y=y, Theta=math.remainder(theta, math.tau), SampleTime=wrapped_time(now))
+        elif self._send("Pose", X=x, Y=y, Theta=math.remainder(theta, math.tau)):
             self._send("PoseTime", PoseCounter=self.encoder.last_counter("Pose"), SampleTime=wrapped_time(now))
-        self._send("Torques", LeftTorque=drive.torque_left, RightTorque=drive.torque_right)
+
+    def _send_periodic(self, name: str) -> None:
+        """One of the feedback frames an observer reads (see PERIODIC_FEEDBACK)."""
+        drive = self.drive
+        if name == "WheelState":
+            left, right = drive.wheel_speeds()
+            in_force = self.driver.in_force
+            self._send("WheelState", LeftSpeed=left, RightSpeed=right, AppliedAt=in_force.stamp if in_force else 0.0)
+        elif name == "Encoder":
+            self._send("Encoder", LeftPosition=drive.position_left, RightPosition=drive.position_right)
+        elif name == "Torques":
+            self._send("Torques", LeftTorque=drive.torque_left, RightTorque=drive.torque_right)
 
     def _send(self, name: str, **signals: float) -> bool:
         sent = send_frame(self.bus, self.encoder, name, 0.01, **signals)
@@ -274,7 +296,7 @@ class Firmware:
 def main(config: FirmwareConfig) -> int:
     """Run the firmware until its duration, SIGTERM or SIGINT. The command line checked every
     value before this starts."""
-    bus = open_bus_or_report(config, "firmware")
+    bus = open_bus_or_report(config, "firmware", can_filters=node_filters(config.node), fd=config.fd)
     if bus is None:
         return 2
     firmware = Firmware(config, bus)

@@ -38,6 +38,18 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def offset_xy(text: str) -> tuple[float, float]:
+    """argparse type: 'DX,DY', two finite numbers (m)."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DX,DY numbers, got {text!r}") from None
+    if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected two finite numbers DX,DY, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
 def _finite(text: str, what: str, low: float = 0.0, high: float = math.inf, above: bool = False) -> float:
     """A finite float in [low, high] (or (low, high] with `above`), else a one-line error."""
     try:
@@ -72,6 +84,11 @@ def _whole(text: str, low: int, high: int | None, what: str) -> int:
 def node_id(text: str) -> int:
     """argparse type: a CAN node id, 0..63 (id = node << 5 | cmd)."""
     return _whole(text, 0, 63, "a node id")
+
+
+def robot_count(text: str) -> int:
+    """argparse type: how many robots share the bus, 1..16."""
+    return _whole(text, 1, 16, "a robot count")
 
 
 def port_number(text: str) -> int:
@@ -129,10 +146,13 @@ def positive_hz(text: str) -> float:
 def bit_rate(text: str) -> int:
     """argparse type: a CAN bit rate, 10 kbit/s .. 8 Mbit/s (written 500000, 500k or 2M)."""
     scale = {"k": 1_000, "m": 1_000_000}.get(text[-1:].lower(), 1)
-    value = _finite(text[:-1] if scale > 1 else text, "a bit rate in bit/s (e.g. 500000, 500k, 2M)", above=True)
-    if not 10_000 <= value * scale <= 8_000_000 or value * scale != int(value * scale):
+    try:
+        value = float(text[:-1] if scale > 1 else text) * scale
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 10_000 <= value <= 8_000_000 and value == int(value)):
         raise argparse.ArgumentTypeError(f"a bit rate is a whole number of bit/s from 10k to 8M, not {text!r}")
-    return int(value * scale)
+    return int(value)
 
 
 def add_wire_arguments(parser: argparse.ArgumentParser) -> None:
@@ -145,8 +165,23 @@ def add_wire_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames each node's transmit queue holds before it drops the oldest (default 32)")
 
 
+def add_fd_argument(parser: argparse.ArgumentParser) -> None:
+    """--fd: the CAN FD variant of the protocol."""
+    parser.add_argument("--fd", action="store_true",
+                        help="CAN FD: every frame an FD frame with bit rate switching, the pose and its instant in "
+                             "one PoseSample frame (SocketCAN needs mtu 72: bus/vcan-up.sh --fd)")
+
+
 def check_wire_arguments(args: argparse.Namespace, program: str) -> None:
     """The combinations argparse cannot check; a one-line error and exit 2."""
+    fd = getattr(args, "fd", None)
+    if fd is not None and args.data_bitrate is not None and not fd:
+        print(f"{program}: error: --data-bitrate is the CAN FD data phase's: give --fd too", file=sys.stderr)
+        raise SystemExit(2)
+    if fd and args.bitrate is not None and args.data_bitrate is None:
+        print(f"{program}: error: --fd on a bit-timed bus needs --data-bitrate (e.g. --bitrate 500k --data-bitrate 2M)",
+              file=sys.stderr)
+        raise SystemExit(2)
     if args.bitrate is None and (args.data_bitrate is not None or args.tx_queue is not None):
         print(f"{program}: error: --data-bitrate and --tx-queue need --bitrate", file=sys.stderr)
         raise SystemExit(2)

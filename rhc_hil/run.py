@@ -167,6 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--no-telemetry"] if args.no_telemetry else []
     config += ["--key", args.key] if args.key else []
     config += ["--on-intrusion", args.on_intrusion]
+    config += ["--fd"] if args.fd else []
     from rhc_hil.bus.keys import load_key
 
     if load_key(args.key) is None:
@@ -179,6 +180,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
     # Ctrl-C stops the run even where it was started with SIGINT ignored (a background job)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    publisher = None
+    if args.bitrate and not args.no_telemetry:
+        from .bus_telemetry import BusLoadPublisher
+
+        publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
+        publisher.start()
     try:
         if gateway_argv:
             gateway = _spawn(gateway_argv, out / "gateway.out")
@@ -221,6 +228,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         stop_process(controller)
         stop_processes([firmware, gateway, recorder, sentinel])
         stop_processes(servers)
+        if publisher is not None:
+            publisher.stop()
     failures = [f for f in (
         child_failure("controller", controller, out / "controller.out", stopped_by_us=interrupted),
         child_failure("firmware", firmware, out / "firmware.out", stopped_by_us="firmware" not in ended_early),
@@ -279,8 +288,11 @@ def _stalls_on_trajectory_time(stalls: list[dict], ctrl: dict) -> list[dict]:
             for s in stalls]
 
 
-def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = ()) -> dict | None:
-    """Merge controller.json and firmware.json, add tracking errors; figures from log.csv."""
+def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = (),
+                      shared: Path | None = None) -> dict | None:
+    """Merge controller.json and firmware.json, add tracking errors; figures from log.csv.
+    The sentinel's and the bus's figures are read from `shared` (a fleet's folder), else `out`."""
+    shared = shared or out
     try:
         ctrl = json.loads((out / "controller.json").read_text())
     except (OSError, ValueError):
@@ -294,11 +306,11 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
     except (OSError, ValueError):
         gateway = None
     try:
-        host = json.loads((out / "sentinel.json").read_text())
+        host = json.loads((shared / "sentinel.json").read_text())
     except (OSError, ValueError):
         host = None
     try:
-        bus = json.loads((out / "bus.json").read_text()) if args.bitrate else None
+        bus = json.loads((shared / "bus.json").read_text()) if args.bitrate else None
     except (OSError, ValueError):
         bus = None
     rows = []

@@ -112,12 +112,13 @@ STOP_TIME_BOUND_S = 0.30
 DRIVE_TORQUE_MAX_NM = 0.5   # the simulated drive's rated torque per wheel: the closed form's tau_max
 
 
-def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float = 0.05) -> float:
+def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float = 0.06) -> float:
     """From the end of the buffered plan to still wheels: the watchdog's hold of the last move
     + STOP_TIME_BOUND_S + twice the longest stall of the host in that run, as the bare
     sentinel beside it measured (the trip and the stop are each seen one loop late at most,
-    and a process that is not scheduled cannot act) + `margin_s` (50 ms: the firmware's own
-    2 ms loop, the 100 Hz WheelState frames that show the stop, the bus and the reader)."""
+    and a process that is not scheduled cannot act) + `margin_s` (60 ms: the WheelState
+    frames that show the stop are 20 ms apart (50 Hz, the DBC's cycle time); 40 ms for the
+    firmware's own 2 ms loop, the bus and the reader)."""
     return watchdog_s + STOP_TIME_BOUND_S + 2 * host_gap_s + margin_s
 
 

@@ -38,16 +38,19 @@ def eight_reference(t: float) -> tuple[float, float]:
     return 0.8 * math.sin(4 * math.pi * t / 30), math.sin(2 * math.pi * t / 30)
 
 
-def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0) -> dict:
-    """Tracking errors of a run on the eight, computed here from its log.csv: each pose the
-    controller received against the closed-form reference at the instant that pose was
-    measured (t - pose_age_s), not against the x_ref the controller logged."""
+def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0,
+                      offset: tuple[float, float] = (0.0, 0.0)) -> dict:
+    """Tracking errors of a run on the eight (moved by `offset`, a fleet's robot), computed
+    here from its log.csv: each pose the controller received against the closed-form
+    reference at the instant that pose was measured (t - pose_age_s), not against the x_ref
+    the controller logged."""
     rows = []
     with (out / "log.csv").open() as handle:
         for r in csv.DictReader(handle):
             if r["stale"] == "0":
                 t_pose = float(r["t"]) - float(r["pose_age_s"])
                 x_r, y_r = eight_reference(t_pose)
+                x_r, y_r = x_r + offset[0], y_r + offset[1]
                 rows.append((float(r["t"]), math.hypot(float(r["x"]) - x_r, float(r["y"]) - y_r)))
     t_end = rows[-1][0]
 

@@ -21,7 +21,8 @@ NODE = 1
 EXAMPLES = 500
 FRAMES_PER_STREAM_MIN = 20  # 500 streams x >= 20 frames >= 10^4 frames
 WHEEL_LIMIT = 16.67         # rad/s: the receiver's own range for wheel commands
-MESSAGES = [m.name for m in database().messages if m.name not in AUTH_NAMES]  # those come from an authenticator
+# not the authenticators (they come from an authenticator) nor the CAN FD-only frame (a classic bus)
+MESSAGES = [m.name for m in database().messages if m.name not in AUTH_NAMES and not m.is_fd]
 
 random_frames = st.builds(
     lambda arb, data, dlc, ext, rtr, err: ("random", arb, data, dlc, ext, rtr, err),

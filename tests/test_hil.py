@@ -150,8 +150,8 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
                 state_seen = STATE_NAMES[int(frame.signals["State"])]
         # Bound (tests/fault_checks): a dead controller's last plan drives on for the latency,
         # the lead and h moves, then its last move holds for the watchdog time; an e-stop acts
-        # at once. Then the drive model's own worst braking time, plus 0.1 s for the 100 Hz
-        # feedback period, the bus and this test's own receive loop.
+        # at once. Then the drive model's own worst braking time, plus 0.1 s for the 50 Hz
+        # WheelState period, the bus and this test's own receive loop.
         if stop_by == "controller_sigkill":
             bound = plan_buffer_s(0.1) + watchdog_bound_s(watchdog_s, margin_s=0.1)
         else:

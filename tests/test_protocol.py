@@ -35,6 +35,7 @@ SAMPLES = {
     "ClearErrors": {},
     "EstopClear": {},
     "Resume": {},
+    "PoseSample": {"X": 2.5, "Y": -3.1, "Theta": 1.5, "SampleTime": 6.0},
 }
 
 
@@ -44,16 +45,36 @@ def test_sae_j1850_check_value():
 
 
 @pytest.mark.parametrize("name", [m.name for m in database().messages if m.name not in SECOC_NAMES])
-def test_every_message_round_trips(name):
-    encoder, decoder = Encoder(3), Decoder(3)
+@pytest.mark.parametrize("fd", [False, True])
+def test_every_message_round_trips(name, fd):
+    message = database().get_message_by_name(name)
+    if message.is_fd and not fd:
+        pytest.skip("an FD-only message")
+    encoder, decoder = Encoder(3, fd=fd), Decoder(3, fd=fd)
     frame = encoder.encode(name, **SAMPLES[name])
-    assert frame.arbitration_id == frame_id(name, 3) and frame.dlc == 8 and not frame.is_extended_id
+    assert frame.arbitration_id == frame_id(name, 3) and frame.dlc == message.length and not frame.is_extended_id
+    assert frame.is_fd == fd and frame.bitrate_switch == fd
     assert e2e_p01_check(bytearray(frame.data), frame.arbitration_id)  # third-party check of the header
     decoded = decoder.decode(frame)
     assert decoded is not None and decoded.name == name
     for key, value in SAMPLES[name].items():
         scale = database().get_message_by_name(name).get_signal_by_name(key).scale
         assert decoded.signals[key] == pytest.approx(value, abs=scale / 2 + 1e-12)  # one LSB of the DBC scaling
+
+
+def test_fd_frames_are_taken_only_on_an_fd_bus_and_the_fd_only_message_only_as_fd():
+    classic, fd = Encoder(1), Encoder(1, fd=True)
+    with pytest.raises(SignalError, match="CAN FD frame"):
+        classic.encode("PoseSample", **SAMPLES["PoseSample"])
+    assert classic.refused["PoseSample"] == 1
+    on_classic_bus = Decoder(1)
+    assert on_classic_bus.decode(fd.encode("Pose", **SAMPLES["Pose"])) is None
+    assert on_classic_bus.rejected["unknown_id"] == 1
+    on_fd_bus = Decoder(1, fd=True)
+    assert on_fd_bus.decode(classic.encode("Pose", **SAMPLES["Pose"])).name == "Pose"  # classic frames too
+    sample = fd.encode("PoseSample", **SAMPLES["PoseSample"])
+    as_classic = can.Message(arbitration_id=sample.arbitration_id, data=sample.data, is_extended_id=False)
+    assert on_fd_bus.decode(as_classic) is None and on_fd_bus.rejected["dlc"] == 1  # 16 bytes are FD's
 
 
 def test_counter_cycles_through_0_to_14():

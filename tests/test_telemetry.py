@@ -152,3 +152,15 @@ def test_bad_zenoh_config_is_one_line(tmp_path):
                            "--zenoh-config", str(bad)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "zenoh config" in proc.stderr
+
+
+def test_the_monitor_shows_the_bus_load_under_its_robots_and_not_as_a_robot():
+    from rhc_hil.telemetry.monitor import bus_line, render
+
+    state = {"load_pct": 41.5, "load_pct_last_window": 44.0, "load_pct_window_max": 52.0, "frames": 1000,
+             "dropped": 3, "queue_delay_us_p99_worst": 812.0, "bitrate": 500000.0, "data_bitrate": None}
+    snapshot = {"robots": {"robot1": {}, "bus": {"wire": {"alive": True, "last_state": state}}}}
+    line = bus_line(snapshot)
+    assert "41.5 %" in line and "44.0 %" in line and "dropped 3" in line and "812 us" in line
+    assert render(snapshot).row_count == 1  # robot1 only
+    assert bus_line({"robots": {"robot1": {}}}) is None

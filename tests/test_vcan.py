@@ -399,3 +399,40 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
     assert report["refusals_by_cause"].get("mac", 0) >= 8  # the rogue's guessed MACs, counted
     assert report["intrusion"] and report["intrusion"]["policy"] == "count"
     assert report["final_state"] == "RUNNING"  # count: it kept driving on the genuine moves
+
+
+def test_vcan_at_mtu_72_carries_the_fd_variant_both_ways(tmp_path):
+    """The FD variant on SocketCAN: vcan0 at mtu 72 (bus/vcan-up.sh --fd), a drive with --fd.
+    Its pose arrives as 16-byte PoseSample FD frames with bit rate switching, and it takes
+    every FD move this test (the controller's side) sends."""
+    up = _script("vcan-up.sh", "vcan0", "--fd")
+    assert up.returncode == 0 and "mtu 72" in up.stdout, up.stderr
+    firmware = _cli("firmware", "--interface", "socketcan", "--channel", "vcan0", "--fd", "--watchdog", "5",
+                    *LIGHT_FIRMWARE, "--out", str(tmp_path))
+    bus = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+    try:
+        decoder = Decoder(1, accept=frozenset({"Heartbeat", "PoseSample", "WheelState", "Encoder", "Torques",
+                                               "CmdTiming"}), fd=True)
+        encoder = Encoder(1, fd=True)
+        deadline, samples, sent, fd_frames = time.monotonic() + STARTUP_S, 0, 0, 0
+        while time.monotonic() < deadline and (samples < 20 or sent < 5):
+            msg = bus.recv(timeout=0.5)
+            if msg is None:
+                continue
+            fd_frames += msg.is_fd and msg.bitrate_switch
+            frame = decoder.decode(msg)
+            samples += frame is not None and frame.name == "PoseSample" and len(msg.data) == 16
+            if frame is not None and frame.name == "Heartbeat" and sent < 20:
+                now = time.monotonic()  # one FD move per heartbeat, to act at once
+                bus.send(encoder.encode("WheelCmd", Plan=sent % 16, Remaining=0, LeftSpeed=1.0, RightSpeed=1.0,
+                                        ActAt=wrapped_time(now)))
+                sent += 1
+        assert samples >= 20, f"{samples} PoseSample frames in {STARTUP_S:.0f} s"
+        assert fd_frames >= samples
+    finally:
+        bus.shutdown()
+        firmware.terminate()
+        firmware.wait(timeout=STARTUP_S)
+    report = json.loads((tmp_path / "firmware.json").read_text())
+    assert report["frames_received"].get("WheelCmd", 0) == sent >= 5
+    assert report["frames_sent"].get("PoseSample", 0) >= 20 and "Pose" not in report["frames_sent"]

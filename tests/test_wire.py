@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rhc_hil.bus.arbiter import Arbiter, arbitration_key
 from rhc_hil.bus.connect import free_port, start_fallback_server
-from rhc_hil.bus.wire import crc15, frame_bits, stuff_bit_positions
+from rhc_hil.bus.wire import crc15, frame_bits, stuff_bits
 
 # (id, extended, data) -> bits with the interframe space, worked by hand from ISO 11898-1
 CHECK_VALUES = [
@@ -75,7 +75,12 @@ runs = st.lists(st.tuples(st.sampled_from("01"), st.integers(1, 12)), max_size=3
 @given(runs)
 def test_stuffing_and_the_crc_agree_with_a_bit_serial_reference(pieces):
     bits = "".join(bit * n for bit, n in pieces)
-    assert stuff_bit_positions(bits) == _reference_stuffing(bits)
+    positions = _reference_stuffing(bits)
+    count, _, last = stuff_bits(bits)
+    assert count == len(positions) and last == (bool(positions) and positions[-1] == len(bits) - 1)
+    head = len(bits) // 3  # carried across a split, as a frame's stuffing is across BRS
+    first, state, _ = stuff_bits(bits[:head])
+    assert first + stuff_bits(bits[head:], state)[0] == len(positions)
     assert crc15(bits) == _reference_crc15(bits)
 
 
@@ -184,11 +189,11 @@ bus.shutdown()
 
 
 def test_the_wire_server_times_frames_from_another_process_and_counts_what_it_drops(tmp_path):
-    """A sender process offers 1000 frames as fast as it can to a 50 kbit/s wire: they
+    """A sender process offers 1000 frames as fast as it can to a 10 kbit/s wire: they
     arrive one frame time apart (the wire's timestamps), and what its queue could not hold
     is counted, in the report, as dropped: received + dropped = sent."""
     port, report = free_port(), tmp_path / "wire.json"
-    server = start_fallback_server(port, bitrate=50_000, tx_queue=16, report=str(report))
+    server = start_fallback_server(port, bitrate=10_000, tx_queue=16, report=str(report))
     channel = f"127.0.0.1:{port}"
     listener = can.Bus(interface="remote", channel=channel)
     try:
@@ -206,9 +211,36 @@ def test_the_wire_server_times_frames_from_another_process_and_counts_what_it_dr
     assert figures["frames"] == len(received) and len(received) + figures["dropped"] == 1000
     assert figures["dropped"] > 0  # the sender outran the wire
     gaps = [b.timestamp - a.timestamp for a, b in zip(received, received[1:], strict=False)]
-    shortest = min(frame_bits(m).total for m in received) / 50_000
+    shortest = min(frame_bits(m).total for m in received) / 10_000
     # one frame on the wire at a time; 1 us for the rounding of wall-clock stamps (a double
     # near 1.7e9 s resolves 0.24 us)
     assert min(gaps) >= shortest - 1e-6
-    assert figures["load_pct_window_max"] > 95.0  # saturated while the sender outran it
+    # A frame takes 12 ms at 10 kbit/s: a sender that offers more than 83 a second (this one
+    # offers thousands) keeps the queue full, so the wire is busy without a gap for whole
+    # 100 ms windows, unless the host stalled the sender for the 0.19 s the queue lasts, in
+    # every window; and no window is ever busier than its length.
+    assert figures["load_pct_window_max"] > 99.0
+    assert max(figures["load_pct_windows"]) <= 100.0 + 1e-6
     assert figures["bits_nominal"] == sum(frame_bits(m).total for m in received)
+
+
+def test_a_classic_wire_refuses_an_fd_frame_and_an_fd_wire_carries_it_faster():
+    classic = can.Bus(interface="rhc-wire", channel="test-classic", bitrate=500_000)
+    try:
+        with pytest.raises(can.CanOperationError, match="FD frame on a classic"):
+            classic.send(_msg(0x123, bytes(16), is_fd=True, bitrate_switch=True))
+    finally:
+        classic.shutdown()
+    sender = can.Bus(interface="rhc-wire", channel="test-fd", bitrate=500_000, data_bitrate=2_000_000)
+    receiver = can.Bus(interface="rhc-wire", channel="test-fd", bitrate=500_000, data_bitrate=2_000_000)
+    try:
+        frame = _msg(0x123, bytes(range(16)), is_fd=True, bitrate_switch=True)
+        sender.send(frame)
+        got = receiver.recv(timeout=1.0)
+        assert got is not None and got.is_fd and got.bitrate_switch and bytes(got.data) == bytes(range(16))
+        report = sender.wire.report()
+        bits = frame_bits(frame)
+        assert report["busy_s"] == pytest.approx(bits.nominal / 500e3 + bits.data / 2e6)
+    finally:
+        sender.shutdown()
+        receiver.shutdown()

@@ -7,12 +7,14 @@ import argparse
 from rhc_hil.argtypes import (
     UsageError,
     add_bus_arguments,
+    add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
     config_from,
     node_id,
     nonnegative_count,
     nonnegative_seconds,
+    offset_xy,
     positive_count,
     positive_seconds,
 )
@@ -36,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--node", type=node_id, default=1)
     parser.add_argument("--trajectory", default="eight")
+    parser.add_argument("--offset", type=offset_xy, default=(0.0, 0.0), metavar="DX,DY",
+                        help="follow the trajectory moved by DX,DY m (a fleet's robots side by side)")
     parser.add_argument("--mode", choices=MODES, default="robust")
     parser.add_argument("--ts", type=positive_seconds, default=0.1, help="control period, s (0.01 .. 0.1)")
     parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="s (0: run until stopped)")
@@ -59,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
     parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+    add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
     parser.set_defaults(func=main)

@@ -6,6 +6,7 @@ import argparse
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
     config_from,
@@ -30,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
                         help="from T s after start, inject D s instead (repeatable)")
     parser.add_argument("--rate", type=positive_hz, default=500.0, help="internal loop rate, Hz")
-    parser.add_argument("--feedback-rate", type=positive_hz, default=100.0, help="feedback frames, Hz")
+    parser.add_argument("--feedback-rate", type=positive_hz, default=100.0,
+                        help="pose frames, Hz (wheel speeds, encoders, torques: their DBC cycle times, never faster)")
     parser.add_argument("--watchdog", type=positive_seconds, default=WATCHDOG_S,
                         help="how long the last move of a plan that ran out may hold before FAULT, s")
     parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
@@ -38,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for firmware.json")
+    add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
     parser.set_defaults(func=main)

@@ -6,6 +6,7 @@ import argparse
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
     add_wire_arguments,
@@ -19,6 +20,7 @@ from rhc_hil.argtypes import (
     port_number,
     positive_hz,
     positive_seconds,
+    robot_count,
 )
 from rhc_hil.controller.params import MODES
 
@@ -40,8 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--firmware-rate", type=positive_hz, default=500.0,
                      help="the firmware's internal loop, Hz (lower it on a slow or emulated host)")
     run.add_argument("--feedback-rate", type=positive_hz, default=100.0,
-                     help="the firmware's wheel-state/pose/encoder/torque frames, Hz")
+                     help="the firmware's pose frames, Hz (wheel speeds, encoders, torques: their DBC cycle "
+                          "times, never faster)")
     run.add_argument("--node", type=node_id, default=1)
+    run.add_argument("--robots", type=robot_count, default=1,
+                     help="run N robots on one bus, nodes 1..N, each its own drive and controller (1..16)")
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
     add_wire_arguments(run)
@@ -58,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help='a verdict: exit 1 if the run misses a bound, e.g. "rms<=5mm,max<=1cm,trips==0" '
                           "(quantities: rms max rms_last10s max_last10s trips latency latency_error overruns "
                           "solver_failures rejected)")
+    add_fd_argument(run)
     add_security_arguments(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=main)
@@ -69,4 +75,9 @@ def main(args: argparse.Namespace) -> int:
 
     check_ts(args.ts)
     check_wire_arguments(args, "rhc-hil run")
+    if args.robots > 1:
+        from rhc_hil.fleet import check_fleet_arguments, cmd_fleet
+
+        check_fleet_arguments(args)
+        return cmd_fleet(args)
     return cmd_run(args)

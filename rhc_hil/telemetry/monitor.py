@@ -16,6 +16,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 RATE_WINDOW_S = 2.0
+BUS = "bus"  # rhc/bus/wire/*: the bit-timed bus's own figures, not a robot
 
 
 @dataclass
@@ -116,13 +117,27 @@ def render(snapshot: dict):
     """The dashboard table."""
     from rich.table import Table
 
-    table = Table(title="rhc-hil monitor (Zenoh rhc/**)")
+    table = Table(title="rhc-hil monitor (Zenoh rhc/**)", caption=bus_line(snapshot))
     for col in ("robot", "controller", "firmware", "error [mm]", "latency [ms]", "loop [Hz]", "overruns",
                 "driver state"):
         table.add_column(col)
     for robot, processes in snapshot["robots"].items():
-        table.add_row(*_row(robot, processes))
+        if robot != BUS:
+            table.add_row(*_row(robot, processes))
     return table
+
+
+def bus_line(snapshot: dict) -> str | None:
+    """The bit-timed bus's load, drops and worst queueing delay (rhc/bus/wire/state), if it publishes."""
+    wire = snapshot["robots"].get(BUS, {}).get("wire")
+    state = (wire or {}).get("last_state")
+    if not state:
+        return None
+    last, worst = state.get("load_pct_last_window"), state.get("queue_delay_us_p99_worst")
+    return (f"bus {state['bitrate'] / 1e3:g} kbit/s: load {state['load_pct']:.1f} % over the run, "
+            f"{'-' if last is None else f'{last:.1f}'} % in the last 100 ms; dropped {state['dropped']}; "
+            f"worst queueing p99 {'-' if worst is None else f'{worst:.0f}'} us"
+            + ("" if wire["alive"] else " [red](LOST)[/]"))
 
 
 def run_monitor(zenoh_config: str | None, duration: float, as_json: bool) -> int:

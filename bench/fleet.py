@@ -1,0 +1,164 @@
+"""How a fleet scales on one bit-timed bus: N robots, classic CAN and CAN FD.
+
+    python -m bench.fleet [--robots 1,2,4,8,16] [--duration 30] [--variants classic,fd]
+                          [--bitrate 500k] [--data-bitrate 2M] [--keep DIR] [-- RUN_OPTIONS]
+
+Each case is one `rhc-hil run --robots N --bitrate B [--fd --data-bitrate D]` on the
+fallback bus, with the bare sentinel beside it (the run starts one). Per case: the bus's
+measured load (whole run, and the 100 ms windows' median and maximum), the frames it
+dropped, the worst node's latency p99, CPU seconds per robot (controller + drive, per
+second of run), overruns against the sentinel's, tracking (the worst robot's RMS and max,
+t >= 10 s) and mid-run watchdog trips.
+
+The knee is the first N where a robot misses the single-run bounds (2 mm RMS, 5 mm max), a
+mid-run trip happens, or the controllers overrun more than 0.1 % of periods beyond the
+sentinel; the table says whether the CPU or the bus was the limit there. Prints a table
+and writes bench/results/fleet.json (or --results FILE).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+RESULTS = Path(__file__).with_name("results") / "fleet.json"
+RMS_BOUND_M, MAX_BOUND_M = 0.002, 0.005
+OVERRUN_EXCESS = 0.001   # controller overruns beyond the sentinel's, as a fraction of periods
+BUS_LIMIT_PCT = 70.0
+
+
+def one_case(robots: int, fd: bool, args: argparse.Namespace, out: Path) -> dict:
+    """Run one fleet and read its fleet.json."""
+    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--robots", str(robots), "--duration", str(args.duration),
+            "--bitrate", args.bitrate, "--no-telemetry", "--out", str(out), *args.run_options]
+    if fd:
+        argv += ["--fd", "--data-bitrate", args.data_bitrate]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=args.duration * 6 + 120)
+    if robots == 1:  # a single run writes summary.json, not fleet.json
+        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
+        fleet = _fleet_of_one(summary, out) if summary else None
+    else:
+        fleet = json.loads((out / "fleet.json").read_text()) if (out / "fleet.json").exists() else None
+    if fleet is None:
+        return {"robots": robots, "fd": fd, "exit": proc.returncode, "error": proc.stderr.strip()[-400:]}
+    bots, bus, host = fleet["robots"], fleet.get("bus") or {}, fleet.get("host") or {}
+    duration = max(1e-9, args.duration)
+    periods = sum(r["periods"] or 0 for r in bots)
+    overruns = sum(r["overruns"] or 0 for r in bots)
+    cpu = [sum(r["cpu_s"].values()) / duration for r in bots if r["cpu_s"]]
+    return {
+        "robots": robots, "fd": fd, "exit": proc.returncode,
+        "load_pct": bus.get("load_pct"), "load_pct_window_p50": bus.get("load_pct_window_p50"),
+        "load_pct_window_max": bus.get("load_pct_window_max"), "dropped": bus.get("dropped"),
+        "frames_per_s": bus.get("frames", 0) / max(1e-9, bus.get("elapsed_s", 0) or 1e-9),
+        "worst_latency_p99_s": max((r["latency_s_p99"] or 0.0) for r in bots),
+        "worst_rms_m": max((r["rms_position_error_m"] or 0.0) for r in bots),
+        "worst_max_m": max((r["max_position_error_m"] or 0.0) for r in bots),
+        "trips_mid_run": sum(r["watchdog_trips_mid_run"] or 0 for r in bots),
+        "overrun_fraction": overruns / periods if periods else None,
+        "sentinel_overrun_fraction": host.get("overrun_fraction"),
+        "cpu_per_robot_per_s": sum(cpu) / len(cpu) if cpu else None,
+        "failures": [f for r in bots for f in r["failures"]],
+    }
+
+
+def _fleet_of_one(summary: dict, out: Path) -> dict:
+    """A single run's summary in fleet.json's shape (its CPU is not measured)."""
+    robot = {"robot": 1, "rms_position_error_m": summary.get("rms_position_error_m"),
+             "max_position_error_m": summary.get("max_position_error_m"),
+             "latency_s_p99": summary.get("latency_s_p99"), "overruns": summary.get("overruns"),
+             "periods": summary.get("periods"), "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
+             "cpu_s": {}, "failures": []}
+    return {"robots": [robot], "bus": summary.get("bus"), "host": summary.get("host")}
+
+
+def within(case: dict) -> bool:
+    """Whether the case meets the fleet's bounds."""
+    if "error" in case or case["failures"]:
+        return False
+    excess = (case["overrun_fraction"] or 0.0) - (case["sentinel_overrun_fraction"] or 0.0)
+    return (case["worst_rms_m"] <= RMS_BOUND_M and case["worst_max_m"] <= MAX_BOUND_M
+            and case["trips_mid_run"] == 0 and excess <= OVERRUN_EXCESS
+            and (case["load_pct_window_max"] or 0.0) <= 100.0)
+
+
+def limit_of(case: dict) -> str:
+    """What set the limit of a case that missed: the bus (load past 70 %, or frames dropped)
+    or the CPU (overruns beyond the sentinel's, with the bus below 70 %)."""
+    if (case.get("load_pct") or 0.0) > BUS_LIMIT_PCT or (case.get("dropped") or 0) > 0:
+        return "bus"
+    return "CPU"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.fleet", description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", default="1,2,4,8,16")
+    parser.add_argument("--variants", default="classic,fd")
+    parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--bitrate", default="500k")
+    parser.add_argument("--data-bitrate", default="2M")
+    parser.add_argument("--keep", default=None, help="keep each run's folder under this folder")
+    parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("run_options", nargs="*", help="more `rhc-hil run` options, after --")
+    args = parser.parse_args(argv)
+    counts = [int(n) for n in args.robots.split(",")]
+    variants = [v.strip() for v in args.variants.split(",")]
+    if not set(variants) <= {"classic", "fd"} or not all(1 <= n <= 16 for n in counts):
+        print("bench.fleet: error: --variants is classic and/or fd, --robots counts are 1..16", file=sys.stderr)
+        return 2
+    keep = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-fleet-"))
+    cases = []
+    total = len(counts) * len(variants)
+    try:
+        for variant in variants:
+            for robots in counts:
+                print(f"case {len(cases) + 1} of {total}: {robots} robots, {variant}", flush=True)
+                cases.append(one_case(robots, variant == "fd", args, keep / f"{variant}-{robots}"))
+    except KeyboardInterrupt:
+        print("interrupted: the cases so far follow", file=sys.stderr)
+    extra = f", {' '.join(args.run_options)}" if args.run_options else ""
+    table = Table(title=f"fleet on a {args.bitrate} bit-timed bus ({args.duration:g} s runs{extra})")
+    for column in ("variant", "robots", "load % (run / window p50 / max)", "dropped", "worst latency p99 ms",
+                   "CPU s/s per robot", "overruns % (sentinel)", "worst RMS / max mm", "trips", "within"):
+        table.add_column(column, justify="right")
+    knee = {}
+    for case in cases:
+        variant = "fd" if case["fd"] else "classic"
+        if "error" in case:
+            table.add_row(variant, str(case["robots"]), "-", "-", "-", "-", "-", "-", "-", f"exit {case['exit']}")
+            continue
+        ok = within(case)
+        overruns = f"{100 * (case['overrun_fraction'] or 0):.2f} ({100 * (case['sentinel_overrun_fraction'] or 0):.2f})"
+        if not ok and variant not in knee:
+            knee[variant] = {"robots": case["robots"], "limit": limit_of(case)}
+        table.add_row(variant, str(case["robots"]),
+                      f"{case['load_pct']:.1f} / {case['load_pct_window_p50']:.1f} / {case['load_pct_window_max']:.1f}",
+                      str(case["dropped"]), f"{case['worst_latency_p99_s'] * 1e3:.1f}",
+                      "n/a" if case["cpu_per_robot_per_s"] is None else f"{case['cpu_per_robot_per_s']:.3f}",
+                      overruns,
+                      f"{case['worst_rms_m'] * 1e3:.2f} / {case['worst_max_m'] * 1e3:.2f}",
+                      str(case["trips_mid_run"]), "yes" if ok else "no")
+    Console().print(table)
+    for variant in variants:
+        if variant in knee:
+            print(f"{variant}: the knee is at {knee[variant]['robots']} robots, set by the {knee[variant]['limit']}")
+        else:
+            print(f"{variant}: every count run stayed within the bounds")
+    result = {"bitrate": args.bitrate, "data_bitrate": args.data_bitrate, "duration_s": args.duration,
+              "run_options": args.run_options,
+              "cases": cases, "knee": knee, "kept": str(keep)}
+    Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.results).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""`rhc-hil run --robots N`: N robots on one bus, node ids 1..N, each with its own firmware
+(drive) and controller process, each following its own copy of the trajectory moved by a
+constant offset. Writes DIR/robot<k>/ (the files of a single run) and DIR/fleet.json, prints
+one table, and exits non-zero naming every robot that failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from rhc_hil.controller.trajectory_file import make_trajectory
+
+from .argtypes import raise_interrupt
+from .run import (
+    _spawn,
+    bus_rows,
+    child_failure,
+    choose_bus,
+    intrusion_lines,
+    stop_process,
+    stop_processes,
+    write_run_summary,
+)
+
+MAX_ROBOTS = 16
+# the eight spans 1.6 m x 2 m: robots 2.5 m apart in x, four to a row, rows 3 m apart
+SPACING_M = (2.5, 3.0)
+ROW = 4
+
+
+def offsets(robots: int) -> list[tuple[float, float]]:
+    """Each robot's (dx, dy) from the trajectory as given: robot 1 follows it unmoved."""
+    return [(SPACING_M[0] * (k % ROW), SPACING_M[1] * (k // ROW)) for k in range(robots)]
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a live process so far (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def check_fleet_arguments(args: argparse.Namespace) -> None:
+    """What a fleet run cannot take; a one-line error and exit 2."""
+    clashing = [flag for flag, given in (("--gateway", args.gateway), ("--stall", args.stall),
+                                         ("--start", args.start), ("--record-bus", args.record_bus),
+                                         ("--expect", args.expect), ("--robot", args.robot)) if given]
+    if args.node != 1:
+        clashing.append("--node")
+    if clashing:
+        print(f"rhc-hil run: error: --robots {args.robots} does not take {', '.join(clashing)} "
+              "(each robot k is node k, at its own offset)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    """Run the fleet, then summarise each robot and the bus."""
+    console = Console(stderr=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trajectory = make_trajectory(args.trajectory)
+    shifts = offsets(args.robots)
+    interface, channel, server = choose_bus(args)
+    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
+                  + f"; {args.robots} robots, nodes 1..{args.robots}")
+    bus_args = ["--interface", interface, "--channel", channel]
+    config = ["--config", args.config] if args.config else []
+    config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
+    config += ["--no-telemetry"] if args.no_telemetry else []
+    config += ["--key", args.key] if args.key else []
+    config += ["--on-intrusion", args.on_intrusion]
+    config += ["--fd"] if args.fd else []
+    firmwares: list[subprocess.Popen] = []
+    controllers: list[subprocess.Popen] = []
+    cpu: list[dict] = [{} for _ in shifts]
+    interrupted = False
+    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
+                      out / "sentinel.out", module=True)
+    signal.signal(signal.SIGTERM, raise_interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    died: set[int] = set()
+    publisher = None
+    if args.bitrate and not args.no_telemetry:
+        from .bus_telemetry import BusLoadPublisher
+
+        publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
+        publisher.start()
+    try:
+        x0, y0, theta0 = trajectory.start_pose
+        for k, (dx, dy) in enumerate(shifts, start=1):
+            robot_out = out / f"robot{k}"
+            robot_out.mkdir(exist_ok=True)
+            firmwares.append(_spawn(["firmware", *bus_args, "--node", str(k), "--delay", str(args.delay),
+                                     "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
+                                     "--feedback-rate", str(args.feedback_rate),
+                                     f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out), *config],
+                                    robot_out / "firmware.out"))
+        for k, (dx, dy) in enumerate(shifts, start=1):
+            robot_out = out / f"robot{k}"
+            controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
+                                       f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--ts", str(args.ts),
+                                       "--duration", str(args.duration), "--out", str(robot_out), *config],
+                                      robot_out / "controller.out"))
+        columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
+        with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
+            task = progress.add_task(f"fleet of {args.robots}", total=args.duration or None)
+            began = time.monotonic()
+            while any(c.poll() is None for c in controllers):
+                for k, firmware in enumerate(firmwares, start=1):
+                    if firmware.poll() is not None and k not in died:
+                        died.add(k)
+                        console.print(f"robot {k}: its firmware ended early (code {firmware.returncode})")
+                for k, proc in enumerate(controllers):
+                    for name, p in (("controller", proc), ("firmware", firmwares[k])):
+                        used = _cpu_s(p.pid)
+                        if used is not None:
+                            cpu[k][name] = used
+                elapsed = time.monotonic() - began
+                progress.update(task, completed=min(elapsed, args.duration) if args.duration else elapsed)
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        interrupted = True
+        console.print("interrupted: stopping the fleet")
+    finally:
+        for k, firmware in enumerate(firmwares):
+            used = _cpu_s(firmware.pid)
+            if used is not None:
+                cpu[k]["firmware"] = used
+        stop_processes(controllers)
+        stop_processes([*firmwares, sentinel])
+        stop_process(server)
+        if publisher is not None:
+            publisher.stop()
+    robots, failures = [], []
+    for k in range(1, len(controllers) + 1):
+        robot_out = out / f"robot{k}"
+        problems = [f for f in (
+            child_failure("controller", controllers[k - 1], robot_out / "controller.out", stopped_by_us=interrupted),
+            child_failure("firmware", firmwares[k - 1], robot_out / "firmware.out", stopped_by_us=k not in died))
+            if f]
+        if k in died and not problems:
+            problems.append("firmware ended before the controller")
+        summary = write_run_summary(robot_out, args, shared=out)
+        if summary is None:
+            problems.append("controller wrote no summary")
+        elif not summary.get("latency_samples"):
+            problems.append("the firmware never reported a move it applied")
+        if summary is not None and args.on_intrusion == "stop":
+            problems += intrusion_lines(summary)
+        robots.append(_robot_entry(k, shifts[k - 1], summary, cpu[k - 1], problems))
+        failures += [f"robot {k}: {p}" for p in problems]
+    fleet = _fleet_summary(out, args, robots)
+    (out / "fleet.json").write_text(json.dumps(fleet, indent=1) + "\n")
+    print_fleet(fleet)
+    if interrupted:
+        return 130
+    for failure in failures:
+        print(f"rhc-hil run: error: {failure}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: dict, problems: list[str]) -> dict:
+    summary = summary or {}
+    fw = summary.get("firmware") or {}
+    return {"robot": k, "node": k, "offset_m": list(shift),
+            "rms_position_error_m": summary.get("rms_position_error_m"),
+            "max_position_error_m": summary.get("max_position_error_m"),
+            "latency_s_p50": summary.get("latency_s_p50"), "latency_s_p99": summary.get("latency_s_p99"),
+            "latency_measured_s": summary.get("latency_measured_s"),
+            "overruns": summary.get("overruns"), "periods": summary.get("periods"),
+            "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
+            "frames_rejected": {**{f"ctrl.{k2}": v for k2, v in summary.get("frames_rejected", {}).items()},
+                                **{f"fw.{k2}": v for k2, v in fw.get("frames_rejected", {}).items()}},
+            "cpu_s": cpu, "failures": problems}
+
+
+def _fleet_summary(out: Path, args: argparse.Namespace, robots: list[dict]) -> dict:
+    def read(name: str) -> dict | None:
+        try:
+            return json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            return None
+
+    return {"robots": robots, "count": len(robots), "duration_s": args.duration, "ts": args.ts,
+            "delay_s": args.delay, "trajectory": args.trajectory, "host": read("sentinel.json"),
+            "bus": read("bus.json") if args.bitrate else None}
+
+
+def _mm(value: float | None) -> str:
+    return "n/a" if value is None else f"{value * 1e3:.2f}"
+
+
+def _ms(value: float | None) -> str:
+    return "n/a" if value is None else f"{value * 1e3:.1f}"
+
+
+def print_fleet(fleet: dict) -> None:
+    """One table: a row per robot, then the host's and the bus's figures."""
+    table = Table(title=f"rhc-hil run: {fleet['count']} robots")
+    for column in ("robot", "RMS / max mm (t >= 10 s)", "latency p50 / p99 ms", "overruns", "mid-run trips",
+                   "CPU s (ctl / fw)", "status"):
+        table.add_column(column, justify="right" if column != "status" else "left")
+    for robot in fleet["robots"]:
+        cpu = robot["cpu_s"]
+        table.add_row(str(robot["robot"]),
+                      f"{_mm(robot['rms_position_error_m'])} / {_mm(robot['max_position_error_m'])}",
+                      f"{_ms(robot['latency_s_p50'])} / {_ms(robot['latency_s_p99'])}",
+                      f"{robot['overruns']} of {robot['periods']}" if robot["periods"] is not None else "n/a",
+                      str(robot["watchdog_trips_mid_run"]),
+                      f"{cpu.get('controller', 0):.1f} / {cpu.get('firmware', 0):.1f}",
+                      "; ".join(robot["failures"]) or "ok")
+    Console().print(table)
+    host, bus = fleet.get("host"), fleet.get("bus")
+    if host:
+        print(f"sentinel beside the fleet: {host['overruns']} of {host['periods']} periods overran, "
+              f"longest gap {host['gap_max_s'] * 1e3:.1f} ms")
+    if bus:
+        for name, value in bus_rows(bus):
+            print(f"{name}: {value}")
