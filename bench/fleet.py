@@ -90,11 +90,44 @@ def within(case: dict) -> bool:
 
 
 def limit_of(case: dict) -> str:
-    """What set the limit of a case that missed: the bus (load past 70 %, or frames dropped)
-    or the CPU (overruns beyond the sentinel's, with the bus below 70 %)."""
-    if (case.get("load_pct") or 0.0) > BUS_LIMIT_PCT or (case.get("dropped") or 0) > 0:
+    """What set the limit of a case that missed: the bus when its load passed 70 % over the
+    run or in half its 100 ms windows; else the CPU (frames dropped below that load are bursts
+    from processes that the host had stalled, not a full bus)."""
+    if max(case.get("load_pct") or 0.0, case.get("load_pct_window_p50") or 0.0) > BUS_LIMIT_PCT:
         return "bus"
     return "CPU"
+
+
+def render(cases: list[dict], bitrate: str, duration: float, run_options: list[str]) -> dict:
+    """Print the table and the knee of each variant; returns the knees."""
+    extra = f", {' '.join(run_options)}" if run_options else ""
+    table = Table(title=f"fleet on a {bitrate} bit-timed bus ({duration:g} s runs{extra})")
+    for column in ("variant", "robots", "load % (run / window p50 / max)", "dropped", "worst latency p99 ms",
+                   "CPU s/s per robot", "overruns % (sentinel)", "worst RMS / max mm", "trips", "within"):
+        table.add_column(column, justify="right")
+    knee: dict = {}
+    for case in cases:
+        variant = "fd" if case["fd"] else "classic"
+        if "error" in case:
+            table.add_row(variant, str(case["robots"]), "-", "-", "-", "-", "-", "-", "-", f"exit {case['exit']}")
+            continue
+        ok = within(case)
+        overruns = f"{100 * (case['overrun_fraction'] or 0):.2f} ({100 * (case['sentinel_overrun_fraction'] or 0):.2f})"
+        if not ok and variant not in knee:
+            knee[variant] = {"robots": case["robots"], "limit": limit_of(case)}
+        table.add_row(variant, str(case["robots"]),
+                      f"{case['load_pct']:.1f} / {case['load_pct_window_p50']:.1f} / {case['load_pct_window_max']:.1f}",
+                      str(case["dropped"]), f"{case['worst_latency_p99_s'] * 1e3:.1f}",
+                      "n/a" if case["cpu_per_robot_per_s"] is None else f"{case['cpu_per_robot_per_s']:.3f}",
+                      overruns, f"{case['worst_rms_m'] * 1e3:.2f} / {case['worst_max_m'] * 1e3:.2f}",
+                      str(case["trips_mid_run"]), "yes" if ok else "no")
+    Console(width=160).print(table)
+    for variant in sorted({"fd" if c["fd"] else "classic" for c in cases}):
+        if variant in knee:
+            print(f"{variant}: the knee is at {knee[variant]['robots']} robots, set by the {knee[variant]['limit']}")
+        else:
+            print(f"{variant}: every count run stayed within the bounds")
+    return knee
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,8 +139,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-bitrate", default="2M")
     parser.add_argument("--keep", default=None, help="keep each run's folder under this folder")
     parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--render", default=None, metavar="FILE",
+                        help="print the table of a results file again (with this version's verdicts), run nothing")
     parser.add_argument("run_options", nargs="*", help="more `rhc-hil run` options, after --")
     args = parser.parse_args(argv)
+    if args.render:
+        try:
+            saved = json.loads(Path(args.render).read_text())
+        except (OSError, ValueError) as error:
+            print(f"bench.fleet: error: cannot read {args.render}: {error}", file=sys.stderr)
+            return 2
+        saved["knee"] = render(saved["cases"], saved["bitrate"], saved["duration_s"], saved.get("run_options", []))
+        Path(args.render).write_text(json.dumps(saved, indent=2) + "\n")
+        return 0
     counts = [int(n) for n in args.robots.split(",")]
     variants = [v.strip() for v in args.variants.split(",")]
     if not set(variants) <= {"classic", "fd"} or not all(1 <= n <= 16 for n in counts):
@@ -123,34 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 cases.append(one_case(robots, variant == "fd", args, keep / f"{variant}-{robots}"))
     except KeyboardInterrupt:
         print("interrupted: the cases so far follow", file=sys.stderr)
-    extra = f", {' '.join(args.run_options)}" if args.run_options else ""
-    table = Table(title=f"fleet on a {args.bitrate} bit-timed bus ({args.duration:g} s runs{extra})")
-    for column in ("variant", "robots", "load % (run / window p50 / max)", "dropped", "worst latency p99 ms",
-                   "CPU s/s per robot", "overruns % (sentinel)", "worst RMS / max mm", "trips", "within"):
-        table.add_column(column, justify="right")
-    knee = {}
-    for case in cases:
-        variant = "fd" if case["fd"] else "classic"
-        if "error" in case:
-            table.add_row(variant, str(case["robots"]), "-", "-", "-", "-", "-", "-", "-", f"exit {case['exit']}")
-            continue
-        ok = within(case)
-        overruns = f"{100 * (case['overrun_fraction'] or 0):.2f} ({100 * (case['sentinel_overrun_fraction'] or 0):.2f})"
-        if not ok and variant not in knee:
-            knee[variant] = {"robots": case["robots"], "limit": limit_of(case)}
-        table.add_row(variant, str(case["robots"]),
-                      f"{case['load_pct']:.1f} / {case['load_pct_window_p50']:.1f} / {case['load_pct_window_max']:.1f}",
-                      str(case["dropped"]), f"{case['worst_latency_p99_s'] * 1e3:.1f}",
-                      "n/a" if case["cpu_per_robot_per_s"] is None else f"{case['cpu_per_robot_per_s']:.3f}",
-                      overruns,
-                      f"{case['worst_rms_m'] * 1e3:.2f} / {case['worst_max_m'] * 1e3:.2f}",
-                      str(case["trips_mid_run"]), "yes" if ok else "no")
-    Console().print(table)
-    for variant in variants:
-        if variant in knee:
-            print(f"{variant}: the knee is at {knee[variant]['robots']} robots, set by the {knee[variant]['limit']}")
-        else:
-            print(f"{variant}: every count run stayed within the bounds")
+    knee = render(cases, args.bitrate, args.duration, args.run_options)
     result = {"bitrate": args.bitrate, "data_bitrate": args.data_bitrate, "duration_s": args.duration,
               "run_options": args.run_options,
               "cases": cases, "knee": knee, "kept": str(keep)}

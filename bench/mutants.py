@@ -134,6 +134,18 @@ MUTANTS = (
     Mutant("the counter drops its late-frame rule for every message", "bus/protocol.py",
            "                if name in SELF_ORDERED:", "                if True:",
            ("tests/test_protocol.py",)),
+    Mutant("stuff bits left out of a frame's length", "bus/wire.py",
+           "        return FrameBits(len(unstuffed) + stuff_bits(unstuffed)[0] + TRAILER_BITS)",
+           "        return FrameBits(len(unstuffed) + TRAILER_BITS)", ("tests/test_wire.py",)),
+    Mutant("the highest id wins arbitration", "bus/arbiter.py",
+           "            winner = min((q for q in heads if q.queued_at <= start), key=lambda q: (q.key, q.seq))",
+           "            winner = max((q for q in heads if q.queued_at <= start), key=lambda q: (q.key, -q.seq))",
+           ("tests/test_wire.py",)),
+    Mutant("a full transmit queue drops its newest frame", "bus/arbiter.py",
+           "            lost = node.queue.popleft()", "            lost = node.queue.pop()", ("tests/test_wire.py",)),
+    Mutant("the node filter passes every node", "bus/protocol.py",
+           '    return [{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]',
+           '    return [{"can_id": node << 5, "can_mask": 0x000, "extended": False}]', ("tests/test_fleet.py",)),
     Mutant("wheel limit not enforced by the guard", "controller/limits.py",
            "        return self.wheel_radius * self.wheel_speed_max",
            "        return self.wheel_radius * self.wheel_speed_max * 1.5",
@@ -235,7 +247,13 @@ def main(argv: list[str] | None = None) -> int:
                       row.get("failing") or row.get("error", ""), str(row.get("seconds", "")))
     console.print(table)
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.results).write_text(json.dumps({"mutants": rows}, indent=2) + "\n")
+    saved = rows
+    if args.only and Path(args.results).exists():  # a partial run replaces only its own rows
+        ran = {r["mutant"] for r in rows}
+        order = [m.name for m in MUTANTS]
+        earlier = [r for r in json.loads(Path(args.results).read_text()).get("mutants", []) if r["mutant"] not in ran]
+        saved = sorted(earlier + rows, key=lambda r: order.index(r["mutant"]) if r["mutant"] in order else len(order))
+    Path(args.results).write_text(json.dumps({"mutants": saved}, indent=2) + "\n")
     survived = [r["mutant"] for r in rows if not r["caught"]]
     console.print(f"wrote {args.results}" + (f"; survived: {survived}" if survived else "; every mutant was caught"))
     return 1 if survived else 0

@@ -28,6 +28,7 @@ from .run import (
     child_failure,
     choose_bus,
     intrusion_lines,
+    show_progress,
     stop_process,
     stop_processes,
     write_run_summary,
@@ -128,9 +129,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                         used = _cpu_s(p.pid)
                         if used is not None:
                             cpu[k][name] = used
-                elapsed = time.monotonic() - began
-                progress.update(task, completed=min(elapsed, args.duration) if args.duration else elapsed)
-                time.sleep(0.5)
+                show_progress(progress, task, began, args.duration)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the fleet")

@@ -107,6 +107,14 @@ class Staller(threading.Thread):
         self.join(timeout=5)
 
 
+def show_progress(progress: Progress, task, began: float, duration: float) -> None:
+    """Move the bar to the time elapsed since `began` (a run of `duration`, 0: open-ended), then
+    wait half a second: the processes need the CPU more than the bar does."""
+    elapsed = time.monotonic() - began
+    progress.update(task, completed=min(elapsed, duration) if duration else elapsed)
+    time.sleep(0.5)
+
+
 def child_failure(name: str, proc: subprocess.Popen | None, log_path: Path, stopped_by_us: bool) -> str | None:
     """One line naming what failed, if the child `name` did; None if it ended as it should.
     Our own SIGTERM ends a child with code 0; anything else is its failure."""
@@ -215,9 +223,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 if firmware.poll() is not None:
                     ended_early.add("firmware")
                     break
-                elapsed = time.monotonic() - began
-                progress.update(task, completed=min(elapsed, args.duration) if args.duration else elapsed)
-                time.sleep(0.5)
+                show_progress(progress, task, began, args.duration)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the processes")
