@@ -78,15 +78,16 @@ def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
 
 def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST, wait_s: float = 10.0,
                           bitrate: int | None = None, data_bitrate: int | None = None, tx_queue: int | None = None,
-                          report: str | None = None) -> subprocess.Popen:
+                          report: str | None = None, netns: str | None = None) -> subprocess.Popen:
     """Start python-can-remote's server on host:port; wait until it listens.
 
     Without `bitrate` its bus is python-can's `virtual` one: every frame at once, at any
     load. With it, a bit-timed wire (bus/wire_bus.py): each frame its exact time at
     `bitrate` (`data_bitrate` for FD data phases), lowest id first, each client a node
     with a `tx_queue`-frame transmit queue; `report` names the JSON file of its load and
-    queueing delays."""
-    if not host.startswith("127.") and host != "::1":
+    queueing delays. `netns` runs it inside that network namespace (bus/netns-up.sh), on
+    `host`, an address of the namespace's own; otherwise it listens on loopback only."""
+    if netns is None and not host.startswith("127.") and host != "::1":
         raise BusError(f"the fallback bus listens on loopback only, not {host}")
     if bitrate is None:
         argv = ["-m", "can_remote", "-i", "virtual", "-c", "rhc-hil", "-H", host, "-p", str(port), "-v"]
@@ -95,17 +96,48 @@ def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST, 
         for flag, value in (("--data-bitrate", data_bitrate), ("--tx-queue", tx_queue), ("--report", report)):
             if value is not None:
                 argv += [flag, str(value)]
-    proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen([*netns_prefix(netns), sys.executable, *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise BusError(f"fallback bus server exited with code {proc.returncode} (port {port} in use?)")
-        if port_open(host, port):
+        if (port_open(host, port) if netns is None else listening_in(netns, host, port)):
             return proc
         time.sleep(0.05)
     proc.kill()
     raise BusError(f"fallback bus server did not listen on {host}:{port} within {wait_s:.0f} s")
+
+
+def netns_prefix(netns: str | None) -> list[str]:
+    """The command prefix that runs a program inside network namespace `netns` (none: here)."""
+    return ["ip", "netns", "exec", netns] if netns else []
+
+
+def namespaces() -> set[str]:
+    """The network namespaces that `ip netns` knows."""
+    try:
+        out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10).stdout
+    except OSError:
+        return set()
+    return {line.split()[0] for line in out.splitlines() if line.strip()}
+
+
+def namespace_address(netns: str) -> str:
+    """The first IPv4 address of `netns` that is not loopback (its veth end)."""
+    out = subprocess.run(["ip", "-n", netns, "-4", "-o", "addr", "show"], capture_output=True, text=True,
+                         timeout=10).stdout
+    for line in out.splitlines():
+        address = line.split()[3].split("/")[0]
+        if not address.startswith("127."):
+            return address
+    raise BusError(f"network namespace {netns} has no address but loopback: run bus/netns-up.sh")
+
+
+def listening_in(netns: str, host: str, port: int) -> bool:
+    """Whether a TCP socket listens on host:port inside `netns`."""
+    out = subprocess.run([*netns_prefix(netns), "ss", "-Hltn"], capture_output=True, text=True, timeout=10).stdout
+    return any(line.split()[3] == f"{host}:{port}" for line in out.splitlines() if len(line.split()) > 3)
 
 
 def free_port() -> int:

@@ -50,12 +50,15 @@ class Wire:
         self._thread.start()
 
     def attach(self, node: WiredBus) -> int:
+        """A new node on this wire; returns its number."""
         with self.condition:
             number = self.arbiter.add_node()
             self.nodes[number] = node
             return number
 
     def detach(self, number: int) -> None:
+        """Node `number` leaves (what it still had queued never goes out); the last node to
+        leave an unheld wire closes it."""
         with self.condition:
             self._step(time.monotonic())
             self.arbiter.remove_node(number)
@@ -66,6 +69,7 @@ class Wire:
             _close_wire(self)
 
     def enqueue(self, number: int, msg: can.Message) -> None:
+        """Queue a frame of node `number` now."""
         with self.condition:
             now = time.monotonic()
             self._step(now)
@@ -111,6 +115,7 @@ class Wire:
                 self._wakes_at = math.inf
 
     def close(self) -> None:
+        """Stop the thread that hands frames on."""
         with self.condition:
             self._open = False
             self.condition.notify()
@@ -124,6 +129,7 @@ class Wire:
             return {"channel": self.channel, **self.arbiter.report(now)}
 
     def write_report(self) -> None:
+        """Replace the report file (if any) with the figures so far, atomically."""
         if not self.report_path:
             return
         path = Path(self.report_path)

@@ -58,7 +58,8 @@ def check_fleet_arguments(args: argparse.Namespace) -> None:
     """What a fleet run cannot take; a one-line error and exit 2."""
     clashing = [flag for flag, given in (("--gateway", args.gateway), ("--stall", args.stall),
                                          ("--start", args.start), ("--record-bus", args.record_bus),
-                                         ("--expect", args.expect), ("--robot", args.robot)) if given]
+                                         ("--expect", args.expect), ("--robot", args.robot),
+                                         ("--netns", args.netns)) if given]
     if args.node != 1:
         clashing.append("--node")
     if clashing:
@@ -95,7 +96,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     died: set[int] = set()
     publisher = None
     if args.bitrate and not args.no_telemetry:
-        from .bus_telemetry import BusLoadPublisher
+        from .load_telemetry import BusLoadPublisher
 
         publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
         publisher.start()
@@ -181,8 +182,8 @@ def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: 
             "latency_measured_s": summary.get("latency_measured_s"),
             "overruns": summary.get("overruns"), "periods": summary.get("periods"),
             "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
-            "frames_rejected": {**{f"ctrl.{k2}": v for k2, v in summary.get("frames_rejected", {}).items()},
-                                **{f"fw.{k2}": v for k2, v in fw.get("frames_rejected", {}).items()}},
+            "frames_rejected": {**{f"ctrl.{cause}": n for cause, n in summary.get("frames_rejected", {}).items()},
+                                **{f"fw.{cause}": n for cause, n in fw.get("frames_rejected", {}).items()}},
             "cpu_s": cpu, "failures": problems}
 
 

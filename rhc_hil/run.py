@@ -22,7 +22,17 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from rhc_hil.bus.connect import FALLBACK_HOST, BusError, free_port, port_open, start_fallback_server, vcan_exists
+from rhc_hil.bus.connect import (
+    FALLBACK_HOST,
+    BusError,
+    free_port,
+    namespace_address,
+    namespaces,
+    netns_prefix,
+    port_open,
+    start_fallback_server,
+    vcan_exists,
+)
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 
@@ -30,12 +40,22 @@ from .argtypes import raise_interrupt
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
+DEFAULT_NETNS_PORT = 54701     # the bus server's port inside the drive's namespace (its own stack)
+NETNS_ZENOH_PORT = 7447
 LAST_WINDOW_S = 10.0
 
 
 def choose_bus(args: argparse.Namespace) -> tuple[str, str, subprocess.Popen | None]:
     """(interface, channel, server process or None): vcan0 if present, else the fallback;
-    with --bitrate always a fallback bus of its own, bit-timed (vcan has no bit timing)."""
+    with --bitrate always a fallback bus of its own, bit-timed (vcan has no bit timing);
+    with --netns a fallback bus inside the drive's namespace, on its veth address."""
+    netns = getattr(args, "netns", None)
+    if netns is not None:
+        host, port = namespace_address(netns[1]), args.port or DEFAULT_NETNS_PORT
+        report = str(Path(args.out) / "bus.json") if args.bitrate else None
+        return "remote", f"{host}:{port}", start_fallback_server(
+            port, host=host, bitrate=args.bitrate, data_bitrate=args.data_bitrate, tx_queue=args.tx_queue,
+            report=report, netns=netns[1])
     if args.bitrate is not None:
         if args.interface:
             raise BusError(f"--bitrate times a fallback bus that the run starts itself; drop --interface "
@@ -69,9 +89,10 @@ def second_bus(interface: str) -> tuple[str, str, subprocess.Popen | None]:
     raise BusError(f"--gateway needs SocketCAN or the fallback bus, not {interface}")
 
 
-def _spawn(argv: list[str], log_path: Path, module: bool = False) -> subprocess.Popen:
+def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | None = None) -> subprocess.Popen:
     handle = log_path.open("w")
     command = [sys.executable, *argv] if module else [sys.executable, "-m", "rhc_hil.cli", *argv]
+    command = [*netns_prefix(netns), *command]
     return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)
 
@@ -105,6 +126,38 @@ class Staller(threading.Thread):
         """Cancel what is still to come; a frozen process is thawed."""
         self.cancel.set()
         self.join(timeout=5)
+
+
+def check_netns(args: argparse.Namespace) -> None:
+    """--netns needs root, both namespaces, and the fallback bus (it starts its own)."""
+    if not args.netns:
+        return
+    if os.geteuid() != 0:
+        raise BusError("--netns runs processes in network namespaces: it needs root")
+    missing = [ns for ns in args.netns if ns not in namespaces()]
+    if missing:
+        raise BusError(f"no network namespace {', '.join(missing)}: run bus/netns-up.sh {' '.join(args.netns)}")
+    clashing = [flag for flag, given in (("--interface", args.interface), ("--gateway", args.gateway),
+                                         ("--record-bus", args.record_bus)) if given]
+    if clashing:
+        raise BusError(f"--netns starts its own bus across the namespaces; drop {', '.join(clashing)}")
+
+
+def start_router(netns: str, out: Path) -> tuple[subprocess.Popen, Path]:
+    """A Zenoh router in `netns` on its veth address; returns it and the client config file
+    that joins it (written by the router once it listens)."""
+    host = namespace_address(netns)
+    client = out / "zenoh-client.json5"
+    client.unlink(missing_ok=True)
+    router = _spawn(["zenoh-router", "--listen", f"tcp/{host}:{NETNS_ZENOH_PORT}", "--client-config", str(client)],
+                    out / "zenoh-router.out", netns=netns)
+    deadline = time.monotonic() + 20.0
+    while not client.exists():
+        if router.poll() is not None or time.monotonic() > deadline:
+            stop_process(router)
+            raise BusError(f"the Zenoh router in {netns} did not start: see {out / 'zenoh-router.out'}")
+        time.sleep(0.1)
+    return router, client
 
 
 def show_progress(progress: Progress, task, began: float, duration: float) -> None:
@@ -157,9 +210,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     load_params(args.config)  # a bad file is a one-line error here, before any process starts
     trajectory = make_trajectory(args.trajectory)
     start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
+    check_netns(args)
     interface, channel, server = choose_bus(args)
     servers = [server]
-    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else ""))
+    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
+                  + (f"; controller in {args.netns[0]}, drive in {args.netns[1]}" if args.netns else ""))
     bus_args = firmware_bus = ["--interface", interface, "--channel", channel]
     gateway_argv = None
     if args.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
@@ -176,6 +231,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--key", args.key] if args.key else []
     config += ["--on-intrusion", args.on_intrusion]
     config += ["--fd"] if args.fd else []
+    router = None
+    if args.netns and not args.no_telemetry and not args.zenoh_config:
+        router, client = start_router(args.netns[1], out)
+        servers.append(router)
+        config += ["--zenoh-config", str(client)]
+        console.print(f"telemetry: through the Zenoh router in {args.netns[1]} ({client})")
     from rhc_hil.bus.keys import load_key
 
     if load_key(args.key) is None:
@@ -190,7 +251,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     publisher = None
     if args.bitrate and not args.no_telemetry:
-        from .bus_telemetry import BusLoadPublisher
+        from .load_telemetry import BusLoadPublisher
 
         publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
         publisher.start()
@@ -204,11 +265,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                            "--feedback-rate", str(args.feedback_rate), f"--start={start}",
                            "--out", str(out), *config,
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
-                          out / "firmware.out")
+                          out / "firmware.out", netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
                              "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
-                             "--out", str(out), *config], out / "controller.out")
+                             "--out", str(out), *config], out / "controller.out",
+                            netns=args.netns[0] if args.netns else None)
         if args.stall:
             staller = Staller(args.stall, {"controller": (controller, time.monotonic()),
                                            "firmware": (firmware, firmware_started)})
@@ -332,7 +394,7 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
                "injected_delay_s": args.delay, "firmware": fw,
                "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
-               "bus": bus,
+               "bus": bus, "netns": list(args.netns) if getattr(args, "netns", None) else None,
                "stalls": _stalls_on_trajectory_time(list(stalls), ctrl),
                "watchdog_trips": len(fw.get("watchdog_events", []))}
     mid_run, at_end = split_watchdog_trips(fw, ctrl)

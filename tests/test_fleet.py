@@ -128,3 +128,24 @@ def test_the_fd_variant_tracks_on_a_bit_timed_fd_bus_and_carries_fd_frames(tmp_p
     tracking = tracking_from_log(out)
     assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
     assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+
+
+@pytest.mark.slow
+def test_an_overloaded_bus_starves_the_lower_priority_node_and_says_so(tmp_path):
+    """Two robots need about 77 kbit/s; at 50 kbit/s the bus is overloaded. Node 1's ids win
+    every arbitration, so robot 1 still drives, while node 2's frames wait until its queues
+    overflow: the drops are counted, and the run fails naming robot 2. Nothing is silent."""
+    out = tmp_path / "overload"
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--robots", "2", "--duration", "16",
+                           "--bitrate", "50k", "--delay", "0.1", "--no-telemetry", "--out", str(out)],
+                          capture_output=True, text=True, timeout=180)
+    assert (out / "fleet.json").exists(), proc.stderr[-2000:]
+    fleet = json.loads((out / "fleet.json").read_text())
+    bus = fleet["bus"]
+    assert bus["load_pct_window_p50"] > 95.0  # saturated
+    assert bus["dropped"] > 0 and "frames dropped by the bus" in proc.stdout
+    node1, node2 = ({ident: v for ident, v in bus["per_id"].items() if int(ident, 16) >> 5 == k} for k in (1, 2))
+    assert sum(v["dropped"] for v in node2.values()) > sum(v["dropped"] for v in node1.values())
+    robots = {r["robot"]: r for r in fleet["robots"]}
+    assert robots[1]["latency_measured_s"] > 0.1 and not robots[1]["failures"]  # it still drives
+    assert robots[2]["failures"] and proc.returncode == 1 and "robot 2:" in proc.stderr

@@ -23,10 +23,11 @@ from . import (
     resume,
     run,
     simulate,
+    zenoh_router,
 )
 
 SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
-               bus_server, record_bus, bench, attack)
+               bus_server, record_bus, bench, attack, zenoh_router)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:

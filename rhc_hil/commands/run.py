@@ -27,6 +27,14 @@ from rhc_hil.controller.params import MODES
 from .controller import check_ts
 
 
+def netns_pair(text: str) -> tuple[str, str]:
+    """argparse type: CTL:DRV, two network namespace names."""
+    ctl, _, drv = text.partition(":")
+    if not ctl or not drv or ctl == drv:
+        raise argparse.ArgumentTypeError(f"expected CTL:DRV, two different namespace names, got {text!r}")
+    return ctl, drv
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """The main job's options."""
     run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
@@ -49,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="run N robots on one bus, nodes 1..N, each its own drive and controller (1..16)")
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
+    run.add_argument("--netns", type=netns_pair, default=None, metavar="CTL:DRV",
+                     help="two hosts: the controller in network namespace CTL; the drive, the bus server and a "
+                          "Zenoh router in DRV (bus/netns-up.sh makes them)")
     add_wire_arguments(run)
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
