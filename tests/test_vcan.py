@@ -386,7 +386,9 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
             assert attacker.wait(timeout=STARTUP_S) == 0, attacker.stderr.read()
         reports = [json.loads(a.stdout.read().splitlines()[-1]) for a in attackers]
         assert all(r["attacks"] > 0 for r in reports), reports
-        time.sleep(1.0)
+        # a starved VM's drive may read its socket seconds late: give it time to read the
+        # last genuine moves before it is stopped (ci11 lost the last one after 1 s)
+        time.sleep(5.0 if EMULATED else 1.0)
     finally:
         for attacker in attackers:
             if attacker.poll() is None:
