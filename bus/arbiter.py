@@ -150,7 +150,7 @@ class Arbiter:
 
     def _count(self, queued: Queued, start: float, end: float) -> None:
         self.frames += 1
-        self.busy_s += end - start
+        self.busy_s += queued.seconds  # its exact duration: end - start, two large clock readings, rounds
         self.bits_nominal += queued.bits.nominal
         self.bits_data += queued.bits.data
         counts = self._id_counts(queued.msg.arbitration_id)
