@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import can
+from rhc_hil.bus.receive_buffer import enlarge_receive_buffer, kernel_drops, kernel_socket
 
 FALLBACK_HOST = "127.0.0.1"
 FALLBACK_PORT = 54701
@@ -182,18 +183,40 @@ class ReconnectingBus(can.BusABC):
         self.fd = fd
         self._lock = threading.Lock()
         self._inner_filters = can_filters
-        self._bus: can.BusABC | None = open_bus(interface, channel, **self._open_kwargs())
+        self._dropped_before = 0  # kernel drops on the sockets already closed
+        self._socketcan = False
+        self._bus: can.BusABC | None = self._open()
         self._next_try = 0.0
         self.reconnects = 0
         self.outages = 0
         self.channel_info = f"reconnecting {interface or 'configured'}:{channel or ''}"
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
-    def _open_kwargs(self) -> dict:
+    def _open(self) -> can.BusABC:
         kwargs = {"can_filters": self._inner_filters} if self._inner_filters else {}
         if self.fd:
             kwargs["fd"] = True  # SocketCAN: take and send FD frames (the interface needs mtu 72)
-        return kwargs
+        bus = open_bus(self.interface, self._channel, **kwargs)
+        sock = kernel_socket(bus)
+        if sock is not None:
+            enlarge_receive_buffer(sock)
+            self._socketcan = True
+        return bus
+
+    @property
+    def kernel_drops(self) -> int | None:
+        """Frames the kernel dropped, its receive queue full, before we read them (SocketCAN
+        only; None on other interfaces)."""
+        if not self._socketcan:
+            return None
+        sock = kernel_socket(self._bus) if self._bus is not None else None
+        return self._dropped_before + ((kernel_drops(sock) or 0) if sock is not None else 0)
+
+    def _count_drops_of(self, bus: can.BusABC) -> None:
+        """Keep the drops of a socket about to close."""
+        sock = kernel_socket(bus)
+        if sock is not None:
+            self._dropped_before += kernel_drops(sock) or 0
 
     def _apply_filters(self, filters) -> None:
         """Filters go to the bus beneath too, where it can apply them in the kernel."""
@@ -207,6 +230,7 @@ class ReconnectingBus(can.BusABC):
             if self._bus is bus:
                 self._bus = None
                 self.outages += 1
+                self._count_drops_of(bus)
                 self._next_try = time.monotonic() + self.retry_s
         try:
             bus.shutdown()
@@ -218,7 +242,7 @@ class ReconnectingBus(can.BusABC):
             if self._bus is not None or time.monotonic() < self._next_try:
                 return self._bus
             try:
-                bus = open_bus(self.interface, self._channel, **self._open_kwargs())
+                bus = self._open()
                 bus.set_filters(self._inner_filters)
                 self._bus = bus
                 self.reconnects += 1
@@ -254,5 +278,6 @@ class ReconnectingBus(can.BusABC):
         with self._lock:
             bus, self._bus = self._bus, None
         if bus is not None:
+            self._count_drops_of(bus)
             bus.shutdown()
         super().shutdown()

@@ -17,7 +17,7 @@ import os
 import stat
 from pathlib import Path
 
-from .secoc import KEY_BYTES, key_id
+from .secoc import KEY_BYTES, READ_LAG_MAX_S, key_id
 
 KEY_ENV = "RHC_HIL_KEY"
 STATE_ENV = "RHC_HIL_STATE_DIR"
@@ -162,7 +162,8 @@ class Security:
         if not final and now - self._swept_at < self.SWEEP_EVERY_S:
             return
         self._swept_at = now
-        self.verifier.sweep(now)
+        # what arrived within READ_LAG_MAX_S may have its partner still unread in the socket
+        self.verifier.sweep(now if final else now - READ_LAG_MAX_S)
         if final or (self.verifier.dirty and now - self._saved_at >= self.SAVE_EVERY_S):
             self._saved_at = now
             self.store.save_floors(self.verifier.floors())

@@ -21,7 +21,7 @@ import can
 import cantools
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from .secoc import AUTH_MESSAGE, ROLE_OF_AUTH, Authenticator, Released, Verifier
+from .secoc import AUTH_MESSAGE, READ_LAG_MAX_S, ROLE_OF_AUTH, Authenticator, Released, Verifier
 
 DBC_PATH = Path(__file__).with_name("rhc.dbc")
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
@@ -303,6 +303,7 @@ class Decoder:
     late: int = 0          # self-ordered frames accepted behind a newer one
     seen: int = 0          # every frame handed to decode
     other_node: int = 0    # frames of other nodes: not ours, not errors
+    read_lag_max_s: float = 0.0  # the longest a frame waited to be read (see accepted_frames)
     _states: dict = field(default_factory=dict)
     _limits_by_message: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -432,8 +433,19 @@ def send_frame(bus: can.BusABC, encoder: Encoder, name: str, timeout: float, **s
         return False
 
 
+def arrival_time(stamp: float, read_at: float, wall_at: float) -> float:
+    """When a frame reached the bus, on the monotonic clock that read it at `read_at`: that
+    time less the frame's age, its receive timestamp `stamp` (python-can's, wall-clock)
+    against `wall_at`, the wall clock at the read. The age is held to 0..READ_LAG_MAX_S: a
+    stamp from a clock that disagrees with ours shifts every frame alike, so the times
+    between frames, which the pairing uses, still hold."""
+    return read_at - min(max(wall_at - stamp, 0.0), READ_LAG_MAX_S)
+
+
 def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float = 0.05, housekeeping=None):
-    """Yield (Decoded, monotonic receive time) for each accepted frame until stop_event is set.
+    """Yield (Decoded, monotonic read time) for each accepted frame until stop_event is set.
+    The decoder is handed each frame's arrival_time instead: its checks that go by time ask
+    when the frame was on the bus, not when this reader got to it.
 
     Rejected frames are counted by the decoder and never yielded; a bus error pauses
     briefly instead of ending the loop (the bus may come back). `housekeeping(now)`, if
@@ -449,7 +461,8 @@ def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float
             continue
         if msg is None:
             continue
-        received = time.monotonic()
-        frame = decoder.decode(msg, received)
+        received, wall = time.monotonic(), time.time()
+        decoder.read_lag_max_s = max(decoder.read_lag_max_s, wall - msg.timestamp)
+        frame = decoder.decode(msg, arrival_time(msg.timestamp, received, wall))
         if frame is not None:
             yield frame, received

@@ -45,8 +45,15 @@ PENDING_S = 0.2             # an authentic frame waits this long for its authent
 # which a 100 Hz stream's E2E counter (the link) comes round again, so an old authenticator
 # never meets a newer frame with the same link (and, for a robot standing still, the same payload)
 PAIR_WINDOW_S = 0.1
+# a reader may read a frame up to this long after it reached the bus: pairing and expiry
+# go by when each frame arrived (its receive timestamp), so that a reader stalled between a
+# frame and its authenticator, both waiting in its socket, still pairs them
+READ_LAG_MAX_S = 2.0
 PENDING_KEPT = 8            # per message (frames) and per stream (authenticators)
-TRIES_PER_ARRIVAL = 2       # pairings tried for one arriving frame or authenticator, newest first
+# every waiting partner with the link is tried, newest first: a rogue that copies the
+# genuine link between a frame and its authenticator must send more than PENDING_KEPT
+# frames to push the genuine one out; the MAC rate limit below bounds the work
+TRIES_PER_ARRIVAL = PENDING_KEPT
 RATE_PER_S = 20000.0        # MACs computed per second at most (a token bucket): ~7 % of a core
 RATE_BURST = 2000.0
 INTRUSION_FAILURES = 8      # authentication failures within INTRUSION_WINDOW_S make an intrusion

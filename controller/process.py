@@ -444,6 +444,8 @@ class ControllerProcess:
             "fault_recovery": self.config.fault_recovery, "fault_clears": self.policy.fault_clears,
             "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,
+            "frames_dropped_by_kernel": getattr(self.bus, "kernel_drops", None),
+            "read_lag_s_max": self.decoder.read_lag_max_s,
             "bus_reconnects": self.bus.reconnects if self.bus else 0, "telemetry_published": self.telemetry.published,
             "telemetry_dropped": self.telemetry.dropped,
         }

@@ -290,6 +290,8 @@ class Firmware:
             "ended_at_s": time.monotonic() - self.t0,
             "loop_gap_max_s": self.loop_gap_max_s, "loop_late": self.loop_late,
             "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
+            "frames_dropped_by_kernel": getattr(self.bus, "kernel_drops", None),
+            "read_lag_s_max": self.decoder.read_lag_max_s,
         }
 
 

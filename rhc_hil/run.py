@@ -469,6 +469,10 @@ def print_summary(summary: dict) -> None:
                   f"{sum(summary['frames_sent'].values())} / {sum(fw.get('frames_sent', {}).values())}")
     table.add_row("frames received (controller / firmware)",
                   f"{sum(summary['frames_received'].values())} / {sum(fw.get('frames_received', {}).values())}")
+    kernel = summary.get("frames_dropped_by_kernel"), fw.get("frames_dropped_by_kernel")
+    if kernel != (None, None):  # SocketCAN: a reader that fell behind its socket's queue
+        table.add_row("frames dropped by the kernel, queue full (controller / firmware)",
+                      " / ".join("n/a" if n is None else str(n) for n in kernel))
     refused = fw.get("plan_moves_refused", {})
     table.add_row("frames late, taken (controller / firmware)",
                   f"{summary.get('frames_late', 0)} / {fw.get('frames_late', 0)}")

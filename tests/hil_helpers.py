@@ -7,7 +7,13 @@ import math
 import os
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+
+from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
+from rhc_hil.bus.protocol import frame_id
 
 
 def processes_mentioning(marker: str) -> list[int]:
@@ -29,6 +35,37 @@ def processes_mentioning(marker: str) -> list[int]:
 def rhc_hil(*argv: str, **kwargs) -> subprocess.Popen:
     """Start `rhc-hil ARGV` as a separate OS process."""
     return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], **kwargs)
+
+
+@contextmanager
+def drive_on_its_own_bus(*firmware_args: str) -> Iterator[tuple[subprocess.Popen, str]]:
+    """A fallback bus of its own and `rhc-hil firmware` (node 1) on it, started with
+    `firmware_args`; yields (the firmware's process, the bus channel) once the drive's
+    heartbeat is on the bus. Both are gone afterwards."""
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    firmware = rhc_hil("firmware", "--interface", "remote", "--channel", channel, *firmware_args,
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        bus = open_bus("remote", channel)
+        try:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline:
+                msg = bus.recv(timeout=0.5)
+                if msg is not None and msg.arbitration_id == frame_id("Heartbeat", 1):
+                    break
+            else:
+                raise AssertionError("no heartbeat from the drive")
+        finally:
+            bus.shutdown()
+        yield firmware, channel
+    finally:
+        if firmware.poll() is None:
+            firmware.kill()
+            firmware.wait(timeout=10)
+        server.kill()
+        server.wait(timeout=10)
 
 
 def eight_reference(t: float) -> tuple[float, float]:

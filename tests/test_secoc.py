@@ -14,6 +14,7 @@ from rhc_hil.bus.secoc import (
     FORWARD_WINDOW,
     INTRUSION_FAILURES,
     MAC_BITS,
+    PENDING_KEPT,
     SYNC_PERIOD_S,
     Authenticator,
     Verifier,
@@ -145,6 +146,9 @@ def test_a_restarted_sender_whose_sync_was_lost_is_taken_without_a_failure():
 
 
 def test_rogue_frames_between_a_genuine_frame_and_its_tag_do_not_displace_it():
+    """On a real bus a rogue's WheelCmd (a lower id) wins arbitration over the genuine
+    authenticator queued behind the genuine frame; up to PENDING_KEPT - 1 of them, each with
+    the genuine link, still leave the genuine pair to verify."""
     rng = random.Random(7)
     encoder, decoder = sender(), receiver()
     feed(decoder, move(encoder, 0.0), 0.0)
@@ -152,9 +156,10 @@ def test_rogue_frames_between_a_genuine_frame_and_its_tag_do_not_displace_it():
     taken = 0
     for i in range(200):
         *sync, frame, tag = move(encoder, 0.01 * (i + 1))
-        rogue.seed_counter("WheelCmd", (frame.data[1] & 0x0F) - 1)  # the rogue copies the genuine counter
-        spam = [rogue.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=10, RightSpeed=-10, ActAt=1.0)
-                for _ in range(rng.randrange(4))]
+        spam = []
+        for _ in range(rng.randrange(PENDING_KEPT)):
+            rogue.seed_counter("WheelCmd", (frame.data[1] & 0x0F) - 1)  # each copies the genuine link
+            spam.append(rogue.encode("WheelCmd", Plan=0, Remaining=0, LeftSpeed=10, RightSpeed=-10, ActAt=1.0))
         forged_tag = can.Message(arbitration_id=tag.arbitration_id, is_extended_id=False,
                                  data=bytes(tag.data[:2]) + rng.randbytes(6))
         out = feed(decoder, [*sync, frame, *spam, forged_tag, tag], 0.01 * (i + 1))

@@ -329,23 +329,27 @@ def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a
     assert report["final_state"] == "ESTOP" and report["faults"] & FAULT_INTRUSION  # the default: stop
 
 
-@pytest.mark.xfail(EMULATED, strict=False, reason="under the VM 1-5 of ~400 genuine moves go unverified "
-                   "(ci11: 354 of 355; 410 of 415): cause not found yet, see the stop's note")
 def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_flood_and_a_replay(tmp_path,
                                                                                                   monkeypatch):
     """The attacks of tests/test_attacks.py at once on vcan0, each its own process, against a
-    keyed drive under --on-intrusion count: every genuine move verifies, nothing of theirs
-    does. The rates are below the fallback-bus tests' (rogue 40/s, flood 100/s) because
-    inside the VM the drive's Python decodes each frame 25-35x slower, and a drive that
-    falls behind by more than its socket's receive buffer loses genuine frames to the
-    kernel, not to its checks."""
+    keyed drive under --on-intrusion count: every genuine move that reached the drive
+    verifies, nothing of theirs does. The rates are below the fallback-bus tests' (rogue
+    40/s, flood 100/s) because inside the VM the drive's Python decodes each frame 25-35x
+    slower. A starved drive there reads a frame and its authenticator up to half a second
+    apart; they pair because the pairing goes by when each reached the socket
+    (tests/test_stalled_reader.py). A drive further behind than its socket's queue loses
+    frames in the kernel, before its checks: the kernel counts them, and each costs at most
+    one genuine move. So does a move that this test, starved too, sent with more than
+    PAIR_WINDOW_S between its frame and its authenticator: no receiver should pair those."""
     from rhc_hil.bus.keys import Security
+    from rhc_hil.bus.secoc import PAIR_WINDOW_S
 
     monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
     key = tmp_path / "key"
     subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(key)], check=True, timeout=STARTUP_S)
     socketcan = ["--interface", "socketcan", "--channel", "vcan0"]
-    firmware = _cli("firmware", *socketcan, "--key", str(key), "--on-intrusion", "count", "--watchdog", "5",
+    # the watchdog outlasts the wait for the drive to read the last moves, below
+    firmware = _cli("firmware", *socketcan, "--key", str(key), "--on-intrusion", "count", "--watchdog", "10",
                     *LIGHT_FIRMWARE, "--out", str(tmp_path))
     recording = tmp_path / "genuine.log"
     attackers: list[subprocess.Popen] = []
@@ -356,16 +360,23 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
         bus = can.Bus(interface="socketcan", channel="vcan0")
         logger = can.Logger(str(recording))
         sent = 0
+        split = 0  # moves whose frame and authenticator this starved sender sent too far apart
 
         def move(record: bool) -> None:
-            nonlocal sent
+            nonlocal sent, split
             now = time.monotonic()
-            for frame in encoder.frames("WheelCmd", now, Plan=sent % 16, Remaining=0, LeftSpeed=2.0,
-                                        RightSpeed=2.0, ActAt=wrapped_time(now)):
-                bus.send(frame)
-                if record:
-                    frame.timestamp = time.time()
-                    logger(frame)
+            *sync, frame, tag = encoder.frames("WheelCmd", now, Plan=sent % 16, Remaining=0, LeftSpeed=2.0,
+                                               RightSpeed=2.0, ActAt=wrapped_time(now))
+            for msg in sync:
+                bus.send(msg)
+            began = time.monotonic()
+            bus.send(frame)
+            bus.send(tag)
+            split += time.monotonic() - began > PAIR_WINDOW_S  # the drive rightly pairs neither
+            if record:
+                for msg in (*sync, frame, tag):
+                    msg.timestamp = time.time()
+                    logger(msg)
             sent += 1
             time.sleep(0.1)
 
@@ -398,7 +409,14 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
         firmware.terminate()
         firmware.wait(timeout=STARTUP_S)
     report = json.loads((tmp_path / "firmware.json").read_text())
-    assert report["authentication"]["verified"]["WheelCmd"] == sent  # every genuine move, nothing else
+    why = json.dumps({"sent": sent, "split": split, "attackers": reports, "authentication": report["authentication"],
+                      "refusals": report["refusals_by_cause"], "dropped_by_kernel": report["frames_dropped_by_kernel"],
+                      "seen": report["frames_seen"], "loop_gap_max_s": report["loop_gap_max_s"],
+                      "read_lag_s_max": report["read_lag_s_max"]})
+    dropped = report["frames_dropped_by_kernel"]
+    assert dropped is not None, why  # SocketCAN: the kernel says what its full queue dropped
+    verified = report["authentication"]["verified"]["WheelCmd"]
+    assert sent - dropped - split <= verified <= sent, why  # every genuine move that reached it, nothing else
     assert report["applied_commands"] <= sent
     assert report["refusals_by_cause"].get("mac", 0) >= 8  # the rogue's guessed MACs, counted
     assert report["intrusion"] and report["intrusion"]["policy"] == "count"
