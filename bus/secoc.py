@@ -47,8 +47,9 @@ PENDING_S = 0.2             # an authentic frame waits this long for its authent
 PAIR_WINDOW_S = 0.1
 # a reader may read a frame up to this long after it reached the bus: pairing and expiry
 # go by when each frame arrived (its receive timestamp), so that a reader stalled between a
-# frame and its authenticator, both waiting in its socket, still pairs them
-READ_LAG_MAX_S = 2.0
+# frame and its authenticator, both waiting in its socket, still pairs them (a drive under
+# attack in a starved emulated VM has read frames 4.2 s after they came)
+READ_LAG_MAX_S = 10.0
 PENDING_KEPT = 8            # per message (frames) and per stream (authenticators)
 # every waiting partner with the link is tried, newest first: a rogue that copies the
 # genuine link between a frame and its authenticator must send more than PENDING_KEPT

@@ -349,7 +349,7 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
     subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(key)], check=True, timeout=STARTUP_S)
     socketcan = ["--interface", "socketcan", "--channel", "vcan0"]
     # the watchdog outlasts the wait for the drive to read the last moves, below
-    firmware = _cli("firmware", *socketcan, "--key", str(key), "--on-intrusion", "count", "--watchdog", "10",
+    firmware = _cli("firmware", *socketcan, "--key", str(key), "--on-intrusion", "count", "--watchdog", "20",
                     *LIGHT_FIRMWARE, "--out", str(tmp_path))
     recording = tmp_path / "genuine.log"
     attackers: list[subprocess.Popen] = []
@@ -399,9 +399,9 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
             assert attacker.wait(timeout=STARTUP_S) == 0, attacker.stderr.read()
         reports = [json.loads(a.stdout.read().splitlines()[-1]) for a in attackers]
         assert all(r["attacks"] > 0 for r in reports), reports
-        # a starved VM's drive may read its socket seconds late: give it time to read the
-        # last genuine moves before it is stopped (ci11 lost the last one after 1 s)
-        time.sleep(5.0 if EMULATED else 1.0)
+        # a starved VM's drive may read its socket seconds late (read_lag_s_max 4.2 s in a
+        # run beside two busy loops on the host): give it time to read the last genuine moves
+        time.sleep(10.0 if EMULATED else 1.0)
     finally:
         for attacker in attackers:
             if attacker.poll() is None:
