@@ -54,6 +54,7 @@ class FirmwareConfig:
     channel: str | None = None
     node: int = 1
     delay: float = 0.0                    # injected transport delay to the drive, s
+    clock_offset: float = 0.0             # added to the drive's time base, s (see Firmware.clock)
     jitter: float = 0.0                   # uniform +- on it, s
     delay_step: tuple[tuple[float, float], ...] | None = None  # (s after start, new delay)
     rate: float = 500.0                   # internal loop, Hz
@@ -84,7 +85,8 @@ class Firmware:
         self.config = config
         self.bus = bus
         params = load_params(config.config)
-        self.t0 = time.monotonic()
+        self.clock_offset_s = config.clock_offset
+        self.t0 = self.clock()
         driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
                               delay_steps=tuple(config.delay_step or ()), seed=config.seed)
         self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
@@ -109,6 +111,12 @@ class Firmware:
         self.telemetry = Telemetry(config.robot or f"robot{config.node}", "firmware", config.zenoh_config,
                                    enabled=not config.no_telemetry)
 
+    def clock(self) -> float:
+        """The drive's time base: this host's monotonic clock plus --clock-offset. Every time
+        it sends and every ActAt it reads is on it; its checks of authentication keep the
+        monotonic clock that their frames' arrival times are on."""
+        return time.monotonic() + self.clock_offset_s
+
     @property
     def drive(self) -> DifferentialDrive:
         """The simulated robot."""
@@ -119,7 +127,8 @@ class Firmware:
         """Read frames, validate them and hand them to the driver."""
         driver = self.driver
         housekeeping = self.security.housekeeping if self.security else None
-        for frame, now in accepted_frames(self.bus, self.decoder, self.stop_event, housekeeping=housekeeping):
+        for frame, read_at in accepted_frames(self.bus, self.decoder, self.stop_event, housekeeping=housekeeping):
+            now = read_at + self.clock_offset_s
             with self.lock:
                 if frame.name == "WheelCmd":
                     driver.receive_move(frame.signals, now)
@@ -146,7 +155,7 @@ class Firmware:
         heartbeat_every = max(1, round(rate * cycle_time_s("Heartbeat")))
         telemetry_every = max(1, round(self.config.rate / (self.config.telemetry_rate or 10.0)))
         driver = self.driver
-        start = time.monotonic()
+        start = self.clock()
         # BOOT and every time in the summary count from the loop's start, not from the set-up
         self.t0 = driver.started = start
         last = start
@@ -154,12 +163,12 @@ class Firmware:
         end = start + self.config.duration if self.config.duration else None
         while not self.stop_event.is_set():
             tick += 1
-            pause = start + tick * period - time.monotonic()
+            pause = start + tick * period - self.clock()
             if pause > 0:
                 time.sleep(pause)
             else:  # late by more than a period: the ticks missed are gone, as on a real drive
-                tick = max(tick, int((time.monotonic() - start) / period))
-            now = time.monotonic()
+                tick = max(tick, int((self.clock() - start) / period))
+            now = self.clock()
             if end is not None and now >= end:
                 break
             gap, last = now - last, now
@@ -176,7 +185,7 @@ class Firmware:
                            ApplyTime=wrapped_time(now))
             for req_time, received in requests:
                 self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
-                           SendTime=wrapped_time(time.monotonic()))
+                           SendTime=wrapped_time(self.clock()))
             if tick % pose_every == 0:
                 self._send_pose(now)
             for name, due_every in every.items():
@@ -188,7 +197,7 @@ class Firmware:
                 self._watch_security(now)
                 self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535),
-                           SendTime=wrapped_time(time.monotonic()))
+                           SendTime=wrapped_time(self.clock()))
 
     def _say(self, key: str, line: str) -> None:
         if key not in self._said:
@@ -211,7 +220,8 @@ class Firmware:
                                        "without --key? They are refused")
             if verifier.intrusion_at is not None and self.intrusion is None:
                 self.intrusion = {"detected_monotonic_s": verifier.intrusion_at,
-                                  "detected_at_s": verifier.intrusion_at - self.t0, "policy": self.config.on_intrusion,
+                                  "detected_at_s": verifier.intrusion_at + self.clock_offset_s - self.t0,
+                                  "policy": self.config.on_intrusion,
                                   "failures_in_window": verifier.failures_total}
                 if self.config.on_intrusion == "stop":
                     self.driver.estop(intrusion=True)
@@ -268,7 +278,8 @@ class Firmware:
         driver = self.driver
         holds = sorted(driver.holds)
         return {
-            "node": self.config.node, "started_monotonic_s": self.t0, "injected_delay_s": self.config.delay,
+            "node": self.config.node, "started_monotonic_s": self.t0, "clock_offset_s": self.clock_offset_s,
+            "injected_delay_s": self.config.delay,
             "injected_jitter_s": self.config.jitter,
             "delay_changes": driver.delay_changes,
             "applied_commands": driver.applied_moves,
@@ -287,7 +298,7 @@ class Firmware:
                                    "passed_in_plan": driver.schedule.refused_late,
                                    "duplicate": driver.schedule.duplicates},
             "watchdog_events": driver.watchdog_events, "watchdog_s": self.config.watchdog,
-            "ended_at_s": time.monotonic() - self.t0,
+            "ended_at_s": self.clock() - self.t0,
             "loop_gap_max_s": self.loop_gap_max_s, "loop_late": self.loop_late,
             "bus_outages": self.bus.outages, "bus_reconnects": self.bus.reconnects,
             "frames_dropped_by_kernel": getattr(self.bus, "kernel_drops", None),

@@ -61,6 +61,11 @@ def _finite(text: str, what: str, low: float = 0.0, high: float = math.inf, abov
     return value
 
 
+def clock_offset_seconds(text: str) -> float:
+    """argparse type: a finite offset in seconds, either sign, of at most 1e6 s."""
+    return _finite(text, "a finite number of seconds within +-1e6", low=-1e6, high=1e6)
+
+
 def nonnegative_seconds(text: str) -> float:
     """argparse type: a finite number of seconds >= 0."""
     return _finite(text, "a finite number >= 0")
@@ -189,6 +194,13 @@ def check_wire_arguments(args: argparse.Namespace, program: str) -> None:
         print(f"{program}: error: --data-bitrate ({args.data_bitrate}) is below --bitrate ({args.bitrate})",
               file=sys.stderr)
         raise SystemExit(2)
+
+
+def add_clock_offset_argument(parser: argparse.ArgumentParser) -> None:
+    """--clock-offset: the drive's time base moved, to test --clock separate on one host."""
+    parser.add_argument("--clock-offset", type=clock_offset_seconds, default=0.0, metavar="S",
+                        help="add S to the drive's time base, as a drive with a clock of its own would have "
+                             "(the controller needs --clock separate)")
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

@@ -108,13 +108,15 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             firmwares.append(_spawn(["firmware", *bus_args, "--node", str(k), "--delay", str(args.delay),
                                      "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
                                      "--feedback-rate", str(args.feedback_rate),
-                                     f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out), *config],
+                                     f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out),
+                                     f"--clock-offset={args.clock_offset!r}", *config],
                                     robot_out / "firmware.out"))
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
             controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
                                        f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--ts", str(args.ts),
-                                       "--duration", str(args.duration), "--out", str(robot_out), *config],
+                                       "--duration", str(args.duration), "--clock", args.clock,
+                                       "--out", str(robot_out), *config],
                                       robot_out / "controller.out"))
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:

@@ -263,13 +263,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
                            "--feedback-rate", str(args.feedback_rate), f"--start={start}",
-                           "--out", str(out), *config,
+                           "--out", str(out), *config, f"--clock-offset={args.clock_offset!r}",
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out", netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
                              "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
-                             "--out", str(out), *config], out / "controller.out",
+                             "--clock", args.clock, "--out", str(out), *config], out / "controller.out",
                             netns=args.netns[0] if args.netns else None)
         if args.stall:
             staller = Staller(args.stall, {"controller": (controller, time.monotonic()),

@@ -31,6 +31,7 @@ KINDS = {
     "node": (0, 63, True, True, True),
     "port": (0, 65535, True, True, True),
     "seed": (-math.inf, math.inf, False, False, True),
+    "offset": (-1e6, 1e6, True, True, False),
 }
 IMPAIRMENT = {f"--{d}-{k}": "seconds>=0" if k in ("delay", "jitter") else "percent"
               for d in ("fwd", "back") for k in ("delay", "jitter", "drop", "corrupt", "duplicate", "reorder")}
@@ -42,7 +43,7 @@ OPTION_KINDS = {
     "--watchdog": "seconds>0", "--feedback-rate": "hz>0", "--firmware-rate": "hz>0", "--rate": "hz>0",
     "--telemetry-rate": "hz>=0", "--latency-window": "count>=1", "--stale-periods": "count>=1",
     "--latency-change-run": "count>=0", "--node": "node", "--port": "port", "--seed": "seed",
-    "--duration": "seconds>=0", **IMPAIRMENT,
+    "--duration": "seconds>=0", "--clock-offset": "offset", **IMPAIRMENT,
 }
 # an offline run needs a length; for the others 0 is "until stopped"
 COMMAND_KINDS = {("simulate", "--duration"): "seconds>0"}

@@ -6,6 +6,7 @@ import argparse
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_clock_offset_argument,
     add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
@@ -40,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for firmware.json")
+    add_clock_offset_argument(parser)
     add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)

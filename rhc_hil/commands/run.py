@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from rhc_hil.argtypes import (
     add_bus_arguments,
+    add_clock_offset_argument,
     add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
@@ -74,6 +76,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help='a verdict: exit 1 if the run misses a bound, e.g. "rms<=5mm,max<=1cm,trips==0" '
                           "(quantities: rms max rms_last10s max_last10s trips latency latency_error overruns "
                           "solver_failures rejected)")
+    run.add_argument("--clock", choices=("shared", "separate"), default="shared",
+                     help="the controller's view of the drive's clock: shared (one host's monotonic clock) or "
+                          "separate (mapped by ClockSync exchanges, as for a drive with a clock of its own)")
+    add_clock_offset_argument(run)
     add_fd_argument(run)
     add_security_arguments(run)
     add_telemetry_arguments(run)
@@ -86,6 +92,10 @@ def main(args: argparse.Namespace) -> int:
 
     check_ts(args.ts)
     check_wire_arguments(args, "rhc-hil run")
+    if args.clock_offset and args.clock == "shared":
+        print("rhc-hil run: error: --clock-offset gives the drive a clock of its own: add --clock separate",
+              file=sys.stderr)
+        return 2
     if args.robots > 1:
         from rhc_hil.fleet import check_fleet_arguments, cmd_fleet
 
