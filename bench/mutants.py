@@ -147,7 +147,7 @@ MUTANTS = (
            '    return [{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]',
            '    return [{"can_id": node << 5, "can_mask": 0x000, "extended": False}]', ("tests/test_fleet.py",)),
     Mutant("a stalled drive sends the periods it missed in a burst", "firmware_sim/process.py",
-           "                tick = max(tick, int((time.monotonic() - start) / period))", "                pass",
+           "                tick = max(tick, int((self.clock() - start) / period))", "                pass",
            ("tests/test_firmware_loop.py",)),
     Mutant("feedback frames at the pose rate instead of their DBC cycles", "firmware_sim/process.py",
            "        every = {name: max(pose_every, round(rate * cycle_time_s(name))) for name in PERIODIC_FEEDBACK}",
