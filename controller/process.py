@@ -44,6 +44,7 @@ from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
 from .link import CommandLink
 from .params import load_params
+from .periods import came_due
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
 from .trajectory import Shifted
@@ -280,6 +281,8 @@ class ControllerProcess:
             print(json.dumps({"started_monotonic_s": start, "latency_measured_s": self.latency.measured_s,
                               "latency_learnt_after_s": self.learnt_at - self.learning_from}), flush=True)
         k = 0
+        published_k = -1  # the period whose telemetry went out last
+        per_second = max(1, round(1 / ts))
         previous_tick = None
         held_since = None  # while the robot is held, the reference clock stands still
         while not self.stop_event.is_set():
@@ -354,12 +357,13 @@ class ControllerProcess:
                         "plan_moves": len(plan), "delay_s": controller.delay,
                         "torque_left": 0.0, "torque_right": 0.0})
             self.log.write(row)
-            if k % self.telemetry_every == 0:
+            if came_due(published_k, k, self.telemetry_every):
                 self._publish_state(row, stale, result, tick, period)
-            if k % max(1, round(1 / ts)) == 0:
+            if came_due(published_k, k, per_second):
                 self._publish_health(tick)
-            if self.config.progress and k % max(1, round(1 / ts)) == 0:
-                print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
+                if self.config.progress:
+                    print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
+            published_k = k
             k = self._next_period(k, began, ts)
         self.loop_ended = time.monotonic()
         # leave the wheels still: a still plan, timed as every plan is

@@ -36,6 +36,7 @@ from rhc_hil.bus.protocol import (
     wrapped_time,
 )
 from rhc_hil.controller.params import load_params
+from rhc_hil.controller.periods import came_due
 
 from .driver import Driver, DriverConfig
 from .dynamics import DifferentialDrive
@@ -162,6 +163,7 @@ class Firmware:
         tick = 0
         end = start + self.config.duration if self.config.duration else None
         while not self.stop_event.is_set():
+            previous_tick = tick
             tick += 1
             pause = start + tick * period - self.clock()
             if pause > 0:
@@ -186,14 +188,14 @@ class Firmware:
             for req_time, received in requests:
                 self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
                            SendTime=wrapped_time(self.clock()))
-            if tick % pose_every == 0:
+            if came_due(previous_tick, tick, pose_every):
                 self._send_pose(now)
             for name, due_every in every.items():
-                if tick % due_every == 0:
+                if came_due(previous_tick, tick, due_every):
                     self._send_periodic(name)
-            if tick % telemetry_every == 0:
+            if came_due(previous_tick, tick, telemetry_every):
                 self._publish_state(now)
-            if tick % heartbeat_every == 0:
+            if came_due(previous_tick, tick, heartbeat_every):
                 self._watch_security(now)
                 self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
                            RxRejected=min(self.decoder.rejected_total(), 65535),
