@@ -71,6 +71,23 @@ def percentile(values: list[float], q: float) -> float | None:
     return ordered[min(len(ordered) - 1, max(0, math.ceil(q / 100 * len(ordered)) - 1))]
 
 
+def add_busy(windows: dict[int, float], start: float, end: float, window_s: float) -> None:
+    """Add the wire's busy time from `start` to `end` to `windows` (window number -> busy
+    seconds, window k covering [k window_s, (k+1) window_s)): a frame across a window's edge
+    counts in both, each its part."""
+    for window in range(int(start / window_s), int(end / window_s) + 1):
+        lo, hi = max(start, window * window_s), min(end, (window + 1) * window_s)
+        if hi > lo:
+            windows[window] += hi - lo
+
+
+def window_loads(windows: dict[int, float], window_s: float, until: int) -> list[float]:
+    """The load in % of each window from the first busy one up to (not including) window
+    number `until`, idle windows in between included."""
+    busy = sorted(w for w in windows if w < until)
+    return [100.0 * windows.get(w, 0.0) / window_s for w in range(busy[0], until)] if busy else []
+
+
 class Arbiter:
     """The bus: the nodes' transmit queues, the frame on the wire, and the counts."""
 
@@ -157,10 +174,7 @@ class Arbiter:
         counts["frames"] += 1
         counts["bits"] += queued.bits.total
         self.delays[queued.msg.arbitration_id].append(start - queued.queued_at)
-        for window in range(int(start / LOAD_WINDOW_S), int(end / LOAD_WINDOW_S) + 1):
-            lo, hi = max(start, window * LOAD_WINDOW_S), min(end, (window + 1) * LOAD_WINDOW_S)
-            if hi > lo:  # a frame across a window's edge counts in both, each its part
-                self.windows[window] += hi - lo
+        add_busy(self.windows, start, end, LOAD_WINDOW_S)
 
     def _id_counts(self, arbitration_id: int) -> dict:
         counts = self.per_id.get(arbitration_id)
@@ -173,9 +187,7 @@ class Arbiter:
         frame was queued) and per LOAD_WINDOW_S window from the first busy one to the last
         full one, in %; per identifier its frames, bits, drops and queueing delay."""
         elapsed = now - self.started_at if self.started_at is not None else 0.0
-        current = int(now / LOAD_WINDOW_S)
-        busy = sorted(w for w in self.windows if w < current)
-        loads = [100.0 * self.windows.get(w, 0.0) / LOAD_WINDOW_S for w in range(busy[0], current)] if busy else []
+        loads = window_loads(self.windows, LOAD_WINDOW_S, int(now / LOAD_WINDOW_S))
         ids = {}
         for ident, counts in sorted(self.per_id.items()):
             delays = self.delays.get(ident, [])

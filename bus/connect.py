@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import can
+from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.bus.receive_buffer import enlarge_receive_buffer, kernel_drops, kernel_socket
 
 FALLBACK_HOST = "127.0.0.1"
@@ -90,15 +91,13 @@ def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST, 
     `host`, an address of the namespace's own; otherwise it listens on loopback only."""
     if netns is None and not host.startswith("127.") and host != "::1":
         raise BusError(f"the fallback bus listens on loopback only, not {host}")
-    if bitrate is None:
-        argv = ["-m", "can_remote", "-i", "virtual", "-c", "rhc-hil", "-H", host, "-p", str(port), "-v"]
-    else:
-        argv = ["-m", "rhc_hil.bus.wire_server", "--host", host, "--port", str(port), "--bitrate", str(bitrate)]
-        for flag, value in (("--data-bitrate", data_bitrate), ("--tx-queue", tx_queue), ("--report", report)):
-            if value is not None:
-                argv += [flag, str(value)]
+    argv = ["-m", "rhc_hil.bus.wire_server", "--host", host, "--port", str(port)]
+    for flag, value in (("--bitrate", bitrate), ("--data-bitrate", data_bitrate), ("--tx-queue", tx_queue),
+                        ("--report", report)):
+        if value is not None:
+            argv += [flag, str(value)]
     proc = subprocess.Popen([*netns_prefix(netns), sys.executable, *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            stderr=subprocess.DEVNULL, env=child_environment({**os.environ, "PYTHONUNBUFFERED": "1"}))
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -279,5 +278,8 @@ class ReconnectingBus(can.BusABC):
             bus, self._bus = self._bus, None
         if bus is not None:
             self._count_drops_of(bus)
-            bus.shutdown()
+            try:
+                bus.shutdown()
+            except (OSError, can.CanError):
+                pass  # the bus went first (a server that stopped): nothing is left to close
         super().shutdown()

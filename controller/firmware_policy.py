@@ -40,6 +40,14 @@ class FirmwarePolicy:
         """Whether an ESTOP or FAULT episode is under way."""
         return self._episode is not None
 
+    @property
+    def waiting_for_operator(self) -> bool:
+        """Whether the episode under way ends only by the operator's act (ESTOP, HELD, or a
+        FAULT with recovery "hold"): a wait for the firmware may last as long as it takes. A
+        FAULT that this policy clears is no reason to wait longer: one that keeps coming back
+        means the moves do not get through."""
+        return self._episode in ("ESTOP", "HELD") or (self._episode == "FAULT" and self.fault_recovery == "hold")
+
     def decide(self, state: str | None, now: float) -> Action:
         """The action for the firmware's latest state, at `now`."""
         node = self.node

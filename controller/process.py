@@ -192,7 +192,7 @@ class ControllerProcess:
         While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
         began = time.monotonic()
         deadline = began + self.config.heartbeat_timeout
-        while (time.monotonic() < deadline or self.policy.holding) and not self.stop_event.is_set():
+        while (time.monotonic() < deadline or self.policy.waiting_for_operator) and not self.stop_event.is_set():
             now = time.monotonic()
             self._check_peer_security(now - began)
             self._sync_clock(now)
@@ -259,7 +259,8 @@ class ControllerProcess:
             self._sync_clock(now)
             self._fold_reports()
             if self._hold_for(self.feedback.snapshot().state, now):
-                deadline = now + patience  # held (ESTOP, a held FAULT): the wait starts again after it
+                if self.policy.waiting_for_operator:
+                    deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
             else:
                 self.link.send_plan(now, self.still_plan, ts, now)
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))

@@ -10,6 +10,7 @@ import sys
 from rhc_hil.argtypes import OneLineArgumentParser, UsageError
 from rhc_hil.bus.connect import BusError
 from rhc_hil.bus.keys import KeyFileError
+from rhc_hil.bus.lifetime import stop_with_parent
 from rhc_hil.bus.secoc import SecOCError
 from rhc_hil.controller.params import ConfigError
 from rhc_hil.controller.trajectory import TrajectoryError
@@ -28,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
+    stop_with_parent()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

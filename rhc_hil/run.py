@@ -33,6 +33,7 @@ from rhc_hil.bus.connect import (
     start_fallback_server,
     vcan_exists,
 )
+from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 
@@ -94,7 +95,7 @@ def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | N
     command = [sys.executable, *argv] if module else [sys.executable, "-m", "rhc_hil.cli", *argv]
     command = [*netns_prefix(netns), *command]
     return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, env=child_environment())
 
 
 class Staller(threading.Thread):

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rhc_hil.bus.lifetime import stop_with_parent
 from rhc_hil.controller.runlog import Window
 
 POLL_S = 0.002            # the longest sleep between two wake-ups
@@ -79,6 +80,7 @@ def run_sentinel(ts: float, duration: float, stop) -> SentinelStats:
 
 def main(argv: list[str] | None = None) -> int:
     """Run until --duration, SIGTERM or SIGINT; write the summary to --out (or stdout)."""
+    stop_with_parent()
     parser = argparse.ArgumentParser(prog="python -m rhc_hil.sentinel", description=__doc__.splitlines()[0])
     parser.add_argument("--ts", type=float, default=0.1, help="period, s")
     parser.add_argument("--duration", type=float, default=0.0, help="s (0: until stopped)")

@@ -43,7 +43,7 @@ OPTION_KINDS = {
     "--watchdog": "seconds>0", "--feedback-rate": "hz>0", "--firmware-rate": "hz>0", "--rate": "hz>0",
     "--telemetry-rate": "hz>=0", "--latency-window": "count>=1", "--stale-periods": "count>=1",
     "--latency-change-run": "count>=0", "--node": "node", "--port": "port", "--seed": "seed",
-    "--duration": "seconds>=0", "--clock-offset": "offset", **IMPAIRMENT,
+    "--duration": "seconds>=0", "--clock-offset": "offset", "--window": "seconds>0", **IMPAIRMENT,
 }
 # an offline run needs a length; for the others 0 is "until stopped"
 COMMAND_KINDS = {("simulate", "--duration"): "seconds>0"}
@@ -53,7 +53,8 @@ def kind_of(command: str, flag: str) -> str:
     """What the value of `flag` means for `command`."""
     return COMMAND_KINDS.get((command, flag), OPTION_KINDS[flag])
 REQUIRED = {"inject": ["--from", "remote:127.0.0.1:1", "--to", "remote:127.0.0.1:2"],
-            "record": ["--out", "x.mcap"], "record-bus": ["--out", "x.log"], "attack": ["rogue"]}
+            "record": ["--out", "x.mcap"], "record-bus": ["--out", "x.log"], "attack": ["rogue"],
+            "bus-load": ["x.log", "--bitrate", "500k"]}
 NUMBERS = ["nan", "NaN", "inf", "-inf", "1e999", "-1", "-0.5", "-0", "0", "0.5", "1", "2", "63", "64", "100",
            "100.5", "65535", "65536", "1e-9", "abc", "", "0x10", "1,5", "9" * 30]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -19,6 +20,7 @@ from pathlib import Path
 import can
 import pytest
 from rhc_hil.bus.connect import vcan_exists
+from rhc_hil.bus.load import capture_load
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 
 from tests.bounds import EMULATED, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION, VM_HIL_RMS_BOUND_M
@@ -79,7 +81,7 @@ def _report(name: str, summary: dict) -> None:
             "latency_s_p99", "periods", "overruns", "period_jitter_us_p99", "report_delay_us_p50",
             "latency_measured_s", "host",
             "gateway_lateness_us_p50", "bus_outages", "bus_reconnects", "frames_lost", "frames_rejected",
-            "watchdog_events")
+            "watchdog_events", "bus_load")
     entry = {"test": name, **{k: summary[k] for k in keys if k in summary}}
     print(json.dumps(entry))
     if os.environ.get("RHC_VM_OUT"):
@@ -133,10 +135,47 @@ def test_vcan_scripts_are_idempotent_and_say_why_they_fail():
         assert wrong.returncode == 3 and "without echo=1" in wrong.stderr
 
 
+# the bit rate canbusload and bus/load.py both assume for vcan0 (which has none): low enough
+# that the robot's frames load it by tens of %, where a point of difference shows
+LOAD_BITRATE = 50_000
+
+
+def canbusload_lines(text: str) -> list[tuple[int, int, int]]:
+    """(frames, bits, load %) of each 1 s line that `canbusload -e vcan0@B` printed."""
+    lines = []
+    for line in text.splitlines():
+        fields = line.split()
+        if len(fields) >= 5 and fields[0].startswith("vcan0@") and fields[4].endswith("%"):
+            lines.append((int(fields[1]), int(fields[2]), int(fields[4].rstrip("%"))))
+    return lines
+
+
+def assert_load_agrees_with_canbusload(capture: Path, canbusload_out: str) -> dict:
+    """bus/load.py on candump's capture against can-utils' canbusload -e (exact stuffing) beside
+    it on vcan0: the bits per frame within 1 %, and the median 1 s load within 2 points (its
+    windows start when it does, ours on whole seconds, and it prints whole %)."""
+    ours = capture_load(can.LogReader(str(capture)), LOAD_BITRATE)
+    lines = [line for line in canbusload_lines(canbusload_out) if line[0] > 0]
+    assert len(lines) >= 8, canbusload_out[-2000:]
+    steady = lines[1:-1]  # the first and last seconds of traffic are partial
+    theirs_bits_per_frame = sum(b for _, b, _ in steady) / sum(f for f, _, _ in steady)
+    ours_bits_per_frame = ours["bits_nominal"] / ours["frames"]
+    theirs_p50 = statistics.median(p for _, _, p in steady)
+    ours_p50 = statistics.median(ours["load_pct_windows"][1:-1])
+    figures = {"canbusload_bits_per_frame": theirs_bits_per_frame, "bits_per_frame": ours_bits_per_frame,
+               "canbusload_load_pct_p50": theirs_p50, "load_pct_p50": ours_p50, "bitrate": LOAD_BITRATE}
+    assert ours_bits_per_frame == pytest.approx(theirs_bits_per_frame, rel=0.01), figures
+    assert abs(ours_p50 - theirs_p50) <= 2.0, figures
+    return figures
+
+
 def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path):
     capture = tmp_path / "capture.log"
     with capture.open("w") as handle:
-        candump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=handle)
+        # a 1 MiB socket buffer, so that a starved VM does not drop frames from the capture
+        candump = subprocess.Popen(["candump", "-L", "-r", str(1 << 20), "vcan0"], stdout=handle)
+        canbusload = subprocess.Popen(["canbusload", "-e", f"vcan0@{LOAD_BITRATE}"], stdout=subprocess.PIPE,
+                                      text=True)
         try:
             proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--interface", "socketcan",
                                    "--channel", "vcan0", "--delay", "0.3", "--duration", "14",
@@ -144,9 +183,12 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
         finally:
             candump.terminate()
             candump.wait(timeout=10)
+            canbusload.terminate()
+            canbusload_out, _ = canbusload.communicate(timeout=10)
     assert proc.returncode == 0, proc.stderr
+    load = assert_load_agrees_with_canbusload(capture, canbusload_out)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    _report("hil_socketcan", summary)
+    _report("hil_socketcan", {**summary, "bus_load": load})
     # no latency injected on the bus: the estimate is the hold plus the bus's own time
     _assert_latency_seen(summary, summary["firmware_hold_delay_s_p50"])
     assert sum(summary["frames_rejected"].values()) == 0, (summary["frames_rejected"], summary["frames_lost"])

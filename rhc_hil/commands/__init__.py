@@ -9,6 +9,7 @@ import argparse
 from . import (
     attack,
     bench,
+    bus_load,
     bus_server,
     controller,
     estop,
@@ -27,7 +28,7 @@ from . import (
 )
 
 SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
-               bus_server, record_bus, bench, attack, zenoh_router)
+               bus_server, bus_load, record_bus, bench, attack, zenoh_router)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:
