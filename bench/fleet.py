@@ -52,7 +52,7 @@ def one_case(robots: int, fd: bool, args: argparse.Namespace, out: Path) -> dict
     duration = max(1e-9, args.duration)
     periods = sum(r["periods"] or 0 for r in bots)
     overruns = sum(r["overruns"] or 0 for r in bots)
-    cpu = [sum(r["cpu_s"].values()) / duration for r in bots if r["cpu_s"]]
+    cpu = [sum(r["cpu_run_s"].values()) / duration for r in bots if r.get("cpu_run_s")]
     return {
         "robots": robots, "fd": fd, "exit": proc.returncode,
         "load_pct": bus.get("load_pct"), "load_pct_window_p50": bus.get("load_pct_window_p50"),
@@ -65,6 +65,9 @@ def one_case(robots: int, fd: bool, args: argparse.Namespace, out: Path) -> dict
         "overrun_fraction": overruns / periods if periods else None,
         "sentinel_overrun_fraction": host.get("overrun_fraction"),
         "cpu_per_robot_per_s": sum(cpu) / len(cpu) if cpu else None,
+        "bus_server_cpu_per_s": (fleet["bus_server_cpu_run_s"] / duration
+                                 if fleet.get("bus_server_cpu_run_s") is not None else None),
+        "start_up_s": fleet.get("start_up_s"),
         "failures": [f for r in bots for f in r["failures"]],
     }
 
@@ -103,13 +106,14 @@ def render(cases: list[dict], bitrate: str, duration: float, run_options: list[s
     extra = f", {' '.join(run_options)}" if run_options else ""
     table = Table(title=f"fleet on a {bitrate} bit-timed bus ({duration:g} s runs{extra})")
     for column in ("variant", "robots", "load % (run / window p50 / max)", "dropped", "worst latency p99 ms",
-                   "CPU s/s per robot", "overruns % (sentinel)", "worst RMS / max mm", "trips", "within"):
+                   "CPU s/s per robot (run)", "server CPU s/s", "overruns % (sentinel)", "worst RMS / max mm",
+                   "trips", "within"):
         table.add_column(column, justify="right")
     knee: dict = {}
     for case in cases:
         variant = "fd" if case["fd"] else "classic"
         if "error" in case:
-            table.add_row(variant, str(case["robots"]), "-", "-", "-", "-", "-", "-", "-", f"exit {case['exit']}")
+            table.add_row(variant, str(case["robots"]), "-", "-", "-", "-", "-", "-", "-", "-", f"exit {case['exit']}")
             continue
         ok = within(case)
         overruns = f"{100 * (case['overrun_fraction'] or 0):.2f} ({100 * (case['sentinel_overrun_fraction'] or 0):.2f})"
@@ -119,6 +123,7 @@ def render(cases: list[dict], bitrate: str, duration: float, run_options: list[s
                       f"{case['load_pct']:.1f} / {case['load_pct_window_p50']:.1f} / {case['load_pct_window_max']:.1f}",
                       str(case["dropped"]), f"{case['worst_latency_p99_s'] * 1e3:.1f}",
                       "n/a" if case["cpu_per_robot_per_s"] is None else f"{case['cpu_per_robot_per_s']:.3f}",
+                      "n/a" if case.get("bus_server_cpu_per_s") is None else f"{case['bus_server_cpu_per_s']:.3f}",
                       overruns, f"{case['worst_rms_m'] * 1e3:.2f} / {case['worst_max_m'] * 1e3:.2f}",
                       str(case["trips_mid_run"]), "yes" if ok else "no")
     Console(width=160).print(table)

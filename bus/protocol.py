@@ -138,12 +138,31 @@ def cycle_time_s(name: str) -> float | None:
     return cycle / 1000.0 if cycle else None
 
 
-def node_filters(node: int) -> list[dict]:
-    """python-can filters that pass the 32 standard ids of `node` and nothing else: applied in
-    the kernel on SocketCAN and by the bus server on the fallback bus, so that a process on a
-    shared bus never handles the other nodes' frames."""
+# the feedback frames for observers (odometry, telemetry, a stop seen by anyone on the bus):
+# the controller does not use them, so its filter leaves them out
+OBSERVER_FEEDBACK = ("WheelState", "Encoder", "Torques")
+
+
+def node_filters(node: int, leave_out: tuple[str, ...] = ()) -> list[dict]:
+    """python-can filters that pass the 32 standard ids of `node` but those of the messages in
+    `leave_out`, and nothing else: applied in the kernel on SocketCAN and by the bus server on
+    the fallback bus, so that a process on a shared bus never handles the other nodes' frames,
+    nor the frames of its own node that it has no use for. Every other id of the node still
+    passes, so that a frame of an unknown id is seen and counted. The ids are grouped into
+    aligned blocks, one filter each."""
     frame_id("Heartbeat", node)  # checks the node id
-    return [{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]
+    skipped = {frame_id(name, node) & 0x1F for name in leave_out}
+    filters, cmd = [], 0
+    while cmd < 32:
+        if cmd in skipped:
+            cmd += 1
+            continue
+        size = 1
+        while cmd % (2 * size) == 0 and cmd + 2 * size <= 32 and not skipped & set(range(cmd, cmd + 2 * size)):
+            size *= 2
+        filters.append({"can_id": node << 5 | cmd, "can_mask": 0x7FF & ~(size - 1), "extended": False})
+        cmd += size
+    return filters
 
 
 def _unused_bits(message) -> int:

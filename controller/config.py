@@ -41,3 +41,4 @@ class ControllerConfig:
     key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
     on_intrusion: str = "stop"            # stop | count
     fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
+    begin_on_signal: bool = False         # once ready, hold the robot still until SIGUSR1 (a fleet's start)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import statistics
 import sys
 import threading
@@ -26,6 +27,7 @@ from rhc_hil.bus.keys import open_security
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
     MAX_PLAN_MOVES,
+    OBSERVER_FEEDBACK,
     Decoder,
     Encoder,
     accepted_frames,
@@ -40,6 +42,7 @@ from .clock import ClockOffset
 from .config import ControllerConfig
 from .feedback import FeedbackListener
 from .firmware_policy import FirmwarePolicy
+from .heap import freeze_start_up_heap
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
 from .link import CommandLink
@@ -56,8 +59,8 @@ DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a dr
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
-ACCEPTED = frozenset({"Heartbeat", "WheelState", "Encoder", "Pose", "PoseTime", "PoseSample", "CmdTiming", "Torques",
-                      "ClockEcho"})
+# what the controller reads of its drive's frames; the bus filter leaves OBSERVER_FEEDBACK out
+ACCEPTED = frozenset({"Heartbeat", "Pose", "PoseTime", "PoseSample", "CmdTiming", "ClockEcho"})
 
 
 class ControllerProcess:
@@ -88,6 +91,7 @@ class ControllerProcess:
         self.feedback = FeedbackListener(shared_clock=config.clock == "shared")
         self.link: CommandLink | None = None
         self.stop_event = threading.Event()
+        self.go_event = threading.Event()  # with --begin-on-signal: SIGUSR1 came
         self.latency = LatencyEstimator(config.latency_window, config.latency_threshold, config.latency_change_run)
         self.delay_updates = 0
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
@@ -256,17 +260,37 @@ class ControllerProcess:
             if now > deadline:
                 raise BusError(f"no move reports from firmware node {self.config.node} within "
                                f"{patience:.0f} s: its actuation latency cannot be measured")
-            self._sync_clock(now)
-            self._fold_reports()
-            if self._hold_for(self.feedback.snapshot().state, now):
-                if self.policy.waiting_for_operator:
-                    deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
-            else:
-                self.link.send_plan(now, self.still_plan, ts, now)
+            if self._hold_still(now) and self.policy.waiting_for_operator:
+                deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
         if self.latency.learnt and not self.config.progress:
             print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "
                   f"(spread {self.latency.spread_s * 1e3:.1f} ms) after {self.learnt_at - began:.2f} s", flush=True)
+
+    def _hold_still(self, now: float) -> bool:
+        """One period of holding the robot still: the clock and the reports taken in, the
+        safety policy carried out, and a still plan to act at once (each one the drive reports
+        is a latency sample) unless the policy holds. Returns whether it held."""
+        self._sync_clock(now)
+        self._fold_reports()
+        held = self._hold_for(self.feedback.snapshot().state, now)
+        if not held:
+            self.link.send_plan(now, self.still_plan, self.config.ts, now)
+        return held
+
+    def wait_for_go(self) -> None:
+        """With --begin-on-signal: say "ready", then hold the robot still until SIGUSR1 (or a
+        stop), so that the robots of a fleet start their references together, each process's
+        start-up over."""
+        if not self.config.begin_on_signal:
+            return
+        print(json.dumps({"ready": True}) if self.config.progress else
+              "rhc-hil controller: ready: holding still until SIGUSR1", flush=True)
+        ts = self.config.ts
+        while not self.go_event.is_set() and not self.stop_event.is_set():
+            now = time.monotonic()
+            self._hold_still(now)
+            self.go_event.wait(max(0.0, ts - (time.monotonic() - now)))
 
     def run(self) -> None:
         """The control loop on absolute deadlines start + k Ts; a missed deadline is skipped."""
@@ -464,7 +488,8 @@ def main(config: ControllerConfig) -> int:
     # pile up until the kernel drops the newest, and the first poses read would be stale.
     # (The solver set-up takes 1 s here, and 20 s under emulation.)
     proc = ControllerProcess(config)
-    bus = open_bus_or_report(config, "controller", can_filters=node_filters(config.node), fd=config.fd)
+    bus = open_bus_or_report(config, "controller", can_filters=node_filters(config.node, leave_out=OBSERVER_FEEDBACK),
+                              fd=config.fd)
     if bus is None:
         proc.telemetry.close()
         proc.log.close()
@@ -475,10 +500,14 @@ def main(config: ControllerConfig) -> int:
         print("rhc-hil controller: unauthenticated (no --key): E2E only, any node on the bus can drive the robot",
               file=sys.stderr, flush=True)
     rx = start_receiver(proc.stop_event, proc.rx_loop)
+    if config.begin_on_signal:
+        signal.signal(signal.SIGUSR1, lambda *_: proc.go_event.set())
     code = 0
     try:
         proc.wait_for_firmware()
         proc.learn_latency()
+        freeze_start_up_heap()  # no full collection walks the start-up's objects inside a period
+        proc.wait_for_go()
         proc.run()
         if proc.intrusion is not None and proc.config.on_intrusion == "stop":
             code = 1

@@ -24,6 +24,7 @@ from rhc_hil.bus.connect import open_bus_or_report, start_receiver
 from rhc_hil.bus.keys import open_security
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
+    OBSERVER_FEEDBACK,
     STATE_CODES,
     Decoder,
     Encoder,
@@ -35,6 +36,7 @@ from rhc_hil.bus.protocol import (
     signal_lsb,
     wrapped_time,
 )
+from rhc_hil.controller.heap import freeze_start_up_heap
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.periods import came_due
 
@@ -76,7 +78,7 @@ class FirmwareConfig:
 
 ACCEPTED = frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors", "ClockSync", "Resume"})
 # the feedback for observers, each at its DBC cycle time (the pose has a rate of its own)
-PERIODIC_FEEDBACK = ("WheelState", "Encoder", "Torques")
+PERIODIC_FEEDBACK = OBSERVER_FEEDBACK
 
 
 class Firmware:
@@ -318,6 +320,7 @@ def main(config: FirmwareConfig) -> int:
     if firmware.security is None:
         print("rhc-hil firmware: unauthenticated (no --key): E2E only, any node on the bus can drive it",
               file=sys.stderr, flush=True)
+    freeze_start_up_heap()  # no full collection walks the start-up's objects inside the loop
     rx = start_receiver(firmware.stop_event, firmware.rx_loop)
     try:
         firmware.run()

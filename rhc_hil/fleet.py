@@ -35,6 +35,10 @@ from .run import (
 )
 
 MAX_ROBOTS = 16
+# how long the fleet waits for all its controllers to be ready before starting those that are
+# (16 robots' 32 processes start up in about 40 s on this 2-core host)
+READY_WAIT_S = 120.0
+READY_LINE = "rhc-hil controller: ready"
 # the eight spans 1.6 m x 2 m: robots 2.5 m apart in x, four to a row, rows 3 m apart
 SPACING_M = (2.5, 3.0)
 ROW = 4
@@ -52,6 +56,43 @@ def _cpu_s(pid: int) -> float | None:
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class FleetStart:
+    """The fleet's common start: each controller says "ready" once its start-up is over and
+    its latency learnt, and holds its robot still; when every one is ready or has ended (or
+    after READY_WAIT_S), each ready one gets SIGUSR1 and its reference starts. One ready
+    after that starts at once. So no robot is driven while another process is starting up.
+    The signals go Ts / N apart, so that the controllers' periods are spread over Ts, as
+    independent robots' are, instead of all N waking at one instant."""
+
+    def __init__(self, controllers: list[subprocess.Popen], outputs: list[Path], ts: float) -> None:
+        self.controllers, self.outputs = controllers, outputs
+        self.spacing_s = ts / max(1, len(controllers))
+        self.began = time.monotonic()
+        self.started: set[int] = set()
+        self.all_started = False
+
+    def _ready(self, k: int) -> bool:
+        try:
+            text = self.outputs[k].read_text(errors="replace")
+        except OSError:
+            return False
+        return READY_LINE in text or '{"ready": true}' in text
+
+    def poll(self, now: float) -> bool:
+        """Start whom it is time to start; True once the fleet has started."""
+        waiting = [k for k, c in enumerate(self.controllers) if k not in self.started and c.poll() is None]
+        ready = [k for k in waiting if self._ready(k)]
+        if not self.all_started and (len(ready) == len(waiting) or now - self.began > READY_WAIT_S):
+            self.all_started = True
+        if self.all_started:
+            for i, k in enumerate(ready):
+                if i:
+                    time.sleep(self.spacing_s)
+                self.controllers[k].send_signal(signal.SIGUSR1)
+                self.started.add(k)
+        return self.all_started
 
 
 def check_fleet_arguments(args: argparse.Namespace) -> None:
@@ -87,7 +128,10 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     config += ["--fd"] if args.fd else []
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
-    cpu: list[dict] = [{} for _ in shifts]
+    cpu: list[dict] = [{} for _ in shifts]  # CPU s of each robot's processes, so far
+    cpu_at_start: list[dict] = [{} for _ in shifts]  # and when the fleet started
+    server_cpu = [None, None]  # the bus server's CPU s when the fleet started, and last read
+    spawned_at, began = time.monotonic(), None  # when the processes were started, and the robots
     interrupted = False
     sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
                       out / "sentinel.out", module=True)
@@ -116,12 +160,13 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
                                        f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--ts", str(args.ts),
                                        "--duration", str(args.duration), "--clock", args.clock,
-                                       "--out", str(robot_out), *config],
+                                       "--begin-on-signal", "--out", str(robot_out), *config],
                                       robot_out / "controller.out"))
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task(f"fleet of {args.robots}", total=args.duration or None)
-            began = time.monotonic()
+            task = progress.add_task(f"fleet of {args.robots}: starting", total=args.duration or None)
+            start = FleetStart(controllers, [out / f"robot{k}" / "controller.out" for k in range(1, args.robots + 1)],
+                               args.ts)
             while any(c.poll() is None for c in controllers):
                 for k, firmware in enumerate(firmwares, start=1):
                     if firmware.poll() is not None and k not in died:
@@ -132,7 +177,19 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                         used = _cpu_s(p.pid)
                         if used is not None:
                             cpu[k][name] = used
-                show_progress(progress, task, began, args.duration)
+                if server is not None and (used := _cpu_s(server.pid)) is not None:
+                    server_cpu[1] = used
+                if began is None and start.poll(time.monotonic()):
+                    began = time.monotonic()
+                    cpu_at_start = [dict(c) for c in cpu]
+                    server_cpu[0] = server_cpu[1]
+                    progress.update(task, description=f"fleet of {args.robots}")
+                elif began is not None:
+                    start.poll(time.monotonic())  # one that came ready late starts at once
+                if began is None:
+                    time.sleep(0.5)
+                else:
+                    show_progress(progress, task, began, args.duration)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the fleet")
@@ -162,9 +219,13 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             problems.append("the firmware never reported a move it applied")
         if summary is not None and args.on_intrusion == "stop":
             problems += intrusion_lines(summary)
-        robots.append(_robot_entry(k, shifts[k - 1], summary, cpu[k - 1], problems))
+        run_cpu = {name: used - cpu_at_start[k - 1].get(name, 0.0) for name, used in cpu[k - 1].items()}
+        robots.append(_robot_entry(k, shifts[k - 1], summary, cpu[k - 1], run_cpu, problems))
         failures += [f"robot {k}: {p}" for p in problems]
     fleet = _fleet_summary(out, args, robots)
+    fleet["start_up_s"] = None if began is None else began - spawned_at  # spawned to started together
+    if None not in server_cpu:
+        fleet["bus_server_cpu_run_s"] = server_cpu[1] - server_cpu[0]
     (out / "fleet.json").write_text(json.dumps(fleet, indent=1) + "\n")
     print_fleet(fleet)
     if interrupted:
@@ -174,7 +235,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
-def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: dict, problems: list[str]) -> dict:
+def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: dict, run_cpu: dict,
+                 problems: list[str]) -> dict:
     summary = summary or {}
     fw = summary.get("firmware") or {}
     return {"robot": k, "node": k, "offset_m": list(shift),
@@ -186,7 +248,7 @@ def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: 
             "watchdog_trips_mid_run": summary.get("watchdog_trips_mid_run"),
             "frames_rejected": {**{f"ctrl.{cause}": n for cause, n in summary.get("frames_rejected", {}).items()},
                                 **{f"fw.{cause}": n for cause, n in fw.get("frames_rejected", {}).items()}},
-            "cpu_s": cpu, "failures": problems}
+            "cpu_s": cpu, "cpu_run_s": run_cpu, "failures": problems}
 
 
 def _fleet_summary(out: Path, args: argparse.Namespace, robots: list[dict]) -> dict:
@@ -213,19 +275,24 @@ def print_fleet(fleet: dict) -> None:
     """One table: a row per robot, then the host's and the bus's figures."""
     table = Table(title=f"rhc-hil run: {fleet['count']} robots")
     for column in ("robot", "RMS / max mm (t >= 10 s)", "latency p50 / p99 ms", "overruns", "mid-run trips",
-                   "CPU s (ctl / fw)", "status"):
+                   "CPU in the run, % of a core (ctl / fw)", "status"):
         table.add_column(column, justify="right" if column != "status" else "left")
+    ran_s = max(1e-9, fleet["duration_s"] or 1e-9)
     for robot in fleet["robots"]:
-        cpu = robot["cpu_s"]
+        cpu = robot["cpu_run_s"]
         table.add_row(str(robot["robot"]),
                       f"{_mm(robot['rms_position_error_m'])} / {_mm(robot['max_position_error_m'])}",
                       f"{_ms(robot['latency_s_p50'])} / {_ms(robot['latency_s_p99'])}",
                       f"{robot['overruns']} of {robot['periods']}" if robot["periods"] is not None else "n/a",
                       str(robot["watchdog_trips_mid_run"]),
-                      f"{cpu.get('controller', 0):.1f} / {cpu.get('firmware', 0):.1f}",
+                      f"{100 * cpu.get('controller', 0) / ran_s:.0f} / {100 * cpu.get('firmware', 0) / ran_s:.0f}",
                       "; ".join(robot["failures"]) or "ok")
     Console().print(table)
     host, bus = fleet.get("host"), fleet.get("bus")
+    if fleet.get("start_up_s") is not None:
+        print(f"start-up: the robots started together {fleet['start_up_s']:.1f} s after their processes")
+    if fleet.get("bus_server_cpu_run_s") is not None:
+        print(f"bus server CPU in the run: {100 * fleet['bus_server_cpu_run_s'] / ran_s:.0f} % of a core")
     if host:
         print(f"sentinel beside the fleet: {host['overruns']} of {host['periods']} periods overran, "
               f"longest gap {host['gap_max_s'] * 1e3:.1f} ms")

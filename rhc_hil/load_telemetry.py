@@ -20,10 +20,10 @@ class BusLoadPublisher(threading.Thread):
         super().__init__(name="bus-load", daemon=True)
         self.path = path
         self.telemetry = Telemetry("bus", "wire", zenoh_config)
-        self._stop = threading.Event()
+        self._stopping = threading.Event()
 
     def run(self) -> None:
-        while not self._stop.wait(PUBLISH_EVERY_S):
+        while not self._stopping.wait(PUBLISH_EVERY_S):
             try:
                 report = json.loads(self.path.read_text())
             except (OSError, ValueError):
@@ -38,6 +38,6 @@ class BusLoadPublisher(threading.Thread):
                 "bitrate": report["bitrate"], "data_bitrate": report["data_bitrate"]})
 
     def stop(self) -> None:
-        self._stop.set()
+        self._stopping.set()
         self.join(timeout=2.0)
         self.telemetry.close()

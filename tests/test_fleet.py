@@ -87,6 +87,11 @@ def test_three_robots_on_a_bit_timed_bus_each_track_their_own_path(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
     fleet = json.loads((out / "fleet.json").read_text())
     assert [r["robot"] for r in fleet["robots"]] == [1, 2, 3]
+    # the robots started together, once every process was up: their references' starts lie
+    # within 1 s (the runner signals all in one poll, Ts / 3 apart; the rest is slack for host
+    # stalls), where one after another they would be each process's start-up apart (seconds)
+    starts = [json.loads((out / f"robot{k}" / "controller.json").read_text())["start_monotonic_s"] for k in (1, 2, 3)]
+    assert max(starts) - min(starts) <= 1.0, starts
     for robot in fleet["robots"]:
         folder = out / f"robot{robot['robot']}"
         tracking = tracking_from_log(folder, offset=tuple(robot["offset_m"]))  # against its own moved eight

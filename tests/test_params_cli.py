@@ -85,3 +85,18 @@ def test_simulate_with_wheel_dynamics_still_tracks(tmp_path):
     # held to its exact figure
     assert summary["rms_position_error_m"] == pytest.approx(OFFLINE_FIGURES_M[("eight-wheel-dynamics", "robust", 0.0)],
                                                             rel=OFFLINE_REL_TOL)
+
+
+def test_the_console_script_runs_a_bench_from_the_repository(tmp_path):
+    """`rhc-hil bench NAME` as the manual gives it: the console script does not put the working
+    directory on the path (python -m would), so it finds bench/ itself."""
+    from pathlib import Path
+
+    script = Path(sys.executable).with_name("rhc-hil")
+    if not script.exists():
+        pytest.skip(f"no console script beside {sys.executable}")
+    root = Path(__file__).resolve().parents[1]
+    for cwd in (root, tmp_path):  # from the checkout, and from anywhere with this editable install
+        done = subprocess.run([str(script), "bench", "controller", "--help"], cwd=cwd, capture_output=True, text=True,
+                              timeout=120)
+        assert done.returncode == 0 and "python -m bench.controller" in done.stdout, done.stderr

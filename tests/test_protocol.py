@@ -8,6 +8,7 @@ from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check
 from rhc_hil.bus.protocol import (
     COUNTER_MODULO,
+    OBSERVER_FEEDBACK,
     SECOC_NAMES,
     TIME_WRAP_S,
     Decoder,
@@ -15,6 +16,7 @@ from rhc_hil.bus.protocol import (
     SignalError,
     database,
     frame_id,
+    node_filters,
     stamp_key,
     unwrap_time,
     wrapped_time,
@@ -205,3 +207,17 @@ def test_time_stamps_wrap_and_unwrap_near_a_reference():
         assert 0.0 <= stamp < TIME_WRAP_S and stamp_key(stamp) < 2 ** 16
         assert unwrap_time(stamp, t + 1.0) == pytest.approx(t, abs=0.5e-4 + 1e-9)
         assert unwrap_time(stamp, t - 3.0) == pytest.approx(t, abs=0.5e-4 + 1e-9)
+
+
+def test_a_node_filter_passes_its_node_s_ids_but_those_left_out():
+    def passes(filters: list[dict], ident: int) -> bool:  # as the kernel and python-can match them
+        return any(ident & f["can_mask"] == f["can_id"] & f["can_mask"] for f in filters)
+
+    for node in (1, 2, 37, 63):
+        everything = node_filters(node)
+        assert [i for i in range(0x800) if passes(everything, i)] == list(range(node << 5, (node + 1) << 5))
+        left_out = {frame_id(name, node) for name in OBSERVER_FEEDBACK}
+        narrow = node_filters(node, leave_out=OBSERVER_FEEDBACK)
+        assert [i for i in range(0x800) if passes(narrow, i)] == [
+            i for i in range(node << 5, (node + 1) << 5) if i not in left_out]
+        assert len(narrow) <= 8  # aligned blocks, not one filter per id

@@ -14,6 +14,7 @@ import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -140,30 +141,47 @@ def test_vcan_scripts_are_idempotent_and_say_why_they_fail():
 LOAD_BITRATE = 50_000
 
 
-def canbusload_lines(text: str) -> list[tuple[int, int, int]]:
-    """(frames, bits, load %) of each 1 s line that `canbusload -e vcan0@B` printed."""
-    lines = []
-    for line in text.splitlines():
-        fields = line.split()
-        if len(fields) >= 5 and fields[0].startswith("vcan0@") and fields[4].endswith("%"):
-            lines.append((int(fields[1]), int(fields[2]), int(fields[4].rstrip("%"))))
-    return lines
+class CanbusloadReader(threading.Thread):
+    """Each line `canbusload -e vcan0@B` prints, with the monotonic instant it came."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        super().__init__(daemon=True)
+        self.proc, self.lines = proc, []
+
+    def run(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append((time.monotonic(), line))
+
+    def counts(self) -> list[tuple[float, int, int, int]]:
+        """(seconds since the line before, frames, bits, printed load %) of each interface line."""
+        counts, before = [], None
+        for at, line in self.lines:
+            fields = line.split()
+            if len(fields) >= 5 and fields[0].startswith("vcan0@") and fields[4].endswith("%"):
+                if before is not None:
+                    counts.append((at - before, int(fields[1]), int(fields[2]), int(fields[4].rstrip("%"))))
+                before = at
+        return counts
 
 
-def assert_load_agrees_with_canbusload(capture: Path, canbusload_out: str) -> dict:
+def assert_load_agrees_with_canbusload(capture: Path, reader: CanbusloadReader) -> dict:
     """bus/load.py on candump's capture against can-utils' canbusload -e (exact stuffing) beside
-    it on vcan0: the bits per frame within 1 %, and the median 1 s load within 2 points (its
-    windows start when it does, ours on whole seconds, and it prints whole %)."""
+    it on vcan0: the bits per frame within 1 %, and the median 1 s load within 2 points.
+    canbusload counts each second on an alarm that a starved VM delivers late (ci16: its
+    printed median 28 % against our 26.5 %, with the same 119.3 bits per frame); so its bits of
+    each line are taken over the time that line really covered, as its reader saw it."""
     ours = capture_load(can.LogReader(str(capture)), LOAD_BITRATE)
-    lines = [line for line in canbusload_lines(canbusload_out) if line[0] > 0]
-    assert len(lines) >= 8, canbusload_out[-2000:]
+    lines = [line for line in reader.counts() if line[1] > 0]
+    assert len(lines) >= 8, reader.lines[-20:]
     steady = lines[1:-1]  # the first and last seconds of traffic are partial
-    theirs_bits_per_frame = sum(b for _, b, _ in steady) / sum(f for f, _, _ in steady)
+    theirs_bits_per_frame = sum(b for _, _, b, _ in steady) / sum(f for _, f, _, _ in steady)
     ours_bits_per_frame = ours["bits_nominal"] / ours["frames"]
-    theirs_p50 = statistics.median(p for _, _, p in steady)
+    theirs_p50 = statistics.median(100.0 * b / (LOAD_BITRATE * dt) for dt, _, b, _ in steady)
     ours_p50 = statistics.median(ours["load_pct_windows"][1:-1])
     figures = {"canbusload_bits_per_frame": theirs_bits_per_frame, "bits_per_frame": ours_bits_per_frame,
-               "canbusload_load_pct_p50": theirs_p50, "load_pct_p50": ours_p50, "bitrate": LOAD_BITRATE}
+               "canbusload_load_pct_p50": theirs_p50, "load_pct_p50": ours_p50,
+               "canbusload_printed_pct_p50": statistics.median(p for _, _, _, p in steady),
+               "canbusload_interval_s_p50": statistics.median(dt for dt, _, _, _ in steady), "bitrate": LOAD_BITRATE}
     assert ours_bits_per_frame == pytest.approx(theirs_bits_per_frame, rel=0.01), figures
     assert abs(ours_p50 - theirs_p50) <= 2.0, figures
     return figures
@@ -176,6 +194,8 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
         candump = subprocess.Popen(["candump", "-L", "-r", str(1 << 20), "vcan0"], stdout=handle)
         canbusload = subprocess.Popen(["canbusload", "-e", f"vcan0@{LOAD_BITRATE}"], stdout=subprocess.PIPE,
                                       text=True)
+        reader = CanbusloadReader(canbusload)
+        reader.start()
         try:
             proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--interface", "socketcan",
                                    "--channel", "vcan0", "--delay", "0.3", "--duration", "14",
@@ -184,9 +204,10 @@ def test_hil_over_socketcan_captured_by_candump_and_decoded_by_cantools(tmp_path
             candump.terminate()
             candump.wait(timeout=10)
             canbusload.terminate()
-            canbusload_out, _ = canbusload.communicate(timeout=10)
+            canbusload.wait(timeout=10)
+            reader.join(timeout=10)
     assert proc.returncode == 0, proc.stderr
-    load = assert_load_agrees_with_canbusload(capture, canbusload_out)
+    load = assert_load_agrees_with_canbusload(capture, reader)
     summary = json.loads((tmp_path / "summary.json").read_text())
     _report("hil_socketcan", {**summary, "bus_load": load})
     # no latency injected on the bus: the estimate is the hold plus the bus's own time

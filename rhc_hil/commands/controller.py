@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", default=None, help="folder for log.csv and controller.json")
     parser.add_argument("--progress", action="store_true", help="print a JSON line every second")
+    parser.add_argument("--begin-on-signal", action="store_true",
+                        help="once the latency is learnt, say 'ready' and hold the robot still until SIGUSR1: "
+                             "the robots of a fleet start together, each process's start-up done")
     add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
