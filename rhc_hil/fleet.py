@@ -36,7 +36,7 @@ from .run import (
 
 MAX_ROBOTS = 16
 # how long the fleet waits for all its controllers to be ready before starting those that are
-# (16 robots' 32 processes start up in about 40 s on this 2-core host)
+# (16 robots' 32 processes started up in 19-22 s on this 2-core host, bench/results/fleet.json)
 READY_WAIT_S = 120.0
 READY_LINE = "rhc-hil controller: ready"
 # the eight spans 1.6 m x 2 m: robots 2.5 m apart in x, four to a row, rows 3 m apart
