@@ -55,6 +55,7 @@ class DirectionStats:
     forwarded: int = 0
     dropped: int = 0
     corrupted: int = 0
+    corrupted_by_id: dict = field(default_factory=dict)  # "0x02B" -> frames corrupted
     duplicated: int = 0
     reordered: int = 0
     send_errors: int = 0
@@ -105,6 +106,8 @@ class Direction:
                 bit = rng.randrange(len(data) * 8)
                 data[bit // 8] ^= 1 << (bit % 8)
                 stats.corrupted += 1
+                ident = f"0x{msg.arbitration_id:03X}"
+                stats.corrupted_by_id[ident] = stats.corrupted_by_id.get(ident, 0) + 1
             out = can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id,
                               dlc=msg.dlc, is_remote_frame=msg.is_remote_frame)
             due = self._due(now)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
-from rhc_hil.bus.protocol import database
+from rhc_hil.bus.protocol import OBSERVER_FEEDBACK, database, frame_id
 
 from tests.bounds import FAULTED_HIL_MAX_BOUND_M, FAULTED_HIL_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
@@ -67,8 +67,11 @@ def test_corrupted_frames_are_never_applied(tmp_path):
     assert fw["frames_rejected"].get("crc", 0) == gw["a_to_b"]["corrupted"] > 0
     # Feedback flows from before the controller opens its bus until after it closes it:
     # those corrupted frames reach nobody. 10 % of ~430 frames/s is 43 corrupted frames a
-    # second; allow 2 s of start-up and shutdown.
-    missed = gw["b_to_a"]["corrupted"] - summary["frames_rejected"].get("crc", 0)
+    # second; allow 2 s of start-up and shutdown. The controller's filter leaves out the
+    # feedback for observers: those corrupted frames never reach it either.
+    observers = {f"0x{frame_id(name, 1):03X}" for name in OBSERVER_FEEDBACK}
+    taken = gw["b_to_a"]["corrupted"] - sum(n for i, n in gw["b_to_a"]["corrupted_by_id"].items() if i in observers)
+    missed = taken - summary["frames_rejected"].get("crc", 0)
     assert 0 <= missed <= 2 * 43
     commands_sent = summary["frames_sent"]["WheelCmd"]
     assert fw["applied_commands"] <= commands_sent - gw["a_to_b"]["corrupted"]
