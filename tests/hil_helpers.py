@@ -32,6 +32,22 @@ def processes_mentioning(marker: str) -> list[int]:
     return found
 
 
+def orphans_mentioning(marker: str) -> list[int]:
+    """PIDs of live processes mentioning `marker` whose parent has gone (adopted by init): left
+    behind by whoever started them. Other live processes of the same kind on a shared host
+    (another test run's servers) are not counted."""
+    orphans = []
+    for pid in processes_mentioning(marker):
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:
+            continue
+        ppid = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("PPid:")), None)
+        if ppid in (0, 1):
+            orphans.append(pid)
+    return orphans
+
+
 def rhc_hil(*argv: str, **kwargs) -> subprocess.Popen:
     """Start `rhc-hil ARGV` as a separate OS process."""
     return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], **kwargs)

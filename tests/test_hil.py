@@ -24,7 +24,7 @@ from tests.bounds import (
     plan_buffer_s,
     watchdog_bound_s,
 )
-from tests.hil_helpers import processes_mentioning, rhc_hil, tracking_from_log
+from tests.hil_helpers import orphans_mentioning, processes_mentioning, rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +32,7 @@ pytestmark = pytest.mark.slow
 
 def test_hil_run_tracks_and_measures_latency(tmp_path):
     out = tmp_path / "run"
-    servers_before = set(processes_mentioning("rhc_hil.bus.wire_server"))
+    orphans_before = set(orphans_mentioning("rhc_hil.bus.wire_server"))
     injected_s = 0.56
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--trajectory", "eight",
                            "--delay", str(injected_s), "--duration", "22", "--out", str(out),
@@ -50,7 +50,7 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     assert sum(summary["frames_rejected"].values()) == 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end
-    assert set(processes_mentioning("rhc_hil.bus.wire_server")) <= servers_before  # and no stale bus server
+    assert set(orphans_mentioning("rhc_hil.bus.wire_server")) <= orphans_before  # and no stale bus server
 
 
 def test_a_missed_expectation_exits_1_naming_the_bound(tmp_path):
@@ -89,7 +89,7 @@ def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
 def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
     out = tmp_path / "interrupted"
-    servers_before = set(processes_mentioning("rhc_hil.bus.wire_server"))
+    orphans_before = set(orphans_mentioning("rhc_hil.bus.wire_server"))
     proc = rhc_hil("run", "--duration", "60", "--out", str(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and not (out / "controller.out").exists():
@@ -103,7 +103,7 @@ def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
     assert proc.returncode == 130
     time.sleep(0.5)
     assert processes_mentioning(str(out)) == []
-    assert set(processes_mentioning("rhc_hil.bus.wire_server")) <= servers_before
+    assert set(orphans_mentioning("rhc_hil.bus.wire_server")) <= orphans_before
 
 
 @pytest.mark.parametrize("stop_by", ["controller_sigkill", "estop_frame"])
