@@ -34,6 +34,8 @@ CASES = {  # name: (attack argv, keyed, run options)
     "flood 1000/s, no key": (["flood", "--duration", "8", "--rate", "1000"], False, []),
     "flood 1000/s, key": (["flood", "--duration", "8", "--rate", "1000"], True, ["--on-intrusion", "count"]),
     "replay, key, count": (["replay", "--duration", "10"], True, ["--on-intrusion", "count"]),
+    "forged feedback 1000/s, key, stop": (["forge", "--message", "Pose", "--duration", "5", "--rate", "1000"], True,
+                                          []),
 }
 
 
@@ -59,15 +61,20 @@ def run_case(name: str, duration: float, key: str, folder: Path, recording: Path
     attacker.wait(timeout=60)
     summary = json.loads((out / "summary.json").read_text())
     firmware = summary["firmware"]
-    sent = summary["frames_sent"]["WheelCmd"]
-    taken = ((firmware.get("authentication") or {}).get("verified", {}).get("WheelCmd")
-             or firmware["frames_received"].get("WheelCmd", 0))
+    message = attack[attack.index("--message") + 1] if "--message" in attack else "WheelCmd"
+    # the receiver under attack: the drive for the controller's frames, the controller for the drive's
+    at_drive = message == "WheelCmd"
+    sender, receiver = (summary, firmware) if at_drive else (firmware, summary)
+    sent = sender["frames_sent"][message]
+    taken = ((receiver.get("authentication") or {}).get("verified", {}).get(message)
+             or receiver["frames_received"].get(message, 0))
     return {"case": name, "exit": run.returncode, "attacker": json.loads(report.read_text()),
+            "message": message, "receiver": "firmware" if at_drive else "controller",
             "moves_taken_beyond_the_controllers": max(0, taken - sent),
             "moves_applied_not_sent_by_the_controller": summary["unmatched_reports"],
-            "genuine_moves_not_taken": max(0, sent - taken),
-            "refusals_by_cause": firmware["refusals_by_cause"],
-            "intrusion": bool(firmware.get("intrusion")), "final_state": firmware["final_state"],
+            "genuine_moves_not_taken": max(0, sent - taken) if at_drive else None,
+            "refusals_by_cause": receiver["refusals_by_cause"],
+            "intrusion": bool(receiver.get("intrusion")), "final_state": firmware["final_state"],
             "max_mm": None if summary["max_position_error_m"] is None else summary["max_position_error_m"] * 1e3,
             "rms_mm": None if summary["rms_position_error_m"] is None else summary["rms_position_error_m"] * 1e3,
             "host_gap_max_ms": (summary.get("host") or {}).get("gap_max_s", 0.0) * 1e3,
@@ -92,13 +99,15 @@ def main() -> int:
             console.print(f"{name} ...")
             rows.append(run_case(name, args.duration, key, folder, folder / "rogue-run.log"))
     table = Table(title="attacks on `rhc-hil run` (fallback bus)")
-    for column in ("case", "attacker frames", "taken beyond the controller's", "genuine not taken", "intrusion",
+    for column in ("case", "attacker frames", "taken beyond the sender's", "genuine not taken", "intrusion",
                    "final state", "max t>=10 s", "exit"):
         table.add_column(column, justify="right")
     for r in rows:
         table.add_row(r["case"], str(r["attacker"]["frames_sent"]),
                       str(max(r["moves_taken_beyond_the_controllers"], r["moves_applied_not_sent_by_the_controller"])),
-                      str(r["genuine_moves_not_taken"]), "yes" if r["intrusion"] else "no", r["final_state"],
+                      "-" if r["genuine_moves_not_taken"] is None else str(r["genuine_moves_not_taken"]),
+                      f"at the {r['receiver']}" if r["intrusion"] else "no",
+                      r["final_state"],
                       "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm", str(r["exit"]))
     console.print(table)
     Path(args.results).write_text(json.dumps({"cases": rows, "command": " ".join(sys.argv)}, indent=2) + "\n")

@@ -185,6 +185,13 @@ MUTANTS = (
            "        return self.wheel_radius * self.wheel_speed_max",
            "        return self.wheel_radius * self.wheel_speed_max * 1.5",
            ("tests/test_tracking.py::test_every_command_is_within_limits_and_finite",)),
+    Mutant("the controller drives on through forged feedback", "controller/process.py",
+           '            if self.config.on_intrusion == "stop":\n                # the drive stops',
+           '            if False:\n                # the drive stops',
+           ("tests/test_attacks.py::test_forged_feedback_stops_the_run_at_the_controller_and_none_of_it_is_believed",)),
+    Mutant("the gateway counts every corrupted frame under one id", "bus/gateway.py",
+           '                ident = f"0x{msg.arbitration_id:03X}"', '                ident = "0x000"',
+           ("tests/test_faults.py::test_corrupted_frames_are_never_applied",)),
 )
 
 

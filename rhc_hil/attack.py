@@ -7,7 +7,9 @@ defences. It knows the DBC and the E2E profile (both public), not the key.
 - flood: rubbish at --rate: random ids and payloads, the node's ids with random data, short,
   remote and extended frames, and 20 % WheelCmd frames with valid CRCs but speeds beyond
   the limit.
-- forge: secured pairs at --rate: a valid-CRC WheelCmd and an authenticator with a random MAC.
+- forge: secured pairs at --rate: a valid-CRC frame of --message (WheelCmd by default, aimed
+  at the drive; a feedback message such as Pose or Heartbeat is aimed at the controller) and
+  an authenticator of the message's sender role with a random MAC.
 - replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing.
 
 It starts --after seconds after it is launched, attacks --rate times a second for --duration
@@ -28,8 +30,8 @@ import can
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from rhc_hil.bus.connect import BusError, open_bus
-from rhc_hil.bus.protocol import COUNTER_MODULO, Encoder, database, frame_id, wrapped_time
-from rhc_hil.bus.secoc import FV_BITS, MAC_BITS
+from rhc_hil.bus.protocol import COUNTER_MODULO, SECURED, Encoder, database, frame_id, wrapped_time
+from rhc_hil.bus.secoc import AUTH_MESSAGE, FV_BITS, MAC_BITS
 
 KINDS = ("rogue", "flood", "forge", "replay")
 ROGUE_RATE_HZ = 158.0  # the rogue's moves per second by default (788 in 5 s)
@@ -38,12 +40,25 @@ SPIN_RAD_S = 10.0
 BEYOND_LIMIT_RAD_S = 19.0
 
 
-class Watcher:
-    """What the attacker reads off the bus: the genuine sender's last WheelCmd counter, plan
-    number and authenticator freshness bits."""
+def forgeable() -> tuple[str, ...]:
+    """The messages a forger can aim at: the classic secured messages of one sender role,
+    controller or drive."""
+    return tuple(m.name for m in database().messages if m.name in SECURED and not m.is_fd
+                 and len(m.senders) == 1 and m.senders[0] in ("Controller", "Firmware"))
 
-    def __init__(self, node: int) -> None:
-        self.cmd_id, self.tag_id = frame_id("WheelCmd", node), frame_id("AuthController", node)
+
+def sender_role(name: str) -> str:
+    """The role whose authenticators a genuine `name` frame carries."""
+    return database().get_message_by_name(name).senders[0]
+
+
+class Watcher:
+    """What the attacker reads off the bus: the genuine sender's last counter of `message`
+    (and, for WheelCmd, the plan number) and the freshness bits of its authenticators."""
+
+    def __init__(self, node: int, message: str = "WheelCmd") -> None:
+        self.cmd_id = frame_id(message, node)
+        self.tag_id = frame_id(AUTH_MESSAGE[sender_role(message)], node)
         self.counter, self.plan, self.fv_low = 0, 0, 0
 
     def see(self, msg: can.Message) -> None:
@@ -51,15 +66,33 @@ class Watcher:
         if msg.arbitration_id == self.cmd_id and len(msg.data) == 8:
             self.counter, self.plan = msg.data[1] & 0x0F, msg.data[1] >> 4
         elif msg.arbitration_id == self.tag_id and len(msg.data) == 8:
-            self.fv_low = (int.from_bytes(msg.data, "little") >> 12) & ((1 << FV_BITS) - 1)
+            raw = int.from_bytes(msg.data, "little")
+            if raw & 0x1F == self.cmd_id & 0x1F:
+                self.fv_low = (raw >> 12) & ((1 << FV_BITS) - 1)
 
 
-def _tag(node: int, counter: int, fv_low: int, rng: random.Random) -> can.Message:
-    """An AuthController frame for the WheelCmd with E2E counter `counter`, with a guessed MAC."""
-    raw = (frame_id("WheelCmd", node) & 0x1F) | counter << 5 | fv_low << 12
+def _tag(node: int, counter: int, fv_low: int, rng: random.Random, message: str = "WheelCmd") -> can.Message:
+    """An authenticator of `message`'s sender role for its frame with E2E counter `counter`,
+    with a guessed MAC."""
+    raw = (frame_id(message, node) & 0x1F) | counter << 5 | fv_low << 12
     raw |= rng.getrandbits(MAC_BITS) << 20
-    return can.Message(arbitration_id=frame_id("AuthController", node), data=raw.to_bytes(8, "little"),
-                       is_extended_id=False)
+    return can.Message(arbitration_id=frame_id(AUTH_MESSAGE[sender_role(message)], node),
+                       data=raw.to_bytes(8, "little"), is_extended_id=False)
+
+
+def _plausible(node: int, message: str, counter: int, rng: random.Random) -> can.Message:
+    """A valid-CRC `message` frame with counter `counter` and each signal drawn within its
+    DBC range."""
+    encoder = Encoder(node)
+    encoder.seed_counter(message, counter - 1)
+    signals = {}
+    for signal in database().get_message_by_name(message).signals:
+        if signal.name in ("Crc", "Counter"):
+            continue
+        low = signal.minimum if signal.minimum is not None else 0.0
+        high = signal.maximum if signal.maximum is not None else low
+        signals[signal.name] = rng.uniform(low, high)
+    return encoder.encode(message, **signals)
 
 
 def _wheel_cmd(node: int, counter: int, plan: int, left: float, right: float, act_at: float) -> can.Message:
@@ -118,8 +151,11 @@ def _passes_e2e(msg: can.Message, node: int) -> bool:
 
 
 def attack(kind: str, interface: str | None, channel: str | None, node: int, after: float, duration: float,
-           rate: float | None, log: str | None, plain: bool, seed: int, report: str | None) -> int:
+           rate: float | None, log: str | None, plain: bool, seed: int, report: str | None,
+           message: str = "WheelCmd") -> int:
     """Run one attack; 0 when it sent what it meant to, 1 if the bus refused its frames."""
+    if message not in forgeable():
+        raise BusError(f"--message {message}: not a message a forger can aim at; one of {', '.join(forgeable())}")
     if kind == "replay":
         if not log:
             raise BusError("attack replay needs --log FILE (a python-can log)")
@@ -129,7 +165,8 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
     rng = random.Random(seed)
     sent: Counter = Counter()
     failures = 0
-    watcher = Watcher(node)
+    bus_lost = None
+    watcher = Watcher(node, message if kind == "forge" else "WheelCmd")
     try:
         began = time.monotonic() + after
         while time.monotonic() < began:  # watch the genuine traffic until the attack starts
@@ -181,11 +218,12 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
                 # it, then one aimed at the genuine sender's newest move
                 if k % 3 == 0:
                     counter = rng.randrange(COUNTER_MODULO)
-                    out = [_wheel_cmd(node, counter, rng.randrange(16), 1.0, 1.0, wrapped_time(time.monotonic()))]
+                    out = [_wheel_cmd(node, counter, rng.randrange(16), 1.0, 1.0, wrapped_time(time.monotonic()))
+                           if message == "WheelCmd" else _plausible(node, message, counter, rng)]
                 elif k % 3 == 1:
-                    out = [_tag(node, counter, rng.randrange(256), rng)]
+                    out = [_tag(node, counter, rng.randrange(256), rng, message)]
                 else:
-                    out = [_tag(node, watcher.counter, (watcher.fv_low + 1) & 0xFF, rng)]
+                    out = [_tag(node, watcher.counter, (watcher.fv_low + 1) & 0xFF, rng, message)]
             for msg in out:
                 if kind == "flood" and msg is not deliberate and _passes_e2e(msg, node):
                     sent["e2e_valid"] += 1  # rubbish that passes E2E by chance
@@ -198,11 +236,18 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
             k += 1
     except KeyboardInterrupt:
         pass
+    except (can.CanError, OSError) as exc:  # the rig ended, and its bus with it
+        bus_lost = str(exc) or type(exc).__name__
+        print(f"rhc-hil attack: the bus went away after {sent['frames']} frames ({bus_lost})", file=sys.stderr)
     finally:
-        bus.shutdown()
-    result = {"kind": kind, "node": node, "frames_sent": sent["frames"], "attacks": sent[kind],
+        try:
+            bus.shutdown()
+        except (can.CanError, OSError):
+            pass
+    result = {"kind": kind, "node": node, "message": message if kind == "forge" else None,
+              "frames_sent": sent["frames"], "attacks": sent[kind],
               "e2e_valid_frames": sent["e2e_valid"],
-              "send_failures": failures, "duration_s": duration}
+              "send_failures": failures, "duration_s": duration, "bus_lost": bus_lost}
     print(json.dumps(result), flush=True)
     if report:
         Path(report).write_text(json.dumps(result, indent=2) + "\n")

@@ -149,3 +149,21 @@ def test_a_flood_costs_no_genuine_frame_and_no_tracking(keyed, key, tmp_path):
     assert rejected.get("repeated", 0) + rejected.get("wrong_sequence", 0) <= lucky
     assert not any(firmware["plan_moves_refused"].values())  # and no plan move lost to it
     assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
+
+
+def test_forged_feedback_stops_the_run_at_the_controller_and_none_of_it_is_believed(key, tmp_path):
+    # the forger poses as the drive: valid-CRC Pose frames and AuthFirmware tags with guessed MACs
+    code, err, summary, (forge,) = attacked_run(
+        tmp_path / "run", [["forge", "--message", "Pose", "--after", str(ATTACK_AFTER_S), "--duration", "5",
+                            "--rate", "1000"]], "--key", key, duration=18.0)
+    # the run ends at the intrusion, and the forger with its bus; by then it had sent a burst
+    assert forge["message"] == "Pose" and forge["frames_sent"] >= 24
+    assert code == 1 and "INTRUSION seen by the controller" in err, err
+    assert summary["intrusion"]["policy"] == "stop"
+    assert summary["refusals_by_cause"].get("mac", 0) >= 8  # the burst that made it an intrusion
+    # no forged pose believed: the controller verified no more poses than the drive sent
+    assert summary["authentication"]["verified"].get("Pose", 0) <= summary["firmware"]["frames_sent"]["Pose"]
+    # and the controller stopped the drive, which latched it
+    firmware = summary["firmware"]
+    assert firmware["final_state"] == "ESTOP", firmware["final_state"]
+    assert summary["frames_sent"].get("Estop", 0) >= 1

@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="attacks per second (default: rogue 158, flood and forge 1000)")
     parser.add_argument("--log", default=None, help="replay: the python-can log to play back")
     parser.add_argument("--plain", action="store_true", help="rogue: send no authenticators")
+    parser.add_argument("--message", default="WheelCmd",
+                        help="forge: the secured message forged (WheelCmd at the drive; Pose, Heartbeat, "
+                             "CmdTiming or ClockEcho at the controller)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--report", default=None, metavar="FILE", help="write what was sent as JSON")
     parser.set_defaults(func=main)
@@ -31,4 +34,4 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.attack import attack
 
     return attack(args.kind, args.interface, args.channel, args.node, args.after, args.duration, args.rate,
-                  args.log, args.plain, args.seed, args.report)
+                  args.log, args.plain, args.seed, args.report, args.message)
