@@ -99,6 +99,10 @@ class Arbiter:
         self.free_at = -math.inf
         self.on_wire: Queued | None = None
         self.on_wire_until = -math.inf
+        # when the last frame won arbitration: a frame queued at or after it, even once the
+        # bus has been run past that moment with nothing else waiting, is arbitrated exactly
+        # as if it had been queued in time
+        self.decided_at = -math.inf
         self._seq = 0
         self.started_at: float | None = None
         self.frames = 0
@@ -162,7 +166,7 @@ class Arbiter:
                 return finished, start
             winner = min((q for q in heads if q.queued_at <= start), key=lambda q: (q.key, q.seq))
             self.nodes[winner.node].queue.popleft()
-            self.on_wire, self.on_wire_until = winner, start + winner.seconds
+            self.on_wire, self.on_wire_until, self.decided_at = winner, start + winner.seconds, start
             self._count(winner, start, self.on_wire_until)
 
     def _count(self, queued: Queued, start: float, end: float) -> None:

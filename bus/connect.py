@@ -4,9 +4,9 @@
 configuration applies (CAN_INTERFACE / CAN_CHANNEL, then the config file). Failures are
 one-line `BusError`s.
 
-The fallback, for kernels without CAN: python-can-remote's server hosts python-can's
-`virtual` bus on 127.0.0.1 only, and every process opens interface `remote` with
-channel HOST:PORT. Nothing leaves the host and nothing multicasts.
+The fallback, for kernels without CAN: a python-can-remote server (bus/wire_server.py) on
+127.0.0.1 only, and every process opens python-can's interface `remote` with channel
+HOST:PORT. Nothing leaves the host and nothing multicasts.
 """
 
 from __future__ import annotations
@@ -81,10 +81,10 @@ def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
 def start_fallback_server(port: int = FALLBACK_PORT, host: str = FALLBACK_HOST, wait_s: float = 10.0,
                           bitrate: int | None = None, data_bitrate: int | None = None, tx_queue: int | None = None,
                           report: str | None = None, netns: str | None = None) -> subprocess.Popen:
-    """Start python-can-remote's server on host:port; wait until it listens.
+    """Start the fallback bus server (bus/wire_server.py) on host:port; wait until it listens.
 
-    Without `bitrate` its bus is python-can's `virtual` one: every frame at once, at any
-    load. With it, a bit-timed wire (bus/wire_bus.py): each frame its exact time at
+    Without `bitrate` every frame reaches the other clients at once, at any load. With it, a
+    bit-timed bus (bus/arbiter.py): each frame its exact time at
     `bitrate` (`data_bitrate` for FD data phases), lowest id first, each client a node
     with a `tx_queue`-frame transmit queue; `report` names the JSON file of its load and
     queueing delays. `netns` runs it inside that network namespace (bus/netns-up.sh), on
@@ -172,7 +172,7 @@ class ReconnectingBus(can.BusABC):
 
     It is a real `can.BusABC`: python-can's Notifier, listeners, loggers and `can_filters`
     work on it. Filters are handed to the bus beneath when it opens (SocketCAN applies them
-    in the kernel; python-can-remote hands them to the server's bus, which drops the other
+    in the kernel; python-can-remote hands them to the server, which drops the other
     frames before they cross the socket), and again after every reconnection; recv checks
     them too, since not every interface beneath applies them."""
 
@@ -262,10 +262,14 @@ class ReconnectingBus(can.BusABC):
             return None, True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send, or raise can.CanError while the bus is down."""
+        """Send, or raise can.CanError while the bus is down. The frame is stamped with the
+        moment it was handed over (wall clock, as python-can stamps): the bit-timed bus server
+        queues it at that moment, as a CAN controller takes a transmit request, however late
+        the server itself gets to read it."""
         bus = self._bus or self._reopen()
         if bus is None:
             raise can.CanError("bus is down")
+        msg.timestamp = time.time()
         try:
             bus.send(msg, timeout=timeout)
         except Exception as exc:

@@ -130,12 +130,31 @@ class Wire:
 
     def write_report(self) -> None:
         """Replace the report file (if any) with the figures so far, atomically."""
-        if not self.report_path:
-            return
-        path = Path(self.report_path)
-        partial = path.with_name(path.name + ".part")
-        partial.write_text(json.dumps(self.report(), indent=1) + "\n")
-        os.replace(partial, path)
+        if self.report_path:
+            write_report_file(self.report_path, self.report())
+
+
+def write_report_file(path: str, figures: dict) -> None:
+    """Replace the JSON file `path` with `figures`, atomically: a reader never sees half."""
+    target = Path(path)
+    partial = target.with_name(target.name + ".part")
+    partial.write_text(json.dumps(figures, indent=1) + "\n")
+    os.replace(partial, target)
+
+
+def compile_filters(filters) -> list[tuple[int, int, bool | None]]:
+    """python-can `can_filters` as (id & mask, mask, extended or None) triples."""
+    return [(f["can_id"] & f["can_mask"], f["can_mask"], f.get("extended")) for f in filters or ()]
+
+
+def filters_pass(compiled: list[tuple[int, int, bool | None]], msg: can.Message) -> bool:
+    """Whether `msg` passes compiled filters, as a CAN controller's acceptance filters would
+    (no filters pass everything)."""
+    if not compiled:
+        return True
+    ident = msg.arbitration_id
+    return any(ident & mask == can_id and (extended is None or extended == msg.is_extended_id)
+               for can_id, mask, extended in compiled)
 
 
 _wires: dict[str, Wire] = {}
@@ -196,16 +215,11 @@ class WiredBus(can.BusABC):
         super().__init__(channel=channel, **kwargs)
 
     def _apply_filters(self, filters) -> None:
-        self._wanted = [(f["can_id"] & f["can_mask"], f["can_mask"], f.get("extended")) for f in filters or ()]
+        self._wanted = compile_filters(filters)
 
     def wants(self, msg: can.Message) -> bool:
         """Whether this node's filters pass `msg` (all pass without filters)."""
-        wanted = getattr(self, "_wanted", None)
-        if not wanted:
-            return True
-        ident = msg.arbitration_id
-        return any(ident & mask == can_id and (extended is None or extended == msg.is_extended_id)
-                   for can_id, mask, extended in wanted)
+        return filters_pass(getattr(self, "_wanted", None), msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Queue `msg` for the wire; it never blocks (a full queue drops its oldest frame)."""

@@ -1,11 +1,12 @@
-"""The fallback bus server: python-can-remote's server. With a bit rate each client is a node
-on one bit-timed `rhc-wire` bus (bus/wire_bus.py); without one, on python-can's virtual bus,
-which delivers every frame at once. Run by bus/connect.start_fallback_server:
+"""The fallback bus server: a python-can-remote server (bus/remote_hub.py) on one bus, in one
+thread. With a bit rate its clients are the nodes of one bit-timed bus (bus/arbiter.py);
+without one, every frame reaches the others at once, as on python-can's virtual bus. Run by
+bus/connect.start_fallback_server:
 
     python -m rhc_hil.bus.wire_server --port P [--bitrate 500000 [--data-bitrate 2000000]
                                       [--tx-queue 32] [--report FILE]]
 
-It serves until SIGTERM or SIGINT, then writes the wire's last report.
+It serves until SIGTERM or SIGINT, then writes the bus's last report.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ import signal
 import sys
 import threading
 
-from can_remote.server import RemoteServer
+from rhc_hil.bus.arbiter import Arbiter
 from rhc_hil.bus.lifetime import stop_with_parent
-from rhc_hil.bus.wire_bus import DEFAULT_TX_QUEUE, hold_wire, release_wire
+from rhc_hil.bus.remote_hub import RemoteHub
+from rhc_hil.bus.wire_bus import DEFAULT_TX_QUEUE, write_report_file
 
 CHANNEL = "rhc-hil"
 
@@ -33,33 +35,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tx-queue", type=int, default=DEFAULT_TX_QUEUE)
     parser.add_argument("--report", default=None)
     args = parser.parse_args(argv)
-    wire = None
+    arbiter = None
     if args.bitrate is None:
-        config = {"interface": "virtual", "channel": CHANNEL}
+        info = f"{CHANNEL}: every frame at once (no bit timing)"
     else:
         try:
-            wire = hold_wire(CHANNEL, args.bitrate, args.data_bitrate, args.tx_queue, args.report)
+            arbiter = Arbiter(args.bitrate, args.data_bitrate, args.tx_queue)
         except ValueError as error:
             print(f"wire_server: error: {error}", file=sys.stderr)
             return 2
-        config = {"interface": "rhc-wire", "channel": CHANNEL, "bitrate": args.bitrate, "tx_queue": args.tx_queue}
-        if args.data_bitrate:
-            config["data_bitrate"] = args.data_bitrate
-    server = RemoteServer(args.host, args.port, **config)
-    stop = threading.Event()
+        data = f", data {args.data_bitrate}" if args.data_bitrate else ""
+        info = f"rhc-wire {CHANNEL} at {args.bitrate} bit/s{data}"
 
-    def _stop(*_) -> None:
-        stop.set()
-        threading.Thread(target=server.shutdown, daemon=True).start()
+    def report(figures: dict) -> None:
+        if args.report:
+            write_report_file(args.report, {"channel": CHANNEL, **figures})
 
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
     try:
-        server.serve_forever(poll_interval=0.2)
+        hub = RemoteHub(args.host, args.port, info, arbiter, fd=arbiter is None or args.data_bitrate is not None,
+                        on_report=report if arbiter is not None else None)
+    except OSError as error:
+        print(f"wire_server: error: cannot listen on {args.host}:{args.port}: {error.strerror}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        hub.serve(stop.is_set)
     finally:
-        server.server_close()
-        if wire is not None:
-            release_wire(wire)
+        hub.close()
     return 0
 
 

@@ -511,4 +511,7 @@ def bus_rows(bus: dict) -> list[tuple[str, str]]:
     if worst:
         rows.append(("bus queueing delay p99 (worst id)", f"{worst[1]['queue_delay_us_p99']:.0f} us ({worst[0]})"))
     rows.append(("frames dropped by the bus (transmit queues full)", str(bus["dropped"])))
+    if "admitted_late" in bus:  # the server's own lateness: it queues each frame at its sender's stamp
+        rows.append(("frames the bus server read >= 20 ms after they were sent (its longest lag)",
+                     f"{bus['admitted_late']} ({1e3 * bus['admission_lag_max_s']:.0f} ms)"))
     return rows

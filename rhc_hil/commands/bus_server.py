@@ -1,4 +1,4 @@
-"""`rhc-hil bus-server`: host the loopback fallback CAN bus (python-can-remote)."""
+"""`rhc-hil bus-server`: host the loopback fallback CAN bus (for python-can's remote interface)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """The server's options."""
     from rhc_hil.bus.connect import FALLBACK_PORT
 
-    parser = sub.add_parser("bus-server", help="host the loopback fallback CAN bus (python-can-remote)")
+    parser = sub.add_parser("bus-server", help="host the loopback fallback CAN bus (for python-can's remote interface)")
     parser.add_argument("--port", type=port_number, default=FALLBACK_PORT)
     add_wire_arguments(parser)
     parser.add_argument("--report", default=None, metavar="FILE",
