@@ -470,6 +470,16 @@ def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float
     briefly instead of ending the loop (the bus may come back). `housekeeping(now)`, if
     given, runs on this thread between frames (the authentication state is this thread's).
     """
+    for _, frame, received in accepted_frames_of(bus, {decoder.node: decoder}, stop_event, poll_s, housekeeping):
+        yield frame, received
+
+
+def accepted_frames_of(bus: can.BusABC, decoders: dict[int, Decoder], stop_event, poll_s: float = 0.05,
+                       housekeeping=None):
+    """accepted_frames for the nodes of one process on one bus (a rack of drives): yields
+    (node, Decoded, monotonic read time). Each frame goes to the decoder of the node in its
+    id; a frame of no node here goes to the first decoder, which counts it."""
+    fallback = next(iter(decoders.values()))
     while not stop_event.is_set():
         if housekeeping is not None:
             housekeeping(time.monotonic())
@@ -481,7 +491,8 @@ def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float
         if msg is None:
             continue
         received, wall = time.monotonic(), time.time()
+        decoder = decoders.get(msg.arbitration_id >> 5, fallback)
         decoder.read_lag_max_s = max(decoder.read_lag_max_s, wall - msg.timestamp)
         frame = decoder.decode(msg, arrival_time(msg.timestamp, received, wall))
         if frame is not None:
-            yield frame, received
+            yield decoder.node, frame, received

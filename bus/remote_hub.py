@@ -8,15 +8,20 @@ one selector loop reads every client, routes the frames and writes each client's
 in one send per wake-up, so that a bus of 30 nodes costs one thread, not 60 contending for the
 interpreter.
 
-With an `Arbiter` each client is a node of a bit-timed bus (bus/arbiter.py): a frame reaches
-the others when its last bit is sent. A frame joins its node's transmit queue at the moment
-its sender stamped it (python-can's `timestamp`, wall clock, set when it was handed over),
-not when this loop got to read it: the frames read in one wake-up are queued in the order of
-those moments, so that a server the host stalled does not turn a node's steady traffic into
-one burst that overflows its queue. A stamp that is missing, in the future, or more than
-BACKDATE_MAX_S old counts as now. Without one, a frame reaches them at once, as on
-python-can's `virtual` bus. A client's filters drop the frames it does not want here, as a
-CAN controller's acceptance filters do in hardware. A client that does not read keeps at most
+With an `Arbiter` the clients' frames share one bit-timed bus (bus/arbiter.py): a frame
+reaches the others when its last bit is sent. Each CAN node of a client (the node in its
+frames' ids, `id >> 5`) has a transmit queue of its own, as each drive of a rack has its own
+CAN controller, so a rack of drives in one process arbitrates as separate nodes.
+
+A frame joins its node's transmit queue at the moment its sender stamped it (python-can's
+`timestamp`, wall clock, set when it was handed over), not when this loop got to read it:
+the frames read in one wake-up are queued in the order of those moments, so that a server
+the host stalled does not turn a node's steady traffic into one burst that overflows its
+queue. A stamp that is missing, in the future, or more than BACKDATE_MAX_S old counts as now.
+
+Without an `Arbiter`, a frame reaches the others at once, as on python-can's `virtual` bus.
+A client's filters drop the frames it does not want here, as a CAN controller's acceptance
+filters do in hardware. A client that does not read keeps at most
 OUT_BUFFER_MAX bytes waiting; further frames for it are dropped and counted, as a receive FIFO
 overruns.
 """
@@ -125,7 +130,8 @@ class Client:
     outbox: bytearray = field(default_factory=bytearray)
     upgraded: bool = False
     binary: bool = True
-    node: int | None = None          # its number on the bus, once it has asked for it
+    ident: int | None = None         # its number, once it has asked for the bus
+    queues: dict = field(default_factory=dict)  # its CAN node (id >> 5) -> the arbiter's node number
     filters: list = field(default_factory=list)
     accepts: dict = field(default_factory=dict)  # (id, extended) -> whether its filters pass it
     receive_own: bool = False
@@ -153,8 +159,9 @@ class RemoteHub:
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.listener, selectors.EVENT_READ, None)
         self.clients: dict[int, Client] = {}      # by socket file number
-        self.by_node: dict[int, Client] = {}
-        self._next_node = 0
+        self.by_client: dict[int, Client] = {}    # the clients that asked for the bus, by number
+        self.queue_owner: dict[int, tuple[Client, int]] = {}  # arbiter node -> (client, CAN node)
+        self._next_client = 0
         self.refused: dict[str, int] = {}          # frames not put on the bus, by cause
         self._incoming: list[tuple[float, int, int, can.Message]] = []  # read in this wake-up
         self._clock = -float("inf")                # the latest time the bus was run to
@@ -197,7 +204,10 @@ class RemoteHub:
     def report(self) -> dict:
         """The bus's figures (the arbiter's, for a bit-timed bus) and what the hub dropped."""
         figures = self.arbiter.report(time.monotonic()) if self.arbiter is not None else {}
-        return {**figures, "clients": len(self.by_node), "refused_by_cause": dict(self.refused),
+        for entry in figures.get("nodes", ()):  # which client's which CAN node each queue is
+            client, can_node = self.queue_owner[entry["node"]]
+            entry.update(client=client.address, can_node=can_node)
+        return {**figures, "clients": len(self.by_client), "refused_by_cause": dict(self.refused),
                 "dropped_for_slow_readers": sum(c.dropped for c in self.clients.values()),
                 "admitted_late": self.admitted_late, "admission_lag_max_s": self.admission_lag_max_s}
 
@@ -229,11 +239,11 @@ class RemoteHub:
         if fileno in self.clients:
             del self.clients[fileno]
             self.selector.unregister(client.sock)
-        if client.node is not None:
-            self.by_node.pop(client.node, None)
-            if self.arbiter is not None:
-                self.arbiter.remove_node(client.node)
-            client.node = None
+        if client.ident is not None:
+            self.by_client.pop(client.ident, None)
+            for number in client.queues.values():
+                self.arbiter.remove_node(number)
+            client.ident = None
         client.sock.close()
 
     def _read(self, client: Client) -> None:
@@ -357,7 +367,7 @@ class RemoteHub:
         except (ValueError, KeyError, TypeError) as error:
             raise ClientError(f"not a protocol event: {error}") from error
         if kind == "bus_request":
-            if client.node is not None:
+            if client.ident is not None:
                 raise ClientError("a second bus_request")
             config = (event.get("payload") or {}).get("config") or {}
             try:
@@ -365,9 +375,9 @@ class RemoteHub:
             except (KeyError, TypeError) as error:
                 raise ClientError(f"can_filters: {error}") from error
             client.receive_own = bool(config.get("receive_own_messages", False))
-            self._next_node += 1
-            client.node = self.arbiter.add_node() if self.arbiter is not None else self._next_node
-            self.by_node[client.node] = client
+            self._next_client += 1
+            client.ident = self._next_client
+            self.by_client[client.ident] = client
             reply = {"type": "bus_response", "payload": {"channel_info": self.channel_info}}
             self._queue(client, ws_frame(OP_TEXT, json.dumps(reply).encode()))
         elif kind == "message":
@@ -390,7 +400,7 @@ class RemoteHub:
     def _offer(self, client: Client, msg: can.Message, now: float) -> None:
         """A frame from a client, for the bus: delivered at once without an arbiter, else
         kept to be queued, in the order of the senders' stamps, once this wake-up's reads are done."""
-        if client.node is None:
+        if client.ident is None:
             raise ClientError("a frame before the bus_request")
         if msg.is_fd and not self.fd:
             self.refused["fd_on_classic"] = self.refused.get("fd_on_classic", 0) + 1
@@ -404,9 +414,9 @@ class RemoteHub:
         self.admission_lag_max_s = max(self.admission_lag_max_s, lag)
         if self.arbiter is None:
             msg.timestamp = now + self._wall_minus_mono
-            self._deliver(msg, client.node)
+            self._deliver(msg, client.ident)
             return
-        self._incoming.append((queued_at, len(self._incoming), client.node, msg))
+        self._incoming.append((queued_at, len(self._incoming), client, msg))
 
     def _admit(self, now: float) -> float | None:
         """Queue the frames read in this wake-up, each at its moment (the bus run up to it
@@ -415,12 +425,18 @@ class RemoteHub:
             return None
         incoming, self._incoming = self._incoming, []
         incoming.sort()
-        for queued_at, _, node, msg in incoming:
+        for queued_at, _, client, msg in incoming:
+            if client.ident is None:  # it left in this wake-up
+                continue
             # not before the bus's last decision: up to there, what happened stands
             queued_at = max(queued_at, self.arbiter.decided_at)
             self._run_to(queued_at)
-            if node in self.by_node:  # it may have left in this wake-up
-                self.arbiter.enqueue(node, msg, queued_at)
+            can_node = msg.arbitration_id >> 5
+            number = client.queues.get(can_node)
+            if number is None:
+                number = client.queues[can_node] = self.arbiter.add_node()
+                self.queue_owner[number] = (client, can_node)
+            self.arbiter.enqueue(number, msg, queued_at)
         return self._run_to(max(now, self._clock))
 
     def _run_to(self, t: float) -> float | None:
@@ -430,14 +446,14 @@ class RemoteHub:
         finished, due = self.arbiter.advance(t)
         for sent in finished:
             sent.msg.timestamp = sent.end + self._wall_minus_mono
-            self._deliver(sent.msg, sent.node)
+            self._deliver(sent.msg, self.queue_owner[sent.node][0].ident)
         return due
 
-    def _deliver(self, msg: can.Message, sender: int) -> None:
+    def _deliver(self, msg: can.Message, sender: int | None) -> None:
         binary = text = None
         ident = (msg.arbitration_id, msg.is_extended_id)
-        for node, client in self.by_node.items():
-            if node == sender and not client.receive_own:
+        for number, client in self.by_client.items():
+            if number == sender and not client.receive_own:
                 continue
             accepted = client.accepts.get(ident)
             if accepted is None:

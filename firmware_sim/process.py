@@ -26,9 +26,10 @@ from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
     OBSERVER_FEEDBACK,
     STATE_CODES,
+    Decoded,
     Decoder,
     Encoder,
-    accepted_frames,
+    accepted_frames_of,
     cycle_time_s,
     node_filters,
     refusals_by_cause,
@@ -126,82 +127,69 @@ class Firmware:
         return self.driver.drive
 
     # ----- receive ------------------------------------------------------------
-    def rx_loop(self) -> None:
-        """Read frames, validate them and hand them to the driver."""
+    def on_frame(self, frame: Decoded, read_at: float) -> None:
+        """An accepted frame, read at monotonic `read_at`: hand it to the driver."""
         driver = self.driver
-        housekeeping = self.security.housekeeping if self.security else None
-        for frame, read_at in accepted_frames(self.bus, self.decoder, self.stop_event, housekeeping=housekeeping):
-            now = read_at + self.clock_offset_s
-            with self.lock:
-                if frame.name == "WheelCmd":
-                    driver.receive_move(frame.signals, now)
-                elif frame.name == "Estop":
-                    driver.estop(intrusion=int(frame.signals["Reason"]) == ESTOP_REASON_INTRUSION)
-                elif frame.name == "ClearErrors":
-                    driver.clear_errors()
-                elif frame.name == "EstopClear":
-                    driver.clear_estop()
-                elif frame.name == "Resume":
-                    driver.resume()
-                elif frame.name == "ClockSync":
-                    self.clock_requests.append((float(frame.signals["ReqTime"]), now))
+        now = read_at + self.clock_offset_s
+        with self.lock:
+            if frame.name == "WheelCmd":
+                driver.receive_move(frame.signals, now)
+            elif frame.name == "Estop":
+                driver.estop(intrusion=int(frame.signals["Reason"]) == ESTOP_REASON_INTRUSION)
+            elif frame.name == "ClearErrors":
+                driver.clear_errors()
+            elif frame.name == "EstopClear":
+                driver.clear_estop()
+            elif frame.name == "Resume":
+                driver.resume()
+            elif frame.name == "ClockSync":
+                self.clock_requests.append((float(frame.signals["ReqTime"]), now))
 
     # ----- loop ---------------------------------------------------------------
-    def run(self) -> None:
-        """The fixed-rate loop on absolute monotonic deadlines; a deadline missed by more than a
-        period is skipped, not made up in a burst (the dynamics integrate over the real gap)."""
-        period = 1.0 / self.config.rate
+    def begin(self, start: float) -> None:
+        """The loop starts at `start` (this drive's clock): BOOT and every time in the
+        summary count from here, not from the set-up."""
         rate = self.config.rate
-        pose_every = max(1, round(rate / self.config.feedback_rate))
+        self._pose_every = max(1, round(rate / self.config.feedback_rate))
         # every periodic frame at its DBC cycle time, and none faster than the pose
-        every = {name: max(pose_every, round(rate * cycle_time_s(name))) for name in PERIODIC_FEEDBACK}
-        heartbeat_every = max(1, round(rate * cycle_time_s("Heartbeat")))
-        telemetry_every = max(1, round(self.config.rate / (self.config.telemetry_rate or 10.0)))
+        self._every = {name: max(self._pose_every, round(rate * cycle_time_s(name))) for name in PERIODIC_FEEDBACK}
+        self._heartbeat_every = max(1, round(rate * cycle_time_s("Heartbeat")))
+        self._telemetry_every = max(1, round(rate / (self.config.telemetry_rate or 10.0)))
+        self.t0 = self.driver.started = start
+        self._last = start
+
+    def step(self, previous_tick: int, tick: int, now: float) -> None:
+        """One iteration of the loop at `now`, after ticks previous_tick+1..tick (those
+        between were missed): the dynamics, the moves that came due, and every frame due."""
         driver = self.driver
-        start = self.clock()
-        # BOOT and every time in the summary count from the loop's start, not from the set-up
-        self.t0 = driver.started = start
-        last = start
-        tick = 0
-        end = start + self.config.duration if self.config.duration else None
-        while not self.stop_event.is_set():
-            previous_tick = tick
-            tick += 1
-            pause = start + tick * period - self.clock()
-            if pause > 0:
-                time.sleep(pause)
-            else:  # late by more than a period: the ticks missed are gone, as on a real drive
-                tick = max(tick, int((self.clock() - start) / period))
-            now = self.clock()
-            if end is not None and now >= end:
-                break
-            gap, last = now - last, now
-            # the targets in force since the last iteration act over the whole gap, then the
-            # moves that came due take effect: a late loop acts late, as it would
-            self.drive.advance(gap)
-            self.loop_gap_max_s = max(self.loop_gap_max_s, gap)
-            self.loop_late += gap > 2 * period
-            with self.lock:
-                applied = driver.tick(now, gap)
-                requests, self.clock_requests = self.clock_requests, []
-            for move in applied:
-                self._send("CmdTiming", Plan=move.plan, ActAt=move.stamp, AvailTime=wrapped_time(move.available),
-                           ApplyTime=wrapped_time(now))
-            for req_time, received in requests:
-                self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
-                           SendTime=wrapped_time(self.clock()))
-            if came_due(previous_tick, tick, pose_every):
-                self._send_pose(now)
-            for name, due_every in every.items():
-                if came_due(previous_tick, tick, due_every):
-                    self._send_periodic(name)
-            if came_due(previous_tick, tick, telemetry_every):
-                self._publish_state(now)
-            if came_due(previous_tick, tick, heartbeat_every):
-                self._watch_security(now)
-                self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
-                           RxRejected=min(self.decoder.rejected_total(), 65535),
-                           SendTime=wrapped_time(self.clock()))
+        gap, self._last = now - self._last, now
+        period = 1.0 / self.config.rate
+        # the targets in force since the last iteration act over the whole gap, then the
+        # moves that came due take effect: a late loop acts late, as it would
+        self.drive.advance(gap)
+        self.loop_gap_max_s = max(self.loop_gap_max_s, gap)
+        self.loop_late += gap > 2 * period
+        with self.lock:
+            applied = driver.tick(now, gap)
+            requests, self.clock_requests = self.clock_requests, []
+        for move in applied:
+            self._send("CmdTiming", Plan=move.plan, ActAt=move.stamp, AvailTime=wrapped_time(move.available),
+                       ApplyTime=wrapped_time(now))
+        for req_time, received in requests:
+            self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
+                       SendTime=wrapped_time(self.clock()))
+        if came_due(previous_tick, tick, self._pose_every):
+            self._send_pose(now)
+        for name, due_every in self._every.items():
+            if came_due(previous_tick, tick, due_every):
+                self._send_periodic(name)
+        if came_due(previous_tick, tick, self._telemetry_every):
+            self._publish_state(now)
+        if came_due(previous_tick, tick, self._heartbeat_every):
+            self._watch_security(now)
+            self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
+                       RxRejected=min(self.decoder.rejected_total(), 65535),
+                       SendTime=wrapped_time(self.clock()))
 
     def _say(self, key: str, line: str) -> None:
         if key not in self._said:
@@ -310,29 +298,84 @@ class Firmware:
         }
 
 
+def run_loop(drives: list[Firmware], stop_event: threading.Event) -> None:
+    """The drives' fixed-rate loop on absolute monotonic deadlines (the first drive's rate
+    and duration), each drive stepped in turn. A deadline missed by more than a period is
+    skipped, not made up in a burst (the dynamics integrate over the real gap)."""
+    first = drives[0]
+    period = 1.0 / first.config.rate
+    start = first.clock()
+    for drive in drives:
+        drive.begin(drive.clock())
+    tick = 0
+    end = start + first.config.duration if first.config.duration else None
+    while not stop_event.is_set():
+        previous_tick = tick
+        tick += 1
+        pause = start + tick * period - first.clock()
+        if pause > 0:
+            time.sleep(pause)
+        else:  # late by more than a period: the ticks missed are gone, as on a real drive
+            tick = max(tick, int((first.clock() - start) / period))
+        if end is not None and first.clock() >= end:
+            break
+        for drive in drives:
+            drive.step(previous_tick, tick, drive.clock())
+
+
+def receive(bus: can.BusABC, drives: list[Firmware], stop_event: threading.Event) -> None:
+    """Read the bus for every drive: validate each frame with its node's decoder, hand it to
+    that drive."""
+    by_node = {drive.config.node: drive for drive in drives}
+    secured = [drive.security for drive in drives if drive.security is not None]
+
+    def housekeeping(now: float) -> None:
+        for security in secured:
+            security.housekeeping(now)
+
+    decoders = {node: drive.decoder for node, drive in by_node.items()}
+    for node, frame, read_at in accepted_frames_of(bus, decoders, stop_event,
+                                                   housekeeping=housekeeping if secured else None):
+        by_node[node].on_frame(frame, read_at)
+
+
 def main(config: FirmwareConfig) -> int:
     """Run the firmware until its duration, SIGTERM or SIGINT. The command line checked every
     value before this starts."""
-    bus = open_bus_or_report(config, "firmware", can_filters=node_filters(config.node), fd=config.fd)
+    return main_rack([config])
+
+
+def main_rack(configs: list[FirmwareConfig]) -> int:
+    """Run several drives in this one process, as a rack of drives shares one bus: one bus
+    connection (filtered for their nodes), one receiver, one loop. Bus, rate, duration, clock
+    offset and FD are the first drive's; each drive keeps its own node, robot, key and out."""
+    first = configs[0]
+    filters = [f for config in configs for f in node_filters(config.node)]
+    bus = open_bus_or_report(first, "firmware", can_filters=filters, fd=first.fd)
     if bus is None:
         return 2
-    firmware = Firmware(config, bus)
-    if firmware.security is None:
+    drives = [Firmware(config, bus) for config in configs]
+    stop_event = threading.Event()
+    for drive in drives:
+        drive.stop_event = stop_event
+    if any(drive.security is None for drive in drives):
         print("rhc-hil firmware: unauthenticated (no --key): E2E only, any node on the bus can drive it",
               file=sys.stderr, flush=True)
     freeze_start_up_heap()  # no full collection walks the start-up's objects inside the loop
-    rx = start_receiver(firmware.stop_event, firmware.rx_loop)
+    rx = start_receiver(stop_event, lambda: receive(bus, drives, stop_event))
     try:
-        firmware.run()
+        run_loop(drives, stop_event)
     finally:
-        firmware.stop_event.set()
-        firmware.telemetry.close()
-        firmware.drive.stop_now()
+        stop_event.set()
+        for drive in drives:
+            drive.telemetry.close()
+            drive.drive.stop_now()
         rx.join(timeout=1.0)
         bus.shutdown()
-        if firmware.security is not None:
-            firmware.security.housekeeping(time.monotonic(), final=True)
-        if config.out:
-            Path(config.out).mkdir(parents=True, exist_ok=True)
-            (Path(config.out) / "firmware.json").write_text(json.dumps(firmware.summary(), indent=2) + "\n")
+        for drive in drives:
+            if drive.security is not None:
+                drive.security.housekeeping(time.monotonic(), final=True)
+            if drive.config.out:
+                Path(drive.config.out).mkdir(parents=True, exist_ok=True)
+                (Path(drive.config.out) / "firmware.json").write_text(json.dumps(drive.summary(), indent=2) + "\n")
     return 0

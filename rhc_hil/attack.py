@@ -27,6 +27,7 @@ from collections import Counter
 from pathlib import Path
 
 import can
+from can_remote.websocket import WebsocketClosed
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from rhc_hil.bus.connect import BusError, open_bus
@@ -38,6 +39,8 @@ ROGUE_RATE_HZ = 158.0  # the rogue's moves per second by default (788 in 5 s)
 FLOOD_RATE_HZ = 1000.0  # the flood's and the forger's frames per second by default
 SPIN_RAD_S = 10.0
 BEYOND_LIMIT_RAD_S = 19.0
+# what a bus raises once the rig that served it has ended (the fallback bus's client closes)
+BUS_GONE = (can.CanError, OSError, WebsocketClosed)
 
 
 def forgeable() -> tuple[str, ...]:
@@ -230,19 +233,19 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
                 try:
                     bus.send(msg, timeout=0.05)
                     sent["frames"] += 1
-                except (can.CanError, OSError):
+                except BUS_GONE:
                     failures += 1
             sent[kind] += 1
             k += 1
     except KeyboardInterrupt:
         pass
-    except (can.CanError, OSError) as exc:  # the rig ended, and its bus with it
+    except BUS_GONE as exc:  # the rig ended, and its bus with it
         bus_lost = str(exc) or type(exc).__name__
         print(f"rhc-hil attack: the bus went away after {sent['frames']} frames ({bus_lost})", file=sys.stderr)
     finally:
         try:
             bus.shutdown()
-        except (can.CanError, OSError):
+        except BUS_GONE:
             pass
     result = {"kind": kind, "node": node, "message": message if kind == "forge" else None,
               "frames_sent": sent["frames"], "attacks": sent[kind],

@@ -144,17 +144,24 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
         publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
         publisher.start()
+    racked = args.drive_rack
+    share = len(shifts) if racked else 1  # a rack's CPU is split evenly among its drives
     try:
         x0, y0, theta0 = trajectory.start_pose
+        drives = []
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
             robot_out.mkdir(exist_ok=True)
-            firmwares.append(_spawn(["firmware", *bus_args, "--node", str(k), "--delay", str(args.delay),
-                                     "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
-                                     "--feedback-rate", str(args.feedback_rate),
-                                     f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out),
-                                     f"--clock-offset={args.clock_offset!r}", *config],
-                                    robot_out / "firmware.out"))
+            drives.append(["--node", str(k), "--delay", str(args.delay), "--jitter", str(args.jitter),
+                           "--rate", str(args.firmware_rate), "--feedback-rate", str(args.feedback_rate),
+                           f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out),
+                           f"--clock-offset={args.clock_offset!r}", *config])
+        if racked:
+            (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
+            firmwares = [_spawn(["firmware", *bus_args, "--rack", str(out / "rack.json")], out / "drives.out")] * share
+        else:
+            firmwares = [_spawn(["firmware", *bus_args, *drive], out / f"robot{k}" / "firmware.out")
+                         for k, drive in enumerate(drives, start=1)]
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
             controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
@@ -173,10 +180,10 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                         died.add(k)
                         console.print(f"robot {k}: its firmware ended early (code {firmware.returncode})")
                 for k, proc in enumerate(controllers):
-                    for name, p in (("controller", proc), ("firmware", firmwares[k])):
+                    for name, p, part in (("controller", proc, 1), ("firmware", firmwares[k], share)):
                         used = _cpu_s(p.pid)
                         if used is not None:
-                            cpu[k][name] = used
+                            cpu[k][name] = used / part
                 if server is not None and (used := _cpu_s(server.pid)) is not None:
                     server_cpu[1] = used
                 if began is None and start.poll(time.monotonic()):
@@ -197,9 +204,9 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         for k, firmware in enumerate(firmwares):
             used = _cpu_s(firmware.pid)
             if used is not None:
-                cpu[k]["firmware"] = used
+                cpu[k]["firmware"] = used / share
         stop_processes(controllers)
-        stop_processes([*firmwares, sentinel])
+        stop_processes(list(dict.fromkeys([*firmwares, sentinel])))  # a rack is every robot's firmware
         stop_process(server)
         if publisher is not None:
             publisher.stop()
@@ -208,7 +215,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         robot_out = out / f"robot{k}"
         problems = [f for f in (
             child_failure("controller", controllers[k - 1], robot_out / "controller.out", stopped_by_us=interrupted),
-            child_failure("firmware", firmwares[k - 1], robot_out / "firmware.out", stopped_by_us=k not in died))
+            child_failure("firmware", firmwares[k - 1], out / "drives.out" if racked else robot_out / "firmware.out",
+                          stopped_by_us=k not in died))
             if f]
         if k in died and not problems:
             problems.append("firmware ended before the controller")

@@ -45,12 +45,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
-    parser.set_defaults(func=main)
+    parser.add_argument("--rack", default=None, metavar="FILE",
+                        help="run several drives in this process, on this bus: FILE is a JSON list, one list of "
+                             "this command's options per drive (its --node, --start, --out, ...)")
+    parser.set_defaults(func=main, parser=parser)
+
+
+def rack_configs(args: argparse.Namespace) -> list:
+    """The drives of --rack FILE, each entry parsed as this command's own options (so each
+    value gets the same checks), on the bus of the command line."""
+    import json
+    import sys
+    from pathlib import Path
+
+    from rhc_hil.firmware_sim.process import FirmwareConfig
+
+    try:
+        entries = json.loads(Path(args.rack).read_text())
+    except (OSError, ValueError) as error:
+        print(f"rhc-hil firmware: error: --rack {args.rack}: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if not isinstance(entries, list) or not entries or not all(
+            isinstance(e, list) and all(isinstance(a, str) for a in e) for e in entries):
+        print(f"rhc-hil firmware: error: --rack {args.rack}: not a JSON list of option lists", file=sys.stderr)
+        raise SystemExit(2)
+    bus = ["--interface", args.interface] if args.interface else []
+    bus += ["--channel", args.channel] if args.channel else []
+    configs = [config_from(args.parser.parse_args([*bus, *entry]), FirmwareConfig) for entry in entries]
+    nodes = [c.node for c in configs]
+    if len(set(nodes)) != len(nodes):
+        print(f"rhc-hil firmware: error: --rack {args.rack}: a node twice ({nodes})", file=sys.stderr)
+        raise SystemExit(2)
+    return configs
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the process."""
-    from rhc_hil.firmware_sim.process import FirmwareConfig
+    from rhc_hil.firmware_sim.process import FirmwareConfig, main_rack
     from rhc_hil.firmware_sim.process import main as run_firmware
 
+    if args.rack:
+        return main_rack(rack_configs(args))
     return run_firmware(config_from(args, FirmwareConfig))

@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--node", type=node_id, default=1)
     run.add_argument("--robots", type=robot_count, default=1,
                      help="run N robots on one bus, nodes 1..N, each its own drive and controller (1..16)")
+    run.add_argument("--drive-rack", action=argparse.BooleanOptionalAction, default=True,
+                     help="with --robots: the drives share one process, as a rack of drives shares one bus "
+                          "connection (each controller keeps its own process)")
     run.add_argument("--start", default=None, help="X,Y,THETA (default: the trajectory's paper start pose)")
     run.add_argument("--port", type=port_number, default=0, help="fallback bus port (default: a free one)")
     run.add_argument("--netns", type=netns_pair, default=None, metavar="CTL:DRV",
