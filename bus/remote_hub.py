@@ -164,7 +164,6 @@ class RemoteHub:
         self._next_client = 0
         self.refused: dict[str, int] = {}          # frames not put on the bus, by cause
         self._incoming: list[tuple[float, int, int, can.Message]] = []  # read in this wake-up
-        self._clock = -float("inf")                # the latest time the bus was run to
         self.admitted_late = 0                     # frames read LATE_ADMISSION_S or more after their stamp
         self.admission_lag_max_s = 0.0
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -267,7 +266,7 @@ class RemoteHub:
 
     def _refuse_client(self, client: Client, reason: str) -> None:
         if client.upgraded:
-            self._queue(client, ws_frame(OP_TEXT, json.dumps({"type": "error", "payload": reason}).encode()))
+            self._tell(client, reason)
             self._queue(client, ws_frame(OP_CLOSE, struct.pack(">H", 1011) + reason.encode()[:120]))
         else:
             body = reason.encode()
@@ -437,12 +436,11 @@ class RemoteHub:
                 number = client.queues[can_node] = self.arbiter.add_node()
                 self.queue_owner[number] = (client, can_node)
             self.arbiter.enqueue(number, msg, queued_at)
-        return self._run_to(max(now, self._clock))
+        return self._run_to(now)
 
     def _run_to(self, t: float) -> float | None:
         """Run the bus to `t` and hand on the frames it finished; when it next finishes one.
         `t` may lie before a time it was run to already, when nothing happened in between."""
-        self._clock = max(self._clock, t)
         finished, due = self.arbiter.advance(t)
         for sent in finished:
             sent.msg.timestamp = sent.end + self._wall_minus_mono
