@@ -61,6 +61,7 @@ class TrackingController(ABC):
         self.pose_age = 0.0  # s: how old the pose of the current step is (set by step)
         self.solver_failures = 0
         self.guard_activations = 0
+        self._unscored: tuple[float, tuple[float, float, float], float] | None = None  # for the hidden delay
         self.set_delay(params.rhc.delay_s)
 
     def set_delay(self, delay: float) -> None:
@@ -74,6 +75,7 @@ class TrackingController(ABC):
         """Forget the past commands: the robot is taken to be at rest."""
         self.history.clear()
         self.prev_command[:] = 0.0
+        self._unscored = None
         if self.start_filter is not None:
             self.start_filter.reset()
         if self.hidden_delay is not None:
@@ -81,7 +83,9 @@ class TrackingController(ABC):
 
     def step(self, t: float, pose: tuple[float, float, float], pose_age: float = 0.0) -> StepResult:
         """Compute, guard and record the command to send at time t for the pose measured
-        `pose_age` seconds before t (the age of the freshest feedback frame on a real bus)."""
+        `pose_age` seconds before t (the age of the freshest feedback frame on a real bus).
+        A pose the caller has not yet had `identify` score is scored first."""
+        self.identify()
         start = time.perf_counter()
         self.pose_age = max(0.0, pose_age)
         result = self._compute(t, pose)
@@ -106,13 +110,26 @@ class TrackingController(ABC):
             return t, tuple(pose)
         measured_at, delta = self.measured_at(t), 0.0
         if self.hidden_delay is not None:
-            self.hidden_delay.add(self.history, measured_at, tuple(pose), self.delay)
+            self.defer_identification(measured_at, pose)
             delta = self.hidden_delay.delta_s
         # the pose reflects the moves up to delta before it was measured
         if self.start_filter is not None:  # its time constant follows the delay it spans
             self.start_filter.tau_s = self.filter_ratio * max(0.0, self.delay + delta)
             pose = self.start_filter.start(self.history, measured_at - delta, pose)
         return t + self.delay + delta, self.history.predict(measured_at - delta, pose, until=t + self.delay)
+
+    def defer_identification(self, measured_at: float, pose) -> None:
+        """Keep this step's pose for the hidden-delay estimate, to be scored by `identify`."""
+        if self.hidden_delay is not None:
+            self._unscored = (measured_at, tuple(pose), self.delay)
+
+    def identify(self) -> None:
+        """Score the last step's pose for the hidden delay. Call it once the command is out:
+        the estimate is not on the control path, and the next step uses what it found."""
+        if self._unscored is not None:
+            measured_at, pose, delay = self._unscored
+            self._unscored = None
+            self.hidden_delay.add(self.history, measured_at, pose, delay)
 
     def hidden_delay_summary(self) -> dict:
         """The hidden-delay estimate for a run summary: {} where the mode has none."""

@@ -93,11 +93,25 @@ class CommandHistory:
     def predict(self, t: float, pose: tuple[float, float, float], until: float) -> tuple[float, float, float]:
         """Pose at `until` from the pose measured at t, each move acting from its instant.
         Moves superseded more than `retain_s` before t are forgotten."""
+        self.forget_before(t)
+        return self.replay(pose, t, until)
+
+    def forget_before(self, t: float) -> None:
+        """Forget the moves superseded more than `retain_s` before t: what a replay from t
+        or later needs is kept."""
         entries = self._entries
         while len(entries) >= 2 and entries[1][0] <= t - self.retain_s:
             first = entries.popleft()
             self._before, self._before_confirmed = (first[1], first[2]), first[3]
-        return self.replay(pose, t, until)
+
+    def entries(self) -> deque[list]:
+        """The moves kept, as [instant it acts from, v, w, confirmed, instant planned], in time order."""
+        return self._entries
+
+    @property
+    def before(self) -> tuple[float, float]:
+        """(v, w) that acts before the first move kept."""
+        return self._before
 
     def replay(self, pose: tuple[float, float, float], t: float, until: float) -> tuple[float, float, float]:
         """Pose at `until` from `pose` at t through the moves kept, forgetting none."""

@@ -377,6 +377,7 @@ class ControllerProcess:
             link.send_plan(first_at, wheels, ts, sent_at)
             if not stale:
                 self.stats["pose_to_cmd"].add(sent_at - fb.pose_received)
+                controller.identify()  # the hidden-delay estimate, now that the plan is out
             v, w = plan[0]
             row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
                         "plan_moves": len(plan), "delay_s": controller.delay,

@@ -43,6 +43,7 @@ class QpSolution:
     iterations: int
     solve_time_s: float
     z: np.ndarray | None = None  # the whole decision vector as OSQP returned it, for checks
+    status_val: int = 0          # OSQP's status number (1: solved)
 
 
 class TrackingQp:
@@ -195,7 +196,7 @@ class TrackingQp:
     def solve(self) -> QpSolution:
         """Solve with the values of the last update (the first call sets OSQP up)."""
         if self._solver is None:
-            self._setup()
+            self.setup()
         else:
             self._solver.update(q=self._q, l=self._lower, u=self._upper, Ax=self._a_csc)
         result = self._solver.solve(raise_error=False)
@@ -206,15 +207,44 @@ class TrackingQp:
             solved = False
         inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
         self.last = QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
-                               solve_time_s=float(info.solve_time), z=x)
+                               solve_time_s=float(info.solve_time), z=x, status_val=int(info.status_val))
         return self.last
 
-    def _setup(self) -> None:
+    def setup(self) -> None:
+        """Set OSQP up on the values of the last update (solve does it on its first call)."""
         a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
         self._solver = osqp.OSQP()
         self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, verbose=False,
                            polishing=False, warm_starting=True, eps_abs=self.settings.eps_abs,
                            eps_rel=self.settings.eps_rel, max_iter=self.settings.max_iter)
+
+    def solver_handle(self) -> osqp.OSQP:
+        """The OSQP object (set up), for code generation."""
+        if self._solver is None:
+            self.setup()
+        return self._solver
+
+    @property
+    def nnz_a(self) -> int:
+        """Entries of A, explicit zeros included."""
+        return self._a_coo.size
+
+    @property
+    def phi_slot(self) -> int:
+        """Index, in build order, of the first Phi_j entry (j = 1..h-1, row-major)."""
+        return self._phi_slot
+
+    @property
+    def gamma_slot(self) -> int:
+        """Index, in build order, of the first Gamma_j entry (j = 0..h-1, row-major)."""
+        return self._gamma_slot
+
+    def pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(CSC position -> build-order entry, the entries in build order with zeros where the
+        LTV values go, the cost's target weights q_target (h, 3)): what a C step fills."""
+        a = self._a_coo.copy()
+        a[self._phi_slot:self._gamma_end] = 0.0
+        return self._csc_from_coo.copy(), a, self._q_target.copy()
 
     def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
         """(P, q, A, l, u) of the current problem, copies, for independent checks."""

@@ -12,6 +12,8 @@ from rhc_hil.bus.connect import BusError
 from rhc_hil.bus.keys import KeyFileError
 from rhc_hil.bus.lifetime import stop_with_parent
 from rhc_hil.bus.secoc import SecOCError
+from rhc_hil.codegen import CodegenError
+from rhc_hil.controller.compiled import CompiledStepError
 from rhc_hil.controller.params import ConfigError
 from rhc_hil.controller.trajectory import TrajectoryError
 from rhc_hil.telemetry.session import TelemetryConfigError
@@ -35,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ConfigError, TrajectoryError, UsageError, BusError, TelemetryConfigError, KeyFileError,
-            SecOCError) as exc:
+            SecOCError, CodegenError, CompiledStepError) as exc:
         print(f"rhc-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

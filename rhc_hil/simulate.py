@@ -115,6 +115,7 @@ def simulate(controller: TrackingController, start: tuple[float, float, float], 
         pose = plant.pose
         step = controller.step(t, pose)
         plant.schedule(t + plant_delay, step.v, step.w)
+        controller.identify()
         violation_count += bool(violations(step.v, step.w, prev[0], prev[1], ts, controller.limits))
         prev = (step.v, step.w)
         if wheel_dynamics:

@@ -11,6 +11,7 @@ from . import (
     bench,
     bus_load,
     bus_server,
+    codegen,
     controller,
     estop,
     firmware,
@@ -28,7 +29,7 @@ from . import (
 )
 
 SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
-               bus_server, bus_load, record_bus, bench, attack, zenoh_router)
+               bus_server, bus_load, record_bus, bench, attack, zenoh_router, codegen)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,36 @@
+# The embedded RHC step: the generated OSQP solver, the step library and its replay check.
+# Plain C99 and libm; no Python. Build: cmake -S . -B build && cmake --build build
+cmake_minimum_required(VERSION 3.15)
+project(rhc_step C)
+
+set(CMAKE_C_STANDARD 99)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+set(WARNINGS -Wall -Wextra -Werror)
+# OSQP's generated sources trip five warning classes of -Wall -Wextra; they are built with
+# the same flags less those five, and everything of ours with all of them.
+set(OSQP_QUIET -Wno-empty-body -Wno-missing-field-initializers -Wno-parentheses -Wno-unused-function
+    -Wno-unused-parameter)
+
+file(GLOB OSQP_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/osqp/src/*.c)
+set(OSQP_INCLUDES ${CMAKE_CURRENT_SOURCE_DIR}/osqp ${CMAKE_CURRENT_SOURCE_DIR}/osqp/inc/public
+    ${CMAKE_CURRENT_SOURCE_DIR}/osqp/inc/private)
+set(STEP_SOURCES rhc_step.c ${OSQP_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/osqp/workspace.c)
+set_source_files_properties(${OSQP_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/osqp/workspace.c PROPERTIES
+    COMPILE_OPTIONS "${OSQP_QUIET}")
+
+add_library(rhc_step STATIC ${STEP_SOURCES})
+add_library(rhc_step_shared SHARED ${STEP_SOURCES})
+set_target_properties(rhc_step_shared PROPERTIES OUTPUT_NAME rhc_step)
+foreach(target rhc_step rhc_step_shared)
+  target_include_directories(${target} PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${OSQP_INCLUDES})
+  target_compile_options(${target} PRIVATE ${WARNINGS})
+  target_link_libraries(${target} PUBLIC m)
+endforeach()
+
+add_executable(replay replay.c)
+target_compile_options(replay PRIVATE ${WARNINGS})
+target_link_libraries(replay PRIVATE rhc_step)

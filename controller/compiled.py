@@ -1,0 +1,200 @@
+"""The compiled step: the robust RHC step in generated C (controller/c/), called through cffi.
+
+`rhc-hil codegen` generates and builds the library for one horizon and weight set; this
+module loads it and puts it behind the same `TrackingController` life as the Python step.
+The C step does the whole `_compute` and the last guard (rhc_step.h says what is in it);
+the timeline, the hidden-delay estimate and the counters stay here, and the timeline is
+handed to C each step as an array of moves.
+
+Each `StepLibrary` is a private copy of the shared library, so two compiled controllers in
+one process (a comparison, a test) do not share the C step's static state.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from cffi import FFI
+
+from .base import StepResult
+from .rhc import RecedingHorizonController
+from .trajectory import Circle, FigureEight, Line, Shifted, Trajectory, TrajectoryError
+
+MOVES_MAX = 4096  # timeline moves handed to C in one step (the robust mode keeps ~3 s of them)
+FALLBACKS = ("", "plan", "feedforward")
+COMPILED_MODES = ("robust", "predictor")
+TRAJECTORY_KINDS = {FigureEight: 0, Circle: 1, Line: 2}
+
+CDEF = """
+typedef struct { int trajectory; int reverse; double line_vx; double line_vy; double offset_x; double offset_y;
+  double sample_time_s; double v_max; double w_max; double wheel_v_max; double accel_max; double ang_accel_max;
+  double track_width; double filter_ratio; } rhc_config;
+typedef struct { double at_s; double v; double w; } rhc_move;
+typedef struct { double t_s; double pose[3]; double pose_age_s; double delay_s; double hidden_delay_s;
+  double known_from_s; double before_v; double before_w; const rhc_move *moves; int n_moves;
+  double prev_v; double prev_w; } rhc_input;
+typedef struct { double v; double w; int n_plan; int status; int iterations; int fallback; int guarded;
+  double error[3]; double ref_pose[3]; double e_pred[3]; double plan[%d][2]; } rhc_output;
+int rhc_init(const rhc_config *config);
+void rhc_reset(void);
+int rhc_step(const rhc_input *input, rhc_output *output);
+const char *rhc_status_text(void);
+"""
+INIT_ERRORS = {1: "the trajectory is not one the C step samples", 2: "a limit is not > 0",
+               3: "the sample time is not > 0"}
+
+
+class CompiledStepError(ValueError):
+    """The compiled step cannot serve this run; the message is one line."""
+
+
+class StepLibrary:
+    """One loaded copy of a built librhc_step.so for horizon `horizon`."""
+
+    def __init__(self, path: Path, horizon: int) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise CompiledStepError(f"{path}: no compiled step here (run `rhc-hil codegen`)")
+        self.path = path
+        self.horizon = horizon
+        self.ffi = FFI()
+        self.ffi.cdef(CDEF % horizon)
+        handle, private = tempfile.mkstemp(prefix="rhc_step-", suffix=".so")
+        os.close(handle)
+        try:
+            shutil.copyfile(path, private)
+            self.lib = self.ffi.dlopen(private)
+        finally:
+            os.unlink(private)  # the loaded copy stays mapped; nothing is left on disk
+
+
+def trajectory_config(trajectory: Trajectory) -> tuple[int, int, float, float, float, float]:
+    """(kind, reverse, line_vx, line_vy, offset_x, offset_y) of a path the C step samples."""
+    offset_x = offset_y = 0.0
+    inner = trajectory
+    while isinstance(inner, Shifted):
+        offset_x, offset_y = offset_x + inner.dx, offset_y + inner.dy
+        inner = inner.inner
+    kind = TRAJECTORY_KINDS.get(type(inner))
+    if kind is None:
+        raise TrajectoryError(f"the compiled step samples eight, circle and line only, not {inner.name!r}: "
+                              "use --solver osqp for this path")
+    vx, vy = (inner.vx, inner.vy) if isinstance(inner, Line) else (0.0, 0.0)
+    return kind, int(trajectory.reverse), vx, vy, offset_x, offset_y
+
+
+class CompiledRhc(RecedingHorizonController):
+    """The robust (or predictor) RHC with its step in generated C: the same law, compiled."""
+
+    solver = "codegen"
+
+    def __init__(self, params, trajectory: Trajectory, library: StepLibrary, mode: str = "robust") -> None:
+        if mode not in COMPILED_MODES:
+            raise CompiledStepError(f"the compiled step runs the {' and '.join(COMPILED_MODES)} modes, not {mode!r}")
+        if library.horizon != params.rhc.horizon:
+            raise CompiledStepError(f"{library.path}: generated for h = {library.horizon}, the run has "
+                                    f"h = {params.rhc.horizon}")
+        super().__init__(params, trajectory, mode)
+        self.library = library
+        ffi, lib = library.ffi, library.lib
+        self._lib = lib
+        config = ffi.new("rhc_config *")
+        kind, reverse, vx, vy, dx, dy = trajectory_config(trajectory)
+        lim = self.limits
+        for name, value in (("trajectory", kind), ("reverse", reverse), ("line_vx", vx), ("line_vy", vy),
+                            ("offset_x", dx), ("offset_y", dy), ("sample_time_s", self.ts), ("v_max", lim.v_max),
+                            ("w_max", lim.w_max), ("wheel_v_max", lim.wheel_v_max), ("accel_max", lim.accel_max),
+                            ("ang_accel_max", lim.ang_accel_max), ("track_width", lim.track_width),
+                            ("filter_ratio", self.filter_ratio)):
+            setattr(config, name, value)
+        code = lib.rhc_init(config)
+        if code:
+            raise CompiledStepError(f"the compiled step refused its configuration: {INIT_ERRORS.get(code, code)}")
+        self._input = ffi.new("rhc_input *")
+        self._output = ffi.new("rhc_output *")
+        self._moves_array = np.zeros((MOVES_MAX, 3))
+        self._input.moves = ffi.cast("rhc_move *", ffi.from_buffer(self._moves_array))
+        self._status_texts: dict[int, str] = {}
+        self._popped_at = -math.inf
+
+    def reset(self) -> None:
+        """Forget the past commands, the last plan and the C step's filter."""
+        super().reset()
+        self._lib.rhc_reset()
+
+    def step(self, t: float, pose: tuple[float, float, float], pose_age: float = 0.0) -> StepResult:
+        """The whole step in C: the command for time t, guarded, and the plan after it."""
+        self.identify()
+        start = time.perf_counter()
+        self.pose_age = max(0.0, pose_age)
+        trim_timeline(self, t, pose)
+        fill_input(self, self._input, self._moves_array, t, pose)
+        out = self._output
+        called = time.perf_counter()
+        self._lib.rhc_step(self._input, out)
+        c_step_s = time.perf_counter() - called
+        v, w = out.v, out.w
+        if out.fallback:
+            self.solver_failures += 1
+        status = self._status_text(out.status)
+        plan = out.plan
+        later = [(plan[i][0], plan[i][1]) for i in range(1, out.n_plan)]
+        unpack = self.library.ffi.unpack
+        result = StepResult(v=v, w=w, error=np.array(unpack(out.error, 3)), ref_pose=np.array(unpack(out.ref_pose, 3)),
+                            status=status, fallback=FALLBACKS[out.fallback], iterations=out.iterations,
+                            guarded=bool(out.guarded), later_moves=later,
+                            extra={"e_pred": np.array(unpack(out.e_pred, 3))})
+        self.guard_activations += out.guarded
+        self.prev_command[0], self.prev_command[1] = v, w
+        self.history.record(t + self.delay, v, w)
+        self.steps += 1
+        result.solve_time_s = c_step_s  # the C call, its QP solve included
+        result.step_time_s = time.perf_counter() - start
+        return result
+
+    def _status_text(self, status: int) -> str:
+        text = self._status_texts.get(status)
+        if text is None:
+            text = self._status_texts[status] = self.library.ffi.string(self._lib.rhc_status_text()).decode()
+        return text
+
+
+def trim_timeline(controller: RecedingHorizonController, t: float, pose) -> None:
+    """What the Python step does to its timeline before it predicts: forget the moves no
+    replay needs any longer, and keep the pose for the hidden-delay estimate."""
+    measured_at = t - controller.pose_age
+    delta = controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0
+    if controller.uses_prediction and not (controller.delay == 0.0 and controller.pose_age == 0.0):
+        previous = getattr(controller, "_popped_at", -math.inf)
+        controller.history.forget_before(min(previous, measured_at - delta))
+        controller._popped_at = measured_at - delta
+        controller.defer_identification(measured_at, pose)
+
+
+def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose) -> int:
+    """Write the C step's inputs for the step at t into `target` (an rhc_input, or any object
+    with its fields) and the timeline into `moves` (rows of at_s, v, w); the number of moves.
+    It changes nothing of the controller's."""
+    history = controller.history
+    entries = history.entries()
+    n = len(entries)
+    if n > moves.shape[0]:
+        raise CompiledStepError(f"the timeline holds {n} moves, more than the {moves.shape[0]} the C step takes")
+    for i, entry in enumerate(entries):
+        moves[i, 0], moves[i, 1], moves[i, 2] = entry[0], entry[1], entry[2]
+    target.t_s = t
+    target.pose[0], target.pose[1], target.pose[2] = pose
+    target.pose_age_s = controller.pose_age
+    target.delay_s = controller.delay
+    target.hidden_delay_s = controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0
+    target.known_from_s = history.known_from
+    target.before_v, target.before_w = history.before
+    target.n_moves = n
+    target.prev_v, target.prev_w = controller.prev_command
+    return n
