@@ -12,6 +12,7 @@ one process (a comparison, a test) do not share the C step's static state.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import shutil
@@ -89,14 +90,20 @@ def trajectory_config(trajectory: Trajectory) -> tuple[int, int, float, float, f
     return kind, int(trajectory.reverse), vx, vy, offset_x, offset_y
 
 
+def check_compiled_mode(mode: str) -> None:
+    """A one-line error for a mode the C step does not run."""
+    if mode not in COMPILED_MODES:
+        raise CompiledStepError(f"the compiled step runs the {' and '.join(COMPILED_MODES)} modes, not {mode!r}: "
+                                "use --solver osqp")
+
+
 class CompiledRhc(RecedingHorizonController):
     """The robust (or predictor) RHC with its step in generated C: the same law, compiled."""
 
     solver = "codegen"
 
     def __init__(self, params, trajectory: Trajectory, library: StepLibrary, mode: str = "robust") -> None:
-        if mode not in COMPILED_MODES:
-            raise CompiledStepError(f"the compiled step runs the {' and '.join(COMPILED_MODES)} modes, not {mode!r}")
+        check_compiled_mode(mode)
         if library.horizon != params.rhc.horizon:
             raise CompiledStepError(f"{library.path}: generated for h = {library.horizon}, the run has "
                                     f"h = {params.rhc.horizon}")
@@ -180,21 +187,35 @@ def trim_timeline(controller: RecedingHorizonController, t: float, pose) -> None
 def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose) -> int:
     """Write the C step's inputs for the step at t into `target` (an rhc_input, or any object
     with its fields) and the timeline into `moves` (rows of at_s, v, w); the number of moves.
+    Only the moves that a replay from the filter's last instant on can reach are handed over
+    (with what acted before them): the rest are kept for the hidden-delay estimate alone.
     It changes nothing of the controller's."""
     history = controller.history
     entries = history.entries()
-    n = len(entries)
+    before = history.before
+    reach_from = min(getattr(controller, "_popped_at", -math.inf), t - controller.pose_age - _delta(controller))
+    first = 0
+    for i in range(len(entries) - 1, 0, -1):  # newest first: the moves ahead are few
+        if entries[i][0] <= reach_from:
+            first = i
+            before = (entries[i - 1][1], entries[i - 1][2])
+            break
+    n = len(entries) - first
     if n > moves.shape[0]:
         raise CompiledStepError(f"the timeline holds {n} moves, more than the {moves.shape[0]} the C step takes")
-    for i, entry in enumerate(entries):
-        moves[i, 0], moves[i, 1], moves[i, 2] = entry[0], entry[1], entry[2]
+    if n:
+        moves[:n] = [entry[:3] for entry in itertools.islice(entries, first, None)]
     target.t_s = t
     target.pose[0], target.pose[1], target.pose[2] = pose
     target.pose_age_s = controller.pose_age
     target.delay_s = controller.delay
-    target.hidden_delay_s = controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0
+    target.hidden_delay_s = _delta(controller)
     target.known_from_s = history.known_from
-    target.before_v, target.before_w = history.before
+    target.before_v, target.before_w = before
     target.n_moves = n
     target.prev_v, target.prev_w = controller.prev_command
     return n
+
+
+def _delta(controller: RecedingHorizonController) -> float:
+    return controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0

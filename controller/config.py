@@ -42,3 +42,5 @@ class ControllerConfig:
     on_intrusion: str = "stop"            # stop | count
     fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
     begin_on_signal: bool = False         # once ready, hold the robot still until SIGUSR1 (a fleet's start)
+    solver: str = "osqp"                  # osqp | codegen
+    compiled_library: str | None = None   # the built C step (librhc_step.so) when solver is codegen

@@ -78,7 +78,13 @@ class ControllerProcess:
         # imported here: the solver stack is slow to import, and every command parses our flags
         from .factory import make_controller
 
-        self.controller = make_controller(params, self.trajectory, config.mode)
+        if config.compiled_library:
+            from .compiled import CompiledRhc, StepLibrary
+
+            library = StepLibrary(Path(config.compiled_library), params.rhc.horizon)
+            self.controller = CompiledRhc(params, self.trajectory, library, config.mode)
+        else:
+            self.controller = make_controller(params, self.trajectory, config.mode)
         self.controller.history.reports_expected = True  # a move is confirmed by the drive's report
         self.security = open_security(config.key, config.node, "Controller", ACCEPTED)
         security = self.security
@@ -129,7 +135,7 @@ class ControllerProcess:
         """The active parameters, for the rhc/<robot>/controller/config queryable."""
         from .params import params_as_dict
 
-        return {"params": params_as_dict(self.params), "mode": self.controller.mode,
+        return {"params": params_as_dict(self.params), "mode": self.controller.mode, "solver": self.config.solver,
                 "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,
                 "trajectory": self.trajectory.name, "node": self.config.node,
                 "offset_m": list(self.config.offset)}
@@ -434,7 +440,8 @@ class ControllerProcess:
         period_jitter = [abs(p - self.config.ts) for p in st["period"].values()]
         one_way = list(self.feedback.heartbeat_one_way)
         return {
-            "mode": self.controller.mode, "trajectory": self.trajectory.name, "sample_time_s": self.config.ts,
+            "mode": self.controller.mode, "solver": self.config.solver, "trajectory": self.trajectory.name,
+            "sample_time_s": self.config.ts,
             "node": self.config.node, "offset_m": list(self.config.offset),
             "start_monotonic_s": self.start_monotonic, "loop_ended_monotonic_s": self.loop_ended,
             "clock": self.config.clock,

@@ -170,6 +170,13 @@ def add_wire_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames each node's transmit queue holds before it drops the oldest (default 32)")
 
 
+def add_solver_argument(parser: argparse.ArgumentParser) -> None:
+    """--solver: the Python step on OSQP, or the generated C step (built once, then cached)."""
+    parser.add_argument("--solver", choices=("osqp", "codegen"), default="osqp",
+                        help="osqp: the Python step; codegen: the robust step in generated C (rhc-hil codegen, "
+                             "built on first use)")
+
+
 def add_fd_argument(parser: argparse.ArgumentParser) -> None:
     """--fd: the CAN FD variant of the protocol."""
     parser.add_argument("--fd", action="store_true",

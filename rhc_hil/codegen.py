@@ -170,6 +170,15 @@ def memory_report(archive: Path) -> dict:
             "workspace_static_bytes": workspace, "step_static_bytes": step}
 
 
+def compiled_controller(params: Params, trajectory, mode: str, progress: Callable[[str], None] = print):
+    """The robust (or predictor) controller with its step in C, built first if need be."""
+    from rhc_hil.controller.compiled import CompiledRhc, StepLibrary, check_compiled_mode
+
+    check_compiled_mode(mode)
+    library, horizon = ensure_built(params, progress)
+    return CompiledRhc(params, trajectory, StepLibrary(library, horizon), mode)
+
+
 def ensure_built(params: Params, progress: Callable[[str], None] = print) -> tuple[Path, int]:
     """(path of librhc_step.so, horizon) for these parameters, generated and built once."""
     out = default_dir(params)

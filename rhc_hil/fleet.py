@@ -165,7 +165,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
             controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
-                                       f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--ts", str(args.ts),
+                                       f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--solver", args.solver,
+                                       "--ts", str(args.ts),
                                        "--duration", str(args.duration), "--clock", args.clock,
                                        "--begin-on-signal", "--out", str(robot_out), *config],
                                       robot_out / "controller.out"))

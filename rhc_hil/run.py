@@ -269,7 +269,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                           out / "firmware.out", netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
         controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
-                             "--mode", args.mode, "--ts", str(args.ts), "--duration", str(args.duration),
+                             "--mode", args.mode, "--solver", args.solver, "--ts", str(args.ts),
+                             "--duration", str(args.duration),
                              "--clock", args.clock, "--out", str(out), *config], out / "controller.out",
                             netns=args.netns[0] if args.netns else None)
         if args.stall:

@@ -9,6 +9,7 @@ from rhc_hil.argtypes import (
     add_bus_arguments,
     add_fd_argument,
     add_security_arguments,
+    add_solver_argument,
     add_telemetry_arguments,
     config_from,
     node_id,
@@ -67,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="once the latency is learnt, say 'ready' and hold the robot still until SIGUSR1: "
                              "the robots of a fleet start together, each process's start-up done")
     add_fd_argument(parser)
+    add_solver_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
     parser.set_defaults(func=main)
@@ -78,4 +80,11 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.controller.process import main as run_controller
 
     check_ts(args.ts)
+    if args.solver == "codegen":
+        from rhc_hil.codegen import ensure_built
+        from rhc_hil.controller.compiled import check_compiled_mode
+        from rhc_hil.controller.params import load_params
+
+        check_compiled_mode(args.mode)
+        args.compiled_library = str(ensure_built(load_params(args.config), lambda line: print(line, flush=True))[0])
     return run_controller(config_from(args, ControllerConfig))

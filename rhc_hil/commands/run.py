@@ -10,6 +10,7 @@ from rhc_hil.argtypes import (
     add_clock_offset_argument,
     add_fd_argument,
     add_security_arguments,
+    add_solver_argument,
     add_telemetry_arguments,
     add_wire_arguments,
     check_wire_arguments,
@@ -84,6 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "separate (mapped by ClockSync exchanges, as for a drive with a clock of its own)")
     add_clock_offset_argument(run)
     add_fd_argument(run)
+    add_solver_argument(run)
     add_security_arguments(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=main)
@@ -99,6 +101,13 @@ def main(args: argparse.Namespace) -> int:
         print("rhc-hil run: error: --clock-offset gives the drive a clock of its own: add --clock separate",
               file=sys.stderr)
         return 2
+    if args.solver == "codegen":  # built here, once, before any process starts
+        from rhc_hil.codegen import ensure_built
+        from rhc_hil.controller.compiled import check_compiled_mode
+        from rhc_hil.controller.params import load_params
+
+        check_compiled_mode(args.mode)
+        ensure_built(load_params(args.config), lambda line: print(line, file=sys.stderr))
     if args.robots > 1:
         from rhc_hil.fleet import check_fleet_arguments, cmd_fleet
 

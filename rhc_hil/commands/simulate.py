@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rhc_hil.argtypes import nonnegative_seconds, parse_pose, positive_seconds
+from rhc_hil.argtypes import add_solver_argument, nonnegative_seconds, parse_pose, positive_seconds
 from rhc_hil.controller.params import MODES
 
 
@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--wheel-dynamics", action="store_true", help="plant with Eq. 10 dynamics and PI wheel loops")
     sim.add_argument("--config", default=None, help="TOML parameter file")
     sim.add_argument("--out", default="out/simulate")
+    add_solver_argument(sim)
     sim.set_defaults(func=main)
 
 
@@ -38,7 +39,14 @@ def main(args: argparse.Namespace) -> int:
     trajectory = make_trajectory(args.trajectory, reverse=args.reverse)
     start = parse_pose(args.start) if args.start else trajectory.start_pose
     plant_delay = args.delay if args.plant_delay is None else args.plant_delay
-    controller = make_controller(params, trajectory, args.mode)
+    if args.solver == "codegen":
+        import sys
+
+        from rhc_hil.codegen import compiled_controller
+
+        controller = compiled_controller(params, trajectory, args.mode, lambda line: print(line, file=sys.stderr))
+    else:
+        controller = make_controller(params, trajectory, args.mode)
     result = simulate(controller, start, args.duration, plant_delay, wheel_dynamics=args.wheel_dynamics)
     write_outputs(result, Path(args.out))
     print(json.dumps(result.summary, indent=2))

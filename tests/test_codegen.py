@@ -1,0 +1,167 @@
+"""The embedded step: OSQP's generated C and our step around it, built by cmake, against the
+Python step (the same law, compiled). Real builds, real cffi calls, real replay processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rhc_hil.controller.compiled import CompiledRhc, StepLibrary
+from rhc_hil.controller.params import load_params
+from rhc_hil.controller.rhc import RecedingHorizonController
+from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
+
+from rhc_hil.simulate import position_errors, simulate, tracking_stats
+from tests.bounds import CLEAN_HIL_RMS_BOUND_M
+from tests.hil_helpers import tracking_from_log
+
+pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
+                                reason="needs cmake and a C compiler")
+DELAY_S = 0.56
+
+
+def cli(*argv: str, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory) -> Path:
+    """`rhc-hil codegen` at the defaults (h = 4), its 1000 recorded steps replayed once."""
+    out = tmp_path_factory.mktemp("codegen") / "h4"
+    done = cli("codegen", "--out", str(out), "--passes", "1")
+    assert done.returncode == 0, done.stderr + done.stdout
+    return out
+
+
+def library(generated: Path) -> StepLibrary:
+    return StepLibrary(generated / "build" / "librhc_step.so", 4)
+
+
+def test_codegen_sizes_the_step_and_its_replay_agrees_with_python(generated):
+    report = json.loads((generated / "codegen.json").read_text())
+    assert report["code_bytes"] > 10_000 and report["static_bytes"] > 0
+    assert 0 < report["workspace_static_bytes"] < report["static_bytes"]
+    check = report["replay_check"]
+    assert check["steps"] == 1000
+    assert check["max_abs_diff"] <= 1e-6 and check["status_mismatches"] == 0 and check["agree"]
+
+
+def test_the_c_tree_builds_alone_with_werror_and_replays(generated, tmp_path):
+    """DIR/c with nothing of Python: a fresh cmake build, no Python on the PATH, then replay."""
+    tree = tmp_path / "c"
+    shutil.copytree(generated / "c", tree)
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    assert not any(Path(p, "python3").exists() and "venv" in p for p in env["PATH"].split(":"))
+    for argv in (["cmake", "-S", str(tree), "-B", str(tmp_path / "build")],
+                 ["cmake", "--build", str(tmp_path / "build")]):
+        done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
+        assert done.returncode == 0, done.stdout + done.stderr
+    assert "-Werror" in (tree / "CMakeLists.txt").read_text()
+    done = subprocess.run([str(tmp_path / "build" / "replay"), str(tree / "recording.bin")], capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    check = json.loads(done.stdout)
+    assert check["steps"] == 1000 and check["max_abs_diff"] <= 1e-6 and check["status_mismatches"] == 0
+
+
+def test_replay_fails_on_a_recording_that_python_did_not_give(generated, tmp_path):
+    """The check can fail: one recorded command moved by 1e-5 is found, and named."""
+    data = bytearray((generated / "c" / "recording.bin").read_bytes())
+    header = 8 + 16 + 14 * 8
+    horizon, steps, moves = np.frombuffer(bytes(data[8:20]), "<i4")
+    record = 15 + 3 * int(moves) + 3 + 2 * int(horizon)
+    at = header + (500 * record + 15 + 3 * int(moves) + 3) * 8  # step 500's v
+    value = np.frombuffer(bytes(data[at:at + 8]), "<f8")[0] + 1e-5
+    data[at:at + 8] = np.float64(value).tobytes()
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(bytes(data))
+    done = subprocess.run([str(generated / "build" / "replay"), str(bad)], capture_output=True, text=True)
+    assert done.returncode == 1
+    check = json.loads(done.stdout)
+    assert check["first_disagreeing_step"] == 500 and check["max_abs_diff"] >= 9e-6
+    garbage = tmp_path / "garbage.bin"
+    garbage.write_bytes(b"not a recording")
+    done = subprocess.run([str(generated / "build" / "replay"), str(garbage)], capture_output=True, text=True)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("trajectory", [FigureEight(), Circle(), Shifted(Line(speed=0.2, heading=0.3), 0.5, -0.2),
+                                        FigureEight(reverse=True)], ids=["eight", "circle", "line", "reverse"])
+def test_a_closed_loop_with_each_solver_gives_the_same_run(generated, trajectory):
+    """Each solver in its own closed loop: the same RMS to 1 %, and the same commands to within
+    OSQP's own tolerance. Two loops that each feed back their own commands can differ by the
+    last bit, and so stop ADMM one termination check apart: up to about eps_abs = 1e-5 (the
+    recorded check above holds the inputs equal, and asks 1e-6)."""
+    params = load_params().replace("rhc", delay_s=DELAY_S)
+    runs = {}
+    for name in ("osqp", "codegen"):
+        if name == "osqp":
+            controller = RecedingHorizonController(params, trajectory, "robust")
+        else:
+            controller = CompiledRhc(params, trajectory, library(generated))
+        result = simulate(controller, trajectory.start_pose, 40.0, DELAY_S)
+        t, err = position_errors(result)
+        runs[name] = (result, tracking_stats(t, err, 10.0)[0])
+    (py, rms_py), (c, rms_c) = runs["osqp"], runs["codegen"]
+    assert len(py.rows) == len(c.rows) == 401
+    for column in ("v", "w"):
+        assert np.max(np.abs(py.column(column) - c.column(column))) <= 1e-4
+    assert [row["fallback"] for row in py.rows] == [row["fallback"] for row in c.rows]
+    assert rms_c == pytest.approx(rms_py, rel=0.01, abs=1e-6)  # abs: the line is tracked to nanometres
+
+
+def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
+    """OSQP capped at 100 iterations fails about half the solves: the C step must take the same
+    fallback (the last plan, then the feed-forward) as Python, with OSQP's own status."""
+    config = tmp_path / "capped.toml"
+    config.write_text("[osqp]\nmax_iter = 100\n")
+    out = tmp_path / "capped"
+    done = cli("codegen", "--out", str(out), "--config", str(config), "--record-steps", "300", "--passes", "1")
+    assert done.returncode == 0, done.stderr + done.stdout
+    params = load_params(config).replace("rhc", delay_s=DELAY_S)
+    trajectory = FigureEight()
+    results = {}
+    for name in ("osqp", "codegen"):
+        controller = (RecedingHorizonController(params, trajectory, "robust") if name == "osqp"
+                      else CompiledRhc(params, trajectory, StepLibrary(out / "build" / "librhc_step.so", 4)))
+        results[name] = simulate(controller, trajectory.start_pose, 20.0, DELAY_S)
+    fallbacks = [row["fallback"] for row in results["osqp"].rows]
+    assert min(fallbacks.count(kind) for kind in ("", "plan", "feedforward")) >= 10  # the cap does bite
+    assert fallbacks == [row["fallback"] for row in results["codegen"].rows]
+    assert np.max(np.abs(results["osqp"].column("v") - results["codegen"].column("v"))) <= 1e-6
+
+
+def test_bad_requests_are_one_line_errors(tmp_path):
+    done = cli("simulate", "--solver", "codegen", "--mode", "paper", "--out", str(tmp_path / "x"))
+    assert done.returncode == 2 and "robust and predictor" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    bin_only = tmp_path / "bin"
+    bin_only.mkdir()
+    os.symlink(sys.executable, bin_only / "python3")
+    done = cli("codegen", "--out", str(tmp_path / "nocmake"), env={"PATH": str(bin_only), "HOME": str(tmp_path)})
+    assert done.returncode == 2
+    assert done.stderr.strip() == "rhc-hil: error: cmake not found: install it with `apt-get install cmake`"
+
+
+@pytest.mark.slow
+def test_hil_run_with_the_compiled_step(generated, tmp_path):
+    """`rhc-hil run --solver codegen`: the C step in the real loop, over the real bus."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(cache)}
+    out = tmp_path / "run"
+    done = cli("run", "--solver", "codegen", "--delay", str(DELAY_S), "--duration", "22", "--out", str(out),
+               env=env, timeout=240)
+    assert done.returncode == 0, done.stderr + done.stdout
+    assert "building it in" in done.stderr  # built once, by run, before any process started
+    summary = json.loads((out / "summary.json").read_text())
+    controller = json.loads((out / "controller.json").read_text())
+    assert controller["solver"] == "codegen" and summary["solver_failures"] == 0
+    tracking = tracking_from_log(out)
+    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
