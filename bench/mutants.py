@@ -64,6 +64,15 @@ LANDED_SCHEDULE_ADD = '''    def add(self, move: Move) -> bool:
     def _unused_add(self, move: Move) -> bool:'''
 
 MUTANTS = (
+    Mutant("C step leaves its later moves unguarded", "controller/c/rhc_step.c",
+           "    guard_command(&later_v, &later_w, out->plan[i - 1][0], out->plan[i - 1][1]);\n", "",
+           ("tests/test_codegen.py",)),
+    Mutant("C step skips the last plan on a failed solve", "controller/c/rhc_step.c",
+           "  } else if (plan_known && plan_next < RHC_NU) {", "  } else if (0) {",
+           ("tests/test_codegen.py",)),
+    Mutant("C step without the robustness filter", "controller/c/rhc_step.c",
+           "  if (tau == 0.0) {\n", "  if (1) {\n",
+           ("tests/test_codegen.py",)),
     Mutant("robust filter off", "controller/predictor.py",
            "        if self.tau_s == 0.0:\n            return tuple(pose)",
            "        if True:\n            return tuple(pose)",

@@ -17,7 +17,7 @@ RECORDING = "recording.bin"
 def register(sub: argparse._SubParsersAction) -> None:
     """The code generator's options."""
     parser = sub.add_parser("codegen", help="generate and build the embedded C step, and check it against Python")
-    parser.add_argument("--out", required=True, help="folder for c/ (the standalone tree) and build/")
+    parser.add_argument("--out", default="out/codegen", help="folder for c/ (the standalone tree) and build/")
     parser.add_argument("--config", default=None, help="TOML parameter file (its horizon, weights, OSQP settings)")
     parser.add_argument("--horizon", type=positive_count, default=None, help="h, over the config's")
     parser.add_argument("--record-steps", type=positive_count, default=1000,
