@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 SERIES_BELOW = 1e-2  # |x| below which f1, f2, f3 use their Taylor series (error < 1e-17)
+TWO_PI = 2 * math.pi
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
@@ -26,12 +27,12 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
 
 
-def tracking_error(pose: np.ndarray, ref_pose: np.ndarray) -> np.ndarray:
+def tracking_error(pose, ref_pose) -> np.ndarray:
     """Error state e = Rot(theta) (q_r - q) in the robot frame, heading wrapped (Eq. 12)."""
-    x, y, theta = pose
-    dx, dy = ref_pose[0] - x, ref_pose[1] - y
+    x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
+    dx, dy = float(ref_pose[0]) - x, float(ref_pose[1]) - y
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(ref_pose[2] - theta))])
+    return np.array([c * dx + s * dy, -s * dx + c * dy, (float(ref_pose[2]) - theta + math.pi) % TWO_PI - math.pi])
 
 
 def continuous_model(v_r: float, w_r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -43,20 +44,26 @@ def continuous_model(v_r: float, w_r: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _f123(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """f1 = sin x / x, f2 = (1 - cos x)/x^2, f3 = (x - sin x)/x^3, safe at x = 0."""
-    x = np.asarray(x, dtype=float)
+    return _f123_sin_cos(np.asarray(x, dtype=float))[:3]
+
+
+def _f123_sin_cos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(f1, f2, f3, sin x, cos x)."""
     small = np.abs(x) < SERIES_BELOW
     any_small = bool(small.any())
     xs = np.where(small, 1.0, x) if any_small else x  # avoid 0/0 where the series is used
-    sin_x = np.sin(xs)
-    f1 = sin_x / xs
-    f2 = (1 - np.cos(xs)) / (xs * xs)
-    f3 = (xs - sin_x) / (xs * xs * xs)
+    sin_xs, cos_xs = np.sin(xs), np.cos(xs)
+    xs2 = xs * xs
+    f1 = sin_xs / xs
+    f2 = (1 - cos_xs) / xs2
+    f3 = (xs - sin_xs) / (xs2 * xs)
     if any_small:
         x2 = x[small] ** 2
         f1[small] = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
         f2[small] = 0.5 - x2 / 24 * (1 - x2 / 30 * (1 - x2 / 56))
         f3[small] = 1 / 6 - x2 / 120 * (1 - x2 / 42 * (1 - x2 / 72))
-    return f1, f2, f3
+        sin_xs, cos_xs = np.sin(x), np.cos(x)
+    return f1, f2, f3, sin_xs, cos_xs
 
 
 def transition(v_r: np.ndarray, w_r: np.ndarray, t: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -117,6 +124,27 @@ def discretise(
         return phi, None, gamma0
     gamma1 = transition(v_r, w_r, ts - gamma) @ input_integral(v_r, w_r, gamma)
     return phi, gamma1, gamma0
+
+
+def delay_free_model(v_r: np.ndarray, w_r: np.ndarray, ts: float, phi: np.ndarray, gamma: np.ndarray) -> None:
+    """Phi_j = exp(A_c Ts) and Gamma_j = integral_0^Ts exp(A_c s) ds B_c (Eqs. 27-29 with
+    gamma = 0), written into phi (h, 3, 3) and gamma (h, 3, 2): `discretise(..., 0, fractional=False)`
+    with one evaluation of f1, f2, f3 and of the sine and cosine, and no array allocated for the
+    results. The rows that never change (0 0 1 of Phi, 0 -Ts of Gamma) are left as they are:
+    set them once with `discretise`."""
+    x = w_r * ts
+    f1, f2, f3, sin_x, cos_x = _f123_sin_cos(x)
+    phi[:, 0, 0] = cos_x
+    phi[:, 0, 1] = sin_x
+    np.multiply(v_r * ts, x * f2, out=phi[:, 0, 2])
+    np.negative(phi[:, 0, 1], out=phi[:, 1, 0])
+    phi[:, 1, 1] = phi[:, 0, 0]
+    np.multiply(v_r * ts, f1, out=phi[:, 1, 2])
+    np.multiply(-ts, f1, out=gamma[:, 0, 0])
+    np.multiply(-v_r * w_r * ts**3, f3, out=gamma[:, 0, 1])
+    ts2_f2 = ts * ts * f2
+    np.multiply(w_r, ts2_f2, out=gamma[:, 1, 0])
+    np.multiply(-v_r, ts2_f2, out=gamma[:, 1, 1])
 
 
 def split_delay(delay: float, ts: float) -> tuple[int, float]:

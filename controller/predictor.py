@@ -10,6 +10,7 @@ integrating the unicycle (Eq. 7) exactly through the moves in between.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 
@@ -19,6 +20,10 @@ from .kinematics import integrate_unicycle
 
 RETIME_TOL_S = 1.5e-4  # a report names its move by its instant, to the frames' 0.1 ms
 SLIVER_S = 1e-3        # a move in force for less than this needs no confirmation
+# The moves are in time order but for retimes: a move the drive applied late may sit before
+# the one planned ahead of it, never by this much. A replay from t skips the moves that began
+# this long before t without looking at each.
+MISORDER_MAX_S = 0.1
 
 
 class CommandHistory:
@@ -118,7 +123,13 @@ class CommandHistory:
         x, y, theta = pose
         v, w = self._before
         seg_start = t
-        for start, v_next, w_next, *_ in self._entries:
+        entries = self._entries
+        first = 0
+        for i in range(len(entries) - 1, 0, -1):  # newest first: the moves after t are few
+            if entries[i][0] <= t - MISORDER_MAX_S:
+                first = i  # every move before it began, and gave way, before t
+                break
+        for start, v_next, w_next, *_ in itertools.islice(entries, first, None):
             if start <= t:
                 v, w = v_next, w_next
                 continue

@@ -20,6 +20,7 @@ OSQP is set up once and then only updated (q, l, u, Ax) and warm-started.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,7 @@ from .limits import CommandLimits
 from .params import OsqpParams
 
 N_STATE, N_INPUT = 3, 2
+SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 ROWS_PER_INPUT = 6  # v box, w box, right wheel, left wheel, dv, dw
 
 
@@ -65,6 +67,7 @@ class TrackingQp:
         self._q_target = -2.0 * self._q_diag[None, :] * powers  # (h, 3): q_x = this * e0
         self._build_pattern()
         self._q = np.zeros(self.nz)
+        self._rhs = np.zeros(N_STATE)
         self._lower = np.zeros(self.n_rows)
         self._upper = np.zeros(self.n_rows)
         self._solver: osqp.OSQP | None = None
@@ -137,6 +140,35 @@ class TrackingQp:
         self._a_indices, self._a_indptr = pattern.indices.copy(), pattern.indptr.copy()
         diag = np.concatenate([np.tile(2.0 * self._q_diag, h), np.tile(2.0 * self._r_diag, self.nu)])
         self._p = sp.diags(diag, format="csc")
+        self._build_bound_map()
+
+    def _build_bound_map(self) -> None:
+        """The limit rows' bounds as one affine map of the feed-forward: for the rows of the
+        inputs, l = l_const - M ff and u = u_const - M ff (ff flattened), and the first input's
+        acceleration rows add the previous command. M holds each row's own combination of the
+        reference inputs: v, w, v + w L/2, v - w L/2, and the steps of v and w."""
+        lim, nu = self.limits, self.nu
+        half = 0.5 * lim.track_width
+        rows = ROWS_PER_INPUT * nu
+        m = np.zeros((rows, 2 * nu))
+        low, high = np.zeros(rows), np.zeros(rows)
+        dv, dw = lim.accel_max * self.ts, lim.ang_accel_max * self.ts
+        wheel = lim.wheel_v_max
+        for i in range(nu):
+            r, v, w = ROWS_PER_INPUT * i, 2 * i, 2 * i + 1
+            m[r, v] = 1.0
+            m[r + 1, w] = 1.0
+            m[r + 2, v], m[r + 2, w] = 1.0, half
+            m[r + 3, v], m[r + 3, w] = 1.0, -half
+            m[r + 4, v] = 1.0
+            m[r + 5, w] = 1.0
+            if i > 0:
+                m[r + 4, v - 2] = -1.0
+                m[r + 5, w - 2] = -1.0
+            low[r:r + ROWS_PER_INPUT] = (-lim.v_max, -lim.w_max, -wheel, -wheel, -dv, -dw)
+            high[r:r + ROWS_PER_INPUT] = (lim.v_max, lim.w_max, wheel, wheel, dv, dw)
+        self._bound_map, self._low_const, self._high_const = m, low, high
+        self._bound_offset = np.zeros(rows)
 
     # ----- per-step update ------------------------------------------------------
     def update(self, e0: np.ndarray, phi: np.ndarray, gamma_a: np.ndarray, gamma_b: np.ndarray | None,
@@ -149,7 +181,7 @@ class TrackingQp:
         prev_command: (2,) last sent (v, w); pinned: (2,) u_e of u_0 in the two-input
         layout, or None to leave u_0 free.
         """
-        h, lim, ts = self.h, self.limits, self.ts
+        h = self.h
         a = self._a_coo
         a[self._phi_slot:self._gamma_slot] = phi[1:].reshape(-1)
         gamma_block = N_STATE * N_INPUT * h
@@ -158,37 +190,22 @@ class TrackingQp:
             a[self._gamma_slot + gamma_block:self._gamma_end] = gamma_b.reshape(-1)
         np.take(a, self._csc_from_coo, out=self._a_csc)
         np.multiply(self._q_target, e0[None, :], out=self._q[:self.nx].reshape(h, N_STATE))
-        rhs = -(phi[0] @ e0)
-        self._lower[:N_STATE] = rhs
-        self._upper[:N_STATE] = rhs
-        self._lower[N_STATE:self.nx] = 0.0
-        self._upper[N_STATE:self.nx] = 0.0
-        ffv, ffw = feedforward[:, 0], feedforward[:, 1]
-        lo = self._lower[self.nx:self._fix_row].reshape(self.nu, ROWS_PER_INPUT)
-        hi = self._upper[self.nx:self._fix_row].reshape(self.nu, ROWS_PER_INPUT)
-        half = 0.5 * lim.track_width
-        wheel = lim.wheel_v_max
-        lo[:, 0] = -lim.v_max - ffv
-        hi[:, 0] = lim.v_max - ffv
-        lo[:, 1] = -lim.w_max - ffw
-        hi[:, 1] = lim.w_max - ffw
-        lo[:, 2] = -wheel - (ffv + half * ffw)
-        hi[:, 2] = wheel - (ffv + half * ffw)
-        lo[:, 3] = -wheel - (ffv - half * ffw)
-        hi[:, 3] = wheel - (ffv - half * ffw)
-        dv, dw = lim.accel_max * ts, lim.ang_accel_max * ts
-        lo[0, 4] = prev_command[0] - dv - ffv[0]
-        hi[0, 4] = prev_command[0] + dv - ffv[0]
-        lo[0, 5] = prev_command[1] - dw - ffw[0]
-        hi[0, 5] = prev_command[1] + dw - ffw[0]
-        lo[1:, 4] = -dv - np.diff(ffv)
-        hi[1:, 4] = dv - np.diff(ffv)
-        lo[1:, 5] = -dw - np.diff(ffw)
-        hi[1:, 5] = dw - np.diff(ffw)
+        np.matmul(phi[0], e0, out=self._rhs)
+        np.negative(self._rhs, out=self._lower[:N_STATE])
+        self._upper[:N_STATE] = self._lower[:N_STATE]  # the rows after the first stay 0 = 0
+        offset = self._bound_offset
+        np.matmul(self._bound_map, feedforward.reshape(-1), out=offset)
+        lo, hi = self._lower[self.nx:self._fix_row], self._upper[self.nx:self._fix_row]
+        np.subtract(self._low_const, offset, out=lo)
+        np.subtract(self._high_const, offset, out=hi)
+        lo[4] += prev_command[0]
+        hi[4] += prev_command[0]
+        lo[5] += prev_command[1]
+        hi[5] += prev_command[1]
         if self.two_input:
             if pinned is None:
-                self._lower[self._fix_row:] = -np.inf
-                self._upper[self._fix_row:] = np.inf
+                self._lower[self._fix_row:] = -osqp.constant("OSQP_INFTY")
+                self._upper[self._fix_row:] = osqp.constant("OSQP_INFTY")
             else:
                 self._lower[self._fix_row:] = pinned
                 self._upper[self._fix_row:] = pinned
@@ -197,13 +214,15 @@ class TrackingQp:
         """Solve with the values of the last update (the first call sets OSQP up)."""
         if self._solver is None:
             self.setup()
-        else:
-            self._solver.update(q=self._q, l=self._lower, u=self._upper, Ax=self._a_csc)
-        result = self._solver.solve(raise_error=False)
-        info = result.info
-        solved = info.status_val == osqp.SolverStatus.OSQP_SOLVED
-        x = result.x
-        if solved and (x is None or not np.all(np.isfinite(x))):
+        else:  # the compiled solver's own calls: what osqp.OSQP.update() and solve() make
+            self._ext.update_data_vec(q=self._q, l=self._lower, u=self._upper)
+            self._ext.update_data_mat(P_x=None, P_i=None, A_x=self._a_csc, A_i=None)
+        ext = self._ext
+        ext.solve()
+        info = ext.info
+        solved = info.status_val == SOLVED
+        x = ext.solution.x
+        if solved and not math.isfinite(x.sum()):  # a NaN or an infinity anywhere makes the sum so
             solved = False
         inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
         self.last = QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
@@ -217,6 +236,7 @@ class TrackingQp:
         self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, verbose=False,
                            polishing=False, warm_starting=True, eps_abs=self.settings.eps_abs,
                            eps_rel=self.settings.eps_rel, max_iter=self.settings.max_iter)
+        self._ext = self._solver._solver  # the compiled solver object behind osqp.OSQP (osqp 1.x)
 
     def solver_handle(self) -> osqp.OSQP:
         """The OSQP object (set up), for code generation."""

@@ -18,12 +18,12 @@ import numpy as np
 
 from .base import StepResult, TrackingController
 from .delay_id import HiddenDelayEstimate
-from .error_model import discretise, tracking_error
+from .error_model import delay_free_model, discretise, tracking_error
 from .limits import saturate
 from .params import HIDDEN_DELAY_GRID_S, Params
 from .predictor import FilteredStart
 from .qp import TrackingQp
-from .trajectory import ReferenceSample, Trajectory
+from .trajectory import Trajectory
 
 RHC_MODES = ("robust", "predictor", "paper", "none")
 HIDDEN_SPAN_S = 1.0
@@ -64,6 +64,11 @@ class RecedingHorizonController(TrackingController):
         self._plan: np.ndarray | None = None  # absolute (v, w) plan of the last good solve
         self._plan_next = 0                    # index in _plan of the next fallback move
         self._pinned = np.zeros(2)
+        self._phi = np.zeros((self.h, 3, 3))
+        self._gamma = np.zeros((self.h, 3, 2))
+        if mode != "paper":  # the rows of the delay-free model that never change
+            self._phi[:], _, self._gamma[:] = discretise(np.zeros(self.h), np.zeros(self.h), self.ts, 0.0,
+                                                         fractional=False)
 
     def reset(self) -> None:
         """Forget the past commands and the last plan."""
@@ -77,18 +82,18 @@ class RecedingHorizonController(TrackingController):
         np.add(self._offsets, t_pred, out=times[1:])
         both = self.trajectory.sample(times)  # [measurement instant, horizon grid]: one call
         ref_now = np.array([both.x[0], both.y[0], both.theta[0]])
-        error_now = tracking_error(np.asarray(pose, dtype=float), ref_now)
-        ref = ReferenceSample(both.x[1:], both.y[1:], both.theta[1:], both.v[1:], both.w[1:])
-        e0 = tracking_error(np.asarray(pose_pred, dtype=float), np.array([ref.x[0], ref.y[0], ref.theta[0]]))
-        v_r, w_r = ref.v[:self.h], ref.w[:self.h]
+        error_now = tracking_error(pose, ref_now)
+        e0 = tracking_error(pose_pred, (both.x[1], both.y[1], both.theta[1]))
+        ref_v, ref_w = both.v[1:], both.w[1:]
+        v_r, w_r = ref_v[:self.h], ref_w[:self.h]
         if self.mode == "paper":  # the fractional-delay model of Eq. 26
             phi, gamma_a, gamma_b = discretise(v_r, w_r, self.ts, self.gamma)
         else:  # the delay-free model on the grid t + D + j Ts
-            phi, _, gamma_a = discretise(v_r, w_r, self.ts, 0.0, fractional=False)
-            gamma_b = None
+            phi, gamma_a, gamma_b = self._phi, self._gamma, None
+            delay_free_model(v_r, w_r, self.ts, phi, gamma_a)
         ff = self._feedforward
-        ff[:, 0] = ref.v[self._input_step]
-        ff[:, 1] = ref.w[self._input_step]
+        ff[:, 0] = ref_v[self._input_step]
+        ff[:, 1] = ref_w[self._input_step]
         ff[self.sent_index, 0] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
         pinned = None
         if self.mode == "paper" and self.steps > 0:
@@ -103,7 +108,7 @@ class RecedingHorizonController(TrackingController):
             plan = ff + solution.inputs
             self._plan, self._plan_next = plan, self.sent_index + 1
             result.v, result.w = plan[self.sent_index]
-            result.later_moves = [(float(v), float(w)) for v, w in plan[self.sent_index + 1:]]
+            result.later_moves = plan[self.sent_index + 1:].tolist()
             return result
         self.solver_failures += 1
         if self._plan is not None and self._plan_next < self.nu:

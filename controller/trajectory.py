@@ -50,21 +50,23 @@ class Trajectory(ABC):
         """Reference pose and inputs at times t: Eq. 19 (v_r), Eq. 20 (theta_r), Eq. 21 (w_r).
         Before t = 0 the reference stands at its start, heading as at t = 0, v_r = w_r = 0."""
         times = np.atleast_1d(np.asarray(t, dtype=float))
-        before = times < 0.0
-        waiting = bool(before.any())
+        waiting = bool(times.min() < 0.0) if times.size else False
+        before = times < 0.0 if waiting else None
         x, y, dx, dy, ddx, ddy = self.derivatives(np.maximum(times, 0.0) if waiting else times)
         speed_sq = dx * dx + dy * dy
         speed = np.sqrt(speed_sq)
         moving = speed > SPEED_EPS
         sign = -1.0 if self.reverse else 1.0
         heading = np.arctan2(dy, dx) + (math.pi if self.reverse else 0.0)
-        if not moving.all():
+        if moving.all():
+            if times.size:
+                self._last_heading = float(heading[-1])
+                self._heading_known = True
+            w = (dx * ddy - dy * ddx) / speed_sq
+        else:
             heading = self._hold_heading(heading, moving)
-        elif times.size:
-            self._last_heading = float(heading[-1])
-            self._heading_known = True
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w = np.where(moving, (dx * ddy - dy * ddx) / np.where(moving, speed_sq, 1.0), 0.0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                w = np.where(moving, (dx * ddy - dy * ddx) / np.where(moving, speed_sq, 1.0), 0.0)
         v = sign * speed
         if waiting:
             v, w = np.where(before, 0.0, v), np.where(before, 0.0, w)
