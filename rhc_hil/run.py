@@ -90,9 +90,13 @@ def second_bus(interface: str) -> tuple[str, str, subprocess.Popen | None]:
     raise BusError(f"--gateway needs SocketCAN or the fallback bus, not {interface}")
 
 
-def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | None = None) -> subprocess.Popen:
+def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | None = None,
+           program: bool = False) -> subprocess.Popen:
     handle = log_path.open("w")
-    command = [sys.executable, *argv] if module else [sys.executable, "-m", "rhc_hil.cli", *argv]
+    if program:  # a program of its own (the C controller), not a subcommand
+        command = list(argv)
+    else:
+        command = [sys.executable, *argv] if module else [sys.executable, "-m", "rhc_hil.cli", *argv]
     command = [*netns_prefix(netns), *command]
     return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True, env=child_environment())
@@ -268,11 +272,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out", netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
-        controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
-                             "--mode", args.mode, "--solver", args.solver, "--ts", str(args.ts),
-                             "--duration", str(args.duration),
-                             "--clock", args.clock, "--out", str(out), *config], out / "controller.out",
-                            netns=args.netns[0] if args.netns else None)
+        if args.controller == "c":
+            controller = _spawn(c_controller_argv(args, interface, channel, out), out / "controller.out",
+                                netns=args.netns[0] if args.netns else None, program=True)
+        else:
+            controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
+                                 "--mode", args.mode, "--solver", args.solver, "--ts", str(args.ts),
+                                 "--duration", str(args.duration),
+                                 "--clock", args.clock, "--out", str(out), *config], out / "controller.out",
+                                netns=args.netns[0] if args.netns else None)
         if args.stall:
             staller = Staller(args.stall, {"controller": (controller, time.monotonic()),
                                            "firmware": (firmware, firmware_started)})
@@ -337,6 +345,18 @@ def cmd_run(args: argparse.Namespace) -> int:
             return 1
         console.print(f"every expectation met: {', '.join(b.text for b in args.expect)}")
     return 0
+
+
+def c_controller_argv(args: argparse.Namespace, interface: str, channel: str, out: Path) -> list[str]:
+    """The C controller's command line for this run (`rhc-hil codegen` built it)."""
+    if interface == "socketcan":
+        bus = ["--channel", channel]
+    elif interface == "remote":
+        bus = ["--remote", channel]
+    else:
+        raise BusError(f"the C controller speaks SocketCAN and the fallback bus, not {interface!r}")
+    return [args.c_controller, *bus, "--node", str(args.node), "--trajectory", args.trajectory, "--ts", str(args.ts),
+            "--duration", str(args.duration), "--out", str(out)]
 
 
 def split_watchdog_trips(firmware: dict, controller: dict) -> tuple[list[dict], list[dict]]:

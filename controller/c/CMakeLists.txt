@@ -34,3 +34,10 @@ endforeach()
 add_executable(replay replay.c)
 target_compile_options(replay PRIVATE ${WARNINGS})
 target_link_libraries(replay PRIVATE rhc_step)
+
+# The controller process in C: SocketCAN (Linux), or the loopback bus server.
+if(CMAKE_SYSTEM_NAME STREQUAL "Linux")
+  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c timeline.c latency.c rhc_dbc.c)
+  target_compile_options(rhc-controller PRIVATE ${WARNINGS})
+  target_link_libraries(rhc-controller PRIVATE rhc_step m)
+endif()

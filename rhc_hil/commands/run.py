@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from rhc_hil.argtypes import (
+    UsageError,
     add_bus_arguments,
     add_clock_offset_argument,
     add_fd_argument,
@@ -86,9 +87,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_clock_offset_argument(run)
     add_fd_argument(run)
     add_solver_argument(run)
+    run.add_argument("--controller", choices=("python", "c"), default="python",
+                     help="c: the controller process in C (rhc-controller, built by rhc-hil codegen on first use): "
+                          "the same protocol and law, compiled; robust mode, no key, one robot, one clock")
     add_security_arguments(run)
     add_telemetry_arguments(run)
     run.set_defaults(func=main)
+
+
+def check_c_controller(args: argparse.Namespace) -> None:
+    """What the C controller does not do, as a one-line error before anything starts."""
+    import os
+
+    missing = [what for what, asked in (
+        ("--key (it sends and takes unauthenticated frames only)", args.key or os.environ.get("RHC_HIL_KEY")),
+        ("--fd", args.fd), ("--clock separate", args.clock != "shared"), ("--robots", args.robots > 1),
+        (f"--mode {args.mode}", args.mode != "robust")) if asked]
+    if missing:
+        raise UsageError(f"the C controller does not take {missing[0]}")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -101,13 +117,16 @@ def main(args: argparse.Namespace) -> int:
         print("rhc-hil run: error: --clock-offset gives the drive a clock of its own: add --clock separate",
               file=sys.stderr)
         return 2
-    if args.solver == "codegen":  # built here, once, before any process starts
+    if args.controller == "c":
+        check_c_controller(args)
+    if args.solver == "codegen" or args.controller == "c":  # built here, once, before any process starts
         from rhc_hil.codegen import ensure_built
         from rhc_hil.controller.compiled import check_compiled_mode
         from rhc_hil.controller.params import load_params
 
         check_compiled_mode(args.mode)
-        ensure_built(load_params(args.config), lambda line: print(line, file=sys.stderr))
+        library, _ = ensure_built(load_params(args.config), lambda line: print(line, file=sys.stderr))
+        args.c_controller = str(library.parent / "rhc-controller")
     if args.robots > 1:
         from rhc_hil.fleet import check_fleet_arguments, cmd_fleet
 

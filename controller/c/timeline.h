@@ -1,0 +1,36 @@
+/*
+ * The moves that act on the robot, for the C controller: each move with the instant it acts
+ * from and the instant it was planned for, in time order (controller/predictor.py's
+ * CommandHistory, without the confirmation flags that only the hidden-delay estimate uses).
+ */
+#ifndef TIMELINE_H
+#define TIMELINE_H
+
+#include "rhc_step.h"
+
+#define TIMELINE_MAX 4096
+
+typedef struct {
+  rhc_move moves[TIMELINE_MAX];   /* at_s: when it acts (retimed to the drive's report) */
+  double planned_s[TIMELINE_MAX]; /* when it was planned to act */
+  int n;
+  double before_v, before_w;      /* what acts before the first move */
+  double known_from_s;            /* before this instant what acted is not known */
+} timeline;
+
+void timeline_init(timeline *tl);
+
+/* A move acting from act_at_s: it supersedes every move timed at or after it. */
+void timeline_record(timeline *tl, double act_at_s, double v, double w);
+
+/* The move planned for planned_s acted at actual_s. Returns 1, or 0 if it is not here. */
+int timeline_retime(timeline *tl, double planned_s, double actual_s);
+
+/* Forget every move: what acted before the next one recorded is taken to be at rest, and
+   not known for sure. */
+void timeline_clear(timeline *tl);
+
+/* Forget the moves superseded before t_s. */
+void timeline_forget_before(timeline *tl, double t_s);
+
+#endif /* TIMELINE_H */
