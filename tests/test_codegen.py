@@ -18,7 +18,7 @@ from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
-from tests.bounds import CLEAN_HIL_RMS_BOUND_M
+from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import tracking_from_log
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
@@ -165,3 +165,39 @@ def test_hil_run_with_the_compiled_step(generated, tmp_path):
     assert controller["solver"] == "codegen" and summary["solver_failures"] == 0
     tracking = tracking_from_log(out)
     assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+
+
+@pytest.mark.slow
+def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(tmp_path):
+    """rhc-controller in the loop (the law, the protocol and the loop in C) against the Python
+    firmware, D = 0.3 s: it tracks within the Python controller's bound on this bus, learns the
+    latency within the same tolerance, and neither side refuses a frame (E2E, counters, ranges)."""
+    env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(tmp_path / "cache")}
+    out = tmp_path / "run"
+    done = cli("run", "--controller", "c", "--delay", "0.3", "--duration", "22", "--out", str(out), env=env,
+               timeout=240)
+    assert done.returncode == 0, done.stderr + done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["solver"] == "c-controller" and summary["solver_failures"] == 0
+    assert abs(summary["latency_measured_s"] - 0.3) <= LATENCY_TOL_S
+    assert sum(summary["frames_rejected"].values()) == 0
+    assert sum(summary["firmware"]["frames_rejected"].values()) == 0
+    assert not any(summary["firmware"].get("plan_moves_refused", {}).values())
+    tracking = tracking_from_log(out)  # against the closed-form eight, not the logged reference
+    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    assert summary["watchdog_trips_mid_run"] == 0
+
+
+def test_the_c_controller_refuses_bad_input_in_one_line(generated):
+    binary = generated / "build" / "rhc-controller"
+    for argv, says in ((["--remote", "127.0.0.1:1", "--ts", "0.5"], "--ts"),
+                       (["--channel", "vcan0", "--remote", "127.0.0.1:1"], "give one bus"),
+                       (["--remote", "127.0.0.1:1", "--node", "nan"], "--node"),
+                       (["--remote", "127.0.0.1:1", "--trajectory", "spiral"], "--trajectory"),
+                       (["--remote", "127.0.0.1:1"], "no bus server")):
+        done = subprocess.run([str(binary), *argv], capture_output=True, text=True, timeout=30)
+        assert done.returncode == 2, (argv, done.stderr)
+        assert len(done.stderr.strip().splitlines()) == 1 and says in done.stderr, (argv, done.stderr)
+    done = cli("run", "--controller", "c", "--key", str(generated / "codegen.json"))
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1

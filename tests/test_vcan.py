@@ -521,3 +521,21 @@ def test_vcan_at_mtu_72_carries_the_fd_variant_both_ways(tmp_path):
     report = json.loads((tmp_path / "firmware.json").read_text())
     assert report["frames_received"].get("WheelCmd", 0) == sent >= 5
     assert report["frames_sent"].get("PoseSample", 0) >= 20 and "Pose" not in report["frames_sent"]
+
+
+def test_the_c_controller_on_socketcan_tracks_within_the_python_bound(tmp_path):
+    """rhc-controller (the controller process in C) against the Python firmware on vcan0, D =
+    0.3 s: tracking within the Python controller's bound in this lane, the latency estimate
+    within the same tolerance, and no frame refused on either side. `rhc-hil run --controller c`
+    builds it first where it is not built yet (.ci/run builds it outside the VM)."""
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--controller", "c", "--interface", "socketcan",
+                           "--channel", "vcan0", "--delay", "0.3", "--duration", "14", "--out", str(tmp_path),
+                           *LIGHT_RUN], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    _report("c_controller_socketcan", summary)
+    assert summary["solver"] == "c-controller"
+    _assert_latency_seen(summary, summary["firmware_hold_delay_s_p50"])
+    assert sum(summary["frames_rejected"].values()) == 0
+    assert sum(summary["firmware"]["frames_rejected"].values()) == 0
+    _assert_tracks(summary)

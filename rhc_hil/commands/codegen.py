@@ -17,7 +17,9 @@ RECORDING = "recording.bin"
 def register(sub: argparse._SubParsersAction) -> None:
     """The code generator's options."""
     parser = sub.add_parser("codegen", help="generate and build the embedded C step, and check it against Python")
-    parser.add_argument("--out", default="out/codegen", help="folder for c/ (the standalone tree) and build/")
+    parser.add_argument("--out", default=None,
+                        help="folder for c/ (the standalone tree) and build/ (default: the cache that --solver "
+                             "codegen and --controller c use, ~/.cache/rhc-hil/codegen or $RHC_HIL_CODEGEN_CACHE)")
     parser.add_argument("--config", default=None, help="TOML parameter file (its horizon, weights, OSQP settings)")
     parser.add_argument("--horizon", type=positive_count, default=None, help="h, over the config's")
     parser.add_argument("--record-steps", type=positive_count, default=1000,
@@ -34,7 +36,7 @@ def main(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from rhc_hil.codegen import generate
+    from rhc_hil.codegen import default_dir, generate
     from rhc_hil.controller.params import load_params
     from rhc_hil.controller.trajectory import FigureEight
     from rhc_hil.step_recording import record_run, write_recording
@@ -43,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     if args.horizon is not None:
         params = params.replace("rhc", horizon=args.horizon)
     console = Console(stderr=True)
-    out = Path(args.out)
+    out = Path(args.out) if args.out else default_dir(params)
     report = generate(params, out, progress=lambda line: console.print(line, style="dim"))
     console.print(f"recording {args.record_steps} closed-loop steps of the Python step (eight, D = {args.delay} s)",
                   style="dim")
