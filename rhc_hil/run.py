@@ -347,6 +347,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+C_HEARTBEAT_WAIT_S = 180.0
+
+
 def c_controller_argv(args: argparse.Namespace, interface: str, channel: str, out: Path) -> list[str]:
     """The C controller's command line for this run (`rhc-hil codegen` built it)."""
     if interface == "socketcan":
@@ -355,8 +358,10 @@ def c_controller_argv(args: argparse.Namespace, interface: str, channel: str, ou
         bus = ["--remote", channel]
     else:
         raise BusError(f"the C controller speaks SocketCAN and the fallback bus, not {interface!r}")
+    # it is up at once, the Python drive beside it may take many seconds to import (minutes under
+    # emulation): the wait for its heartbeat is long, and the run sees a drive that died
     return [args.c_controller, *bus, "--node", str(args.node), "--trajectory", args.trajectory, "--ts", str(args.ts),
-            "--duration", str(args.duration), "--out", str(out)]
+            "--duration", str(args.duration), "--heartbeat-timeout", str(C_HEARTBEAT_WAIT_S), "--out", str(out)]
 
 
 def split_watchdog_trips(firmware: dict, controller: dict) -> tuple[list[dict], list[dict]]:
