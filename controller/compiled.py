@@ -140,8 +140,8 @@ class CompiledRhc(RecedingHorizonController):
         self.identify()
         start = time.perf_counter()
         self.pose_age = max(0.0, pose_age)
-        trim_timeline(self, t, pose)
-        fill_input(self, self._input, self._moves_array, t, pose)
+        reach_from = trim_timeline(self, t, pose)
+        fill_input(self, self._input, self._moves_array, t, pose, reach_from)
         out = self._output
         called = time.perf_counter()
         self._lib.rhc_step(self._input, out)
@@ -172,28 +172,32 @@ class CompiledRhc(RecedingHorizonController):
         return text
 
 
-def trim_timeline(controller: RecedingHorizonController, t: float, pose) -> None:
+def trim_timeline(controller: RecedingHorizonController, t: float, pose) -> float:
     """What the Python step does to its timeline before it predicts: forget the moves no
-    replay needs any longer, and keep the pose for the hidden-delay estimate."""
+    replay needs any longer, and keep the pose for the hidden-delay estimate. Returns the
+    earliest instant this step's replays start from: the filter's last instant (the previous
+    step's pose), or this pose's if it is earlier."""
     measured_at = t - controller.pose_age
-    delta = controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0
-    if controller.uses_prediction and not (controller.delay == 0.0 and controller.pose_age == 0.0):
-        previous = getattr(controller, "_popped_at", -math.inf)
-        controller.history.forget_before(min(previous, measured_at - delta))
-        controller._popped_at = measured_at - delta
-        controller.defer_identification(measured_at, pose)
+    if not (controller.uses_prediction and not (controller.delay == 0.0 and controller.pose_age == 0.0)):
+        return -math.inf
+    starts_at = measured_at - _delta(controller)
+    reach_from = min(getattr(controller, "_popped_at", -math.inf), starts_at)
+    controller.history.forget_before(reach_from)
+    controller._popped_at = starts_at
+    controller.defer_identification(measured_at, pose)
+    return reach_from
 
 
-def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose) -> int:
+def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose,
+               reach_from: float = -math.inf) -> int:
     """Write the C step's inputs for the step at t into `target` (an rhc_input, or any object
     with its fields) and the timeline into `moves` (rows of at_s, v, w); the number of moves.
-    Only the moves that a replay from the filter's last instant on can reach are handed over
-    (with what acted before them): the rest are kept for the hidden-delay estimate alone.
-    It changes nothing of the controller's."""
+    Only the moves that a replay from `reach_from` on can reach are handed over (with what
+    acted before them): the rest are kept for the hidden-delay estimate alone. It changes
+    nothing of the controller's."""
     history = controller.history
     entries = history.entries()
     before = history.before
-    reach_from = min(getattr(controller, "_popped_at", -math.inf), t - controller.pose_age - _delta(controller))
     first = 0
     for i in range(len(entries) - 1, 0, -1):  # newest first: the moves ahead are few
         if entries[i][0] <= reach_from:

@@ -4,6 +4,7 @@ Python step (the same law, compiled). Real builds, real cffi calls, real replay 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -17,7 +18,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
-from rhc_hil.simulate import position_errors, simulate, tracking_stats
+from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import tracking_from_log
 
@@ -115,6 +116,40 @@ def test_a_closed_loop_with_each_solver_gives_the_same_run(generated, trajectory
         assert np.max(np.abs(py.column(column) - c.column(column))) <= 1e-4
     assert [row["fallback"] for row in py.rows] == [row["fallback"] for row in c.rows]
     assert rms_c == pytest.approx(rms_py, rel=0.01, abs=1e-6)  # abs: the line is tracked to nanometres
+
+
+def _loop_with_aged_poses(controller, trajectory, steps: int, seed: int) -> tuple[np.ndarray, float]:
+    """A closed loop as over CAN: each pose measured a random 0-40 ms before its step (not on
+    the moves' grid), each step's whole plan put on the timeline. (commands, RMS t >= 10 s)."""
+    rng = np.random.default_rng(seed)
+    plant = KinematicPlant(trajectory.start_pose)
+    commands, errors, times = [], [], []
+    for k in range(steps):
+        t = k * controller.ts
+        age = float(rng.uniform(0.0, 0.04))
+        plant.advance(t - age)
+        result = controller.step(t, (plant.x, plant.y, plant.theta), pose_age=age)
+        controller.record_later_moves(t, result)
+        plant.schedule(t + DELAY_S, result.v, result.w)
+        controller.identify()
+        commands.append((result.v, result.w))
+        ref = trajectory.sample(t - age)
+        errors.append(math.hypot(plant.x - ref.x[0], plant.y - ref.y[0]))
+        times.append(t)
+    times, errors = np.array(times), np.array(errors)
+    return np.array(commands), float(np.sqrt(np.mean(errors[times >= 10.0] ** 2)))
+
+
+def test_poses_off_the_moves_grid_give_the_same_commands_in_c(generated):
+    """Over CAN a pose is measured between two moves, and the filter replays every move since
+    the last pose: the C step must be handed each of them (a move lost there moves the
+    prediction by millimetres, not by solver tolerance)."""
+    params = load_params().replace("rhc", delay_s=DELAY_S)
+    trajectory = FigureEight()
+    py, rms_py = _loop_with_aged_poses(RecedingHorizonController(params, trajectory, "robust"), trajectory, 400, 7)
+    c, rms_c = _loop_with_aged_poses(CompiledRhc(params, trajectory, library(generated)), trajectory, 400, 7)
+    assert np.max(np.abs(py - c)) <= 1e-4
+    assert rms_c == pytest.approx(rms_py, rel=0.01)
 
 
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
