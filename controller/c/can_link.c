@@ -137,25 +137,33 @@ static int read_until(can_link *link, const char *needle, double timeout_s) {
   return 0;
 }
 
-/* One whole server frame from the buffer: its opcode and payload; 0 if not all here yet. */
-static int ws_take(can_link *link, int *opcode, unsigned char *payload, size_t *length, size_t capacity) {
+/* The header of the server frame at the buffer's start: 1 and its payload's offset and size
+   once the whole frame is in the buffer, else 0. */
+static int ws_frame_bounds(const can_link *link, size_t *at, size_t *size) {
   if (link->rx_len < 2) return 0;
   const unsigned char *b = link->rx;
-  size_t size = b[1] & 0x7F, at = 2;
-  if (size == 126) {
+  *size = b[1] & 0x7F;
+  *at = 2;
+  if (*size == 126) {
     if (link->rx_len < 4) return 0;
-    size = ((size_t)b[2] << 8) | b[3];
-    at = 4;
-  } else if (size == 127) {
+    *size = ((size_t)b[2] << 8) | b[3];
+    *at = 4;
+  } else if (*size == 127) {
     if (link->rx_len < 10) return 0;
-    size = 0;
-    for (int i = 0; i < 8; ++i) size = (size << 8) | b[2 + i];
-    at = 10;
+    *size = 0;
+    for (int i = 0; i < 8; ++i) *size = (*size << 8) | b[2 + i];
+    *at = 10;
   }
-  if (link->rx_len < at + size) return 0;
-  *opcode = b[0] & 0x0F;
+  return link->rx_len >= *at + *size;
+}
+
+/* One whole server frame from the buffer: its opcode and payload; 0 if not all here yet. */
+static int ws_take(can_link *link, int *opcode, unsigned char *payload, size_t *length, size_t capacity) {
+  size_t at, size;
+  if (!ws_frame_bounds(link, &at, &size)) return 0;
+  *opcode = link->rx[0] & 0x0F;
   *length = size < capacity ? size : capacity;
-  memcpy(payload, b + at, *length);
+  memcpy(payload, link->rx + at, *length);
   memmove(link->rx, link->rx + at + size, link->rx_len - at - size);
   link->rx_len -= at + size;
   return 1;
@@ -290,26 +298,9 @@ int can_link_receive(can_link *link, uint32_t *id, uint8_t data[8], int *length)
   }
 }
 
-/* Whether a whole server frame is in the buffer. */
-static int ws_frame_ready(const can_link *link) {
-  if (link->rx_len < 2) return 0;
-  const unsigned char *b = link->rx;
-  size_t size = b[1] & 0x7F, at = 2;
-  if (size == 126) {
-    if (link->rx_len < 4) return 0;
-    size = ((size_t)b[2] << 8) | b[3];
-    at = 4;
-  } else if (size == 127) {
-    if (link->rx_len < 10) return 0;
-    size = 0;
-    for (int i = 0; i < 8; ++i) size = (size << 8) | b[2 + i];
-    at = 10;
-  }
-  return link->rx_len >= at + size;
-}
-
 int can_link_wait(can_link *link, double timeout_s) {
-  if (link->remote && ws_frame_ready(link)) return 1;
+  size_t at, size;
+  if (link->remote && ws_frame_bounds(link, &at, &size)) return 1;
   struct pollfd p = {link->fd, POLLIN, 0};
   struct timespec ts;
   if (timeout_s < 0) timeout_s = 0;
