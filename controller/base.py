@@ -88,19 +88,24 @@ class TrackingController(ABC):
         self.identify()
         start = time.perf_counter()
         self.pose_age = max(0.0, pose_age)
+        result = self._guarded(t, pose)
+        self.guard_activations += result.guarded
+        self.prev_command[0], self.prev_command[1] = result.v, result.w
+        self.history.record(t + self.delay, result.v, result.w)
+        self.steps += 1
+        result.step_time_s = time.perf_counter() - start
+        return result
+
+    def _guarded(self, t: float, pose: tuple[float, float, float]) -> StepResult:
+        """`_compute`, then the last guard on the command and on each later move in turn."""
         result = self._compute(t, pose)
         v, w, changed = guard_command(result.v, result.w, self.prev_command[0], self.prev_command[1],
                                       self.ts, self.limits)
         result.v, result.w, result.guarded = v, w, changed
-        self.guard_activations += changed
-        self.prev_command[0], self.prev_command[1] = v, w
-        self.history.record(t + self.delay, v, w)
         prev_v, prev_w = v, w
         for i, (later_v, later_w) in enumerate(result.later_moves):  # the same guard, move after move
             prev_v, prev_w, _ = guard_command(later_v, later_w, prev_v, prev_w, self.ts, self.limits)
             result.later_moves[i] = (prev_v, prev_w)
-        self.steps += 1
-        result.step_time_s = time.perf_counter() - start
         return result
 
     def predicted_pose(self, t: float, pose: tuple[float, float, float]) -> tuple[float, tuple[float, float, float]]:

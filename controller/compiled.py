@@ -97,6 +97,16 @@ def check_compiled_mode(mode: str) -> None:
                                 "use --solver osqp")
 
 
+def step_config(controller: RecedingHorizonController) -> dict[str, float]:
+    """The C step's run-time configuration (rhc_config, in its field order) for a controller."""
+    kind, reverse, vx, vy, dx, dy = trajectory_config(controller.trajectory)
+    lim = controller.limits
+    return {"trajectory": kind, "reverse": reverse, "line_vx": vx, "line_vy": vy, "offset_x": dx, "offset_y": dy,
+            "sample_time_s": controller.ts, "v_max": lim.v_max, "w_max": lim.w_max, "wheel_v_max": lim.wheel_v_max,
+            "accel_max": lim.accel_max, "ang_accel_max": lim.ang_accel_max, "track_width": lim.track_width,
+            "filter_ratio": controller.filter_ratio}
+
+
 class CompiledRhc(RecedingHorizonController):
     """The robust (or predictor) RHC with its step in generated C: the same law, compiled."""
 
@@ -112,13 +122,7 @@ class CompiledRhc(RecedingHorizonController):
         ffi, lib = library.ffi, library.lib
         self._lib = lib
         config = ffi.new("rhc_config *")
-        kind, reverse, vx, vy, dx, dy = trajectory_config(trajectory)
-        lim = self.limits
-        for name, value in (("trajectory", kind), ("reverse", reverse), ("line_vx", vx), ("line_vy", vy),
-                            ("offset_x", dx), ("offset_y", dy), ("sample_time_s", self.ts), ("v_max", lim.v_max),
-                            ("w_max", lim.w_max), ("wheel_v_max", lim.wheel_v_max), ("accel_max", lim.accel_max),
-                            ("ang_accel_max", lim.ang_accel_max), ("track_width", lim.track_width),
-                            ("filter_ratio", self.filter_ratio)):
+        for name, value in step_config(self).items():
             setattr(config, name, value)
         code = lib.rhc_init(config)
         if code:
@@ -135,57 +139,46 @@ class CompiledRhc(RecedingHorizonController):
         super().reset()
         self._lib.rhc_reset()
 
-    def step(self, t: float, pose: tuple[float, float, float], pose_age: float = 0.0) -> StepResult:
-        """The whole step in C: the command for time t, guarded, and the plan after it."""
-        self.identify()
-        start = time.perf_counter()
-        self.pose_age = max(0.0, pose_age)
-        reach_from = trim_timeline(self, t, pose)
+    def _guarded(self, t: float, pose: tuple[float, float, float]) -> StepResult:
+        """The whole step in C, its guards included: the command for time t and the plan after it."""
+        reach_from = self._trim_timeline(t, pose)
         fill_input(self, self._input, self._moves_array, t, pose, reach_from)
         out = self._output
         called = time.perf_counter()
         self._lib.rhc_step(self._input, out)
         c_step_s = time.perf_counter() - called
-        v, w = out.v, out.w
         if out.fallback:
             self.solver_failures += 1
-        status = self._status_text(out.status)
         plan = out.plan
-        later = [(plan[i][0], plan[i][1]) for i in range(1, out.n_plan)]
         unpack = self.library.ffi.unpack
-        result = StepResult(v=v, w=w, error=np.array(unpack(out.error, 3)), ref_pose=np.array(unpack(out.ref_pose, 3)),
-                            status=status, fallback=FALLBACKS[out.fallback], iterations=out.iterations,
-                            guarded=bool(out.guarded), later_moves=later,
-                            extra={"e_pred": np.array(unpack(out.e_pred, 3))})
-        self.guard_activations += out.guarded
-        self.prev_command[0], self.prev_command[1] = v, w
-        self.history.record(t + self.delay, v, w)
-        self.steps += 1
-        result.solve_time_s = c_step_s  # the C call, its QP solve included
-        result.step_time_s = time.perf_counter() - start
-        return result
+        return StepResult(v=out.v, w=out.w, error=np.array(unpack(out.error, 3)),
+                          ref_pose=np.array(unpack(out.ref_pose, 3)), status=self._status_text(out.status),
+                          fallback=FALLBACKS[out.fallback], iterations=out.iterations,
+                          solve_time_s=c_step_s,  # the C call, its QP solve included
+                          guarded=bool(out.guarded),
+                          later_moves=[(plan[i][0], plan[i][1]) for i in range(1, out.n_plan)],
+                          extra={"e_pred": np.array(unpack(out.e_pred, 3))})
+
+    def _trim_timeline(self, t: float, pose) -> float:
+        """What the Python step does to its timeline before it predicts: forget the moves no
+        replay needs any longer, and keep the pose for the hidden-delay estimate. Returns the
+        earliest instant this step's replays start from: the filter's last instant (the
+        previous step's pose), or this pose's if it is earlier."""
+        if self.delay == 0.0 and self.pose_age == 0.0:
+            return -math.inf
+        measured_at = self.measured_at(t)
+        starts_at = measured_at - _delta(self)
+        reach_from = min(self._popped_at, starts_at)
+        self.history.forget_before(reach_from)
+        self._popped_at = starts_at
+        self.defer_identification(measured_at, pose)
+        return reach_from
 
     def _status_text(self, status: int) -> str:
         text = self._status_texts.get(status)
         if text is None:
             text = self._status_texts[status] = self.library.ffi.string(self._lib.rhc_status_text()).decode()
         return text
-
-
-def trim_timeline(controller: RecedingHorizonController, t: float, pose) -> float:
-    """What the Python step does to its timeline before it predicts: forget the moves no
-    replay needs any longer, and keep the pose for the hidden-delay estimate. Returns the
-    earliest instant this step's replays start from: the filter's last instant (the previous
-    step's pose), or this pose's if it is earlier."""
-    measured_at = t - controller.pose_age
-    if not (controller.uses_prediction and not (controller.delay == 0.0 and controller.pose_age == 0.0)):
-        return -math.inf
-    starts_at = measured_at - _delta(controller)
-    reach_from = min(getattr(controller, "_popped_at", -math.inf), starts_at)
-    controller.history.forget_before(reach_from)
-    controller._popped_at = starts_at
-    controller.defer_identification(measured_at, pose)
-    return reach_from
 
 
 def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose,

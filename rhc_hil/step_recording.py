@@ -17,7 +17,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, fill_input, trajectory_config
+from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, fill_input, step_config
 from rhc_hil.controller.params import Params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Trajectory
@@ -71,10 +71,7 @@ def write_recording(controller: RecordingRhc, path: Path) -> int:
     """Write the records to `path` in replay's format; the number of steps."""
     records = controller.records
     moves_per_record = max(len(moves) for _, moves, _, _ in records)
-    kind, reverse, vx, vy, dx, dy = trajectory_config(controller.trajectory)
-    lim = controller.limits
-    config = [kind, reverse, vx, vy, dx, dy, controller.ts, lim.v_max, lim.w_max, lim.wheel_v_max, lim.accel_max,
-              lim.ang_accel_max, lim.track_width, controller.filter_ratio]
+    config = list(step_config(controller).values())
     body = []
     for inputs, moves, outputs, plan in records:
         padded = np.zeros((moves_per_record, 3))
