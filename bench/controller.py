@@ -163,13 +163,13 @@ def closed_loop(controller, duration: float) -> dict:
     t, err = position_errors(result)
     step_us = result.column("step_time_us")[1:]  # the first step includes OSQP setup
     solve_us = result.column("solve_time_us")[1:]
-    settled = result.column("t")[1:] >= 10.0  # after the start transient, when ADMM needs 1000s of iterations
+    settled = result.column("t")[1:] >= 10.0  # after the start, when solves use OSQP's whole iteration budget
     return {"steps": int(step_us.size), "step_us_p50": float(np.median(step_us)),
             "step_us_p99": float(np.percentile(step_us, 99)),
             "step_us_p99_settled": float(np.percentile(step_us[settled], 99)),
             "solver_us_p50": float(np.median(solve_us)),
             "rms_position_error_m": tracking_stats(t, err, 10.0)[0],
-            "solver_failures": controller.solver_failures}
+            "solver_failures": controller.solver_failures, "capped_solves": controller.capped_solves}
 
 
 def osqp_call_floor(controller: RecedingHorizonController, repeats: int = 2000) -> dict:
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     console = Console()
     for h in HORIZONS:
         params = base.replace("rhc", horizon=h)
-        ctrl = RecedingHorizonController(params, make_trajectory("eight"))
+        ctrl = RecedingHorizonController(params, make_trajectory("eight"), "robust")
         ours = closed_loop(ctrl, duration)
         row = {"horizon": h, "ours": ours, "osqp_floor": osqp_call_floor(ctrl)}
         if h in CODEGEN_HORIZONS:
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             row["acados"] = None
         if h in OTHER_HORIZONS:
             try:
-                ctrl = RecedingHorizonController(params, make_trajectory("eight"))
+                ctrl = RecedingHorizonController(params, make_trajectory("eight"), "robust")
                 ctrl.qp = CvxpyQp(ctrl.qp)
                 row["cvxpy"] = closed_loop(ctrl, other_duration)
             except ImportError:
@@ -251,9 +251,10 @@ def main(argv: list[str] | None = None) -> int:
         for h in OTHER_HORIZONS:
             if by_h[h].get(name):
                 targets[f"{name}_over_ours_h{h}"] = by_h[h][name]["step_us_p50"] / by_h[h]["ours"]["step_us_p50"]
-    table = Table(title=f"controller step, eight, D = {DELAY_S} s (medians within one run)")
+    table = Table(title=f"controller step, eight, D = {DELAY_S} s (medians within one run; capped: solves that "
+                        "used OSQP's whole iteration budget)")
     for col in ("h", "solver", "step p50 [us]", "step p99 [us]", "p99 t >= 10 s [us]", "solver p50 [us]",
-                "OSQP floor p50 [us]", "RMS [mm]"):
+                "OSQP floor p50 [us]", "capped", "RMS [mm]"):
         table.add_column(col, justify="right")
     for r in rows:
         for name in ("ours", "codegen", "cvxpy", "casadi_ipopt"):
@@ -262,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                 floor = f"{r['osqp_floor']['update_plus_solve_wall_us_p50']:.0f}" if name == "ours" else ""
                 table.add_row(str(r["horizon"]), name, f"{m['step_us_p50']:.0f}", f"{m['step_us_p99']:.0f}",
                               f"{m['step_us_p99_settled']:.0f}", f"{m['solver_us_p50']:.0f}", floor,
-                              f"{m['rms_position_error_m'] * 1e3:.2f}")
+                              str(m["capped_solves"]), f"{m['rms_position_error_m'] * 1e3:.2f}")
     console.print(table)
     console.print(ACADOS_SKIPPED.format(sys.version.split()[0]) if not acados_importable() else
                   "acados imports here, but no acados column is built yet")

@@ -60,6 +60,7 @@ class TrackingController(ABC):
         self.steps = 0
         self.pose_age = 0.0  # s: how old the pose of the current step is (set by step)
         self.solver_failures = 0
+        self.capped_solves = 0  # solves that reached osqp.max_iter and gave their last iterate
         self.guard_activations = 0
         self._unscored: tuple[float, tuple[float, float, float], float] | None = None  # for the hidden delay
         self.set_delay(params.rhc.delay_s)

@@ -24,6 +24,7 @@ import numpy as np
 from cffi import FFI
 
 from .base import StepResult
+from .qp import SOLVED
 from .rhc import RecedingHorizonController
 from .trajectory import Circle, FigureEight, Line, Shifted, Trajectory, TrajectoryError
 
@@ -131,6 +132,14 @@ class CompiledRhc(RecedingHorizonController):
         self._output = ffi.new("rhc_output *")
         self._moves_array = np.zeros((MOVES_MAX, 3))
         self._input.moves = ffi.cast("rhc_move *", ffi.from_buffer(self._moves_array))
+        self._moves_flat = ffi.cast("double *", self._input.moves)
+        # the structs' doubles as arrays: one slice write in, one slice copy out, per step
+        self._input_doubles = np.frombuffer(ffi.buffer(self._input), dtype=np.float64)
+        self._output_doubles = np.frombuffer(ffi.buffer(self._output), dtype=np.float64)
+        self._scalars_end = ffi.offsetof("rhc_input", "moves") // 8  # t_s .. before_w come first
+        self._prev_at = ffi.offsetof("rhc_input", "prev_v") // 8
+        self._vectors_at = ffi.offsetof("rhc_output", "error") // 8  # error, ref_pose, e_pred: 9 doubles
+        self._plan_at = ffi.offsetof("rhc_output", "plan") // 8
         self._status_texts: dict[int, str] = {}
         self._popped_at = -math.inf
 
@@ -142,22 +151,27 @@ class CompiledRhc(RecedingHorizonController):
     def _guarded(self, t: float, pose: tuple[float, float, float]) -> StepResult:
         """The whole step in C, its guards included: the command for time t and the plan after it."""
         reach_from = self._trim_timeline(t, pose)
-        fill_input(self, self._input, self._moves_array, t, pose, reach_from)
+        scalars, n_moves = step_inputs(self, self._moves_flat, t, pose, reach_from)
+        doubles, prev_at = self._input_doubles, self._prev_at
+        doubles[:self._scalars_end] = scalars[:-2]
+        doubles[prev_at:prev_at + 2] = scalars[-2:]
+        self._input.n_moves = n_moves
         out = self._output
         called = time.perf_counter()
         self._lib.rhc_step(self._input, out)
         c_step_s = time.perf_counter() - called
-        if out.fallback:
+        fallback, status = out.fallback, out.status
+        if fallback:
             self.solver_failures += 1
-        plan = out.plan
-        unpack = self.library.ffi.unpack
-        return StepResult(v=out.v, w=out.w, error=np.array(unpack(out.error, 3)),
-                          ref_pose=np.array(unpack(out.ref_pose, 3)), status=self._status_text(out.status),
-                          fallback=FALLBACKS[out.fallback], iterations=out.iterations,
+        elif status != SOLVED:
+            self.capped_solves += 1
+        vectors = self._output_doubles[self._vectors_at:self._vectors_at + 9].copy()
+        plan_at = self._plan_at
+        later_moves = self._output_doubles[plan_at + 2:plan_at + 2 * out.n_plan].reshape(-1, 2).tolist()
+        return StepResult(v=out.v, w=out.w, error=vectors[:3], ref_pose=vectors[3:6], status=self._status_text(status),
+                          fallback=FALLBACKS[fallback], iterations=out.iterations,
                           solve_time_s=c_step_s,  # the C call, its QP solve included
-                          guarded=bool(out.guarded),
-                          later_moves=[(plan[i][0], plan[i][1]) for i in range(1, out.n_plan)],
-                          extra={"e_pred": np.array(unpack(out.e_pred, 3))})
+                          guarded=bool(out.guarded), later_moves=later_moves, extra={"e_pred": vectors[6:]})
 
     def _trim_timeline(self, t: float, pose) -> float:
         """What the Python step does to its timeline before it predicts: forget the moves no
@@ -181,13 +195,14 @@ class CompiledRhc(RecedingHorizonController):
         return text
 
 
-def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray, t: float, pose,
-               reach_from: float = -math.inf) -> int:
-    """Write the C step's inputs for the step at t into `target` (an rhc_input, or any object
-    with its fields) and the timeline into `moves` (rows of at_s, v, w); the number of moves.
-    Only the moves that a replay from `reach_from` on can reach are handed over (with what
-    acted before them): the rest are kept for the hidden-delay estimate alone. It changes
-    nothing of the controller's."""
+def step_inputs(controller: RecedingHorizonController, moves, t: float, pose,
+                reach_from: float = -math.inf) -> tuple[tuple[float, ...], int]:
+    """The C step's inputs for the step at t: its scalar fields in rhc_input's order (t_s,
+    pose, pose_age_s, delay_s, hidden_delay_s, known_from_s, before_v, before_w, prev_v,
+    prev_w), and the number of moves written into `moves` (at_s, v, w after each other: a
+    cffi double array, or a flat float array). Only the moves that a replay from `reach_from`
+    on can reach are handed over (with what acted before them): the rest are kept for the
+    hidden-delay estimate alone. It changes nothing of the controller's."""
     history = controller.history
     entries = history.entries()
     before = history.before
@@ -198,20 +213,15 @@ def fill_input(controller: RecedingHorizonController, target, moves: np.ndarray,
             before = (entries[i - 1][1], entries[i - 1][2])
             break
     n = len(entries) - first
-    if n > moves.shape[0]:
-        raise CompiledStepError(f"the timeline holds {n} moves, more than the {moves.shape[0]} the C step takes")
-    if n:
-        moves[:n] = [entry[:3] for entry in itertools.islice(entries, first, None)]
-    target.t_s = t
-    target.pose[0], target.pose[1], target.pose[2] = pose
-    target.pose_age_s = controller.pose_age
-    target.delay_s = controller.delay
-    target.hidden_delay_s = _delta(controller)
-    target.known_from_s = history.known_from
-    target.before_v, target.before_w = before
-    target.n_moves = n
-    target.prev_v, target.prev_w = controller.prev_command
-    return n
+    if n > MOVES_MAX:
+        raise CompiledStepError(f"the timeline holds {n} moves, more than the {MOVES_MAX} the C step takes")
+    k = 0
+    for at_s, v, w, *_ in itertools.islice(entries, first, None):
+        moves[k], moves[k + 1], moves[k + 2] = at_s, v, w
+        k += 3
+    prev_v, prev_w = controller.prev_command.tolist()
+    return (t, pose[0], pose[1], pose[2], controller.pose_age, controller.delay, _delta(controller),
+            history.known_from, before[0], before[1], prev_v, prev_w), n
 
 
 def _delta(controller: RecedingHorizonController) -> float:

@@ -43,27 +43,21 @@ def continuous_model(v_r: float, w_r: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _f123(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """f1 = sin x / x, f2 = (1 - cos x)/x^2, f3 = (x - sin x)/x^3, safe at x = 0."""
-    return _f123_sin_cos(np.asarray(x, dtype=float))[:3]
+    """f1 = sin x / x, f2 = (1 - cos x)/x^2, f3 = (x - sin x)/x^3 of each x, safe at x = 0."""
+    points = np.atleast_1d(np.asarray(x, dtype=float)).tolist()
+    values = np.array([_f123_sin_cos_at(point)[:3] for point in points]).reshape(-1, 3)
+    return values[:, 0], values[:, 1], values[:, 2]
 
 
-def _f123_sin_cos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(f1, f2, f3, sin x, cos x)."""
-    small = np.abs(x) < SERIES_BELOW
-    any_small = bool(small.any())
-    xs = np.where(small, 1.0, x) if any_small else x  # avoid 0/0 where the series is used
-    sin_xs, cos_xs = np.sin(xs), np.cos(xs)
-    xs2 = xs * xs
-    f1 = sin_xs / xs
-    f2 = (1 - cos_xs) / xs2
-    f3 = (xs - sin_xs) / (xs2 * xs)
-    if any_small:
-        x2 = x[small] ** 2
-        f1[small] = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
-        f2[small] = 0.5 - x2 / 24 * (1 - x2 / 30 * (1 - x2 / 56))
-        f3[small] = 1 / 6 - x2 / 120 * (1 - x2 / 42 * (1 - x2 / 72))
-        sin_xs, cos_xs = np.sin(x), np.cos(x)
-    return f1, f2, f3, sin_xs, cos_xs
+def _f123_sin_cos_at(x: float) -> tuple[float, float, float, float, float]:
+    """(f1, f2, f3, sin x, cos x) at one x, in floats: the model's arrays are short, and a
+    numpy call on a few entries costs more than the arithmetic. Near 0, the series."""
+    sin_x, cos_x = math.sin(x), math.cos(x)
+    x2 = x * x
+    if abs(x) < SERIES_BELOW:
+        return (1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42)), 0.5 - x2 / 24 * (1 - x2 / 30 * (1 - x2 / 56)),
+                1 / 6 - x2 / 120 * (1 - x2 / 42 * (1 - x2 / 72)), sin_x, cos_x)
+    return sin_x / x, (1 - cos_x) / x2, (x - sin_x) / (x2 * x), sin_x, cos_x
 
 
 def transition(v_r: np.ndarray, w_r: np.ndarray, t: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -129,22 +123,20 @@ def discretise(
 def delay_free_model(v_r: np.ndarray, w_r: np.ndarray, ts: float, phi: np.ndarray, gamma: np.ndarray) -> None:
     """Phi_j = exp(A_c Ts) and Gamma_j = integral_0^Ts exp(A_c s) ds B_c (Eqs. 27-29 with
     gamma = 0), written into phi (h, 3, 3) and gamma (h, 3, 2): `discretise(..., 0, fractional=False)`
-    with one evaluation of f1, f2, f3 and of the sine and cosine, and no array allocated for the
-    results. The rows that never change (0 0 1 of Phi, 0 -Ts of Gamma) are left as they are:
-    set them once with `discretise`."""
-    x = w_r * ts
-    f1, f2, f3, sin_x, cos_x = _f123_sin_cos(x)
-    phi[:, 0, 0] = cos_x
-    phi[:, 0, 1] = sin_x
-    np.multiply(v_r * ts, x * f2, out=phi[:, 0, 2])
-    np.negative(phi[:, 0, 1], out=phi[:, 1, 0])
-    phi[:, 1, 1] = phi[:, 0, 0]
-    np.multiply(v_r * ts, f1, out=phi[:, 1, 2])
-    np.multiply(-ts, f1, out=gamma[:, 0, 0])
-    np.multiply(-v_r * w_r * ts**3, f3, out=gamma[:, 0, 1])
-    ts2_f2 = ts * ts * f2
-    np.multiply(w_r, ts2_f2, out=gamma[:, 1, 0])
-    np.multiply(-v_r, ts2_f2, out=gamma[:, 1, 1])
+    with one evaluation of f1, f2, f3 and of the sine and cosine per step, in floats, and one
+    array written. The rows that never change (0 0 1 of Phi, 0 -Ts of Gamma) are left as they
+    are: set them once with `discretise`."""
+    rows = []
+    ts3 = ts**3
+    for v, w in zip(v_r.tolist(), w_r.tolist(), strict=True):
+        x = w * ts
+        f1, f2, f3, sin_x, cos_x = _f123_sin_cos_at(x)
+        v_ts, ts2_f2 = v * ts, ts * ts * f2
+        rows.append((cos_x, sin_x, v_ts * (x * f2), -sin_x, cos_x, v_ts * f1,
+                     -ts * f1, -v * w * ts3 * f3, w * ts2_f2, -v * ts2_f2))
+    entries = np.array(rows)
+    phi[:, :2, :] = entries[:, :6].reshape(-1, 2, 3)
+    gamma[:, :2, :] = entries[:, 6:].reshape(-1, 2, 2)
 
 
 def split_delay(delay: float, ts: float) -> tuple[int, float]:

@@ -16,6 +16,7 @@ from typing import Any
 
 DEFAULTS_FILE = Path(__file__).with_name("defaults.toml")
 HIDDEN_DELAY_GRID_S = 0.02  # the robust mode's hidden-delay candidates are this far apart
+ON_MAX_ITER = ("iterate", "fallback")  # what a solve that reaches osqp.max_iter gives
 MODES = ("robust", "predictor", "paper", "none", "kanayama", "nonlinear")
 
 
@@ -66,11 +67,16 @@ class RhcParams:
 
 @dataclass(frozen=True)
 class OsqpParams:
-    """OSQP tolerances and iteration cap."""
+    """OSQP tolerances and the iteration budget of one solve.
+
+    on_max_iter says what a solve that uses its whole budget gives: "iterate", its last ADMM
+    iterate (a real-time budget; the guard then bounds the command), or "fallback", a failed
+    solve (the previous plan, then the feed-forward)."""
 
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
-    max_iter: int = 4000
+    max_iter: int = 100
+    on_max_iter: str = "iterate"
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,9 @@ def validate(params: Params) -> None:
     _positive("osqp.eps_abs", params.osqp.eps_abs)
     _positive("osqp.eps_rel", params.osqp.eps_rel)
     _positive("osqp.max_iter", params.osqp.max_iter)
+    if params.osqp.on_max_iter not in ON_MAX_ITER:
+        raise ConfigError(f"osqp.on_max_iter must be one of {', '.join(ON_MAX_ITER)}, "
+                          f"got {params.osqp.on_max_iter!r}")
 
 
 def params_from_dict(data: dict[str, Any], source: str = "config") -> Params:

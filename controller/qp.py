@@ -32,6 +32,8 @@ from .params import OsqpParams
 
 N_STATE, N_INPUT = 3, 2
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+# the statuses of a solve that used its whole iteration budget, feasible or nearly so
+AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
 ROWS_PER_INPUT = 6  # v box, w box, right wheel, left wheel, dv, dw
 
 
@@ -46,6 +48,7 @@ class QpSolution:
     solve_time_s: float
     z: np.ndarray | None = None  # the whole decision vector as OSQP returned it, for checks
     status_val: int = 0          # OSQP's status number (1: solved)
+    capped: bool = False         # the last iterate of a solve that reached max_iter, taken as its result
 
 
 class TrackingQp:
@@ -71,6 +74,7 @@ class TrackingQp:
         self._lower = np.zeros(self.n_rows)
         self._upper = np.zeros(self.n_rows)
         self._solver: osqp.OSQP | None = None
+        self._usable = (SOLVED, *AT_MAX_ITER) if settings.on_max_iter == "iterate" else (SOLVED,)
         self.last: QpSolution | None = None
 
     # ----- pattern -------------------------------------------------------------
@@ -220,13 +224,15 @@ class TrackingQp:
         ext = self._ext
         ext.solve()
         info = ext.info
-        solved = info.status_val == SOLVED
+        status_val = info.status_val
+        solved = status_val in self._usable
         x = ext.solution.x
         if solved and not math.isfinite(x.sum()):  # a NaN or an infinity anywhere makes the sum so
             solved = False
         inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
         self.last = QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
-                               solve_time_s=float(info.solve_time), z=x, status_val=int(info.status_val))
+                               solve_time_s=float(info.solve_time), z=x, status_val=int(status_val),
+                               capped=solved and status_val != SOLVED)
         return self.last
 
     def setup(self) -> None:

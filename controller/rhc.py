@@ -105,6 +105,7 @@ class RecedingHorizonController(TrackingController):
                             iterations=solution.iterations, solve_time_s=solution.solve_time_s,
                             extra={"e_pred": e0})
         if solution.solved:
+            self.capped_solves += solution.capped
             plan = ff + solution.inputs
             self._plan, self._plan_next = plan, self.sent_index + 1
             result.v, result.w = plan[self.sent_index]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SPEED_EPS = 1e-9  # m/s: below this the reference is treated as standing still
+POINTWISE_MAX = 64  # up to this many times, a closed-form path is sampled in floats, point by point
 
 
 class TrajectoryError(ValueError):
@@ -36,6 +37,7 @@ class Trajectory(ABC):
     """A twice-differentiable reference path (x_r(t), y_r(t))."""
 
     name: str = "trajectory"
+    pointwise: bool = False  # `point` gives the derivatives at one float time (closed forms)
 
     def __init__(self, reverse: bool = False) -> None:
         self.reverse = reverse
@@ -46,10 +48,18 @@ class Trajectory(ABC):
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         """Return x, y, dx, dy, ddx, ddy at times t."""
 
+    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
+        """x, y, dx, dy, ddx, ddy at one time t, in floats (where `pointwise` is true)."""
+        raise NotImplementedError(f"{type(self).__name__} is sampled as arrays only")
+
     def sample(self, t: np.ndarray | float) -> ReferenceSample:
         """Reference pose and inputs at times t: Eq. 19 (v_r), Eq. 20 (theta_r), Eq. 21 (w_r).
         Before t = 0 the reference stands at its start, heading as at t = 0, v_r = w_r = 0."""
         times = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.pointwise and times.size <= POINTWISE_MAX:
+            moving = self._sample_moving(times)
+            if moving is not None:
+                return moving
         waiting = bool(times.min() < 0.0) if times.size else False
         before = times < 0.0 if waiting else None
         x, y, dx, dy, ddx, ddy = self.derivatives(np.maximum(times, 0.0) if waiting else times)
@@ -72,6 +82,29 @@ class Trajectory(ABC):
             v, w = np.where(before, 0.0, v), np.where(before, 0.0, w)
         return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
 
+    def _sample_moving(self, times: np.ndarray) -> ReferenceSample | None:
+        """`sample` in floats, point by point, where every time is >= 0 and the path moves at
+        each: the control step's case, whose few times make numpy's per-call cost larger than
+        the arithmetic. None where a time waits or the path stands (`sample` handles those)."""
+        flip, sign = (math.pi, -1.0) if self.reverse else (0.0, 1.0)
+        rows = []
+        point = self.point
+        for t in times.tolist():
+            if t < 0.0:
+                return None
+            x, y, dx, dy, ddx, ddy = point(t)
+            speed_sq = dx * dx + dy * dy
+            speed = math.sqrt(speed_sq)
+            if not speed > SPEED_EPS:
+                return None
+            rows.append((x, y, math.atan2(dy, dx) + flip, sign * speed, (dx * ddy - dy * ddx) / speed_sq))
+        if not rows:
+            return None
+        x, y, heading, v, w = np.array(rows).T.copy()
+        self._last_heading = float(heading[-1])
+        self._heading_known = True
+        return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
+
     def _hold_heading(self, heading: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Replace headings where the reference stands still by the last valid one."""
         index = np.where(moving, np.arange(moving.size), -1)
@@ -90,10 +123,19 @@ class FigureEight(Trajectory):
 
     name = "eight"
     start_pose = (-0.4, 0.1, 0.0)
+    pointwise = True
 
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        return self._terms(t, np)
+
+    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
+        return self._terms(t, math)
+
+    @staticmethod
+    def _terms(t, m) -> tuple:
+        """The derivatives at t, an array (m = numpy) or a float (m = math)."""
         a, b = 4 * math.pi / 30, 2 * math.pi / 30
-        sa, ca, sb, cb = np.sin(a * t), np.cos(a * t), np.sin(b * t), np.cos(b * t)
+        sa, ca, sb, cb = m.sin(a * t), m.cos(a * t), m.sin(b * t), m.cos(b * t)
         return 0.8 * sa, sb, 0.8 * a * ca, b * cb, -0.8 * a * a * sa, -b * b * sb
 
 
@@ -102,10 +144,19 @@ class Circle(Trajectory):
 
     name = "circle"
     start_pose = (1.6, -0.5, math.pi / 6)
+    pointwise = True
 
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        return self._terms(t, np)
+
+    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
+        return self._terms(t, math)
+
+    @staticmethod
+    def _terms(t, m) -> tuple:
+        """The derivatives at t, an array (m = numpy) or a float (m = math)."""
         b = 2 * math.pi / 30
-        s, c = np.sin(b * t), np.cos(b * t)
+        s, c = m.sin(b * t), m.cos(b * t)
         return 1.5 * c, 1.5 * s, -1.5 * b * s, 1.5 * b * c, -1.5 * b * b * c, -1.5 * b * b * s
 
 
@@ -114,6 +165,7 @@ class Line(Trajectory):
 
     name = "line"
     start_pose = (0.0, -0.2, 0.0)
+    pointwise = True
 
     def __init__(self, speed: float = 0.2, heading: float = 0.0, reverse: bool = False) -> None:
         super().__init__(reverse)
@@ -122,6 +174,9 @@ class Line(Trajectory):
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         zeros = np.zeros_like(t)
         return self.vx * t, self.vy * t, zeros + self.vx, zeros + self.vy, zeros, zeros
+
+    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
+        return self.vx * t, self.vy * t, self.vx, self.vy, 0.0, 0.0
 
 
 class SplineTrajectory(Trajectory):
@@ -163,12 +218,17 @@ class Shifted(Trajectory):
             raise TrajectoryError(f"a trajectory offset must be finite, not ({dx}, {dy})")
         self.inner, self.dx, self.dy = inner, float(dx), float(dy)
         self.name = inner.name
+        self.pointwise = inner.pointwise
         x, y, theta = inner.start_pose
         self.start_pose = (x + dx, y + dy, theta)
 
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         x, y, *rest = self.inner.derivatives(t)
         return (x + self.dx, y + self.dy, *rest)
+
+    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
+        x, y, dx, dy, ddx, ddy = self.inner.point(t)
+        return x + self.dx, y + self.dy, dx, dy, ddx, ddy
 
 
 NAMED = {"eight": FigureEight, "circle": Circle, "line": Line}

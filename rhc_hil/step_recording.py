@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import struct
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
-from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, fill_input, step_config
+from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, step_config, step_inputs
 from rhc_hil.controller.params import Params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Trajectory
@@ -34,7 +33,7 @@ class RecordingRhc(RecedingHorizonController):
         super().__init__(params, trajectory, "robust")
         self.records: list[np.ndarray] = []
         self._reset_pending = False
-        self._moves = np.zeros((MOVES_MAX, 3))
+        self._moves = np.zeros(3 * MOVES_MAX)
 
     def reset(self) -> None:
         """Forget as the Python step does, and mark the next record as after a reset."""
@@ -45,18 +44,16 @@ class RecordingRhc(RecedingHorizonController):
         """The Python step, recorded."""
         self.identify()  # as step() would first: the inputs are those the step then sees
         self.pose_age = max(0.0, pose_age)
-        given = SimpleNamespace(pose=[0.0, 0.0, 0.0])
-        n = fill_input(self, given, self._moves, t, pose)
-        inputs = [float(self._reset_pending), given.t_s, *given.pose, given.pose_age_s, given.delay_s,
-                  given.hidden_delay_s, given.known_from_s, given.before_v, given.before_w, given.prev_v,
-                  given.prev_w, float(n), 0.0]
+        scalars, n = step_inputs(self, self._moves, t, pose)
+        inputs = [float(self._reset_pending), *scalars, float(n), 0.0]
         self._reset_pending = False
         result = super().step(t, pose, pose_age)
         plan = result.plan()
         outputs = [float(self.qp.last.status_val), float(FALLBACKS.index(result.fallback)), float(len(plan))]
         padded_plan = np.zeros((self.nu, 2))
         padded_plan[:len(plan)] = plan
-        self.records.append((np.array(inputs), self._moves[:n].copy(), np.array(outputs), padded_plan))
+        moves = self._moves[:3 * n].reshape(n, 3).copy()
+        self.records.append((np.array(inputs), moves, np.array(outputs), padded_plan))
         return result
 
 

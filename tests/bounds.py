@@ -19,16 +19,18 @@ EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
 
 # --- offline (deterministic: the law on an exact plant) -----------------------------------
 # The exact figures of tests/test_tracking.py's runs (t in [10, 60] s, 30 s for the paper
-# mode), read 2026-12-15 with osqp 1.x and numpy 2.x. A run is held to its figure within
-# 3 %: the last digits move with library versions, a change of the law moves more.
+# mode), read 2026-12-17 with osqp 1.x and numpy 2.x, at the default budget of 100 ADMM
+# iterations a solve. A run is held to its figure within 3 %: the last digits move with
+# library versions, a change of the law moves more. (The circle's figures are read at the
+# settle time, at the tail of the start; run to convergence, they are 1.73 mm at D = 0.56 s.)
 OFFLINE_REL_TOL = 0.03
 OFFLINE_FIGURES_M = {
     ("eight", "predictor", 0.0): 0.0007501,   # RMS
     ("eight", "predictor", 0.56): 0.0006887,
     ("eight", "robust", 0.56): 0.0006883,
-    ("circle", "predictor", 0.0): 0.001126,   # the worst error after the settle time
-    ("circle", "predictor", 0.56): 0.001728,
-    ("circle", "robust", 0.56): 0.001730,
+    ("circle", "predictor", 0.0): 0.001098,   # the worst error after the settle time
+    ("circle", "predictor", 0.56): 0.002023,
+    ("circle", "robust", 0.56): 0.002026,
     ("eight", "paper-gamma", 0.56): 0.001125,  # the literal scheme, plant delayed by gamma only
     ("eight", "paper", 0.0): 0.0007543,
     ("eight-wheel-dynamics", "robust", 0.0): 0.0007643,  # simulate --wheel-dynamics, 20 s, RMS t >= 10 s

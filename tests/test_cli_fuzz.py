@@ -133,7 +133,7 @@ def test_structured_values_refuse_what_is_not_finite_or_in_range(capsys, argv):
 # --- config keys ---------------------------------------------------------------------------
 DEFAULTS = tomllib.loads(DEFAULTS_FILE.read_text())
 # What each key may be: ("real", low, high, low included, high included), ("int", low, high),
-# ("mode",), or for a list a ("list", element kind, length)
+# ("mode",), ("one of", names), or for a list a ("list", element kind, length)
 POSITIVE = ("real", 0.0, math.inf, False, False)
 CONFIG_KINDS = {
     **{("robot", k): POSITIVE for k in DEFAULTS["robot"]},
@@ -146,6 +146,7 @@ CONFIG_KINDS = {
     ("rhc", "prediction_filter_ratio"): ("real", 0.0, 10.0, True, True),
     ("rhc", "hidden_delay_max_s"): ("hidden",),
     ("osqp", "eps_abs"): POSITIVE, ("osqp", "eps_rel"): POSITIVE, ("osqp", "max_iter"): ("int", 1, math.inf),
+    ("osqp", "on_max_iter"): ("one of", ("iterate", "fallback")),
     **{("kanayama", k): ("real", -math.inf, math.inf, False, False) for k in DEFAULTS["kanayama"]},
     ("nonlinear", "q"): ("list", ("real", 0.0, math.inf, True, False), 3),
     ("nonlinear", "r"): ("list", POSITIVE, 2),
@@ -155,7 +156,7 @@ TOML_VALUES = {'"fast"': "fast", "-1": -1, "0": 0, "1": 1, "3": 3, "0.5": 0.5, "
                "[0.5, 0.5, 0.5]": [0.5] * 3, "[1.0, 0.0, 2.0]": [1.0, 0.0, 2.0], "[0.1, 0.1]": [0.1, 0.1],
                "[-1.0, 1.0]": [-1.0, 1.0], "[1, 0.5, nan]": [1, 0.5, math.nan], "{a = 1}": {"a": 1},
                '"predictor"': "predictor", '"robust"': "robust", "1e-300": 1e-300, "0.04": 0.04, "0.01": 0.01,
-               "250": 250}
+               "250": 250, '"iterate"': "iterate", '"fallback"': "fallback"}
 
 
 def _real_ok(kind, value) -> bool:
@@ -174,6 +175,8 @@ def config_oracle(key: tuple[str, str], value) -> bool:
         return isinstance(value, int) and not isinstance(value, bool) and kind[1] <= value <= kind[2]
     if kind[0] == "mode":
         return value in MODES
+    if kind[0] == "one of":
+        return value in kind[1]
     if kind[0] == "hidden":  # 0 is off; else 2 grid steps (0.04 s) .. 2 s
         return _real_ok(("real", -1.0, 2.0, False, True), value) and (value == 0 or value >= 0.04)
     return isinstance(value, list) and len(value) == kind[2] and all(_real_ok(kind[1], v) for v in value)

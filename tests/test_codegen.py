@@ -97,9 +97,12 @@ def test_replay_fails_on_a_recording_that_python_did_not_give(generated, tmp_pat
                                         FigureEight(reverse=True)], ids=["eight", "circle", "line", "reverse"])
 def test_a_closed_loop_with_each_solver_gives_the_same_run(generated, trajectory):
     """Each solver in its own closed loop: the same RMS to 1 %, and the same commands to within
-    OSQP's own tolerance. Two loops that each feed back their own commands can differ by the
-    last bit, and so stop ADMM one termination check apart: up to about eps_abs = 1e-5 (the
-    recorded check above holds the inputs equal, and asks 1e-6)."""
+    OSQP's own tolerance once the start is over. Two loops that each feed back their own
+    commands can differ by the last bit, and so stop ADMM one termination check apart: up to
+    about eps_abs = 1e-5 (the recorded check above holds the inputs equal, and asks 1e-6).
+    In the first seconds, solves that reach the 100-iteration budget give ADMM's last iterate,
+    which is not within eps of the optimum: last-bit differences there reached 1.4e-3 (w, the
+    reversed eight), so the start is held to 1e-2."""
     params = load_params().replace("rhc", delay_s=DELAY_S)
     runs = {}
     for name in ("osqp", "codegen"):
@@ -112,8 +115,10 @@ def test_a_closed_loop_with_each_solver_gives_the_same_run(generated, trajectory
         runs[name] = (result, tracking_stats(t, err, 10.0)[0])
     (py, rms_py), (c, rms_c) = runs["osqp"], runs["codegen"]
     assert len(py.rows) == len(c.rows) == 401
+    settled = py.column("t") >= 5.0
     for column in ("v", "w"):
-        assert np.max(np.abs(py.column(column) - c.column(column))) <= 1e-4
+        difference = np.abs(py.column(column) - c.column(column))
+        assert np.max(difference[settled]) <= 1e-4 and np.max(difference) <= 1e-2
     assert [row["fallback"] for row in py.rows] == [row["fallback"] for row in c.rows]
     assert rms_c == pytest.approx(rms_py, rel=0.01, abs=1e-6)  # abs: the line is tracked to nanometres
 
@@ -153,10 +158,11 @@ def test_poses_off_the_moves_grid_give_the_same_commands_in_c(generated):
 
 
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
-    """OSQP capped at 100 iterations fails about half the solves: the C step must take the same
-    fallback (the last plan, then the feed-forward) as Python, with OSQP's own status."""
+    """OSQP at its budget of 100 iterations, with a capped solve counted as failed, fails about
+    half the solves: the C step must take the same fallback (the last plan, then the feed-forward) as
+    Python, with OSQP's own status."""
     config = tmp_path / "capped.toml"
-    config.write_text("[osqp]\nmax_iter = 100\n")
+    config.write_text('[osqp]\nmax_iter = 100\non_max_iter = "fallback"\n')
     out = tmp_path / "capped"
     done = cli("codegen", "--out", str(out), "--config", str(config), "--record-steps", "300", "--passes", "1")
     assert done.returncode == 0, done.stderr + done.stdout

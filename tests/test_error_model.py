@@ -6,7 +6,14 @@ import itertools
 
 import numpy as np
 import pytest
-from rhc_hil.controller.error_model import continuous_model, discretise, split_delay, tracking_error, wrap_angle
+from rhc_hil.controller.error_model import (
+    continuous_model,
+    delay_free_model,
+    discretise,
+    split_delay,
+    tracking_error,
+    wrap_angle,
+)
 from scipy.integrate import solve_ivp
 
 from tests.bounds import MATCH_TOL
@@ -69,3 +76,16 @@ def test_the_delay_free_model_is_the_fractional_one_at_gamma_zero(v_r, w_r):
     phi_free, none, gamma0_free = discretise(np.array([v_r]), np.array([w_r]), 0.1, 0.0, fractional=False)
     assert none is None and np.max(np.abs(gamma1)) == 0.0
     assert np.array_equal(phi, phi_free) and np.array_equal(gamma0, gamma0_free)
+
+
+def test_the_steps_model_in_floats_is_the_closed_form():
+    """delay_free_model (the control step's, in floats, a step at a time) against
+    discretise's arrays: the same Phi_j and Gamma_j, turning, straight and near the series."""
+    rng = np.random.default_rng(7)
+    v_r = np.concatenate([rng.uniform(-0.5, 0.5, 20), [0.3, 0.3, -0.2]])
+    w_r = np.concatenate([rng.uniform(-5.0, 5.0, 20), [0.0, 1e-4, -0.099]])
+    ts = 0.1
+    phi, _, gamma = discretise(v_r, w_r, ts, 0.0, fractional=False)
+    got_phi, _, got_gamma = discretise(np.zeros_like(v_r), np.zeros_like(w_r), ts, 0.0, fractional=False)
+    delay_free_model(v_r, w_r, ts, got_phi, got_gamma)
+    assert np.max(np.abs(got_phi - phi)) <= 1e-15 and np.max(np.abs(got_gamma - gamma)) <= 1e-15

@@ -39,8 +39,8 @@ def test_estimate_and_tracking_under_injected_delay(tmp_path, place, delay_s):
     assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
     assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
     # At D = 0.8 s the start-up transient (D is learnt only after 0.8 s; errors reach 0.9 m)
-    # can hold OSQP at max_iter for a few steps, and the fallback plan is used and counted.
-    # In the steady state of the last 10 s every step must be a solved QP.
+    # can use OSQP's whole iteration budget, or fail, for a few steps. In the steady state of
+    # the last 10 s every step must be a solved QP, none a fallback.
     with (tmp_path / "log.csv").open() as log:
         late = [row for row in csv.DictReader(log) if float(row["t"]) >= 20.0 - 10.0]
     assert late and not any(row["fallback"] for row in late)

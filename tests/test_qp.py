@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from rhc_hil.controller.error_model import discretise, transition
+from rhc_hil.controller.limits import violations
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory_file import make_trajectory
 from scipy.optimize import minimize
@@ -107,7 +108,7 @@ def test_osqp_matches_dense_solve(params, mode, pose):
 
 
 def test_solver_failure_falls_back_and_is_counted(params):
-    p = params.replace("osqp", max_iter=1)  # one ADMM iteration never reaches "solved"
+    p = params.replace("osqp", max_iter=1, on_max_iter="fallback")  # one ADMM iteration never reaches "solved"
     ctrl = RecedingHorizonController(p, make_trajectory("circle"), "predictor")
     for k in range(5):
         out = ctrl.step(k * 0.1, (1.6, -0.5, 0.5))
@@ -117,12 +118,26 @@ def test_solver_failure_falls_back_and_is_counted(params):
     assert ctrl.solver_failures == 5
 
 
+def test_a_solve_at_its_iteration_budget_gives_its_iterate_and_is_counted(params):
+    """The default: a solve that uses all of osqp.max_iter gives its last iterate, which the
+    guard bounds; it is counted as capped, not as failed."""
+    p = params.replace("osqp", max_iter=1)
+    ctrl = RecedingHorizonController(p, make_trajectory("circle"), "predictor")
+    prev = (0.0, 0.0)
+    for k in range(5):
+        out = ctrl.step(k * 0.1, (1.6, -0.5, 0.5))
+        assert out.fallback == "" and out.status == "maximum iterations reached" and out.iterations == 1
+        assert not violations(out.v, out.w, *prev, p.rhc.sample_time_s, ctrl.limits)
+        prev = (out.v, out.w)
+    assert ctrl.capped_solves == 5 and ctrl.solver_failures == 0
+
+
 def test_delay_can_change_between_steps(params):
     ctrl = RecedingHorizonController(params, make_trajectory("eight"), "predictor")
     for k, delay in enumerate([0.0, 0.3, 0.56, 0.1, 0.9]):
         ctrl.set_delay(delay)
         out = ctrl.step(k * 0.1, (0.0, 0.0, 0.5))
-        assert out.status == "solved"
+        assert out.fallback == "" and out.iterations > 0  # a QP result (this far off, often the capped iterate)
     assert (ctrl.d, ctrl.gamma) == (10, pytest.approx(0.0, abs=1e-9))
 
 
@@ -130,10 +145,11 @@ def test_delay_can_change_between_steps(params):
 def test_the_qp_itself_keeps_its_constraints_before_any_guard(params, mode):
     """OSQP's own answer, not the guarded command: every row of A z within [l, u] to the
     solver's primal tolerance, eps_abs + eps_rel max(|A z|, |proj A z|), over a closed loop
-    that starts far off the track (so the limits bind) and then tracks."""
+    that starts far off the track (so the limits bind) and then tracks. OSQP runs to
+    convergence here: an iterate taken at the iteration budget need not keep its rows."""
     from rhc_hil.simulate import simulate
 
-    p = params.replace("rhc", delay_s=0.56)
+    p = params.replace("rhc", delay_s=0.56).replace("osqp", max_iter=4000, on_max_iter="fallback")
     ctrl = RecedingHorizonController(p, make_trajectory("eight"), mode)
     checked = []
     original_solve = ctrl.qp.solve

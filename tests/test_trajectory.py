@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from rhc_hil.controller.trajectory import Circle, FigureEight, Line, TrajectoryError
+from rhc_hil.controller.trajectory import POINTWISE_MAX, Circle, FigureEight, Line, Shifted, TrajectoryError
 from rhc_hil.controller.trajectory_file import make_trajectory, read_spline
 
 
@@ -30,6 +30,23 @@ def test_reverse_flips_speed_and_heading():
     fwd, rev = Line().sample(1.0), Line(reverse=True).sample(1.0)
     assert rev.v[0] == pytest.approx(-fwd.v[0])
     assert math.cos(rev.theta[0] - fwd.theta[0]) == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("make", [FigureEight, Circle, lambda: Line(0.2, 0.3), lambda: FigureEight(reverse=True),
+                                  lambda: Shifted(Circle(reverse=True), 0.5, -0.2)],
+                         ids=["eight", "circle", "line", "reverse", "shifted"])
+def test_a_few_times_in_floats_give_what_the_array_path_gives(make):
+    """The control step's few times are sampled in floats, point by point; more than
+    POINTWISE_MAX, or a time before the start, take the array path. Both give Eqs. 19-21."""
+    times = np.linspace(0.05, 29.0, 6)
+    pointwise = make().sample(times)
+    padded = np.concatenate([times, np.linspace(30.0, 40.0, POINTWISE_MAX)])
+    arrays = make().sample(padded)
+    waiting = make().sample(np.concatenate([[-0.5], times]))  # a time before the start: arrays too
+    for name in ("x", "y", "theta", "v", "w"):
+        expected = getattr(arrays, name)[:times.size]
+        assert np.max(np.abs(getattr(pointwise, name) - expected)) <= 1e-12, name
+        assert np.max(np.abs(getattr(waiting, name)[1:] - expected)) <= 1e-12, name
 
 
 def test_csv_spline_follows_points_and_holds_heading_when_stopped(tmp_path):

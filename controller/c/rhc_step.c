@@ -352,9 +352,12 @@ int rhc_step(const rhc_input *in, rhc_output *out) {
   }
   osqp_solve(&solver);
   const OSQPFloat *z = solver.solution->x;
-  int solved = solver.info->status_val == OSQP_SOLVED;
+  const OSQPInt status_val = solver.info->status_val;
+  /* with RHC_USE_CAPPED_ITERATE, a solve that used its whole budget gives its last iterate */
+  int solved = status_val == OSQP_SOLVED ||
+               (RHC_USE_CAPPED_ITERATE && (status_val == OSQP_MAX_ITER_REACHED || status_val == OSQP_SOLVED_INACCURATE));
   for (int i = 0; solved && i < RHC_NZ; ++i) solved = isfinite(z[i]);
-  out->status = (int)solver.info->status_val;
+  out->status = (int)status_val;
   out->iterations = (int)solver.info->iter;
   out->fallback = RHC_FALLBACK_NONE;
 

@@ -21,6 +21,7 @@ extern "C" {
 
 enum rhc_trajectory { RHC_EIGHT = 0, RHC_CIRCLE = 1, RHC_LINE = 2 };
 enum rhc_fallback { RHC_FALLBACK_NONE = 0, RHC_FALLBACK_PLAN = 1, RHC_FALLBACK_FEEDFORWARD = 2 };
+enum { RHC_STATUS_SOLVED = 1 };  /* OSQP's status_val of a solved problem */
 enum rhc_init_error { RHC_OK = 0, RHC_BAD_TRAJECTORY = 1, RHC_BAD_LIMIT = 2, RHC_BAD_SAMPLE_TIME = 3 };
 
 /* What stays fixed for a run: the reference path, Ts, the limits and the filter ratio. */
