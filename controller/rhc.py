@@ -35,7 +35,7 @@ HIDDEN_SETTLE_S = 2.0
 class RecedingHorizonController(TrackingController):
     """OSQP-based RHC of Eq. 39 with an LTV prediction along the reference."""
 
-    def __init__(self, params: Params, trajectory: Trajectory, mode: str = "predictor") -> None:
+    def __init__(self, params: Params, trajectory: Trajectory, mode: str) -> None:
         if mode not in RHC_MODES:
             raise ValueError(f"RHC mode must be one of {RHC_MODES}, got {mode!r}")
         self.mode = mode
