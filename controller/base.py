@@ -114,15 +114,18 @@ class TrackingController(ABC):
         t - pose_age; or (t, pose) without prediction."""
         if not self.uses_prediction or (self.delay == 0.0 and self.pose_age == 0.0):
             return t, tuple(pose)
-        measured_at, delta = self.measured_at(t), 0.0
-        if self.hidden_delay is not None:
-            self.defer_identification(measured_at, pose)
-            delta = self.hidden_delay.delta_s
+        measured_at, delta = self.measured_at(t), self.hidden_delta_s
+        self.defer_identification(measured_at, pose)
         # the pose reflects the moves up to delta before it was measured
         if self.start_filter is not None:  # its time constant follows the delay it spans
             self.start_filter.tau_s = self.filter_ratio * max(0.0, self.delay + delta)
             pose = self.start_filter.start(self.history, measured_at - delta, pose)
         return t + self.delay + delta, self.history.predict(measured_at - delta, pose, until=t + self.delay)
+
+    @property
+    def hidden_delta_s(self) -> float:
+        """The hidden delay found (s): what the prediction adds to D; 0 where the mode has none."""
+        return self.hidden_delay.delta_s if self.hidden_delay is not None else 0.0
 
     def defer_identification(self, measured_at: float, pose) -> None:
         """Keep this step's pose for the hidden-delay estimate, to be scored by `identify`."""

@@ -130,9 +130,8 @@ class CompiledRhc(RecedingHorizonController):
             raise CompiledStepError(f"the compiled step refused its configuration: {INIT_ERRORS.get(code, code)}")
         self._input = ffi.new("rhc_input *")
         self._output = ffi.new("rhc_output *")
-        self._moves_array = np.zeros((MOVES_MAX, 3))
-        self._input.moves = ffi.cast("rhc_move *", ffi.from_buffer(self._moves_array))
-        self._moves_flat = ffi.cast("double *", self._input.moves)
+        self._moves_flat = ffi.new("double[]", 3 * MOVES_MAX)  # rhc_move's (at_s, v, w) after each other
+        self._input.moves = ffi.cast("rhc_move *", self._moves_flat)
         # the structs' doubles as arrays: one slice write in, one slice copy out, per step
         self._input_doubles = np.frombuffer(ffi.buffer(self._input), dtype=np.float64)
         self._output_doubles = np.frombuffer(ffi.buffer(self._output), dtype=np.float64)
@@ -181,7 +180,7 @@ class CompiledRhc(RecedingHorizonController):
         if self.delay == 0.0 and self.pose_age == 0.0:
             return -math.inf
         measured_at = self.measured_at(t)
-        starts_at = measured_at - _delta(self)
+        starts_at = measured_at - self.hidden_delta_s
         reach_from = min(self._popped_at, starts_at)
         self.history.forget_before(reach_from)
         self._popped_at = starts_at
@@ -220,9 +219,5 @@ def step_inputs(controller: RecedingHorizonController, moves, t: float, pose,
         moves[k], moves[k + 1], moves[k + 2] = at_s, v, w
         k += 3
     prev_v, prev_w = controller.prev_command.tolist()
-    return (t, pose[0], pose[1], pose[2], controller.pose_age, controller.delay, _delta(controller),
+    return (t, pose[0], pose[1], pose[2], controller.pose_age, controller.delay, controller.hidden_delta_s,
             history.known_from, before[0], before[1], prev_v, prev_w), n
-
-
-def _delta(controller: RecedingHorizonController) -> float:
-    return controller.hidden_delay.delta_s if controller.hidden_delay is not None else 0.0

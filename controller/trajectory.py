@@ -118,12 +118,15 @@ class Trajectory(ABC):
         return held
 
 
-class FigureEight(Trajectory):
-    """The paper's eight: x_r = 0.8 sin(4 pi t / 30), y_r = sin(2 pi t / 30) (Section 5.3)."""
+class ClosedForm(Trajectory):
+    """A path in closed form: one formula (`_terms`) gives its derivatives at an array of
+    times (with numpy) and at one float time (with math)."""
 
-    name = "eight"
-    start_pose = (-0.4, 0.1, 0.0)
     pointwise = True
+
+    @abstractmethod
+    def _terms(self, t, m) -> tuple:
+        """x, y, dx, dy, ddx, ddy at t: an array with m = numpy, a float with m = math."""
 
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         return self._terms(t, np)
@@ -131,52 +134,44 @@ class FigureEight(Trajectory):
     def point(self, t: float) -> tuple[float, float, float, float, float, float]:
         return self._terms(t, math)
 
-    @staticmethod
-    def _terms(t, m) -> tuple:
-        """The derivatives at t, an array (m = numpy) or a float (m = math)."""
+
+class FigureEight(ClosedForm):
+    """The paper's eight: x_r = 0.8 sin(4 pi t / 30), y_r = sin(2 pi t / 30) (Section 5.3)."""
+
+    name = "eight"
+    start_pose = (-0.4, 0.1, 0.0)
+
+    def _terms(self, t, m) -> tuple:
         a, b = 4 * math.pi / 30, 2 * math.pi / 30
         sa, ca, sb, cb = m.sin(a * t), m.cos(a * t), m.sin(b * t), m.cos(b * t)
         return 0.8 * sa, sb, 0.8 * a * ca, b * cb, -0.8 * a * a * sa, -b * b * sb
 
 
-class Circle(Trajectory):
+class Circle(ClosedForm):
     """The paper's circle: x_r = 1.5 cos(2 pi t / 30), y_r = 1.5 sin(2 pi t / 30) (Section 5.3)."""
 
     name = "circle"
     start_pose = (1.6, -0.5, math.pi / 6)
-    pointwise = True
 
-    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
-        return self._terms(t, np)
-
-    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
-        return self._terms(t, math)
-
-    @staticmethod
-    def _terms(t, m) -> tuple:
-        """The derivatives at t, an array (m = numpy) or a float (m = math)."""
+    def _terms(self, t, m) -> tuple:
         b = 2 * math.pi / 30
         s, c = m.sin(b * t), m.cos(b * t)
         return 1.5 * c, 1.5 * s, -1.5 * b * s, 1.5 * b * c, -1.5 * b * b * c, -1.5 * b * b * s
 
 
-class Line(Trajectory):
+class Line(ClosedForm):
     """A straight line from the origin at constant speed along a fixed heading."""
 
     name = "line"
     start_pose = (0.0, -0.2, 0.0)
-    pointwise = True
 
     def __init__(self, speed: float = 0.2, heading: float = 0.0, reverse: bool = False) -> None:
         super().__init__(reverse)
         self.vx, self.vy = speed * math.cos(heading), speed * math.sin(heading)
 
-    def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
-        zeros = np.zeros_like(t)
+    def _terms(self, t, m) -> tuple:
+        zeros = 0.0 * t  # an array of zeros, or 0.0 (t >= 0 here: sample clamps waiting times)
         return self.vx * t, self.vy * t, zeros + self.vx, zeros + self.vy, zeros, zeros
-
-    def point(self, t: float) -> tuple[float, float, float, float, float, float]:
-        return self.vx * t, self.vy * t, self.vx, self.vy, 0.0, 0.0
 
 
 class SplineTrajectory(Trajectory):
