@@ -6,8 +6,10 @@ only wheel is for CPython 3.12, and where it does not import the column is skipp
     python -m bench.controller [--quick]
 
 It prints a table and writes bench/results/controller.json. Timings are medians and p99
-over the steps of one closed-loop run on the figure-eight at D = 0.56 s, and the ratios
-are taken within this one run (the machine is shared and noisy).
+over the steps of one closed-loop run on the figure-eight at D = 0.56 s. The ratios that
+matter are taken side by side, step after step, in that one run (the machine is shared and
+noisy): OSQP's own Python calls on each step's QP (the floor), and the compiled step on
+each step's pose, both right after our step and outside its timing.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import osqp
 from rhc_hil.controller.base import StepResult, TrackingController
 from rhc_hil.controller.error_model import tracking_error
 from rhc_hil.controller.params import load_params
@@ -156,49 +159,99 @@ class IpoptNmpc(TrackingController):
                           solve_time_s=elapsed, extra={"e_pred": e})
 
 
-def closed_loop(controller, duration: float) -> dict:
-    """Run the eight at D = 0.56 s; return timing percentiles and tracking RMS."""
+def closed_loop(controller, duration: float, floor: OsqpFloor | None = None, beside=None) -> dict:
+    """Run the eight at D = 0.56 s; return timing percentiles and tracking RMS.
+
+    Side by side, step after step, outside the step's own timing: with a `floor`, each
+    step's QP is solved again by it; with `beside` (another controller of the same law),
+    it takes the same step, from the same pose, and its timings come back as "beside"."""
     traj = controller.trajectory
+    beside_times: list[tuple[float, float, float]] = []  # (t, step s, solver s) of `beside`
+    if floor is not None or beside is not None:
+        timed_step = controller.step
+
+        def step_and_compare(t, pose, pose_age=0.0):
+            result = timed_step(t, pose, pose_age)
+            if floor is not None:
+                floor.solve(controller.qp)
+            if beside is not None:
+                other = beside.step(t, pose, pose_age)
+                beside_times.append((t, other.step_time_s, other.solve_time_s))
+            return result
+
+        controller.step = step_and_compare
     result = simulate(controller, traj.start_pose, duration, DELAY_S)
     t, err = position_errors(result)
     step_us = result.column("step_time_us")[1:]  # the first step includes OSQP setup
     solve_us = result.column("solve_time_us")[1:]
     settled = result.column("t")[1:] >= 10.0  # after the start, when solves use OSQP's whole iteration budget
+    summary = {**_timings(step_us, solve_us, settled),
+               "rms_position_error_m": tracking_stats(t, err, 10.0)[0],
+               "solver_failures": controller.solver_failures, "capped_solves": controller.capped_solves}
+    if beside is not None:
+        at, other_step, other_solve = (np.array(column) for column in zip(*beside_times[1:], strict=True))
+        summary["beside"] = _timings(other_step * 1e6, other_solve * 1e6, at >= 10.0)
+    return summary
+
+
+def _timings(step_us: np.ndarray, solve_us: np.ndarray, settled: np.ndarray) -> dict:
+    """Percentiles of a run's step and solver times (us)."""
     return {"steps": int(step_us.size), "step_us_p50": float(np.median(step_us)),
             "step_us_p99": float(np.percentile(step_us, 99)),
             "step_us_p99_settled": float(np.percentile(step_us[settled], 99)),
-            "solver_us_p50": float(np.median(solve_us)),
-            "rms_position_error_m": tracking_stats(t, err, 10.0)[0],
-            "solver_failures": controller.solver_failures, "capped_solves": controller.capped_solves}
+            "solver_us_p50": float(np.median(solve_us))}
 
 
-def osqp_call_floor(controller: RecedingHorizonController, repeats: int = 2000) -> dict:
-    """Wall time of the bare OSQP Python calls (update + solve) on the controller's last problem.
+class OsqpFloor:
+    """The bare OSQP Python calls (update + solve) on the closed loop's problems, in their
+    order, warm-started as the loop is, by a solver of its own set up with the controller's
+    settings: nothing of ours runs in between. This is the floor that any Python caller of
+    OSQP pays on the same problems, to set against the whole step."""
 
-    Nothing of ours runs in between: this is the floor that any Python caller of OSQP pays,
-    to compare with the solve time OSQP reports of itself.
-    """
-    qp = controller.qp
-    solver = qp._solver
-    walls, reported = [], []
-    for _ in range(repeats):
+    def __init__(self) -> None:
+        self.solver: osqp.OSQP | None = None
+        self.walls: list[float] = []
+        self.reported: list[float] = []
+
+    def solve(self, qp) -> None:
+        """Solve the problem `qp` holds now; time it from the second problem on."""
+        q, lower, upper, a_values = qp.values()
+        if self.solver is None:  # set up on the first problem, as the controller is
+            p_matrix, _, a_matrix, _, _ = qp.matrices()
+            self.solver = osqp.OSQP()
+            self.solver.setup(P=p_matrix, q=q, A=a_matrix, l=lower, u=upper, **qp.osqp_settings())
+            self.solver.solve(raise_error=False)
+            return
         start = time.perf_counter()
-        solver.update(q=qp._q, l=qp._lower, u=qp._upper, Ax=qp._a_csc)
-        result = solver.solve(raise_error=False)
-        walls.append(time.perf_counter() - start)
-        reported.append(result.info.solve_time)
-    return {"update_plus_solve_wall_us_p50": float(np.median(walls) * 1e6),
-            "reported_solve_us_p50": float(np.median(reported) * 1e6)}
+        self.solver.update(q=q, l=lower, u=upper, Ax=a_values)
+        result = self.solver.solve(raise_error=False)
+        self.walls.append(time.perf_counter() - start)
+        self.reported.append(result.info.solve_time)
+
+    def summary(self, qp, repeats: int = 2000) -> dict:
+        """Medians over the problems timed; and, for comparison, the same calls on the last
+        problem repeated in a tight loop (each solve warm-started from its own answer, so it
+        stops at OSQP's first termination check, with the caches hot)."""
+        q, lower, upper, a_values = qp.values()
+        repeated = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            self.solver.update(q=q, l=lower, u=upper, Ax=a_values)
+            self.solver.solve(raise_error=False)
+            repeated.append(time.perf_counter() - start)
+        return {"update_plus_solve_wall_us_p50": float(np.median(self.walls) * 1e6),
+                "update_plus_solve_wall_us_p99": float(np.percentile(self.walls, 99) * 1e6),
+                "reported_solve_us_p50": float(np.median(self.reported) * 1e6), "problems": len(self.walls),
+                "last_problem_repeated_wall_us_p50": float(np.median(repeated) * 1e6)}
 
 
-def compiled_loop(params, duration: float, console: Console) -> dict:
-    """The same closed loop with the generated C step (built once per horizon, then cached).
-    Its solver column is the C call alone, QP solve included."""
+def compiled_step(params, console: Console):
+    """The robust controller with its step in generated C (built once per horizon, then
+    cached). Its solver time is the C call alone, QP solve included."""
     from rhc_hil.codegen import compiled_controller
 
-    controller = compiled_controller(params, make_trajectory("eight"), "robust",
-                                     lambda line: console.print(line, style="dim"))
-    return closed_loop(controller, duration)
+    return compiled_controller(params, make_trajectory("eight"), "robust",
+                               lambda line: console.print(line, style="dim"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,10 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     for h in HORIZONS:
         params = base.replace("rhc", horizon=h)
         ctrl = RecedingHorizonController(params, make_trajectory("eight"), "robust")
-        ours = closed_loop(ctrl, duration)
-        row = {"horizon": h, "ours": ours, "osqp_floor": osqp_call_floor(ctrl)}
-        if h in CODEGEN_HORIZONS:
-            row["codegen"] = compiled_loop(params, duration, console)
+        floor = OsqpFloor()
+        beside = compiled_step(params, console) if h in CODEGEN_HORIZONS else None
+        ours = closed_loop(ctrl, duration, floor, beside)
+        row = {"horizon": h, "ours": ours, "osqp_floor": floor.summary(ctrl.qp)}
+        if beside is not None:  # timed beside ours; tracking from its own closed loop
+            row["codegen"] = {**closed_loop(compiled_step(params, console), duration), **ours.pop("beside")}
             row["acados"] = None
         if h in OTHER_HORIZONS:
             try:
@@ -241,10 +296,15 @@ def main(argv: list[str] | None = None) -> int:
     for h in CODEGEN_HORIZONS:
         ours, floor = by_h[h]["ours"], by_h[h]["osqp_floor"]["update_plus_solve_wall_us_p50"]
         targets[f"python_step_over_osqp_floor_h{h}"] = ours["step_us_p50"] / floor
+        targets[f"python_step_over_repeated_problem_floor_h{h}"] = (
+            ours["step_us_p50"] / by_h[h]["osqp_floor"]["last_problem_repeated_wall_us_p50"])
         targets[f"python_step_p99_over_p50_h{h}"] = ours["step_us_p99"] / ours["step_us_p50"]
+        targets[f"osqp_floor_p99_over_p50_h{h}"] = (by_h[h]["osqp_floor"]["update_plus_solve_wall_us_p99"]
+                                                   / by_h[h]["osqp_floor"]["update_plus_solve_wall_us_p50"])
         targets[f"python_step_settled_p99_over_p50_h{h}"] = ours["step_us_p99_settled"] / ours["step_us_p50"]
         compiled = by_h[h]["codegen"]
         targets[f"codegen_step_over_python_step_h{h}"] = compiled["step_us_p50"] / ours["step_us_p50"]
+        targets[f"codegen_c_call_over_python_step_h{h}"] = compiled["solver_us_p50"] / ours["step_us_p50"]
         targets[f"codegen_c_call_over_osqp_floor_h{h}"] = compiled["solver_us_p50"] / floor
         targets[f"codegen_step_settled_p99_over_p50_h{h}"] = compiled["step_us_p99_settled"] / compiled["step_us_p50"]
     for name in ("cvxpy", "casadi_ipopt"):

@@ -13,13 +13,13 @@ import numpy as np
 
 from .delay_id import HiddenDelayEstimate
 from .error_model import split_delay, tracking_error
-from .limits import CommandLimits, guard_command
+from .limits import CommandLimits, guard_plan
 from .params import Params
 from .predictor import CommandHistory, FilteredStart
 from .trajectory import Trajectory
 
 
-@dataclass
+@dataclass(slots=True)
 class StepResult:
     """One control step: the command sent and what led to it."""
 
@@ -61,6 +61,7 @@ class TrackingController(ABC):
         self.pose_age = 0.0  # s: how old the pose of the current step is (set by step)
         self.solver_failures = 0
         self.capped_solves = 0  # solves that reached osqp.max_iter and gave their last iterate
+        self.capped_last_t_s: float | None = None  # the time of the last of them
         self.guard_activations = 0
         self._unscored: tuple[float, tuple[float, float, float], float] | None = None  # for the hidden delay
         self.set_delay(params.rhc.delay_s)
@@ -100,13 +101,8 @@ class TrackingController(ABC):
     def _guarded(self, t: float, pose: tuple[float, float, float]) -> StepResult:
         """`_compute`, then the last guard on the command and on each later move in turn."""
         result = self._compute(t, pose)
-        v, w, changed = guard_command(result.v, result.w, self.prev_command[0], self.prev_command[1],
-                                      self.ts, self.limits)
-        result.v, result.w, result.guarded = v, w, changed
-        prev_v, prev_w = v, w
-        for i, (later_v, later_w) in enumerate(result.later_moves):  # the same guard, move after move
-            prev_v, prev_w, _ = guard_command(later_v, later_w, prev_v, prev_w, self.ts, self.limits)
-            result.later_moves[i] = (prev_v, prev_w)
+        result.v, result.w, result.guarded, result.later_moves = guard_plan(
+            result.plan(), self.prev_command[0], self.prev_command[1], self.ts, self.limits)
         return result
 
     def predicted_pose(self, t: float, pose: tuple[float, float, float]) -> tuple[float, tuple[float, float, float]]:

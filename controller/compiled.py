@@ -164,6 +164,7 @@ class CompiledRhc(RecedingHorizonController):
             self.solver_failures += 1
         elif status != SOLVED:
             self.capped_solves += 1
+            self.capped_last_t_s = t
         vectors = self._output_doubles[self._vectors_at:self._vectors_at + 9].copy()
         plan_at = self._plan_at
         later_moves = self._output_doubles[plan_at + 2:plan_at + 2 * out.n_plan].reshape(-1, 2).tolist()
@@ -215,7 +216,7 @@ def step_inputs(controller: RecedingHorizonController, moves, t: float, pose,
     if n > MOVES_MAX:
         raise CompiledStepError(f"the timeline holds {n} moves, more than the {MOVES_MAX} the C step takes")
     k = 0
-    for at_s, v, w, *_ in itertools.islice(entries, first, None):
+    for at_s, v, w, _, _ in itertools.islice(entries, first, None):
         moves[k], moves[k + 1], moves[k + 2] = at_s, v, w
         k += 3
     prev_v, prev_w = controller.prev_command.tolist()

@@ -29,10 +29,15 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
 
 def tracking_error(pose, ref_pose) -> np.ndarray:
     """Error state e = Rot(theta) (q_r - q) in the robot frame, heading wrapped (Eq. 12)."""
+    return np.array(error_state(pose, ref_pose))
+
+
+def error_state(pose, ref_pose) -> tuple[float, float, float]:
+    """`tracking_error` (Eq. 12) as three floats, for the control step."""
     x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
     dx, dy = float(ref_pose[0]) - x, float(ref_pose[1]) - y
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([c * dx + s * dy, -s * dx + c * dy, (float(ref_pose[2]) - theta + math.pi) % TWO_PI - math.pi])
+    return c * dx + s * dy, -s * dx + c * dy, (float(ref_pose[2]) - theta + math.pi) % TWO_PI - math.pi
 
 
 def continuous_model(v_r: float, w_r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -120,23 +125,22 @@ def discretise(
     return phi, gamma1, gamma0
 
 
-def delay_free_model(v_r: np.ndarray, w_r: np.ndarray, ts: float, phi: np.ndarray, gamma: np.ndarray) -> None:
+def delay_free_rows(v_r, w_r, ts: float) -> list[float]:
     """Phi_j = exp(A_c Ts) and Gamma_j = integral_0^Ts exp(A_c s) ds B_c (Eqs. 27-29 with
-    gamma = 0), written into phi (h, 3, 3) and gamma (h, 3, 2): `discretise(..., 0, fractional=False)`
-    with one evaluation of f1, f2, f3 and of the sine and cosine per step, in floats, and one
-    array written. The rows that never change (0 0 1 of Phi, 0 -Ts of Gamma) are left as they
-    are: set them once with `discretise`."""
-    rows = []
+    gamma = 0), the rows that change with (v_r, w_r), one flat list: per step j ten floats,
+    rows 0 and 1 of Phi_j, then of Gamma_j. Rows 2 (0 0 1 of Phi, 0 -Ts of Gamma) never
+    change. It is `discretise(..., 0, fractional=False)` with one evaluation of f1, f2, f3 and
+    of the sine and cosine per step, in floats: the control step's few steps make numpy's
+    per-call cost larger than the arithmetic."""
+    rows: list[float] = []
     ts3 = ts**3
-    for v, w in zip(v_r.tolist(), w_r.tolist(), strict=True):
+    for v, w in zip(v_r, w_r, strict=True):
         x = w * ts
         f1, f2, f3, sin_x, cos_x = _f123_sin_cos_at(x)
         v_ts, ts2_f2 = v * ts, ts * ts * f2
-        rows.append((cos_x, sin_x, v_ts * (x * f2), -sin_x, cos_x, v_ts * f1,
-                     -ts * f1, -v * w * ts3 * f3, w * ts2_f2, -v * ts2_f2))
-    entries = np.array(rows)
-    phi[:, :2, :] = entries[:, :6].reshape(-1, 2, 3)
-    gamma[:, :2, :] = entries[:, 6:].reshape(-1, 2, 2)
+        rows += (cos_x, sin_x, v_ts * (x * f2), -sin_x, cos_x, v_ts * f1,
+                 -ts * f1, -v * w * ts3 * f3, w * ts2_f2, -v * ts2_f2)
+    return rows
 
 
 def split_delay(delay: float, ts: float) -> tuple[int, float]:

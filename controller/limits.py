@@ -1,6 +1,7 @@
 """Command limits: the curvature-preserving saturation of Eqs. 52-53, the wheel-speed
-polytope of Eq. 51, and the acceleration limit between steps. `guard_command` is the
-last line of defence: whatever comes in, what comes out is finite and within limits.
+polytope of Eq. 51, and the acceleration limit between steps. `guard_command` (and
+`guard_plan`, move after move) is the last line of defence: whatever comes in, what comes
+out is finite and within limits.
 """
 
 from __future__ import annotations
@@ -49,31 +50,46 @@ def saturate(v: float, w: float, limits: CommandLimits) -> tuple[float, float]:
     return v / sigma, w / sigma
 
 
-def limit_acceleration(v: float, w: float, prev_v: float, prev_w: float, ts: float,
-                       limits: CommandLimits) -> tuple[float, float]:
-    """Move from the previous command towards (v, w) no faster than the acceleration limits.
-
-    The result lies on the segment from the previous command to (v, w); when both ends are
-    within the (convex) velocity limits, so is the result.
-    """
-    dv, dw = v - prev_v, w - prev_w
-    scale = 1.0
-    if abs(dv) > limits.accel_max * ts:
-        scale = min(scale, limits.accel_max * ts / abs(dv))
-    if abs(dw) > limits.ang_accel_max * ts:
-        scale = min(scale, limits.ang_accel_max * ts / abs(dw))
-    return prev_v + scale * dv, prev_w + scale * dw
-
-
 def guard_command(v: float, w: float, prev_v: float, prev_w: float, ts: float,
                   limits: CommandLimits) -> tuple[float, float, bool]:
     """Last guard: finite, saturated (Eqs. 52-53), acceleration-limited. Returns (v, w, changed)."""
-    if not (math.isfinite(v) and math.isfinite(w)):
-        v, w = prev_v, prev_w
-    sat_v, sat_w = saturate(v, w, limits)
-    out_v, out_w = limit_acceleration(sat_v, sat_w, prev_v, prev_w, ts, limits)
-    changed = bool(abs(out_v - v) > 1e-12 or abs(out_w - w) > 1e-12)
-    return float(out_v), float(out_w), changed
+    out_v, out_w, changed, _ = guard_plan(((v, w),), prev_v, prev_w, ts, limits)
+    return out_v, out_w, changed
+
+
+def guard_plan(plan, prev_v: float, prev_w: float, ts: float,
+               limits: CommandLimits) -> tuple[float, float, bool, list[tuple[float, float]]]:
+    """`guard_command` on each move of a plan in turn, each move's previous command the one
+    guarded before it: (v, w, changed) of the first move and the later moves guarded. A move
+    that is not finite becomes the previous command, and counts as changed.
+
+    Each move is saturated (`saturate`, written out here: a plan's moves are many and a call
+    costs more than its arithmetic), then moved from the previous command towards it no
+    faster than the acceleration limits: it lies on the segment between the two, so when
+    both ends are within the (convex) velocity limits, so is the result."""
+    v_max, w_max, wheel = limits.v_max, limits.w_max, limits.wheel_v_max
+    half_track, dv_max, dw_max = 0.5 * limits.track_width, limits.accel_max * ts, limits.ang_accel_max * ts
+    prev_v, prev_w = float(prev_v), float(prev_w)
+    isfinite = math.isfinite
+    guarded: list[tuple[float, float]] = []
+    first_changed = False
+    for v, w in plan:
+        finite = isfinite(v) and isfinite(w)
+        in_v, in_w = (v, w) if finite else (prev_v, prev_w)
+        abs_v, abs_w = abs(in_v), abs(in_w)
+        sigma = max(abs_v / v_max, abs_w / w_max, (abs_v + half_track * abs_w) / wheel, 1.0)
+        dv, dw = in_v / sigma - prev_v, in_w / sigma - prev_w
+        scale = 1.0
+        if abs(dv) > dv_max:
+            scale = dv_max / abs(dv)
+        if abs(dw) > dw_max:
+            scale = min(scale, dw_max / abs(dw))
+        prev_v, prev_w = prev_v + scale * dv, prev_w + scale * dw
+        if not guarded:
+            first_changed = not finite or abs(prev_v - v) > 1e-12 or abs(prev_w - w) > 1e-12
+        guarded.append((prev_v, prev_w))
+    (out_v, out_w), later = guarded[0], guarded[1:]
+    return out_v, out_w, first_changed, later
 
 
 def violations(v: float, w: float, prev_v: float, prev_w: float, ts: float, limits: CommandLimits) -> list[str]:

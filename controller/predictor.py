@@ -125,11 +125,12 @@ class CommandHistory:
         seg_start = t
         entries = self._entries
         first = 0
+        settled = t - MISORDER_MAX_S
         for i in range(len(entries) - 1, 0, -1):  # newest first: the moves after t are few
-            if entries[i][0] <= t - MISORDER_MAX_S:
+            if entries[i][0] <= settled:
                 first = i  # every move before it began, and gave way, before t
                 break
-        for start, v_next, w_next, *_ in itertools.islice(entries, first, None):
+        for start, v_next, w_next, _, _ in itertools.islice(entries, first, None):
             if start <= t:
                 v, w = v_next, w_next
                 continue

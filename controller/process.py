@@ -467,6 +467,7 @@ class ControllerProcess:
             "send_failures": self.link.send_failures if self.link else 0,
             "firmware_rejected_reported": self.feedback.firmware_rejected,
             "solver_failures": self.controller.solver_failures, "capped_solves": self.controller.capped_solves,
+            "capped_last_t_s": self.controller.capped_last_t_s,
             **self.controller.hidden_delay_summary(),
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),

@@ -37,7 +37,7 @@ AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStat
 ROWS_PER_INPUT = 6  # v box, w box, right wheel, left wheel, dv, dw
 
 
-@dataclass
+@dataclass(slots=True)
 class QpSolution:
     """What one solve returned: the error inputs, the status and OSQP's own figures."""
 
@@ -69,13 +69,16 @@ class TrackingQp:
         powers = np.asarray(a_r_diag, dtype=float)[None, :] ** np.arange(1, horizon + 1)[:, None]
         self._q_target = -2.0 * self._q_diag[None, :] * powers  # (h, 3): q_x = this * e0
         self._build_pattern()
-        self._q = np.zeros(self.nz)
-        self._rhs = np.zeros(N_STATE)
-        self._lower = np.zeros(self.n_rows)
-        self._upper = np.zeros(self.n_rows)
+        # q, l and u after each other: each step writes all three with one product (`_build_vector_map`)
+        self._vectors = np.zeros(self.nz + 2 * self.n_rows)
+        self._q = self._vectors[:self.nz]
+        self._lower = self._vectors[self.nz:self.nz + self.n_rows]
+        self._upper = self._vectors[self.nz + self.n_rows:]
+        self._build_vector_map()
         self._solver: osqp.OSQP | None = None
         self._usable = (SOLVED, *AT_MAX_ITER) if settings.on_max_iter == "iterate" else (SOLVED,)
         self.last: QpSolution | None = None
+        self._status_texts: dict[int, str] = {}  # OSQP's status text by status number
 
     # ----- pattern -------------------------------------------------------------
     def _x(self, j: int) -> int:
@@ -140,39 +143,74 @@ class TrackingQp:
         pattern = sp.csc_matrix((ids, (rows, cols)), shape=(self.n_rows, self.nz))
         self._csc_from_coo = pattern.data.astype(np.int64) - 1  # csc position -> coo entry
         self._a_coo = np.array(vals)
-        self._a_csc = self._a_coo[self._csc_from_coo]
+        nnz = self._a_coo.size
+        # A's values in CSC order, and after them one scratch slot per entry of Phi_0 (which
+        # is not in A: it enters the first equality rows' bounds), for `update_rows`
+        self._a_work = np.zeros(nnz + 2 * N_STATE)
+        self._a_csc = self._a_work[:nnz]
+        self._a_csc[:] = self._a_coo[self._csc_from_coo]
+        csc_at = np.argsort(self._csc_from_coo)  # build-order entry -> csc position
+        self._phi_at = csc_at[self._phi_slot:self._gamma_slot]
+        self._gamma_at = csc_at[self._gamma_slot:self._gamma_end]
+        self._rows_at = self._model_rows_positions(csc_at, nnz)
         self._a_indices, self._a_indptr = pattern.indices.copy(), pattern.indptr.copy()
         diag = np.concatenate([np.tile(2.0 * self._q_diag, h), np.tile(2.0 * self._r_diag, self.nu)])
         self._p = sp.diags(diag, format="csc")
-        self._build_bound_map()
 
-    def _build_bound_map(self) -> None:
-        """The limit rows' bounds as one affine map of the feed-forward: for the rows of the
-        inputs, l = l_const - M ff and u = u_const - M ff (ff flattened), and the first input's
-        acceleration rows add the previous command. M holds each row's own combination of the
-        reference inputs: v, w, v + w L/2, v - w L/2, and the steps of v and w."""
-        lim, nu = self.limits, self.nu
+    def _model_rows_positions(self, csc_at: np.ndarray, nnz: int) -> np.ndarray:
+        """The CSC position of each value of `update_rows`' rows, ten per step j: rows 0 and 1
+        of Phi_j then of Gamma_j; Phi_0's go to the scratch slots after A's values."""
+        h = self.h
+        at = np.zeros((h, 10), dtype=np.int64)
+        for j in range(h):
+            for a in range(2):
+                for b in range(N_STATE):
+                    phi_entry = self._phi_slot + N_STATE * N_STATE * (j - 1) + N_STATE * a + b
+                    at[j, N_STATE * a + b] = csc_at[phi_entry] if j > 0 else nnz + N_STATE * a + b
+                for b in range(N_INPUT):
+                    at[j, 6 + N_INPUT * a + b] = csc_at[self._gamma_slot + N_STATE * N_INPUT * j + N_INPUT * a + b]
+        return at.reshape(-1)
+
+    def _build_vector_map(self) -> None:
+        """q, l and u as one affine map, [q; l; u] = G s + c, of this step's values
+        s = [e0 (3), Phi_0 e0 (3), the feed-forward flattened (2 nu), the previous command (2)].
+
+        q of the states is the cost's target term, q_target * e0; the first equality rows'
+        bounds are -Phi_0 e0 and the others' 0. Each limit row bounds its own combination of
+        the feed-forward (v, w, v + w L/2, v - w L/2, the steps of v and w) between the
+        limit's constants less that combination, and the first input's acceleration rows add
+        the previous command. The rows pinning u_0 in the two-input layout are written
+        after the product (`_update_vectors`)."""
+        lim, nu, h = self.limits, self.nu, self.h
         half = 0.5 * lim.track_width
-        rows = ROWS_PER_INPUT * nu
-        m = np.zeros((rows, 2 * nu))
-        low, high = np.zeros(rows), np.zeros(rows)
         dv, dw = lim.accel_max * self.ts, lim.ang_accel_max * self.ts
         wheel = lim.wheel_v_max
+        e0_at, rhs_at, ff_at, prev_at = 0, N_STATE, 2 * N_STATE, 2 * N_STATE + 2 * nu
+        g = np.zeros((self._vectors.size, prev_at + 2))
+        c = np.zeros(self._vectors.size)
+        for j in range(h):
+            for a in range(N_STATE):
+                g[N_STATE * j + a, e0_at + a] = self._q_target[j, a]
+        lower_at, upper_at = self.nz, self.nz + self.n_rows
+        for a in range(N_STATE):
+            g[lower_at + a, rhs_at + a] = g[upper_at + a, rhs_at + a] = -1.0
         for i in range(nu):
-            r, v, w = ROWS_PER_INPUT * i, 2 * i, 2 * i + 1
-            m[r, v] = 1.0
-            m[r + 1, w] = 1.0
-            m[r + 2, v], m[r + 2, w] = 1.0, half
-            m[r + 3, v], m[r + 3, w] = 1.0, -half
-            m[r + 4, v] = 1.0
-            m[r + 5, w] = 1.0
+            r, v, w = self.nx + ROWS_PER_INPUT * i, ff_at + 2 * i, ff_at + 2 * i + 1
+            combination = {r: {v: 1.0}, r + 1: {w: 1.0}, r + 2: {v: 1.0, w: half}, r + 3: {v: 1.0, w: -half},
+                           r + 4: {v: 1.0}, r + 5: {w: 1.0}}
             if i > 0:
-                m[r + 4, v - 2] = -1.0
-                m[r + 5, w - 2] = -1.0
-            low[r:r + ROWS_PER_INPUT] = (-lim.v_max, -lim.w_max, -wheel, -wheel, -dv, -dw)
-            high[r:r + ROWS_PER_INPUT] = (lim.v_max, lim.w_max, wheel, wheel, dv, dw)
-        self._bound_map, self._low_const, self._high_const = m, low, high
-        self._bound_offset = np.zeros(rows)
+                combination[r + 4][v - 2] = -1.0
+                combination[r + 5][w - 2] = -1.0
+            else:
+                combination[r + 4][prev_at] = -1.0
+                combination[r + 5][prev_at + 1] = -1.0
+            limits = (lim.v_max, lim.w_max, wheel, wheel, dv, dw)
+            for k, (row, terms) in enumerate(combination.items()):
+                for column, weight in terms.items():
+                    g[lower_at + row, column] = g[upper_at + row, column] = -weight
+                c[lower_at + row], c[upper_at + row] = -limits[k], limits[k]
+        self._vector_map, self._vector_const = g, c
+        self._step_values = np.zeros(prev_at + 2)
 
     # ----- per-step update ------------------------------------------------------
     def update(self, e0: np.ndarray, phi: np.ndarray, gamma_a: np.ndarray, gamma_b: np.ndarray | None,
@@ -185,27 +223,41 @@ class TrackingQp:
         prev_command: (2,) last sent (v, w); pinned: (2,) u_e of u_0 in the two-input
         layout, or None to leave u_0 free.
         """
-        h = self.h
-        a = self._a_coo
-        a[self._phi_slot:self._gamma_slot] = phi[1:].reshape(-1)
-        gamma_block = N_STATE * N_INPUT * h
-        a[self._gamma_slot:self._gamma_slot + gamma_block] = gamma_a.reshape(-1)
+        a = self._a_csc
+        a[self._phi_at] = phi[1:].reshape(-1)
+        gamma_block = N_STATE * N_INPUT * self.h
+        a[self._gamma_at[:gamma_block]] = gamma_a.reshape(-1)
         if self.two_input:
-            a[self._gamma_slot + gamma_block:self._gamma_end] = gamma_b.reshape(-1)
-        np.take(a, self._csc_from_coo, out=self._a_csc)
-        np.multiply(self._q_target, e0[None, :], out=self._q[:self.nx].reshape(h, N_STATE))
-        np.matmul(phi[0], e0, out=self._rhs)
-        np.negative(self._rhs, out=self._lower[:N_STATE])
-        self._upper[:N_STATE] = self._lower[:N_STATE]  # the rows after the first stay 0 = 0
-        offset = self._bound_offset
-        np.matmul(self._bound_map, feedforward.reshape(-1), out=offset)
-        lo, hi = self._lower[self.nx:self._fix_row], self._upper[self.nx:self._fix_row]
-        np.subtract(self._low_const, offset, out=lo)
-        np.subtract(self._high_const, offset, out=hi)
-        lo[4] += prev_command[0]
-        hi[4] += prev_command[0]
-        lo[5] += prev_command[1]
-        hi[5] += prev_command[1]
+            a[self._gamma_at[gamma_block:]] = gamma_b.reshape(-1)
+        e1, e2, e3 = e0
+        first = phi[0]
+        self._update_vectors(e0, (first[0, 0] * e1 + first[0, 1] * e2 + first[0, 2] * e3,
+                                  first[1, 0] * e1 + first[1, 1] * e2 + first[1, 2] * e3,
+                                  first[2, 0] * e1 + first[2, 1] * e2 + first[2, 2] * e3),
+                             feedforward.ravel().tolist(), prev_command, pinned)
+
+    def update_rows(self, e0: tuple[float, float, float], rows, feedforward, prev_command: np.ndarray) -> None:
+        """`update` for the single-input layout from the rows of the delay-free model that
+        change (`error_model.delay_free_rows`, flat): per step j, rows 0 and 1 of Phi_j then
+        of Gamma_j, ten floats. Row 2 of each (0 0 1 and 0 -Ts) is the one the last `update`
+        wrote: write the whole model with `update` once first. The feed-forward comes
+        flattened, (v, w) of each input after each other."""
+        if self.two_input:
+            raise ValueError("update_rows is for the single-input layout")
+        self._a_work[self._rows_at] = rows
+        e1, e2, e3 = e0
+        c, s, p02, ms, c1, p12 = rows[:6]
+        self._update_vectors(e0, (c * e1 + s * e2 + p02 * e3, ms * e1 + c1 * e2 + p12 * e3, e3),
+                             feedforward, prev_command, None)
+
+    def _update_vectors(self, e0, first_rhs: tuple[float, float, float], feedforward: list[float],
+                        prev_command, pinned: np.ndarray | None) -> None:
+        """q of the cost and the bounds (`_build_vector_map`), from e0, Phi_0 e0 (`first_rhs`),
+        the feed-forward (flattened) and the previous command; then the pinning rows, if any."""
+        values = self._step_values
+        values[:] = (*e0, *first_rhs, *feedforward, prev_command[0], prev_command[1])
+        np.matmul(self._vector_map, values, out=self._vectors)
+        self._vectors += self._vector_const
         if self.two_input:
             if pinned is None:
                 self._lower[self._fix_row:] = -osqp.constant("OSQP_INFTY")
@@ -230,7 +282,10 @@ class TrackingQp:
         if solved and not math.isfinite(x.sum()):  # a NaN or an infinity anywhere makes the sum so
             solved = False
         inputs = x[self.nx:].reshape(self.nu, N_INPUT) if solved else np.zeros((self.nu, N_INPUT))
-        self.last = QpSolution(inputs=inputs, solved=solved, status=str(info.status), iterations=int(info.iter),
+        status = self._status_texts.get(status_val)
+        if status is None:
+            status = self._status_texts[status_val] = str(info.status)
+        self.last = QpSolution(inputs=inputs, solved=solved, status=status, iterations=int(info.iter),
                                solve_time_s=float(info.solve_time), z=x, status_val=int(status_val),
                                capped=solved and status_val != SOLVED)
         return self.last
@@ -239,10 +294,13 @@ class TrackingQp:
         """Set OSQP up on the values of the last update (solve does it on its first call)."""
         a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
         self._solver = osqp.OSQP()
-        self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, verbose=False,
-                           polishing=False, warm_starting=True, eps_abs=self.settings.eps_abs,
-                           eps_rel=self.settings.eps_rel, max_iter=self.settings.max_iter)
+        self._solver.setup(P=self._p, q=self._q, A=a, l=self._lower, u=self._upper, **self.osqp_settings())
         self._ext = self._solver._solver  # the compiled solver object behind osqp.OSQP (osqp 1.x)
+
+    def osqp_settings(self) -> dict:
+        """The settings OSQP is set up with (osqp.OSQP.setup's keywords)."""
+        return {"verbose": False, "polishing": False, "warm_starting": True, "eps_abs": self.settings.eps_abs,
+                "eps_rel": self.settings.eps_rel, "max_iter": self.settings.max_iter}
 
     def solver_handle(self) -> osqp.OSQP:
         """The OSQP object (set up), for code generation."""
@@ -272,7 +330,12 @@ class TrackingQp:
         a[self._phi_slot:self._gamma_end] = 0.0
         return self._csc_from_coo.copy(), a, self._q_target.copy()
 
+    def values(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(q, l, u, A's values in CSC order) of the current problem, copies: what an update changes."""
+        return self._q.copy(), self._lower.copy(), self._upper.copy(), self._a_csc.copy()
+
     def matrices(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
         """(P, q, A, l, u) of the current problem, copies, for independent checks."""
-        a = sp.csc_matrix((self._a_csc.copy(), self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
-        return self._p.copy(), self._q.copy(), a, self._lower.copy(), self._upper.copy()
+        q, lower, upper, a_values = self.values()
+        a = sp.csc_matrix((a_values, self._a_indices, self._a_indptr), shape=(self.n_rows, self.nz))
+        return self._p.copy(), q, a, lower, upper

@@ -18,7 +18,7 @@ import numpy as np
 
 from .base import StepResult, TrackingController
 from .delay_id import HiddenDelayEstimate
-from .error_model import delay_free_model, discretise, tracking_error
+from .error_model import delay_free_rows, discretise, error_state
 from .limits import saturate
 from .params import HIDDEN_DELAY_GRID_S, Params
 from .predictor import FilteredStart
@@ -57,18 +57,16 @@ class RecedingHorizonController(TrackingController):
         self.sent_index = 1 if mode == "paper" else 0
         # input i acts from grid step max(i - 1, 0) in the paper layout, from step i otherwise
         input_step = np.maximum(np.arange(self.nu) - 1, 0) if mode == "paper" else np.arange(self.nu)
-        self._input_step = input_step
-        self._offsets = np.arange(self.h + 1) * self.ts
-        self._times = np.zeros(self.h + 2)
+        self._input_step = input_step.tolist()
+        self._offsets = (np.arange(self.h) * self.ts).tolist()  # the grid t + D + j Ts, j < h
         self._feedforward = np.zeros((self.nu, 2))
-        self._plan: np.ndarray | None = None  # absolute (v, w) plan of the last good solve
+        self._feedforward_flat = self._feedforward.reshape(-1)
+        self._plan: list[list[float]] | None = None  # absolute (v, w) plan of the last good solve
         self._plan_next = 0                    # index in _plan of the next fallback move
         self._pinned = np.zeros(2)
-        self._phi = np.zeros((self.h, 3, 3))
-        self._gamma = np.zeros((self.h, 3, 2))
-        if mode != "paper":  # the rows of the delay-free model that never change
-            self._phi[:], _, self._gamma[:] = discretise(np.zeros(self.h), np.zeros(self.h), self.ts, 0.0,
-                                                         fractional=False)
+        if mode != "paper":  # the rows of the delay-free model that never change, written once
+            phi, _, gamma = discretise(np.zeros(self.h), np.zeros(self.h), self.ts, 0.0, fractional=False)
+            self.qp.update(np.zeros(3), phi, gamma, None, self._feedforward, self.prev_command, None)
 
     def reset(self) -> None:
         """Forget the past commands and the last plan."""
@@ -77,39 +75,40 @@ class RecedingHorizonController(TrackingController):
 
     def _compute(self, t: float, pose) -> StepResult:
         t_pred, pose_pred = self.predicted_pose(t, pose)
-        times = self._times
-        times[0] = self.measured_at(t)
-        np.add(self._offsets, t_pred, out=times[1:])
-        both = self.trajectory.sample(times)  # [measurement instant, horizon grid]: one call
-        ref_now = np.array([both.x[0], both.y[0], both.theta[0]])
-        error_now = tracking_error(pose, ref_now)
-        e0 = tracking_error(pose_pred, (both.x[1], both.y[1], both.theta[1]))
-        ref_v, ref_w = both.v[1:], both.w[1:]
-        v_r, w_r = ref_v[:self.h], ref_w[:self.h]
-        if self.mode == "paper":  # the fractional-delay model of Eq. 26
-            phi, gamma_a, gamma_b = discretise(v_r, w_r, self.ts, self.gamma)
-        else:  # the delay-free model on the grid t + D + j Ts
-            phi, gamma_a, gamma_b = self._phi, self._gamma, None
-            delay_free_model(v_r, w_r, self.ts, phi, gamma_a)
+        # [measurement instant, horizon grid]: one call
+        rows = self.trajectory.sample_rows([self.measured_at(t), *[t_pred + offset for offset in self._offsets]])
+        ref_now = rows[0][:3]
+        error_now = error_state(pose, ref_now)
+        e0 = error_state(pose_pred, rows[1][:3])
+        grid = rows[1:]
+        feedforward = []
+        for j in self._input_step:
+            feedforward += grid[j][3:]
+        feedforward[2 * self.sent_index] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
         ff = self._feedforward
-        ff[:, 0] = ref_v[self._input_step]
-        ff[:, 1] = ref_w[self._input_step]
-        ff[self.sent_index, 0] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
-        pinned = None
-        if self.mode == "paper" and self.steps > 0:
-            self._pinned[:] = self.prev_command - ff[0]  # u(k-d): the move chosen last step
-            pinned = self._pinned
-        self.qp.update(e0, phi, gamma_a, gamma_b, ff, self.prev_command, pinned)
+        self._feedforward_flat[:] = feedforward
+        ref_v, ref_w = [row[3] for row in grid], [row[4] for row in grid]
+        if self.mode == "paper":  # the fractional-delay model of Eq. 26
+            phi, gamma_a, gamma_b = discretise(np.array(ref_v), np.array(ref_w), self.ts, self.gamma)
+            pinned = None
+            if self.steps > 0:
+                self._pinned[:] = self.prev_command - ff[0]  # u(k-d): the move chosen last step
+                pinned = self._pinned
+            self.qp.update(np.array(e0), phi, gamma_a, gamma_b, ff, self.prev_command, pinned)
+        else:  # the delay-free model on the grid t + D + j Ts
+            self.qp.update_rows(e0, delay_free_rows(ref_v, ref_w, self.ts), feedforward, self.prev_command)
         solution = self.qp.solve()
-        result = StepResult(v=0.0, w=0.0, error=error_now, ref_pose=ref_now, status=solution.status,
-                            iterations=solution.iterations, solve_time_s=solution.solve_time_s,
-                            extra={"e_pred": e0})
+        result = StepResult(v=0.0, w=0.0, error=np.array(error_now), ref_pose=np.array(ref_now),
+                            status=solution.status, iterations=solution.iterations,
+                            solve_time_s=solution.solve_time_s, extra={"e_pred": np.array(e0)})
         if solution.solved:
-            self.capped_solves += solution.capped
-            plan = ff + solution.inputs
+            if solution.capped:
+                self.capped_solves += 1
+                self.capped_last_t_s = t
+            plan = (ff + solution.inputs).tolist()
             self._plan, self._plan_next = plan, self.sent_index + 1
             result.v, result.w = plan[self.sent_index]
-            result.later_moves = plan[self.sent_index + 1:].tolist()
+            result.later_moves = plan[self.sent_index + 1:]
             return result
         self.solver_failures += 1
         if self._plan is not None and self._plan_next < self.nu:
@@ -117,6 +116,7 @@ class RecedingHorizonController(TrackingController):
             self._plan_next += 1
             result.fallback = "plan"
         else:
-            result.v, result.w = saturate(ff[self.sent_index, 0], ff[self.sent_index, 1], self.limits)
+            result.v, result.w = saturate(feedforward[2 * self.sent_index], feedforward[2 * self.sent_index + 1],
+                                          self.limits)
             result.fallback = "feedforward"
         return result

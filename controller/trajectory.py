@@ -16,6 +16,8 @@ import numpy as np
 
 SPEED_EPS = 1e-9  # m/s: below this the reference is treated as standing still
 POINTWISE_MAX = 64  # up to this many times, a closed-form path is sampled in floats, point by point
+EIGHT_X_RAD_S, EIGHT_Y_RAD_S = 4 * math.pi / 30, 2 * math.pi / 30  # the eight's angular rates in x and y
+CIRCLE_RAD_S = 2 * math.pi / 30  # the circle's
 
 
 class TrajectoryError(ValueError):
@@ -57,9 +59,10 @@ class Trajectory(ABC):
         Before t = 0 the reference stands at its start, heading as at t = 0, v_r = w_r = 0."""
         times = np.atleast_1d(np.asarray(t, dtype=float))
         if self.pointwise and times.size <= POINTWISE_MAX:
-            moving = self._sample_moving(times)
-            if moving is not None:
-                return moving
+            rows = self._rows_moving(times.tolist())
+            if rows:
+                x, y, heading, v, w = np.array(rows).T.copy()
+                return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
         waiting = bool(times.min() < 0.0) if times.size else False
         before = times < 0.0 if waiting else None
         x, y, dx, dy, ddx, ddy = self.derivatives(np.maximum(times, 0.0) if waiting else times)
@@ -82,14 +85,25 @@ class Trajectory(ABC):
             v, w = np.where(before, 0.0, v), np.where(before, 0.0, w)
         return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
 
-    def _sample_moving(self, times: np.ndarray) -> ReferenceSample | None:
-        """`sample` in floats, point by point, where every time is >= 0 and the path moves at
-        each: the control step's case, whose few times make numpy's per-call cost larger than
-        the arithmetic. None where a time waits or the path stands (`sample` handles those)."""
+    def sample_rows(self, times: list[float]) -> list[tuple[float, float, float, float, float]]:
+        """`sample` as rows of floats, (x, y, theta, v, w) at each time: what the control step
+        reads, point by point."""
+        if self.pointwise and len(times) <= POINTWISE_MAX:
+            rows = self._rows_moving(times)
+            if rows is not None:
+                return rows
+        ref = self.sample(np.array(times, dtype=float))
+        return list(zip(*(column.tolist() for column in (ref.x, ref.y, ref.theta, ref.v, ref.w)), strict=True))
+
+    def _rows_moving(self, times: list[float]) -> list[tuple[float, float, float, float, float]] | None:
+        """`sample_rows` in floats, point by point, where every time is >= 0 and the path
+        moves at each: the control step's case, whose few times make numpy's per-call cost
+        larger than the arithmetic. None where a time waits or the path stands (`sample`
+        handles those)."""
         flip, sign = (math.pi, -1.0) if self.reverse else (0.0, 1.0)
         rows = []
         point = self.point
-        for t in times.tolist():
+        for t in times:
             if t < 0.0:
                 return None
             x, y, dx, dy, ddx, ddy = point(t)
@@ -98,12 +112,10 @@ class Trajectory(ABC):
             if not speed > SPEED_EPS:
                 return None
             rows.append((x, y, math.atan2(dy, dx) + flip, sign * speed, (dx * ddy - dy * ddx) / speed_sq))
-        if not rows:
-            return None
-        x, y, heading, v, w = np.array(rows).T.copy()
-        self._last_heading = float(heading[-1])
-        self._heading_known = True
-        return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
+        if rows:
+            self._last_heading = rows[-1][2]
+            self._heading_known = True
+        return rows
 
     def _hold_heading(self, heading: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Replace headings where the reference stands still by the last valid one."""
@@ -142,7 +154,7 @@ class FigureEight(ClosedForm):
     start_pose = (-0.4, 0.1, 0.0)
 
     def _terms(self, t, m) -> tuple:
-        a, b = 4 * math.pi / 30, 2 * math.pi / 30
+        a, b = EIGHT_X_RAD_S, EIGHT_Y_RAD_S
         sa, ca, sb, cb = m.sin(a * t), m.cos(a * t), m.sin(b * t), m.cos(b * t)
         return 0.8 * sa, sb, 0.8 * a * ca, b * cb, -0.8 * a * a * sa, -b * b * sb
 
@@ -154,7 +166,7 @@ class Circle(ClosedForm):
     start_pose = (1.6, -0.5, math.pi / 6)
 
     def _terms(self, t, m) -> tuple:
-        b = 2 * math.pi / 30
+        b = CIRCLE_RAD_S
         s, c = m.sin(b * t), m.cos(b * t)
         return 1.5 * c, 1.5 * s, -1.5 * b * s, 1.5 * b * c, -1.5 * b * b * c, -1.5 * b * b * s
 

@@ -488,6 +488,10 @@ def print_summary(summary: dict) -> None:
     for stall in summary.get("stalls", []):
         table.add_row(f"stall of {stall['process']}", f"{stall['duration_s']:g} s at t = {stall['t_start']:.2f} s")
     table.add_row("solver failures", str(summary["solver_failures"]))
+    capped, capped_last = summary.get("capped_solves", 0), summary.get("capped_last_t_s")
+    table.add_row("solves capped at osqp.max_iter", f"{capped} (the last at t = {capped_last:.1f} s)"
+                  if capped and capped_last is not None else str(capped))
+    table.add_row("stale poses (each sent a stop)", str(summary.get("stale_periods", 0)))
     if "hidden_delay_s" in summary:
         trusted = "identified" if summary.get("hidden_delay_trusted") else "not identified now"
         table.add_row("hidden delay (robust mode)", f"{summary['hidden_delay_s'] * 1e3:+.1f} ms ({trusted})")

@@ -176,6 +176,7 @@ def summarise(result: SimResult, controller: TrackingController, violation_count
         "constraint_violations": violation_count,
         "solver_failures": controller.solver_failures,
         "capped_solves": controller.capped_solves,
+        "capped_last_t_s": controller.capped_last_t_s,
         "guard_activations": controller.guard_activations,
         **controller.hidden_delay_summary(),
         "step_time_us_p50": float(np.percentile(step_us, 50)),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rhc_hil.controller.error_model import (
     continuous_model,
-    delay_free_model,
+    delay_free_rows,
     discretise,
     split_delay,
     tracking_error,
@@ -79,13 +79,18 @@ def test_the_delay_free_model_is_the_fractional_one_at_gamma_zero(v_r, w_r):
 
 
 def test_the_steps_model_in_floats_is_the_closed_form():
-    """delay_free_model (the control step's, in floats, a step at a time) against
-    discretise's arrays: the same Phi_j and Gamma_j, turning, straight and near the series."""
+    """delay_free_rows (the control step's, in floats, a step at a time) against
+    discretise's arrays: the same rows 0 and 1 of Phi_j and Gamma_j, turning, straight and
+    near the series; rows 2 are the ones that never change."""
     rng = np.random.default_rng(7)
     v_r = np.concatenate([rng.uniform(-0.5, 0.5, 20), [0.3, 0.3, -0.2]])
     w_r = np.concatenate([rng.uniform(-5.0, 5.0, 20), [0.0, 1e-4, -0.099]])
     ts = 0.1
     phi, _, gamma = discretise(v_r, w_r, ts, 0.0, fractional=False)
-    got_phi, _, got_gamma = discretise(np.zeros_like(v_r), np.zeros_like(w_r), ts, 0.0, fractional=False)
-    delay_free_model(v_r, w_r, ts, got_phi, got_gamma)
+    rows = np.array(delay_free_rows(v_r.tolist(), w_r.tolist(), ts)).reshape(-1, 10)
+    assert rows.shape == (v_r.size, 10)
+    got_phi, got_gamma = phi.copy(), gamma.copy()
+    got_phi[:, :2, :] = rows[:, :6].reshape(-1, 2, 3)
+    got_gamma[:, :2, :] = rows[:, 6:].reshape(-1, 2, 2)
+    assert np.all(phi[:, 2] == (0.0, 0.0, 1.0)) and np.all(gamma[:, 2] == (0.0, -ts))
     assert np.max(np.abs(got_phi - phi)) <= 1e-15 and np.max(np.abs(got_gamma - gamma)) <= 1e-15

@@ -78,13 +78,22 @@ def test_osqp_matches_dense_solve(params, mode, pose):
     traj = make_trajectory("eight")
     ctrl = RecedingHorizonController(p, traj, mode)
     captured = {}
-    original_update = ctrl.qp.update
+    original_update, original_update_rows = ctrl.qp.update, ctrl.qp.update_rows
 
     def capture(*args):
         captured["args"] = [None if a is None else np.array(a, copy=True) for a in args]
         original_update(*args)
 
-    ctrl.qp.update = capture
+    def capture_rows(e0, rows, ff, prev):  # rows 0 and 1 of each Phi_j and Gamma_j; rows 2 fixed
+        rows = np.array(rows).reshape(-1, 10)
+        phi = np.zeros((rows.shape[0], 3, 3))
+        gamma = np.zeros((rows.shape[0], 3, 2))
+        phi[:, :2, :], phi[:, 2] = rows[:, :6].reshape(-1, 2, 3), (0.0, 0.0, 1.0)
+        gamma[:, :2, :], gamma[:, 2] = rows[:, 6:].reshape(-1, 2, 2), (0.0, -p.rhc.sample_time_s)
+        captured["args"] = [np.array(e0), phi, gamma, None, np.array(ff).reshape(-1, 2), np.array(prev), None]
+        original_update_rows(e0, rows.reshape(-1), ff, prev)
+
+    ctrl.qp.update, ctrl.qp.update_rows = capture, capture_rows
     solution = {}
     original_solve = ctrl.qp.solve
 
@@ -167,3 +176,33 @@ def test_the_qp_itself_keeps_its_constraints_before_any_guard(params, mode):
     ctrl.qp.solve = solve_and_check
     simulate(ctrl, (0.6, -0.5, 2.0), 15.0, 0.56)
     assert len(checked) > 100 and all(checked)
+
+
+def test_the_prediction_rows_are_the_model_along_the_reference(params):
+    """The equality rows as the step fills them, against the model built independently
+    from the reference at the step's grid (Eqs. 27-29): for any z, the rows' residual is
+    Phi_j x_j + Gamma_j u_j - x_{j+1}, with x_0 = e0 (the predicted error), to rounding."""
+    from rhc_hil.simulate import simulate
+
+    p = params.replace("rhc", delay_s=0.56)
+    traj = make_trajectory("eight")
+    ctrl = RecedingHorizonController(p, traj, "predictor")
+    simulate(ctrl, (-0.3, 0.05, 0.3), 7.3, 0.56)  # mid-run: the timeline full, the error not small
+    t = ctrl.steps * p.rhc.sample_time_s
+    result = ctrl.step(t, (0.41, 0.52, 0.9))
+    e0 = result.extra["e_pred"]
+    h, ts = ctrl.h, p.rhc.sample_time_s
+    ref = traj.sample(t + 0.56 + np.arange(h) * ts)
+    phi, _, gamma = discretise(ref.v, ref.w, ts, 0.0, fractional=False)
+    _, _, a, lower, upper = ctrl.qp.matrices()
+    nx = 3 * h
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        z = rng.normal(size=a.shape[1])
+        x = np.vstack([e0, z[:nx].reshape(h, 3)])
+        u = z[nx:].reshape(h, 2)
+        expected = np.concatenate([phi[j] @ x[j] + gamma[j] @ u[j] - x[j + 1] for j in range(h)])
+        expected[:3] -= phi[0] @ e0  # x_0 = e0 is not in z: the first rows' bound carries it
+        assert np.max(np.abs((a @ z)[:nx] - expected)) < 1e-12
+        assert np.max(np.abs(lower[:nx] - upper[:nx])) == 0.0
+        assert np.max(np.abs(lower[:nx] - np.concatenate([-phi[0] @ e0, np.zeros(nx - 3)]))) < 1e-15

@@ -104,6 +104,7 @@ static double pose[3], pending[3], pose_sampled, pose_received, pending_received
 /* the loop's own */
 static double delay_s, start_s = 0.0;
 static int plan_number = -1, delay_updates, solver_failures, capped_solves, periods, overruns, stale_count, held_periods;
+static double capped_last_t_s = NAN;  /* the time of the last solve capped at max_iter */
 static int fault_clears, episode = -1;
 static double clear_due;
 static double prev_v, prev_w;
@@ -486,7 +487,10 @@ static int run_loop(void) {
         const double step_s = now_s() - step_began;
         add_sample(&st_step, step_s);
         if (step_out.fallback) ++solver_failures;
-        else if (step_out.status != RHC_STATUS_SOLVED) ++capped_solves;
+        else if (step_out.status != RHC_STATUS_SOLVED) {
+          ++capped_solves;
+          capped_last_t_s = t;
+        }
         prev_v = step_out.v;
         prev_w = step_out.w;
         n_plan = step_out.n_plan;
@@ -584,6 +588,7 @@ static void write_summary(void) {
   json_number(f, "send_failures", (double)link_.send_failures, 0);
   json_number(f, "solver_failures", solver_failures, 0);
   json_number(f, "capped_solves", capped_solves, 0);
+  json_number(f, "capped_last_t_s", capped_last_t_s, 0);
   json_number(f, "fault_clears", fault_clears, 0);
   json_number(f, "firmware_plan_drops", fw_resyncs, 0);
   json_number(f, "frames_lost", (double)frames_lost, 0);

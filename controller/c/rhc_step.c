@@ -44,8 +44,8 @@ static double upper[RHC_NROWS];
 static double phi[RHC_H][3][3];
 static double gam[RHC_H][3][2];
 static double feedforward[RHC_NU][2];
-static double times[RHC_H + 2];
-static double ref_x[RHC_H + 2], ref_y[RHC_H + 2], ref_theta[RHC_H + 2], ref_v[RHC_H + 2], ref_w[RHC_H + 2];
+static double times[RHC_H + 1];  /* the measurement instant, then the horizon's grid */
+static double ref_x[RHC_H + 1], ref_y[RHC_H + 1], ref_theta[RHC_H + 1], ref_v[RHC_H + 1], ref_w[RHC_H + 1];
 static int cold;
 
 static double wrap_angle(double angle) {
@@ -263,11 +263,13 @@ static void saturate(double *v, double *w) {
   *w /= sigma;
 }
 
-/* The last guard: finite, saturated, acceleration-limited. Returns 1 if it changed (v, w). */
+/* The last guard: finite, saturated, acceleration-limited. Returns 1 if it changed (v, w):
+ * a command that is not finite becomes the previous one, and that is a change. */
 static int guard_command(double *v, double *w, double prev_v, double prev_w) {
   const double in_v = *v, in_w = *w;
   double out_v = in_v, out_w = in_w;
-  if (!(isfinite(out_v) && isfinite(out_w))) {
+  const int finite = isfinite(out_v) && isfinite(out_w);
+  if (!finite) {
     out_v = prev_v;
     out_w = prev_w;
   }
@@ -282,7 +284,7 @@ static int guard_command(double *v, double *w, double prev_v, double prev_w) {
   out_w = prev_w + scale * dw;
   *v = out_v;
   *w = out_w;
-  return fabs(out_v - in_v) > GUARD_EPS || fabs(out_w - in_w) > GUARD_EPS;
+  return !finite || fabs(out_v - in_v) > GUARD_EPS || fabs(out_w - in_w) > GUARD_EPS;
 }
 
 int rhc_init(const rhc_config *c) {
@@ -329,8 +331,8 @@ int rhc_step(const rhc_input *in, rhc_output *out) {
     t_pred = in->t_s + in->delay_s + delta;
   }
   times[0] = measured_at;
-  for (int j = 0; j <= RHC_H; ++j) times[j + 1] = (double)j * ts + t_pred;
-  sample_reference(RHC_H + 2);
+  for (int j = 0; j < RHC_H; ++j) times[j + 1] = (double)j * ts + t_pred;
+  sample_reference(RHC_H + 1);
   tracking_error(in->pose, ref_x[0], ref_y[0], ref_theta[0], out->error);
   out->ref_pose[0] = ref_x[0]; out->ref_pose[1] = ref_y[0]; out->ref_pose[2] = ref_theta[0];
   double e0[3];
