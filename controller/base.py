@@ -66,6 +66,11 @@ class TrackingController(ABC):
         self._unscored: tuple[float, tuple[float, float, float], float] | None = None  # for the hidden delay
         self.set_delay(params.rhc.delay_s)
 
+    def count_capped(self, t: float) -> None:
+        """Count the step at t as one whose solve reached osqp.max_iter and gave its last iterate."""
+        self.capped_solves += 1
+        self.capped_last_t_s = t
+
     def set_delay(self, delay: float) -> None:
         """Set D (seconds); d and gamma follow from D = (d-1) Ts + gamma (Section 4.2)."""
         if not (math.isfinite(delay) and delay >= 0):

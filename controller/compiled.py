@@ -163,8 +163,7 @@ class CompiledRhc(RecedingHorizonController):
         if fallback:
             self.solver_failures += 1
         elif status != SOLVED:
-            self.capped_solves += 1
-            self.capped_last_t_s = t
+            self.count_capped(t)
         vectors = self._output_doubles[self._vectors_at:self._vectors_at + 9].copy()
         plan_at = self._plan_at
         later_moves = self._output_doubles[plan_at + 2:plan_at + 2 * out.n_plan].reshape(-1, 2).tolist()

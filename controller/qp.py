@@ -35,6 +35,7 @@ SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 # the statuses of a solve that used its whole iteration budget, feasible or nearly so
 AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
 ROWS_PER_INPUT = 6  # v box, w box, right wheel, left wheel, dv, dw
+MODEL_ROW_VALUES = 10  # per step, the values of the delay-free model that change: rows 0, 1 of Phi_j and Gamma_j
 
 
 @dataclass(slots=True)
@@ -161,14 +162,15 @@ class TrackingQp:
         """The CSC position of each value of `update_rows`' rows, ten per step j: rows 0 and 1
         of Phi_j then of Gamma_j; Phi_0's go to the scratch slots after A's values."""
         h = self.h
-        at = np.zeros((h, 10), dtype=np.int64)
+        at = np.zeros((h, MODEL_ROW_VALUES), dtype=np.int64)
         for j in range(h):
             for a in range(2):
                 for b in range(N_STATE):
                     phi_entry = self._phi_slot + N_STATE * N_STATE * (j - 1) + N_STATE * a + b
                     at[j, N_STATE * a + b] = csc_at[phi_entry] if j > 0 else nnz + N_STATE * a + b
                 for b in range(N_INPUT):
-                    at[j, 6 + N_INPUT * a + b] = csc_at[self._gamma_slot + N_STATE * N_INPUT * j + N_INPUT * a + b]
+                    gamma_entry = self._gamma_slot + N_STATE * N_INPUT * j + N_INPUT * a + b
+                    at[j, 2 * N_STATE + N_INPUT * a + b] = csc_at[gamma_entry]
         return at.reshape(-1)
 
     def _build_vector_map(self) -> None:

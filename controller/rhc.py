@@ -103,8 +103,7 @@ class RecedingHorizonController(TrackingController):
                             solve_time_s=solution.solve_time_s, extra={"e_pred": np.array(e0)})
         if solution.solved:
             if solution.capped:
-                self.capped_solves += 1
-                self.capped_last_t_s = t
+                self.count_capped(t)
             plan = (ff + solution.inputs).tolist()
             self._plan, self._plan_next = plan, self.sent_index + 1
             result.v, result.w = plan[self.sent_index]
