@@ -26,6 +26,7 @@ from rhc_hil.bus.receive_buffer import enlarge_receive_buffer, kernel_drops, ker
 
 FALLBACK_HOST = "127.0.0.1"
 FALLBACK_PORT = 54701
+RECONNECT_RETRY_S = 0.5  # how long a ReconnectingBus waits between tries to reopen a bus that went away
 
 
 class BusError(RuntimeError):
@@ -176,7 +177,7 @@ class ReconnectingBus(can.BusABC):
     frames before they cross the socket), and again after every reconnection; recv checks
     them too, since not every interface beneath applies them."""
 
-    def __init__(self, interface: str | None, channel: str | None, retry_s: float = 0.5,
+    def __init__(self, interface: str | None, channel: str | None, retry_s: float = RECONNECT_RETRY_S,
                  can_filters=None, fd: bool = False, **kwargs) -> None:
         self.interface, self._channel, self.retry_s = interface, channel, retry_s
         self.fd = fd

@@ -65,7 +65,8 @@ def assert_watchdog_stops(capture: Path, firmware: dict, expect_stop: bool, host
     report; the allowance for a stalled host is the longest gap that the bare sentinel beside
     the run measured, or the firmware's own longest loop gap around the trip if that was
     longer (a starved VM schedules its processes unevenly, and a firmware that is not
-    scheduled cannot brake). While the capture holds no frame (the bus was gone), the first
+    scheduled cannot brake). Only frames before valid commands returned count (after it the
+    wheels may turn again). While the capture holds no frame (the bus was gone), the first
     frame after the deadline must show still wheels."""
     events = firmware["watchdog_events"]
     started = firmware["started_monotonic_s"]
@@ -80,10 +81,12 @@ def assert_watchdog_stops(capture: Path, firmware: dict, expect_stop: bool, host
         if deadline > firmware["ended_at_s"]:
             continue  # the firmware itself was stopped (end of the run) before the deadline
         fired, due = started + event["fired_at_s"], started + deadline
-        after = [(t, speed) for t, speed in states if t >= fired]
+        resumed = math.inf if event["resumed_at_s"] is None else started + event["resumed_at_s"]
+        after = [(t, speed) for t, speed in states if fired <= t < resumed]
         stopped = next((t for t, speed in after if speed < STOPPED_BELOW_RAD_S), None)
         seen_by_deadline = [t for t, _ in after if t <= due]
-        assert after, f"no WheelState frame in the capture after the trip at {event['fired_at_s']:.2f} s"
+        assert after, (f"no WheelState frame in the capture between the trip at {event['fired_at_s']:.2f} s "
+                       "and the commands' return")
         if seen_by_deadline:
             assert stopped is not None and stopped <= due, (
                 f"the wheels still turned {None if stopped is None else stopped - due:.3f} s past the bound", event)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import can
 import pytest
-from rhc_hil.bus.connect import vcan_exists
+from rhc_hil.bus.connect import RECONNECT_RETRY_S, vcan_exists
 from rhc_hil.bus.load import capture_load
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 
@@ -331,10 +332,19 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
         time.sleep(8.0)
         subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True, timeout=10)
         time.sleep(2.0)
+        # the controller is held while the bus comes back, so that the recorder, which
+        # reopens its socket up to retry_s later than the others, sees the still wheels
+        # before the commands return (otherwise which reconnects first is a race)
+        controller.send_signal(signal.SIGSTOP)
         subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True, timeout=10)
+        _wait_for_heartbeat(states=tuple(STATE_NAMES.values()))
+        time.sleep(4 * RECONNECT_RETRY_S)
+        controller.send_signal(signal.SIGCONT)
         time.sleep(12.0)
     finally:
         subprocess.run(["ip", "link", "set", "vcan0", "up"], check=False, timeout=10)
+        if controller is not None:
+            controller.send_signal(signal.SIGCONT)
         for proc in (controller, firmware, recorder, sentinel):
             if proc is not None:
                 proc.terminate()
