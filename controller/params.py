@@ -71,12 +71,16 @@ class OsqpParams:
 
     on_max_iter says what a solve that uses its whole budget gives: "iterate", its last ADMM
     iterate (a real-time budget; the guard then bounds the command), or "fallback", a failed
-    solve (the previous plan, then the feed-forward)."""
+    solve (the previous plan, then the feed-forward). scaling is OSQP's number of Ruiz
+    equilibration passes and check_termination how many ADMM iterations pass between
+    convergence tests; both are frozen into the generated C step too."""
 
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
     max_iter: int = 100
     on_max_iter: str = "iterate"
+    scaling: int = 0
+    check_termination: int = 5
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,9 @@ def validate(params: Params) -> None:
     _positive("osqp.eps_abs", params.osqp.eps_abs)
     _positive("osqp.eps_rel", params.osqp.eps_rel)
     _positive("osqp.max_iter", params.osqp.max_iter)
+    _positive("osqp.check_termination", params.osqp.check_termination)
+    if not 0 <= params.osqp.scaling <= 100:
+        raise ConfigError(f"osqp.scaling must be in [0, 100] (Ruiz equilibration passes), got {params.osqp.scaling}")
     if params.osqp.on_max_iter not in ON_MAX_ITER:
         raise ConfigError(f"osqp.on_max_iter must be one of {', '.join(ON_MAX_ITER)}, "
                           f"got {params.osqp.on_max_iter!r}")

@@ -302,7 +302,8 @@ class TrackingQp:
     def osqp_settings(self) -> dict:
         """The settings OSQP is set up with (osqp.OSQP.setup's keywords)."""
         return {"verbose": False, "polishing": False, "warm_starting": True, "eps_abs": self.settings.eps_abs,
-                "eps_rel": self.settings.eps_rel, "max_iter": self.settings.max_iter}
+                "eps_rel": self.settings.eps_rel, "max_iter": self.settings.max_iter,
+                "scaling": self.settings.scaling, "check_termination": self.settings.check_termination}
 
     def solver_handle(self) -> osqp.OSQP:
         """The OSQP object (set up), for code generation."""

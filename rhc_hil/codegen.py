@@ -12,6 +12,7 @@ the limits and the path are the step's run-time configuration.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -45,11 +46,9 @@ class CodegenError(ValueError):
 def frozen_part(params: Params) -> dict:
     """What the generated code freezes: the horizon, the weights, the pattern's one constant
     (the track width) and OSQP's settings."""
-    rhc, osqp_settings = params.rhc, params.osqp
+    rhc = params.rhc
     return {"horizon": rhc.horizon, "q": list(rhc.q), "r": list(rhc.r), "a_r": list(rhc.a_r),
-            "track_width_m": params.robot.track_width_m, "eps_abs": osqp_settings.eps_abs,
-            "eps_rel": osqp_settings.eps_rel, "max_iter": osqp_settings.max_iter,
-            "on_max_iter": osqp_settings.on_max_iter}
+            "track_width_m": params.robot.track_width_m, **dataclasses.asdict(params.osqp)}
 
 
 def build_key(params: Params) -> str:

@@ -25,17 +25,17 @@ EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
 # settle time, at the tail of the start; run to convergence, they are 1.73 mm at D = 0.56 s.)
 OFFLINE_REL_TOL = 0.03
 OFFLINE_FIGURES_M = {
-    ("eight", "predictor", 0.0): 0.0007501,   # RMS
-    ("eight", "predictor", 0.56): 0.0006887,
-    ("eight", "robust", 0.56): 0.0006883,
-    ("circle", "predictor", 0.0): 0.001098,   # the worst error after the settle time
-    ("circle", "predictor", 0.56): 0.002023,
-    ("circle", "robust", 0.56): 0.002026,
-    ("eight", "paper-gamma", 0.56): 0.001125,  # the literal scheme, plant delayed by gamma only
-    ("eight", "paper", 0.0): 0.0007543,
-    ("eight-wheel-dynamics", "robust", 0.0): 0.0007643,  # simulate --wheel-dynamics, 20 s, RMS t >= 10 s
+    ("eight", "predictor", 0.0): 0.0007552,   # RMS
+    ("eight", "predictor", 0.56): 0.0006946,
+    ("eight", "robust", 0.56): 0.0006943,
+    ("circle", "predictor", 0.0): 0.001097,   # the worst error after the settle time
+    ("circle", "predictor", 0.56): 0.001884,
+    ("circle", "robust", 0.56): 0.001887,
+    ("eight", "paper-gamma", 0.56): 0.001137,  # the literal scheme, plant delayed by gamma only
+    ("eight", "paper", 0.0): 0.0007523,
+    ("eight-wheel-dynamics", "robust", 0.0): 0.0007731,  # simulate --wheel-dynamics, 20 s, RMS t >= 10 s
 }
-# "Almost as good as the time-free one" (Section 5.3): the figures read 1.125 / 0.754 = 1.49
+# "Almost as good as the time-free one" (Section 5.3): the figures read 1.137 / 0.752 = 1.51
 PAPER_DELAYED_OVER_FREE_MAX = 1.6
 CIRCLE_BOUND_M = 0.01       # the paper's claim: circle errors "close to zero" (1 cm) after 5 s
 CIRCLE_SETTLE_S = 5.0

@@ -158,11 +158,12 @@ def test_poses_off_the_moves_grid_give_the_same_commands_in_c(generated):
 
 
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
-    """OSQP at its budget of 100 iterations, with a capped solve counted as failed, fails about
-    half the solves: the C step must take the same fallback (the last plan, then the feed-forward) as
-    Python, with OSQP's own status."""
+    """OSQP at its budget of 100 iterations, with a capped solve counted as failed, and with
+    OSQP's own scaling and termination test (under which solves take longer), fails about half
+    the solves: the C step must take the same fallback (the last plan, then the feed-forward)
+    as Python, with OSQP's own status."""
     config = tmp_path / "capped.toml"
-    config.write_text('[osqp]\nmax_iter = 100\non_max_iter = "fallback"\n')
+    config.write_text('[osqp]\nmax_iter = 100\non_max_iter = "fallback"\nscaling = 10\ncheck_termination = 25\n')
     out = tmp_path / "capped"
     done = cli("codegen", "--out", str(out), "--config", str(config), "--record-steps", "300", "--passes", "1")
     assert done.returncode == 0, done.stderr + done.stdout
