@@ -64,6 +64,14 @@ LANDED_SCHEDULE_ADD = '''    def add(self, move: Move) -> bool:
     def _unused_add(self, move: Move) -> bool:'''
 
 MUTANTS = (
+    Mutant("OSQP set up with its own default scaling and termination test", "controller/qp.py",
+           '                "scaling": self.settings.scaling, "check_termination": self.settings.check_termination}',
+           "                }",
+           ("tests/test_qp.py",)),
+    Mutant("a build's name forgets OSQP's settings but the tolerance", "rhc_hil/codegen.py",
+           '            "track_width_m": params.robot.track_width_m, **dataclasses.asdict(params.osqp)}',
+           '            "track_width_m": params.robot.track_width_m, "eps_abs": params.osqp.eps_abs}',
+           ("tests/test_codegen.py",)),
     Mutant("a solve at its iteration budget counts as failed", "controller/qp.py",
            '        self._usable = (SOLVED, *AT_MAX_ITER) if settings.on_max_iter == "iterate" else (SOLVED,)',
            "        self._usable = (SOLVED,)",

@@ -147,6 +147,7 @@ CONFIG_KINDS = {
     ("rhc", "hidden_delay_max_s"): ("hidden",),
     ("osqp", "eps_abs"): POSITIVE, ("osqp", "eps_rel"): POSITIVE, ("osqp", "max_iter"): ("int", 1, math.inf),
     ("osqp", "on_max_iter"): ("one of", ("iterate", "fallback")),
+    ("osqp", "scaling"): ("int", 0, 100), ("osqp", "check_termination"): ("int", 1, math.inf),
     **{("kanayama", k): ("real", -math.inf, math.inf, False, False) for k in DEFAULTS["kanayama"]},
     ("nonlinear", "q"): ("list", ("real", 0.0, math.inf, True, False), 3),
     ("nonlinear", "r"): ("list", POSITIVE, 2),

@@ -180,6 +180,21 @@ def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
     assert np.max(np.abs(results["osqp"].column("v") - results["codegen"].column("v"))) <= 1e-6
 
 
+def test_every_osqp_setting_names_its_own_build():
+    """The generated code freezes OSQP's settings, so a build made for other settings must not
+    serve: changing any one of them changes the cached build's name."""
+    import dataclasses
+
+    from rhc_hil.codegen import build_key
+
+    params = load_params()
+    changed = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 50, "on_max_iter": "fallback", "scaling": 10,
+               "check_termination": 25}
+    assert set(changed) == {f.name for f in dataclasses.fields(params.osqp)}
+    for name, value in changed.items():
+        assert build_key(params.replace("osqp", **{name: value})) != build_key(params), name
+
+
 def test_bad_requests_are_one_line_errors(tmp_path):
     done = cli("simulate", "--solver", "codegen", "--mode", "paper", "--out", str(tmp_path / "x"))
     assert done.returncode == 2 and "robust and predictor" in done.stderr

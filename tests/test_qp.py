@@ -206,3 +206,15 @@ def test_the_prediction_rows_are_the_model_along_the_reference(params):
         assert np.max(np.abs((a @ z)[:nx] - expected)) < 1e-12
         assert np.max(np.abs(lower[:nx] - upper[:nx])) == 0.0
         assert np.max(np.abs(lower[:nx] - np.concatenate([-phi[0] @ e0, np.zeros(nx - 3)]))) < 1e-15
+
+
+def test_the_solver_runs_with_every_configured_osqp_setting(params):
+    """What the [osqp] table says is what OSQP itself is set up with (read back from the
+    solver), not OSQP's own defaults."""
+    p = params.replace("osqp", eps_abs=2e-5, eps_rel=3e-5, max_iter=77, scaling=3, check_termination=7)
+    controller = RecedingHorizonController(p, make_trajectory("eight"), "robust")
+    controller.step(0.0, make_trajectory("eight").start_pose)
+    settings = controller.qp.solver_handle().settings
+    assert (settings.eps_abs, settings.eps_rel, settings.max_iter, settings.scaling, settings.check_termination) == (
+        2e-5, 3e-5, 77, 3, 7)
+    assert not settings.polishing and settings.warm_starting
