@@ -3,6 +3,7 @@ Python step (the same law, compiled). Real builds, real cffi calls, real replay 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -18,6 +19,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
+from rhc_hil.codegen import build_key
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import tracking_from_log
@@ -183,10 +185,6 @@ def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
 def test_every_osqp_setting_names_its_own_build():
     """The generated code freezes OSQP's settings, so a build made for other settings must not
     serve: changing any one of them changes the cached build's name."""
-    import dataclasses
-
-    from rhc_hil.codegen import build_key
-
     params = load_params()
     changed = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 50, "on_max_iter": "fallback", "scaling": 10,
                "check_termination": 25}
