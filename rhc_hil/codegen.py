@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -37,6 +38,9 @@ STEP_FILES = ("rhc_step.c", "rhc_step.h", "replay.c", "CMakeLists.txt", "rhc_con
               "rhc_protocol.c", "rhc_protocol.h", "timeline.c", "timeline.h", "latency.c", "latency.h")
 TOOLS = {"cmake": "cmake", "cc": "gcc", "size": "binutils"}  # tool -> the Debian package that has it
 CACHE_ENV = "RHC_HIL_CODEGEN_CACHE"
+# the CPU features of x86-64 level 3 (AVX2, FMA, BMI2 ...), as /proc/cpuinfo names them
+X86_64_V3_FEATURES = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"})
+X86_64_V3_FLAGS = "-march=x86-64-v3"
 
 
 class CodegenError(ValueError):
@@ -51,18 +55,39 @@ def frozen_part(params: Params) -> dict:
             "track_width_m": params.robot.track_width_m, **dataclasses.asdict(params.osqp)}
 
 
-def build_key(params: Params) -> str:
-    """A name for one generated step: its frozen part and the step's own sources."""
-    digest = hashlib.sha256(json.dumps(frozen_part(params), sort_keys=True).encode())
+def host_target_flags(machine: str | None = None, cpu_flags: str | None = None) -> str:
+    """The code-generation flags for the CPU the build runs on: -march=x86-64-v3 on an x86-64
+    whose CPU has every feature of that level, else none (the compiler's baseline). `machine`
+    and `cpu_flags` (the "flags" line of /proc/cpuinfo) default to this host's.
+
+    Not -march=native: on an AVX-512 host its vectorised solver gave other iterates than the
+    Python step's on the capped first solves, and replay failed."""
+    machine = platform.machine() if machine is None else machine
+    if machine not in ("x86_64", "AMD64"):
+        return ""
+    if cpu_flags is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return ""
+        cpu_flags = next((line.split(":", 1)[1] for line in cpuinfo.splitlines() if line.startswith("flags")), "")
+    return X86_64_V3_FLAGS if X86_64_V3_FEATURES <= set(cpu_flags.split()) else ""
+
+
+def build_key(params: Params, target_flags: str | None = None) -> str:
+    """A name for one generated step: its frozen part, the target flags it is built with (the
+    host's by default) and the step's own sources."""
+    flags = host_target_flags() if target_flags is None else target_flags
+    digest = hashlib.sha256(json.dumps({**frozen_part(params), "target_flags": flags}, sort_keys=True).encode())
     for name in STEP_FILES:
         digest.update((C_SOURCES / name).read_bytes())
     return f"h{params.rhc.horizon}-{digest.hexdigest()[:12]}"
 
 
-def default_dir(params: Params) -> Path:
+def default_dir(params: Params, target_flags: str | None = None) -> Path:
     """Where `--solver codegen` keeps the step it built for these parameters."""
     root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "rhc-hil" / "codegen")
-    return root / build_key(params)
+    return root / build_key(params, target_flags)
 
 
 def check_tools() -> None:
@@ -130,9 +155,12 @@ def params_header(params: Params) -> str:
     return "\n".join(lines)
 
 
-def generate(params: Params, out: Path, progress: Callable[[str], None] = print) -> dict:
-    """Generate the QP and the step's C tree in out/c, build it in out/build, and size it."""
+def generate(params: Params, out: Path, progress: Callable[[str], None] = print,
+             target_flags: str | None = None) -> dict:
+    """Generate the QP and the step's C tree in out/c, build it in out/build with
+    `target_flags` (the host's by default, `host_target_flags`), and size it."""
     check_tools()
+    flags = host_target_flags() if target_flags is None else target_flags
     out = Path(out)
     tree, build = out / "c", out / "build"
     tree.mkdir(parents=True, exist_ok=True)
@@ -153,12 +181,13 @@ def generate(params: Params, out: Path, progress: Callable[[str], None] = print)
     run_tool([sys.executable, "-m", "cantools", "generate_c_source", "--database-name", "rhc_dbc", "--use-round",
               "-o", str(tree), str(DBC_PATH)], "cantools generate_c_source")
     (tree / "frozen.json").write_text(json.dumps(frozen_part(params), indent=2) + "\n")
-    progress("building with cmake (-Wall -Wextra -Werror)")
-    run_tool(["cmake", "-S", str(tree), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release"], "cmake configure")
+    progress(f"building with cmake (-Wall -Wextra -Werror{', ' + flags if flags else ''})")
+    run_tool(["cmake", "-S", str(tree), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release",
+              f"-DRHC_TARGET_FLAGS={flags}"], "cmake configure")
     run_tool(["cmake", "--build", str(build), "-j", "2"], "cmake build")
     report = {"horizon": params.rhc.horizon, "dir": str(out), "library": str(build / "librhc_step.so"),
               "replay": str(build / "replay"), "controller": str(build / "rhc-controller"),
-              **memory_report(build / "librhc_step.a")}
+              "target_flags": flags, **memory_report(build / "librhc_step.a")}
     (out / "codegen.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 

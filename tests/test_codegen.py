@@ -19,7 +19,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
-from rhc_hil.codegen import build_key
+from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, host_target_flags
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import tracking_from_log
@@ -51,6 +51,9 @@ def test_codegen_sizes_the_step_and_its_replay_agrees_with_python(generated):
     report = json.loads((generated / "codegen.json").read_text())
     assert report["code_bytes"] > 10_000 and report["static_bytes"] > 0
     assert 0 < report["workspace_static_bytes"] < report["static_bytes"]
+    assert report["target_flags"] == host_target_flags()
+    compiled_with = (generated / "build" / "CMakeFiles" / "rhc_step.dir" / "flags.make").read_text()
+    assert all(flag in compiled_with for flag in report["target_flags"].split())
     check = report["replay_check"]
     assert check["steps"] == 1000
     assert check["max_abs_diff"] <= 1e-6 and check["status_mismatches"] == 0 and check["agree"]
@@ -193,6 +196,19 @@ def test_every_osqp_setting_names_its_own_build():
         assert build_key(params.replace("osqp", **{name: value})) != build_key(params), name
 
 
+def test_the_target_flags_follow_the_cpu_and_name_their_own_build():
+    """x86-64-v3 only where the CPU has every one of its features; none off x86-64; and a build
+    for other flags does not serve."""
+    every = X86_64_V3_FEATURES | {"sse4_2", "avx512f"}
+    assert host_target_flags("x86_64", " ".join(sorted(every))) == "-march=x86-64-v3"
+    for missing in sorted(X86_64_V3_FEATURES):
+        assert host_target_flags("x86_64", " ".join(sorted(every - {missing}))) == "", missing
+    assert host_target_flags("aarch64", " ".join(sorted(every))) == ""
+    params = load_params()
+    assert build_key(params, "") != build_key(params, "-march=x86-64-v3")
+    assert build_key(params) == build_key(params, host_target_flags())
+
+
 def test_bad_requests_are_one_line_errors(tmp_path):
     done = cli("simulate", "--solver", "codegen", "--mode", "paper", "--out", str(tmp_path / "x"))
     assert done.returncode == 2 and "robust and predictor" in done.stderr
@@ -203,6 +219,9 @@ def test_bad_requests_are_one_line_errors(tmp_path):
     done = cli("codegen", "--out", str(tmp_path / "nocmake"), env={"PATH": str(bin_only), "HOME": str(tmp_path)})
     assert done.returncode == 2
     assert done.stderr.strip() == "rhc-hil: error: cmake not found: install it with `apt-get install cmake`"
+    done = cli("codegen", "--out", str(tmp_path / "badflags"), "--target-flags=-mno-such-cpu-option")
+    errors = [line for line in done.stderr.splitlines() if line.startswith("rhc-hil: error")]  # after progress
+    assert done.returncode == 2 and len(errors) == 1 and "no-such-cpu-option" in errors[0]
 
 
 @pytest.mark.slow

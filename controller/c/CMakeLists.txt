@@ -9,6 +9,12 @@ set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
+# The target's code-generation flags, for every source: an MCU's (-mcpu=cortex-m7 ...), or a
+# host's vector level (rhc-hil codegen passes -march=x86-64-v3 where the CPU has it). Empty:
+# the compiler's baseline. Whatever they are, replay checks the result against Python.
+set(RHC_TARGET_FLAGS "" CACHE STRING "code-generation flags for the target CPU")
+separate_arguments(TARGET_FLAGS UNIX_COMMAND "${RHC_TARGET_FLAGS}")
+add_compile_options(${TARGET_FLAGS})
 set(WARNINGS -Wall -Wextra -Werror)
 # OSQP's generated sources trip five warning classes of -Wall -Wextra; they are built with
 # the same flags less those five, and everything of ours with all of them.

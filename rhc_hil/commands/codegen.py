@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="closed-loop steps of the Python step to record and replay (default 1000)")
     parser.add_argument("--passes", type=positive_count, default=100,
                         help="replay passes for the timing (default 100: 10^5 steps at 1000 a pass)")
+    parser.add_argument("--target-flags", default=None, metavar="FLAGS",
+                        help="the compiler's code-generation flags for the target CPU (default: -march=x86-64-v3 "
+                             "where this CPU has it; \"\" for the compiler's baseline)")
     parser.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="D of the recorded run, s")
     parser.set_defaults(func=main)
 
@@ -45,8 +48,9 @@ def main(args: argparse.Namespace) -> int:
     if args.horizon is not None:
         params = params.replace("rhc", horizon=args.horizon)
     console = Console(stderr=True)
-    out = Path(args.out) if args.out else default_dir(params)
-    report = generate(params, out, progress=lambda line: console.print(line, style="dim"))
+    out = Path(args.out) if args.out else default_dir(params, args.target_flags)
+    report = generate(params, out, progress=lambda line: console.print(line, style="dim"),
+                      target_flags=args.target_flags)
     console.print(f"recording {args.record_steps} closed-loop steps of the Python step (eight, D = {args.delay} s)",
                   style="dim")
     recorded = record_run(params, FigureEight(), args.record_steps, args.delay)
@@ -64,7 +68,8 @@ def main(args: argparse.Namespace) -> int:
     table = Table(title=f"embedded step, h = {params.rhc.horizon}")
     table.add_column("figure")
     table.add_column("value", justify="right")
-    for name, value in (("code (text), bytes", report["code_bytes"]),
+    for name, value in (("target flags", report["target_flags"] or "(the compiler's baseline)"),
+                        ("code (text), bytes", report["code_bytes"]),
                         ("static memory (data + bss), bytes", report["static_bytes"]),
                         ("  of which the solver's workspace", report["workspace_static_bytes"]),
                         ("  of which the step's own buffers", report["step_static_bytes"]),
