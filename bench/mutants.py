@@ -64,6 +64,16 @@ LANDED_SCHEDULE_ADD = '''    def add(self, move: Move) -> bool:
     def _unused_add(self, move: Move) -> bool:'''
 
 MUTANTS = (
+    Mutant("codegen tunes for x86-64-v3 without checking the CPU has AVX2", "rhc_hil/codegen.py",
+           '    return X86_64_V3_FLAGS if X86_64_V3_FEATURES <= set(cpu_flags.split()) else ""',
+           '    return X86_64_V3_FLAGS if "avx" in cpu_flags.split() else ""',
+           ("tests/test_codegen.py",)),
+    Mutant("a build's name leaves out its target flags", "rhc_hil/codegen.py",
+           '{**frozen_part(params), "target_flags": flags}', "frozen_part(params)",
+           ("tests/test_codegen.py",)),
+    Mutant("the C tree drops its target flags", "controller/c/CMakeLists.txt",
+           "add_compile_options(${TARGET_FLAGS})", "",
+           ("tests/test_codegen.py",)),
     Mutant("OSQP set up with its own default scaling and termination test", "controller/qp.py",
            '                "scaling": self.settings.scaling, "check_termination": self.settings.check_termination}',
            "                }",
