@@ -13,6 +13,7 @@ the limits and the path are the step's run-time configuration.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -55,29 +56,43 @@ def frozen_part(params: Params) -> dict:
             "track_width_m": params.robot.track_width_m, **dataclasses.asdict(params.osqp)}
 
 
-def host_target_flags(machine: str | None = None, cpu_flags: str | None = None) -> str:
-    """The code-generation flags for the CPU the build runs on: -march=x86-64-v3 on an x86-64
-    whose CPU has every feature of that level, else none (the compiler's baseline). `machine`
-    and `cpu_flags` (the "flags" line of /proc/cpuinfo) default to this host's.
+def cpu_target_flags(machine: str, cpu_flags: str) -> str:
+    """The code-generation flags for a CPU: -march=x86-64-v3 on an x86-64 (`machine`, as
+    platform.machine() names it) whose `cpu_flags` (the "flags" line of /proc/cpuinfo) hold
+    every feature of that level, else none (the compiler's baseline).
 
     Not -march=native: on an AVX-512 host its vectorised solver gave other iterates than the
     Python step's on the capped first solves, and replay failed."""
-    machine = platform.machine() if machine is None else machine
     if machine not in ("x86_64", "AMD64"):
         return ""
-    if cpu_flags is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return ""
-        cpu_flags = next((line.split(":", 1)[1] for line in cpuinfo.splitlines() if line.startswith("flags")), "")
     return X86_64_V3_FLAGS if X86_64_V3_FEATURES <= set(cpu_flags.split()) else ""
+
+
+@functools.cache
+def host_target_flags() -> str:
+    """`cpu_target_flags` of this host, where its C compiler takes them (GCC before 11 has no
+    x86-64-v3); else none."""
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+    cpu_flags = next((line.split(":", 1)[1] for line in cpuinfo.splitlines() if line.startswith("flags")), "")
+    flags = cpu_target_flags(platform.machine(), cpu_flags)
+    if not flags or shutil.which("cc") is None:
+        return ""
+    taken = subprocess.run(["cc", *flags.split(), "-x", "c", "-E", "-"], input="", capture_output=True, text=True)
+    return flags if taken.returncode == 0 else ""
+
+
+def resolve_target_flags(target_flags: str | None) -> str:
+    """The flags a build uses: `target_flags`, or the host's where they are None."""
+    return host_target_flags() if target_flags is None else target_flags
 
 
 def build_key(params: Params, target_flags: str | None = None) -> str:
     """A name for one generated step: its frozen part, the target flags it is built with (the
     host's by default) and the step's own sources."""
-    flags = host_target_flags() if target_flags is None else target_flags
+    flags = resolve_target_flags(target_flags)
     digest = hashlib.sha256(json.dumps({**frozen_part(params), "target_flags": flags}, sort_keys=True).encode())
     for name in STEP_FILES:
         digest.update((C_SOURCES / name).read_bytes())
@@ -160,7 +175,7 @@ def generate(params: Params, out: Path, progress: Callable[[str], None] = print,
     """Generate the QP and the step's C tree in out/c, build it in out/build with
     `target_flags` (the host's by default, `host_target_flags`), and size it."""
     check_tools()
-    flags = host_target_flags() if target_flags is None else target_flags
+    flags = resolve_target_flags(target_flags)
     out = Path(out)
     tree, build = out / "c", out / "build"
     tree.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
-from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, host_target_flags
+from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import tracking_from_log
@@ -200,13 +200,27 @@ def test_the_target_flags_follow_the_cpu_and_name_their_own_build():
     """x86-64-v3 only where the CPU has every one of its features; none off x86-64; and a build
     for other flags does not serve."""
     every = X86_64_V3_FEATURES | {"sse4_2", "avx512f"}
-    assert host_target_flags("x86_64", " ".join(sorted(every))) == "-march=x86-64-v3"
+    assert cpu_target_flags("x86_64", " ".join(sorted(every))) == "-march=x86-64-v3"
     for missing in sorted(X86_64_V3_FEATURES):
-        assert host_target_flags("x86_64", " ".join(sorted(every - {missing}))) == "", missing
-    assert host_target_flags("aarch64", " ".join(sorted(every))) == ""
+        assert cpu_target_flags("x86_64", " ".join(sorted(every - {missing}))) == "", missing
+    assert cpu_target_flags("aarch64", " ".join(sorted(every))) == ""
     params = load_params()
     assert build_key(params, "") != build_key(params, "-march=x86-64-v3")
     assert build_key(params) == build_key(params, host_target_flags())
+
+
+def test_a_compiler_without_x86_64_v3_builds_for_the_baseline(tmp_path):
+    """Where this CPU has x86-64-v3 but the C compiler does not take the flag (GCC before 11),
+    the host's flags are none, not a build that fails."""
+    if not host_target_flags():
+        pytest.skip("this CPU or compiler has no x86-64-v3")
+    old_cc = tmp_path / "cc"
+    old_cc.write_text("#!/bin/sh\necho \"cc1: error: bad value for -march= switch\" >&2\nexit 1\n")
+    old_cc.chmod(0o755)
+    env = {**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}"}
+    probe = "from rhc_hil.codegen import host_target_flags; print(repr(host_target_flags()))"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "''", done.stderr
 
 
 def test_bad_requests_are_one_line_errors(tmp_path):
