@@ -66,30 +66,34 @@ def guard_plan(plan, prev_v: float, prev_w: float, ts: float,
     Each move is saturated (`saturate`, written out here: a plan's moves are many and a call
     costs more than its arithmetic), then moved from the previous command towards it no
     faster than the acceleration limits: it lies on the segment between the two, so when
-    both ends are within the (convex) velocity limits, so is the result."""
+    both ends are within the (convex) velocity limits, so is the result. A move already
+    within every limit, the common case, is tested by comparisons alone and passes as it is."""
     v_max, w_max, wheel = limits.v_max, limits.w_max, limits.wheel_v_max
     half_track, dv_max, dw_max = 0.5 * limits.track_width, limits.accel_max * ts, limits.ang_accel_max * ts
     prev_v, prev_w = float(prev_v), float(prev_w)
     isfinite = math.isfinite
     guarded: list[tuple[float, float]] = []
-    first_changed = False
+    append = guarded.append
+    first_finite = True
     for v, w in plan:
-        finite = isfinite(v) and isfinite(w)
-        in_v, in_w = (v, w) if finite else (prev_v, prev_w)
-        abs_v, abs_w = abs(in_v), abs(in_w)
-        sigma = max(abs_v / v_max, abs_w / w_max, (abs_v + half_track * abs_w) / wheel, 1.0)
-        dv, dw = in_v / sigma - prev_v, in_w / sigma - prev_w
-        scale = 1.0
-        if abs(dv) > dv_max:
-            scale = dv_max / abs(dv)
-        if abs(dw) > dw_max:
-            scale = min(scale, dw_max / abs(dw))
-        prev_v, prev_w = prev_v + scale * dv, prev_w + scale * dw
-        if not guarded:
-            first_changed = not finite or abs(prev_v - v) > 1e-12 or abs(prev_w - w) > 1e-12
-        guarded.append((prev_v, prev_w))
-    (out_v, out_w), later = guarded[0], guarded[1:]
-    return out_v, out_w, first_changed, later
+        if not (isfinite(v) and isfinite(w)):
+            if not guarded:
+                first_finite = False
+            v, w = prev_v, prev_w
+        abs_v, abs_w = abs(v), abs(w)
+        if abs_v > v_max or abs_w > w_max or abs_v + half_track * abs_w > wheel:
+            sigma = max(abs_v / v_max, abs_w / w_max, (abs_v + half_track * abs_w) / wheel)
+            v, w = v / sigma, w / sigma
+        dv, dw = v - prev_v, w - prev_w
+        if -dv_max <= dv <= dv_max and -dw_max <= dw <= dw_max:
+            prev_v, prev_w = v, w
+        else:
+            scale = min(1.0, dv_max / abs(dv) if dv else 1.0, dw_max / abs(dw) if dw else 1.0)
+            prev_v, prev_w = prev_v + scale * dv, prev_w + scale * dw
+        append((prev_v, prev_w))
+    (out_v, out_w), (first_v, first_w) = guarded[0], plan[0]
+    first_changed = not first_finite or abs(out_v - first_v) > 1e-12 or abs(out_w - first_w) > 1e-12
+    return out_v, out_w, first_changed, guarded[1:]
 
 
 def violations(v: float, w: float, prev_v: float, prev_w: float, ts: float, limits: CommandLimits) -> list[str]:

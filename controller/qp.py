@@ -174,8 +174,9 @@ class TrackingQp:
         return at.reshape(-1)
 
     def _build_vector_map(self) -> None:
-        """q, l and u as one affine map, [q; l; u] = G s + c, of this step's values
-        s = [e0 (3), Phi_0 e0 (3), the feed-forward flattened (2 nu), the previous command (2)].
+        """q and l as one affine map, [q; l] = G [s; 1], of this step's values
+        s = [e0 (3), Phi_0 e0 (3), the feed-forward flattened (2 nu), the previous command (2)],
+        the constant as G's last column; u is l plus a constant width (0 on equality rows).
 
         q of the states is the cost's target term, q_target * e0; the first equality rows'
         bounds are -Phi_0 e0 and the others' 0. Each limit row bounds its own combination of
@@ -211,8 +212,12 @@ class TrackingQp:
                 for column, weight in terms.items():
                     g[lower_at + row, column] = g[upper_at + row, column] = -weight
                 c[lower_at + row], c[upper_at + row] = -limits[k], limits[k]
-        self._vector_map, self._vector_const = g, c
-        self._step_values = np.zeros(prev_at + 2)
+        lower_end = upper_at  # a limit row's u differs from its l by constants only: G maps [q; l]
+        self._vector_map = np.hstack([g[:lower_end], c[:lower_end, None]])
+        self._q_and_lower = self._vectors[:lower_end]
+        self._bound_width = c[upper_at:] - c[lower_at:upper_at]
+        self._step_values = np.zeros(prev_at + 3)
+        self._step_values[-1] = 1.0
 
     # ----- per-step update ------------------------------------------------------
     def update(self, e0: np.ndarray, phi: np.ndarray, gamma_a: np.ndarray, gamma_b: np.ndarray | None,
@@ -236,7 +241,7 @@ class TrackingQp:
         self._update_vectors(e0, (first[0, 0] * e1 + first[0, 1] * e2 + first[0, 2] * e3,
                                   first[1, 0] * e1 + first[1, 1] * e2 + first[1, 2] * e3,
                                   first[2, 0] * e1 + first[2, 1] * e2 + first[2, 2] * e3),
-                             feedforward.ravel().tolist(), prev_command, pinned)
+                             feedforward.reshape(-1), prev_command, pinned)
 
     def update_rows(self, e0: tuple[float, float, float], rows, feedforward, prev_command: np.ndarray) -> None:
         """`update` for the single-input layout from the rows of the delay-free model that
@@ -252,14 +257,16 @@ class TrackingQp:
         self._update_vectors(e0, (c * e1 + s * e2 + p02 * e3, ms * e1 + c1 * e2 + p12 * e3, e3),
                              feedforward, prev_command, None)
 
-    def _update_vectors(self, e0, first_rhs: tuple[float, float, float], feedforward: list[float],
+    def _update_vectors(self, e0, first_rhs: tuple[float, float, float], feedforward: np.ndarray,
                         prev_command, pinned: np.ndarray | None) -> None:
         """q of the cost and the bounds (`_build_vector_map`), from e0, Phi_0 e0 (`first_rhs`),
         the feed-forward (flattened) and the previous command; then the pinning rows, if any."""
         values = self._step_values
-        values[:] = (*e0, *first_rhs, *feedforward, prev_command[0], prev_command[1])
-        np.matmul(self._vector_map, values, out=self._vectors)
-        self._vectors += self._vector_const
+        values[:2 * N_STATE] = (*e0, *first_rhs)
+        values[2 * N_STATE:-N_INPUT - 1] = feedforward
+        values[-N_INPUT - 1:-1] = prev_command
+        np.matmul(self._vector_map, values, out=self._q_and_lower)
+        np.add(self._lower, self._bound_width, out=self._upper)
         if self.two_input:
             if pinned is None:
                 self._lower[self._fix_row:] = -osqp.constant("OSQP_INFTY")

@@ -76,18 +76,17 @@ class RecedingHorizonController(TrackingController):
     def _compute(self, t: float, pose) -> StepResult:
         t_pred, pose_pred = self.predicted_pose(t, pose)
         # [measurement instant, horizon grid]: one call
-        rows = self.trajectory.sample_rows([self.measured_at(t), *[t_pred + offset for offset in self._offsets]])
+        times = [t_pred + offset for offset in self._offsets]
+        times.insert(0, self.measured_at(t))
+        rows = self.trajectory.sample_rows(times)
         ref_now = rows[0][:3]
         error_now = error_state(pose, ref_now)
         e0 = error_state(pose_pred, rows[1][:3])
         grid = rows[1:]
-        feedforward = []
-        for j in self._input_step:
-            feedforward += grid[j][3:]
-        feedforward[2 * self.sent_index] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
-        ff = self._feedforward
-        self._feedforward_flat[:] = feedforward
         ref_v, ref_w = [row[3] for row in grid], [row[4] for row in grid]
+        ff = self._feedforward
+        ff[:, 0], ff[:, 1] = [ref_v[j] for j in self._input_step], [ref_w[j] for j in self._input_step]
+        ff[self.sent_index, 0] *= math.cos(e0[2])  # Eq. 17: v_r cos e3 for the move sent now
         if self.mode == "paper":  # the fractional-delay model of Eq. 26
             phi, gamma_a, gamma_b = discretise(np.array(ref_v), np.array(ref_w), self.ts, self.gamma)
             pinned = None
@@ -96,7 +95,7 @@ class RecedingHorizonController(TrackingController):
                 pinned = self._pinned
             self.qp.update(np.array(e0), phi, gamma_a, gamma_b, ff, self.prev_command, pinned)
         else:  # the delay-free model on the grid t + D + j Ts
-            self.qp.update_rows(e0, delay_free_rows(ref_v, ref_w, self.ts), feedforward, self.prev_command)
+            self.qp.update_rows(e0, delay_free_rows(ref_v, ref_w, self.ts), self._feedforward_flat, self.prev_command)
         solution = self.qp.solve()
         result = StepResult(v=0.0, w=0.0, error=np.array(error_now), ref_pose=np.array(ref_now),
                             status=solution.status, iterations=solution.iterations,
@@ -115,7 +114,6 @@ class RecedingHorizonController(TrackingController):
             self._plan_next += 1
             result.fallback = "plan"
         else:
-            result.v, result.w = saturate(feedforward[2 * self.sent_index], feedforward[2 * self.sent_index + 1],
-                                          self.limits)
+            result.v, result.w = saturate(*ff[self.sent_index].tolist(), self.limits)
             result.fallback = "feedforward"
         return result
