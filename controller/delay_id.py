@@ -7,8 +7,9 @@ not see what comes after: a wheel's current and speed loops, the latency of a lo
 stack, or (offline) a plant whose delay differs from the model's. All of those shift, in
 effect, every move by the same delta. For each candidate delta on a grid, a pose is carried
 through the timeline shifted by delta over `span_s` and compared with the pose measured
-then, `lag_s` after it was measured, when every move it depends on has been confirmed; the
-squared misfits are averaged with a forgetting time `memory_s`. The minimum of that cost
+then, `lag_s` after it was measured, when every move it depends on has been confirmed (one
+pose per `SCORE_INTERVAL_S` at most); the squared misfits are averaged with a forgetting
+time `memory_s`. The minimum of that cost
 (refined by a parabola through its neighbours) is trusted only while the cost has a clear
 minimum: the moves must have changed enough over the span to tell the candidates apart (a
 straight line at constant speed fits every delta alike). It becomes the estimate once it
@@ -29,6 +30,9 @@ from .predictor import CommandHistory
 REPORT_MARGIN_S = 0.1     # beyond the most negative candidate: for the drive's reports to come back
 POSITION_SCALE_M = 0.01    # a heading misfit of HEADING_SCALE counts as much as 1 cm
 HEADING_SCALE_RAD = 0.01
+# Poses are scored at most this often: the work per second stays that of a 20 Hz loop at any
+# loop rate (at 100 Hz every fifth pose; at 10 Hz each), and poses a few ms apart tell little new.
+SCORE_INTERVAL_S = 0.05
 
 
 class HiddenDelayEstimate:
@@ -89,7 +93,7 @@ class HiddenDelayEstimate:
             if poses[i][0] <= due:
                 end = poses[i]
                 break
-        if end is None or end[0] <= self._scored_t:
+        if end is None or end[0] < self._scored_t + SCORE_INTERVAL_S:
             return
         self._scored_t = end[0]
         t0, x0, y0, theta0 = poses[0]
@@ -97,12 +101,13 @@ class HiddenDelayEstimate:
         if t1 - t0 < 0.5 * self.span_s:
             return
         earliest, latest = t0 - float(self.candidates_s[-1]), t1 - float(self.candidates_s[0])
-        if earliest < history.known_from or not history.confirmed(earliest, latest):
+        table = history.table() if earliest >= history.known_from else None
+        if table is None or not history.confirmed(earliest, latest, table):
             self.unconfirmed += 1
             return  # the timeline does not know for sure what acted in this span
         self._starts[:] = t0 - self.candidates_s
         self._ends[:] = t1 - self.candidates_s
-        replayed = history.replay_many((x0, y0, theta0), self._starts, self._ends)
+        replayed = history.replay_many((x0, y0, theta0), self._starts, self._ends, table)
         self._fold((end[1], end[2], end[3]), replayed, t0, t1)
         self._estimate(t1, delay_s)
 

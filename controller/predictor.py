@@ -75,22 +75,27 @@ class CommandHistory:
         if self.known_from != math.inf:
             self.known_from = max(self.known_from, until)
 
-    def confirmed(self, start: float, end: float) -> bool:
-        """Every move acting at some instant of [start, end] is known to have acted."""
+    def confirmed(self, start: float, end: float, table: np.ndarray | None = None) -> bool:
+        """Every move acting at some instant of [start, end] is known to have acted. `table`:
+        this timeline's `table()`, if the caller has it already."""
         entries = self._entries
-        ok = self._before_confirmed or (entries and entries[0][0] <= start)
-        for i, entry in enumerate(entries):
-            if entry[0] > end:
-                break
-            following = entries[i + 1] if i + 1 < len(entries) else None
-            if following is not None and following[0] <= start:
-                continue
-            # a sliver (two plans' instants a hair apart as planned, which the drive may merge
-            # when it rounds them to its frames' 0.1 ms) moves nothing, and needs no report
-            sliver = following is not None and following[4] - entry[4] <= SLIVER_S
-            if not entry[3] and not sliver:
-                return False
-        return bool(ok)
+        ok = bool(self._before_confirmed or (entries and entries[0][0] <= start))
+        if not entries:
+            return ok
+        table = self.table() if table is None else table
+        at, acted, planned = table[:, 0], table[:, 3], table[:, 4]
+        reached = np.logical_and.accumulate(at <= end)  # the moves up to the first one after `end`
+        gives_way_at = np.append(at[1:], np.inf)
+        # a sliver (two plans' instants a hair apart as planned, which the drive may merge
+        # when it rounds them to its frames' 0.1 ms) moves nothing, and needs no report
+        sliver = np.append(np.diff(planned) <= SLIVER_S, False)
+        unknown = reached & (gives_way_at > start) & (acted == 0.0) & ~sliver
+        return ok and not unknown.any()
+
+    def table(self) -> np.ndarray:
+        """The moves kept, as `entries` gives them, in one (n, 5) float array (confirmed: 1.0 or 0.0)."""
+        entries = self._entries
+        return np.fromiter(itertools.chain.from_iterable(entries), float, 5 * len(entries)).reshape(-1, 5)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -142,24 +147,55 @@ class CommandHistory:
             v, w = v_next, w_next
         return integrate_unicycle(x, y, theta, v, w, until - seg_start)
 
-    def replay_many(self, pose: tuple[float, float, float], starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    def replay_many(self, pose: tuple[float, float, float], starts: np.ndarray, ends: np.ndarray,
+                    table: np.ndarray | None = None) -> np.ndarray:
         """`replay` for many intervals at once, from the same pose: (n, 3) poses at `ends`
-        from `pose` at `starts`. Each move is integrated exactly (Eq. 7) in chord form,
-        x += v dt cos(theta + w dt / 2) sinc(w dt / 2), and likewise y."""
-        moves = np.array([(-np.inf, *self._before), *(entry[:3] for entry in self._entries)])
-        begin = moves[:, 0]
-        finish = np.append(begin[1:], np.inf)
-        seg = np.clip(np.minimum(finish[None, :], ends[:, None]) - np.maximum(begin[None, :], starts[:, None]),
-                      0.0, None)                                      # (n, moves): time each move acts
-        turn = seg * moves[None, :, 2]
-        heading_after = pose[2] + np.cumsum(turn, axis=1)
-        mid = heading_after - 0.5 * turn
-        chord = seg * moves[None, :, 1] * np.sinc(turn / (2 * np.pi))
+        from `pose` at `starts`, in O(moves + n). `table`: this timeline's `table()`, if the
+        caller has it already.
+
+        The moves carry the robot by a rigid motion that does not depend on where it starts.
+        One pass integrates it exactly (Eq. 7, in chord form: x += v dt cos(theta + w dt / 2)
+        sinc(w dt / 2), and likewise y) from the earliest start to the instant each move
+        begins, as poses Q in a frame of their own. The motion from a to b is then
+        Q(a)^-1 Q(b), put on `pose`. As in `replay`, a move timed before the one it follows
+        begins when that one does."""
+        table = self.table() if table is None else table
+        count = table.shape[0] + 1
+        knots, speeds, rates = np.empty(count), np.empty(count), np.empty(count)
+        knots[0], (speeds[0], rates[0]) = -np.inf, self._before
+        knots[1:], speeds[1:], rates[1:] = table[:, 0], table[:, 1], table[:, 2]
+        np.maximum.accumulate(knots, out=knots)
+        np.maximum(knots, min(float(starts.min()), float(ends.min())), out=knots)  # nothing before matters
+        span = np.diff(knots)
+        turn = span * rates[:-1]
+        heading = np.zeros(count)
+        np.cumsum(turn, out=heading[1:])
+        chord = span * speeds[:-1] * np.sinc(turn / (2 * np.pi))
+        mid = heading[:-1] + 0.5 * turn
+        along_x, along_y = np.zeros(count), np.zeros(count)
+        np.cumsum(chord * np.cos(mid), out=along_x[1:])
+        np.cumsum(chord * np.sin(mid), out=along_y[1:])
+
+        def at(times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            move = np.searchsorted(knots, times, side="right") - 1
+            lapse = times - knots[move]
+            turned = lapse * rates[move]
+            reach = lapse * speeds[move] * np.sinc(turned / (2 * np.pi))
+            middle = heading[move] + 0.5 * turned
+            return (along_x[move] + reach * np.cos(middle), along_y[move] + reach * np.sin(middle),
+                    heading[move] + turned)
+
+        x_a, y_a, theta_a = at(starts)
+        x_b, y_b, theta_b = at(ends)
+        rotate = pose[2] - theta_a  # from the frame of Q into the world, at `pose`
+        cos_r, sin_r = np.cos(rotate), np.sin(rotate)
+        dx, dy = x_b - x_a, y_b - y_a
         out = np.empty((starts.size, 3))
-        out[:, 0] = pose[0] + np.sum(chord * np.cos(mid), axis=1)
-        out[:, 1] = pose[1] + np.sum(chord * np.sin(mid), axis=1)
-        out[:, 2] = heading_after[:, -1]
+        out[:, 0] = pose[0] + cos_r * dx - sin_r * dy
+        out[:, 1] = pose[1] + sin_r * dx + cos_r * dy
+        out[:, 2] = pose[2] + (theta_b - theta_a)
         return out
+
 
 class FilteredStart:
     """The robustness filter of a filtered Smith predictor, in pose form.

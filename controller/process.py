@@ -109,7 +109,8 @@ class ControllerProcess:
         self.moves_not_on_timeline = 0  # moves the drive reported acting that the timeline had superseded
         self.start_monotonic = 0.0
         self.stats = {name: Window() for name in ("latency", "lateness", "period", "pose_to_cmd", "report_delay",
-                                                   "pose_age", "feedback_one_way", "act_late", "step_time")}
+                                                   "pose_age", "feedback_one_way", "act_late", "step_time",
+                                                   "identify_time")}
         self.log = LogWriter(Path(config.out) / "log.csv" if config.out else None)
         from rhc_hil.telemetry.publisher import Telemetry
 
@@ -383,7 +384,9 @@ class ControllerProcess:
             link.send_plan(first_at, wheels, ts, sent_at)
             if not stale:
                 self.stats["pose_to_cmd"].add(sent_at - fb.pose_received)
+                scoring = time.perf_counter()
                 controller.identify()  # the hidden-delay estimate, now that the plan is out
+                self.stats["identify_time"].add(time.perf_counter() - scoring)
             v, w = plan[0]
             row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
                         "plan_moves": len(plan), "delay_s": controller.delay,
@@ -457,6 +460,7 @@ class ControllerProcess:
             "period_jitter_us_p99": float(sorted(period_jitter)[int(0.99 * (len(period_jitter) - 1))]) * 1e6
             if period_jitter else None,
             "step_time_us_p50": us("step_time", 50), "step_time_us_p99": us("step_time", 99),
+            "identify_time_us_p50": us("identify_time", 50), "identify_time_us_p99": us("identify_time", 99),
             "pose_age_s_p50": st["pose_age"].percentile(50), "pose_age_s_p99": st["pose_age"].percentile(99),
             "pose_to_command_us_p50": us("pose_to_cmd", 50), "pose_to_command_us_p99": us("pose_to_cmd", 99),
             "report_delay_us_p50": us("report_delay", 50), "report_delay_us_p99": us("report_delay", 99),

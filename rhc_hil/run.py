@@ -476,6 +476,10 @@ def print_summary(summary: dict) -> None:
     host = summary.get("host") or {}
     host_overruns = f" (sentinel {host['overruns']} of {host['periods']})" if host else ""
     table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods{host_overruns}")
+    step = [summary.get(f"{name}_time_us_p{q}") for name in ("step", "identify") for q in (50, 99)]
+    scoring = "" if None in step[2:] else f", {step[2]:.0f} / {step[3]:.0f} us"
+    table.add_row("step / hidden-delay scoring after it, p50 / p99",
+                  "n/a" if None in step[:2] else f"{step[0]:.0f} / {step[1]:.0f} us{scoring}")
     late, host_late = summary.get("lateness_s_p99"), host.get("lateness_s_p99")
     table.add_row("wake-up lateness p99 (controller / sentinel)",
                   f"{'n/a' if late is None else f'{late * 1e3:.2f}'} / "

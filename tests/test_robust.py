@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from rhc_hil.controller.delay_id import HiddenDelayEstimate
+from rhc_hil.controller.delay_id import SCORE_INTERVAL_S, HiddenDelayEstimate
 from rhc_hil.controller.factory import make_controller
 from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
 from rhc_hil.controller.predictor import CommandHistory, FilteredStart
@@ -146,3 +146,60 @@ def test_integration_helpers_agree():
             x, y, theta = integrate_unicycle(x, y, theta, v, w, seg)
             t = min(nxt, b)
         assert np.allclose(row, (x, y, theta), atol=1e-12)
+
+
+def test_the_vectorised_replay_is_the_sequential_one_on_a_dense_timeline_with_retimed_moves():
+    # 100 Hz moves, each a planned move of a plan; some acted early (retimed a hair before the
+    # move they follow), as over CAN. The estimate's replays, 51 candidates over 1 s each,
+    # must be `replay`'s, move for move.
+    rng = np.random.default_rng(3)
+    history = CommandHistory(initial=(0.2, 0.1))
+    history.retain_s = 100.0
+    for k in range(300):
+        history.record(0.01 * k, 0.3 + 0.2 * rng.standard_normal(), 1.5 * rng.standard_normal())
+    for k in range(5, 295, 17):  # acted 0.12 ms before the move before it was planned to
+        assert history.retime(0.01 * k, 0.01 * (k - 1) - 1.2e-4)
+    candidates = np.arange(-25, 26) * 0.02
+    starts, ends = 1.2 - candidates, 2.2 - candidates
+    many = history.replay_many((0.4, -0.3, 2.9), starts, ends)
+    for row, start, end in zip(many, starts, ends, strict=True):
+        assert np.allclose(row, history.replay((0.4, -0.3, 2.9), start, end), rtol=0, atol=1e-12)
+
+
+def test_a_span_is_confirmed_only_when_every_move_acting_in_it_was_reported():
+    history = CommandHistory()
+    history.reports_expected = True  # moves wait for the drive's report
+    history.retain_s = 100.0
+    for k in range(10):
+        history.record(0.1 * k, 0.3, 0.1 * k)
+    for k in range(10):
+        if k != 6:
+            assert history.retime(0.1 * k, 0.1 * k)
+    assert history.confirmed(0.05, 0.55)          # moves 0-5 reported
+    assert not history.confirmed(0.05, 0.65)      # move 6 acts from 0.6: never reported
+    assert not history.confirmed(0.65, 0.68)      # inside move 6
+    assert history.confirmed(0.71, 0.95)          # move 6 gave way at 0.7
+    # a move planned a hair after the one before (a sliver the drive merges) needs no report
+    history.record(1.0, 0.2, 0.0)
+    history.record(1.0005, 0.25, 0.0)
+    assert history.retime(1.0005, 1.0005)
+    assert history.confirmed(0.75, 1.5)
+    history.record(1.6, 0.1, 0.0)                 # unreported, and more than a sliver long
+    history.record(1.7, 0.1, 0.0)
+    assert history.retime(1.7, 1.7)
+    assert not history.confirmed(0.75, 1.65) and history.confirmed(1.75, 2.0)
+    # after a clear, what acted before the first move recorded is not known
+    history.clear()
+    history.record(3.0, 0.1, 0.0)
+    assert history.retime(3.0, 3.0)
+    assert not history.confirmed(2.9, 3.1) and history.confirmed(3.0, 3.1)
+
+
+def test_at_100_hz_the_estimate_scores_a_pose_every_50_ms_and_still_finds_the_hidden_delay(params):
+    _, controller, _ = _run(params, "eight", "robust", D * 1.1, duration=12.0, sample_time_s=0.01)
+    estimate = controller.hidden_delay
+    # a pose every 10 ms; scored from the first one with half a span behind it, one per 50 ms
+    first = estimate.lag_s + 0.5 * estimate.span_s
+    expected = (12.0 - first) / SCORE_INTERVAL_S
+    assert 0.9 * expected <= estimate.scored + estimate.unconfirmed <= expected + 1
+    assert estimate.trusted and abs(estimate.delta_s - 0.1 * D) < 0.01
