@@ -9,12 +9,11 @@ effect, every move by the same delta. For each candidate delta on a grid, a pose
 through the timeline shifted by delta over `span_s` and compared with the pose measured
 then, `lag_s` after it was measured, when every move it depends on has been confirmed (one
 pose per `SCORE_INTERVAL_S` at most); the squared misfits are averaged with a forgetting
-time `memory_s`. The minimum of that cost
-(refined by a parabola through its neighbours) is trusted only while the cost has a clear
-minimum: the moves must have changed enough over the span to tell the candidates apart (a
-straight line at constant speed fits every delta alike). It becomes the estimate once it
-has stood within two grid steps for `settle_s`: lost frames, a push or a stall move the
-minimum for a while, the robot's own delay holds it.
+time `memory_s`. The minimum of that cost (refined by a parabola through its neighbours) is
+trusted only while the cost has a clear minimum: the moves must have changed enough over
+the span to tell the candidates apart (a straight line at constant speed fits every delta
+alike). It becomes the estimate once it has stood within two grid steps for `settle_s`:
+lost frames, a push or a stall move the minimum for a while, the robot's own delay holds it.
 """
 
 from __future__ import annotations
