@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from rhc_hil.controller.delay_id import SCORE_INTERVAL_S, HiddenDelayEstimate
+from rhc_hil.controller.delay_id import HiddenDelayEstimate
 from rhc_hil.controller.factory import make_controller
 from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
 from rhc_hil.controller.predictor import CommandHistory, FilteredStart
@@ -199,7 +199,8 @@ def test_at_100_hz_the_estimate_scores_a_pose_every_50_ms_and_still_finds_the_hi
     _, controller, _ = _run(params, "eight", "robust", D * 1.1, duration=12.0, sample_time_s=0.01)
     estimate = controller.hidden_delay
     # a pose every 10 ms; scored from the first one with half a span behind it, one per 50 ms
+    # (the documented rate, written here, not read from the code under test)
     first = estimate.lag_s + 0.5 * estimate.span_s
-    expected = (12.0 - first) / SCORE_INTERVAL_S
+    expected = (12.0 - first) / 0.05
     assert 0.9 * expected <= estimate.scored + estimate.unconfirmed <= expected + 1
     assert estimate.trusted and abs(estimate.delta_s - 0.1 * D) < 0.01
