@@ -100,8 +100,7 @@ class HiddenDelayEstimate:
         if t1 - t0 < 0.5 * self.span_s:
             return
         earliest, latest = t0 - float(self.candidates_s[-1]), t1 - float(self.candidates_s[0])
-        table = history.table() if earliest >= history.known_from else None
-        if table is None or not history.confirmed(earliest, latest, table):
+        if earliest < history.known_from or not history.confirmed(earliest, latest, table := history.table()):
             self.unconfirmed += 1
             return  # the timeline does not know for sure what acted in this span
         self._starts[:] = t0 - self.candidates_s

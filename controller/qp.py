@@ -189,14 +189,15 @@ class TrackingQp:
         dv, dw = lim.accel_max * self.ts, lim.ang_accel_max * self.ts
         wheel = lim.wheel_v_max
         e0_at, rhs_at, ff_at, prev_at = 0, N_STATE, 2 * N_STATE, 2 * N_STATE + 2 * nu
-        g = np.zeros((self._vectors.size, prev_at + 2))
-        c = np.zeros(self._vectors.size)
+        one_at = prev_at + 2  # the constant's column
+        lower_at = self.nz
+        g = np.zeros((lower_at + self.n_rows, one_at + 1))  # [q; l] = g [s; 1]
+        width = np.zeros(self.n_rows)                       # u - l of each row
         for j in range(h):
             for a in range(N_STATE):
                 g[N_STATE * j + a, e0_at + a] = self._q_target[j, a]
-        lower_at, upper_at = self.nz, self.nz + self.n_rows
         for a in range(N_STATE):
-            g[lower_at + a, rhs_at + a] = g[upper_at + a, rhs_at + a] = -1.0
+            g[lower_at + a, rhs_at + a] = -1.0
         for i in range(nu):
             r, v, w = self.nx + ROWS_PER_INPUT * i, ff_at + 2 * i, ff_at + 2 * i + 1
             combination = {r: {v: 1.0}, r + 1: {w: 1.0}, r + 2: {v: 1.0, w: half}, r + 3: {v: 1.0, w: -half},
@@ -210,13 +211,12 @@ class TrackingQp:
             limits = (lim.v_max, lim.w_max, wheel, wheel, dv, dw)
             for k, (row, terms) in enumerate(combination.items()):
                 for column, weight in terms.items():
-                    g[lower_at + row, column] = g[upper_at + row, column] = -weight
-                c[lower_at + row], c[upper_at + row] = -limits[k], limits[k]
-        lower_end = upper_at  # a limit row's u differs from its l by constants only: G maps [q; l]
-        self._vector_map = np.hstack([g[:lower_end], c[:lower_end, None]])
-        self._q_and_lower = self._vectors[:lower_end]
-        self._bound_width = c[upper_at:] - c[lower_at:upper_at]
-        self._step_values = np.zeros(prev_at + 3)
+                    g[lower_at + row, column] = -weight
+                g[lower_at + row, one_at] = -limits[k]
+                width[row] = 2.0 * limits[k]
+        self._vector_map, self._bound_width = g, width
+        self._q_and_lower = self._vectors[:lower_at + self.n_rows]
+        self._step_values = np.zeros(one_at + 1)
         self._step_values[-1] = 1.0
 
     # ----- per-step update ------------------------------------------------------
