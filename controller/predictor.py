@@ -19,7 +19,7 @@ import numpy as np
 from .kinematics import integrate_unicycle
 
 RETIME_TOL_S = 1.5e-4  # a report names its move by its instant, to the frames' 0.1 ms
-SLIVER_S = 1e-3        # a move in force for less than this needs no confirmation
+SLIVER_S = 1e-3        # a move planned less than this before the next one is a sliver
 # A move not reported, whose successor acted within this of its instant, was dropped by the
 # drive (the successor's plan began before the drive's next tick); had its report been lost
 # instead, it acted for less than this.
@@ -101,15 +101,13 @@ class CommandHistory:
         if not entries:
             return ok
         table = self.table() if table is None else table
-        at, acted, planned = table[:, 0], table[:, 3], table[:, 4]
+        at, acted = table[:, 0], table[:, 3]
         reached = np.logical_and.accumulate(at <= end)  # the moves up to the first one after `end`
         gives_way_at = np.append(at[1:], np.inf)
-        # a sliver (two plans' instants a hair apart as planned, which the drive may merge
-        # when it rounds them to its frames' 0.1 ms) moves nothing, and needs no report
-        sliver = np.append(np.diff(planned) <= SLIVER_S, False)
-        # a move its successor's report made act for no time (`retime`) needs none of its own
+        # a move its successor's report made act for no time (`retime`: the drive dropped it)
+        # needs no report of its own
         dropped = gives_way_at <= at
-        unknown = reached & (gives_way_at > start) & (acted == 0.0) & ~sliver & ~dropped
+        unknown = reached & (gives_way_at > start) & (acted == 0.0) & ~dropped
         return ok and not unknown.any()
 
     def table(self) -> np.ndarray:

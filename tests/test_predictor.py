@@ -126,3 +126,18 @@ def test_the_timeline_replays_what_the_drive_applied_when_plans_overlap_on_its_t
     assert many[0] == pytest.approx(expected, abs=1e-9)
     # the moves the drive dropped need no report: the span is known
     assert history.confirmed(t_from, t_to)
+
+
+def test_a_sliver_before_a_move_a_stalled_drive_applied_late_acts_for_no_time():
+    """The drive's loop stalled 12 ms: the newer plan's first move acted late, and the older
+    plan's move planned a sliver before it was dropped. It must not act in the replay."""
+    history = CommandHistory()
+    history.reports_expected = True
+    history.record(1.0, 0.2, 0.0)
+    history.record(1.01, 0.9, 2.0)       # the older plan's next move
+    history.record(1.01003, 0.3, 0.5)    # the newer plan's first, a sliver after it
+    assert history.retime(1.0, 1.0)
+    assert history.retime(1.01003, 1.022)
+    expected = integrate_unicycle(*integrate_unicycle(0.0, 0.0, 0.0, 0.2, 0.0, 0.022), 0.3, 0.5, 0.028)
+    assert history.replay((0.0, 0.0, 0.0), 1.0, 1.05) == pytest.approx(expected, abs=1e-12)
+    assert history.confirmed(1.0, 1.05)
