@@ -142,7 +142,7 @@ MUTANTS = (
            "if dropped[3] or dropped[4] < actual - DROPPED_WITHIN_S:",
            ("tests/test_predictor.py::test_a_sliver_before_a_move_a_stalled_drive_applied_late_acts_for_no_time",)),
     Mutant("a move the drive dropped acts in the replay from its planned instant", "controller/predictor.py",
-           "                    dropped[0] = max(dropped[0], actual)", "                    dropped[0] = dropped[0]",
+           "            dropped[0] = max(dropped[0], actual)", "            dropped[0] = dropped[0]",
            ("tests/test_predictor.py::test_the_timeline_replays_what_the_drive_applied_when_plans_overlap_on_its_ticks",)),
     Mutant("a move dropped after a late period is taken for a lost report", "controller/predictor.py",
            "DROPPED_WITHIN_S = 5e-3", "DROPPED_WITHIN_S = 0.0",

@@ -68,15 +68,21 @@ class CommandHistory:
             if abs(entry[4] - planned) <= RETIME_TOL_S:
                 entry[0] = actual
                 entry[3] = True
-                for earlier in range(index - 1, -1, -1):
-                    dropped = entries[earlier]
-                    if dropped[3] or (dropped[4] < planned - SLIVER_S and dropped[4] < actual - DROPPED_WITHIN_S):
-                        break
-                    dropped[0] = max(dropped[0], actual)
+                self._drop_unreported_before(index, planned, actual)
                 return True
             if entry[4] < planned - RETIME_TOL_S:
                 return False
         return False
+
+    def _drop_unreported_before(self, index: int, planned: float, actual: float) -> None:
+        """The moves the drive dropped just before the one at `index` (see `retime`) act from
+        `actual`, that is for no time."""
+        entries = self._entries
+        for earlier in range(index - 1, -1, -1):
+            dropped = entries[earlier]
+            if dropped[3] or (dropped[4] < planned - SLIVER_S and dropped[4] < actual - DROPPED_WITHIN_S):
+                return
+            dropped[0] = max(dropped[0], actual)
 
     def clear(self, initial: tuple[float, float] = (0.0, 0.0)) -> None:
         """Forget every move (after a resynchronisation, for example). What acted before the

@@ -80,10 +80,9 @@ def _drive_and_timeline(lateness_s, tick_s: float = 0.002, tick_phase_s: float =
     history.reports_expected = True
     schedule = PlanSchedule()
     acted: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]
-    sends = [(k * ts + late, k) for k, late in enumerate(lateness_s)]
+    pending = [(k * ts + late, k) for k, late in enumerate(lateness_s)]  # (sent at, plan)
     now = tick_phase_s
-    end = sends[-1][0] + 0.1
-    pending = list(sends)
+    end = pending[-1][0] + 0.1
     while now < end:
         while pending and pending[0][0] <= now - 0.05:  # each plan reaches the drive 50 ms after it is sent
             sent, k = pending.pop(0)
