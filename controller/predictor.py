@@ -19,7 +19,11 @@ import numpy as np
 from .kinematics import integrate_unicycle
 
 RETIME_TOL_S = 1.5e-4  # a report names its move by its instant, to the frames' 0.1 ms
-SLIVER_S = 1e-3        # a move in force for less than this needs no confirmation
+SLIVER_S = 1e-3        # a move planned less than this before the next one is a sliver
+# A move not reported, whose successor acted within this of its instant, was dropped by the
+# drive (the successor's plan began before the drive's next tick); had its report been lost
+# instead, it acted for less than this.
+DROPPED_WITHIN_S = 5e-3
 # The moves are in time order but for retimes: a move the drive applied late may sit before
 # the one planned ahead of it, never by this much. A replay from t skips the moves that began
 # this long before t without looking at each.
@@ -50,15 +54,35 @@ class CommandHistory:
             self.known_from = act_at
 
     def retime(self, planned: float, actual: float) -> bool:
-        """The move planned for `planned` acted at `actual` (confirmed). False if it is not here."""
-        for entry in reversed(self._entries):
+        """The move planned for `planned` acted at `actual` (confirmed). False if it is not here.
+
+        The drive acts on its own ticks, and a plan that has begun by a tick drops the older
+        plan, whose move due a little before it then never acts nor is reported. So the
+        unreported moves just before this one are taken to have acted for no time (their
+        instant becomes `actual`) when they are slivers before it, or when this move acted
+        within DROPPED_WITHIN_S of their own instant. Left at their instants, each would act
+        in a replay until this move's later `actual`: the old plan's next move, early."""
+        entries = self._entries
+        for index in range(len(entries) - 1, -1, -1):
+            entry = entries[index]
             if abs(entry[4] - planned) <= RETIME_TOL_S:
                 entry[0] = actual
                 entry[3] = True
+                self._drop_unreported_before(index, planned, actual)
                 return True
             if entry[4] < planned - RETIME_TOL_S:
                 return False
         return False
+
+    def _drop_unreported_before(self, index: int, planned: float, actual: float) -> None:
+        """The moves the drive dropped just before the one at `index` (see `retime`) act from
+        `actual`, that is for no time."""
+        entries = self._entries
+        for earlier in range(index - 1, -1, -1):
+            dropped = entries[earlier]
+            if dropped[3] or (dropped[4] < planned - SLIVER_S and dropped[4] < actual - DROPPED_WITHIN_S):
+                return
+            dropped[0] = max(dropped[0], actual)
 
     def clear(self, initial: tuple[float, float] = (0.0, 0.0)) -> None:
         """Forget every move (after a resynchronisation, for example). What acted before the
@@ -83,13 +107,13 @@ class CommandHistory:
         if not entries:
             return ok
         table = self.table() if table is None else table
-        at, acted, planned = table[:, 0], table[:, 3], table[:, 4]
+        at, acted = table[:, 0], table[:, 3]
         reached = np.logical_and.accumulate(at <= end)  # the moves up to the first one after `end`
         gives_way_at = np.append(at[1:], np.inf)
-        # a sliver (two plans' instants a hair apart as planned, which the drive may merge
-        # when it rounds them to its frames' 0.1 ms) moves nothing, and needs no report
-        sliver = np.append(np.diff(planned) <= SLIVER_S, False)
-        unknown = reached & (gives_way_at > start) & (acted == 0.0) & ~sliver
+        # a move its successor's report made act for no time (`retime`: the drive dropped it)
+        # needs no report of its own
+        dropped = gives_way_at <= at
+        unknown = reached & (gives_way_at > start) & (acted == 0.0) & ~dropped
         return ok and not unknown.any()
 
     def table(self) -> np.ndarray:

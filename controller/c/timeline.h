@@ -1,7 +1,7 @@
 /*
  * The moves that act on the robot, for the C controller: each move with the instant it acts
- * from and the instant it was planned for, in time order (controller/predictor.py's
- * CommandHistory, without the confirmation flags that only the hidden-delay estimate uses).
+ * from and the instant it was planned for, and whether the drive reported it, in time order
+ * (controller/predictor.py's CommandHistory).
  */
 #ifndef TIMELINE_H
 #define TIMELINE_H
@@ -13,6 +13,7 @@
 typedef struct {
   rhc_move moves[TIMELINE_MAX];   /* at_s: when it acts (retimed to the drive's report) */
   double planned_s[TIMELINE_MAX]; /* when it was planned to act */
+  unsigned char reported[TIMELINE_MAX]; /* the drive reported that it acted */
   int n;
   double before_v, before_w;      /* what acts before the first move */
   double known_from_s;            /* before this instant what acted is not known */
@@ -23,7 +24,9 @@ void timeline_init(timeline *tl);
 /* A move acting from act_at_s: it supersedes every move timed at or after it. */
 void timeline_record(timeline *tl, double act_at_s, double v, double w);
 
-/* The move planned for planned_s acted at actual_s. Returns 1, or 0 if it is not here. */
+/* The move planned for planned_s acted at actual_s. Returns 1, or 0 if it is not here. The
+   unreported moves just before it that the drive dropped (slivers before it, or moves it
+   followed within 5 ms of their instant) act from actual_s too, that is for no time. */
 int timeline_retime(timeline *tl, double planned_s, double actual_s);
 
 /* Forget every move: what acted before the next one recorded is taken to be at rest, and
