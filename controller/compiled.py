@@ -47,6 +47,7 @@ int rhc_init(const rhc_config *config);
 void rhc_reset(void);
 int rhc_step(const rhc_input *input, rhc_output *output);
 const char *rhc_status_text(void);
+double rhc_nearest_time(double x, double y, double around_s, double window_s);
 """
 INIT_ERRORS = {1: "the trajectory is not one the C step samples", 2: "a limit is not > 0",
                3: "the sample time is not > 0"}

@@ -57,6 +57,7 @@ CLOCK_SYNC_EVERY_S = 1.0
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
 DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
+REJOIN_WINDOW_S = 1.0      # after a hold, the path is searched this far either side of where it stood for the robot
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
 # what the controller reads of its drive's frames; the bus filter leaves OBSERVER_FEEDBACK out
@@ -347,11 +348,10 @@ class ControllerProcess:
                 k = self._next_period(k, began, ts)
                 continue
             if held_since is not None:
-                # the reference goes on from where it stood when the hold began: the robot
-                # rejoins its path from where it stopped, without a sprint to catch up
-                start += tick - held_since
-                self.start_monotonic = start
-                self.reference_paused_s += tick - held_since
+                stood = held_since - start
+                rejoin = self._rejoin_time(stood, fb, tick)
+                self.reference_paused_s += (tick - held_since) - (rejoin - stood)
+                start = self.start_monotonic = tick - rejoin
                 held_since = None
             t = tick - start
             stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
@@ -422,6 +422,17 @@ class ControllerProcess:
             "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
             "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
             "stale_periods": self.stale_periods})
+
+    def _rejoin_time(self, stood: float, fb, now: float) -> float:
+        """The reference's instant now, as a hold ends that began at its instant `stood`: the
+        robot rejoins its path from where it stopped, without a sprint to catch up. With a fresh
+        pose, the reference is where the path passes nearest the robot when the first move acts
+        (D from now), so neither the braking nor the lag of noticing the stop is made up at speed;
+        with none, it goes on from `stood`."""
+        if fb.pose is None or now - fb.pose_received > self.config.stale_periods * self.config.ts:
+            return stood
+        x, y, _ = fb.pose
+        return self.trajectory.nearest_time(x, y, stood, REJOIN_WINDOW_S) - self.controller.delay
 
     def _publish_state(self, row: dict, stale: bool, result, tick: float, period: float) -> None:
         """Queue one controller/state sample: raw values only; the worker builds the payload."""

@@ -18,6 +18,7 @@ SPEED_EPS = 1e-9  # m/s: below this the reference is treated as standing still
 POINTWISE_MAX = 64  # up to this many times, a closed-form path is sampled in floats, point by point
 EIGHT_X_RAD_S, EIGHT_Y_RAD_S = 4 * math.pi / 30, 2 * math.pi / 30  # the eight's angular rates in x and y
 CIRCLE_RAD_S = 2 * math.pi / 30  # the circle's
+NEAREST_STEP_S = 1e-3  # the resolution of `Trajectory.nearest_time`
 
 
 class TrajectoryError(ValueError):
@@ -84,6 +85,15 @@ class Trajectory(ABC):
         if waiting:
             v, w = np.where(before, 0.0, v), np.where(before, 0.0, w)
         return ReferenceSample(x=x, y=y, theta=heading, v=v, w=w)
+
+    def nearest_time(self, x: float, y: float, around: float, window_s: float) -> float:
+        """The time within `window_s` of `around` (and not before 0) at which the path passes
+        nearest the point (x, y), to NEAREST_STEP_S: where a robot that stopped near its path
+        at about `around` rejoins it."""
+        first = max(around - window_s, 0.0)
+        times = first + NEAREST_STEP_S * np.arange(int((around + window_s - first) / NEAREST_STEP_S) + 1)
+        px, py = self.derivatives(times)[:2]
+        return float(times[np.argmin(np.hypot(px - x, py - y))])
 
     def sample_rows(self, times: list[float]) -> list[tuple[float, float, float, float, float]]:
         """`sample` as rows of floats, (x, y, theta, v, w) at each time: what the control step

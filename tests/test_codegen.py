@@ -162,6 +162,21 @@ def test_poses_off_the_moves_grid_give_the_same_commands_in_c(generated):
     assert rms_c == pytest.approx(rms_py, rel=0.01)
 
 
+@pytest.mark.parametrize("trajectory", [FigureEight(), Circle(), Shifted(FigureEight(), 0.5, -0.2)],
+                         ids=["eight", "circle", "shifted"])
+def test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does(generated, trajectory):
+    """The C controller's resume takes its reference instant from the C step's search: the same
+    instant as the Python controller's, for points on, beside and off the path."""
+    compiled = CompiledRhc(load_params(), trajectory, library(generated))
+    rng = np.random.default_rng(11)
+    for around in rng.uniform(0.0, 30.0, 25):
+        x, y = (float(value[0]) + offset for value, offset in
+                zip(trajectory.derivatives(np.array([around + rng.uniform(-1.5, 1.5)]))[:2],
+                    rng.uniform(-0.05, 0.05, 2), strict=True))
+        assert compiled._lib.rhc_nearest_time(x, y, around, 1.0) == pytest.approx(
+            trajectory.nearest_time(x, y, around, 1.0), abs=1e-9)
+
+
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
     """OSQP at its budget of 100 iterations, with a capped solve counted as failed, and with
     OSQP's own scaling and termination test (under which solves take longer), fails about half

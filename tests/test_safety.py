@@ -16,7 +16,7 @@ from rhc_hil.bus.protocol import STATE_NAMES, Decoder
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
-from tests.bounds import LOG_LOSS_BOUND_S, RESUME_ERROR_BOUND_M, RESUME_REJOIN_S
+from tests.bounds import LOG_LOSS_BOUND_S, RESUME_ALONG_TRACK_BOUND_M, RESUME_ERROR_BOUND_M, RESUME_REJOIN_S
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import eight_reference, rhc_hil
 
@@ -173,6 +173,10 @@ def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within
     # the reference went on after the resume at the pace of the wall clock, not frozen
     ran = float(rows[-1]["t"]) - float(rows[0]["t"])
     assert 0.8 * (watched - RESUME_SLACK_S) <= ran <= watched
+    # at the path's pace from its first move after the resume on: neither behind nor ahead
+    first = float(rows[0]["t"])
+    acted = [r for r in rows if float(r["t"]) - float(r["pose_age_s"]) >= first + float(r["delay_s"])]
+    assert max(abs(float(r["e1"])) for r in acted) <= RESUME_ALONG_TRACK_BOUND_M
     # and the robot is back on its path (the closed-form eight, at each pose's instant) within 5 s
     errors = [(float(r["t"]) - float(rows[0]["t"]),
                math.dist((float(r["x"]), float(r["y"])), eight_reference(float(r["t"]) - float(r["pose_age_s"]))))

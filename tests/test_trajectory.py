@@ -82,3 +82,24 @@ def test_bad_csv_gets_one_line_error_naming_the_line(tmp_path, body, needle):
 def test_unknown_trajectory_name():
     with pytest.raises(TrajectoryError, match="unknown trajectory"):
         make_trajectory("spiral")
+
+
+@pytest.mark.parametrize("make", [FigureEight, Circle, lambda: Shifted(FigureEight(), 0.5, -0.2)])
+def test_a_robot_stopped_beside_its_path_rejoins_it_at_the_instant_it_stands_beside(make):
+    """A point a few centimetres off the path, square to it at t, is nearest the path at t."""
+    trajectory = make()
+    for t in (2.5, 7.3, 14.0, 21.9):
+        x, y, dx, dy, _, _ = (float(value[0]) for value in trajectory.derivatives(np.array([t])))
+        speed = math.hypot(dx, dy)
+        beside = (x - 0.03 * dy / speed, y + 0.03 * dx / speed)
+        found = trajectory.nearest_time(*beside, around=t + 0.6, window_s=1.0)
+        assert found == pytest.approx(t, abs=1.5e-3)
+
+
+def test_the_search_for_where_to_rejoin_keeps_to_its_window_and_to_the_path_s_times():
+    trajectory = FigureEight()
+    x, y, *_ = (float(value[0]) for value in trajectory.derivatives(np.array([9.0])))
+    assert trajectory.nearest_time(x, y, around=5.0, window_s=1.0) == pytest.approx(6.0, abs=1e-9)
+    x0, y0, dx0, dy0, _, _ = (float(value[0]) for value in trajectory.derivatives(np.array([0.0])))
+    behind_the_start = (x0 - 0.03 * dx0 / math.hypot(dx0, dy0), y0 - 0.03 * dy0 / math.hypot(dx0, dy0))
+    assert trajectory.nearest_time(*behind_the_start, around=0.3, window_s=1.0) == 0.0

@@ -42,6 +42,7 @@
 #define STATE_ESTOP 4
 #define STATE_HELD 5
 #define MAX_PLAN_MOVES 16
+#define REJOIN_WINDOW_S 1.0 /* s: after a hold, the path is searched this far either side of where it stood */
 #define PLAN_MODULO 16
 #define CLEAR_AGAIN_S 1.0
 #define KEEP_MOVES_S 1.0      /* moves kept before the pose's instant, for the filter's replays */
@@ -446,8 +447,11 @@ static int run_loop(void) {
       ++held_periods;
       if (held_since < 0) held_since = tick;
     } else {
-      if (held_since >= 0) {  /* the reference goes on from where it stood when the hold began */
-        start_s += tick - held_since;
+      if (held_since >= 0) {  /* the robot rejoins its path from where it stopped (controller/process.py) */
+        const double stood = held_since - start_s;
+        const int fresh = have_pose && tick - pose_received <= opt.stale_periods * ts;
+        const double rejoin = fresh ? rhc_nearest_time(pose[0], pose[1], stood, REJOIN_WINDOW_S) - delay_s : stood;
+        start_s = tick - rejoin;
         held_since = -1.0;
       }
       const double t = tick - start_s;

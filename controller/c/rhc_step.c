@@ -306,6 +306,23 @@ int rhc_init(const rhc_config *c) {
 
 const char *rhc_status_text(void) { return solver.info->status; }
 
+double rhc_nearest_time(double x, double y, double around_s, double window_s) {
+  const double first = fmax(around_s - window_s, 0.0);
+  const long n = (long)((around_s + window_s - first) / RHC_NEAREST_STEP_S) + 1;
+  double nearest = first, shortest = INFINITY;
+  for (long i = 0; i < n; ++i) {
+    const double t = first + RHC_NEAREST_STEP_S * (double)i;
+    double d[6];
+    derivatives(t, d);
+    const double distance = hypot(d[0] - x, d[1] - y);
+    if (distance < shortest) {
+      shortest = distance;
+      nearest = t;
+    }
+  }
+  return nearest;
+}
+
 void rhc_reset(void) {
   filter_known = 0;
   plan_known = 0;

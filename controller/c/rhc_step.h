@@ -86,6 +86,11 @@ int rhc_init(const rhc_config *config);
 /* Forget the filter, the last plan and the solver's warm start: the robot is at rest. */
 void rhc_reset(void);
 
+/* The time within window_s of around_s (and not before 0) at which the path passes nearest
+   (x, y), to RHC_NEAREST_STEP_S: where a robot that stopped near its path rejoins it. */
+#define RHC_NEAREST_STEP_S 1e-3
+double rhc_nearest_time(double x, double y, double around_s, double window_s);
+
 /* One control step. Returns 0, or -1 if rhc_init has not succeeded. */
 int rhc_step(const rhc_input *input, rhc_output *output);
 
