@@ -31,6 +31,10 @@ RESULTS = Path(__file__).with_name("results") / "mutants.json"
 PACKAGE_DIRS = {"controller": "controller", "firmware_sim": "firmware_sim", "bus": "bus"}
 
 
+RESUME_TEST = ("tests/test_safety.py::"
+               "test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits")
+
+
 @dataclass(frozen=True)
 class Mutant:
     """One defect: in `path`, `old` (exactly once) becomes `new`; `tests` should catch it."""
@@ -150,6 +154,19 @@ MUTANTS = (
     Mutant("a move the drive dropped waits for a report it never gets", "controller/predictor.py",
            " & ~dropped", "",
            ("tests/test_predictor.py::test_the_timeline_replays_what_the_drive_applied_when_plans_overlap_on_its_ticks",)),
+    Mutant("a resume goes on from where the reference stood when the hold began", "controller/process.py",
+           "        return self.trajectory.nearest_time(x, y, stood, REJOIN_WINDOW_S) - self.controller.delay",
+           "        return stood",
+           (RESUME_TEST,)),
+    Mutant("a resume takes up the reference where the robot stands now, not when it can move", "controller/process.py",
+           "REJOIN_WINDOW_S) - self.controller.delay", "REJOIN_WINDOW_S)",
+           (RESUME_TEST,)),
+    Mutant("the search for where to rejoin the path finds the farthest point", "controller/trajectory.py",
+           "np.argmin(np.hypot(px - x, py - y))", "np.argmax(np.hypot(px - x, py - y))",
+           ("tests/test_trajectory.py",)),
+    Mutant("the C controller's search for where to rejoin the path stops at its first point", "controller/c/rhc_step.c",
+           "    if (distance < shortest) {", "    if (distance < shortest && i == 0) {",
+           ("tests/test_codegen.py::test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does",)),
     Mutant("the hidden-delay estimate scores every pose at 100 Hz", "controller/delay_id.py",
            "SCORE_INTERVAL_S = 0.05", "SCORE_INTERVAL_S = 0.01",
            ("tests/test_robust.py::test_at_100_hz_the_estimate_scores_a_pose_every_50_ms_and_still_finds_the_hidden_delay",)),
