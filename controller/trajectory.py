@@ -91,7 +91,8 @@ class Trajectory(ABC):
         nearest the point (x, y), to NEAREST_STEP_S: where a robot that stopped near its path
         at about `around` rejoins it."""
         first = max(around - window_s, 0.0)
-        times = first + NEAREST_STEP_S * np.arange(int((around + window_s - first) / NEAREST_STEP_S) + 1)
+        steps = max(int((around + window_s - first) / NEAREST_STEP_S), 0)
+        times = first + NEAREST_STEP_S * np.arange(steps + 1)
         px, py = self.derivatives(times)[:2]
         return float(times[np.argmin(np.hypot(px - x, py - y))])
 

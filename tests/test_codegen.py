@@ -169,7 +169,7 @@ def test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does(gen
     instant as the Python controller's, for points on, beside and off the path."""
     compiled = CompiledRhc(load_params(), trajectory, library(generated))
     rng = np.random.default_rng(11)
-    for around in rng.uniform(0.0, 30.0, 25):
+    for around in (-2.5, *rng.uniform(0.0, 30.0, 25)):  # -2.5: held before the path began
         x, y = (float(value[0]) + offset for value, offset in
                 zip(trajectory.derivatives(np.array([around + rng.uniform(-1.5, 1.5)]))[:2],
                     rng.uniform(-0.05, 0.05, 2), strict=True))

@@ -103,3 +103,4 @@ def test_the_search_for_where_to_rejoin_keeps_to_its_window_and_to_the_path_s_ti
     x0, y0, dx0, dy0, _, _ = (float(value[0]) for value in trajectory.derivatives(np.array([0.0])))
     behind_the_start = (x0 - 0.03 * dx0 / math.hypot(dx0, dy0), y0 - 0.03 * dy0 / math.hypot(dx0, dy0))
     assert trajectory.nearest_time(*behind_the_start, around=0.3, window_s=1.0) == 0.0
+    assert trajectory.nearest_time(x0, y0, around=-2.5, window_s=1.0) == 0.0  # a hold before the path began

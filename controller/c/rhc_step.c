@@ -308,7 +308,8 @@ const char *rhc_status_text(void) { return solver.info->status; }
 
 double rhc_nearest_time(double x, double y, double around_s, double window_s) {
   const double first = fmax(around_s - window_s, 0.0);
-  const long n = (long)((around_s + window_s - first) / RHC_NEAREST_STEP_S) + 1;
+  const long steps = (long)((around_s + window_s - first) / RHC_NEAREST_STEP_S);
+  const long n = (steps > 0 ? steps : 0) + 1;
   double nearest = first, shortest = INFINITY;
   for (long i = 0; i < n; ++i) {
     const double t = first + RHC_NEAREST_STEP_S * (double)i;
