@@ -138,10 +138,11 @@ def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon:
 RESUME_REJOIN_S = 5.0
 RESUME_ERROR_BOUND_M = 0.005
 # From its first move after the resume on, the robot keeps its path's pace, with no sprint to
-# catch up: the along-track error |e1| peaked at 3.2-6.8 mm in 12 runs of the safety test's
-# resume (the reference taken up where the path passes nearest the stopped robot). With the
-# reference going on from where it stood when the hold began, it peaked at 39-60 mm (8 runs):
-# the braking and the period it took to notice the stop, made up at speed.
+# catch up: the along-track error (the closed-form eight against the pose, along the heading)
+# peaked at 3.2-6.8 mm in 12 runs of the safety test's resume (the reference taken up where the
+# path passes nearest the stopped robot). With the reference going on from where it stood when
+# the hold began, it peaked at 39-60 mm (8 runs): the braking and the period it took to notice
+# the stop, made up at speed.
 RESUME_ALONG_TRACK_BOUND_M = 0.015
 
 

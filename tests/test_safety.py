@@ -173,15 +173,24 @@ def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within
     # the reference went on after the resume at the pace of the wall clock, not frozen
     ran = float(rows[-1]["t"]) - float(rows[0]["t"])
     assert 0.8 * (watched - RESUME_SLACK_S) <= ran <= watched
-    # at the path's pace from its first move after the resume on: neither behind nor ahead
+    # at the path's pace from its first move after the resume on: neither behind nor ahead of
+    # the closed-form eight along the robot's heading
     first = float(rows[0]["t"])
     acted = [r for r in rows if float(r["t"]) - float(r["pose_age_s"]) >= first + float(r["delay_s"])]
-    assert max(abs(float(r["e1"])) for r in acted) <= RESUME_ALONG_TRACK_BOUND_M
+    assert max(abs(_along_track(r)) for r in acted) <= RESUME_ALONG_TRACK_BOUND_M
     # and the robot is back on its path (the closed-form eight, at each pose's instant) within 5 s
     errors = [(float(r["t"]) - float(rows[0]["t"]),
                math.dist((float(r["x"]), float(r["y"])), eight_reference(float(r["t"]) - float(r["pose_age_s"]))))
               for r in rows]
     assert max(e for t, e in errors if t >= RESUME_REJOIN_S) <= RESUME_ERROR_BOUND_M
+
+
+def _along_track(row: dict) -> float:
+    """How far the closed-form eight, at the instant the row's pose was measured, is ahead of
+    the robot along its heading (m)."""
+    x_ref, y_ref = eight_reference(float(row["t"]) - float(row["pose_age_s"]))
+    heading = float(row["theta"])
+    return math.cos(heading) * (x_ref - float(row["x"])) + math.sin(heading) * (y_ref - float(row["y"]))
 
 
 def test_estop_of_a_node_that_is_not_there_fails_in_one_line():
