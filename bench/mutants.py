@@ -158,7 +158,7 @@ MUTANTS = (
            "        return self.trajectory.nearest_time(x, y, stood, REJOIN_WINDOW_S) - self.controller.delay",
            "        return stood",
            (RESUME_TEST,)),
-    Mutant("a resume takes up the reference where the robot stands now, not when it can move", "controller/process.py",
+    Mutant("a resume rejoins the path now and not when its first move acts", "controller/process.py",
            "REJOIN_WINDOW_S) - self.controller.delay", "REJOIN_WINDOW_S)",
            (RESUME_TEST,)),
     Mutant("the search for where to rejoin the path finds the farthest point", "controller/trajectory.py",
