@@ -347,14 +347,14 @@ class ControllerProcess:
                 self.log.write({"t": held_since - start, "stale": 1, "lateness_s": tick - deadline})
                 k = self._next_period(k, began, ts)
                 continue
+            stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             if held_since is not None:
                 stood = held_since - start
-                rejoin = self._rejoin_time(stood, fb, tick)
+                rejoin = stood if stale else self._rejoin_time(stood, fb.pose)
                 self.reference_paused_s += (tick - held_since) - (rejoin - stood)
                 start = self.start_monotonic = tick - rejoin
                 held_since = None
             t = tick - start
-            stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             result = None
             if stale:
                 self.stale_periods += 1
@@ -423,15 +423,13 @@ class ControllerProcess:
             "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
             "stale_periods": self.stale_periods})
 
-    def _rejoin_time(self, stood: float, fb, now: float) -> float:
-        """The reference's instant now, as a hold ends that began at its instant `stood`: the
-        robot rejoins its path from where it stopped, without a sprint to catch up. With a fresh
-        pose, the reference is where the path passes nearest the robot when the first move acts
-        (D from now), so neither the braking nor the lag of noticing the stop is made up at speed;
-        with none, it goes on from `stood`."""
-        if fb.pose is None or now - fb.pose_received > self.config.stale_periods * self.config.ts:
-            return stood
-        x, y, _ = fb.pose
+    def _rejoin_time(self, stood: float, pose: tuple[float, float, float]) -> float:
+        """The reference's instant now, as a hold ends that began at its instant `stood`, the
+        robot at the fresh `pose`: it rejoins its path from where it stopped, without a sprint to
+        catch up. The reference is where the path passes nearest the robot when the first move
+        acts (D from now), so neither the braking nor the lag of noticing the stop is made up at
+        speed. (With no fresh pose the reference goes on from `stood`.)"""
+        x, y, _ = pose
         return self.trajectory.nearest_time(x, y, stood, REJOIN_WINDOW_S) - self.controller.delay
 
     def _publish_state(self, row: dict, stale: bool, result, tick: float, period: float) -> None:

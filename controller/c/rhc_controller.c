@@ -447,15 +447,14 @@ static int run_loop(void) {
       ++held_periods;
       if (held_since < 0) held_since = tick;
     } else {
+      const int stale = !have_pose || tick - pose_received > opt.stale_periods * ts;
       if (held_since >= 0) {  /* the robot rejoins its path from where it stopped (controller/process.py) */
         const double stood = held_since - start_s;
-        const int fresh = have_pose && tick - pose_received <= opt.stale_periods * ts;
-        const double rejoin = fresh ? rhc_nearest_time(pose[0], pose[1], stood, REJOIN_WINDOW_S) - delay_s : stood;
+        const double rejoin = stale ? stood : rhc_nearest_time(pose[0], pose[1], stood, REJOIN_WINDOW_S) - delay_s;
         start_s = tick - rejoin;
         held_since = -1.0;
       }
       const double t = tick - start_s;
-      const int stale = !have_pose || tick - pose_received > opt.stale_periods * ts;
       double wheels[RHC_NU][2];
       int n_plan;
       double first_at;
