@@ -1,7 +1,7 @@
 """Planted regressions: each mutant is one deliberate defect, applied to a scratch copy of
 the repository, and the tests that should catch it are run against that copy.
 
-    python -m bench.mutants [--only NAME,...] [--results FILE] [--keep]
+    python -m bench.mutants [--only NAME,...] [--list] [--timeout S] [--results FILE]
 
 A mutant is caught when at least one of its tests fails. A mutant whose text no longer
 matches the code is an error of this script (the code moved: update the mutant), never a
@@ -33,6 +33,7 @@ PACKAGE_DIRS = {"controller": "controller", "firmware_sim": "firmware_sim", "bus
 
 RESUME_TEST = ("tests/test_safety.py::"
                "test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits")
+C_RESUME_TEST = "tests/test_codegen.py::test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path"
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,19 @@ MUTANTS = (
     Mutant("the C controller's search for where to rejoin the path stops at its first point", "controller/c/rhc_step.c",
            "    if (distance < shortest) {", "    if (distance < shortest && i == 0) {",
            ("tests/test_codegen.py::test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does",)),
+    Mutant("the C controller's reference clock runs on while the robot is held", "controller/c/rhc_controller.c",
+           "        start_s = tick - rejoin;", "        (void)rejoin;",
+           (C_RESUME_TEST,)),
+    Mutant("the C controller resumes its reference where it stood and not where the robot is",
+           "controller/c/rhc_controller.c",
+           "rhc_nearest_time(pose[0], pose[1], stood, REJOIN_WINDOW_S) - delay_s", "stood",
+           (C_RESUME_TEST,)),
+    Mutant("the C timeline takes a move the drive dropped 5 ms before as acting", "controller/c/timeline.c",
+           "#define DROPPED_WITHIN_S 5e-3", "#define DROPPED_WITHIN_S 1e-3",
+           ("tests/test_codegen.py::test_the_c_timeline_takes_a_dropped_move_as_acting_for_no_time",)),
+    Mutant("the C timeline drops reported moves too", "controller/c/timeline.c",
+           "j >= 0 && !tl->reported[j]", "j >= 0",
+           ("tests/test_codegen.py::test_the_c_timeline_keeps_the_moves_that_python_keeps",)),
     Mutant("the hidden-delay estimate scores every pose at 100 Hz", "controller/delay_id.py",
            "SCORE_INTERVAL_S = 0.05", "SCORE_INTERVAL_S = 0.01",
            ("tests/test_robust.py::test_at_100_hz_the_estimate_scores_a_pose_every_50_ms_and_still_finds_the_hidden_delay",)),
@@ -352,6 +366,18 @@ def run_tests(tree: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[boo
     return proc.returncode != 0, ", ".join(failed) or proc.stdout.strip().splitlines()[-1], time.monotonic() - began
 
 
+def table_problem(mutants: list[Mutant]) -> str | None:
+    """What makes the table unusable by --only, or None: a name twice, or a name with a comma."""
+    seen: set[str] = set()
+    for mutant in mutants:
+        if "," in mutant.name:
+            return f"mutant {mutant.name!r}: a name must not hold a comma (--only splits on commas)"
+        if mutant.name in seen:
+            return f"mutant {mutant.name!r} is named twice"
+        seen.add(mutant.name)
+    return None
+
+
 def preflight(console: Console, mutants: list[Mutant]) -> str | None:
     """Why the mutants cannot be judged, or None: a scratch copy must import its own code
     (not the installed rhc_hil), and its tests must pass before any defect is planted."""
@@ -374,10 +400,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="comma-separated mutant names to run")
     parser.add_argument("--timeout", type=float, default=900.0, help="s per mutant's tests")
     parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--list", action="store_true", help="print the mutants' names and stop")
     args = parser.parse_args(argv)
-    chosen = [m for m in MUTANTS if not args.only or m.name in args.only.split(",")]
-    if not chosen:
-        parser.error(f"no mutant named {args.only!r}; known: {', '.join(m.name for m in MUTANTS)}")
+    problem = table_problem(MUTANTS)
+    if problem:
+        parser.error(problem)
+    wanted = [name.strip() for name in args.only.split(",") if name.strip()]
+    unknown = [name for name in wanted if name not in {m.name for m in MUTANTS}]
+    if unknown:
+        parser.error(f"no mutant named {unknown[0]!r} (python -m bench.mutants --list names them)")
+    if args.list:
+        print("\n".join(m.name for m in MUTANTS))
+        return 0
+    chosen = [m for m in MUTANTS if not wanted or m.name in wanted]
     console = Console(width=max(150, Console().width))
     problem = preflight(console, chosen)
     if problem:

@@ -8,12 +8,14 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.controller.compiled import CompiledRhc, StepLibrary
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
@@ -22,7 +24,8 @@ from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
-from tests.hil_helpers import tracking_from_log
+from tests.hil_helpers import rhc_hil, tracking_from_log
+from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
                                 reason="needs cmake and a C compiler")
@@ -177,6 +180,88 @@ def test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does(gen
             trajectory.nearest_time(x, y, around, 1.0), abs=1e-9)
 
 
+TIMELINE_CDEF = """
+typedef struct { double at_s; double v; double w; } rhc_move;
+typedef struct { rhc_move moves[4096]; double planned_s[4096]; unsigned char reported[4096]; int n;
+  double before_v, before_w; double known_from_s; } timeline;
+void timeline_init(timeline *tl);
+void timeline_record(timeline *tl, double act_at_s, double v, double w);
+int timeline_retime(timeline *tl, double planned_s, double actual_s);
+void timeline_forget_before(timeline *tl, double t_s);
+"""
+
+
+@pytest.fixture(scope="module")
+def c_timeline(generated, tmp_path_factory):
+    """The C controller's timeline (DIR/c/timeline.c), built alone with -Werror, through cffi."""
+    from cffi import FFI
+
+    built = tmp_path_factory.mktemp("timeline") / "libtimeline.so"
+    done = subprocess.run(["cc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-shared", "-fPIC",
+                           "-I", str(generated / "c"), str(generated / "c" / "timeline.c"), "-o", str(built), "-lm"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    ffi = FFI()
+    ffi.cdef(TIMELINE_CDEF)
+    lib = ffi.dlopen(str(built))
+    timeline = ffi.new("timeline *")
+    lib.timeline_init(timeline)
+    assert timeline.n == 0 and timeline.known_from_s == -math.inf  # the struct's layout is C's
+    return lib, timeline
+
+
+def _c_moves(timeline) -> list[tuple[float, float, float]]:
+    return [(m.at_s, m.v, m.w) for m in timeline.moves[0:timeline.n]]
+
+
+def test_the_c_timeline_takes_a_dropped_move_as_acting_for_no_time(c_timeline):
+    """A drive that starts a newer plan drops the older plan's move due just before it: that
+    move, never reported, acts from the newer move's reported instant, in C as in Python. A
+    move the newer one acted long after (more than 5 ms, and not a sliver) keeps its instant."""
+    lib, timeline = c_timeline
+    for planned_next, acted in ((1.1005, 1.102), (1.103, 1.104), (1.110, 1.111)):
+        lib.timeline_init(timeline)
+        for at_s, v in ((1.0, 0.1), (1.1, 0.2)):  # the older plan's move now, and its next one
+            lib.timeline_record(timeline, at_s, v, 0.0)
+        lib.timeline_record(timeline, planned_next, 0.3, 0.0)  # the newer plan
+        assert lib.timeline_retime(timeline, 1.0, 1.001) and lib.timeline_retime(timeline, planned_next, acted)
+        dropped = acted - 1.1 <= 5e-3 or planned_next - 1.1 < 1e-3
+        assert _c_moves(timeline)[1] == (acted if dropped else 1.1, 0.2, 0.0)
+
+
+def test_the_c_timeline_keeps_the_moves_that_python_keeps(c_timeline):
+    """At 100 Hz, plans of four moves recorded with the loop's jitter, most moves reported by
+    a drive on 2 ms ticks (some reports lost, some moves dropped), the old moves forgotten:
+    after every call the C timeline holds Python's moves, and gives Python's answers."""
+    from rhc_hil.controller.predictor import CommandHistory
+
+    lib, timeline = c_timeline
+    lib.timeline_init(timeline)
+    history = CommandHistory()
+    history.reports_expected = True
+    rng = np.random.default_rng(5)
+    ts, delay, dropped = 0.01, 0.3, 0
+    for k in range(3000):
+        t = k * ts + rng.uniform(0.0, 2e-3)
+        for j in range(4):
+            v, w = rng.uniform(-0.4, 0.4, 2)
+            history.record(t + delay + j * ts, v, w)
+            lib.timeline_record(timeline, t + delay + j * ts, v, w)
+        for planned in (t + delay - ts, t + delay - 2 * ts, t + delay - 3 * ts + 1e-3):  # the last: not here
+            if rng.uniform() < 0.1:
+                continue  # the report was lost
+            acted = planned + rng.choice([rng.uniform(0.0, 2e-3), rng.uniform(2e-3, 8e-3)])
+            assert bool(lib.timeline_retime(timeline, planned, acted)) == history.retime(planned, acted)
+        if k % 7 == 0:
+            history.forget_before(t - 0.5)
+            lib.timeline_forget_before(timeline, t - 0.5)
+        python = [(at, v, w) for at, v, w, _, _ in history.entries()]
+        assert _c_moves(timeline) == python, f"step {k}"
+        assert (timeline.before_v, timeline.before_w) == history.before
+        dropped += sum(not reported and at != planned for (at, _, _, reported, planned) in history.entries())
+    assert dropped > 100  # the rule did act: moves never reported that now act for no time
+
+
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):
     """OSQP at its budget of 100 iterations, with a capped solve counted as failed, and with
     OSQP's own scaling and termination test (under which solves take longer), fails about half
@@ -290,6 +375,36 @@ def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(tmp_p
     assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
     assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
     assert summary["watchdog_trips_mid_run"] == 0
+
+
+@pytest.mark.slow
+def test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path(generated, tmp_path):
+    """rhc-controller through an e-stop, a reset and `rhc-hil resume` (unkeyed: the C
+    controller has no key): held still until the resume, then within its limits, on its path
+    again, neither behind nor ahead, as the Python controller is held to."""
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    bus_args = ["--interface", "remote", "--channel", channel]
+    start = ",".join(f"{v:g}" for v in FigureEight().start_pose)
+    firmware = rhc_hil("firmware", *bus_args, "--delay", "0.1", f"--start={start}", "--no-telemetry")
+    out = tmp_path / "ctrl"
+    controller = subprocess.Popen([str(generated / "build" / "rhc-controller"), "--remote", channel,
+                                   "--initial-delay", "0.1", "--out", str(out)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    listener = Listener(channel)
+    try:
+        watched = estop_reset_and_resume(listener, bus_args)
+        controller.send_signal(signal.SIGTERM)
+        _, said = controller.communicate(timeout=30)
+        assert controller.returncode == 0, said
+    finally:
+        listener.bus.shutdown()
+        for proc in (controller, firmware, server):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+    assert_rejoined_after_the_resume(out / "log.csv", watched)
 
 
 def test_the_c_controller_refuses_bad_input_in_one_line(generated):

@@ -446,6 +446,8 @@ static int run_loop(void) {
     if (hold_for(fw_state, tick)) {
       ++held_periods;
       if (held_since < 0) held_since = tick;
+      /* a held period's row, as the Python controller's: the reference's instant, standing still */
+      if (log) fprintf(log, "%.6f,1,,,,,,,,%.6f,,,,,,,,,,,,,,,,\n", held_since - start_s, tick - deadline);
     } else {
       const int stale = !have_pose || tick - pose_received > opt.stale_periods * ts;
       if (held_since >= 0) {  /* the robot rejoins its path from where it stopped (controller/process.py) */
