@@ -33,6 +33,8 @@ PACKAGE_DIRS = {"controller": "controller", "firmware_sim": "firmware_sim", "bus
 
 RESUME_TEST = ("tests/test_safety.py::"
                "test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits")
+CAP_TEST = ("tests/test_remote_hub.py::"
+            "test_a_client_that_does_not_read_is_capped_and_counted_and_costs_the_others_nothing")
 C_RESUME_TEST = "tests/test_codegen.py::test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path"
 
 
@@ -317,6 +319,17 @@ MUTANTS = (
     Mutant("the bus server queues a frame when it reads it and not at its sender's stamp", "bus/remote_hub.py",
            "        queued_at = stamped if 0.0 <= now - stamped <= BACKDATE_MAX_S else now",
            "        queued_at = now", ("tests/test_remote_hub.py",)),
+    Mutant("the bus server keeps everything for a client that does not read", "bus/remote_hub.py",
+           "            if len(client.outbox) > OUT_BUFFER_MAX:",
+           "            if len(client.outbox) > 1000 * OUT_BUFFER_MAX:",
+           (CAP_TEST,)),
+    Mutant("the bus server lets the kernel grow a client's send buffer", "bus/remote_hub.py",
+           "        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)\n", "",
+           (CAP_TEST,)),
+    Mutant("the bus server counts a slow reader's drops under the wrong client", "bus/remote_hub.py",
+           "self.dropped_by_client[client.address] = self.dropped_by_client.get(client.address, 0) + 1",
+           "self.dropped_by_client['?'] = self.dropped_by_client.get('?', 0) + 1",
+           (CAP_TEST,)),
     Mutant("the bus server hands on only the last frame the wire finished", "bus/remote_hub.py",
            "        for sent in finished:\n            sent.msg.timestamp",
            "        for sent in finished[-1:]:\n            sent.msg.timestamp",

@@ -22,8 +22,8 @@ queue. A stamp that is missing, in the future, or more than BACKDATE_MAX_S old c
 Without an `Arbiter`, a frame reaches the others at once, as on python-can's `virtual` bus.
 A client's filters drop the frames it does not want here, as a CAN controller's acceptance
 filters do in hardware. A client that does not read keeps at most
-OUT_BUFFER_MAX bytes waiting; further frames for it are dropped and counted, as a receive FIFO
-overruns.
+OUT_BUFFER_MAX bytes waiting here, and its socket's send buffer in the kernel; further frames
+for it are dropped and counted under its address, as a receive FIFO overruns.
 """
 
 from __future__ import annotations
@@ -51,6 +51,9 @@ OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 REQUEST_MAX = 16384            # bytes of an HTTP upgrade request
 MESSAGE_MAX = 65536            # bytes of one WebSocket message from a client
 OUT_BUFFER_MAX = 1 << 20       # bytes waiting for a client that does not read
+# each client's socket send buffer (the kernel doubles it; without it the kernel would grow it
+# to megabytes): what waits for a client in the kernel, on top of OUT_BUFFER_MAX
+SEND_BUFFER_BYTES = 1 << 16
 # frames that finish within this of each other are handed on together, up to this late (their
 # time stamps stay their last bits'): one wake-up and one send per client for a burst, not per
 # frame (a classic 8-byte frame takes 0.25 ms at 500 kbit/s)
@@ -135,7 +138,6 @@ class Client:
     filters: list = field(default_factory=list)
     accepts: dict = field(default_factory=dict)  # (id, extended) -> whether its filters pass it
     receive_own: bool = False
-    dropped: int = 0                 # frames for it dropped because it did not read
     closing: bool = False
     writing: bool = False            # registered for EVENT_WRITE: its socket's buffer was full
     fragments: bytearray | None = None
@@ -164,6 +166,7 @@ class RemoteHub:
         self._next_client = 0
         self.refused: dict[str, int] = {}          # frames not put on the bus, by cause
         self._incoming: list[tuple[float, int, int, can.Message]] = []  # read in this wake-up
+        self.dropped_by_client: dict[str, int] = {}  # frames dropped for a client that did not read, by address
         self.admitted_late = 0                     # frames read LATE_ADMISSION_S or more after their stamp
         self.admission_lag_max_s = 0.0
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -207,7 +210,8 @@ class RemoteHub:
             client, can_node = self.queue_owner[entry["node"]]
             entry.update(client=client.address, can_node=can_node)
         return {**figures, "clients": len(self.by_client), "refused_by_cause": dict(self.refused),
-                "dropped_for_slow_readers": sum(c.dropped for c in self.clients.values()),
+                "dropped_for_slow_readers": sum(self.dropped_by_client.values()),
+                "dropped_for_slow_readers_by_client": dict(self.dropped_by_client),
                 "admitted_late": self.admitted_late, "admission_lag_max_s": self.admission_lag_max_s}
 
     def close(self) -> None:
@@ -229,6 +233,7 @@ class RemoteHub:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         client = Client(sock, f"{address[0]}:{address[1]}")
         self.clients[sock.fileno()] = client
         self.selector.register(sock, selectors.EVENT_READ, client)
@@ -459,7 +464,7 @@ class RemoteHub:
             if not accepted:
                 continue
             if len(client.outbox) > OUT_BUFFER_MAX:
-                client.dropped += 1
+                self.dropped_by_client[client.address] = self.dropped_by_client.get(client.address, 0) + 1
                 continue
             if client.binary:
                 if binary is None:

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         hub = RemoteHub(args.host, args.port, info, arbiter, fd=arbiter is None or args.data_bitrate is not None,
-                        on_report=report if arbiter is not None else None)
+                        on_report=report if args.report else None)
     except OSError as error:
         print(f"wire_server: error: cannot listen on {args.host}:{args.port}: {error.strerror}", file=sys.stderr)
         return 2

@@ -109,6 +109,66 @@ def test_a_stalled_server_still_queues_each_frame_at_its_senders_moment(tmp_path
     assert gaps[len(gaps) // 2] >= 0.0015
 
 
+# a client that opens the bus, says where it is, and then (stopped by the test) reads nothing;
+# continued, it reads what waits for it and says how many of the flood's frames it got
+STALLED_READER = """
+import sys, can
+bus = can.Bus(interface="remote", channel=sys.argv[1])
+host, port = bus.socket.getsockname()[:2]
+print(f"{host}:{port}", flush=True)
+sys.stdin.readline()  # the test stops this process here, and continues it once the flood is over
+numbers = [int.from_bytes(m.data, "little") for m in iter(lambda: bus.recv(timeout=2.0), None)
+           if m.arbitration_id == 0x123]
+print(len(numbers), int(numbers == sorted(numbers)), flush=True)
+bus.shutdown()
+"""
+FLOOD = """
+import sys, time, can
+bus = can.Bus(interface="remote", channel=sys.argv[1])
+count, rate = int(sys.argv[2]), float(sys.argv[3])
+start = time.monotonic()
+for k in range(count):
+    bus.send(can.Message(arbitration_id=0x123, data=k.to_bytes(8, "little"), is_extended_id=False))
+    if k % 100 == 99:
+        time.sleep(max(0.0, start + (k + 1) / rate - time.monotonic()))
+time.sleep(0.5)
+bus.shutdown()
+"""
+FLOOD_FRAMES = 80_000  # 2 MB of WebSocket frames: past the hub's 1 MiB cap and the sockets' buffers
+FLOOD_RATE = 16_000    # frames/s: two 1 Mbit/s buses' worth of 8-byte frames
+
+
+def test_a_client_that_does_not_read_is_capped_and_counted_and_costs_the_others_nothing(tmp_path):
+    """A client stopped (SIGSTOP) while another floods the bus: what waits for it stops at
+    the hub's cap, the rest is dropped and counted under its address, and a client that reads
+    gets every frame, in order. Continued, the stopped client reads the frames kept for it:
+    kept and counted as dropped add up to the flood, in order, nothing lost unsaid."""
+    server, channel, report = _server(tmp_path)
+    stalled = subprocess.Popen([sys.executable, "-c", STALLED_READER, channel], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    reader = can.Bus(interface="remote", channel=channel)
+    try:
+        address = stalled.stdout.readline().strip()
+        assert address, stalled.stderr.read()
+        os.kill(stalled.pid, signal.SIGSTOP)
+        flood = subprocess.Popen([sys.executable, "-c", FLOOD, channel, str(FLOOD_FRAMES), str(FLOOD_RATE)],
+                                 stderr=subprocess.PIPE, text=True)
+        numbers = [int.from_bytes(m.data, "little") for m in _drain(reader) if m.arbitration_id == 0x123]
+        assert flood.wait(timeout=120) == 0, flood.stderr.read()
+        os.kill(stalled.pid, signal.SIGCONT)
+        kept, in_order = (int(word) for word in stalled.communicate("go\n", timeout=120)[0].split())
+    finally:
+        reader.shutdown()
+        for proc in (stalled, server):
+            proc.send_signal(signal.SIGCONT)
+        _stop(server)
+    assert numbers == list(range(FLOOD_FRAMES))  # the reader lost nothing to the stopped one
+    figures = json.loads(report.read_text())
+    dropped = figures["dropped_for_slow_readers_by_client"].get(address, 0)
+    assert dropped > 0 and figures["dropped_for_slow_readers"] == dropped  # only the stopped client lost any
+    assert kept + dropped == FLOOD_FRAMES and in_order
+
+
 def test_a_client_that_is_not_a_can_client_gets_one_line(tmp_path):
     server, channel, _ = _server(tmp_path, bitrate=500_000)
     host, port = channel.split(":")
