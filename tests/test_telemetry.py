@@ -164,3 +164,18 @@ def test_the_monitor_shows_the_bus_load_under_its_robots_and_not_as_a_robot():
     assert "41.5 %" in line and "44.0 %" in line and "dropped 3" in line and "812 us" in line
     assert render(snapshot).row_count == 1  # robot1 only
     assert bus_line({"robots": {"robot1": {}}}) is None
+
+
+def test_the_monitor_shows_each_process_s_refused_frames_and_their_commonest_cause():
+    from rich.console import Console
+
+    from rhc_hil.telemetry.monitor import refused, render
+
+    firmware = {"alive": True, "last_health": {"refusals_by_cause": {"mac": 12, "e2e": 3, "rate": 0},
+                                               "intrusion": True}}
+    controller = {"alive": True, "last_health": {"refusals_by_cause": {}, "intrusion": False}}
+    assert refused(firmware) == "[red]15 (mac 12, ...) intrusion[/]"
+    assert refused(controller) == "0" and refused({"alive": True}) == "-"
+    console = Console(record=True, width=200)
+    console.print(render({"robots": {"robot1": {"controller": controller, "firmware": firmware}}}))
+    assert "0 / 15 (mac 12, ...) intrusion" in console.export_text()

@@ -110,7 +110,22 @@ def _row(robot: str, processes: dict) -> list[str]:
 
     return [robot, status(ctrl), status(fw), err_mm, "-" if latency is None else f"{latency * 1e3:.1f}",
             f"{cstate.get('loop_rate_hz', 0):.1f}" if cstate else "-", str(cstate.get("overruns", "-")),
-            f"{fstate.get('state', '-')}" + (f" faults={fstate['faults']}" if fstate.get("faults") else "")]
+            f"{fstate.get('state', '-')}" + (f" faults={fstate['faults']}" if fstate.get("faults") else ""),
+            f"{refused(ctrl)} / {refused(fw)}"]
+
+
+def refused(entry: dict) -> str:
+    """A process's refused frames from its last health sample: the count, then its commonest
+    cause (e2e, mac, freshness, rate, ...); an intrusion in red. "-" before any health sample."""
+    health = (entry or {}).get("last_health") or {}
+    if not health:
+        return "-"
+    causes = {cause: count for cause, count in (health.get("refusals_by_cause") or {}).items() if count}
+    text = "0"
+    if causes:
+        commonest = max(causes, key=causes.get)
+        text = f"{sum(causes.values())} ({commonest} {causes[commonest]}" + (", ..." if len(causes) > 1 else "") + ")"
+    return f"[red]{text} intrusion[/]" if health.get("intrusion") else text
 
 
 def render(snapshot: dict):
@@ -119,7 +134,7 @@ def render(snapshot: dict):
 
     table = Table(title="rhc-hil monitor (Zenoh rhc/**)", caption=bus_line(snapshot))
     for col in ("robot", "controller", "firmware", "error [mm]", "latency [ms]", "loop [Hz]", "overruns",
-                "driver state"):
+                "driver state", "refused (ctl / fw)"):
         table.add_column(col)
     for robot, processes in snapshot["robots"].items():
         if robot != BUS:
