@@ -35,6 +35,7 @@ import selectors
 import socket
 import struct
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -166,7 +167,7 @@ class RemoteHub:
         self._next_client = 0
         self.refused: dict[str, int] = {}          # frames not put on the bus, by cause
         self._incoming: list[tuple[float, int, int, can.Message]] = []  # read in this wake-up
-        self.dropped_by_client: dict[str, int] = {}  # frames dropped for a client that did not read, by address
+        self.dropped_by_client: Counter[str] = Counter()  # frames dropped for a client that did not read, by address
         self.admitted_late = 0                     # frames read LATE_ADMISSION_S or more after their stamp
         self.admission_lag_max_s = 0.0
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -210,7 +211,7 @@ class RemoteHub:
             client, can_node = self.queue_owner[entry["node"]]
             entry.update(client=client.address, can_node=can_node)
         return {**figures, "clients": len(self.by_client), "refused_by_cause": dict(self.refused),
-                "dropped_for_slow_readers": sum(self.dropped_by_client.values()),
+                "dropped_for_slow_readers": self.dropped_by_client.total(),
                 "dropped_for_slow_readers_by_client": dict(self.dropped_by_client),
                 "admitted_late": self.admitted_late, "admission_lag_max_s": self.admission_lag_max_s}
 
@@ -464,7 +465,7 @@ class RemoteHub:
             if not accepted:
                 continue
             if len(client.outbox) > OUT_BUFFER_MAX:
-                self.dropped_by_client[client.address] = self.dropped_by_client.get(client.address, 0) + 1
+                self.dropped_by_client[client.address] += 1
                 continue
             if client.binary:
                 if binary is None:

@@ -56,6 +56,15 @@ class Listener:
         return states, fastest
 
 
+def shut_down(listener: Listener, *procs: subprocess.Popen) -> None:
+    """Close the listener's bus; kill whichever of `procs` still runs."""
+    listener.bus.shutdown()
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def rhc_cli(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
 

@@ -25,7 +25,7 @@ from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, hos
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
 from tests.hil_helpers import rhc_hil, tracking_from_log
-from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume
+from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, shut_down
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
                                 reason="needs cmake and a C compiler")
@@ -399,11 +399,7 @@ def test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path(
         _, said = controller.communicate(timeout=30)
         assert controller.returncode == 0, said
     finally:
-        listener.bus.shutdown()
-        for proc in (controller, firmware, server):
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+        shut_down(listener, controller, firmware, server)
     assert_rejoined_after_the_resume(out / "log.csv", watched)
 
 

@@ -159,8 +159,10 @@ def test_a_client_that_does_not_read_is_capped_and_counted_and_costs_the_others_
         kept, in_order = (int(word) for word in stalled.communicate("go\n", timeout=120)[0].split())
     finally:
         reader.shutdown()
-        for proc in (stalled, server):
-            proc.send_signal(signal.SIGCONT)
+        stalled.send_signal(signal.SIGCONT)
+        if stalled.poll() is None:  # it failed before reading: nothing more to wait for
+            stalled.kill()
+            stalled.wait(timeout=10)
         _stop(server)
     assert numbers == list(range(FLOOD_FRAMES))  # the reader lost nothing to the stopped one
     figures = json.loads(report.read_text())

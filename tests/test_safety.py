@@ -16,7 +16,7 @@ from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 from tests.bounds import LOG_LOSS_BOUND_S
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import rhc_hil
-from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, rhc_cli
+from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, rhc_cli, shut_down
 
 pytestmark = pytest.mark.slow
 
@@ -24,14 +24,6 @@ pytestmark = pytest.mark.slow
 def _estop(channel: str, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rhc_hil.cli", "estop", "--interface", "remote", "--channel",
                            channel, "--node", "1", *extra], capture_output=True, text=True, timeout=60)
-
-
-def _shut_down(listener: Listener, *procs: subprocess.Popen) -> None:
-    listener.bus.shutdown()
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 def _assert_told_how_to_clear_and_resume(stdout: str) -> None:
@@ -73,7 +65,7 @@ def test_estop_latches_through_a_new_controller_and_its_reset_holds_until_a_resu
         out, _ = controllers[1].communicate(timeout=30)
         _assert_told_how_to_clear_and_resume(out)
     finally:
-        _shut_down(listener, *controllers, firmware, server)
+        shut_down(listener, *controllers, firmware, server)
 
 
 def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within_the_limits(tmp_path,
@@ -100,7 +92,7 @@ def test_after_an_authenticated_estop_and_reset_a_resume_rejoins_the_path_within
         said, _ = controllers[0].communicate(timeout=30)
         _assert_told_how_to_clear_and_resume(said)
     finally:
-        _shut_down(listener, *controllers, firmware, server)
+        shut_down(listener, *controllers, firmware, server)
     assert_rejoined_after_the_resume(out / "log.csv", watched)
 
 
