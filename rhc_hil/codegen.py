@@ -36,7 +36,8 @@ from rhc_hil.controller.trajectory import Line
 
 C_SOURCES = Path(controller_package.__file__).resolve().parent / "c"
 STEP_FILES = ("rhc_step.c", "rhc_step.h", "replay.c", "CMakeLists.txt", "rhc_controller.c", "can_link.c", "can_link.h",
-              "rhc_protocol.c", "rhc_protocol.h", "timeline.c", "timeline.h", "latency.c", "latency.h")
+              "rhc_protocol.c", "rhc_protocol.h", "timeline.c", "timeline.h", "timeline_step.c", "timeline_step.h",
+              "latency.c", "latency.h")
 TOOLS = {"cmake": "cmake", "cc": "gcc", "size": "binutils"}  # tool -> the Debian package that has it
 CACHE_ENV = "RHC_HIL_CODEGEN_CACHE"
 # the CPU features of x86-64 level 3 (AVX2, FMA, BMI2 ...), as /proc/cpuinfo names them

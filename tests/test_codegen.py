@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
-from rhc_hil.controller.compiled import CompiledRhc, StepLibrary
+from rhc_hil.controller.compiled import MOVES_MAX, TIMELINE_CDEF, CompiledRhc, StepLibrary
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
@@ -133,7 +133,9 @@ def test_a_closed_loop_with_each_solver_gives_the_same_run(generated, trajectory
 
 def _loop_with_aged_poses(controller, trajectory, steps: int, seed: int) -> tuple[np.ndarray, float]:
     """A closed loop as over CAN: each pose measured a random 0-40 ms before its step (not on
-    the moves' grid), each step's whole plan put on the timeline. (commands, RMS t >= 10 s)."""
+    the moves' grid), each step's whole plan put on the timeline, and the controller reset at
+    step 150 (as a stale pose resets it). A compiled controller's C timeline is checked
+    against its Python copy after every step. (commands, RMS t >= 10 s)."""
     rng = np.random.default_rng(seed)
     plant = KinematicPlant(trajectory.start_pose)
     commands, errors, times = [], [], []
@@ -141,8 +143,14 @@ def _loop_with_aged_poses(controller, trajectory, steps: int, seed: int) -> tupl
         t = k * controller.ts
         age = float(rng.uniform(0.0, 0.04))
         plant.advance(t - age)
+        if k == 150:
+            controller.reset()
         result = controller.step(t, (plant.x, plant.y, plant.theta), pose_age=age)
         controller.record_later_moves(t, result)
+        if isinstance(controller, CompiledRhc):
+            timeline = controller.history._timeline
+            assert ([(m.at_s, m.v, m.w) for m in timeline.moves[0:timeline.n]]
+                    == [(at, v, w) for at, v, w, _, _ in controller.history.entries()]), f"step {k}"
         plant.schedule(t + DELAY_S, result.v, result.w)
         controller.identify()
         commands.append((result.v, result.w))
@@ -180,17 +188,6 @@ def test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does(gen
             trajectory.nearest_time(x, y, around, 1.0), abs=1e-9)
 
 
-TIMELINE_CDEF = """
-typedef struct { double at_s; double v; double w; } rhc_move;
-typedef struct { rhc_move moves[4096]; double planned_s[4096]; unsigned char reported[4096]; int n;
-  double before_v, before_w; double known_from_s; } timeline;
-void timeline_init(timeline *tl);
-void timeline_record(timeline *tl, double act_at_s, double v, double w);
-int timeline_retime(timeline *tl, double planned_s, double actual_s);
-void timeline_forget_before(timeline *tl, double t_s);
-"""
-
-
 @pytest.fixture(scope="module")
 def c_timeline(generated, tmp_path_factory):
     """The C controller's timeline (DIR/c/timeline.c), built alone with -Werror, through cffi."""
@@ -202,12 +199,12 @@ def c_timeline(generated, tmp_path_factory):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     ffi = FFI()
-    ffi.cdef(TIMELINE_CDEF)
+    ffi.cdef(TIMELINE_CDEF % {"moves": MOVES_MAX})
     lib = ffi.dlopen(str(built))
     timeline = ffi.new("timeline *")
     lib.timeline_init(timeline)
     assert timeline.n == 0 and timeline.known_from_s == -math.inf  # the struct's layout is C's
-    return lib, timeline
+    return lib, timeline, ffi
 
 
 def _c_moves(timeline) -> list[tuple[float, float, float]]:
@@ -218,7 +215,7 @@ def test_the_c_timeline_takes_a_dropped_move_as_acting_for_no_time(c_timeline):
     """A drive that starts a newer plan drops the older plan's move due just before it: that
     move, never reported, acts from the newer move's reported instant, in C as in Python. A
     move the newer one acted long after (more than 5 ms, and not a sliver) keeps its instant."""
-    lib, timeline = c_timeline
+    lib, timeline, _ = c_timeline
     for planned_next, acted in ((1.1005, 1.102), (1.103, 1.104), (1.110, 1.111)):
         lib.timeline_init(timeline)
         for at_s, v in ((1.0, 0.1), (1.1, 0.2)):  # the older plan's move now, and its next one
@@ -235,7 +232,7 @@ def test_the_c_timeline_keeps_the_moves_that_python_keeps(c_timeline):
     after every call the C timeline holds Python's moves, and gives Python's answers."""
     from rhc_hil.controller.predictor import CommandHistory
 
-    lib, timeline = c_timeline
+    lib, timeline, _ = c_timeline
     lib.timeline_init(timeline)
     history = CommandHistory()
     history.reports_expected = True
@@ -260,6 +257,53 @@ def test_the_c_timeline_keeps_the_moves_that_python_keeps(c_timeline):
         assert (timeline.before_v, timeline.before_w) == history.before
         dropped += sum(not reported and at != planned for (at, _, _, reported, planned) in history.entries())
     assert dropped > 100  # the rule did act: moves never reported that now act for no time
+
+
+def test_the_mirrored_history_keeps_its_c_copy_move_for_move(c_timeline):
+    """The compiled controller's timeline (MirroredHistory) over a HIL-like run at 100 Hz:
+    plans recorded as the loop records them (the first move, then the rest in one C call),
+    reports retiming them, a doubt, a clear and a restart. After every call the C copy holds
+    the Python copy's moves, flags and known-from instant."""
+    from rhc_hil.controller.compiled import MirroredHistory
+
+    lib, timeline, ffi = c_timeline
+    history = MirroredHistory(lib, timeline)
+    history.reports_expected = True
+    assert timeline.reports_expected == 1 and timeline.n == 0
+    c_plan = ffi.new("double[4][2]")  # as the C step's output holds a plan: (v, w) per move
+    rng = np.random.default_rng(11)
+    ts, delay = 0.01, 0.3
+    t_last: float | None = None
+
+    def assert_same(label: str) -> None:
+        python = [(at, v, w) for at, v, w, _, _ in history.entries()]
+        assert _c_moves(timeline) == python, label
+        assert [bool(r) for r in timeline.reported[0:timeline.n]] == [e[3] for e in history.entries()], label
+        assert (timeline.before_v, timeline.before_w) == history.before, label
+        assert timeline.known_from_s == history.known_from, label
+
+    for k in range(1500):
+        t = k * ts + rng.uniform(0.0, 2e-3)
+        plan = rng.uniform(-0.4, 0.4, (4, 2))
+        for j in range(4):
+            c_plan[j][0], c_plan[j][1] = plan[j]
+        history.record(t + delay, *plan[0])
+        history.record_plan(t + delay, ts, plan[1:].tolist(), c_plan)
+        if t_last is not None and rng.uniform() < 0.9:  # the last plan's first move, reported, or its report lost
+            planned = t_last + delay
+            assert history.retime(planned, planned + rng.uniform(0.0, 8e-3))
+        assert not history.retime(t + delay + 0.5 * ts, t + delay + ts)  # a move never planned
+        t_last = t
+        if k % 7 == 0:
+            history.forget_before(t - 0.5)
+            lib.timeline_forget_before(timeline, t - 0.5)
+        if k == 700:
+            history.doubt(t + delay + 0.05)
+        if k == 1000:
+            history.clear((0.1, -0.2))
+            assert_same("cleared")
+            t_last = None
+        assert_same(f"step {k}")
 
 
 def test_a_failed_solve_takes_the_same_fallback_in_c(tmp_path):

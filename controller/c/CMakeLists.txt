@@ -24,9 +24,14 @@ set(OSQP_QUIET -Wno-empty-body -Wno-missing-field-initializers -Wno-parentheses 
 file(GLOB OSQP_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/osqp/src/*.c)
 set(OSQP_INCLUDES ${CMAKE_CURRENT_SOURCE_DIR}/osqp ${CMAKE_CURRENT_SOURCE_DIR}/osqp/inc/public
     ${CMAKE_CURRENT_SOURCE_DIR}/osqp/inc/private)
-set(STEP_SOURCES rhc_step.c ${OSQP_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/osqp/workspace.c)
+set(STEP_SOURCES rhc_step.c timeline.c timeline_step.c ${OSQP_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/osqp/workspace.c)
 set_source_files_properties(${OSQP_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/osqp/workspace.c PROPERTIES
     COMPILE_OPTIONS "${OSQP_QUIET}")
+
+# The timeline's instants (first + j Ts) must round as Python's do, operation by operation: the
+# Python copy of the timeline holds the same instants, and a move an ulp early would not be
+# superseded. A fused multiply-add rounds once, so none is made there.
+set_source_files_properties(timeline.c PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")
 
 add_library(rhc_step STATIC ${STEP_SOURCES})
 add_library(rhc_step_shared SHARED ${STEP_SOURCES})
@@ -43,7 +48,7 @@ target_link_libraries(replay PRIVATE rhc_step)
 
 # The controller process in C: SocketCAN (Linux), or the loopback bus server.
 if(CMAKE_SYSTEM_NAME STREQUAL "Linux")
-  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c timeline.c latency.c rhc_dbc.c)
+  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c latency.c rhc_dbc.c)
   target_compile_options(rhc-controller PRIVATE ${WARNINGS})
   target_link_libraries(rhc-controller PRIVATE rhc_step m)
 endif()

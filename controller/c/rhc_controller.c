@@ -31,7 +31,7 @@
 #include "rhc_params.h"
 #include "rhc_protocol.h"
 #include "rhc_step.h"
-#include "timeline.h"
+#include "timeline_step.h"
 
 #define SAMPLES_MAX 20000
 #define SENT_MAX 4096
@@ -45,7 +45,7 @@
 #define REJOIN_WINDOW_S 1.0 /* s: after a hold, the path is searched this far either side of where it stood */
 #define PLAN_MODULO 16
 #define CLEAR_AGAIN_S 1.0
-#define KEEP_MOVES_S 1.0      /* moves kept before the pose's instant, for the filter's replays */
+#define KEEP_MOVES_S 1.0      /* moves kept before the replays' start, for late reports and older poses */
 #define MAX_LATENCY_S 5.0
 
 static const char *const STATE_NAMES[] = {"BOOT", "READY", "RUNNING", "FAULT", "ESTOP", "HELD"};
@@ -479,16 +479,10 @@ static int run_loop(void) {
         in.pose_age_s = pose_age;
         in.delay_s = delay_s;
         in.hidden_delay_s = 0.0;
-        timeline_forget_before(&tl, t - (pose_age > 0 ? pose_age : 0) - KEEP_MOVES_S);
-        in.known_from_s = tl.known_from_s;
-        in.before_v = tl.before_v;
-        in.before_w = tl.before_w;
-        in.moves = tl.moves;
-        in.n_moves = tl.n;
         in.prev_v = prev_v;
         in.prev_w = prev_w;
         const double step_began = now_s();
-        rhc_step(&in, &step_out);
+        timeline_step(&tl, &in, &step_out);
         const double step_s = now_s() - step_began;
         add_sample(&st_step, step_s);
         if (step_out.fallback) ++solver_failures;
@@ -499,10 +493,9 @@ static int run_loop(void) {
         prev_v = step_out.v;
         prev_w = step_out.w;
         n_plan = step_out.n_plan;
-        for (int j = 0; j < n_plan; ++j) {
-          timeline_record(&tl, t + delay_s + j * ts, step_out.plan[j][0], step_out.plan[j][1]);
-          wheel_speeds(step_out.plan[j][0], step_out.plan[j][1], wheels[j]);
-        }
+        timeline_record(&tl, t + delay_s, step_out.v, step_out.w);
+        timeline_record_plan(&tl, t + delay_s, ts, step_out.plan, n_plan);
+        for (int j = 0; j < n_plan; ++j) wheel_speeds(step_out.plan[j][0], step_out.plan[j][1], wheels[j]);
         first_at = start_s + t + delay_s;
         if (log)
           fprintf(log, "%.6f,0,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f,%.6g,%.6g,%.6g,%.6f,%.6f,%.6f,%.6f,%d,%.6f,,"
@@ -739,6 +732,7 @@ int main(int argc, char **argv) {
   config.filter_ratio = RHC_PARAM_FILTER_RATIO;
   if (rhc_init(&config) != RHC_OK) return usage("the compiled parameters are invalid");
   timeline_init(&tl);
+  tl.retain_s = KEEP_MOVES_S;
   latency_init(&latency, opt.latency_window, opt.latency_threshold, opt.latency_change_run);
   delay_s = opt.initial_delay + opt.plan_lead;
   struct sigaction action;

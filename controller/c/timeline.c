@@ -14,6 +14,9 @@ void timeline_init(timeline *tl) {
   tl->n = 0;
   tl->before_v = tl->before_w = 0.0;
   tl->known_from_s = -INFINITY;
+  tl->reports_expected = 1;
+  tl->retain_s = 0.0;
+  tl->replayed_from_s = -INFINITY;
 }
 
 void timeline_record(timeline *tl, double act_at_s, double v, double w) {
@@ -23,7 +26,7 @@ void timeline_record(timeline *tl, double act_at_s, double v, double w) {
   tl->moves[tl->n].v = v;
   tl->moves[tl->n].w = w;
   tl->planned_s[tl->n] = act_at_s;
-  tl->reported[tl->n] = 0;
+  tl->reported[tl->n] = (unsigned char)!tl->reports_expected;
   ++tl->n;
   if (tl->known_from_s == INFINITY) tl->known_from_s = act_at_s;
 }
@@ -61,4 +64,8 @@ void timeline_forget_before(timeline *tl, double t_s) {
   memmove(tl->planned_s, tl->planned_s + drop, sizeof(double) * (size_t)(tl->n - drop));
   memmove(tl->reported, tl->reported + drop, (size_t)(tl->n - drop));
   tl->n -= drop;
+}
+
+void timeline_record_plan(timeline *tl, double first_at_s, double ts_s, const double plan[][2], int n) {
+  for (int j = 1; j < n; ++j) timeline_record(tl, first_at_s + j * ts_s, plan[j][0], plan[j][1]);
 }

@@ -17,8 +17,12 @@ typedef struct {
   int n;
   double before_v, before_w;      /* what acts before the first move */
   double known_from_s;            /* before this instant what acted is not known */
+  int reports_expected;           /* a move recorded waits for the drive's report (else it is taken as acted) */
+  double retain_s;                /* how long after it was superseded timeline_step keeps a move */
+  double replayed_from_s;         /* the instant the last step's replays started from */
 } timeline;
 
+/* An empty timeline, at rest, whose moves wait for the drive's reports. */
 void timeline_init(timeline *tl);
 
 /* A move acting from act_at_s: it supersedes every move timed at or after it. */
@@ -35,5 +39,8 @@ void timeline_clear(timeline *tl);
 
 /* Forget the moves superseded before t_s. */
 void timeline_forget_before(timeline *tl, double t_s);
+
+/* The moves of a plan after its first: plan[j] acts from first_at_s + j * ts_s, j = 1 .. n - 1. */
+void timeline_record_plan(timeline *tl, double first_at_s, double ts_s, const double plan[][2], int n);
 
 #endif /* TIMELINE_H */
