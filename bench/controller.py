@@ -1,15 +1,16 @@
 """Benchmark of the controller step: ours in Python (OSQP, set up once), ours in generated C
 (`rhc-hil codegen`, called through cffi), cvxpy (rebuilt every step) and a CasADi/IPOPT
-nonlinear MPC, all in one run and in the same closed loop. acados is an optional column: its
-only wheel is for CPython 3.12, and where it does not import the column is skipped and says so.
+nonlinear MPC, all in one run and in the same closed loop. acados (the same NMPC by SQP-RTI,
+bench/acados_nmpc.py) is an optional column: its wheel is installed into a folder of its own
+on first use, and where that fails the column is skipped and says why.
 
-    python -m bench.controller [--quick]
+    python -m bench.controller [--quick] [--no-acados]
 
 It prints a table and writes bench/results/controller.json. Timings are medians and p99
 over the steps of one closed-loop run on the figure-eight at D = 0.56 s. The ratios that
 matter are taken side by side, step after step, in that one run (the machine is shared and
-noisy): OSQP's own Python calls on each step's QP (the floor), and the compiled step on
-each step's pose, both right after our step and outside its timing.
+noisy): OSQP's own Python calls on each step's QP (the floor), and the compiled step and acados
+on each step's pose, all right after our step and outside its timing.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from rhc_hil.controller.trajectory_file import make_trajectory
 from rich.console import Console
 from rich.table import Table
 
+from bench.acados_nmpc import ACADOS_QP_NOTE, ACADOS_WHEEL
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 
 RESULTS = Path(__file__).with_name("results") / "controller.json"
@@ -39,7 +41,6 @@ DELAY_S = 0.56
 HORIZONS = (4, 10, 20, 50, 100)
 OTHER_HORIZONS = (4, 10, 20)  # cvxpy and IPOPT are run where they finish in reasonable time
 CODEGEN_HORIZONS = (4, 10, 20)
-ACADOS_SKIPPED = "acados: skipped (its only wheel, comma-deps-acados, is for CPython 3.12; this is {})"
 
 
 class CvxpyQp:
@@ -94,6 +95,8 @@ class IpoptNmpc(TrackingController):
     def __init__(self, params, trajectory) -> None:
         import casadi as ca
 
+        if not ca.has_nlpsol("ipopt"):  # acados' slimmed CasADi, for one, has none
+            raise ImportError(f"CasADi {ca.__version__} here has no IPOPT")
         super().__init__(params, trajectory)
         h, ts, lim = params.rhc.horizon, self.ts, self.limits
         self.h = h
@@ -159,24 +162,26 @@ class IpoptNmpc(TrackingController):
                           solve_time_s=elapsed, extra={"e_pred": e})
 
 
-def closed_loop(controller, duration: float, floor: OsqpFloor | None = None, beside=None) -> dict:
+def closed_loop(controller, duration: float, floor: OsqpFloor | None = None,
+                beside: dict[str, TrackingController] | None = None) -> dict:
     """Run the eight at D = 0.56 s; return timing percentiles and tracking RMS.
 
     Side by side, step after step, outside the step's own timing: with a `floor`, each
-    step's QP is solved again by it; with `beside` (another controller of the same law),
-    it takes the same step, from the same pose, and its timings come back as "beside"."""
+    step's QP is solved again by it; with `beside` (other controllers, by name), each takes
+    the same step, from the same pose, and its timings come back under "beside"."""
     traj = controller.trajectory
-    beside_times: list[tuple[float, float, float]] = []  # (t, step s, solver s) of `beside`
-    if floor is not None or beside is not None:
+    beside = beside or {}
+    beside_times: dict[str, list[tuple[float, float, float]]] = {name: [] for name in beside}  # (t, step, solver)
+    if floor is not None or beside:
         timed_step = controller.step
 
         def step_and_compare(t, pose, pose_age=0.0):
             result = timed_step(t, pose, pose_age)
             if floor is not None:
                 floor.solve(controller.qp)
-            if beside is not None:
-                other = beside.step(t, pose, pose_age)
-                beside_times.append((t, other.step_time_s, other.solve_time_s))
+            for name, other in beside.items():
+                taken = other.step(t, pose, pose_age)
+                beside_times[name].append((t, taken.step_time_s, taken.solve_time_s))
             return result
 
         controller.step = step_and_compare
@@ -188,9 +193,11 @@ def closed_loop(controller, duration: float, floor: OsqpFloor | None = None, bes
     summary = {**_timings(step_us, solve_us, settled),
                "rms_position_error_m": tracking_stats(t, err, 10.0)[0],
                "solver_failures": controller.solver_failures, "capped_solves": controller.capped_solves}
-    if beside is not None:
-        at, other_step, other_solve = (np.array(column) for column in zip(*beside_times[1:], strict=True))
-        summary["beside"] = _timings(other_step * 1e6, other_solve * 1e6, at >= 10.0)
+    if beside:
+        summary["beside"] = {}
+        for name, times in beside_times.items():
+            at, other_step, other_solve = (np.array(column) for column in zip(*times[1:], strict=True))
+            summary["beside"][name] = _timings(other_step * 1e6, other_solve * 1e6, at >= 10.0)
     return summary
 
 
@@ -245,6 +252,14 @@ class OsqpFloor:
                 "last_problem_repeated_wall_us_p50": float(np.median(repeated) * 1e6)}
 
 
+def acados_step(params, console: Console):
+    """The NMPC of IpoptNmpc in acados (SQP-RTI), its wheel installed on first use. Raises
+    ImportError with the reason where acados cannot run here."""
+    from bench.acados_nmpc import AcadosNmpc
+
+    return AcadosNmpc(params, make_trajectory("eight"), lambda line: console.print(line, style="dim"))
+
+
 def compiled_step(params, console: Console):
     """The robust controller with its step in generated C (built once per horizon, then
     cached). Its solver time is the C call alone, QP solve included."""
@@ -258,32 +273,48 @@ def main(argv: list[str] | None = None) -> int:
     """Run the benchmark, print the table, write the JSON."""
     parser = argparse.ArgumentParser(prog="python -m bench.controller")
     parser.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
+    parser.add_argument("--no-acados", action="store_true",
+                        help="skip the acados column (its wheel is installed on first use)")
     args = parser.parse_args(argv)
     duration, other_duration = (15.0, 12.0) if args.quick else (60.0, 20.0)
     base = load_params().replace("rhc", delay_s=DELAY_S)
     rows = []
     console = Console()
+    acados_skipped = "acados: skipped (--no-acados)" if args.no_acados else ""
+    skipped: dict[str, str] = {}  # column -> why it is not in the table
     for h in HORIZONS:
         params = base.replace("rhc", horizon=h)
         ctrl = RecedingHorizonController(params, make_trajectory("eight"), "robust")
         floor = OsqpFloor()
-        beside = compiled_step(params, console) if h in CODEGEN_HORIZONS else None
+        beside = {}
+        if h in CODEGEN_HORIZONS:
+            beside["codegen"] = compiled_step(params, console)
+            if not acados_skipped:
+                try:
+                    beside["acados"] = acados_step(params, console)
+                except ImportError as error:
+                    acados_skipped = f"acados: skipped ({error})"
         ours = closed_loop(ctrl, duration, floor, beside)
         row = {"horizon": h, "ours": ours, "osqp_floor": floor.summary(ctrl.qp)}
-        if beside is not None:  # timed beside ours; tracking from its own closed loop
-            row["codegen"] = {**closed_loop(compiled_step(params, console), duration), **ours.pop("beside")}
-            row["acados"] = None
+        timed_beside = ours.pop("beside", {})  # timed beside ours; tracking from their own closed loops
+        if "codegen" in timed_beside:
+            row["codegen"] = {**closed_loop(compiled_step(params, console), duration), **timed_beside["codegen"]}
+        if h in CODEGEN_HORIZONS:
+            row["acados"] = ({**closed_loop(acados_step(params, console), duration), **timed_beside["acados"]}
+                             if "acados" in timed_beside else None)
         if h in OTHER_HORIZONS:
             try:
                 ctrl = RecedingHorizonController(params, make_trajectory("eight"), "robust")
                 ctrl.qp = CvxpyQp(ctrl.qp)
                 row["cvxpy"] = closed_loop(ctrl, other_duration)
-            except ImportError:
+            except ImportError as error:
                 row["cvxpy"] = None
+                skipped["cvxpy"] = str(error)
             try:
                 row["casadi_ipopt"] = closed_loop(IpoptNmpc(params, make_trajectory("eight")), other_duration)
-            except ImportError:
+            except ImportError as error:
                 row["casadi_ipopt"] = None
+                skipped["casadi_ipopt"] = str(error)
         rows.append(row)
         console.print(f"h = {h} done", style="dim")
     by_h = {r["horizon"]: r for r in rows}
@@ -307,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
         targets[f"codegen_c_call_over_python_step_h{h}"] = compiled["solver_us_p50"] / ours["step_us_p50"]
         targets[f"codegen_c_call_over_osqp_floor_h{h}"] = compiled["solver_us_p50"] / floor
         targets[f"codegen_step_settled_p99_over_p50_h{h}"] = compiled["step_us_p99_settled"] / compiled["step_us_p50"]
+        acados = by_h[h].get("acados")
+        if acados:  # both timed beside ours, on the same poses: the C calls, then the Python steps
+            targets[f"codegen_c_call_over_acados_rti_h{h}"] = compiled["solver_us_p50"] / acados["solver_us_p50"]
+            targets[f"codegen_step_over_acados_step_h{h}"] = compiled["step_us_p50"] / acados["step_us_p50"]
     for name in ("cvxpy", "casadi_ipopt"):
         for h in OTHER_HORIZONS:
             if by_h[h].get(name):
@@ -317,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                 "OSQP floor p50 [us]", "capped", "RMS [mm]"):
         table.add_column(col, justify="right")
     for r in rows:
-        for name in ("ours", "codegen", "cvxpy", "casadi_ipopt"):
+        for name in ("ours", "codegen", "acados", "cvxpy", "casadi_ipopt"):
             m = r.get(name)
             if m:
                 floor = f"{r['osqp_floor']['update_plus_solve_wall_us_p50']:.0f}" if name == "ours" else ""
@@ -325,23 +360,19 @@ def main(argv: list[str] | None = None) -> int:
                               f"{m['step_us_p99_settled']:.0f}", f"{m['solver_us_p50']:.0f}", floor,
                               str(m["capped_solves"]), f"{m['rms_position_error_m'] * 1e3:.2f}")
     console.print(table)
-    console.print(ACADOS_SKIPPED.format(sys.version.split()[0]) if not acados_importable() else
-                  "acados imports here, but no acados column is built yet")
+    acados_note = acados_skipped or (f"acados: {ACADOS_WHEEL}, {ACADOS_QP_NOTE}; its solver column is the "
+                                     "solve() call, timed beside ours on the same poses")
+    console.print(acados_note)
+    for name, reason in skipped.items():
+        console.print(f"{name}: skipped ({reason})")
     for key, value in targets.items():
         console.print(f"{key}: {value:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"delay_s": DELAY_S, "rows": rows, "ratios": targets,
-                                   "acados": ACADOS_SKIPPED.format(sys.version.split()[0]),
+                                   "acados": acados_note, "skipped": skipped,
                                    "python": sys.version.split()[0]}, indent=2, default=_json_safe) + "\n")
     console.print(f"wrote {RESULTS}")
     return 0
-
-
-def acados_importable() -> bool:
-    """Whether acados' Python interface imports in this interpreter."""
-    import importlib.util
-
-    return importlib.util.find_spec("acados_template") is not None
 
 
 def _json_safe(value):
