@@ -36,6 +36,8 @@ RESUME_TEST = ("tests/test_safety.py::"
 CAP_TEST = ("tests/test_remote_hub.py::"
             "test_a_client_that_does_not_read_is_capped_and_counted_and_costs_the_others_nothing")
 C_RESUME_TEST = "tests/test_codegen.py::test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path"
+OFF_GRID_TEST = "tests/test_codegen.py::test_poses_off_the_moves_grid_give_the_same_commands_in_c"
+MIRROR_TEST = "tests/test_codegen.py::test_the_mirrored_history_keeps_its_c_copy_move_for_move"
 
 
 @dataclass(frozen=True)
@@ -134,10 +136,18 @@ MUTANTS = (
            "    const double sample = rhc_clock_difference(avail, s->sent_s);",
            "    const double sample = rhc_clock_difference(apply, s->sent_s) + 0.0 * avail;",
            ("tests/test_codegen.py",)),
-    Mutant("compiled step handed only the moves since this pose", "controller/compiled.py",
-           "        scalars, n_moves = step_inputs(self, self._moves_flat, t, pose, reach_from)",
-           "        scalars, n_moves = step_inputs(self, self._moves_flat, t, pose, self._popped_at)",
-           ("tests/test_codegen.py",)),
+    Mutant("the compiled step's C timeline forgets the moves kept for the estimate", "controller/c/timeline_step.c",
+           "    timeline_forget_before(tl, reach_from - tl->retain_s);", "    timeline_forget_before(tl, reach_from);",
+           (OFF_GRID_TEST,)),
+    Mutant("a doubt reaches the Python timeline only", "controller/compiled.py",
+           "        self._timeline.known_from_s = self.known_from\n", "", (MIRROR_TEST,)),
+    Mutant("a report retimes the Python timeline only", "controller/compiled.py",
+           "        self._lib.timeline_retime(self._timeline, planned, actual)\n", "", (MIRROR_TEST,)),
+    Mutant("the C timeline takes a plan's last move off", "controller/compiled.py",
+           "plan, len(later_moves) + 1)", "plan, len(later_moves))", (MIRROR_TEST, OFF_GRID_TEST)),
+    Mutant("the C timeline's instants are fused multiply-adds", "controller/c/CMakeLists.txt",
+           'set_source_files_properties(timeline.c PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")', "",
+           (OFF_GRID_TEST,)),
     Mutant("the estimate's replay lets a retimed move overlap the one before it", "controller/predictor.py",
            "        np.maximum.accumulate(knots, out=knots)\n", "",
            ("tests/test_robust.py::test_the_vectorised_replay_is_the_sequential_one_on_a_dense_timeline_with_retimed_moves",)),
