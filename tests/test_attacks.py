@@ -40,13 +40,14 @@ def state_dir(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path_factory.getbasetemp() / "attack-state"))
 
 
-def attacked_run(out, attackers: list[list[str]], *run_args: str, duration: float = RUN_S):
+def attacked_run(out, attackers: list[list[str]], *run_args: str, duration: float = RUN_S, telemetry: bool = False):
     """`rhc-hil run` on a fallback bus of its own, with each attacker (`rhc-hil attack` argv)
-    launched beside it. Returns (run's exit code, its stderr, summary, attackers' reports)."""
+    launched beside it, and its telemetry off unless asked for. Returns (run's exit code,
+    its stderr, summary, attackers' reports)."""
     port = free_port()
     channel = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
-    run = rhc_hil("run", "--port", str(port), "--duration", str(duration), "--no-telemetry", "--out", str(out),
-                  *run_args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = rhc_hil("run", "--port", str(port), "--duration", str(duration), *([] if telemetry else ["--no-telemetry"]),
+                  "--out", str(out), *run_args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30
     while not port_open("127.0.0.1", port) and time.monotonic() < deadline:  # the run starts its bus
         time.sleep(0.1)
@@ -84,16 +85,44 @@ def assert_nothing_of_theirs_acted(summary: dict) -> None:
 @pytest.fixture(scope="module")
 def rogue_run(key, tmp_path_factory):
     """A keyed run with --on-intrusion count, a rogue sender spinning the robot from t ~ 8 s
-    for 5 s, and the controller's side of the bus recorded (for the replay below)."""
+    for 5 s, the controller's side of the bus recorded (for the replay below), and
+    `rhc-hil monitor` watching the run's telemetry from before its start to after its end."""
     base = tmp_path_factory.mktemp("rogue")
     record = base / "bus.log"
-    result = attacked_run(base / "run", [["rogue", "--after", str(ATTACK_AFTER_S), "--duration", "5"]],
-                          "--key", key, "--on-intrusion", "count", "--record-bus", str(record))
-    return (*result, base / "run", record)
+    monitor = rhc_hil("monitor", "--json", "--duration", str(RUN_S + 12), stdout=subprocess.PIPE,
+                      stderr=subprocess.PIPE, text=True)
+    try:
+        result = attacked_run(base / "run", [["rogue", "--after", str(ATTACK_AFTER_S), "--duration", "5"]],
+                              "--key", key, "--on-intrusion", "count", "--record-bus", str(record), telemetry=True)
+        watched, monitor_err = monitor.communicate(timeout=60)
+    finally:
+        if monitor.poll() is None:
+            monitor.kill()
+            monitor.wait(timeout=10)
+    assert monitor.returncode == 0, monitor_err
+    return (*result, base / "run", record, json.loads(watched))
+
+
+def test_the_monitor_shows_the_rogue_s_refused_frames_as_an_intrusion_at_the_firmware(rogue_run):
+    """The operator's view of the same attack: the monitor, a separate process on Zenoh, shows
+    the firmware's refusals (mostly MAC failures) and its intrusion, and no intrusion at the
+    controller."""
+    from rhc_hil.telemetry.monitor import refused
+
+    *_, watched = rogue_run
+    robot = watched["robots"]["robot1"]
+    firmware, controller = robot["firmware"]["last_health"], robot["controller"]["last_health"]
+    causes = firmware["refusals_by_cause"]
+    assert firmware["intrusion"] and causes.get("mac", 0) >= 350  # half the rogue's 700 and more, as above
+    assert max(causes, key=causes.get) in ("mac", "unauthenticated")
+    # the controller is not attacked: it only passes over the rogue's frames, on ids it does not take
+    assert not controller["intrusion"]
+    assert {cause for cause, count in controller["refusals_by_cause"].items() if count} <= {"id"}
+    assert "intrusion" in refused(robot["firmware"]) and "intrusion" not in refused(robot["controller"])
 
 
 def test_a_rogue_sender_with_a_key_drives_nothing_and_is_counted(rogue_run):
-    code, err, summary, (rogue,), out, _ = rogue_run
+    code, err, summary, (rogue,), out, _, _ = rogue_run
     assert code == 0, err
     assert rogue["attacks"] >= 700  # it did send: ~158 moves a second for 5 s, each with a guessed MAC
     assert_nothing_of_theirs_acted(summary)
@@ -107,7 +136,7 @@ def test_a_rogue_sender_with_a_key_drives_nothing_and_is_counted(rogue_run):
 
 
 def test_replayed_frames_and_forged_macs_at_1000_per_s_are_never_accepted(key, rogue_run, tmp_path):
-    *_, record = rogue_run
+    *_, record, _ = rogue_run
     code, err, summary, (forge, replay) = attacked_run(
         tmp_path / "run",
         [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "10", "--rate", "1000"],
