@@ -190,7 +190,8 @@ def test_the_c_step_finds_where_a_held_robot_rejoins_its_path_as_python_does(gen
 
 @pytest.fixture(scope="module")
 def c_timeline(generated, tmp_path_factory):
-    """The C controller's timeline (DIR/c/timeline.c), built alone with -Werror, through cffi."""
+    """The C timeline of the C controller and the compiled step (DIR/c/timeline.c), built alone
+    with -Werror, through cffi."""
     from cffi import FFI
 
     built = tmp_path_factory.mktemp("timeline") / "libtimeline.so"
