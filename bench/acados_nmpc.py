@@ -94,8 +94,12 @@ class AcadosNmpc(TrackingController):
         super().__init__(params, trajectory)
         self.h = params.rhc.horizon
         self._workdir = tempfile.TemporaryDirectory(prefix="rhc-acados-")
-        with contextlib.redirect_stdout(io.StringIO()):  # the interface prints version notes
-            self._solver = _build_solver(acados, params, self.limits, self.h, self.ts, Path(self._workdir.name))
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # the interface prints version notes
+                self._solver = _build_solver(acados, params, self.limits, self.h, self.ts, Path(self._workdir.name))
+        except Exception as error:  # noqa: BLE001 - a solver that does not build is a reason to skip the column
+            reason = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise ImportError(f"acados could not build its solver here: {reason}") from error
         self._offsets = np.arange(self.h + 1) * self.ts
         self._parameters = np.zeros((self.h + 1, 5))
 
