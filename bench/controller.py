@@ -33,7 +33,7 @@ from rhc_hil.controller.trajectory_file import make_trajectory
 from rich.console import Console
 from rich.table import Table
 
-from bench.acados_nmpc import ACADOS_QP_NOTE, ACADOS_WHEEL
+from bench.acados_nmpc import ACADOS_QP_NOTE, ACADOS_WHEEL, AcadosNmpc
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 
 RESULTS = Path(__file__).with_name("results") / "controller.json"
@@ -255,8 +255,6 @@ class OsqpFloor:
 def acados_step(params, console: Console):
     """The NMPC of IpoptNmpc in acados (SQP-RTI), its wheel installed on first use. Raises
     ImportError with the reason where acados cannot run here."""
-    from bench.acados_nmpc import AcadosNmpc
-
     return AcadosNmpc(params, make_trajectory("eight"), lambda line: console.print(line, style="dim"))
 
 

@@ -13,7 +13,6 @@ one process (a comparison, a test) do not share the C step's static state.
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 import shutil
@@ -268,8 +267,9 @@ class CompiledRhc(RecedingHorizonController):
         if self.delay == 0.0 and self.pose_age == 0.0:
             return
         measured_at = self.measured_at(t)
-        self.history.forget_before(min(self._replayed_from, measured_at - self.hidden_delta_s))
-        self._replayed_from = measured_at - self.hidden_delta_s
+        starts_at = measured_at - self.hidden_delta_s
+        self.history.forget_before(min(self._replayed_from, starts_at))
+        self._replayed_from = starts_at
         self.defer_identification(measured_at, pose)
 
     def _status_text(self, status: int) -> str:
@@ -278,31 +278,3 @@ class CompiledRhc(RecedingHorizonController):
             text = self._status_texts[status] = self.library.ffi.string(self._lib.rhc_status_text()).decode()
         return text
 
-
-def step_inputs(controller: RecedingHorizonController, moves, t: float, pose,
-                reach_from: float = -math.inf) -> tuple[tuple[float, ...], int]:
-    """The C step's inputs for the step at t: its scalar fields in rhc_input's order (t_s,
-    pose, pose_age_s, delay_s, hidden_delay_s, known_from_s, before_v, before_w, prev_v,
-    prev_w), and the number of moves written into `moves` (at_s, v, w after each other: a
-    cffi double array, or a flat float array). Only the moves that a replay from `reach_from`
-    on can reach are handed over (with what acted before them): the rest are kept for the
-    hidden-delay estimate alone. It changes nothing of the controller's."""
-    history = controller.history
-    entries = history.entries()
-    before = history.before
-    first = 0
-    for i in range(len(entries) - 1, 0, -1):  # newest first: the moves ahead are few
-        if entries[i][0] <= reach_from:
-            first = i
-            before = (entries[i - 1][1], entries[i - 1][2])
-            break
-    n = len(entries) - first
-    if n > MOVES_MAX:
-        raise CompiledStepError(f"the timeline holds {n} moves, more than the {MOVES_MAX} the C step takes")
-    k = 0
-    for at_s, v, w, _, _ in itertools.islice(entries, first, None):
-        moves[k], moves[k + 1], moves[k + 2] = at_s, v, w
-        k += 3
-    prev_v, prev_w = controller.prev_command.tolist()
-    return (t, pose[0], pose[1], pose[2], controller.pose_age, controller.delay, controller.hidden_delta_s,
-            history.known_from, before[0], before[1], prev_v, prev_w), n

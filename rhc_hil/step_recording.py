@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, step_config, step_inputs
+from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, CompiledStepError, step_config
 from rhc_hil.controller.params import Params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Trajectory
@@ -33,7 +33,6 @@ class RecordingRhc(RecedingHorizonController):
         super().__init__(params, trajectory, "robust")
         self.records: list[np.ndarray] = []
         self._reset_pending = False
-        self._moves = np.zeros(3 * MOVES_MAX)
 
     def reset(self) -> None:
         """Forget as the Python step does, and mark the next record as after a reset."""
@@ -44,17 +43,27 @@ class RecordingRhc(RecedingHorizonController):
         """The Python step, recorded."""
         self.identify()  # as step() would first: the inputs are those the step then sees
         self.pose_age = max(0.0, pose_age)
-        scalars, n = step_inputs(self, self._moves, t, pose)
-        inputs = [float(self._reset_pending), *scalars, float(n), 0.0]
+        scalars, moves = self._inputs(t, pose)
+        inputs = [float(self._reset_pending), *scalars, float(len(moves)), 0.0]
         self._reset_pending = False
         result = super().step(t, pose, pose_age)
         plan = result.plan()
         outputs = [float(self.qp.last.status_val), float(FALLBACKS.index(result.fallback)), float(len(plan))]
         padded_plan = np.zeros((self.nu, 2))
         padded_plan[:len(plan)] = plan
-        moves = self._moves[:3 * n].reshape(n, 3).copy()
         self.records.append((np.array(inputs), moves, np.array(outputs), padded_plan))
         return result
+
+    def _inputs(self, t: float, pose) -> tuple[list[float], np.ndarray]:
+        """The C step's inputs for the step at t: its scalar fields in rhc_input's order (t_s,
+        pose, pose_age_s, delay_s, hidden_delay_s, known_from_s, before_v, before_w, prev_v,
+        prev_w), and the timeline's moves as (at_s, v, w) rows. It changes nothing."""
+        history = self.history
+        moves = history.table()[:, :3]
+        if len(moves) > MOVES_MAX:
+            raise CompiledStepError(f"the timeline holds {len(moves)} moves, more than the C step takes ({MOVES_MAX})")
+        return [t, *pose, self.pose_age, self.delay, self.hidden_delta_s, history.known_from, *history.before,
+                *self.prev_command.tolist()], moves
 
 
 def record_run(params: Params, trajectory: Trajectory, steps: int, delay_s: float) -> RecordingRhc:
