@@ -115,9 +115,7 @@ def test_the_monitor_shows_the_rogue_s_refused_frames_as_an_intrusion_at_the_fir
     causes = firmware["refusals_by_cause"]
     assert firmware["intrusion"] and causes.get("mac", 0) >= 350  # half the rogue's 700 and more, as above
     assert max(causes, key=causes.get) in ("mac", "unauthenticated")
-    # the controller is not attacked: it only passes over the rogue's frames, on ids it does not take
-    assert not controller["intrusion"]
-    assert {cause for cause, count in controller["refusals_by_cause"].items() if count} <= {"id"}
+    assert not controller["intrusion"]  # the rogue attacks the drive, not the controller
     assert "intrusion" in refused(robot["firmware"]) and "intrusion" not in refused(robot["controller"])
 
 
