@@ -1,11 +1,18 @@
-"""HIL timing benchmark: `rhc-hil run` at Ts = 0.1 s and Ts = 0.01 s, in one run.
+"""HIL timing beside the host's own: `rhc-hil run` at Ts = 0.01 s (and any other --ts), with
+each solver, several runs, the solvers alternating, each run with its bare timing sentinel.
 
-    python -m bench.hil [--duration 15]
+    python -m bench.hil [--runs 3] [--ts 0.01] [--solver osqp --solver codegen] [--duration 20]
 
-Reports loop period jitter, overruns, the time from a pose frame's arrival to the command
-frame sent, and the bus round trip (controller -> firmware -> controller, less the
-firmware's hold), all from the controller's monotonic clock. Prints a table and writes
-bench/results/hil.json.
+A run's timing is only judged against the sentinel that ran beside it: the host stalls, and
+how badly changes by the hour. Each run is held to three bounds:
+
+* overruns: the controller's share of periods that overran within OVERRUN_MARGIN of the
+  sentinel's (a deadline the controller missed, against one the bare loop missed);
+* wake-up lateness p99 within LATENESS_MARGIN_S of the sentinel's;
+* tracking: RMS position error over t >= 10 s within RMS_BOUND_M.
+
+Prints one row per run and writes bench/results/hil.json. A run that fails to complete is a
+row with its exit code, and the bench exits 1.
 """
 
 from __future__ import annotations
@@ -21,34 +28,97 @@ from rich.console import Console
 from rich.table import Table
 
 RESULTS = Path(__file__).with_name("results") / "hil.json"
-FIELDS = ("period_jitter_us_p50", "period_jitter_us_p99", "overruns", "pose_to_command_us_p50",
-          "pose_to_command_us_p99", "report_delay_us_p50", "report_delay_us_p99", "rms_position_error_m")
+OVERRUN_MARGIN = 0.001      # of the periods
+LATENESS_MARGIN_S = 0.001
+RMS_BOUND_M = 0.001
+SOLVERS = ("osqp", "codegen")
+
+
+def run_once(ts: float, solver: str, duration: float, delay: float) -> dict:
+    """One `rhc-hil run`; its figures against its sentinel's, and the three verdicts."""
+    with tempfile.TemporaryDirectory() as tmp:
+        done = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--ts", str(ts), "--delay", str(delay),
+                               "--duration", str(duration), "--solver", solver, "--no-telemetry", "--no-figures",
+                               "--out", tmp], capture_output=True, text=True)
+        if done.returncode == 130:
+            raise KeyboardInterrupt
+        try:
+            summary = json.loads((Path(tmp) / "summary.json").read_text())
+        except (OSError, ValueError):
+            summary = None
+    row = {"ts": ts, "solver": solver, "exit_code": done.returncode}
+    if done.returncode != 0 or summary is None or not summary.get("host"):
+        row["error"] = (done.stderr.strip().splitlines() or ["no summary"])[-1]
+        return row
+    host = summary["host"]
+    overrun_share = summary["overruns"] / max(summary["periods"], 1)
+    sentinel_share = host["overruns"] / max(host["periods"], 1)
+    row.update({
+        "periods": summary["periods"], "overruns": summary["overruns"],
+        "sentinel_periods": host["periods"], "sentinel_overruns": host["overruns"],
+        "overrun_share_over_sentinel": overrun_share - sentinel_share,
+        "lateness_p99_s": summary["lateness_s_p99"], "sentinel_lateness_p99_s": host["lateness_s_p99"],
+        "host_stalls_over_20ms": host["stalls_over_20ms"], "host_gap_max_s": host["gap_max_s"],
+        "step_time_us_p50": summary["step_time_us_p50"], "step_time_us_p99": summary["step_time_us_p99"],
+        "identify_time_us_p99": summary.get("identify_time_us_p99"),
+        "rms_position_error_m": summary["rms_position_error_m"], "capped_solves": summary["capped_solves"],
+    })
+    row["overruns_met"] = row["overrun_share_over_sentinel"] <= OVERRUN_MARGIN
+    row["lateness_met"] = row["lateness_p99_s"] <= row["sentinel_lateness_p99_s"] + LATENESS_MARGIN_S
+    row["rms_met"] = row["rms_position_error_m"] is not None and row["rms_position_error_m"] <= RMS_BOUND_M
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run both periods back to back and tabulate."""
+    """Run the solvers in turn, --runs times at each --ts; tabulate; write the JSON."""
     parser = argparse.ArgumentParser(prog="python -m bench.hil")
-    parser.add_argument("--duration", type=float, default=15.0)
-    parser.add_argument("--delay", type=float, default=0.1)
+    parser.add_argument("--runs", type=int, default=3, help="runs per solver and period")
+    parser.add_argument("--ts", type=float, action="append", help="control period, s (repeatable; default 0.01)")
+    parser.add_argument("--solver", action="append", choices=SOLVERS, help="repeatable; default both")
+    parser.add_argument("--duration", type=float, default=20.0, help="s per run")
+    parser.add_argument("--delay", type=float, default=0.56, help="injected actuation delay, s")
     args = parser.parse_args(argv)
+    if args.runs < 1 or not 0 < args.duration <= 3600:
+        parser.error("--runs must be >= 1 and --duration in (0, 3600] s")
+    periods, solvers = args.ts or [0.01], args.solver or list(SOLVERS)
+    console = Console()
     rows = []
-    for ts in (0.1, 0.01):
-        with tempfile.TemporaryDirectory() as tmp:
-            subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--ts", str(ts), "--delay", str(args.delay),
-                            "--duration", str(args.duration), "--out", tmp], check=True, capture_output=True)
-            summary = json.loads((Path(tmp) / "summary.json").read_text())
-        rows.append({"ts": ts, **{k: summary.get(k) for k in FIELDS}})
-    table = Table(title=f"HIL timing on the fallback bus, {args.duration:g} s each, D = {args.delay} s")
-    table.add_column("quantity")
-    for row in rows:
-        table.add_column(f"Ts = {row['ts']} s", justify="right")
-    for key in FIELDS:
-        table.add_row(key, *[f"{row[key]:.4g}" if isinstance(row[key], float) else str(row[key]) for row in rows])
-    Console().print(table)
+    total = len(periods) * len(solvers) * args.runs
+    try:
+        for ts in periods:
+            for run in range(args.runs):
+                for solver in solvers:
+                    console.print(f"run {len(rows) + 1} of {total}: Ts = {ts} s, {solver}, {args.duration:g} s",
+                                  style="dim")
+                    rows.append({"run": run + 1, **run_once(ts, solver, args.duration, args.delay)})
+    except KeyboardInterrupt:
+        console.print("interrupted: nothing written")
+        return 130
+    table = Table(title=f"HIL timing beside the sentinel, D = {args.delay} s, {args.duration:g} s per run")
+    for col in ("Ts [s]", "solver", "run", "overruns (sentinel)", "share over sentinel", "lateness p99 [ms] "
+                "(sentinel)", "step p50 / p99 [us]", "RMS [mm]", "met"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        if "error" in r:
+            table.add_row(str(r["ts"]), r["solver"], str(r["run"]), f"exit {r['exit_code']}: {r['error']}", "", "", "",
+                          "", "no")
+            continue
+        met = [name for name in ("overruns", "lateness", "rms") if r[f"{name}_met"]]
+        table.add_row(str(r["ts"]), r["solver"], str(r["run"]),
+                      f"{r['overruns']}/{r['periods']} ({r['sentinel_overruns']}/{r['sentinel_periods']})",
+                      f"{r['overrun_share_over_sentinel'] * 100:+.2f} %",
+                      f"{r['lateness_p99_s'] * 1e3:.2f} ({r['sentinel_lateness_p99_s'] * 1e3:.2f})",
+                      f"{r['step_time_us_p50']:.0f} / {r['step_time_us_p99']:.0f}",
+                      f"{r['rms_position_error_m'] * 1e3:.2f}", "all" if len(met) == 3 else ", ".join(met) or "none")
+    console.print(table)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"duration_s": args.duration, "rows": rows}, indent=2) + "\n")
+    RESULTS.write_text(json.dumps({"duration_s": args.duration, "delay_s": args.delay,
+                                   "bounds": {"overrun_share_over_sentinel": OVERRUN_MARGIN,
+                                              "lateness_p99_over_sentinel_s": LATENESS_MARGIN_S,
+                                              "rms_position_error_m": RMS_BOUND_M},
+                                   "rows": rows}, indent=2) + "\n")
     print(f"wrote {RESULTS}")
-    return 0
+    return 1 if any("error" in r for r in rows) else 0
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
 
@@ -175,6 +176,25 @@ def add_solver_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--solver", choices=("osqp", "codegen"), default="osqp",
                         help="osqp: the Python step; codegen: the robust step in generated C (rhc-hil codegen, "
                              "built on first use)")
+
+
+def figures_by_default() -> bool:
+    """Whether runs draw their figures when neither --figures nor --no-figures is given: yes,
+    unless the environment has RHC_HIL_FIGURES=0 (a test suite or a batch of runs)."""
+    return os.environ.get("RHC_HIL_FIGURES", "1").strip().lower() not in ("0", "no", "off", "false")
+
+
+def add_figures_argument(parser: argparse.ArgumentParser) -> None:
+    """--figures / --no-figures: the PNGs drawn from log.csv at the end of a run."""
+    parser.add_argument("--figures", action=argparse.BooleanOptionalAction, default=None,
+                        help="draw path.png, inputs.png, errors.png and torques.png from log.csv "
+                             "(default: yes, unless RHC_HIL_FIGURES=0)")
+
+
+def wants_figures(args: argparse.Namespace) -> bool:
+    """--figures, --no-figures, or the default (`figures_by_default`)."""
+    chosen = getattr(args, "figures", None)
+    return figures_by_default() if chosen is None else bool(chosen)
 
 
 def add_fd_argument(parser: argparse.ArgumentParser) -> None:

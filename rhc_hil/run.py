@@ -37,7 +37,7 @@ from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 
-from .argtypes import raise_interrupt
+from .argtypes import raise_interrupt, wants_figures
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -427,7 +427,7 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
     mid_run, at_end = split_watchdog_trips(fw, ctrl)
     summary["watchdog_trips_mid_run"], summary["watchdog_trips_at_end"] = len(mid_run), len(at_end)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if rows:
+    if rows and wants_figures(args):
         from .figures import plot_run
 
         for r in rows:

@@ -184,13 +184,15 @@ def summarise(result: SimResult, controller: TrackingController, violation_count
     }
 
 
-def write_outputs(result: SimResult, out_dir: Path, title: str = "") -> None:
-    """Write log.csv, summary.json and the figures into out_dir."""
-    from .figures import plot_run
-
+def write_outputs(result: SimResult, out_dir: Path, title: str = "", figures: bool = True) -> None:
+    """Write log.csv, summary.json and (with `figures`) the figures into out_dir."""
     out_dir.mkdir(parents=True, exist_ok=True)
     write_log(result.rows, out_dir / "log.csv")
     (out_dir / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    if not figures:
+        return
+    from .figures import plot_run
+
     plot_run(result.rows, out_dir, title or f"{result.summary.get('trajectory')} / {result.summary.get('mode')}")
 
 

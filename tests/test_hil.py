@@ -35,7 +35,7 @@ def test_hil_run_tracks_and_measures_latency(tmp_path):
     orphans_before = set(orphans_mentioning("rhc_hil.bus.wire_server"))
     injected_s = 0.56
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--trajectory", "eight",
-                           "--delay", str(injected_s), "--duration", "22", "--out", str(out),
+                           "--delay", str(injected_s), "--duration", "22", "--out", str(out), "--figures",
                            "--expect", f"trips==0,latency_error<={LATENCY_TOL_S}s"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + proc.stdout
@@ -61,6 +61,7 @@ def test_a_missed_expectation_exits_1_naming_the_bound(tmp_path):
     assert proc.returncode == 1, proc.stderr
     assert lines == [lines[0]] and "latency<=1us missed: latency = " in lines[0]  # trips==0 was met
     assert json.loads((tmp_path / "summary.json").read_text())["expect"]["missed"]
+    assert (tmp_path / "log.csv").exists() and not list(tmp_path.glob("*.png"))  # RHC_HIL_FIGURES=0 (conftest)
 
 
 EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"  # x_r, y_r, theta_r at t = 0

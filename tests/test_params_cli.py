@@ -65,7 +65,7 @@ def test_cli_bad_values(tmp_path, capsys, argv, needle):
 
 def test_simulate_writes_log_summary_and_figures(tmp_path):
     assert main(["simulate", "--trajectory", "circle", "--delay", "0.56", "--duration", "12", "--out",
-                 str(tmp_path)]) == 0
+                 str(tmp_path), "--figures"]) == 0
     with (tmp_path / "log.csv").open() as handle:
         reader = csv.DictReader(handle)
         rows = list(reader)

@@ -10,6 +10,7 @@ from rhc_hil.argtypes import (
     add_bus_arguments,
     add_clock_offset_argument,
     add_fd_argument,
+    add_figures_argument,
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
@@ -70,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_wire_arguments(run)
     run.add_argument("--config", default=None)
     run.add_argument("--out", default="out/run")
+    add_figures_argument(run)
     run.add_argument("--record-bus", default=None, metavar="FILE",
                      help="record the controller's side of the bus (.log candump, .asc, .blf)")
     run.add_argument("--gateway", type=gateway_options, default=None, metavar="INJECT_OPTIONS",

@@ -6,7 +6,14 @@ import argparse
 import json
 from pathlib import Path
 
-from rhc_hil.argtypes import add_solver_argument, nonnegative_seconds, parse_pose, positive_seconds
+from rhc_hil.argtypes import (
+    add_figures_argument,
+    add_solver_argument,
+    nonnegative_seconds,
+    parse_pose,
+    positive_seconds,
+    wants_figures,
+)
 from rhc_hil.controller.params import MODES
 
 
@@ -24,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--wheel-dynamics", action="store_true", help="plant with Eq. 10 dynamics and PI wheel loops")
     sim.add_argument("--config", default=None, help="TOML parameter file")
     sim.add_argument("--out", default="out/simulate")
+    add_figures_argument(sim)
     add_solver_argument(sim)
     sim.set_defaults(func=main)
 
@@ -48,6 +56,6 @@ def main(args: argparse.Namespace) -> int:
     else:
         controller = make_controller(params, trajectory, args.mode)
     result = simulate(controller, start, args.duration, plant_delay, wheel_dynamics=args.wheel_dynamics)
-    write_outputs(result, Path(args.out))
+    write_outputs(result, Path(args.out), figures=wants_figures(args))
     print(json.dumps(result.summary, indent=2))
     return 0
