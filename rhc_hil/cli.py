@@ -7,16 +7,23 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rhc_hil.argtypes import OneLineArgumentParser, UsageError
-from rhc_hil.bus.connect import BusError
-from rhc_hil.bus.keys import KeyFileError
+from rhc_hil.argtypes import OneLineArgumentParser
 from rhc_hil.bus.lifetime import stop_with_parent
-from rhc_hil.bus.secoc import SecOCError
-from rhc_hil.codegen import CodegenError
-from rhc_hil.controller.compiled import CompiledStepError
-from rhc_hil.controller.params import ConfigError
-from rhc_hil.controller.trajectory import TrajectoryError
-from rhc_hil.telemetry.session import TelemetryConfigError
+
+# The expected failures, each a one-line error and exit 2: (module, class). They are looked up
+# among the modules loaded when something is raised: a class whose module was never imported
+# cannot have been raised, and a drive's process need not import the solver's modules for them.
+ONE_LINE_ERRORS = (
+    ("rhc_hil.argtypes", "UsageError"), ("rhc_hil.bus.connect", "BusError"), ("rhc_hil.bus.keys", "KeyFileError"),
+    ("rhc_hil.bus.secoc", "SecOCError"), ("rhc_hil.codegen", "CodegenError"),
+    ("rhc_hil.controller.compiled", "CompiledStepError"), ("rhc_hil.controller.params", "ConfigError"),
+    ("rhc_hil.controller.trajectory", "TrajectoryError"), ("rhc_hil.telemetry.session", "TelemetryConfigError"),
+)
+
+
+def one_line_errors() -> tuple[type[BaseException], ...]:
+    """The classes of ONE_LINE_ERRORS whose modules are loaded."""
+    return tuple(getattr(sys.modules[module], name) for module, name in ONE_LINE_ERRORS if module in sys.modules)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,8 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, TrajectoryError, UsageError, BusError, TelemetryConfigError, KeyFileError,
-            SecOCError, CodegenError, CompiledStepError) as exc:
+    except one_line_errors() as exc:
         print(f"rhc-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
