@@ -349,6 +349,15 @@ MUTANTS = (
     Mutant("the gateway counts every corrupted frame under one id", "bus/gateway.py",
            '                ident = f"0x{msg.arbitration_id:03X}"', '                ident = "0x000"',
            ("tests/test_faults.py::test_corrupted_frames_are_never_applied",)),
+    Mutant("a run draws its figures whatever RHC_HIL_FIGURES says", "rhc_hil/argtypes.py",
+           'return os.environ.get("RHC_HIL_FIGURES", "1")', 'return "1" or os.environ.get("RHC_HIL_FIGURES", "1")',
+           ("tests/test_hil.py::test_a_missed_expectation_exits_1_naming_the_bound",)),
+    Mutant("--figures is ignored where RHC_HIL_FIGURES=0", "rhc_hil/argtypes.py",
+           "return figures_by_default() if chosen is None else bool(chosen)", "return figures_by_default()",
+           ("tests/test_params_cli.py::test_simulate_writes_log_summary_and_figures",)),
+    Mutant("an expected failure's class is missing from the one-line errors", "rhc_hil/cli.py",
+           '("rhc_hil.controller.params", "ConfigError"), ', "",
+           ("tests/test_params_cli.py", "tests/test_cli_fuzz.py")),
 )
 
 
