@@ -356,7 +356,7 @@ MUTANTS = (
            "return figures_by_default() if chosen is None else bool(chosen)", "return figures_by_default()",
            ("tests/test_params_cli.py::test_simulate_writes_log_summary_and_figures",)),
     Mutant("an expected failure's class is missing from the one-line errors", "rhc_hil/cli.py",
-           '("rhc_hil.controller.params", "ConfigError"), ', "",
+           ', ("rhc_hil.controller.params", "ConfigError"),', ",",
            ("tests/test_params_cli.py", "tests/test_cli_fuzz.py")),
 )
 
