@@ -58,6 +58,19 @@ class CvxpyQp:
         """Keep the values; the problem is built in solve()."""
         self._args = (e0.copy(), phi.copy(), gamma_a.copy(), feedforward.copy(), prev.copy())
 
+    def update_rows(self, e0, rows, feedforward, prev) -> None:
+        """`TrackingQp.update_rows`: the delay-free model from its changing rows (ten floats a
+        step: rows 0 and 1 of Phi_j, then of Gamma_j; rows 2 are 0 0 1 and 0 -Ts)."""
+        per_step = np.asarray(rows, dtype=float).reshape(-1, 10)
+        h = per_step.shape[0]
+        phi = np.zeros((h, 3, 3))
+        gamma = np.zeros((h, 3, 2))
+        phi[:, :2, :] = per_step[:, :6].reshape(h, 2, 3)
+        phi[:, 2, 2] = 1.0
+        gamma[:, :2, :] = per_step[:, 6:].reshape(h, 2, 2)
+        gamma[:, 2, 1] = -self.inner.ts
+        self.update(np.asarray(e0, dtype=float), phi, gamma, None, np.asarray(feedforward).reshape(-1, 2), prev, None)
+
     def solve(self) -> QpSolution:
         """Build and solve the cvxpy problem (Eq. 39 with the same limits)."""
         cp, qp = self.cp, self.inner
