@@ -69,6 +69,11 @@ def run_once(ts: float, solver: str, duration: float, delay: float) -> dict:
     return row
 
 
+def _mm(metres: float | None) -> str:
+    """A length in mm, or n/a (a run too short for the RMS over t >= 10 s)."""
+    return "n/a" if metres is None else f"{metres * 1e3:.2f}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the solvers in turn, --runs times at each --ts; tabulate; write the JSON."""
     parser = argparse.ArgumentParser(prog="python -m bench.hil")
@@ -81,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or not 0 < args.duration <= 3600:
         parser.error("--runs must be >= 1 and --duration in (0, 3600] s")
     periods, solvers = args.ts or [0.01], args.solver or list(SOLVERS)
-    console = Console()
+    console = Console(width=max(Console().width, 120))  # the table is wide; a pipe gets 120 columns
     rows = []
     total = len(periods) * len(solvers) * args.runs
     try:
@@ -95,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         console.print("interrupted: nothing written")
         return 130
     table = Table(title=f"HIL timing beside the sentinel, D = {args.delay} s, {args.duration:g} s per run")
-    for col in ("Ts [s]", "solver", "run", "overruns (sentinel)", "share over sentinel", "lateness p99 [ms] "
-                "(sentinel)", "step p50 / p99 [us]", "RMS [mm]", "met"):
+    for col in ("Ts, s", "solver", "run", "overruns (sentinel)", "share over sentinel", "lateness p99, ms "
+                "(sentinel)", "step p50 / p99, us", "RMS, mm", "bounds met"):
         table.add_column(col, justify="right")
     for r in rows:
         if "error" in r:
@@ -109,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['overrun_share_over_sentinel'] * 100:+.2f} %",
                       f"{r['lateness_p99_s'] * 1e3:.2f} ({r['sentinel_lateness_p99_s'] * 1e3:.2f})",
                       f"{r['step_time_us_p50']:.0f} / {r['step_time_us_p99']:.0f}",
-                      f"{r['rms_position_error_m'] * 1e3:.2f}", "all" if len(met) == 3 else ", ".join(met) or "none")
+                      _mm(r["rms_position_error_m"]), "all" if len(met) == 3 else ", ".join(met) or "none")
     console.print(table)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"duration_s": args.duration, "delay_s": args.delay,
