@@ -6,20 +6,20 @@ each solver, several runs, the solvers alternating, each run with its bare timin
 A run's timing is only judged against the sentinel that ran beside it: the host stalls, and
 how badly changes by the hour. Each run is held to three bounds:
 
-* overruns: the controller's share of periods that overran within OVERRUN_MARGIN of the
+* overruns: the controller's share of periods that overran within OVERRUN_EXCESS of the
   sentinel's (a deadline the controller missed, against one the bare loop missed);
 * wake-up lateness p99 within LATENESS_MARGIN_S of the sentinel's;
 * tracking: RMS position error over t >= 10 s within RMS_BOUND_M.
 
-Prints one row per run and writes bench/results/hil.json. A run that fails to complete is a
-row with its exit code, and the bench exits 1.
+Each run is one case of the campaign engine (rhc_hil/campaign.py). Prints one row per run
+and writes bench/results/hil.json. A run that fails to complete is a row with its error,
+and the bench exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -27,43 +27,40 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from bench.fleet import OVERRUN_EXCESS
+from rhc_hil.campaign import CaseFailed, run_case
+
 RESULTS = Path(__file__).with_name("results") / "hil.json"
-OVERRUN_MARGIN = 0.001      # of the periods
 LATENESS_MARGIN_S = 0.001
 RMS_BOUND_M = 0.001
 SOLVERS = ("osqp", "codegen")
 
 
 def run_once(ts: float, solver: str, duration: float, delay: float) -> dict:
-    """One `rhc-hil run`; its figures against its sentinel's, and the three verdicts."""
+    """One `rhc-hil run` (the campaign engine's); its figures against its sentinel's, and the
+    three verdicts."""
+    row = {"ts": ts, "solver": solver}
     with tempfile.TemporaryDirectory() as tmp:
-        done = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--ts", str(ts), "--delay", str(delay),
-                               "--duration", str(duration), "--solver", solver, "--no-telemetry", "--no-figures",
-                               "--out", tmp], capture_output=True, text=True)
-        if done.returncode == 130:
-            raise KeyboardInterrupt
         try:
-            summary = json.loads((Path(tmp) / "summary.json").read_text())
-        except (OSError, ValueError):
-            summary = None
-    row = {"ts": ts, "solver": solver, "exit_code": done.returncode}
-    if done.returncode != 0 or summary is None or not summary.get("host"):
-        row["error"] = (done.stderr.strip().splitlines() or ["no summary"])[-1]
-        return row
-    host = summary["host"]
+            summary = run_case(Path(tmp), delay, "firmware", duration_s=duration,
+                               extra=("--ts", str(ts), "--solver", solver, "--no-figures"))
+        except CaseFailed as failure:
+            return {**row, "error": str(failure).splitlines()[-1]}
+    host = summary.get("host")
+    if not host:
+        return {**row, "error": "the run has no sentinel figures"}
     overrun_share = summary["overruns"] / max(summary["periods"], 1)
-    sentinel_share = host["overruns"] / max(host["periods"], 1)
     row.update({
         "periods": summary["periods"], "overruns": summary["overruns"],
         "sentinel_periods": host["periods"], "sentinel_overruns": host["overruns"],
-        "overrun_share_over_sentinel": overrun_share - sentinel_share,
+        "overrun_share_over_sentinel": overrun_share - (host["overrun_fraction"] or 0.0),
         "lateness_p99_s": summary["lateness_s_p99"], "sentinel_lateness_p99_s": host["lateness_s_p99"],
         "host_stalls_over_20ms": host["stalls_over_20ms"], "host_gap_max_s": host["gap_max_s"],
         "step_time_us_p50": summary["step_time_us_p50"], "step_time_us_p99": summary["step_time_us_p99"],
         "identify_time_us_p99": summary.get("identify_time_us_p99"),
         "rms_position_error_m": summary["rms_position_error_m"], "capped_solves": summary["capped_solves"],
     })
-    row["overruns_met"] = row["overrun_share_over_sentinel"] <= OVERRUN_MARGIN
+    row["overruns_met"] = row["overrun_share_over_sentinel"] <= OVERRUN_EXCESS
     row["lateness_met"] = row["lateness_p99_s"] <= row["sentinel_lateness_p99_s"] + LATENESS_MARGIN_S
     row["rms_met"] = row["rms_position_error_m"] is not None and row["rms_position_error_m"] <= RMS_BOUND_M
     return row
@@ -105,8 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         table.add_column(col, justify="right")
     for r in rows:
         if "error" in r:
-            table.add_row(str(r["ts"]), r["solver"], str(r["run"]), f"exit {r['exit_code']}: {r['error']}", "", "", "",
-                          "", "no")
+            table.add_row(str(r["ts"]), r["solver"], str(r["run"]), r["error"], "", "", "", "", "no")
             continue
         met = [name for name in ("overruns", "lateness", "rms") if r[f"{name}_met"]]
         table.add_row(str(r["ts"]), r["solver"], str(r["run"]),
@@ -118,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"duration_s": args.duration, "delay_s": args.delay,
-                                   "bounds": {"overrun_share_over_sentinel": OVERRUN_MARGIN,
+                                   "bounds": {"overrun_share_over_sentinel": OVERRUN_EXCESS,
                                               "lateness_p99_over_sentinel_s": LATENESS_MARGIN_S,
                                               "rms_position_error_m": RMS_BOUND_M},
                                    "rows": rows}, indent=2) + "\n")

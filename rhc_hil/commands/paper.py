@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rhc_hil.argtypes import add_figures_argument, wants_figures
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """The paper run's options."""
     paper = sub.add_parser("paper", help="rerun every scenario of the paper")
     paper.add_argument("--out", default="out/paper")
     paper.add_argument("--config", default=None)
-    paper.add_argument("--no-figures", action="store_true")
+    add_figures_argument(paper)
     paper.set_defaults(func=main)
 
 
@@ -23,7 +25,7 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.controller.params import load_params
     from rhc_hil.paper import results_markdown, run_paper
 
-    table = run_paper(load_params(args.config), Path(args.out), figures=not args.no_figures)
+    table = run_paper(load_params(args.config), Path(args.out), figures=wants_figures(args))
     Console().print(Markdown(results_markdown(table)))
     print(f"wrote {Path(args.out) / 'results.md'}")
     return 0
