@@ -92,7 +92,7 @@ def guard_plan(plan, prev_v: float, prev_w: float, ts: float,
             prev_v, prev_w = prev_v + scale * dv, prev_w + scale * dw
         append((prev_v, prev_w))
     (out_v, out_w), (first_v, first_w) = guarded[0], plan[0]
-    first_changed = not first_finite or abs(out_v - first_v) > 1e-12 or abs(out_w - first_w) > 1e-12
+    first_changed = bool(not first_finite or abs(out_v - first_v) > 1e-12 or abs(out_w - first_w) > 1e-12)
     return out_v, out_w, first_changed, guarded[1:]
 
 

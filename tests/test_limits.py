@@ -35,3 +35,21 @@ def test_a_move_within_limits_passes_unchanged(params):
     limits, ts = CommandLimits.from_params(params), params.rhc.sample_time_s
     v, w, changed, later = guard_plan([(0.05, 0.1), (0.06, 0.12)], 0.04, 0.1, ts, limits)
     assert (v, w, changed) == (0.05, 0.1, False) and later == [(0.06, 0.12)]
+
+
+def test_a_plan_of_numpy_floats_gives_a_python_bool_and_a_summary_json_takes(params, tmp_path):
+    # a law that returns numpy scalars (the Kanayama baseline) must not turn the guard's
+    # count into numpy's: `rhc-hil paper` writes every scenario's summary as JSON
+    import json
+
+    import numpy as np
+
+    from rhc_hil.cli import main
+
+    limits, ts = CommandLimits.from_params(params), params.rhc.sample_time_s
+    _, _, changed, _ = guard_plan([(np.float64(0.9), np.float64(0.1))], 0.0, 0.0, ts, limits)
+    assert type(changed) is bool and changed
+    out = tmp_path / "sim"
+    assert main(["simulate", "--mode", "kanayama", "--delay", "0.56", "--duration", "3", "--no-figures",
+                 "--out", str(out)]) == 0
+    assert isinstance(json.loads((out / "summary.json").read_text())["guard_activations"], int)
