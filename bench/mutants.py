@@ -111,7 +111,7 @@ MUTANTS = (
            "        rows += (cos_x, -sin_x, v_ts * (x * f2), -sin_x, cos_x, v_ts * f1,",
            ("tests/test_error_model.py",)),
     Mutant("a command that is not finite is replaced but not counted as guarded", "controller/limits.py",
-           "    first_changed = not first_finite or abs(out_v - first_v)", "    first_changed = abs(out_v - first_v)",
+           "    first_changed = bool(not first_finite or abs(out_v - first_v)", "    first_changed = bool(abs(out_v - first_v)",
            ("tests/test_limits.py",)),
     Mutant("the first equality rows' bounds lose Phi_0's sine", "controller/qp.py",
            "(c * e1 + s * e2 + p02 * e3, ms * e1 + c1 * e2 + p12 * e3, e3)",
