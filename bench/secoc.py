@@ -36,17 +36,17 @@ BITRATE = 500_000
 def per_frame(frames: int) -> dict:
     """Median µs to build and to check one message, with and without a key."""
     from rhc_hil.bus.protocol import CMD_NAMES, Decoder, Encoder, peer_streams
-    from rhc_hil.bus.secoc import Authenticator, Verifier
+    from rhc_hil.bus.secoc import Authenticator, Keyring, Verifier
 
-    key = os.urandom(16)
+    key = Keyring.from_master(os.urandom(16))
     cases = {"WheelCmd": ("Controller", "Firmware", {"Plan": 1, "Remaining": 3, "LeftSpeed": 2.5, "RightSpeed": -1.0,
                                                       "ActAt": 1.0}),
              "Pose": ("Firmware", "Controller", {"X": 0.1, "Y": -0.2, "Theta": 0.3})}
     out = {}
     for name, (sender, receiver, signals) in cases.items():
         for keyed in (False, True):
-            encoder = Encoder(1, Authenticator(key, sender, 0) if keyed else None)
-            verifier = Verifier(key, peer_streams(receiver, frozenset({name})), CMD_NAMES) if keyed else None
+            encoder = Encoder(1, Authenticator(key, sender, 1, 0) if keyed else None)
+            verifier = Verifier(key, 1, peer_streams(receiver, frozenset({name})), CMD_NAMES) if keyed else None
             decoder = Decoder(1, accept=frozenset({name}), verifier=verifier)
             build, check = [], []
             for i in range(frames):

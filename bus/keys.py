@@ -1,12 +1,20 @@
-"""The master key and the persisted freshness state of `--key`.
+"""Keys and the persisted freshness state of `--key`.
 
-- A key file holds the 16-byte master key as 32 hex digits. It must be readable by its
-  owner only (mode 0600 or stricter): a key that others can read is refused. The
-  environment variable RHC_HIL_KEY (32 hex digits) serves where no file is given.
+- A key file is either a master key (16 bytes as 32 hex digits, `rhc-hil keygen --out`) or
+  one role's keys on one node (`rhc-hil keygen --roles DIR`): a JSON object with the key id
+  of its master and the keys of just the streams that role sends and verifies there. A key
+  file must be a regular file (not a link), owned by the user reading it, readable by that
+  user only (mode 0600 or 0400); it is opened without following links and checked on the
+  open file.
+- RHC_HIL_KEY_FILE names a key file where no --key is given. A key in the environment
+  itself (RHC_HIL_KEY) is refused: every child would inherit it, and /proc shows it.
 - Freshness state lives in RHC_HIL_STATE_DIR, else $XDG_STATE_HOME/rhc-hil, else
-  ~/.local/state/rhc-hil: per key (by its key id, which reveals nothing of the key), node
-  and role, the sender's last epoch and the receiver's newest verified values. Keep it: a
-  receiver that lost it would take a replay of that key's old frames until a genuine sync.
+  ~/.local/state/rhc-hil: a folder per key (by its key id, which reveals nothing of the key)
+  made by `rhc-hil keygen`, and in it one file per node and role: the sender's last epoch,
+  the receiver's newest verified values per stream and epochs per sender role, and the
+  drive's latch numbers. It fails closed: a process whose key has no state here, or whose
+  own state file is gone, refuses to start unless told --new-state. Every write goes to a
+  temporary file, is fsynced, renamed over, and the folder fsynced.
 """
 
 from __future__ import annotations
@@ -15,19 +23,60 @@ import fcntl
 import json
 import os
 import stat
+import tempfile
+import time
 from pathlib import Path
 
-from .secoc import KEY_BYTES, READ_LAG_MAX_S, key_id
+from .lifetime import KEY_ENVIRONMENT
+from .secoc import KEY_BYTES, READ_LAG_MAX_S, Floors, Keyring, SecOCError, key_id, stream_name
 
-KEY_ENV = "RHC_HIL_KEY"
+KEY_FILE_ENV, RAW_KEY_ENV = KEY_ENVIRONMENT
 STATE_ENV = "RHC_HIL_STATE_DIR"
+ROLE_FILE_FORMAT = "rhc-hil role keys"
+ROLE_FILE_VERSION = 1
 
 
 class KeyFileError(ValueError):
     """A key that cannot be used, said in one line."""
 
 
-def _parse(text: str, where: str) -> bytes:
+class StateError(KeyFileError):
+    """Freshness state that is missing, unreadable or cannot be written, said in one line."""
+
+
+# ----- key files --------------------------------------------------------------------------
+def read_private_file(path: str) -> str:
+    """The text of a secret file, opened without following links and checked on the open
+    file: a regular file, owned by this user, readable by nobody else (0600 or 0400)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        if exc.errno == 40:  # ELOOP: the last part of the path is a symbolic link
+            raise KeyFileError(f"key file {path} is a symbolic link: give the file itself") from None
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise KeyFileError(f"key file {path} is not a regular file")
+        if info.st_uid != os.geteuid():
+            raise KeyFileError(f"key file {path} belongs to uid {info.st_uid}, not to this user "
+                               f"({os.geteuid()}): a key must be its user's own")
+        mode = stat.S_IMODE(info.st_mode)
+        if mode & 0o177:
+            raise KeyFileError(f"key file {path} may be read or run by others (mode {mode:04o}): chmod 600 {path}")
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            data = handle.read(65536)
+    except OSError as exc:
+        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError:
+        raise KeyFileError(f"key file {path} is not text") from None
+
+
+def _parse_master(text: str, where: str) -> bytes:
     text = text.strip()
     try:
         key = bytes.fromhex(text)
@@ -38,43 +87,140 @@ def _parse(text: str, where: str) -> bytes:
     return key
 
 
-def load_key(path: str | None) -> bytes | None:
-    """The master key from `path` (0600), else from RHC_HIL_KEY, else None (unauthenticated)."""
+def _parse_role_file(text: str, where: str) -> Keyring:
+    try:
+        content = json.loads(text)
+        if content.get("format") != ROLE_FILE_FORMAT or content.get("version") != ROLE_FILE_VERSION:
+            raise ValueError(f"not a version {ROLE_FILE_VERSION} {ROLE_FILE_FORMAT!r} file")
+        keys = {name: bytes.fromhex(value) for name, value in content["keys"].items()}
+        if not all(len(k) == KEY_BYTES for k in keys.values()):
+            raise ValueError("a stream key that is not 16 bytes")
+        return Keyring(str(content["key_id"]), keys=keys, role=str(content["role"]))
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise KeyFileError(f"{where} is neither a master key nor a role's key file: {exc}") from None
+
+
+def key_path(path: str | None) -> str | None:
+    """The key file to use: `path` (--key), else RHC_HIL_KEY_FILE, else None. A key in the
+    environment itself is refused."""
+    if os.environ.get(RAW_KEY_ENV):
+        raise KeyFileError(f"{RAW_KEY_ENV} holds a key in the environment, where every child process inherits it "
+                           f"and /proc shows it: put it in a file (rhc-hil keygen) and set {KEY_FILE_ENV} to its path")
+    return path or os.environ.get(KEY_FILE_ENV) or None
+
+
+def load_keyring(path: str | None) -> Keyring | None:
+    """The keys of `path` (or RHC_HIL_KEY_FILE): a master's or a role's; None without a key
+    (unauthenticated)."""
+    path = key_path(path)
     if path is None:
-        value = os.environ.get(KEY_ENV)
-        return None if not value else _parse(value, KEY_ENV)
-    try:
-        info = os.stat(path)
-    except OSError as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc.strerror}") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise KeyFileError(f"key file {path} is not a regular file")
-    mode = stat.S_IMODE(info.st_mode)
-    if mode & 0o077:
-        raise KeyFileError(f"key file {path} is readable by others (mode {mode:04o}): chmod 600 {path}")
-    try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"cannot read key file {path}: {exc}") from None
-    return _parse(text, f"key file {path}")
+        return None
+    text = read_private_file(path)
+    where = f"key file {path}"
+    return _parse_role_file(text, where) if text.lstrip().startswith("{") else Keyring.from_master(
+        _parse_master(text, where))
 
 
-def write_new_key(path: str, force: bool = False) -> str:
-    """Make a fresh random master key at `path` with mode 0600; returns its key id."""
-    key = os.urandom(KEY_BYTES)
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if force else os.O_EXCL)
+def load_master(path: str) -> bytes:
+    """The master key of `path`; a role's key file is refused (it cannot derive others)."""
+    text = read_private_file(path)
+    if text.lstrip().startswith("{"):
+        raise KeyFileError(f"{path} is a role's key file, not a master key")
+    return _parse_master(text, f"key file {path}")
+
+
+def fsync_directory(directory: Path) -> None:
+    """Make a rename in `directory` durable."""
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
     try:
-        fd = os.open(path, flags, 0o600)
-    except FileExistsError:
-        raise KeyFileError(f"{path} exists: give another --out, or --force to replace it") from None
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_private(path: str, text: str, force: bool = False) -> None:
+    """Write a secret file, mode 0600, atomically: a temporary file in the same folder, then
+    linked into place (refused if `path` exists), or with `force` renamed over it, which
+    replaces a symbolic link itself and never writes through it."""
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    try:
+        fd, temporary = tempfile.mkstemp(dir=directory, prefix=f".{target.name}.")
     except OSError as exc:
         raise KeyFileError(f"cannot write {path}: {exc.strerror}") from None
-    with os.fdopen(fd, "w") as handle:
-        os.fchmod(handle.fileno(), 0o600)
-        handle.write(key.hex() + "\n")
-    return key_id(key)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            os.fchmod(handle.fileno(), 0o600)
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        if force:
+            os.replace(temporary, target)
+        else:
+            try:
+                os.link(temporary, target)
+            except FileExistsError:
+                raise KeyFileError(f"{path} exists: give another --out, or --force to replace it") from None
+        fsync_directory(directory)
+    except OSError as exc:
+        raise KeyFileError(f"cannot write {path}: {exc.strerror}") from None
+    finally:
+        if os.path.lexists(temporary):
+            os.unlink(temporary)
 
 
+def write_new_key(path: str, force: bool = False, directory: Path | None = None) -> str:
+    """Make a fresh random master key at `path` (mode 0600) and the freshness state of its
+    key id; returns the key id."""
+    key = os.urandom(KEY_BYTES)
+    identity = key_id(key)
+    create_key_state(identity, directory)
+    write_private(path, key.hex() + "\n", force)
+    return identity
+
+
+def role_keys(master: bytes, role: str, node: int) -> dict[str, bytes]:
+    """The stream keys of one role on one node: those it sends with and those it verifies."""
+    from .protocol import role_streams
+
+    keyring = Keyring.from_master(master)
+    send, verify = role_streams(role)
+    return {stream_name(r, m, node): keyring.key(r, m, node) for r, m in sorted(send | verify)}
+
+
+def role_file_text(master: bytes, role: str, node: int) -> str:
+    """A role's key file for one node."""
+    return json.dumps({"format": ROLE_FILE_FORMAT, "version": ROLE_FILE_VERSION, "key_id": key_id(master),
+                       "role": role, "node": node,
+                       "keys": {name: key.hex() for name, key in role_keys(master, role, node).items()}},
+                      indent=1) + "\n"
+
+
+ROLE_FILES = {"controller": "Controller", "firmware": "Firmware", "operator": "Operator"}
+
+
+def role_file_path(directory: Path, role: str, node: int) -> Path:
+    """Where `keygen --roles` puts a role's key file for a node."""
+    return directory / f"node{node}-{role.lower()}.key"
+
+
+def write_role_keys(master: bytes, directory: str, nodes: list[int], force: bool = False) -> list[Path]:
+    """Each role's key file for each node in `directory` (made 0700 if new); returns them."""
+    folder = Path(directory)
+    try:
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KeyFileError(f"cannot make {directory}: {exc.strerror}") from None
+    written = []
+    for node in nodes:
+        for role in ROLE_FILES.values():
+            path = role_file_path(folder, role, node)
+            write_private(str(path), role_file_text(master, role, node), force)
+            written.append(path)
+    return written
+
+
+# ----- freshness state ---------------------------------------------------------------------
 def state_dir() -> Path:
     """Where freshness state is kept."""
     if os.environ.get(STATE_ENV):
@@ -83,57 +229,139 @@ def state_dir() -> Path:
     return Path(base) / "rhc-hil"
 
 
+def key_state_dir(identity: str, directory: Path | None = None) -> Path:
+    """The folder of one key's freshness state."""
+    return (directory or state_dir()) / f"key-{identity}"
+
+
+def _write_json(path: Path, content: dict) -> None:
+    """Atomically: a temporary file, fsync, rename, fsync of the folder."""
+    temporary = path.with_name(path.name + ".tmp")
+    with temporary.open("w") as handle:
+        json.dump(content, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+    fsync_directory(path.parent)
+
+
+def _state_failure(what: str, exc: OSError) -> StateError:
+    return StateError(f"cannot {what}: {exc.strerror or exc}")
+
+
+def create_key_state(identity: str, directory: Path | None = None) -> Path:
+    """The freshness state folder of a key, with its record (kept if it exists)."""
+    folder = key_state_dir(identity, directory)
+    record = folder / "key.json"
+    try:
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        with (folder / ".lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not record.exists():
+                _write_json(record, {"key_id": identity, "created_unix_s": time.time(), "stores": []})
+    except OSError as exc:
+        raise _state_failure(f"make the freshness state {folder}", exc) from None
+    return folder
+
+
 class FreshnessStore:
-    """One role's freshness state on one node under one key, as a small JSON file written
-    atomically (a temporary file, fsync, rename)."""
+    """One role's freshness state on one node under one key, as a small JSON file."""
 
-    def __init__(self, master: bytes, node: int, role: str, directory: Path | None = None) -> None:
-        self.directory = directory or state_dir()
-        self.path = self.directory / f"freshness-{key_id(master)}-node{node}-{role.lower()}.json"
+    def __init__(self, identity: str, node: int, role: str, directory: Path | None = None) -> None:
+        self.key_id = identity
+        self.folder = key_state_dir(identity, directory)
+        self.name = f"node{node}-{role.lower()}"
+        self.path = self.folder / f"{self.name}.json"
+        self.node, self.role = node, role
 
-    def _read(self) -> dict:
+    def open(self, new_state: bool = False) -> None:
+        """Fail closed: refuse a key with no state here, or this process's state gone, unless
+        `new_state`; then make and register this process's state."""
+        record = self.folder / "key.json"
+        if not record.exists():
+            if not new_state:
+                raise StateError(
+                    f"no freshness state for key {self.key_id} in {self.folder.parent}: this key was made on "
+                    "another host, or its state was deleted. Without it a receiver would take a replay and a "
+                    "sender repeat freshness values: run `rhc-hil keygen` here for a new key, or give --new-state "
+                    "if starting afresh is meant")
+            create_key_state(self.key_id, self.folder.parent)
         try:
-            return json.loads(self.path.read_text())
+            with (self.folder / ".lock").open("w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                content = self._read(record)
+                stores = content.setdefault("stores", [])
+                if self.name in stores and not self.path.exists() and not new_state:
+                    raise StateError(
+                        f"the freshness state of node {self.node}'s {self.role.lower()} under key {self.key_id} is "
+                        f"gone ({self.path}): it was deleted or lost. A receiver without it takes a replay, a "
+                        "sender repeats freshness values: restore it, or give --new-state if starting afresh is meant")
+                if self.name not in stores:
+                    stores.append(self.name)
+                    _write_json(record, content)
+                if not self.path.exists():
+                    _write_json(self.path, {})
+        except OSError as exc:
+            raise _state_failure(f"write the freshness state {self.folder}", exc) from None
+
+    @staticmethod
+    def _read(path: Path) -> dict:
+        try:
+            content = json.loads(path.read_text())
         except FileNotFoundError:
             return {}
         except (OSError, ValueError) as exc:
-            raise KeyFileError(f"freshness state {self.path} is unreadable ({exc}): move it away only "
-                               "together with a new key") from None
+            raise StateError(f"freshness state {path} is unreadable ({exc}): move it away only together with a "
+                             "new key") from None
+        if not isinstance(content, dict):
+            raise StateError(f"freshness state {path} is not a JSON object")
+        return content
 
-    def _write(self, state: dict) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
-        temporary = self.path.with_suffix(".tmp")
-        with temporary.open("w") as handle:
-            json.dump(state, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, self.path)
+    def _update(self, change) -> object:
+        """Read, change and write this store's state under the key's lock; returns what
+        `change(state)` returned. OSError becomes a one-line StateError."""
+        try:
+            with (self.folder / ".lock").open("w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                state = self._read(self.path)
+                result = change(state)
+                _write_json(self.path, state)
+            return result
+        except OSError as exc:
+            raise _state_failure(f"write the freshness state {self.path}", exc) from None
 
     def next_epoch(self) -> int:
         """A new sending epoch, persisted before it is used: one more than the last."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        with (self.directory / ".lock").open("w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            state = self._read()
-            epoch = int(state.get("epoch", -1)) + 1
-            state["epoch"] = epoch
-            self._write(state)
-        return epoch
+        def bump(state: dict) -> int:
+            state["epoch"] = int(state.get("epoch", -1)) + 1
+            return state["epoch"]
 
-    def floors(self) -> dict[str, int]:
-        """The receiver's persisted values ("Role/Message" -> value)."""
-        return {k: int(v) for k, v in self._read().get("received", {}).items()}
+        return int(self._update(bump))
 
-    def save_floors(self, floors: dict[str, int]) -> None:
-        """Persist the receiver's newest verified values (never lowering one)."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        with (self.directory / ".lock").open("w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            state = self._read()
-            received = state.setdefault("received", {})
-            for key, value in floors.items():
-                received[key] = max(int(received.get(key, -1)), int(value))
-            self._write(state)
+    def floors(self) -> Floors:
+        """The receiver's persisted values."""
+        state = self._read(self.path)
+        return Floors({k: int(v) for k, v in state.get("received", {}).items()},
+                      {k: int(v) for k, v in state.get("epochs", {}).items()})
+
+    def save_floors(self, floors: Floors) -> None:
+        """Persist the receiver's newest verified values and epochs (never lowering one)."""
+        def merge(state: dict) -> None:
+            for section, values in (("received", floors.streams), ("epochs", floors.epochs)):
+                kept = state.setdefault(section, {})
+                for key, value in values.items():
+                    kept[key] = max(int(kept.get(key, -1)), int(value))
+
+        self._update(merge)
+
+    def reserve_latches(self, count: int) -> int:
+        """`count` latch numbers no start has used under this key: returns the first."""
+        def reserve(state: dict) -> int:
+            first = int(state.get("latch_next", 1))
+            state["latch_next"] = first + count
+            return first
+
+        return int(self._update(reserve))
 
 
 class Security:
@@ -143,39 +371,76 @@ class Security:
     SAVE_EVERY_S = 1.0
     SWEEP_EVERY_S = 0.1
 
-    def __init__(self, master: bytes, node: int, role: str, accept: frozenset[str],
-                 directory: Path | None = None) -> None:
-        from .protocol import CMD_NAMES, peer_streams
-        from .secoc import Authenticator, Verifier
+    def __init__(self, keyring: Keyring, node: int, role: str, accept: frozenset[str],
+                 directory: Path | None = None, new_state: bool = False,
+                 threshold: tuple[int, float] | None = None) -> None:
+        from .protocol import CMD_NAMES, peer_streams, role_streams
+        from .secoc import INTRUSION_FAILURES, INTRUSION_WINDOW_S, Authenticator, Verifier
 
         self.role = role
-        self.key_id = key_id(master)
-        self.store = FreshnessStore(master, node, role, directory)
-        self.authenticator = Authenticator(master, role, self.store.next_epoch())
-        self.verifier = Verifier(master, peer_streams(role, accept), CMD_NAMES, self.store.floors())
+        self.key_id = keyring.key_id
+        if keyring.role is not None and keyring.role != role:
+            raise KeyFileError(f"the key file is the {keyring.role.lower()}'s, not the {role.lower()}'s")
+        streams = peer_streams(role, accept)
+        sent, _ = role_streams(role)
+        needed = sorted(sent | {(r, m) for r, messages in streams.items() for m in messages})
+        missing = [stream_name(r, m, node) for r, m in needed if not keyring.holds(r, m, node)]
+        if missing:
+            raise SecOCError(f"the key file holds no key for {missing[0]} (it is for another node?)")
+        self.store = FreshnessStore(keyring.key_id, node, role, directory)
+        self.store.open(new_state)
+        self.new_state = new_state
+        self.authenticator = Authenticator(keyring, role, node, self.store.next_epoch())
+        self.verifier = Verifier(keyring, node, streams, CMD_NAMES, self.store.floors(),
+                                 threshold or (INTRUSION_FAILURES, INTRUSION_WINDOW_S))
         self._saved_at = 0.0
         self._swept_at = 0.0
+        self.state_errors = 0           # writes of the state that failed mid-run
+        self.state_error: str | None = None
 
-    def housekeeping(self, now: float, final: bool = False) -> None:
-        """Expire what waited too long, and persist the freshness floors now and then (and at
-        the end): call it on the thread that decodes (see accepted_frames), and once at the end."""
+    def housekeeping(self, now: float, read_lag_s: float = 0.0, final: bool = False) -> None:
+        """Expire what waited too long, judge suspect failures, and persist the freshness
+        floors now and then (and at the end): call it on the thread that decodes (see
+        accepted_frames), and once at the end. `read_lag_s` is how long the latest frame
+        waited to be read. A failed write is counted (state_errors), never raised."""
         if not final and now - self._swept_at < self.SWEEP_EVERY_S:
             return
         self._swept_at = now
         # what arrived within READ_LAG_MAX_S may have its partner still unread in the socket
-        self.verifier.sweep(now if final else now - READ_LAG_MAX_S)
+        self.verifier.sweep(now if final else now - READ_LAG_MAX_S, judged_at=now - read_lag_s)
         if final or (self.verifier.dirty and now - self._saved_at >= self.SAVE_EVERY_S):
             self._saved_at = now
-            self.store.save_floors(self.verifier.floors())
+            self.guarded(lambda: self.store.save_floors(self.verifier.floors()))
+
+    def guarded(self, write):
+        """Run a write of the state; a failure is counted and remembered, and None returned."""
+        try:
+            return write()
+        except StateError as exc:
+            self.state_errors += 1
+            self.state_error = str(exc)
+            return None
 
     def summary(self) -> dict:
         """For the process's summary."""
-        return {"key_id": self.key_id, "epoch": self.authenticator.epoch,
+        return {"key_id": self.key_id, "epoch": self.authenticator.epoch, "new_state": self.new_state,
                 "authenticators_sent": self.authenticator.tags_sent, "syncs_sent": self.authenticator.syncs_sent,
+                "state_errors": self.state_errors, "state_error": self.state_error,
                 **self.verifier.summary()}
 
 
-def open_security(key_path: str | None, node: int, role: str, accept: frozenset[str]) -> Security | None:
-    """The process's Security from --key (or RHC_HIL_KEY); None when there is no key."""
-    master = load_key(key_path)
-    return None if master is None else Security(master, node, role, accept)
+def stale_epoch_hint(role: str, epoch: int) -> str:
+    """What a receiver says when a role's frames verify but carry freshness below `epoch`,
+    the newest it took from that role."""
+    return (f"frames of the {role.lower()} verify but carry freshness older than its epoch {epoch}, the newest "
+            f"taken from it: a recording is being replayed, or the {role.lower()}'s freshness state was lost "
+            "(--new-state) and it repeats old values. They are refused; if the state was lost, give every process "
+            "a new key (rhc-hil keygen)")
+
+
+def open_security(path: str | None, node: int, role: str, accept: frozenset[str], new_state: bool = False,
+                  threshold: tuple[int, float] | None = None) -> Security | None:
+    """The process's Security from --key (or RHC_HIL_KEY_FILE); None when there is no key."""
+    keyring = load_keyring(path)
+    return None if keyring is None else Security(keyring, node, role, accept, new_state=new_state,
+                                                 threshold=threshold)

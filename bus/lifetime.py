@@ -13,12 +13,18 @@ import signal
 import sys
 
 PARENT_ENV = "RHC_HIL_PARENT_PID"
+# where a key could come from the environment (bus/keys.py): no child inherits these; the
+# processes that need a key are given their own with --key
+KEY_ENVIRONMENT = ("RHC_HIL_KEY_FILE", "RHC_HIL_KEY")
 _PR_SET_PDEATHSIG = 1
 
 
 def child_environment(environment: dict[str, str] | None = None) -> dict[str, str]:
-    """`environment` (default: this process's) naming this process as the parent to stop with."""
-    return {**(os.environ if environment is None else environment), PARENT_ENV: str(os.getpid())}
+    """`environment` (default: this process's) naming this process as the parent to stop
+    with, less any key (KEY_ENVIRONMENT)."""
+    inherited = {k: v for k, v in (os.environ if environment is None else environment).items()
+                 if k not in KEY_ENVIRONMENT}
+    return {**inherited, PARENT_ENV: str(os.getpid())}
 
 
 def stop_with_parent() -> None:

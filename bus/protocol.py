@@ -2,7 +2,9 @@
 protected with AUTOSAR E2E Profile 1 (CRC-8 SAE J1850 over the data id and payload in
 byte 0, a 4-bit counter 0..14 in byte 1; the `autosar-e2e` package computes the CRC).
 With a key, the messages marked Secured in the DBC are also authenticated (bus/secoc.py):
-an authenticated frame's freshness value takes the place of its E2E counter check.
+an authenticated frame's freshness value takes the place of its E2E counter check. On
+classic CAN each is followed by an authenticator frame; on CAN FD it goes as one secured
+frame, its payload followed by the SecOC trailer.
 
 Ids follow ODrive CANSimple: id = node << 5 | cmd. The DBC lists node 1; the data id of
 the E2E profile is the node's own 11-bit id, so a frame of one node never passes as
@@ -21,7 +23,15 @@ import can
 import cantools
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from .secoc import AUTH_MESSAGE, READ_LAG_MAX_S, ROLE_OF_AUTH, Authenticator, Released, Verifier
+from .secoc import (
+    AUTH_MESSAGE,
+    FD_TRAILER_BYTES,
+    READ_LAG_MAX_S,
+    ROLE_OF_AUTH,
+    Authenticator,
+    Released,
+    Verifier,
+)
 
 DBC_PATH = Path(__file__).with_name("rhc.dbc")
 COUNTER_MODULO = 15       # Profile 1 counter runs 0..14; 15 is invalid
@@ -59,7 +69,7 @@ _E2E = frozenset(m.name for m in _db.messages if any(s.name == "Crc" for s in m.
 REFUSAL_CAUSES = {"unknown_id": "id", "auth_without_key": "id", "dlc": "length", "format": "format",
                   "crc": "e2e", "bad_counter": "e2e", "repeated": "e2e", "wrong_sequence": "e2e",
                   "decode": "range", "out_of_range": "range", "mac": "mac", "unauthenticated": "unauthenticated",
-                  "freshness": "freshness", "rate": "rate"}
+                  "freshness": "freshness", "rate": "rate", "evicted": "evicted"}
 
 
 def refusals_by_cause(rejected: dict) -> dict[str, int]:
@@ -80,6 +90,18 @@ def peer_streams(own_role: str, accept: frozenset[str]) -> dict[str, frozenset[s
             if role != own_role:
                 streams.setdefault(role, {"FvSync"}).add(name)
     return {role: frozenset(names) for role, names in streams.items()}
+
+
+def role_streams(role: str) -> tuple[frozenset[tuple[str, str]], frozenset[tuple[str, str]]]:
+    """What a role's process authenticates, from the DBC's senders and receivers: the
+    (sender role, message) streams it sends, and those it verifies, FvSync of each included.
+    A role's key file holds these streams' keys and no others (`rhc-hil keygen --roles`)."""
+    secured = [m for m in _db.messages if m.name in SECURED and m.name != "FvSync"]
+    send = {(role, m.name) for m in secured if role in m.senders}
+    verify = {(sender, m.name) for m in secured if role in m.receivers for sender in m.senders if sender != role}
+    send |= {(role, "FvSync")} if send else set()
+    verify |= {(sender, "FvSync") for sender, _ in verify}
+    return frozenset(send), frozenset(verify)
 
 
 _act_at = _by_name["WheelCmd"].get_signal_by_name("ActAt")
@@ -255,7 +277,8 @@ class Encoder:
     def frames(self, name: str, now: float, **signals: float) -> list[can.Message]:
         """The frames that carry one `name` message at `now`, in sending order: the frame
         itself, and with an authenticator for a secured message its authenticator frame,
-        after an FvSync pair when the stream's sync is due."""
+        after an FvSync pair when the stream's sync is due. On CAN FD a secured message is
+        one frame, its payload followed by the SecOC trailer (after its FvSync, if due)."""
         msg = self.encode(name, **signals)
         auth = self.authenticator
         if auth is None or name not in SECURED:
@@ -264,9 +287,16 @@ class Encoder:
         if auth.sync_due(name, now):
             fv = auth.next_fv(name)
             sync = self.encode("FvSync", **auth.sync_signals(msg.arbitration_id & 0x1F, fv))
-            out += [sync, self._authenticator_frame(sync, name, fv)]
-        out += [msg, self._authenticator_frame(msg, name, auth.next_fv(name))]
+            out += [self._secured(sync, name, fv)] if self.fd else [sync, self._authenticator_frame(sync, name, fv)]
+        fv = auth.next_fv(name)
+        out += [self._secured(msg, name, fv)] if self.fd else [msg, self._authenticator_frame(msg, name, fv)]
         return out
+
+    def _secured(self, frame: can.Message, stream: str, fv: int) -> can.Message:
+        """`frame` as a CAN FD secured frame: its payload, then the trailer (freshness, MAC)."""
+        trailer = self.authenticator.trailer(stream, frame.arbitration_id, frame.data, fv)
+        return can.Message(arbitration_id=frame.arbitration_id, data=bytes(frame.data) + trailer,
+                           is_extended_id=False, is_fd=True, bitrate_switch=True)
 
     def _authenticator_frame(self, frame: can.Message, stream: str, fv: int) -> can.Message:
         auth = self.authenticator
@@ -323,6 +353,7 @@ class Decoder:
     seen: int = 0          # every frame handed to decode
     other_node: int = 0    # frames of other nodes: not ours, not errors
     read_lag_max_s: float = 0.0  # the longest a frame waited to be read (see accepted_frames)
+    read_lag_s: float = 0.0      # how long the latest frame waited
     _states: dict = field(default_factory=dict)
     _limits_by_message: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -353,10 +384,14 @@ class Decoder:
                 return self._reject("unknown_id")
         elif message is None or (self.accept is not None and name not in self.accept):
             return self._reject("unknown_id")
+        if self.fd and self.verifier is not None and name in SECURED:
+            return self._secured_fd(message, msg, now)
         if msg.dlc != message.length or len(msg.data) != message.length or (message.is_fd and not msg.is_fd):
             return self._reject("dlc")
         data = bytearray(msg.data)
         if name in AUTH_NAMES:  # no E2E header: the MAC is its integrity
+            if self.fd:
+                return self._reject("format")  # on CAN FD a secured frame carries its own
             return self._released(self.verifier.on_tag(ROLE_OF_AUTH[name], message.decode(bytes(data)), now))
         signals = self._content(message, data, msg.arbitration_id)
         if signals is None:
@@ -365,6 +400,21 @@ class Decoder:
             return self._released(self.verifier.on_frame(name, msg.arbitration_id & 0x1F, msg.arbitration_id,
                                                          bytes(data), signals, now))
         return self._sequenced(name, data[1] & 0x0F, signals)
+
+    def _secured_fd(self, message, msg: can.Message, now: float) -> Decoded | None:
+        """A secured message on CAN FD with a key: payload | trailer in one FD frame. The
+        payload alone (a sender without the key) is unauthenticated."""
+        length = message.length
+        if len(msg.data) == length and msg.dlc == length:
+            return self._reject("unauthenticated")
+        if len(msg.data) != length + FD_TRAILER_BYTES or msg.dlc != length + FD_TRAILER_BYTES or not msg.is_fd:
+            return self._reject("dlc")
+        data = bytearray(msg.data[:length])
+        signals = self._content(message, data, msg.arbitration_id)
+        if signals is None:
+            return None
+        return self._released(self.verifier.on_secured(message.name, msg.arbitration_id, bytes(data), signals,
+                                                       bytes(msg.data[length:]), now))
 
     def _content(self, message, data: bytearray, arbitration_id: int) -> dict | None:
         """The checks that need no state: CRC, counter value, decoding, ranges."""
@@ -468,7 +518,8 @@ def accepted_frames(bus: can.BusABC, decoder: Decoder, stop_event, poll_s: float
 
     Rejected frames are counted by the decoder and never yielded; a bus error pauses
     briefly instead of ending the loop (the bus may come back). `housekeeping(now)`, if
-    given, runs on this thread between frames (the authentication state is this thread's).
+    given, runs on this thread between frames (the authentication state is this thread's),
+    as housekeeping(now, read lag of the latest frame).
     """
     for _, frame, received in accepted_frames_of(bus, {decoder.node: decoder}, stop_event, poll_s, housekeeping):
         yield frame, received
@@ -482,7 +533,7 @@ def accepted_frames_of(bus: can.BusABC, decoders: dict[int, Decoder], stop_event
     fallback = next(iter(decoders.values()))
     while not stop_event.is_set():
         if housekeeping is not None:
-            housekeeping(time.monotonic())
+            housekeeping(time.monotonic(), max(d.read_lag_s for d in decoders.values()))
         try:
             msg = bus.recv(timeout=poll_s)
         except (can.CanError, OSError):
@@ -492,6 +543,7 @@ def accepted_frames_of(bus: can.BusABC, decoders: dict[int, Decoder], stop_event
             continue
         received, wall = time.monotonic(), time.time()
         decoder = decoders.get(msg.arbitration_id >> 5, fallback)
+        decoder.read_lag_s = min(max(wall - msg.timestamp, 0.0), READ_LAG_MAX_S)
         decoder.read_lag_max_s = max(decoder.read_lag_max_s, wall - msg.timestamp)
         frame = decoder.decode(msg, arrival_time(msg.timestamp, received, wall))
         if frame is not None:

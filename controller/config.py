@@ -38,8 +38,10 @@ class ControllerConfig:
     robot: str | None = None
     telemetry_rate: float = 0.0
     no_telemetry: bool = False
-    key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
+    key: str | None = None                # key file (None: RHC_HIL_KEY_FILE, else unauthenticated)
     on_intrusion: str = "stop"            # stop | count
+    intrusion_threshold: tuple[int, float] | None = None  # (evidence, window s); None: bus.secoc's default
+    new_state: bool = False               # start the freshness state afresh (fail closed otherwise)
     fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
     begin_on_signal: bool = False         # once ready, hold the robot still until SIGUSR1 (a fleet's start)
     solver: str = "osqp"                  # osqp | codegen

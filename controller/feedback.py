@@ -32,6 +32,7 @@ class FeedbackSnapshot:
     pose_received: float      # when its frame arrived here (controller's clock)
     state: str | None
     resyncs: int
+    latch: int = 0            # the number of the firmware's latest latch (what a reset must name)
 
 
 class FeedbackListener:
@@ -45,6 +46,7 @@ class FeedbackListener:
         self._pose_received = 0.0
         self._pending_pose: tuple[int, tuple[float, float, float], float] | None = None
         self._state: str | None = None
+        self._latch = 0
         self._resyncs = 0
         self.faults = 0
         self.firmware_rejected = 0
@@ -77,7 +79,7 @@ class FeedbackListener:
                 state = STATE_NAMES.get(int(s["State"]), "?")
                 if firmware_dropped_commands(self._state, state):
                     self._resyncs += 1  # the moves in flight are gone: resynchronise
-                self._state, self.faults = state, int(s["Faults"])
+                self._state, self.faults, self._latch = state, int(s["Faults"]), int(s["Latch"])
                 self.firmware_rejected = int(s["RxRejected"])
                 if self._shared:
                     self.heartbeat_one_way.append(clock_difference(now, float(s["SendTime"])))
@@ -90,7 +92,8 @@ class FeedbackListener:
     def snapshot(self) -> FeedbackSnapshot:
         """The freshest time-stamped pose and the firmware's state."""
         with self._lock:
-            return FeedbackSnapshot(self._pose, self._pose_sampled, self._pose_received, self._state, self._resyncs)
+            return FeedbackSnapshot(self._pose, self._pose_sampled, self._pose_received, self._state, self._resyncs,
+                                    self._latch)
 
     def take_reports(self) -> tuple[list, list]:
         """(timing reports, clock echoes) that arrived since the last call."""

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, start_receiver
-from rhc_hil.bus.keys import open_security
+from rhc_hil.bus.keys import open_security, stale_epoch_hint
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
     MAX_PLAN_MOVES,
@@ -58,8 +58,13 @@ SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for 
 DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 REJOIN_WINDOW_S = 1.0      # after a hold, the path is searched this far either side of where it stood for the robot
+# a controller that found its drive stopped knows nothing of where on its path the robot
+# stood: the path is searched over its first REJOIN_SPAN_S (a period of the eight and circle)
+REJOIN_SPAN_S = 30.0
+FOUND_AWAY_FROM_START = ("ESTOP", "HELD", "FAULT", "RUNNING")
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
+STALE_EPOCH_HINT_AFTER = 3  # verified frames of the drive below its epoch before the one-line error
 # what the controller reads of its drive's frames; the bus filter leaves OBSERVER_FEEDBACK out
 ACCEPTED = frozenset({"Heartbeat", "Pose", "PoseTime", "PoseSample", "CmdTiming", "ClockEcho"})
 
@@ -87,12 +92,14 @@ class ControllerProcess:
         else:
             self.controller = make_controller(params, self.trajectory, config.mode)
         self.controller.history.reports_expected = True  # a move is confirmed by the drive's report
-        self.security = open_security(config.key, config.node, "Controller", ACCEPTED)
+        self.security = open_security(config.key, config.node, "Controller", ACCEPTED, new_state=config.new_state,
+                                      threshold=config.intrusion_threshold)
         security = self.security
         self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
         self.decoder = Decoder(config.node, accept=ACCEPTED, verifier=security.verifier if security else None,
                                fd=config.fd)
-        self.intrusion: dict | None = None
+        self.intrusions: list[dict] = []
+        self.found_stopped = False  # the drive was stopped (ESTOP, HELD, FAULT) before this controller drove it
         self.reference_paused_s = 0.0  # how long the reference clock stood still while the robot was held
         self.clock = ClockOffset(shared=config.clock == "shared")
         self.feedback = FeedbackListener(shared_clock=config.clock == "shared")
@@ -162,27 +169,32 @@ class ControllerProcess:
         if verifier.intrusion_at is not None:
             raise BusError(f"authentication failures on the frames of firmware node {node}: it has a different "
                            "key, or an intruder is on the bus")
+        for role, count in verifier.stale_epochs.items():
+            if count >= STALE_EPOCH_HINT_AFTER:
+                raise BusError(f"firmware node {node}: {stale_epoch_hint(role, verifier.role_epochs[role])}")
         if (waited_s > 2 * SYNC_PERIOD_S and rejected["unauthenticated"] >= UNAUTHENTICATED_PEER_AFTER
                 and not verifier.verified and not verifier.unpaired_tags):
             raise BusError(f"firmware node {node} sends frames without authenticators: start it with the same --key")
 
     def _watch_intrusion(self, now: float) -> bool:
-        """React once to an intrusion on the feedback by the policy; whether to stop the run."""
-        if self.security is None or self.security.verifier.intrusion_at is None:
+        """React to each intrusion on the feedback by the policy; whether to stop the run."""
+        if self.security is None:
             return False
-        if self.intrusion is None:
-            verifier = self.security.verifier
-            self.intrusion = {"detected_monotonic_s": verifier.intrusion_at, "policy": self.config.on_intrusion,
-                              "failures": verifier.failures_total}
+        verifier = self.security.verifier
+        for detected in verifier.intrusions[len(self.intrusions):]:
+            self.intrusions.append({"detected_monotonic_s": detected, "policy": self.config.on_intrusion,
+                                    "failures": verifier.failures_total})
             if self.config.on_intrusion == "stop":
                 # the drive stops at once and latches it; the operator clears it
                 self.link.send("Estop", Reason=ESTOP_REASON_INTRUSION)
                 print(f"rhc-hil controller: INTRUSION: a burst of authentication failures on the feedback of node "
                       f"{self.config.node}: the drive is stopped, and this run ends", flush=True)
-            else:
+                return True
+            verifier.rearm(detected + verifier.threshold[1])
+            if len(self.intrusions) == 1:
                 print("rhc-hil controller: INTRUSION: a burst of authentication failures on the feedback; "
                       "--on-intrusion count: driving on the authenticated frames", flush=True)
-        return self.config.on_intrusion == "stop"
+        return False
 
     def _sync_clock(self, now: float) -> None:
         """With separate clocks, a ClockSync request now and then."""
@@ -196,20 +208,26 @@ class ControllerProcess:
         if action.say:
             print(f"rhc-hil controller: {action.say}", flush=True)
         if action.clear_errors:
-            self.link.send("ClearErrors")
+            self.link.send("ClearErrors", Latch=self.feedback.snapshot().latch)
         return action.hold
 
     def wait_for_firmware(self) -> None:
         """Block until a heartbeat shows the firmware ready (and the clock offset is known).
-        While it is in ESTOP (or a held FAULT) this waits for as long as it takes."""
+        While it is in ESTOP (or a held FAULT) this waits for as long as it takes. A drive
+        first seen stopped or driven (ESTOP, HELD, FAULT, RUNNING) has its robot somewhere
+        on the path, not at its start: it rejoins the path where it passes nearest."""
         began = time.monotonic()
         deadline = began + self.config.heartbeat_timeout
+        first_state = None
         while (time.monotonic() < deadline or self.policy.waiting_for_operator) and not self.stop_event.is_set():
             now = time.monotonic()
             self._check_peer_security(now - began)
             self._sync_clock(now)
             self._fold_reports()
             state = self.feedback.snapshot().state
+            if first_state is None and state is not None:
+                first_state = state
+                self.found_stopped = state in FOUND_AWAY_FROM_START
             if not self._hold_for(state, now) and state in ("READY", "RUNNING") and self.clock.known:
                 return
             time.sleep(0.05)
@@ -266,8 +284,10 @@ class ControllerProcess:
         while not self.latency.learnt and not self.stop_event.is_set():
             now = time.monotonic()
             if now > deadline:
+                lost = (" (with --key: a drive refuses a sender whose freshness state was lost, and says so in "
+                        "its output)") if self.security is not None else ""
                 raise BusError(f"no move reports from firmware node {self.config.node} within "
-                               f"{patience:.0f} s: its actuation latency cannot be measured")
+                               f"{patience:.0f} s: its actuation latency cannot be measured{lost}")
             if self._hold_still(now) and self.policy.waiting_for_operator:
                 deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
@@ -340,6 +360,8 @@ class ControllerProcess:
                 link.forget()
             if self._watch_intrusion(tick):
                 break
+            if self.found_stopped and k == 0:
+                held_since = tick  # a drive found stopped: its robot rejoins the path from wherever it stands
             if self._hold_for(fb.state, tick):
                 held_since = tick if held_since is None else held_since
                 self.held_periods += 1
@@ -350,7 +372,8 @@ class ControllerProcess:
             stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
             if held_since is not None:
                 stood = held_since - start
-                rejoin = stood if stale else self._rejoin_time(stood, fb.pose)
+                rejoin = stood if stale else self._rejoin_time(stood, fb.pose, anywhere=self.found_stopped)
+                self.found_stopped = False
                 self.reference_paused_s += (tick - held_since) - (rejoin - stood)
                 start = self.start_monotonic = tick - rejoin
                 held_since = None
@@ -417,20 +440,25 @@ class ControllerProcess:
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {
             "t": tick, "frames_rejected": dict(self.decoder.rejected),
-            "refusals_by_cause": refusals_by_cause(self.decoder.rejected), "intrusion": self.intrusion is not None,
+            "refusals_by_cause": refusals_by_cause(self.decoder.rejected), "intrusion": bool(self.intrusions),
+            "intrusions": len(self.intrusions),
+            "evictions": self.security.verifier.evictions if self.security else 0,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
             "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
             "solver_failures": self.controller.solver_failures, "overruns": self.overruns,
             "stale_periods": self.stale_periods})
 
-    def _rejoin_time(self, stood: float, pose: tuple[float, float, float]) -> float:
+    def _rejoin_time(self, stood: float, pose: tuple[float, float, float], anywhere: bool = False) -> float:
         """The reference's instant now, as a hold ends that began at its instant `stood`, the
         robot at the fresh `pose`: it rejoins its path from where it stopped, without a sprint to
         catch up. The reference is where the path passes nearest the robot when the first move
         acts (D from now), so neither the braking nor the lag of noticing the stop is made up at
-        speed. (With no fresh pose the reference goes on from `stood`.)"""
+        speed. A controller that found its drive stopped (`anywhere`) searches the path's first
+        REJOIN_SPAN_S, not around `stood`. (With no fresh pose the reference goes on from
+        `stood`.)"""
         x, y, _ = pose
-        return self.trajectory.nearest_time(x, y, stood, REJOIN_WINDOW_S) - self.controller.delay
+        around, window = (REJOIN_SPAN_S / 2, REJOIN_SPAN_S / 2) if anywhere else (stood, REJOIN_WINDOW_S)
+        return self.trajectory.nearest_time(x, y, around, window) - self.controller.delay
 
     def _publish_state(self, row: dict, stale: bool, result, tick: float, period: float) -> None:
         """Queue one controller/state sample: raw values only; the worker builds the payload."""
@@ -485,7 +513,8 @@ class ControllerProcess:
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
             "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
-            "authentication": self.security.summary() if self.security else None, "intrusion": self.intrusion,
+            "authentication": self.security.summary() if self.security else None,
+            "intrusion": self.intrusions[0] if self.intrusions else None, "intrusions": self.intrusions,
             "reference_paused_s": self.reference_paused_s,
             "frames_lost": self.decoder.lost, "frames_late": self.decoder.late,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
@@ -532,7 +561,7 @@ def main(config: ControllerConfig) -> int:
         freeze_start_up_heap()  # no full collection walks the start-up's objects inside a period
         proc.wait_for_go()
         proc.run()
-        if proc.intrusion is not None and proc.config.on_intrusion == "stop":
+        if proc.intrusions and proc.config.on_intrusion == "stop":
             code = 1
     except BusError as exc:
         print(f"rhc-hil controller: error: {exc}", flush=True)

@@ -15,14 +15,21 @@ States (the Heartbeat's State):
   deliberate act of its own, which makes it READY. Resetting a stop restarts nothing by
   itself (ISO 13850). A Resume also restarts a watchdog FAULT.
 
+Every stop (each Estop taken, an intrusion, a watchdog FAULT) is a new latch with a number
+of its own, never reused under a key (the Heartbeat's Latch). A reset (EstopClear, Resume,
+ClearErrors) is taken only if it names the latch in force: one made for another stop, at
+another time, is refused and counted, whatever else about it is genuine.
+
 The injected delay models the transport to the drive: a frame received at r reaches the
 drive at r + delay (+ uniform jitter), in the order it was received.
 """
 
 from __future__ import annotations
 
+import itertools
 import random
-from collections import deque
+from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, unwrap_time
@@ -35,6 +42,12 @@ from .schedule import Move, PlanSchedule
 # one that repeats the old counter), so it always sees BOOT and drops the moves in flight
 BOOT_TIME_S = 0.45
 HOLD_WINDOW = 20000  # applied-move holds kept for the summary's percentiles
+LATCH_WIRE_VALUES = 65535  # the Latch signal's 16 bits, 0 meaning "no latch yet"
+
+
+def latch_on_wire(number: int) -> int:
+    """A latch number as frames carry it: 1..65535 (0 is no latch)."""
+    return 0 if number <= 0 else (number - 1) % LATCH_WIRE_VALUES + 1
 
 
 @dataclass
@@ -51,7 +64,8 @@ class DriverConfig:
 class Driver:
     """State machine, transport delay, plan buffer and watchdog of one drive."""
 
-    def __init__(self, drive: DifferentialDrive, config: DriverConfig, started: float) -> None:
+    def __init__(self, drive: DifferentialDrive, config: DriverConfig, started: float,
+                 latches: Callable[[], int] | None = None) -> None:
         self.drive = drive
         self.config = config
         self.started = started
@@ -72,6 +86,11 @@ class Driver:
         self.gap_since_command_s = 0.0
         self.moves_refused_held = 0  # moves that came while HELD (or ESTOP, FAULT)
         self.resumes = 0
+        self._latches = latches or itertools.count(1).__next__
+        self.latch = 0               # the number of the latest latch (0: none yet)
+        self.latch_kind: str | None = None
+        self.latches_made = 0
+        self.resets_refused: Counter = Counter()  # "EstopClear: other latch", "Resume: not stopped", ...
 
     # ----- frames -------------------------------------------------------------
     def receive_move(self, signals: dict, now: float) -> bool:
@@ -97,38 +116,65 @@ class Driver:
             self.state = "RUNNING"
         return True
 
+    @property
+    def latch_wire(self) -> int:
+        """The latest latch's number as the Heartbeat carries it."""
+        return latch_on_wire(self.latch)
+
+    def _new_latch(self, kind: str) -> None:
+        self.latch = self._latches()
+        self.latch_kind = kind
+        self.latches_made += 1
+
     def estop(self, intrusion: bool = False) -> None:
-        """Stop at once and latch ESTOP (for an intrusion, with its fault bit); every
-        buffered move is dropped."""
+        """Stop at once and latch ESTOP under a new latch (for an intrusion, with its fault
+        bit); every buffered move is dropped. An Estop while stopped latches anew, so that
+        no reset made for the stop before can lift it."""
         self.state = "ESTOP"
         self.faults |= FAULT_INTRUSION if intrusion else FAULT_ESTOP
+        self._new_latch("intrusion" if intrusion else "estop")
         self._drop_plan()
         self.drive.stop_now()
 
-    def clear_errors(self) -> None:
-        """ClearErrors: a watchdog FAULT to READY (still until a new plan). An ESTOP stays."""
-        if self.state == "ESTOP":
-            return
-        if self.state == "FAULT":
-            self.state = "READY"
-        self.faults &= ~FAULT_WATCHDOG
+    def _reset_taken(self, name: str, latch: int, states: tuple[str, ...]) -> bool:
+        """Whether a reset `name` naming `latch` applies now: the drive is in one of `states`
+        and `latch` is the latch in force. A refusal is counted by its reason."""
+        if self.state not in states:
+            self.resets_refused[f"{name}: not {' or '.join(states)}"] += 1
+            return False
+        if int(latch) != self.latch_wire:
+            self.resets_refused[f"{name}: another latch"] += 1
+            return False
+        return True
 
-    def clear_estop(self) -> None:
-        """EstopClear, the operator's reset: ESTOP to HELD, still until a Resume."""
-        if self.state != "ESTOP":
-            return
+    def clear_errors(self, latch: int) -> bool:
+        """ClearErrors naming `latch`: a watchdog FAULT to READY (still until a new plan). An
+        ESTOP stays. Returns whether it was taken."""
+        if not self._reset_taken("ClearErrors", latch, ("FAULT",)):
+            return False
+        self.state = "READY"
+        self.faults &= ~FAULT_WATCHDOG
+        return True
+
+    def clear_estop(self, latch: int) -> bool:
+        """EstopClear naming `latch`, the operator's reset: ESTOP to HELD, still until a
+        Resume. Returns whether it was taken."""
+        if not self._reset_taken("EstopClear", latch, ("ESTOP",)):
+            return False
         self.state = "HELD"
         self.faults &= ~(FAULT_ESTOP | FAULT_INTRUSION)
+        return True
 
-    def resume(self) -> None:
-        """Resume, the operator's deliberate restart: HELD or a watchdog FAULT to READY, from
-        where a new plan may drive it. Anything else is left as it is (an ESTOP needs its
-        reset first)."""
-        if self.state not in ("HELD", "FAULT"):
-            return
+    def resume(self, latch: int) -> bool:
+        """Resume naming `latch`, the operator's deliberate restart: HELD or a watchdog FAULT
+        to READY, from where a new plan may drive it. Anything else is left as it is (an
+        ESTOP needs its reset first). Returns whether it was taken."""
+        if not self._reset_taken("Resume", latch, ("HELD", "FAULT")):
+            return False
         self.state = "READY"
         self.faults &= ~FAULT_WATCHDOG
         self.resumes += 1
+        return True
 
     # ----- time ---------------------------------------------------------------
     def tick(self, now: float, loop_gap: float) -> list[Move]:
@@ -166,6 +212,7 @@ class Driver:
                 "stopped_at_s": None, "resumed_at_s": None, "loop_gap_max_s": self.gap_since_command_s})
             self.state = "FAULT"
             self.faults |= FAULT_WATCHDOG
+            self._new_latch("watchdog")
             self._drop_plan()
             self.drive.stop_now()  # the PI loops brake to zero within the torque limit
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import statistics
 import sys
 import threading
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import can
 from rhc_hil.bus.connect import open_bus_or_report, start_receiver
-from rhc_hil.bus.keys import open_security
+from rhc_hil.bus.keys import Security, open_security, stale_epoch_hint
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
     OBSERVER_FEEDBACK,
@@ -73,36 +74,69 @@ class FirmwareConfig:
     robot: str | None = None
     telemetry_rate: float = 0.0
     no_telemetry: bool = False
-    key: str | None = None                # master key file (None: RHC_HIL_KEY, else unauthenticated)
+    key: str | None = None                # key file (None: RHC_HIL_KEY_FILE, else unauthenticated)
     on_intrusion: str = "stop"            # stop | count
+    intrusion_threshold: tuple[int, float] | None = None  # (evidence, window s); None: bus.secoc's default
+    new_state: bool = False               # start the freshness state afresh (fail closed otherwise)
     fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
 
 ACCEPTED = frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors", "ClockSync", "Resume"})
 # the feedback for observers, each at its DBC cycle time (the pose has a rate of its own)
 PERIODIC_FEEDBACK = OBSERVER_FEEDBACK
+HEARTBEAT_REJECTED_MAX = 4095  # Heartbeat.RxRejected's 12 bits
+LATCH_BLOCK = 16            # latch numbers reserved in the freshness state at a time
+STALE_EPOCH_HINT_AFTER = 3  # verified frames of a role below its epoch before the hint
+
+
+class LatchNumbers:
+    """Latch numbers no start under this key has used: reserved LATCH_BLOCK at a time in the
+    drive's freshness state (a failed reservation mid-run is counted, and numbering goes on
+    past the block). Without a key, from a random start."""
+
+    def __init__(self, security: Security | None, seed: int) -> None:
+        self.security = security
+        if security is None:
+            self._next, self._end = random.Random(seed ^ time.monotonic_ns()).randrange(1, 1 << 16), math.inf
+        else:
+            self._next = security.store.reserve_latches(LATCH_BLOCK)  # at start: a failure is one line
+            self._end = self._next + LATCH_BLOCK
+
+    def __call__(self) -> int:
+        """The next latch number."""
+        if self._next >= self._end:
+            first = self.security.guarded(lambda: self.security.store.reserve_latches(LATCH_BLOCK))
+            if first is None:
+                self._end += LATCH_BLOCK
+            else:
+                self._next, self._end = first, first + LATCH_BLOCK
+        number = self._next
+        self._next += 1
+        return number
 
 
 class Firmware:
     """The process shell: bus, loop, feedback and summary around the Driver."""
 
-    def __init__(self, config: FirmwareConfig, bus: can.BusABC) -> None:
+    def __init__(self, config: FirmwareConfig, bus: can.BusABC | None = None) -> None:
         self.config = config
-        self.bus = bus
+        self.bus = bus  # opened once the set-up (keys, state) is done: see main_rack
         params = load_params(config.config)
         self.clock_offset_s = config.clock_offset
         self.t0 = self.clock()
+        self.security = open_security(config.key, config.node, "Firmware", ACCEPTED, new_state=config.new_state,
+                                      threshold=config.intrusion_threshold)
+        security = self.security
         driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
                               delay_steps=tuple(config.delay_step or ()), seed=config.seed)
-        self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0)
-        self.security = open_security(config.key, config.node, "Firmware", ACCEPTED)
-        security = self.security
+        self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0,
+                             latches=LatchNumbers(security, config.seed))
         self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + signal_lsb("WheelCmd", "LeftSpeed")
         self.decoder = Decoder(config.node, accept=ACCEPTED,
                                limits={f"WheelCmd.{side}Speed": (-wheel_max, wheel_max) for side in ("Left", "Right")},
                                verifier=security.verifier if security else None, fd=config.fd)
-        self.intrusion: dict | None = None  # when and how an intrusion was met
+        self.intrusions: list[dict] = []  # when and how each intrusion was met
         self._said: set[str] = set()
         self.lock = threading.Lock()
         self.clock_requests: list[tuple[float, float]] = []  # (ReqTime, our receive time)
@@ -137,11 +171,12 @@ class Firmware:
             elif frame.name == "Estop":
                 driver.estop(intrusion=int(frame.signals["Reason"]) == ESTOP_REASON_INTRUSION)
             elif frame.name == "ClearErrors":
-                driver.clear_errors()
+                driver.clear_errors(int(frame.signals["Latch"]))
             elif frame.name == "EstopClear":
-                driver.clear_estop()
+                if driver.clear_estop(int(frame.signals["Latch"])) and self.security is not None:
+                    self.security.verifier.rearm(read_at)  # the operator cleared it: watch afresh
             elif frame.name == "Resume":
-                driver.resume()
+                driver.resume(int(frame.signals["Latch"]))
             elif frame.name == "ClockSync":
                 self.clock_requests.append((float(frame.signals["ReqTime"]), now))
 
@@ -187,8 +222,8 @@ class Firmware:
             self._publish_state(now)
         if came_due(previous_tick, tick, self._heartbeat_every):
             self._watch_security(now)
-            self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults,
-                       RxRejected=min(self.decoder.rejected_total(), 65535),
+            self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults, Latch=driver.latch_wire,
+                       RxRejected=min(self.decoder.rejected_total(), HEARTBEAT_REJECTED_MAX),
                        SendTime=wrapped_time(self.clock()))
 
     def _say(self, key: str, line: str) -> None:
@@ -197,8 +232,9 @@ class Firmware:
             print(f"rhc-hil firmware: {line}", flush=True)
 
     def _watch_security(self, now: float) -> None:
-        """Ten times a second: react to an intrusion by the policy, and say once if the other
-        side's key setting differs."""
+        """Ten times a second: react to each intrusion by the policy, and say once if the
+        other side's key setting differs, if a role's frames come with old freshness, or if
+        the freshness state could not be written."""
         rejected = self.decoder.rejected
         if self.security is None:
             if rejected["auth_without_key"]:
@@ -210,18 +246,30 @@ class Firmware:
             if rejected["unauthenticated"] >= 20 and not verifier.verified and not verifier.unpaired_tags:
                 self._say("one-sided", "frames arrive without authenticators: is the controller running "
                                        "without --key? They are refused")
-            if verifier.intrusion_at is not None and self.intrusion is None:
-                self.intrusion = {"detected_monotonic_s": verifier.intrusion_at,
-                                  "detected_at_s": verifier.intrusion_at + self.clock_offset_s - self.t0,
-                                  "policy": self.config.on_intrusion,
-                                  "failures_in_window": verifier.failures_total}
-                if self.config.on_intrusion == "stop":
-                    self.driver.estop(intrusion=True)
-                    self._say("intrusion", "INTRUSION: a burst of authentication failures; the drive is stopped "
-                                           "and latched until the operator's `rhc-hil estop --clear`")
-                else:
-                    self._say("intrusion", "INTRUSION: a burst of authentication failures; --on-intrusion count: "
-                                           "driving on the authenticated frames")
+            for role, count in verifier.stale_epochs.items():
+                if count >= STALE_EPOCH_HINT_AFTER:
+                    self._say(f"stale-{role}", stale_epoch_hint(role, verifier.role_epochs[role]))
+            if self.security.state_errors:
+                self._say("state", f"the freshness state could not be written ({self.security.state_error}): "
+                                   "counted, and the drive goes on; a restart may then take a replay")
+            for detected in verifier.intrusions[len(self.intrusions):]:
+                self._on_intrusion(detected, verifier)
+
+    def _on_intrusion(self, detected: float, verifier) -> None:
+        """One intrusion, detected at `detected` (monotonic): stop and latch, or count it and
+        watch again once its window has passed."""
+        self.intrusions.append({"detected_monotonic_s": detected,
+                                "detected_at_s": detected + self.clock_offset_s - self.t0,
+                                "policy": self.config.on_intrusion, "failures_so_far": verifier.failures_total})
+        if self.config.on_intrusion == "stop":
+            self.driver.estop(intrusion=True)
+            self._say(f"intrusion-{len(self.intrusions)}",
+                      "INTRUSION: a burst of authentication failures; the drive is stopped and latched until the "
+                      "operator's `rhc-hil estop --clear`")
+        else:
+            verifier.rearm(detected + verifier.threshold[1])
+            self._say("intrusion", "INTRUSION: a burst of authentication failures; --on-intrusion count: "
+                                   "driving on the authenticated frames")
 
     def _publish_state(self, now: float) -> None:
         drive, driver = self.drive, self.driver
@@ -237,7 +285,9 @@ class Firmware:
                 "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
                 "frames_received": dict(self.decoder.received), "frames_sent": dict(self.encoder.sent),
                 "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
-                "intrusion": self.intrusion is not None, "send_errors": self.send_errors})
+                "intrusion": bool(self.intrusions), "intrusions": len(self.intrusions),
+                "evictions": self.security.verifier.evictions if self.security else 0,
+                "latch": self.driver.latch_wire, "send_errors": self.send_errors})
 
     def _send_pose(self, now: float) -> None:
         """The pose as the robot was at `now`, then the instant it was sampled (on an FD bus
@@ -281,7 +331,10 @@ class Firmware:
             "frames_sent": dict(self.encoder.sent), "frames_received": dict(self.decoder.received),
             "frames_rejected": dict(self.decoder.rejected), "frames_refused": dict(self.encoder.refused),
             "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
-            "authentication": self.security.summary() if self.security else None, "intrusion": self.intrusion,
+            "authentication": self.security.summary() if self.security else None,
+            "intrusion": self.intrusions[0] if self.intrusions else None, "intrusions": self.intrusions,
+            "latch": driver.latch_wire, "latch_kind": driver.latch_kind, "latches": driver.latches_made,
+            "resets_refused": dict(driver.resets_refused),
             "moves_refused_held": driver.moves_refused_held, "resumes": driver.resumes,
             "send_errors": self.send_errors,
             "frames_seen": self.decoder.seen, "frames_other_node": self.decoder.other_node,
@@ -329,9 +382,9 @@ def receive(bus: can.BusABC, drives: list[Firmware], stop_event: threading.Event
     by_node = {drive.config.node: drive for drive in drives}
     secured = [drive.security for drive in drives if drive.security is not None]
 
-    def housekeeping(now: float) -> None:
+    def housekeeping(now: float, read_lag_s: float = 0.0) -> None:
         for security in secured:
-            security.housekeeping(now)
+            security.housekeeping(now, read_lag_s=read_lag_s)
 
     decoders = {node: drive.decoder for node, drive in by_node.items()}
     for node, frame, read_at in accepted_frames_of(bus, decoders, stop_event,
@@ -351,10 +404,14 @@ def main_rack(configs: list[FirmwareConfig]) -> int:
     offset and FD are the first drive's; each drive keeps its own node, robot, key and out."""
     first = configs[0]
     filters = [f for config in configs for f in node_filters(config.node)]
+    drives = [Firmware(config) for config in configs]  # a bad key or state is a one-line error before the bus
     bus = open_bus_or_report(first, "firmware", can_filters=filters, fd=first.fd)
     if bus is None:
+        for drive in drives:
+            drive.telemetry.close()
         return 2
-    drives = [Firmware(config, bus) for config in configs]
+    for drive in drives:
+        drive.bus = bus
     stop_event = threading.Event()
     for drive in drives:
         drive.stop_event = stop_event
@@ -373,7 +430,7 @@ def main_rack(configs: list[FirmwareConfig]) -> int:
         rx.join(timeout=1.0)
         bus.shutdown()
         for drive in drives:
-            if drive.security is not None:
+            if drive.security is not None:  # a failed write is counted, and the summary still written
                 drive.security.housekeeping(time.monotonic(), final=True)
             if drive.config.out:
                 Path(drive.config.out).mkdir(parents=True, exist_ok=True)

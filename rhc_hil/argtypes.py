@@ -87,9 +87,26 @@ def _whole(text: str, low: int, high: int | None, what: str) -> int:
     return value
 
 
+def burst_size(text: str) -> int:
+    """argparse type: frames in one burst, 1..64."""
+    return _whole(text, 1, 64, "a burst")
+
+
 def node_id(text: str) -> int:
     """argparse type: a CAN node id, 0..63 (id = node << 5 | cmd)."""
     return _whole(text, 0, 63, "a node id")
+
+
+def node_list(text: str) -> list[int]:
+    """argparse type: node ids, N or N-M, comma-separated (1-4,9)."""
+    nodes: list[int] = []
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        low = node_id(first)
+        nodes += list(range(low, node_id(last) + 1)) if dash else [low]
+    if not nodes:
+        raise argparse.ArgumentTypeError(f"no nodes in {text!r}")
+    return sorted(set(nodes))
 
 
 def robot_count(text: str) -> int:
@@ -238,25 +255,49 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def key_file(text: str) -> str:
-    """--key: a key file that loads (16 bytes as hex, mode 0600); the path."""
-    from rhc_hil.bus.keys import KeyFileError, load_key
+    """--key: a key file that loads (a master key, or a role's key file; 0600, this user's,
+    not a link); the path."""
+    from rhc_hil.bus.keys import KeyFileError, load_keyring
 
     try:
-        load_key(text)
+        load_keyring(text)
     except KeyFileError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
 
 
+def intrusion_threshold(text: str) -> tuple[int, float]:
+    """--intrusion-threshold N/WINDOW: N pieces of evidence within WINDOW seconds (a trailing
+    s is allowed) make an intrusion."""
+    count, slash, window = text.partition("/")
+    try:
+        n, seconds = int(count), float(window.strip().removesuffix("s"))
+    except ValueError:
+        n, seconds = 0, math.nan
+    if not slash or n < 1 or not (math.isfinite(seconds) and seconds > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not N/WINDOW: a count >= 1 and a window > 0 s, e.g. 8/1s")
+    return n, seconds
+
+
 def add_security_arguments(parser: argparse.ArgumentParser, intrusion: bool = True) -> None:
-    """--key (and --on-intrusion for the processes that receive frames they act on)."""
+    """--key and --new-state (and --on-intrusion, --intrusion-threshold for the processes that
+    receive frames they act on)."""
+    from rhc_hil.bus.secoc import INTRUSION_FAILURES, INTRUSION_WINDOW_S
+
     parser.add_argument("--key", type=key_file, default=None, metavar="FILE",
-                        help="authenticate frames with this master key (0600; `rhc-hil keygen`); "
-                             "default: the RHC_HIL_KEY environment variable, else unauthenticated")
+                        help="authenticate frames with this key file: a master key or a role's keys (0600; "
+                             "`rhc-hil keygen`); default: the file RHC_HIL_KEY_FILE names, else unauthenticated")
+    parser.add_argument("--new-state", action="store_true",
+                        help="start this key's freshness state afresh where it is missing (otherwise refused: "
+                             "a receiver without it takes a replay, a sender repeats freshness values)")
     if intrusion:
         parser.add_argument("--on-intrusion", choices=("stop", "count"), default="stop",
                             help="a burst of authentication failures: stop latches an intrusion stop "
                                  "(the operator clears it); count drives on and reports it")
+        parser.add_argument("--intrusion-threshold", type=intrusion_threshold, default=None, metavar="N/WINDOW",
+                            help=f"this much evidence (MAC failures, frames pushed out of a pairing) within WINDOW "
+                                 f"s is an intrusion (default {INTRUSION_FAILURES}/{INTRUSION_WINDOW_S:g}s): what a "
+                                 "forger must send to stop the robot with --on-intrusion stop")
 
 
 def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = True) -> None:

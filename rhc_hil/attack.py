@@ -11,6 +11,9 @@ defences. It knows the DBC and the E2E profile (both public), not the key.
   at the drive; a feedback message such as Pose or Heartbeat is aimed at the controller) and
   an authenticator of the message's sender role with a random MAC.
 - replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing.
+- evict: after each genuine frame of --message (WheelCmd by default), --burst frames of the
+  same id with valid CRCs and random E2E counters at once, to push the genuine frame out of
+  its pairing with its authenticator before that arrives (on CAN FD, --fd, plain FD frames).
 
 It starts --after seconds after it is launched, attacks --rate times a second for --duration
 seconds (a replay keeps the log's own timing), and prints
@@ -32,10 +35,11 @@ from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from rhc_hil.bus.connect import BusError, open_bus
 from rhc_hil.bus.protocol import COUNTER_MODULO, SECURED, Encoder, database, frame_id, wrapped_time
-from rhc_hil.bus.secoc import AUTH_MESSAGE, FV_BITS, MAC_BITS
+from rhc_hil.bus.secoc import AUTH_MESSAGE, FV_BITS, MAC_BITS, PENDING_KEPT
 
-KINDS = ("rogue", "flood", "forge", "replay")
+KINDS = ("rogue", "flood", "forge", "replay", "evict")
 ROGUE_RATE_HZ = 158.0  # the rogue's moves per second by default (788 in 5 s)
+EVICT_BURST = PENDING_KEPT + 1  # one more than a receiver keeps waiting for their authenticators
 FLOOD_RATE_HZ = 1000.0  # the flood's and the forger's frames per second by default
 SPIN_RAD_S = 10.0
 BEYOND_LIMIT_RAD_S = 19.0
@@ -153,9 +157,94 @@ def _passes_e2e(msg: can.Message, node: int) -> bool:
     return e2e_p01_check(bytearray(msg.data), msg.arbitration_id) and msg.data[1] & 0x0F < COUNTER_MODULO
 
 
+def evict(bus: can.BusABC, node: int, message: str, end: float, burst: int, fd: bool, rng: random.Random,
+          sent: Counter) -> None:
+    """Until `end`: after each genuine `message` frame read, `burst` frames of its id (valid
+    CRCs, random counters) sent at once."""
+    target = frame_id(message, node)
+    while time.monotonic() < end:
+        msg = bus.recv(timeout=0.05)
+        if msg is None or msg.arbitration_id != target:
+            continue
+        for _ in range(burst):
+            frame = _plausible(node, message, rng.randrange(COUNTER_MODULO), rng)
+            frame.is_fd = frame.bitrate_switch = fd
+            bus.send(frame, timeout=0.05)
+            sent["frames"] += 1
+        sent["evict"] += 1
+
+
+def periodic(kind: str, bus: can.BusABC, node: int, began: float, duration: float, rate: float | None,
+             log: str | None, plain: bool, message: str, rng: random.Random, sent: Counter,
+             watcher: Watcher) -> None:
+    """The rogue, flood, forge and replay attacks: one attack each period from `began`
+    (a replay at its log's own timing)."""
+    if kind == "replay":
+        frames = [m for m in can.LogReader(log) if not m.is_error_frame]
+        first = frames[0].timestamp if frames else 0.0
+        schedule = [(m.timestamp - first, m) for m in frames if m.timestamp - first <= duration or not duration]
+    end = began + duration
+    period = 1.0 / (rate or (ROGUE_RATE_HZ if kind == "rogue" else FLOOD_RATE_HZ))
+    k, counter, deliberate = 0, 0, None
+    while True:
+        if kind == "replay":
+            if k >= len(schedule):
+                break
+            offset, frame = schedule[k]
+            pause = began + offset - time.monotonic()
+            out = [can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
+                               is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
+                               is_fd=frame.is_fd)]
+        else:
+            deadline = began + k * period
+            if deadline >= end:
+                break
+            pause = deadline - time.monotonic()
+            out = []
+        # read what came meanwhile, so the rogue follows the genuine counters
+        while True:
+            msg = bus.recv(timeout=max(0.0, pause) if pause > 0 else 0.0)
+            if msg is None:
+                break
+            watcher.see(msg)
+            pause = (began + (schedule[k][0] if kind == "replay" else k * period)) - time.monotonic()
+            if pause <= 0:
+                break
+        if kind == "rogue":
+            counter = (watcher.counter + 1) % COUNTER_MODULO
+            frame = _wheel_cmd(node, counter, (watcher.plan + 1) % 16, SPIN_RAD_S, -SPIN_RAD_S,
+                               wrapped_time(time.monotonic()))
+            out = [frame] if plain else [frame, _tag(node, counter, (watcher.fv_low + 1) & 0xFF, rng)]
+        elif kind == "flood":
+            out = [_rubbish(node, rng)]
+            deliberate = out[0] if out[0].arbitration_id == frame_id("WheelCmd", node) \
+                and _passes_e2e(out[0], node) and _speeds_beyond(out[0]) else None
+        elif kind == "forge":
+            # one frame each period: a valid-CRC move, then a guessed authenticator for
+            # it, then one aimed at the genuine sender's newest move
+            if k % 3 == 0:
+                counter = rng.randrange(COUNTER_MODULO)
+                out = [_wheel_cmd(node, counter, rng.randrange(16), 1.0, 1.0, wrapped_time(time.monotonic()))
+                       if message == "WheelCmd" else _plausible(node, message, counter, rng)]
+            elif k % 3 == 1:
+                out = [_tag(node, counter, rng.randrange(256), rng, message)]
+            else:
+                out = [_tag(node, watcher.counter, (watcher.fv_low + 1) & 0xFF, rng, message)]
+        for msg in out:
+            if kind == "flood" and msg is not deliberate and _passes_e2e(msg, node):
+                sent["e2e_valid"] += 1  # rubbish that passes E2E by chance
+            try:
+                bus.send(msg, timeout=0.05)
+                sent["frames"] += 1
+            except BUS_GONE:
+                sent["send_failures"] += 1
+        sent[kind] += 1
+        k += 1
+
+
 def attack(kind: str, interface: str | None, channel: str | None, node: int, after: float, duration: float,
            rate: float | None, log: str | None, plain: bool, seed: int, report: str | None,
-           message: str = "WheelCmd") -> int:
+           message: str = "WheelCmd", burst: int = EVICT_BURST, fd: bool = False) -> int:
     """Run one attack; 0 when it sent what it meant to, 1 if the bus refused its frames."""
     if message not in forgeable():
         raise BusError(f"--message {message}: not a message a forger can aim at; one of {', '.join(forgeable())}")
@@ -164,10 +253,9 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
             raise BusError("attack replay needs --log FILE (a python-can log)")
         if not Path(log).exists():
             raise BusError(f"no such log: {log}")
-    bus = open_bus(interface, channel)
+    bus = open_bus(interface, channel, **({"fd": True} if fd else {}))
     rng = random.Random(seed)
     sent: Counter = Counter()
-    failures = 0
     bus_lost = None
     watcher = Watcher(node, message if kind == "forge" else "WheelCmd")
     try:
@@ -176,67 +264,10 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
             msg = bus.recv(timeout=0.05)
             if msg is not None:
                 watcher.see(msg)
-        if kind == "replay":
-            frames = [m for m in can.LogReader(log) if not m.is_error_frame]
-            first = frames[0].timestamp if frames else 0.0
-            schedule = [(m.timestamp - first, m) for m in frames if m.timestamp - first <= duration or not duration]
-        end = began + duration
-        period = 1.0 / (rate or (ROGUE_RATE_HZ if kind == "rogue" else FLOOD_RATE_HZ))
-        k, counter, deliberate = 0, 0, None
-        while True:
-            if kind == "replay":
-                if k >= len(schedule):
-                    break
-                offset, frame = schedule[k]
-                pause = began + offset - time.monotonic()
-                out = [can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
-                                   is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
-                                   is_fd=frame.is_fd)]
-            else:
-                deadline = began + k * period
-                if deadline >= end:
-                    break
-                pause = deadline - time.monotonic()
-                out = []
-            # read what came meanwhile, so the rogue follows the genuine counters
-            while True:
-                msg = bus.recv(timeout=max(0.0, pause) if pause > 0 else 0.0)
-                if msg is None:
-                    break
-                watcher.see(msg)
-                pause = (began + (schedule[k][0] if kind == "replay" else k * period)) - time.monotonic()
-                if pause <= 0:
-                    break
-            if kind == "rogue":
-                counter = (watcher.counter + 1) % COUNTER_MODULO
-                frame = _wheel_cmd(node, counter, (watcher.plan + 1) % 16, SPIN_RAD_S, -SPIN_RAD_S,
-                                   wrapped_time(time.monotonic()))
-                out = [frame] if plain else [frame, _tag(node, counter, (watcher.fv_low + 1) & 0xFF, rng)]
-            elif kind == "flood":
-                out = [_rubbish(node, rng)]
-                deliberate = out[0] if out[0].arbitration_id == frame_id("WheelCmd", node) \
-                    and _passes_e2e(out[0], node) and _speeds_beyond(out[0]) else None
-            elif kind == "forge":
-                # one frame each period: a valid-CRC move, then a guessed authenticator for
-                # it, then one aimed at the genuine sender's newest move
-                if k % 3 == 0:
-                    counter = rng.randrange(COUNTER_MODULO)
-                    out = [_wheel_cmd(node, counter, rng.randrange(16), 1.0, 1.0, wrapped_time(time.monotonic()))
-                           if message == "WheelCmd" else _plausible(node, message, counter, rng)]
-                elif k % 3 == 1:
-                    out = [_tag(node, counter, rng.randrange(256), rng, message)]
-                else:
-                    out = [_tag(node, watcher.counter, (watcher.fv_low + 1) & 0xFF, rng, message)]
-            for msg in out:
-                if kind == "flood" and msg is not deliberate and _passes_e2e(msg, node):
-                    sent["e2e_valid"] += 1  # rubbish that passes E2E by chance
-                try:
-                    bus.send(msg, timeout=0.05)
-                    sent["frames"] += 1
-                except BUS_GONE:
-                    failures += 1
-            sent[kind] += 1
-            k += 1
+        if kind == "evict":
+            evict(bus, node, message, began + duration, burst, fd, rng, sent)
+        else:
+            periodic(kind, bus, node, began, duration, rate, log, plain, message, rng, sent, watcher)
     except KeyboardInterrupt:
         pass
     except BUS_GONE as exc:  # the rig ended, and its bus with it
@@ -250,11 +281,12 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
     result = {"kind": kind, "node": node, "message": message if kind == "forge" else None,
               "frames_sent": sent["frames"], "attacks": sent[kind],
               "e2e_valid_frames": sent["e2e_valid"],
-              "send_failures": failures, "duration_s": duration, "bus_lost": bus_lost}
+              "send_failures": sent["send_failures"], "duration_s": duration, "bus_lost": bus_lost,
+              "burst": burst if kind == "evict" else None}
     print(json.dumps(result), flush=True)
     if report:
         Path(report).write_text(json.dumps(result, indent=2) + "\n")
-    if failures and not sent["frames"]:
-        print(f"rhc-hil attack: error: the bus refused all {failures} frames", file=sys.stderr)
+    if sent["send_failures"] and not sent["frames"]:
+        print(f"rhc-hil attack: error: the bus refused all {sent['send_failures']} frames", file=sys.stderr)
         return 1
     return 0

@@ -33,6 +33,7 @@ from .run import (
     stop_processes,
     write_run_summary,
 )
+from .run_keys import RunKeys, security_options
 
 MAX_ROBOTS = 16
 # how long the fleet waits for all its controllers to be ready before starting those that are
@@ -111,6 +112,14 @@ def check_fleet_arguments(args: argparse.Namespace) -> None:
 
 def cmd_fleet(args: argparse.Namespace) -> int:
     """Run the fleet, then summarise each robot and the bus."""
+    keys = RunKeys(args.key)  # a bad key is a one-line error here, before any process starts
+    try:
+        return _fleet(args, keys)
+    finally:
+        keys.close()
+
+
+def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
     console = Console(stderr=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -123,8 +132,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     config = ["--config", args.config] if args.config else []
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--no-telemetry"] if args.no_telemetry else []
-    config += ["--key", args.key] if args.key else []
-    config += ["--on-intrusion", args.on_intrusion]
+    config += security_options(args)
     config += ["--fd"] if args.fd else []
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
@@ -155,7 +163,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             drives.append(["--node", str(k), "--delay", str(args.delay), "--jitter", str(args.jitter),
                            "--rate", str(args.firmware_rate), "--feedback-rate", str(args.feedback_rate),
                            f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out),
-                           f"--clock-offset={args.clock_offset!r}", *config])
+                           f"--clock-offset={args.clock_offset!r}", *config, *keys.options("Firmware", k)])
         if racked:
             (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
             firmwares = [_spawn(["firmware", *bus_args, "--rack", str(out / "rack.json")], out / "drives.out")] * share
@@ -168,7 +176,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                                        f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--solver", args.solver,
                                        "--ts", str(args.ts),
                                        "--duration", str(args.duration), "--clock", args.clock,
-                                       "--begin-on-signal", "--out", str(robot_out), *config],
+                                       "--begin-on-signal", "--out", str(robot_out), *config,
+                                       *keys.options("Controller", k)],
                                       robot_out / "controller.out"))
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:

@@ -38,6 +38,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 
 from .argtypes import raise_interrupt, wants_figures
+from .run_keys import RunKeys, security_options
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -209,6 +210,14 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
+    keys = RunKeys(args.key)  # a bad key is a one-line error here, before any process starts
+    try:
+        return _run(args, keys)
+    finally:
+        keys.close()
+
+
+def _run(args: argparse.Namespace, keys: RunKeys) -> int:
     console = Console(stderr=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -233,8 +242,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
     config += ["--robot", args.robot] if args.robot else []
     config += ["--no-telemetry"] if args.no_telemetry else []
-    config += ["--key", args.key] if args.key else []
-    config += ["--on-intrusion", args.on_intrusion]
+    config += security_options(args)
     config += ["--fd"] if args.fd else []
     router = None
     if args.netns and not args.no_telemetry and not args.zenoh_config:
@@ -242,10 +250,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         servers.append(router)
         config += ["--zenoh-config", str(client)]
         console.print(f"telemetry: through the Zenoh router in {args.netns[1]} ({client})")
-    from rhc_hil.bus.keys import load_key
-
-    if load_key(args.key) is None:
-        console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY): any node on the bus can drive the robot")
+    if not keys.keyed:
+        console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can drive "
+                      "the robot")
     firmware = controller = gateway = recorder = staller = None
     interrupted = False
     ended_early: set[str] = set()
@@ -268,7 +275,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
                            "--feedback-rate", str(args.feedback_rate), f"--start={start}",
-                           "--out", str(out), *config, f"--clock-offset={args.clock_offset!r}",
+                           "--out", str(out), *config, *keys.options("Firmware", args.node),
+                           f"--clock-offset={args.clock_offset!r}",
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out", netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
@@ -279,7 +287,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
                                  "--mode", args.mode, "--solver", args.solver, "--ts", str(args.ts),
                                  "--duration", str(args.duration),
-                                 "--clock", args.clock, "--out", str(out), *config], out / "controller.out",
+                                 "--clock", args.clock, "--out", str(out), *config,
+                                 *keys.options("Controller", args.node)], out / "controller.out",
                                 netns=args.netns[0] if args.netns else None)
         if args.stall:
             staller = Staller(args.stall, {"controller": (controller, time.monotonic()),
@@ -445,11 +454,12 @@ def intrusion_lines(summary: dict) -> list[str]:
     """One line per process that met an intrusion (a burst of authentication failures)."""
     lines = []
     for who, part in (("firmware", summary.get("firmware") or {}), ("controller", summary)):
-        intrusion = part.get("intrusion")
-        if intrusion:
+        intrusions = part.get("intrusions") or []
+        if intrusions:
             auth = part.get("authentication") or {}
-            lines.append(f"INTRUSION seen by the {who}: {auth.get('authentication_failures', '?')} authentication "
-                         f"failures, refusals {part.get('refusals_by_cause', {})}")
+            times = f"{len(intrusions)} intrusions: " if len(intrusions) > 1 else ""
+            lines.append(f"INTRUSION seen by the {who}: {times}{auth.get('authentication_failures', '?')} "
+                         f"authentication failures, refusals {part.get('refusals_by_cause', {})}")
     return lines
 
 
@@ -523,8 +533,16 @@ def print_summary(summary: dict) -> None:
         table.add_row("authentication failures (controller / firmware)",
                       f"{(auth or {}).get('authentication_failures', 0)} / "
                       f"{(fw_auth or {}).get('authentication_failures', 0)}")
-        table.add_row("intrusion", ", ".join(w for w, p in (("controller", summary), ("firmware", fw))
-                                             if p.get("intrusion")) or "none")
+        table.add_row("frames pushed out of a pairing, evidence (controller / firmware)",
+                      f"{(auth or {}).get('evictions', 0)} / {(fw_auth or {}).get('evictions', 0)}")
+        table.add_row("intrusions", ", ".join(f"{w} {len(p['intrusions'])}" for w, p in
+                                              (("controller", summary), ("firmware", fw)) if p.get("intrusions"))
+                      or "none")
+        errors = [(w, a) for w, a in (("controller", auth), ("firmware", fw_auth)) if a and a.get("state_errors")]
+        if errors:
+            table.add_row("freshness state writes failed", ", ".join(f"{w} {a['state_errors']}" for w, a in errors))
+    if fw.get("resets_refused"):
+        table.add_row("resets refused by the drive", ", ".join(f"{k}={v}" for k, v in fw["resets_refused"].items()))
     else:
         table.add_row("authentication", "none (no --key): E2E only")
     if summary.get("reference_paused_s"):

@@ -99,7 +99,10 @@ def test_a_stalled_controller_is_followed_until_the_plan_runs_out_then_the_watch
     assert event["fired_at_s"] - event["plan_end_at_s"] == pytest.approx(watchdog_s, abs=TICK + 1e-4)
     # moves are refused until the fault is cleared; then the next valid move runs again
     assert not driver.receive_move(_move(1, 0, 1.0, 0.0), plan_end + 0.2)
-    driver.clear_errors()
+    fault_latch = driver.latch_wire
+    assert not driver.clear_errors(fault_latch + 1)  # a reset made for another stop
+    assert driver.state == "FAULT" and driver.resets_refused == {"ClearErrors: another latch": 1}
+    assert driver.clear_errors(fault_latch)
     assert driver.state == "READY"
     assert not _run(driver, plan_end + 0.2, plan_end + 0.3)  # cleared, and still without a new plan
     assert driver.receive_move(_move(2, 0, 1.0, plan_end + 0.2), plan_end + 0.2)
@@ -114,10 +117,10 @@ def test_an_intrusion_stop_latches_like_an_estop_with_its_own_fault_bit(params):
     _send_plan(driver, now, now + 0.01, [10.0, 10.0])
     _run(driver, now, now + 0.05)
     driver.estop(intrusion=True)
-    assert driver.state == "ESTOP" and driver.faults == FAULT_INTRUSION
-    driver.clear_errors()
+    assert driver.state == "ESTOP" and driver.faults == FAULT_INTRUSION and driver.latch_kind == "intrusion"
+    assert not driver.clear_errors(driver.latch_wire)
     assert driver.state == "ESTOP"
-    driver.clear_estop()
+    assert driver.clear_estop(driver.latch_wire)
     assert driver.state == "HELD" and not driver.faults
 
 
@@ -127,26 +130,51 @@ def test_an_estop_latches_until_cleared_then_holds_every_plan_until_a_deliberate
     _send_plan(driver, now, now + 0.01, [10.0, 10.0, 10.0, 10.0])
     _run(driver, now, now + 0.05)
     driver.estop()
+    latch = driver.latch_wire
     assert driver.state == "ESTOP" and len(driver.schedule) == 0
     assert not driver.receive_move(_move(1, 0, 5.0, now + 0.1), now + 0.06)
-    driver.clear_errors()  # what a controller may send: it does not reset an e-stop
+    assert not driver.clear_errors(latch)  # what a controller may send: it does not reset an e-stop
     assert driver.state == "ESTOP"
     assert _run(driver, now + 0.05, now + 0.6) == []
-    driver.resume()  # a Resume before the reset does nothing
+    assert not driver.resume(latch)  # a Resume before the reset does nothing
     assert driver.state == "ESTOP"
-    driver.clear_estop()  # the operator's own, distinct request
+    assert driver.clear_estop(latch)  # the operator's own, distinct request
     assert driver.state == "HELD" and not driver.faults
     # a controller's plan that comes now is refused, however long it waits
     assert not driver.receive_move(_move(2, 0, 5.0, now + 0.7), now + 0.65)
     assert _run(driver, now + 0.6, now + 1.0) == [] and driver.moves_refused_held == 2
-    driver.clear_errors()
+    assert not driver.clear_errors(latch)
     assert driver.state == "HELD"
-    driver.resume()  # the separate, deliberate restart
+    assert driver.resume(latch)  # the separate, deliberate restart
     assert driver.state == "READY"
     assert _run(driver, now + 1.0, now + 1.0) == []  # still: nothing is buffered
     _send_plan(driver, now + 1.0, now + 1.01, [3.0])
     assert [speed for _, speed in _run(driver, now + 1.0, now + 1.1)] == [3.0]
     assert driver.state == "RUNNING"
+    assert driver.resets_refused == {"ClearErrors: not FAULT": 2, "Resume: not HELD or FAULT": 1}
+
+
+def test_a_reset_is_taken_only_for_the_latch_in_force(params):
+    """Each stop is a latch of its own: a reset made for an earlier one (a recording, or one
+    withheld and delivered later) is refused and counted, and a new stop while stopped voids
+    the resets made for the stop before it."""
+    numbers = iter([7, 8, 65535, 65536])
+    driver = Driver(DifferentialDrive(params), DriverConfig(), T0, latches=lambda: next(numbers))
+    assert driver.latch_wire == 0  # no latch yet
+    driver.estop()
+    first = driver.latch_wire
+    assert first == 7
+    driver.estop()  # stopped again while stopped: a new latch
+    assert driver.latch_wire == 8
+    assert not driver.clear_estop(first) and driver.state == "ESTOP"
+    assert driver.clear_estop(8) and driver.state == "HELD"
+    assert not driver.resume(first) and driver.state == "HELD"
+    assert driver.resume(8) and driver.state == "READY"
+    driver.estop()
+    assert driver.latch_wire == 65535  # the 16 bits on the wire skip 0, "no latch"
+    driver.estop()
+    assert driver.latch_wire == 1
+    assert dict(driver.resets_refused) == {"EstopClear: another latch": 1, "Resume: another latch": 1}
 
 
 def test_a_plan_that_arrives_late_runs_from_its_arrival_for_the_watchdog(params):

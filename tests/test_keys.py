@@ -1,18 +1,36 @@
-"""Keys and their setting on each side: made 0600, refused when others can read them, and a
-key on one side only is a one-line error, never a silent fallback."""
+"""Keys and their freshness state: key files made 0600 and opened only when they are a
+user's own regular file; no key in any child's environment; per-role key files that hold
+only what a role needs; freshness state that fails closed; a key on one side only is a
+one-line error, never a silent fallback."""
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
-from rhc_hil.bus.keys import FreshnessStore, KeyFileError, load_key
+from rhc_hil.bus.keys import (
+    FreshnessStore,
+    KeyFileError,
+    StateError,
+    create_key_state,
+    load_keyring,
+    role_file_path,
+    write_new_key,
+    write_role_keys,
+)
+from rhc_hil.bus.protocol import role_streams
+from rhc_hil.bus.secoc import Keyring, key_id
 
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import processes_mentioning, rhc_hil
+
+KEY = bytes(range(16))
 
 
 def _cli(*argv: str, **env) -> subprocess.CompletedProcess:
@@ -20,44 +38,194 @@ def _cli(*argv: str, **env) -> subprocess.CompletedProcess:
                           env={**os.environ, **env})
 
 
-def test_keygen_makes_a_private_key_and_never_overwrites_one(tmp_path):
+@pytest.fixture(autouse=True)
+def state(tmp_path, monkeypatch) -> Path:
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
+    monkeypatch.delenv("RHC_HIL_KEY_FILE", raising=False)
+    monkeypatch.delenv("RHC_HIL_KEY", raising=False)
+    return tmp_path / "state"
+
+
+def _one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "Traceback" not in proc.stderr and all(w in proc.stderr for w in words), proc.stderr
+
+
+# ----- key files -------------------------------------------------------------------------
+def test_keygen_makes_a_private_key_and_its_state_and_never_overwrites_one(tmp_path, state):
     path = tmp_path / "k"
     made = _cli("keygen", "--out", str(path))
     assert made.returncode == 0 and "key id" in made.stdout
-    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and len(load_key(str(path))) == 16
-    again = _cli("keygen", "--out", str(path))
-    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "exists" in again.stderr
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    keyring = load_keyring(str(path))
+    assert keyring.is_master and (state / f"key-{keyring.key_id}" / "key.json").exists()
+    _one_line_error(_cli("keygen", "--out", str(path)), "exists")
 
 
-@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604])
+def test_force_replaces_a_link_and_never_writes_through_it(tmp_path):
+    target = tmp_path / "precious"
+    target.write_text("do not touch\n")
+    link = tmp_path / "k"
+    link.symlink_to(target)
+    _one_line_error(_cli("keygen", "--out", str(link)), "exists")
+    assert _cli("keygen", "--out", str(link), "--force").returncode == 0
+    assert target.read_text() == "do not touch\n"
+    assert not link.is_symlink() and load_keyring(str(link)).is_master
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o700])
 def test_a_key_others_can_read_is_refused_in_one_line(tmp_path, mode):
     path = tmp_path / "k"
-    path.write_text("00" * 16 + "\n")
+    write_new_key(str(path))
     path.chmod(mode)
-    proc = _cli("run", "--key", str(path), "--duration", "1", "--out", str(tmp_path / "o"))
-    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
-    assert f"mode {mode:04o}" in proc.stderr and "chmod 600" in proc.stderr and "Traceback" not in proc.stderr
+    _one_line_error(_cli("run", "--key", str(path), "--duration", "1", "--out", str(tmp_path / "o")),
+                    f"mode {mode:04o}", "chmod 600")
 
 
-@pytest.mark.parametrize("text", ["", "zz" * 16, "00" * 15, "00" * 17])
+def test_a_link_to_a_key_a_foreign_key_and_a_fifo_are_refused(tmp_path):
+    real = tmp_path / "real"
+    write_new_key(str(real))
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    with pytest.raises(KeyFileError, match="symbolic link"):
+        load_keyring(str(link))
+    os.chown(real, 65534, 65534)  # another user's 0600 key
+    with pytest.raises(KeyFileError, match="belongs to uid 65534"):
+        load_keyring(str(real))
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo, 0o600)
+    with pytest.raises(KeyFileError, match="not a regular file"):
+        load_keyring(str(fifo))  # opened without blocking, then refused
+    _one_line_error(_cli("firmware", "--key", str(link)), "symbolic link")
+
+
+@pytest.mark.parametrize("text", ["", "zz" * 16, "00" * 15, "00" * 17, '{"format": "other"}'])
 def test_a_malformed_key_is_refused(tmp_path, text):
     path = tmp_path / "k"
     path.write_text(text)
     path.chmod(0o600)
     with pytest.raises(KeyFileError):
-        load_key(str(path))
+        load_keyring(str(path))
     assert _cli("firmware", "--key", str(path)).returncode == 2
 
 
-def test_the_key_may_come_from_the_environment_and_each_start_is_a_new_epoch(tmp_path, monkeypatch):
-    monkeypatch.delenv("RHC_HIL_KEY", raising=False)
-    assert load_key(None) is None  # unauthenticated
+def test_a_key_comes_from_a_file_the_environment_names_and_never_from_the_environment_itself(tmp_path,
+                                                                                             monkeypatch):
+    assert load_keyring(None) is None  # unauthenticated
+    path = tmp_path / "k"
+    write_new_key(str(path))
+    monkeypatch.setenv("RHC_HIL_KEY_FILE", str(path))
+    assert load_keyring(None).key_id == load_keyring(str(path)).key_id
     monkeypatch.setenv("RHC_HIL_KEY", "ab" * 16)
-    master = load_key(None)
-    assert master == bytes([0xAB] * 16)
-    store = FreshnessStore(master, 1, "Controller", tmp_path)
+    with pytest.raises(KeyFileError, match="RHC_HIL_KEY_FILE"):
+        load_keyring(None)
+    _one_line_error(_cli("controller", "--no-telemetry", RHC_HIL_KEY="ab" * 16), "RHC_HIL_KEY_FILE")
+
+
+def test_role_files_hold_only_the_streams_of_their_role_and_node(tmp_path):
+    written = write_role_keys(KEY, str(tmp_path / "roles"), [1, 2])
+    assert len(written) == 6 and all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in written)
+    for role in ("Controller", "Firmware", "Operator"):
+        content = json.loads(role_file_path(tmp_path / "roles", role, 2).read_text())
+        send, verify = role_streams(role)
+        assert sorted(content["keys"]) == sorted(f"{r}/{m}/node2" for r, m in send | verify)
+        assert content["key_id"] == key_id(KEY) and content["role"] == role
+        keyring = load_keyring(str(role_file_path(tmp_path / "roles", role, 2)))
+        master = Keyring.from_master(KEY)
+        assert all(keyring.key(r, m, 2) == master.key(r, m, 2) for r, m in send | verify)
+    controller = json.loads(role_file_path(tmp_path / "roles", "Controller", 1).read_text())
+    assert not any(name.startswith("Operator/") for name in controller["keys"])  # it cannot lift a stop
+    # a role file given to the wrong process, or for another node, is a one-line error
+    create_key_state(key_id(KEY))
+    _one_line_error(_cli("firmware", "--key", str(role_file_path(tmp_path / "roles", "Controller", 1))),
+                    "controller's, not the firmware's")
+    _one_line_error(_cli("firmware", "--node", "3", "--key", str(role_file_path(tmp_path / "roles", "Firmware", 1))),
+                    "node3")
+
+
+# ----- freshness state ---------------------------------------------------------------------
+def test_each_start_is_a_new_epoch_persisted_before_use(tmp_path):
+    create_key_state(key_id(KEY))
+    store = FreshnessStore(key_id(KEY), 1, "Controller")
+    store.open()
     assert [store.next_epoch() for _ in range(3)] == [0, 1, 2]
-    assert FreshnessStore(master, 1, "Controller", tmp_path).next_epoch() == 3  # persisted
+    again = FreshnessStore(key_id(KEY), 1, "Controller")
+    again.open()
+    assert again.next_epoch() == 3
+    assert [store.reserve_latches(16), again.reserve_latches(16)] == [1, 17]
+
+
+def test_missing_state_fails_closed_unless_new_state_is_asked_for(tmp_path, state):
+    key = tmp_path / "k"
+    identity = write_new_key(str(key))
+    store = FreshnessStore(identity, 1, "Firmware")
+    store.open()
+    store.next_epoch()
+    store.path.unlink()  # the drive's state deleted
+    with pytest.raises(StateError, match="gone"):
+        FreshnessStore(identity, 1, "Firmware").open()
+    _one_line_error(_cli("firmware", "--key", str(key), "--no-telemetry"), "gone", "--new-state")
+    # a key with no state here at all (made elsewhere, or every state deleted)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.write_text(bytes(range(16, 32)).hex() + "\n")
+    elsewhere.chmod(0o600)
+    _one_line_error(_cli("controller", "--key", str(elsewhere), "--no-telemetry"), "no freshness state", "keygen")
+    fresh = FreshnessStore(key_id(bytes(range(16, 32))), 1, "Controller")
+    fresh.open(new_state=True)
+    assert fresh.next_epoch() == 0
+
+
+def test_state_that_cannot_be_written_at_start_is_one_line(tmp_path):
+    key = tmp_path / "k"
+    write_new_key(str(key))
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    _one_line_error(_cli("firmware", "--key", str(key), "--new-state", "--no-telemetry",
+                         RHC_HIL_STATE_DIR=str(blocker / "state")), "freshness state")
+
+
+# ----- over a real bus ---------------------------------------------------------------------
+@pytest.mark.slow
+def test_no_child_of_a_run_holds_a_key_but_in_a_file_of_its_own_role(tmp_path, monkeypatch):
+    """A keyed run with a gateway and a bus recorder, its key also named in the environment:
+    each child's environment (read from /proc) holds no key, and only the drive and the
+    controller are given one, each its own role's file, which is gone after the run."""
+    key = tmp_path / "k"
+    write_new_key(str(key))
+    monkeypatch.setenv("RHC_HIL_KEY_FILE", str(key))
+    out = tmp_path / "run"
+    run = rhc_hil("run", "--duration", "3", "--delay", "0", "--no-telemetry", "--out", str(out),
+                  "--gateway", "--fwd-delay 0.01", "--record-bus", str(tmp_path / "bus.log"),
+                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: dict[int, tuple[str, dict]] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while run.poll() is None and time.monotonic() < deadline:
+            for pid in processes_mentioning(str(out)) + processes_mentioning("rhc_hil.bus.wire_server"):
+                try:
+                    cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                    environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+                except OSError:
+                    continue
+                seen[pid] = ([a.decode() for a in cmdline if a],
+                             dict(e.decode().partition("=")[::2] for e in environ if e))
+            time.sleep(0.3)
+        _, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, err
+    kinds = {next((k for k in ("firmware", "controller", "inject", "record-bus", "sentinel", "wire_server")
+                   if k in " ".join(argv)), None): (argv, env) for argv, env in seen.values()}
+    assert {"firmware", "controller", "inject", "record-bus", "sentinel", "wire_server"} <= set(kinds), kinds.keys()
+    for kind, (argv, env) in kinds.items():
+        assert not {"RHC_HIL_KEY_FILE", "RHC_HIL_KEY"} & set(env), kind
+        assert str(key) not in " ".join(argv), kind  # the master key file goes to no child
+        given = argv[argv.index("--key") + 1] if "--key" in argv else None
+        if kind in ("firmware", "controller"):
+            assert given and Path(given).name == f"node1-{kind}.key" and not Path(given).exists()  # removed
+        else:
+            assert given is None, kind
 
 
 @pytest.mark.slow
@@ -68,14 +236,13 @@ def test_a_key_on_one_side_only_is_a_one_line_error(tmp_path, keyed_side):
     port = free_port()
     server = start_fallback_server(port)
     bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
-    env = {**os.environ, "RHC_HIL_STATE_DIR": str(tmp_path / "state")}
     firmware = rhc_hil("firmware", *bus, "--no-telemetry", *(["--key", str(key)] if keyed_side == "firmware" else []),
-                       env=env, stdout=subprocess.PIPE, text=True)
+                       stdout=subprocess.PIPE, text=True)
     try:
         controller = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "controller", *bus, "--no-telemetry",
                                      "--heartbeat-timeout", "20",
                                      *(["--key", str(key)] if keyed_side == "controller" else [])],
-                                    capture_output=True, text=True, timeout=120, env=env)
+                                    capture_output=True, text=True, timeout=120)
     finally:
         for proc in (firmware, server):
             proc.terminate()

@@ -23,7 +23,7 @@ from rhc_hil.bus.protocol import (
 )
 
 SAMPLES = {
-    "Heartbeat": {"State": 2, "Faults": 1, "RxRejected": 7, "SendTime": 6.5535},
+    "Heartbeat": {"State": 2, "Faults": 1, "Latch": 65535, "RxRejected": 4095, "SendTime": 6.5535},
     "Estop": {"Reason": 3},
     "WheelState": {"LeftSpeed": 3.25, "RightSpeed": -16.5, "AppliedAt": 4.2421},
     "Encoder": {"LeftPosition": -1234.567, "RightPosition": 8000.001},
@@ -34,9 +34,9 @@ SAMPLES = {
     "ClockSync": {"ReqTime": 3.2768},
     "ClockEcho": {"ReqTime": 3.2768, "RecvTime": 0.0, "SendTime": 6.5535},
     "Torques": {"LeftTorque": 0.1234, "RightTorque": -0.5},
-    "ClearErrors": {},
-    "EstopClear": {},
-    "Resume": {},
+    "ClearErrors": {"Latch": 1},
+    "EstopClear": {"Latch": 40000},
+    "Resume": {"Latch": 65535},
     "PoseSample": {"X": 2.5, "Y": -3.1, "Theta": 1.5, "SampleTime": 6.0},
 }
 

@@ -10,9 +10,9 @@ import time
 
 import pytest
 from rhc_hil.bus.connect import open_bus
-from rhc_hil.bus.keys import Security
+from rhc_hil.bus.keys import Security, create_key_state
 from rhc_hil.bus.protocol import Decoder, Encoder, arrival_time, wrapped_time
-from rhc_hil.bus.secoc import PENDING_S, READ_LAG_MAX_S
+from rhc_hil.bus.secoc import PENDING_S, READ_LAG_MAX_S, Keyring, key_id
 from rhc_hil.firmware_sim.process import ACCEPTED
 
 from tests.hil_helpers import drive_on_its_own_bus
@@ -31,8 +31,9 @@ def test_the_arrival_is_the_read_less_the_frames_age_held_to_the_lag_bound():
 
 def test_housekeeping_during_a_stall_leaves_a_frame_whose_authenticator_is_still_unread(tmp_path, monkeypatch):
     monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path))
-    controller = Security(KEY, 1, "Controller", frozenset())
-    drive = Security(KEY, 1, "Firmware", ACCEPTED)
+    create_key_state(key_id(KEY))
+    controller = Security(Keyring.from_master(KEY), 1, "Controller", frozenset())
+    drive = Security(Keyring.from_master(KEY), 1, "Firmware", ACCEPTED)
     decoder = Decoder(1, accept=ACCEPTED, verifier=drive.verifier)
     encoder = Encoder(1, controller.authenticator)
     *sync, frame, tag = encoder.frames("WheelCmd", 10.0, Plan=0, Remaining=0, LeftSpeed=1.0, RightSpeed=1.0,
@@ -55,12 +56,13 @@ def test_a_keyed_drive_stopped_between_a_move_and_its_authenticator_takes_every_
     key = tmp_path / "key"
     key.write_text(KEY.hex() + "\n")
     key.chmod(0o600)
+    create_key_state(key_id(KEY))
     moves = 5
     with drive_on_its_own_bus("--key", str(key), "--watchdog", "30", "--no-telemetry",
                               "--out", str(tmp_path)) as (firmware, channel):
         bus = open_bus("remote", channel)
         try:
-            encoder = Encoder(1, Security(KEY, 1, "Controller", frozenset()).authenticator)
+            encoder = Encoder(1, Security(Keyring.from_master(KEY), 1, "Controller", frozenset()).authenticator)
             for plan in range(moves):
                 now = time.monotonic()
                 *rest, tag = encoder.frames("WheelCmd", now, Plan=plan, Remaining=0, LeftSpeed=1.0,

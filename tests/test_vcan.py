@@ -361,7 +361,7 @@ def test_vcan_down_and_up_watchdog_stops_and_everything_reconnects(tmp_path):
 
 
 def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a_forger(tmp_path, monkeypatch):
-    from rhc_hil.bus.keys import Security
+    from rhc_hil.bus.keys import Security, load_keyring
     from rhc_hil.bus.protocol import FAULT_INTRUSION
 
     monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
@@ -374,7 +374,7 @@ def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a
         _wait_for_heartbeat()
         # the genuine controller: this test, with the key, a move every 0.1 s (its first after
         # an FvSync), while the forger, a process of its own, sends guessed MACs beside it
-        genuine = Security(bytes.fromhex(key.read_text()), 1, "Controller", frozenset())
+        genuine = Security(load_keyring(str(key)), 1, "Controller", frozenset())
         encoder = Encoder(1, genuine.authenticator)
         bus = can.Bus(interface="socketcan", channel="vcan0")
         forger = _cli("attack", "forge", *socketcan, "--after", "1", "--duration", "3", "--rate", "300",
@@ -414,7 +414,7 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
     frames in the kernel, before its checks: the kernel counts them, and each costs at most
     one genuine move. So does a move that this test, starved too, sent with more than
     PAIR_WINDOW_S between its frame and its authenticator: no receiver should pair those."""
-    from rhc_hil.bus.keys import Security
+    from rhc_hil.bus.keys import Security, load_keyring
     from rhc_hil.bus.secoc import PAIR_WINDOW_S
 
     monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path / "state"))
@@ -428,7 +428,7 @@ def test_a_keyed_firmware_on_socketcan_takes_every_genuine_move_under_a_rogue_a_
     attackers: list[subprocess.Popen] = []
     try:
         _wait_for_heartbeat()
-        genuine = Security(bytes.fromhex(key.read_text()), 1, "Controller", frozenset())
+        genuine = Security(load_keyring(str(key)), 1, "Controller", frozenset())
         encoder = Encoder(1, genuine.authenticator)
         bus = can.Bus(interface="socketcan", channel="vcan0")
         logger = can.Logger(str(recording))

@@ -43,6 +43,7 @@
 #define STATE_HELD 5
 #define MAX_PLAN_MOVES 16
 #define REJOIN_WINDOW_S 1.0 /* s: after a hold, the path is searched this far either side of where it stood */
+#define REJOIN_SPAN_S 30.0  /* s: a controller that found its drive stopped searches the path's first 30 s */
 #define PLAN_MODULO 16
 #define CLEAR_AGAIN_S 1.0
 #define KEEP_MOVES_S 1.0      /* moves kept before the replays' start, for late reports and older poses */
@@ -98,7 +99,10 @@ static unsigned long frames_lost, frames_late, unmatched_reports, moves_retimed,
 static samples st_latency, st_lateness, st_step, st_pose_age, st_period;
 
 /* the feedback */
-static int fw_state = -1, fw_resyncs, fw_faults;
+static int fw_state = -1, fw_resyncs, fw_faults, fw_latch;
+/* the drive was first seen stopped or driven (ESTOP, HELD, FAULT, RUNNING): its robot is
+ * somewhere on the path, and rejoins it where it passes nearest (controller/process.py) */
+static int found_stopped = -1;
 static int have_pose, pending_pose, pending_counter;
 static double pose[3], pending[3], pose_sampled, pose_received, pending_received;
 
@@ -159,6 +163,7 @@ static void send_clear_errors(void) {
   uint8_t data[8];
   struct rhc_dbc_clear_errors_t msg;
   rhc_dbc_clear_errors_init(&msg);
+  msg.latch = (uint16_t)fw_latch; /* a reset names the latch it resets */
   rhc_dbc_clear_errors_pack(data, &msg, sizeof(data));
   send_frame(RHC_CLEAR_ERRORS, data);
 }
@@ -288,6 +293,9 @@ static void on_frame(uint32_t id, const uint8_t data[8], int length, double now)
       if (dropped_commands(fw_state, state)) ++fw_resyncs;
       fw_state = state;
       fw_faults = msg.faults;
+      fw_latch = msg.latch;
+      if (found_stopped < 0 && state >= 0)
+        found_stopped = state == STATE_ESTOP || state == STATE_HELD || state == STATE_FAULT || state == STATE_RUNNING;
       break;
     }
     default: {
@@ -443,6 +451,7 @@ static int run_loop(void) {
       prev_v = prev_w = 0.0;
       memset(sent, 0, sizeof(sent));
     }
+    if (found_stopped > 0 && k == 0) held_since = tick; /* found stopped: rejoin from where it stands */
     if (hold_for(fw_state, tick)) {
       ++held_periods;
       if (held_since < 0) held_since = tick;
@@ -452,7 +461,10 @@ static int run_loop(void) {
       const int stale = !have_pose || tick - pose_received > opt.stale_periods * ts;
       if (held_since >= 0) {  /* the robot rejoins its path from where it stopped (controller/process.py) */
         const double stood = held_since - start_s;
-        const double rejoin = stale ? stood : rhc_nearest_time(pose[0], pose[1], stood, REJOIN_WINDOW_S) - delay_s;
+        const double around = found_stopped > 0 ? REJOIN_SPAN_S / 2 : stood;
+        const double window = found_stopped > 0 ? REJOIN_SPAN_S / 2 : REJOIN_WINDOW_S;
+        const double rejoin = stale ? stood : rhc_nearest_time(pose[0], pose[1], around, window) - delay_s;
+        found_stopped = 0;
         start_s = tick - rejoin;
         held_since = -1.0;
       }

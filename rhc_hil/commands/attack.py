@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from rhc_hil.argtypes import add_bus_arguments, node_id, nonnegative_seconds, positive_hz
+from rhc_hil.argtypes import add_bus_arguments, add_fd_argument, burst_size, node_id, nonnegative_seconds, positive_hz
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """The attacker's options."""
     from rhc_hil.attack import KINDS
 
-    parser = sub.add_parser("attack", help="attack a rig's bus (rogue sender, flood, forged MACs, replay)")
+    parser = sub.add_parser("attack", help="attack a rig's bus (rogue sender, flood, forged MACs, replay, evict)")
     parser.add_argument("kind", choices=KINDS)
     add_bus_arguments(parser)
     parser.add_argument("--node", type=node_id, default=1, help="the node attacked")
@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--message", default="WheelCmd",
                         help="forge: the secured message forged (WheelCmd at the drive; Pose, Heartbeat, "
                              "CmdTiming or ClockEcho at the controller)")
+    parser.add_argument("--burst", type=burst_size, default=None,
+                        help="evict: frames sent after each genuine one (default: one more than a receiver keeps)")
+    add_fd_argument(parser)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--report", default=None, metavar="FILE", help="write what was sent as JSON")
     parser.set_defaults(func=main)
@@ -31,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the attack."""
-    from rhc_hil.attack import attack
+    from rhc_hil.attack import EVICT_BURST, attack
 
     return attack(args.kind, args.interface, args.channel, args.node, args.after, args.duration, args.rate,
-                  args.log, args.plain, args.seed, args.report, args.message)
+                  args.log, args.plain, args.seed, args.report, args.message, args.burst or EVICT_BURST, args.fd)

@@ -24,4 +24,4 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.estop import operator_request
 
     return operator_request(args.interface, args.channel, args.node, "EstopClear" if args.clear else "Estop",
-                            args.timeout, args.key)
+                            args.timeout, args.key, args.new_state)

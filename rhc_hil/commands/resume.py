@@ -22,4 +22,5 @@ def main(args: argparse.Namespace) -> int:
     """Send Resume and wait for the heartbeat to confirm."""
     from rhc_hil.estop import operator_request
 
-    return operator_request(args.interface, args.channel, args.node, "Resume", args.timeout, args.key)
+    return operator_request(args.interface, args.channel, args.node, "Resume", args.timeout, args.key,
+                            args.new_state)

@@ -102,7 +102,7 @@ def check_c_controller(args: argparse.Namespace) -> None:
     import os
 
     missing = [what for what, asked in (
-        ("--key (it sends and takes unauthenticated frames only)", args.key or os.environ.get("RHC_HIL_KEY")),
+        ("--key (it sends and takes unauthenticated frames only)", args.key or os.environ.get("RHC_HIL_KEY_FILE")),
         ("--fd", args.fd), ("--clock separate", args.clock != "shared"), ("--robots", args.robots > 1),
         (f"--mode {args.mode}", args.mode != "robust")) if asked]
     if missing:

@@ -1,0 +1,59 @@
+"""The keys of a run: the master key stays with `rhc-hil run`, and each process it starts
+gets a key file of its own holding only the streams its role sends and verifies on its
+node (as `rhc-hil keygen --roles` makes them), in a private folder that lives as long as
+the run. No child inherits a key through its environment (bus/lifetime.py)."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+
+class RunKeys:
+    """The master key of a run (None: unauthenticated) and its children's key files."""
+
+    def __init__(self, path: str | None) -> None:
+        from rhc_hil.bus.keys import KeyFileError, key_path, load_keyring, load_master
+
+        resolved = key_path(path)
+        self.master: bytes | None = None
+        if resolved is not None:
+            if not load_keyring(resolved).is_master:
+                raise KeyFileError(f"{resolved} is a role's key file: a run starts both the drive and the controller, "
+                                   "so give it the master key (a role's key file serves one process)")
+            self.master = load_master(resolved)
+        self._folder: Path | None = None
+
+    @property
+    def keyed(self) -> bool:
+        """Whether the run authenticates its frames."""
+        return self.master is not None
+
+    def options(self, role: str, node: int) -> list[str]:
+        """The --key option of one child: its role's key file for `node` (none unkeyed)."""
+        if self.master is None:
+            return []
+        from rhc_hil.bus.keys import role_file_path, role_file_text, write_private
+
+        if self._folder is None:
+            self._folder = Path(tempfile.mkdtemp(prefix="rhc-hil-keys-"))  # 0700
+        path = role_file_path(self._folder, role, node)
+        if not path.exists():
+            write_private(str(path), role_file_text(self.master, role, node))
+        return ["--key", str(path)]
+
+    def close(self) -> None:
+        """Remove the children's key files."""
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._folder = None
+
+
+def security_options(args) -> list[str]:
+    """The intrusion policy and state options every child that verifies frames gets."""
+    options = ["--on-intrusion", args.on_intrusion]
+    if args.intrusion_threshold is not None:
+        count, window = args.intrusion_threshold
+        options += ["--intrusion-threshold", f"{count}/{window!r}"]
+    return options + (["--new-state"] if args.new_state else [])
