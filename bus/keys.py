@@ -10,11 +10,12 @@
   itself (RHC_HIL_KEY) is refused: every child would inherit it, and /proc shows it.
 - Freshness state lives in RHC_HIL_STATE_DIR, else $XDG_STATE_HOME/rhc-hil, else
   ~/.local/state/rhc-hil: a folder per key (by its key id, which reveals nothing of the key)
-  made by `rhc-hil keygen`, and in it one file per node and role: the sender's last epoch,
-  the receiver's newest verified values per stream and epochs per sender role, and the
-  drive's latch numbers. It fails closed: a process whose key has no state here, or whose
-  own state file is gone, refuses to start unless told --new-state. Every write goes to a
-  temporary file, is fsynced, renamed over, and the folder fsynced.
+  made by `rhc-hil keygen`, and in it two files per node and role: what it sends with (its
+  last epoch, a drive's latch numbers) and what it has verified (the newest value per
+  stream and epoch per sender role). It fails closed: a process whose key has no state
+  here, or one of whose files is gone, refuses to start; --new-state starts a missing part
+  afresh. Every write goes to a temporary file, is fsynced, renamed over, and the folder
+  fsynced.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import secrets
 import stat
 import tempfile
 import time
@@ -264,43 +266,61 @@ def create_key_state(identity: str, directory: Path | None = None) -> Path:
     return folder
 
 
+def require_key_state(identity: str, new_state: bool = False, directory: Path | None = None) -> None:
+    """Fail closed on a key with no freshness state here: one line, unless `new_state`
+    (then the state is made)."""
+    folder = key_state_dir(identity, directory)
+    if (folder / "key.json").exists():
+        return
+    if not new_state:
+        raise StateError(
+            f"no freshness state for key {identity} in {folder.parent}: this key was made on another host, or its "
+            "state was deleted. Without it a receiver would take a replay and a sender repeat freshness values: run "
+            "`rhc-hil keygen` here for a new key, or give --new-state if starting afresh is meant")
+    create_key_state(identity, directory)
+
+
 class FreshnessStore:
-    """One role's freshness state on one node under one key, as a small JSON file."""
+    """One role's freshness state on one node under one key, as two small JSON files: what
+    it sends with (its epoch, and a drive's latch numbers) and what it has verified (the
+    newest value per stream and epoch per sender role). Either missing fails closed."""
+
+    PARTS = ("send", "receive")
 
     def __init__(self, identity: str, node: int, role: str, directory: Path | None = None) -> None:
         self.key_id = identity
         self.folder = key_state_dir(identity, directory)
         self.name = f"node{node}-{role.lower()}"
-        self.path = self.folder / f"{self.name}.json"
+        self.paths = {part: self.folder / f"{self.name}.{part}.json" for part in self.PARTS}
         self.node, self.role = node, role
 
     def open(self, new_state: bool = False) -> None:
-        """Fail closed: refuse a key with no state here, or this process's state gone, unless
-        `new_state`; then make and register this process's state."""
+        """Fail closed: refuse a key with no state here, or a part of this process's state
+        gone, unless `new_state`; then make and register what is missing."""
         record = self.folder / "key.json"
-        if not record.exists():
-            if not new_state:
-                raise StateError(
-                    f"no freshness state for key {self.key_id} in {self.folder.parent}: this key was made on "
-                    "another host, or its state was deleted. Without it a receiver would take a replay and a "
-                    "sender repeat freshness values: run `rhc-hil keygen` here for a new key, or give --new-state "
-                    "if starting afresh is meant")
-            create_key_state(self.key_id, self.folder.parent)
+        require_key_state(self.key_id, new_state, self.folder.parent)
         try:
             with (self.folder / ".lock").open("w") as lock:
                 fcntl.flock(lock, fcntl.LOCK_EX)
                 content = self._read(record)
                 stores = content.setdefault("stores", [])
-                if self.name in stores and not self.path.exists() and not new_state:
-                    raise StateError(
-                        f"the freshness state of node {self.node}'s {self.role.lower()} under key {self.key_id} is "
-                        f"gone ({self.path}): it was deleted or lost. A receiver without it takes a replay, a "
-                        "sender repeats freshness values: restore it, or give --new-state if starting afresh is meant")
-                if self.name not in stores:
-                    stores.append(self.name)
-                    _write_json(record, content)
-                if not self.path.exists():
-                    _write_json(self.path, {})
+                for part, path in self.paths.items():
+                    entry = f"{self.name}.{part}"
+                    if entry in stores and not path.exists() and not new_state:
+                        what = "sending" if part == "send" else "receiving"
+                        raise StateError(
+                            f"the {what} freshness state of node {self.node}'s {self.role.lower()} under key "
+                            f"{self.key_id} is gone ({path}): it was deleted or lost. "
+                            + ("A sender without it repeats freshness values, which its receivers refuse: "
+                               "restore it, or make a new key for every process (rhc-hil keygen)"
+                               if part == "send" else
+                               "A receiver without it takes a replay of what it verified before: restore it, or "
+                               "give --new-state if starting afresh is meant"))
+                    if entry not in stores:
+                        stores.append(entry)
+                        _write_json(record, content)
+                    if not path.exists():
+                        _write_json(path, {})
         except OSError as exc:
             raise _state_failure(f"write the freshness state {self.folder}", exc) from None
 
@@ -317,18 +337,19 @@ class FreshnessStore:
             raise StateError(f"freshness state {path} is not a JSON object")
         return content
 
-    def _update(self, change) -> object:
-        """Read, change and write this store's state under the key's lock; returns what
-        `change(state)` returned. OSError becomes a one-line StateError."""
+    def _update(self, part: str, change) -> object:
+        """Read, change and write one part of this store's state under the key's lock;
+        returns what `change(state)` returned. OSError becomes a one-line StateError."""
+        path = self.paths[part]
         try:
             with (self.folder / ".lock").open("w") as lock:
                 fcntl.flock(lock, fcntl.LOCK_EX)
-                state = self._read(self.path)
+                state = self._read(path)
                 result = change(state)
-                _write_json(self.path, state)
+                _write_json(path, state)
             return result
         except OSError as exc:
-            raise _state_failure(f"write the freshness state {self.path}", exc) from None
+            raise _state_failure(f"write the freshness state {path}", exc) from None
 
     def next_epoch(self) -> int:
         """A new sending epoch, persisted before it is used: one more than the last."""
@@ -336,11 +357,11 @@ class FreshnessStore:
             state["epoch"] = int(state.get("epoch", -1)) + 1
             return state["epoch"]
 
-        return int(self._update(bump))
+        return int(self._update("send", bump))
 
     def floors(self) -> Floors:
         """The receiver's persisted values."""
-        state = self._read(self.path)
+        state = self._read(self.paths["receive"])
         return Floors({k: int(v) for k, v in state.get("received", {}).items()},
                       {k: int(v) for k, v in state.get("epochs", {}).items()})
 
@@ -352,16 +373,20 @@ class FreshnessStore:
                 for key, value in values.items():
                     kept[key] = max(int(kept.get(key, -1)), int(value))
 
-        self._update(merge)
+        self._update("receive", merge)
 
     def reserve_latches(self, count: int) -> int:
-        """`count` latch numbers no start has used under this key: returns the first."""
+        """`count` latch numbers no start has used under this state: returns the first. A
+        new sending state begins at a random one of the 65535 numbers a frame can name, so
+        that a reset recorded before names the drive's new latches only by chance."""
         def reserve(state: dict) -> int:
-            first = int(state.get("latch_next", 1))
+            from .protocol import LATCH_NUMBERS
+
+            first = int(state.get("latch_next", secrets.randbelow(LATCH_NUMBERS) + 1))
             state["latch_next"] = first + count
             return first
 
-        return int(self._update(reserve))
+        return int(self._update("send", reserve))
 
 
 class Security:

@@ -110,6 +110,8 @@ TIME_STEPS = 2 ** _act_at.length
 TIME_WRAP_S = TIME_LSB_S * TIME_STEPS             # 6.5536 s: their period
 
 
+# latch numbers as frames name them (Heartbeat.Latch, EstopClear.Latch, ...): 1..65535, 0 is "no latch"
+LATCH_NUMBERS = 2 ** _by_name["Heartbeat"].get_signal_by_name("Latch").length - 1
 PLAN_MODULO = 2 ** _by_name["WheelCmd"].get_signal_by_name("Plan").length          # plans are numbered mod 16
 MAX_PLAN_MOVES = 2 ** _by_name["WheelCmd"].get_signal_by_name("Remaining").length  # 15 can follow a move
 

@@ -32,7 +32,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, unwrap_time
+from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, LATCH_NUMBERS, unwrap_time
 
 from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 from .schedule import Move, PlanSchedule
@@ -42,12 +42,11 @@ from .schedule import Move, PlanSchedule
 # one that repeats the old counter), so it always sees BOOT and drops the moves in flight
 BOOT_TIME_S = 0.45
 HOLD_WINDOW = 20000  # applied-move holds kept for the summary's percentiles
-LATCH_WIRE_VALUES = 65535  # the Latch signal's 16 bits, 0 meaning "no latch yet"
 
 
 def latch_on_wire(number: int) -> int:
     """A latch number as frames carry it: 1..65535 (0 is no latch)."""
-    return 0 if number <= 0 else (number - 1) % LATCH_WIRE_VALUES + 1
+    return 0 if number <= 0 else (number - 1) % LATCH_NUMBERS + 1
 
 
 @dataclass

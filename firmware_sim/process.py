@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-import random
+import secrets
 import statistics
 import sys
 import threading
@@ -25,6 +25,7 @@ from rhc_hil.bus.connect import open_bus_or_report, start_receiver
 from rhc_hil.bus.keys import Security, open_security, stale_epoch_hint
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
+    LATCH_NUMBERS,
     OBSERVER_FEEDBACK,
     STATE_CODES,
     Decoded,
@@ -93,10 +94,10 @@ class LatchNumbers:
     drive's freshness state (a failed reservation mid-run is counted, and numbering goes on
     past the block). Without a key, from a random start."""
 
-    def __init__(self, security: Security | None, seed: int) -> None:
+    def __init__(self, security: Security | None) -> None:
         self.security = security
         if security is None:
-            self._next, self._end = random.Random(seed ^ time.monotonic_ns()).randrange(1, 1 << 16), math.inf
+            self._next, self._end = secrets.randbelow(LATCH_NUMBERS) + 1, math.inf
         else:
             self._next = security.store.reserve_latches(LATCH_BLOCK)  # at start: a failure is one line
             self._end = self._next + LATCH_BLOCK
@@ -129,7 +130,7 @@ class Firmware:
         driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
                               delay_steps=tuple(config.delay_step or ()), seed=config.seed)
         self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0,
-                             latches=LatchNumbers(security, config.seed))
+                             latches=LatchNumbers(security))
         self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused
         wheel_max = params.limits.wheel_speed_max + signal_lsb("WheelCmd", "LeftSpeed")

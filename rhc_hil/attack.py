@@ -10,7 +10,8 @@ defences. It knows the DBC and the E2E profile (both public), not the key.
 - forge: secured pairs at --rate: a valid-CRC frame of --message (WheelCmd by default, aimed
   at the drive; a feedback message such as Pose or Heartbeat is aimed at the controller) and
   an authenticator of the message's sender role with a random MAC.
-- replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing.
+- replay: the frames of a python-can log (candump .log, .asc, .blf), with their own timing
+  (--only: just some messages' frames).
 - evict: after each genuine frame of --message (WheelCmd by default), --burst frames of the
   same id with valid CRCs and random E2E counters at once, to push the genuine frame out of
   its pairing with its authenticator before that arrives (on CAN FD, --fd, plain FD frames).
@@ -27,6 +28,7 @@ import random
 import sys
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -174,17 +176,37 @@ def evict(bus: can.BusABC, node: int, message: str, end: float, burst: int, fd: 
         sent["evict"] += 1
 
 
-def periodic(kind: str, bus: can.BusABC, node: int, began: float, duration: float, rate: float | None,
-             log: str | None, plain: bool, message: str, rng: random.Random, sent: Counter,
+@dataclass(frozen=True)
+class AttackPlan:
+    """What one attack does (rhc-hil attack's options)."""
+
+    kind: str
+    node: int = 1
+    after: float = 0.0         # s from launch
+    duration: float = 5.0      # s
+    rate: float | None = None  # attacks per second (None: the kind's default)
+    log: str | None = None     # replay: the python-can log
+    only: tuple[str, ...] = ()  # replay: just these messages' frames (by cmd, any node)
+    plain: bool = False        # rogue: no authenticators
+    seed: int = 1
+    message: str = "WheelCmd"  # forge and evict: the message aimed at
+    burst: int = EVICT_BURST   # evict: frames after each genuine one
+    fd: bool = False           # a CAN FD bus
+
+
+def periodic(plan: AttackPlan, bus: can.BusABC, began: float, rng: random.Random, sent: Counter,
              watcher: Watcher) -> None:
     """The rogue, flood, forge and replay attacks: one attack each period from `began`
     (a replay at its log's own timing)."""
+    kind, node, duration, message = plan.kind, plan.node, plan.duration, plan.message
     if kind == "replay":
-        frames = [m for m in can.LogReader(log) if not m.is_error_frame]
+        cmds = {database().get_message_by_name(name).frame_id & 0x1F for name in plan.only}
+        frames = [m for m in can.LogReader(plan.log) if not m.is_error_frame
+                  and (not cmds or m.arbitration_id & 0x1F in cmds)]
         first = frames[0].timestamp if frames else 0.0
         schedule = [(m.timestamp - first, m) for m in frames if m.timestamp - first <= duration or not duration]
     end = began + duration
-    period = 1.0 / (rate or (ROGUE_RATE_HZ if kind == "rogue" else FLOOD_RATE_HZ))
+    period = 1.0 / (plan.rate or (ROGUE_RATE_HZ if kind == "rogue" else FLOOD_RATE_HZ))
     k, counter, deliberate = 0, 0, None
     while True:
         if kind == "replay":
@@ -194,7 +216,7 @@ def periodic(kind: str, bus: can.BusABC, node: int, began: float, duration: floa
             pause = began + offset - time.monotonic()
             out = [can.Message(arbitration_id=frame.arbitration_id, data=frame.data, dlc=frame.dlc,
                                is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
-                               is_fd=frame.is_fd)]
+                               is_fd=frame.is_fd, bitrate_switch=frame.bitrate_switch)]
         else:
             deadline = began + k * period
             if deadline >= end:
@@ -214,7 +236,7 @@ def periodic(kind: str, bus: can.BusABC, node: int, began: float, duration: floa
             counter = (watcher.counter + 1) % COUNTER_MODULO
             frame = _wheel_cmd(node, counter, (watcher.plan + 1) % 16, SPIN_RAD_S, -SPIN_RAD_S,
                                wrapped_time(time.monotonic()))
-            out = [frame] if plain else [frame, _tag(node, counter, (watcher.fv_low + 1) & 0xFF, rng)]
+            out = [frame] if plan.plain else [frame, _tag(node, counter, (watcher.fv_low + 1) & 0xFF, rng)]
         elif kind == "flood":
             out = [_rubbish(node, rng)]
             deliberate = out[0] if out[0].arbitration_id == frame_id("WheelCmd", node) \
@@ -242,32 +264,34 @@ def periodic(kind: str, bus: can.BusABC, node: int, began: float, duration: floa
         k += 1
 
 
-def attack(kind: str, interface: str | None, channel: str | None, node: int, after: float, duration: float,
-           rate: float | None, log: str | None, plain: bool, seed: int, report: str | None,
-           message: str = "WheelCmd", burst: int = EVICT_BURST, fd: bool = False) -> int:
+def attack(plan: AttackPlan, interface: str | None, channel: str | None, report: str | None = None) -> int:
     """Run one attack; 0 when it sent what it meant to, 1 if the bus refused its frames."""
-    if message not in forgeable():
-        raise BusError(f"--message {message}: not a message a forger can aim at; one of {', '.join(forgeable())}")
-    if kind == "replay":
-        if not log:
+    if plan.message not in forgeable():
+        raise BusError(f"--message {plan.message}: not a message a forger can aim at; one of "
+                       f"{', '.join(forgeable())}")
+    unknown = [name for name in plan.only if name not in {m.name for m in database().messages}]
+    if unknown:
+        raise BusError(f"--only {unknown[0]}: no such message in the DBC")
+    if plan.kind == "replay":
+        if not plan.log:
             raise BusError("attack replay needs --log FILE (a python-can log)")
-        if not Path(log).exists():
-            raise BusError(f"no such log: {log}")
-    bus = open_bus(interface, channel, **({"fd": True} if fd else {}))
-    rng = random.Random(seed)
+        if not Path(plan.log).exists():
+            raise BusError(f"no such log: {plan.log}")
+    bus = open_bus(interface, channel, **({"fd": True} if plan.fd else {}))
+    rng = random.Random(plan.seed)
     sent: Counter = Counter()
     bus_lost = None
-    watcher = Watcher(node, message if kind == "forge" else "WheelCmd")
+    watcher = Watcher(plan.node, plan.message if plan.kind == "forge" else "WheelCmd")
     try:
-        began = time.monotonic() + after
+        began = time.monotonic() + plan.after
         while time.monotonic() < began:  # watch the genuine traffic until the attack starts
             msg = bus.recv(timeout=0.05)
             if msg is not None:
                 watcher.see(msg)
-        if kind == "evict":
-            evict(bus, node, message, began + duration, burst, fd, rng, sent)
+        if plan.kind == "evict":
+            evict(bus, plan.node, plan.message, began + plan.duration, plan.burst, plan.fd, rng, sent)
         else:
-            periodic(kind, bus, node, began, duration, rate, log, plain, message, rng, sent, watcher)
+            periodic(plan, bus, began, rng, sent, watcher)
     except KeyboardInterrupt:
         pass
     except BUS_GONE as exc:  # the rig ended, and its bus with it
@@ -278,11 +302,11 @@ def attack(kind: str, interface: str | None, channel: str | None, node: int, aft
             bus.shutdown()
         except BUS_GONE:
             pass
-    result = {"kind": kind, "node": node, "message": message if kind == "forge" else None,
-              "frames_sent": sent["frames"], "attacks": sent[kind],
+    result = {"kind": plan.kind, "node": plan.node, "message": plan.message if plan.kind in ("forge", "evict")
+              else None, "frames_sent": sent["frames"], "attacks": sent[plan.kind],
               "e2e_valid_frames": sent["e2e_valid"],
-              "send_failures": sent["send_failures"], "duration_s": duration, "bus_lost": bus_lost,
-              "burst": burst if kind == "evict" else None}
+              "send_failures": sent["send_failures"], "duration_s": plan.duration, "bus_lost": bus_lost,
+              "burst": plan.burst if plan.kind == "evict" else None}
     print(json.dumps(result), flush=True)
     if report:
         Path(report).write_text(json.dumps(result, indent=2) + "\n")

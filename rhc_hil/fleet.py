@@ -112,7 +112,7 @@ def check_fleet_arguments(args: argparse.Namespace) -> None:
 
 def cmd_fleet(args: argparse.Namespace) -> int:
     """Run the fleet, then summarise each robot and the bus."""
-    keys = RunKeys(args.key)  # a bad key is a one-line error here, before any process starts
+    keys = RunKeys(args.key, args.new_state)  # a bad key or state is a one-line error here, before any process starts
     try:
         return _fleet(args, keys)
     finally:

@@ -210,7 +210,7 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
-    keys = RunKeys(args.key)  # a bad key is a one-line error here, before any process starts
+    keys = RunKeys(args.key, args.new_state)  # a bad key or state is a one-line error here, before any process starts
     try:
         return _run(args, keys)
     finally:
@@ -541,10 +541,10 @@ def print_summary(summary: dict) -> None:
         errors = [(w, a) for w, a in (("controller", auth), ("firmware", fw_auth)) if a and a.get("state_errors")]
         if errors:
             table.add_row("freshness state writes failed", ", ".join(f"{w} {a['state_errors']}" for w, a in errors))
-    if fw.get("resets_refused"):
-        table.add_row("resets refused by the drive", ", ".join(f"{k}={v}" for k, v in fw["resets_refused"].items()))
     else:
         table.add_row("authentication", "none (no --key): E2E only")
+    if fw.get("resets_refused"):
+        table.add_row("resets refused by the drive", ", ".join(f"{k}={v}" for k, v in fw["resets_refused"].items()))
     if summary.get("reference_paused_s"):
         table.add_row("reference paused while held", f"{summary['reference_paused_s']:.2f} s")
     bus = summary.get("bus")

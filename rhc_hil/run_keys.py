@@ -13,15 +13,17 @@ from pathlib import Path
 class RunKeys:
     """The master key of a run (None: unauthenticated) and its children's key files."""
 
-    def __init__(self, path: str | None) -> None:
-        from rhc_hil.bus.keys import KeyFileError, key_path, load_keyring, load_master
+    def __init__(self, path: str | None, new_state: bool = False) -> None:
+        from rhc_hil.bus.keys import KeyFileError, key_path, load_keyring, load_master, require_key_state
 
         resolved = key_path(path)
         self.master: bytes | None = None
         if resolved is not None:
-            if not load_keyring(resolved).is_master:
+            keyring = load_keyring(resolved)
+            if not keyring.is_master:
                 raise KeyFileError(f"{resolved} is a role's key file: a run starts both the drive and the controller, "
                                    "so give it the master key (a role's key file serves one process)")
+            require_key_state(keyring.key_id, new_state)  # before any process starts
             self.master = load_master(resolved)
         self._folder: Path | None = None
 

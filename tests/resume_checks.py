@@ -69,11 +69,12 @@ def rhc_cli(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
 
 
-def estop_reset_and_resume(listener: Listener, bus_args: list[str]) -> float:
+def estop_reset_and_resume(listener: Listener, bus_args: list[str], while_stopped=None) -> float:
     """With the robot well on its way round the eight: an e-stop, which brakes it; a reset,
     which holds it still though its controller waits to drive; `rhc-hil resume`, after which
-    it drives again within its wheel limits. Returns how long it was watched after the resume
-    began (s)."""
+    it drives again within its wheel limits. `while_stopped()`, if given, runs once the robot
+    stopped, before the reset (a controller restarted, say). Returns how long it was watched
+    after the resume began (s)."""
     _, fastest = listener.watch(20.0, until=lambda state, speed: speed > 1.0)
     assert fastest > 1.0, "the robot never moved"
     time.sleep(4.0)  # well on its way round the eight
@@ -83,6 +84,9 @@ def estop_reset_and_resume(listener: Listener, bus_args: list[str]) -> float:
     listener.watch(worst_stop_time(PARAMS) + 0.2)  # the drive brakes
     states, fastest = listener.watch(2.0)
     assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
+    if while_stopped is not None:
+        while_stopped()
+        listener.drain()
     cleared = rhc_cli("estop", *bus_args, "--node", "1", "--clear")
     assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
     listener.drain()
@@ -104,8 +108,9 @@ def assert_rejoined_after_the_resume(log_csv: Path, watched: float) -> None:
     of the closed-form eight from its first move on; and back on its path within 5 s."""
     with log_csv.open() as handle:
         everything = list(csv.DictReader(handle))
-    held = max(i for i, r in enumerate(everything) if r["stale"] == "1" and i > 10)
-    rows = [r for r in everything[held + 1:] if r["stale"] == "0"]  # from the resume on
+    # from the resume on (a controller started while the drive was stopped logs from there)
+    held = max((i for i, r in enumerate(everything) if r["stale"] == "1" and i > 10), default=-1)
+    rows = [r for r in everything[held + 1:] if r["stale"] == "0"]
     assert max(max(abs(float(r["wheel_left"])), abs(float(r["wheel_right"]))) for r in rows) \
         <= PARAMS.limits.wheel_speed_max + 1e-9  # every commanded move within the limits
     # the reference went on after the resume at the pace of the wall clock, not frozen

@@ -6,6 +6,7 @@ within the single-run bound."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -23,21 +24,23 @@ RUN_S = 22.0       # the run; its controller's t = 0 comes 2-3 s after its launc
 ATTACK_AFTER_S = 9.0   # from the attacker's launch, once the run's bus is up: t ~ 7-8 s
 
 
-def _cli(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=60)
+def _state(tmp_path_factory) -> str:
+    """One freshness state for the module, as one rig keeps it across its runs."""
+    return str(tmp_path_factory.getbasetemp() / "attack-state")
 
 
 @pytest.fixture(scope="module")
 def key(tmp_path_factory) -> str:
     path = tmp_path_factory.mktemp("key") / "key"
-    assert _cli("keygen", "--out", str(path)).returncode == 0
+    made = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(path)], capture_output=True,
+                          text=True, timeout=60, env={**os.environ, "RHC_HIL_STATE_DIR": _state(tmp_path_factory)})
+    assert made.returncode == 0, made.stderr
     return str(path)
 
 
 @pytest.fixture(autouse=True)
 def state_dir(tmp_path_factory, monkeypatch):
-    # one freshness state for the module, as one rig keeps it across its runs
-    monkeypatch.setenv("RHC_HIL_STATE_DIR", str(tmp_path_factory.getbasetemp() / "attack-state"))
+    monkeypatch.setenv("RHC_HIL_STATE_DIR", _state(tmp_path_factory))
 
 
 def attacked_run(out, attackers: list[list[str]], *run_args: str, duration: float = RUN_S, telemetry: bool = False):
@@ -194,3 +197,31 @@ def test_forged_feedback_stops_the_run_at_the_controller_and_none_of_it_is_belie
     firmware = summary["firmware"]
     assert firmware["final_state"] == "ESTOP", firmware["final_state"]
     assert summary["frames_sent"].get("Estop", 0) >= 1
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_a_move_pushed_out_of_its_pairing_is_counted_and_on_fd_none_can_be(fd, key, tmp_path):
+    """On a bit-timed bus, where arbitration decides what goes out when, the attacker sends a
+    burst of WheelCmd frames (one more than the drive keeps waiting for their authenticators)
+    after each genuine one. Classic CAN: the authenticators win arbitration, so no genuine
+    move is lost but to the bus's own queues, and every push the bursts make is counted as
+    evidence (intrusions, under --on-intrusion count). CAN FD: one secured frame each, nothing
+    to push out: every genuine move is taken."""
+    wire = ["--bitrate", "500k", *(["--fd", "--data-bitrate", "2M"] if fd else [])]
+    code, err, summary, (evict,) = attacked_run(
+        tmp_path / "run", [["evict", "--after", str(ATTACK_AFTER_S), "--duration", "5", *(["--fd"] if fd else [])]],
+        "--key", key, "--on-intrusion", "count", *wire)
+    assert code == 0, err
+    assert evict["attacks"] >= 100 and evict["frames_sent"] == evict["attacks"] * evict["burst"]
+    firmware = summary["firmware"]
+    auth = firmware["authentication"]
+    sent, taken = summary["frames_sent"]["WheelCmd"], auth["verified"]["WheelCmd"]
+    lost_on_the_bus = summary["bus"]["per_id"].get(f"0x{0x20 | 13:03X}", {}).get("dropped", 0)
+    assert_nothing_of_theirs_acted(summary)
+    if fd:
+        assert sent - lost_on_the_bus <= taken <= sent and auth["evictions"] == 0
+        assert firmware["refusals_by_cause"].get("unauthenticated", 0) >= 0.9 * evict["frames_sent"]
+    else:
+        assert sent - taken <= lost_on_the_bus  # not one genuine move pushed out
+        assert auth["evictions"] >= 0.5 * evict["attacks"] and firmware["intrusions"]  # the pushes, each evidence
+    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M

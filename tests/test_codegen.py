@@ -11,6 +11,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -423,29 +424,42 @@ def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(tmp_p
 
 
 @pytest.mark.slow
-def test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path(generated, tmp_path):
+@pytest.mark.parametrize("restarted", [False, True], ids=["held", "restarted-while-stopped"])
+def test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path(generated, tmp_path, restarted):
     """rhc-controller through an e-stop, a reset and `rhc-hil resume` (unkeyed: the C
     controller has no key): held still until the resume, then within its limits, on its path
-    again, neither behind nor ahead, as the Python controller is held to."""
+    again, neither behind nor ahead, as the Python controller is held to. Restarted while the
+    drive is stopped, the new controller finds it stopped, and its robot rejoins the path
+    where it stands, not at the path's start."""
     port = free_port()
     server = start_fallback_server(port)
     channel = f"127.0.0.1:{port}"
     bus_args = ["--interface", "remote", "--channel", channel]
     start = ",".join(f"{v:g}" for v in FigureEight().start_pose)
     firmware = rhc_hil("firmware", *bus_args, "--delay", "0.1", f"--start={start}", "--no-telemetry")
-    out = tmp_path / "ctrl"
-    controller = subprocess.Popen([str(generated / "build" / "rhc-controller"), "--remote", channel,
-                                   "--initial-delay", "0.1", "--out", str(out)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def controller(out: Path) -> subprocess.Popen:
+        return subprocess.Popen([str(generated / "build" / "rhc-controller"), "--remote", channel,
+                                 "--initial-delay", "0.1", "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    controllers = [controller(tmp_path / "ctrl")]
+
+    def restart() -> None:
+        controllers[0].kill()
+        controllers[0].wait(timeout=10)
+        controllers.append(controller(tmp_path / "ctrl2"))
+        time.sleep(2.0)  # it comes up, and finds the drive stopped
+
     listener = Listener(channel)
     try:
-        watched = estop_reset_and_resume(listener, bus_args)
-        controller.send_signal(signal.SIGTERM)
-        _, said = controller.communicate(timeout=30)
-        assert controller.returncode == 0, said
+        watched = estop_reset_and_resume(listener, bus_args, restart if restarted else None)
+        controllers[-1].send_signal(signal.SIGTERM)
+        _, said = controllers[-1].communicate(timeout=30)
+        assert controllers[-1].returncode == 0, said
     finally:
-        shut_down(listener, controller, firmware, server)
-    assert_rejoined_after_the_resume(out / "log.csv", watched)
+        shut_down(listener, *controllers, firmware, server)
+    assert_rejoined_after_the_resume(tmp_path / ("ctrl2" if restarted else "ctrl") / "log.csv", watched)
 
 
 def test_the_c_controller_refuses_bad_input_in_one_line(generated):

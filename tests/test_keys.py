@@ -28,7 +28,7 @@ from rhc_hil.bus.keys import (
 from rhc_hil.bus.protocol import role_streams
 from rhc_hil.bus.secoc import Keyring, key_id
 
-from tests.hil_helpers import processes_mentioning, rhc_hil
+from tests.hil_helpers import rhc_hil
 
 KEY = bytes(range(16))
 
@@ -44,6 +44,19 @@ def state(tmp_path, monkeypatch) -> Path:
     monkeypatch.delenv("RHC_HIL_KEY_FILE", raising=False)
     monkeypatch.delenv("RHC_HIL_KEY", raising=False)
     return tmp_path / "state"
+
+
+def children_of(parent: int) -> list[int]:
+    """The live processes whose parent is `parent`."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            status = (entry / "status").read_text() if entry.name.isdigit() else ""
+        except OSError:
+            continue
+        if f"\nPPid:\t{parent}\n" in status:
+            found.append(int(entry.name))
+    return found
 
 
 def _one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
@@ -152,7 +165,8 @@ def test_each_start_is_a_new_epoch_persisted_before_use(tmp_path):
     again = FreshnessStore(key_id(KEY), 1, "Controller")
     again.open()
     assert again.next_epoch() == 3
-    assert [store.reserve_latches(16), again.reserve_latches(16)] == [1, 17]
+    first = store.reserve_latches(16)
+    assert 1 <= first <= 65535 and again.reserve_latches(16) == first + 16
 
 
 def test_missing_state_fails_closed_unless_new_state_is_asked_for(tmp_path, state):
@@ -161,10 +175,12 @@ def test_missing_state_fails_closed_unless_new_state_is_asked_for(tmp_path, stat
     store = FreshnessStore(identity, 1, "Firmware")
     store.open()
     store.next_epoch()
-    store.path.unlink()  # the drive's state deleted
-    with pytest.raises(StateError, match="gone"):
+    store.paths["receive"].unlink()  # what the drive verified, deleted
+    with pytest.raises(StateError, match="receiving freshness state .* is gone"):
         FreshnessStore(identity, 1, "Firmware").open()
     _one_line_error(_cli("firmware", "--key", str(key), "--no-telemetry"), "gone", "--new-state")
+    store.paths["send"].unlink()  # and what it sent with
+    _one_line_error(_cli("firmware", "--key", str(key), "--no-telemetry"), "sending", "new key")
     # a key with no state here at all (made elsewhere, or every state deleted)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.write_text(bytes(range(16, 32)).hex() + "\n")
@@ -201,7 +217,7 @@ def test_no_child_of_a_run_holds_a_key_but_in_a_file_of_its_own_role(tmp_path, m
     try:
         deadline = time.monotonic() + 60
         while run.poll() is None and time.monotonic() < deadline:
-            for pid in processes_mentioning(str(out)) + processes_mentioning("rhc_hil.bus.wire_server"):
+            for pid in children_of(run.pid):
                 try:
                     cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
                     environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
@@ -215,9 +231,11 @@ def test_no_child_of_a_run_holds_a_key_but_in_a_file_of_its_own_role(tmp_path, m
         if run.poll() is None:
             run.kill()
     assert run.returncode == 0, err
-    kinds = {next((k for k in ("firmware", "controller", "inject", "record-bus", "sentinel", "wire_server")
-                   if k in " ".join(argv)), None): (argv, env) for argv, env in seen.values()}
-    assert {"firmware", "controller", "inject", "record-bus", "sentinel", "wire_server"} <= set(kinds), kinds.keys()
+    # each child by what it runs: python -m MODULE [SUBCOMMAND ...]
+    kinds = {argv[3] if argv[2] == "rhc_hil.cli" else argv[2]: (argv, env) for argv, env in seen.values()
+             if len(argv) > 3 and argv[1] == "-m"}
+    assert {"firmware", "controller", "inject", "record-bus", "rhc_hil.sentinel",
+            "rhc_hil.bus.wire_server"} <= set(kinds), kinds.keys()
     for kind, (argv, env) in kinds.items():
         assert not {"RHC_HIL_KEY_FILE", "RHC_HIL_KEY"} & set(env), kind
         assert str(key) not in " ".join(argv), kind  # the master key file goes to no child
@@ -226,6 +244,50 @@ def test_no_child_of_a_run_holds_a_key_but_in_a_file_of_its_own_role(tmp_path, m
             assert given and Path(given).name == f"node1-{kind}.key" and not Path(given).exists()  # removed
         else:
             assert given is None, kind
+
+
+@pytest.mark.slow
+def test_a_drive_whose_state_cannot_be_written_mid_run_takes_every_move_and_says_so(tmp_path, state):
+    """A keyed drive, and this test as its controller: after ten moves the key's state folder
+    is swapped for a file, so every later write of the drive's state fails. The receive
+    thread goes on (every move verifies), the failures are counted and said once, and
+    firmware.json is still written at the end."""
+    import signal
+
+    from rhc_hil.bus.connect import open_bus
+    from rhc_hil.bus.keys import Security
+    from rhc_hil.bus.protocol import Encoder, wrapped_time
+
+    from tests.hil_helpers import drive_on_its_own_bus
+
+    key = tmp_path / "k"
+    identity = write_new_key(str(key))
+    folder = state / f"key-{identity}"
+    moves = 30
+    with drive_on_its_own_bus("--key", str(key), "--watchdog", "30", "--no-telemetry",
+                              "--out", str(tmp_path / "fw")) as (firmware, channel):
+        encoder = Encoder(1, Security(load_keyring(str(key)), 1, "Controller", frozenset()).authenticator)
+        bus = open_bus("remote", channel)
+        try:
+            for plan in range(moves):
+                if plan == 10:
+                    folder.rename(folder.with_name(folder.name + ".away"))
+                    folder.write_text("")  # a file where the folder was: each write of the state fails
+                now = time.monotonic()
+                for frame in encoder.frames("WheelCmd", now, Plan=plan % 16, Remaining=0, LeftSpeed=1.0,
+                                            RightSpeed=1.0, ActAt=wrapped_time(now)):
+                    bus.send(frame)
+                time.sleep(0.1)
+            time.sleep(1.5)  # the drive saves its state once a second
+        finally:
+            bus.shutdown()
+        firmware.send_signal(signal.SIGTERM)
+        out, err = firmware.communicate(timeout=60)
+    assert firmware.returncode == 0, err
+    report = json.loads((tmp_path / "fw" / "firmware.json").read_text())
+    assert report["authentication"]["verified"]["WheelCmd"] == moves
+    assert report["authentication"]["state_errors"] >= 2  # mid-run, and at the end
+    assert out.count("the freshness state could not be written") == 1, out
 
 
 @pytest.mark.slow

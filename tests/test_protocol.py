@@ -221,3 +221,17 @@ def test_a_node_filter_passes_its_node_s_ids_but_those_left_out():
         assert [i for i in range(0x800) if passes(narrow, i)] == [
             i for i in range(node << 5, (node + 1) << 5) if i not in left_out]
         assert len(narrow) <= 8  # aligned blocks, not one filter per id
+
+
+def test_the_c_side_s_message_numbers_are_the_dbc_s():
+    """controller/c/rhc_protocol.h names each message's number (id & 0x1F) by hand: every one
+    it names is the DBC's, and it names every message the C controller sends or reads."""
+    import re
+    from pathlib import Path
+
+    header = (Path(__file__).parents[1] / "controller" / "c" / "rhc_protocol.h").read_text()
+    body = header[header.index("enum rhc_cmd {"):header.index("};", header.index("enum rhc_cmd {"))]
+    numbers = {name: int(value) for name, value in re.findall(r"RHC_([A-Z_]+) = (\d+)", body)}
+    snake = {re.sub(r"(?<!^)(?=[A-Z])", "_", m.name).upper(): m.frame_id & 0x1F for m in database().messages}
+    assert numbers and all(snake[name] == value for name, value in numbers.items()), numbers
+    assert {"HEARTBEAT", "POSE", "POSE_TIME", "WHEEL_CMD", "CMD_TIMING", "CLEAR_ERRORS"} <= set(numbers)

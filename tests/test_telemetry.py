@@ -52,7 +52,7 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
     ctrl = [s for s in by_key["rhc/robot1/controller/state"] if not s["payload"]["stale"]]
     for sample in ctrl:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.controller.state.v2"
+        assert p["schema"] == "rhc-hil.controller.state.v3"
         assert all(isinstance(p["pose"][k], float) for k in ("x", "y", "theta"))
         assert all(isinstance(p["ref"][k], float) for k in ("x", "y", "theta"))
         assert len(p["error"]) == 3 and all(isinstance(e, float) for e in p["error"])
@@ -63,7 +63,7 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
     fw = by_key["rhc/robot1/firmware/state"]
     for sample in fw:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.firmware.state.v2" and isinstance(p["state"], str)
+        assert p["schema"] == "rhc-hil.firmware.state.v3" and isinstance(p["state"], str)
         assert isinstance(p["torques"]["left"], float) and isinstance(p["faults"], int)
     for samples in (ctrl, fw):
         assert abs(_rate(samples) - NOMINAL_RATE_HZ) <= RATE_TOL * NOMINAL_RATE_HZ

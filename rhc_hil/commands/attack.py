@@ -20,6 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--rate", type=positive_hz, default=None,
                         help="attacks per second (default: rogue 158, flood and forge 1000)")
     parser.add_argument("--log", default=None, help="replay: the python-can log to play back")
+    parser.add_argument("--only", type=lambda text: tuple(n for n in text.split(",") if n), default=(),
+                        metavar="NAME,...", help="replay: only these messages' frames (DBC names, any node)")
     parser.add_argument("--plain", action="store_true", help="rogue: send no authenticators")
     parser.add_argument("--message", default="WheelCmd",
                         help="forge: the secured message forged (WheelCmd at the drive; Pose, Heartbeat, "
@@ -34,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the attack."""
-    from rhc_hil.attack import EVICT_BURST, attack
+    from rhc_hil.attack import EVICT_BURST, AttackPlan, attack
 
-    return attack(args.kind, args.interface, args.channel, args.node, args.after, args.duration, args.rate,
-                  args.log, args.plain, args.seed, args.report, args.message, args.burst or EVICT_BURST, args.fd)
+    plan = AttackPlan(args.kind, args.node, args.after, args.duration, args.rate, args.log, args.only, args.plain,
+                      args.seed, args.message, args.burst or EVICT_BURST, args.fd)
+    return attack(plan, args.interface, args.channel, args.report)

@@ -6,7 +6,7 @@ application/json encoding and a "schema" field naming the schema and its version
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 def key(robot: str, process: str, topic: str) -> str:
@@ -58,7 +58,8 @@ SCHEMAS = {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},
-        "stale_periods": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"}}),
+        "stale_periods": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"},
+        "intrusions": {"type": "integer"}, "evictions": {"type": "integer"}}),
     ("firmware", "state"): _schema("firmware", "state", {
         "pose": _POSE, "wheels": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
         "torques": {"type": "object", "properties": {"left": _NUMBER, "right": _NUMBER}},
@@ -67,5 +68,6 @@ SCHEMAS = {
     ("firmware", "health"): _schema("firmware", "health", {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
-        "send_errors": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"}}),
+        "send_errors": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"},
+        "intrusions": {"type": "integer"}, "evictions": {"type": "integer"}, "latch": {"type": "integer"}}),
 }

@@ -1,0 +1,337 @@
+"""Only the operator lifts a stop, over a real bus with separate OS processes: a keyed drive
+and controller, the operator's tools, and the attacker (`rhc-hil attack replay`), each its
+own process. One rig goes through the episodes in turn, and each test reads one of them:
+
+0. the operator's reset tools run while no drive answers: they send nothing;
+1. the controller starts the robot from its start pose (the normal start);
+2. the operator stops, clears and resumes the drive: genuine resets, recorded off the bus;
+3. stopped again, the operator's reset goes through a node that withholds it (a gateway that
+   drops every frame towards the drive), where it is recorded too; then a genuine reset;
+4. stopped again: the recorded resets are replayed; the drive stays stopped and still, and a
+   genuine reset then works;
+5. the drive restarts with what it had verified deleted: refused; with --new-state it starts,
+   forged frames stop it (an intrusion), and the replay is refused again, by the latch alone;
+   reset, a second burst stops it again;
+6. stopped, its controller is killed and a new one started, which finds the drive stopped;
+   reset and resumed, the robot rejoins its path without a sprint.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
+from rhc_hil.bus.protocol import STATE_NAMES, Decoder, database, frame_id
+from rhc_hil.bus.secoc import key_id
+from rhc_hil.controller.trajectory_file import make_trajectory
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+
+from tests.fault_checks import PARAMS
+from tests.hil_helpers import rhc_hil
+
+pytestmark = pytest.mark.slow
+
+SPRINT_RAD_S = 15.0    # the wheels' speed a sprint exceeds: tracking the eight stays below 13.3 rad/s
+RESET_MESSAGES = ("EstopClear", "Resume", "FvSync", "AuthOperator")  # what the attacker replays
+REPLAY_GAP_S = 0.01    # the attacker replays its recording at its own pace, a frame every 10 ms
+
+
+class Watcher:
+    """Node 1's heartbeats and wheel speeds, as an independent bus client sees them."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = open_bus("remote", channel)
+        self.decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState"}))
+        self.state: str | None = None
+        self.latch: int | None = None
+
+    def samples(self, seconds: float, until=None) -> list[tuple[float, str | None, float]]:
+        """(time, state, fastest wheel) of each WheelState over `seconds`, or until until(state, speed)."""
+        out = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            msg = self.bus.recv(timeout=0.1)
+            frame = self.decoder.decode(msg) if msg is not None else None
+            if frame is None:
+                continue
+            if frame.name == "Heartbeat":
+                self.state = STATE_NAMES[int(frame.signals["State"])]
+                self.latch = int(frame.signals["Latch"])
+                continue
+            speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
+            out.append((time.monotonic(), self.state, speed))
+            if until and until(self.state, speed):
+                break
+        return out
+
+    def drain(self) -> None:
+        while self.bus.recv(timeout=0) is not None:
+            pass
+
+
+def time_above(samples: list[tuple[float, str | None, float]], speed: float) -> float:
+    """How long a wheel went faster than `speed` (WheelState comes every 20 ms)."""
+    return 0.02 * sum(1 for _, _, s in samples if s > speed)
+
+
+class Rig:
+    """The processes of one keyed rig on a fallback bus of its own."""
+
+    def __init__(self, base: Path) -> None:
+        self.base = base
+        self.key = base / "key"
+        subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", str(self.key)], check=True,
+                       capture_output=True, timeout=60)
+        self.state = base / "state" / f"key-{key_id(bytes.fromhex(self.key.read_text()))}"
+        self.port = free_port()
+        self.channel = f"127.0.0.1:{self.port}"
+        self.procs: list[subprocess.Popen] = [start_fallback_server(self.port)]
+        self.firmware: subprocess.Popen | None = None
+        self.controller: subprocess.Popen | None = None
+        self.start = ",".join(f"{v:g}" for v in make_trajectory("eight").start_pose)
+
+    def bus(self, channel: str | None = None) -> list[str]:
+        return ["--interface", "remote", "--channel", channel or self.channel]
+
+    def spawn(self, *argv: str, **kwargs) -> subprocess.Popen:
+        proc = rhc_hil(*argv, **{"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True, **kwargs})
+        self.procs.append(proc)
+        return proc
+
+    def start_firmware(self, *extra: str) -> subprocess.Popen:
+        self.firmware = self.spawn("firmware", *self.bus(), "--key", str(self.key), "--delay", "0.1",
+                                   f"--start={self.start}", "--no-telemetry", "--intrusion-threshold", "16/1s",
+                                   "--out", str(self.base / "firmware"), *extra)
+        return self.firmware
+
+    def start_controller(self, name: str) -> subprocess.Popen:
+        self.controller = self.spawn("controller", *self.bus(), "--key", str(self.key), "--initial-delay", "0.1",
+                                     "--no-telemetry", "--out", str(self.base / name))
+        return self.controller
+
+    def operator(self, command: str, *extra: str, channel: str | None = None,
+                 timeout: float = 3.0) -> subprocess.CompletedProcess:
+        argv = ["estop", "--clear"] if command == "clear" else [command]
+        return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv, *self.bus(channel), "--key",
+                               str(self.key), "--timeout", str(timeout), *extra], capture_output=True, text=True,
+                              timeout=60)
+
+    def stop_everything(self) -> None:
+        for proc in reversed(self.procs):
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(timeout=10)
+
+
+def compressed(recordings: list[Path], out: Path) -> int:
+    """The reset frames of the recordings, in order, re-timed REPLAY_GAP_S apart: what the
+    attacker plays back. Returns how many EstopClear and Resume frames it holds."""
+    db = database()
+    cmds = {db.get_message_by_name(n).frame_id & 0x1F: n for n in RESET_MESSAGES}
+    resets = {db.get_message_by_name(n).frame_id & 0x1F for n in ("EstopClear", "Resume")}
+    sync = db.get_message_by_name("FvSync")
+
+    def wanted(msg: can.Message) -> bool:  # the resets, their authenticators, and the syncs of their streams
+        name = cmds.get(msg.arbitration_id & 0x1F)
+        return name is not None and (name != "FvSync" or int(sync.decode(bytes(msg.data))["Msg"]) in resets)
+
+    frames, kept = [], set()
+    for path in recordings:  # a frame both recorders heard (the gateway passes the drive's side back) once
+        for msg in can.LogReader(str(path)):
+            if wanted(msg) and (msg.arbitration_id, bytes(msg.data)) not in kept:
+                kept.add((msg.arbitration_id, bytes(msg.data)))
+                frames.append(msg)
+    with can.Logger(str(out)) as logger:
+        for i, msg in enumerate(frames):
+            msg.timestamp = 1000.0 + i * REPLAY_GAP_S
+            logger(msg)
+    return sum(cmds[m.arbitration_id & 0x1F] in ("EstopClear", "Resume") for m in frames)
+
+
+def replay(rig: Rig, log: Path) -> dict:
+    """`rhc-hil attack replay` of `log` on the rig's bus, as a process of its own."""
+    report = rig.base / f"{log.stem}-replay.json"
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "attack", "replay", *rig.bus(), "--log", str(log),
+                           "--duration", "0", "--report", str(report)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(report.read_text())
+
+
+def stop_and_watch(rig: Rig, watcher: Watcher) -> None:
+    """The operator's e-stop; the drive brakes to a stop."""
+    stopped = rig.operator("estop")
+    assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
+    watcher.samples(worst_stop_time(PARAMS) + 0.3)
+
+
+def reset_and_resume(rig: Rig) -> None:
+    cleared = rig.operator("clear")
+    assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
+    resumed = rig.operator("resume")
+    assert resumed.returncode == 0 and "resumed" in resumed.stdout, resumed.stderr
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    """The rig through episodes 0-7; what each showed."""
+    base = tmp_path_factory.mktemp("resets")
+    import os
+
+    os.environ["RHC_HIL_STATE_DIR"] = str(base / "state")  # the rig's one freshness state, for every process
+    rig = Rig(base)
+    seen: dict = {}
+    recorders = [rig.spawn("record-bus", *rig.bus(), "--out", str(base / "bus.log"))]
+    watcher = None
+    try:
+        time.sleep(1.0)
+        # 0: no drive answers; the reset tools send nothing
+        seen["no_drive"] = [rig.operator(c, timeout=1.0) for c in ("clear", "resume")]
+        seen["no_drive_until"], seen["bus_log"] = time.time(), base / "bus.log"
+        # 1: the normal start
+        rig.start_firmware()
+        rig.start_controller("ctrl0")
+        watcher = Watcher(rig.channel)
+        seen["normal_start"] = watcher.samples(40.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
+        seen["normal_start"] += watcher.samples(8.0)
+        # 2: genuine resets, recorded
+        stop_and_watch(rig, watcher)
+        reset_and_resume(rig)
+        watcher.samples(3.0)
+        # 3: a reset withheld by a node between the operator and the drive, recorded there
+        withheld_port = free_port()
+        rig.procs.append(start_fallback_server(withheld_port))
+        withheld = f"127.0.0.1:{withheld_port}"
+        rig.spawn("inject", "--from", f"remote:{withheld}", "--to", f"remote:{rig.channel}", "--fwd-drop", "100")
+        recorders.append(rig.spawn("record-bus", *rig.bus(withheld), "--out", str(base / "withheld.log")))
+        stop_and_watch(rig, watcher)
+        time.sleep(1.5)  # the gateway and its recorder are up, and heartbeats pass it
+        seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=2.5)
+        reset_and_resume(rig)
+        watcher.samples(3.0)
+        for recorder in recorders:
+            recorder.terminate()
+            recorder.wait(timeout=15)
+        seen["recorded_resets"] = compressed([base / "bus.log", base / "withheld.log"], base / "resets.log")
+        # 4: stopped again, the recordings replayed
+        stop_and_watch(rig, watcher)
+        seen["latch_before_replay"] = watcher.latch
+        seen["replay"] = replay(rig, base / "resets.log")
+        seen["after_replay"] = watcher.samples(3.0)
+        reset_and_resume(rig)
+        seen["resumed"] = watcher.samples(6.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
+        # 5: the drive restarts without what it had verified
+        rig.firmware.terminate()
+        rig.firmware.wait(timeout=20)
+        seen["firmware_summary_4"] = json.loads((base / "firmware" / "firmware.json").read_text())
+        (rig.state / "node1-firmware.receive.json").unlink()
+        refused = rig.start_firmware()
+        seen["refused_start"] = (refused.wait(timeout=60), refused.stderr.read())
+        rig.start_firmware("--new-state")
+        watcher.samples(30.0, until=lambda state, speed: state in ("READY", "RUNNING"))
+        time.sleep(2.0)
+        # 5, 7: forged frames stop it (an intrusion: the operator's frames are not what stopped
+        # it, so the drive knows no freshness of the operator's), the recorded resets are
+        # replayed, then the operator resets it, and a second burst stops it again
+        seen["bursts"] = []
+        for burst in range(2):
+            forge = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "attack", "forge", *rig.bus(),
+                                    "--duration", "0.5", "--rate", "1000"], capture_output=True, text=True,
+                                   timeout=60)
+            assert forge.returncode == 0, forge.stderr
+            samples = watcher.samples(2.0)
+            seen["bursts"].append(samples[-1][1] if samples else None)
+            if burst == 0:
+                seen["replay_new_state"] = replay(rig, base / "resets.log")
+                seen["after_replay_new_state"] = watcher.samples(3.0)
+            reset_and_resume(rig)
+            watcher.samples(20.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
+        watcher.samples(6.0)  # well on its way round the eight
+        # 6: a controller restarted while its drive is stopped
+        stop_and_watch(rig, watcher)
+        rig.controller.kill()
+        rig.controller.wait(timeout=10)
+        rig.start_controller("ctrl1")
+        watcher.samples(6.0)  # it comes up and finds the drive stopped
+        reset_and_resume(rig)
+        watcher.drain()
+        seen["rejoin"] = watcher.samples(10.0)
+        rig.controller.terminate()
+        rig.controller.wait(timeout=30)
+        rig.firmware.terminate()
+        rig.firmware.wait(timeout=30)
+        seen["firmware_summary"] = json.loads((base / "firmware" / "firmware.json").read_text())
+    finally:
+        if watcher is not None:
+            watcher.bus.shutdown()
+        rig.stop_everything()
+        os.environ.pop("RHC_HIL_STATE_DIR", None)
+    yield seen
+    shutil.rmtree(base, ignore_errors=True)
+
+
+def test_a_reset_tool_that_sees_no_drive_sends_nothing(episodes):
+    for proc in episodes["no_drive"]:
+        assert proc.returncode == 1 and "nothing sent" in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    # what the recorder caught of them: no frame at all of the operator's before the drive ran
+    operator = {frame_id(n, 1) for n in ("EstopClear", "Resume", "AuthOperator")}
+    early = [m for m in can.LogReader(str(episodes["bus_log"]))
+             if m.timestamp < episodes["no_drive_until"] and m.arbitration_id in operator]
+    assert early == []
+
+
+def test_recorded_and_withheld_resets_restart_nothing(episodes):
+    """The genuine resets of episode 2, and the one a node withheld in episode 3, replayed by
+    an attacker while the drive is stopped: it stays ESTOP and still; the drive counts each
+    refusal; and the operator's own reset then works."""
+    withheld = episodes["withheld_clear"]
+    assert withheld.returncode == 1 and "did not confirm" in withheld.stderr, withheld.stderr
+    assert episodes["recorded_resets"] == 5  # 2 resets of episode 2, 2 of episode 3, the withheld one: each once
+    assert episodes["replay"]["frames_sent"] >= 4 * episodes["recorded_resets"]
+    after = episodes["after_replay"]
+    assert after and {state for _, state, _ in after} == {"ESTOP"}
+    assert max(speed for _, _, speed in after) < STOPPED_BELOW_RAD_S
+    # each refused for its freshness, older than what the drive took from the operator since:
+    # none even reached the drive's latch check
+    summary = episodes["firmware_summary_4"]
+    assert summary["refusals_by_cause"].get("freshness", 0) >= episodes["recorded_resets"]
+    assert summary["resets_refused"] == {}
+    resumed = episodes["resumed"]
+    assert resumed and resumed[-1][1] == "RUNNING" and resumed[-1][2] > 1.0
+
+
+def test_a_drive_without_its_verified_state_refuses_to_start_and_after_new_state_the_latch_still_holds(episodes):
+    code, err = episodes["refused_start"]
+    assert code == 2 and "is gone" in err and "--new-state" in err and err.count("\n") == 1, err
+    after = episodes["after_replay_new_state"]
+    assert after and {state for _, state, _ in after} == {"ESTOP"}
+    assert max(speed for _, _, speed in after) < STOPPED_BELOW_RAD_S
+    summary = episodes["firmware_summary"]
+    assert summary["authentication"]["new_state"]
+    # the drive had forgotten every freshness value: the recorded resets verified, and only
+    # their latch refused them
+    assert summary["resets_refused"].get("EstopClear: another latch", 0) >= 1, summary["resets_refused"]
+
+
+def test_a_controller_started_while_its_drive_is_stopped_rejoins_without_a_sprint(episodes):
+    normal = time_above(episodes["normal_start"], SPRINT_RAD_S)
+    rejoin = time_above(episodes["rejoin"], SPRINT_RAD_S)
+    assert max(speed for _, _, speed in episodes["rejoin"]) > 1.0  # it drives again
+    assert rejoin <= normal, (rejoin, normal)
+
+
+def test_the_intrusion_stop_fires_again_after_a_reset(episodes):
+    assert episodes["bursts"] == ["ESTOP", "ESTOP"]
+    summary = episodes["firmware_summary"]
+    assert len(summary["intrusions"]) == 2 and all(i["policy"] == "stop" for i in summary["intrusions"])
+    assert summary["authentication"]["intrusion_threshold"] == {"failures": 16, "window_s": 1.0}
