@@ -1,12 +1,15 @@
 """Each attack of `rhc-hil attack` against `rhc-hil run`, with and without --key: what got
 through, what was refused, and what it did to tracking.
 
-    python -m bench.attacks [--duration 22] [--only NAME ...]
+    python -m bench.attacks [--duration 22] [--only NAME ...] [--tree DIR] [--results FILE]
 
 Every case is one `rhc-hil run --duration T` on a fallback bus of its own, with the
 attacker as a separate process launched beside it (attacking from ~9 s after its launch, in
-the run's t ~ 7-8 s). Tracking is the run's own max over t >= 10 s. Writes
-bench/results/attacks.json (or --results FILE).
+the run's t ~ 7-8 s). Tracking is the run's own max over t >= 10 s. The "replayed resets"
+case is a run the operator stops, clears and resumes, recorded, then stops again while the
+recording's resets are replayed. Writes bench/results/attacks.json (or --results FILE).
+--tree runs the rig (not the attacker) from another checkout laid out as bench.mutants'
+scratch copies are, for figures of earlier code beside these.
 """
 
 from __future__ import annotations
@@ -36,23 +39,46 @@ CASES = {  # name: (attack argv, keyed, run options)
     "replay, key, count": (["replay", "--duration", "10"], True, ["--on-intrusion", "count"]),
     "forged feedback 1000/s, key, stop": (["forge", "--message", "Pose", "--duration", "5", "--rate", "1000"], True,
                                           []),
+    # the denial-of-service lever: the fewest forged frames that stop the robot at the default threshold
+    "forge 30 frames, key, stop": (["forge", "--duration", "0.03", "--rate", "1000"], True, []),
+    # a burst of frames with the genuine move's id after each one, to push it out of its pairing
+    "evict, classic 500k, key, count": (["evict", "--duration", "5"], True,
+                                        ["--on-intrusion", "count", "--bitrate", "500k"]),
+    "evict, FD 500k/2M, key, count": (["evict", "--duration", "5", "--fd"], True,
+                                      ["--on-intrusion", "count", "--bitrate", "500k", "--fd", "--data-bitrate",
+                                       "2M"]),
 }
+RESET_REPLAY = "replayed resets, key"
+RESET_FRAMES = "EstopClear,Resume,FvSync,AuthOperator"  # what the replay of the operator's recording plays
 
 
-def run_case(name: str, duration: float, key: str, folder: Path, recording: Path) -> dict:
+def start_run(argv: list[str], port: int, tree: Path | None) -> subprocess.Popen:
+    """`rhc-hil run ARGV` (from `tree`, if given), once its bus is up."""
+    env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
+    run = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "run", *argv], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, env=env, cwd=tree)
+    deadline = time.monotonic() + 30
+    while not port_open("127.0.0.1", port) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return run
+
+
+def cli(*argv: str) -> subprocess.CompletedProcess:
+    """One `rhc-hil` command of this checkout (the operator's tools, the attacker)."""
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=120)
+
+
+def run_case(name: str, duration: float, key: str, folder: Path, recording: Path, tree: Path | None = None) -> dict:
     """One run with its attacker; the figures."""
     attack, keyed, options = CASES[name]
     out = folder / name.replace(" ", "_").replace(",", "").replace("/", "per")
     port = free_port()
     channel = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
-    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--port", str(port), "--duration", str(duration),
-            "--no-telemetry", "--out", str(out), *options, *(["--key", key] if keyed else [])]
+    argv = ["--port", str(port), "--duration", str(duration), "--no-telemetry", "--out", str(out), *options,
+            *(["--key", key] if keyed else [])]
     if name == "rogue, key, count":
         argv += ["--record-bus", str(recording)]  # the replay case plays it back
-    run = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
-    while not port_open("127.0.0.1", port) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    run = start_run(argv, port, tree)
     report = folder / f"{out.name}-attack.json"
     extra = ["--log", str(recording)] if attack[0] == "replay" else []
     attacker = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "attack", *attack, "--after", AFTER, *extra,
@@ -68,24 +94,74 @@ def run_case(name: str, duration: float, key: str, folder: Path, recording: Path
     sent = sender["frames_sent"][message]
     taken = ((receiver.get("authentication") or {}).get("verified", {}).get(message)
              or receiver["frames_received"].get(message, 0))
-    return {"case": name, "exit": run.returncode, "attacker": json.loads(report.read_text()),
+    attacker_report = json.loads(report.read_text())
+    not_taken = max(0, sent - taken) if at_drive else None
+    auth = receiver.get("authentication") or {}
+    return {"case": name, "exit": run.returncode, "attacker": attacker_report,
             "message": message, "receiver": "firmware" if at_drive else "controller",
             "moves_taken_beyond_the_controllers": max(0, taken - sent),
             "moves_applied_not_sent_by_the_controller": summary["unmatched_reports"],
-            "genuine_moves_not_taken": max(0, sent - taken) if at_drive else None,
+            "genuine_moves_not_taken": not_taken,
+            "lost_on_the_bus": bus_drops(summary, message),
+            "attacker_frames_per_move_not_taken": attacker_report["frames_sent"] / not_taken if not_taken else None,
+            "evictions": auth.get("evictions", 0),
             "refusals_by_cause": receiver["refusals_by_cause"],
-            "intrusion": bool(receiver.get("intrusion")), "final_state": firmware["final_state"],
+            "intrusion": bool(receiver.get("intrusion")), "intrusions": len(receiver.get("intrusions") or []),
+            "final_state": firmware["final_state"],
             "max_mm": None if summary["max_position_error_m"] is None else summary["max_position_error_m"] * 1e3,
             "rms_mm": None if summary["rms_position_error_m"] is None else summary["rms_position_error_m"] * 1e3,
             "host_gap_max_ms": (summary.get("host") or {}).get("gap_max_s", 0.0) * 1e3,
             "stderr_last": err.strip().splitlines()[-1] if err.strip() else ""}
 
 
+def bus_drops(summary: dict, message: str) -> int:
+    """Frames of `message` the bit-timed bus dropped from full transmit queues (0 on others)."""
+    bus = summary.get("bus") or {}
+    from rhc_hil.bus.protocol import frame_id
+
+    return (bus.get("per_id") or {}).get(f"0x{frame_id(message, 1):03X}", {}).get("dropped", 0)
+
+
+def reset_replay(duration: float, key: str, folder: Path, tree: Path | None = None) -> dict:
+    """A keyed run that the operator stops, clears and resumes, its bus recorded; stopped again,
+    the recording's resets are replayed by an attacker. The figures: what was replayed, what
+    the drive refused and why, and where it stood at the end."""
+    out = folder / "replayed_resets"
+    port = free_port()
+    bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    recording = folder / "resets-run.log"
+    run = start_run(["--port", str(port), "--duration", str(duration), "--no-telemetry", "--out", str(out),
+                     "--key", key, "--record-bus", str(recording)], port, tree)
+    steps = []
+    time.sleep(12.0)
+    for tool in (["estop"], ["estop", "--clear"], ["resume"]):
+        steps.append(cli(*tool, *bus, "--key", key).returncode)
+        time.sleep(1.0)
+    time.sleep(3.0)
+    steps.append(cli("estop", *bus, "--key", key).returncode)
+    report = folder / "replayed_resets-attack.json"
+    replayed = cli("attack", "replay", *bus, "--log", str(recording), "--only", RESET_FRAMES, "--duration", "0",
+                   "--report", str(report))
+    _, err = run.communicate(timeout=duration + 120)
+    firmware = json.loads((out / "firmware.json").read_text())
+    return {"case": RESET_REPLAY, "exit": run.returncode, "operator_exits": steps, "replay_exit": replayed.returncode,
+            "attacker": json.loads(report.read_text()) if report.exists() else None,
+            "receiver": "firmware", "message": "EstopClear, Resume",
+            "moves_taken_beyond_the_controllers": 0, "moves_applied_not_sent_by_the_controller": 0,
+            "genuine_moves_not_taken": None, "lost_on_the_bus": 0, "attacker_frames_per_move_not_taken": None,
+            "evictions": (firmware.get("authentication") or {}).get("evictions", 0),
+            "resets_refused": firmware.get("resets_refused", {}), "refusals_by_cause": firmware["refusals_by_cause"],
+            "intrusion": bool(firmware.get("intrusion")), "intrusions": len(firmware.get("intrusions") or []),
+            "final_state": firmware["final_state"], "max_mm": None, "rms_mm": None,
+            "host_gap_max_ms": None, "stderr_last": err.strip().splitlines()[-1] if err.strip() else ""}
+
+
 def main() -> int:
     """Run the cases, print the table, write the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=22.0)
-    parser.add_argument("--only", nargs="*", choices=list(CASES), default=None)
+    parser.add_argument("--only", nargs="*", choices=[*CASES, RESET_REPLAY], default=None)
+    parser.add_argument("--tree", type=Path, default=None, help="run the rig from this checkout")
     parser.add_argument("--results", default=str(RESULTS))
     args = parser.parse_args()
     console = Console()
@@ -95,22 +171,30 @@ def main() -> int:
         os.environ["RHC_HIL_STATE_DIR"] = str(folder / "state")
         key = str(folder / "key")
         subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", key], check=True, capture_output=True)
-        for name in args.only or list(CASES):
+        if args.tree:  # the earlier code keeps its state where it likes: it gets its own key file
+            key = str(folder / "tree-key")
+            subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", key], check=True,
+                           capture_output=True, env={**os.environ, "PYTHONPATH": str(args.tree)}, cwd=args.tree)
+        for name in args.only or [*CASES, RESET_REPLAY]:
             console.print(f"{name} ...")
-            rows.append(run_case(name, args.duration, key, folder, folder / "rogue-run.log"))
+            rows.append(reset_replay(60.0, key, folder, args.tree) if name == RESET_REPLAY
+                        else run_case(name, args.duration, key, folder, folder / "rogue-run.log", args.tree))
     table = Table(title="attacks on `rhc-hil run` (fallback bus)")
-    for column in ("case", "attacker frames", "taken beyond the sender's", "genuine not taken", "intrusion",
-                   "final state", "max t>=10 s", "exit"):
+    for column in ("case", "attacker frames", "taken beyond the sender's", "genuine not taken (bus drops)",
+                   "pushed out, evidence", "intrusions", "final state", "max t>=10 s", "exit"):
         table.add_column(column, justify="right")
     for r in rows:
-        table.add_row(r["case"], str(r["attacker"]["frames_sent"]),
+        table.add_row(r["case"], str((r["attacker"] or {}).get("frames_sent", "n/a")),
                       str(max(r["moves_taken_beyond_the_controllers"], r["moves_applied_not_sent_by_the_controller"])),
-                      "-" if r["genuine_moves_not_taken"] is None else str(r["genuine_moves_not_taken"]),
-                      f"at the {r['receiver']}" if r["intrusion"] else "no",
-                      r["final_state"],
-                      "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm", str(r["exit"]))
+                      "-" if r["genuine_moves_not_taken"] is None
+                      else f"{r['genuine_moves_not_taken']} ({r['lost_on_the_bus']})",
+                      str(r["evictions"]), f"{r['intrusions']} at the {r['receiver']}" if r["intrusion"] else "0",
+                      r["final_state"], "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm", str(r["exit"]))
     console.print(table)
-    Path(args.results).write_text(json.dumps({"cases": rows, "command": " ".join(sys.argv)}, indent=2) + "\n")
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.tree or Path(__file__).parents[1],
+                            capture_output=True, text=True).stdout.strip()
+    Path(args.results).write_text(json.dumps({"cases": rows, "command": " ".join(sys.argv), "rig_commit": commit,
+                                              "date": time.strftime("%Y-%m-%d")}, indent=2) + "\n")
     console.print(f"wrote {args.results}")
     return 0
 

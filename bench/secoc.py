@@ -3,14 +3,18 @@
     python -m bench.secoc [--runs 3] [--duration 20] [--frames 20000]
 
 1. Per message, in this process: building (Encoder.frames) and checking (Decoder.decode) one
-   WheelCmd and one Pose, with and without a key, as the median of --frames.
-2. HIL runs (`rhc-hil run --duration T`, fallback bus), with and without --key, alternated so
-   that both see the same host: frames and bits per second on the bus (from the processes'
-   sent counts; a classic 8-byte frame is 111 bits before stuffing, 135 at worst), the
-   controller's step p50/p99 and pose-to-command p50/p99 (which includes signing the plan),
-   the firmware's late loops and longest loop gap, and tracking.
+   WheelCmd and one Pose, with and without a key, classic and CAN FD, as the median of
+   --frames.
+2. HIL runs (`rhc-hil run --duration T`), alternated so that each sees the same host: on the
+   fallback bus without and with --key, and with --key on a bit-timed CAN FD bus (500 kbit/s,
+   data 2 Mbit/s): frames per second on the bus (from the processes' sent counts) and the bus
+   load (classic: a classic 8-byte frame is 111 bits before stuffing, 135 at worst; FD: the
+   bit-timed bus's own count), the controller's step p50/p99 and pose-to-command p50/p99
+   (which includes signing the plan), the firmware's late loops and longest loop gap, and
+   tracking.
 
-Prints tables and writes bench/results/secoc.json (or --results FILE).
+Prints tables and writes bench/results/secoc.json (or --results FILE); the figures of the
+wave-3 layout, before the reset binding and the single FD frame, are in secoc-wave3.json.
 """
 
 from __future__ import annotations
@@ -44,10 +48,10 @@ def per_frame(frames: int) -> dict:
              "Pose": ("Firmware", "Controller", {"X": 0.1, "Y": -0.2, "Theta": 0.3})}
     out = {}
     for name, (sender, receiver, signals) in cases.items():
-        for keyed in (False, True):
-            encoder = Encoder(1, Authenticator(key, sender, 1, 0) if keyed else None)
+        for keyed, fd in ((False, False), (True, False), (True, True)):
+            encoder = Encoder(1, Authenticator(key, sender, 1, 0) if keyed else None, fd=fd)
             verifier = Verifier(key, 1, peer_streams(receiver, frozenset({name})), CMD_NAMES) if keyed else None
-            decoder = Decoder(1, accept=frozenset({name}), verifier=verifier)
+            decoder = Decoder(1, accept=frozenset({name}), verifier=verifier, fd=fd)
             build, check = [], []
             for i in range(frames):
                 now = i * 0.01
@@ -59,27 +63,33 @@ def per_frame(frames: int) -> dict:
                 assert any(got)
                 build.append(t1 - t0)
                 check.append(t2 - t1)
-            out[f"{name} {'key' if keyed else 'no key'}"] = {"build_us_p50": statistics.median(build) * 1e6,
+            out[f"{name} {'key' if keyed else 'no key'}{', FD' if fd else ''}"] = {
+                "build_us_p50": statistics.median(build) * 1e6,
                                                              "check_us_p50": statistics.median(check) * 1e6,
                                                              "frames_per_message": len(msgs)}
     return out
 
 
-def hil_run(keyed: bool, duration: float, key: str, folder: Path) -> dict:
-    """One `rhc-hil run`, and what it cost."""
-    out = folder / ("key" if keyed else "plain")
+VARIANTS = {"no key": (False, []), "key": (True, []),
+            "key, FD 500k/2M": (True, ["--fd", "--bitrate", "500k", "--data-bitrate", "2M"])}
+
+
+def hil_run(variant: str, duration: float, key: str, folder: Path) -> dict:
+    """One `rhc-hil run` of a variant, and what it cost."""
+    keyed, options = VARIANTS[variant]
+    out = folder / variant.replace(" ", "_").replace(",", "").replace("/", "-")
     argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--no-telemetry",
-            "--out", str(out)]
-    if keyed:
-        argv += ["--key", key]
+            "--out", str(out), *options, *(["--key", key] if keyed else [])]
     subprocess.run(argv, capture_output=True, text=True, timeout=duration + 180)
     summary = json.loads((out / "summary.json").read_text())
     firmware = summary["firmware"]
     frames = sum(summary["frames_sent"].values()) + sum(firmware["frames_sent"].values())
     seconds = firmware["ended_at_s"]
     per_s = frames / seconds
-    return {"keyed": keyed, "frames_per_s": per_s, "bus_load_pct_nominal": 100 * per_s * BITS_NOMINAL / BITRATE,
-            "bus_load_pct_worst": 100 * per_s * BITS_WORST / BITRATE,
+    bus = summary.get("bus")
+    return {"variant": variant, "frames_per_s": per_s,
+            "bus_load_pct_nominal": bus["load_pct"] if bus else 100 * per_s * BITS_NOMINAL / BITRATE,
+            "bus_load_pct_worst": bus["load_pct"] if bus else 100 * per_s * BITS_WORST / BITRATE,
             "step_us_p50": summary["step_time_us_p50"], "step_us_p99": summary["step_time_us_p99"],
             "pose_to_command_us_p50": summary["pose_to_command_us_p50"],
             "pose_to_command_us_p99": summary["pose_to_command_us_p99"],
@@ -109,21 +119,20 @@ def main() -> int:
         os.environ["RHC_HIL_STATE_DIR"] = str(Path(tmp) / "state")
         key = str(Path(tmp) / "key")
         subprocess.run([sys.executable, "-m", "rhc_hil.cli", "keygen", "--out", key], check=True, capture_output=True)
+        order = list(VARIANTS)
         for i in range(args.runs):
-            for keyed in ((False, True) if i % 2 == 0 else (True, False)):
-                console.print(f"run {len(runs) + 1} of {2 * args.runs}: {'with' if keyed else 'without'} --key")
-                runs.append(hil_run(keyed, args.duration, key, Path(tmp) / f"run{len(runs)}"))
-    columns = [k for k in runs[0] if k != "keyed"]
+            for variant in order[i % len(order):] + order[:i % len(order)]:  # each first in turn
+                console.print(f"run {len(runs) + 1} of {len(order) * args.runs}: {variant}")
+                runs.append(hil_run(variant, args.duration, key, Path(tmp) / f"run{len(runs)}"))
+    columns = [k for k in runs[0] if k != "variant"]
     table = Table(title=f"HIL runs of {args.duration:g} s, alternated (medians of {args.runs})")
     table.add_column("quantity")
-    table.add_column("no key", justify="right")
-    table.add_column("--key", justify="right")
-    medians = {}
-    for keyed in (False, True):
-        medians["key" if keyed else "no key"] = {c: statistics.median(r[c] for r in runs if r["keyed"] == keyed)
-                                                 for c in columns}
+    for variant in VARIANTS:
+        table.add_column(variant, justify="right")
+    medians = {variant: {c: statistics.median(r[c] for r in runs if r["variant"] == variant) for c in columns}
+               for variant in VARIANTS}
     for c in columns:
-        table.add_row(c, f"{medians['no key'][c]:.2f}", f"{medians['key'][c]:.2f}")
+        table.add_row(c, *(f"{medians[v][c]:.2f}" for v in VARIANTS))
     console.print(table)
     Path(args.results).write_text(json.dumps({"per_message": frame_costs, "runs": runs, "medians": medians,
                                               "command": " ".join(sys.argv)}, indent=2) + "\n")

@@ -33,7 +33,7 @@ from .run import (
     stop_processes,
     write_run_summary,
 )
-from .run_keys import RunKeys, security_options
+from .run_keys import RunKeys, security_options, with_run_keys
 
 MAX_ROBOTS = 16
 # how long the fleet waits for all its controllers to be ready before starting those that are
@@ -112,11 +112,7 @@ def check_fleet_arguments(args: argparse.Namespace) -> None:
 
 def cmd_fleet(args: argparse.Namespace) -> int:
     """Run the fleet, then summarise each robot and the bus."""
-    keys = RunKeys(args.key, args.new_state)  # a bad key or state is a one-line error here, before any process starts
-    try:
-        return _fleet(args, keys)
-    finally:
-        keys.close()
+    return with_run_keys(args, _fleet)
 
 
 def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:

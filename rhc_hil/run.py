@@ -38,7 +38,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 
 from .argtypes import raise_interrupt, wants_figures
-from .run_keys import RunKeys, security_options
+from .run_keys import RunKeys, security_options, with_run_keys
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -210,11 +210,7 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
-    keys = RunKeys(args.key, args.new_state)  # a bad key or state is a one-line error here, before any process starts
-    try:
-        return _run(args, keys)
-    finally:
-        keys.close()
+    return with_run_keys(args, _run)
 
 
 def _run(args: argparse.Namespace, keys: RunKeys) -> int:

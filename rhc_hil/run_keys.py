@@ -59,3 +59,13 @@ def security_options(args) -> list[str]:
         count, window = args.intrusion_threshold
         options += ["--intrusion-threshold", f"{count}/{window!r}"]
     return options + (["--new-state"] if args.new_state else [])
+
+
+def with_run_keys(args, body) -> int:
+    """`body(args, keys)` with the run's keys (a bad key or state is a one-line error here,
+    before any process starts), the children's key files removed afterwards."""
+    keys = RunKeys(args.key, args.new_state)
+    try:
+        return body(args, keys)
+    finally:
+        keys.close()

@@ -29,31 +29,42 @@ class Listener:
     def __init__(self, channel: str) -> None:
         self.bus = open_bus("remote", channel)
         self.decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState"}))
+        self.state: str | None = None   # the latest heartbeat's
+        self.latch: int | None = None
 
     def drain(self) -> None:
         """Drop what queued up while nobody read (the frames from before the last request)."""
         while self.bus.recv(timeout=0) is not None:
             pass
 
-    def watch(self, seconds: float, until=None) -> tuple[set[str], float]:
-        """(states seen, fastest wheel speed seen) over `seconds`, or until until(state, speed)."""
-        states, fastest = set(), 0.0
+    def samples(self, seconds: float, until=None) -> list[tuple[float, str | None, float, set[str]]]:
+        """(time, state, fastest wheel, states seen since the sample before) of each WheelState
+        over `seconds`, or until until(state, speed)."""
+        out, states = [], set()
         end = time.monotonic() + seconds
-        state = None
         while time.monotonic() < end:
             msg = self.bus.recv(timeout=0.1)
             frame = self.decoder.decode(msg) if msg is not None else None
             if frame is None:
                 continue
             if frame.name == "Heartbeat":
-                state = STATE_NAMES[int(frame.signals["State"])]
-                states.add(state)
-            else:
-                speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
-                fastest = max(fastest, speed)
-                if until and until(state, speed):
-                    break
-        return states, fastest
+                self.state = STATE_NAMES[int(frame.signals["State"])]
+                self.latch = int(frame.signals["Latch"])
+                states.add(self.state)
+                continue
+            speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
+            out.append((time.monotonic(), self.state, speed, states))
+            states = set()
+            if until and until(self.state, speed):
+                break
+        if states:
+            out.append((time.monotonic(), self.state, 0.0, states))
+        return out
+
+    def watch(self, seconds: float, until=None) -> tuple[set[str], float]:
+        """(states seen, fastest wheel speed seen) over `seconds`, or until until(state, speed)."""
+        samples = self.samples(seconds, until)
+        return set().union(*(s[3] for s in samples)), max((s[2] for s in samples), default=0.0)
 
 
 def shut_down(listener: Listener, *procs: subprocess.Popen) -> None:

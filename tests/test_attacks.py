@@ -38,9 +38,11 @@ def key(tmp_path_factory) -> str:
     return str(path)
 
 
-@pytest.fixture(autouse=True)
-def state_dir(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("RHC_HIL_STATE_DIR", _state(tmp_path_factory))
+@pytest.fixture(scope="module", autouse=True)
+def state_dir(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as patch:  # for the module's fixtures too
+        patch.setenv("RHC_HIL_STATE_DIR", _state(tmp_path_factory))
+        yield
 
 
 def attacked_run(out, attackers: list[list[str]], *run_args: str, duration: float = RUN_S, telemetry: bool = False):

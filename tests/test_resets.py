@@ -27,14 +27,15 @@ from pathlib import Path
 
 import can
 import pytest
-from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
-from rhc_hil.bus.protocol import STATE_NAMES, Decoder, database, frame_id
+from rhc_hil.bus.connect import free_port, start_fallback_server
+from rhc_hil.bus.protocol import database, frame_id
 from rhc_hil.bus.secoc import key_id
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import rhc_hil
+from tests.resume_checks import Listener
 
 pytestmark = pytest.mark.slow
 
@@ -43,42 +44,14 @@ RESET_MESSAGES = ("EstopClear", "Resume", "FvSync", "AuthOperator")  # what the 
 REPLAY_GAP_S = 0.01    # the attacker replays its recording at its own pace, a frame every 10 ms
 
 
-class Watcher:
-    """Node 1's heartbeats and wheel speeds, as an independent bus client sees them."""
-
-    def __init__(self, channel: str) -> None:
-        self.bus = open_bus("remote", channel)
-        self.decoder = Decoder(1, accept=frozenset({"Heartbeat", "WheelState"}))
-        self.state: str | None = None
-        self.latch: int | None = None
-
-    def samples(self, seconds: float, until=None) -> list[tuple[float, str | None, float]]:
-        """(time, state, fastest wheel) of each WheelState over `seconds`, or until until(state, speed)."""
-        out = []
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            msg = self.bus.recv(timeout=0.1)
-            frame = self.decoder.decode(msg) if msg is not None else None
-            if frame is None:
-                continue
-            if frame.name == "Heartbeat":
-                self.state = STATE_NAMES[int(frame.signals["State"])]
-                self.latch = int(frame.signals["Latch"])
-                continue
-            speed = max(abs(frame.signals["LeftSpeed"]), abs(frame.signals["RightSpeed"]))
-            out.append((time.monotonic(), self.state, speed))
-            if until and until(self.state, speed):
-                break
-        return out
-
-    def drain(self) -> None:
-        while self.bus.recv(timeout=0) is not None:
-            pass
-
-
-def time_above(samples: list[tuple[float, str | None, float]], speed: float) -> float:
+def time_above(samples: list, speed: float) -> float:
     """How long a wheel went faster than `speed` (WheelState comes every 20 ms)."""
-    return 0.02 * sum(1 for _, _, s in samples if s > speed)
+    return 0.02 * sum(1 for _, _, fastest, _ in samples if fastest > speed)
+
+
+def states_and_fastest(samples: list) -> tuple[set[str], float]:
+    """The states seen over `samples`, and the fastest wheel speed."""
+    return set().union(*(s[3] for s in samples), {s[1] for s in samples}) - {None}, max(s[2] for s in samples)
 
 
 class Rig:
@@ -168,7 +141,7 @@ def replay(rig: Rig, log: Path) -> dict:
     return json.loads(report.read_text())
 
 
-def stop_and_watch(rig: Rig, watcher: Watcher) -> None:
+def stop_and_watch(rig: Rig, watcher: Listener) -> None:
     """The operator's e-stop; the drive brakes to a stop."""
     stopped = rig.operator("estop")
     assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
@@ -186,9 +159,8 @@ def reset_and_resume(rig: Rig) -> None:
 def episodes(tmp_path_factory):
     """The rig through episodes 0-7; what each showed."""
     base = tmp_path_factory.mktemp("resets")
-    import os
-
-    os.environ["RHC_HIL_STATE_DIR"] = str(base / "state")  # the rig's one freshness state, for every process
+    patch = pytest.MonkeyPatch()
+    patch.setenv("RHC_HIL_STATE_DIR", str(base / "state"))  # the rig's one freshness state, for every process
     rig = Rig(base)
     seen: dict = {}
     recorders = [rig.spawn("record-bus", *rig.bus(), "--out", str(base / "bus.log"))]
@@ -201,7 +173,7 @@ def episodes(tmp_path_factory):
         # 1: the normal start
         rig.start_firmware()
         rig.start_controller("ctrl0")
-        watcher = Watcher(rig.channel)
+        watcher = Listener(rig.channel)
         seen["normal_start"] = watcher.samples(40.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
         seen["normal_start"] += watcher.samples(8.0)
         # 2: genuine resets, recorded
@@ -215,8 +187,10 @@ def episodes(tmp_path_factory):
         rig.spawn("inject", "--from", f"remote:{withheld}", "--to", f"remote:{rig.channel}", "--fwd-drop", "100")
         recorders.append(rig.spawn("record-bus", *rig.bus(withheld), "--out", str(base / "withheld.log")))
         stop_and_watch(rig, watcher)
-        time.sleep(1.5)  # the gateway and its recorder are up, and heartbeats pass it
-        seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=2.5)
+        beyond = Listener(withheld)  # the gateway and its recorder are up once heartbeats pass it
+        beyond.samples(30.0, until=lambda state, speed: state == "ESTOP")
+        beyond.bus.shutdown()
+        seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=3.0)
         reset_and_resume(rig)
         watcher.samples(3.0)
         for recorder in recorders:
@@ -275,7 +249,7 @@ def episodes(tmp_path_factory):
         if watcher is not None:
             watcher.bus.shutdown()
         rig.stop_everything()
-        os.environ.pop("RHC_HIL_STATE_DIR", None)
+        patch.undo()
     yield seen
     shutil.rmtree(base, ignore_errors=True)
 
@@ -296,11 +270,11 @@ def test_recorded_and_withheld_resets_restart_nothing(episodes):
     refusal; and the operator's own reset then works."""
     withheld = episodes["withheld_clear"]
     assert withheld.returncode == 1 and "did not confirm" in withheld.stderr, withheld.stderr
+    assert "nothing sent" not in withheld.stderr  # it saw the drive, and sent its reset
     assert episodes["recorded_resets"] == 5  # 2 resets of episode 2, 2 of episode 3, the withheld one: each once
     assert episodes["replay"]["frames_sent"] >= 4 * episodes["recorded_resets"]
-    after = episodes["after_replay"]
-    assert after and {state for _, state, _ in after} == {"ESTOP"}
-    assert max(speed for _, _, speed in after) < STOPPED_BELOW_RAD_S
+    states, fastest = states_and_fastest(episodes["after_replay"])
+    assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
     # each refused for its freshness, older than what the drive took from the operator since:
     # none even reached the drive's latch check
     summary = episodes["firmware_summary_4"]
@@ -313,9 +287,8 @@ def test_recorded_and_withheld_resets_restart_nothing(episodes):
 def test_a_drive_without_its_verified_state_refuses_to_start_and_after_new_state_the_latch_still_holds(episodes):
     code, err = episodes["refused_start"]
     assert code == 2 and "is gone" in err and "--new-state" in err and err.count("\n") == 1, err
-    after = episodes["after_replay_new_state"]
-    assert after and {state for _, state, _ in after} == {"ESTOP"}
-    assert max(speed for _, _, speed in after) < STOPPED_BELOW_RAD_S
+    states, fastest = states_and_fastest(episodes["after_replay_new_state"])
+    assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
     summary = episodes["firmware_summary"]
     assert summary["authentication"]["new_state"]
     # the drive had forgotten every freshness value: the recorded resets verified, and only
@@ -326,7 +299,7 @@ def test_a_drive_without_its_verified_state_refuses_to_start_and_after_new_state
 def test_a_controller_started_while_its_drive_is_stopped_rejoins_without_a_sprint(episodes):
     normal = time_above(episodes["normal_start"], SPRINT_RAD_S)
     rejoin = time_above(episodes["rejoin"], SPRINT_RAD_S)
-    assert max(speed for _, _, speed in episodes["rejoin"]) > 1.0  # it drives again
+    assert states_and_fastest(episodes["rejoin"])[1] > 1.0  # it drives again
     assert rejoin <= normal, (rejoin, normal)
 
 
