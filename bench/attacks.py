@@ -5,9 +5,10 @@ through, what was refused, and what it did to tracking.
 
 Every case is one `rhc-hil run --duration T` on a fallback bus of its own, with the
 attacker as a separate process launched beside it (attacking from ~9 s after its launch, in
-the run's t ~ 7-8 s). Tracking is the run's own max over t >= 10 s. The "replayed resets"
-case is a run the operator stops, clears and resumes, recorded, then stops again while the
-recording's resets are replayed. Writes bench/results/attacks.json (or --results FILE).
+the run's t ~ 7-8 s). Tracking is the run's own max over t >= 10 s. In the "replayed
+resets" case the operator's reset tools run while no drive answers, recorded off the bus;
+then a run on that bus is stopped by the operator, and the recording's resets replayed.
+Writes bench/results/attacks.json (or --results FILE).
 --tree runs the rig (not the attacker) from another checkout laid out as bench.mutants'
 scratch copies are, for figures of earlier code beside these.
 """
@@ -23,7 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from rhc_hil.bus.connect import free_port, port_open
+import can
+from rhc_hil.bus.connect import free_port, port_open, start_fallback_server
 from rich.console import Console
 from rich.table import Table
 
@@ -49,14 +51,23 @@ CASES = {  # name: (attack argv, keyed, run options)
                                        "2M"]),
 }
 RESET_REPLAY = "replayed resets, key"
-RESET_FRAMES = "EstopClear,Resume,FvSync,AuthOperator"  # what the replay of the operator's recording plays
+
+
+def rig_environment(tree: Path | None) -> dict[str, str]:
+    """The environment of the rig's processes: from `tree`, if given."""
+    return {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
+
+
+def rig_cli(tree: Path | None, *argv: str) -> subprocess.CompletedProcess:
+    """One `rhc-hil` command of the rig (the operator's tools): from `tree`, if given."""
+    return subprocess.run([sys.executable, "-m", "rhc_hil.cli", *argv], capture_output=True, text=True, timeout=120,
+                          env=rig_environment(tree), cwd=tree)
 
 
 def start_run(argv: list[str], port: int, tree: Path | None) -> subprocess.Popen:
     """`rhc-hil run ARGV` (from `tree`, if given), once its bus is up."""
-    env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
     run = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "run", *argv], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE, text=True, env=env, cwd=tree)
+                           stderr=subprocess.PIPE, text=True, env=rig_environment(tree), cwd=tree)
     deadline = time.monotonic() + 30
     while not port_open("127.0.0.1", port) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -123,37 +134,75 @@ def bus_drops(summary: dict, message: str) -> int:
 
 
 def reset_replay(duration: float, key: str, folder: Path, tree: Path | None = None) -> dict:
-    """A keyed run that the operator stops, clears and resumes, its bus recorded; stopped again,
-    the recording's resets are replayed by an attacker. The figures: what was replayed, what
-    the drive refused and why, and where it stood at the end."""
+    """The operator's reset tools run while no drive answers, their frames recorded off the
+    bus; then a keyed run on that bus, which the operator stops, and the recording's resets
+    are replayed by an attacker. The figures: what the tools sent, what was replayed, what
+    the drive refused and why, and whether it restarted."""
     out = folder / "replayed_resets"
     port = free_port()
     bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
+    server = start_fallback_server(port)
     recording = folder / "resets-run.log"
-    run = start_run(["--port", str(port), "--duration", str(duration), "--no-telemetry", "--out", str(out),
-                     "--key", key, "--record-bus", str(recording)], port, tree)
-    steps = []
-    time.sleep(12.0)
-    for tool in (["estop"], ["estop", "--clear"], ["resume"]):
-        steps.append(cli(*tool, *bus, "--key", key).returncode)
+    recorder = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "record-bus", *bus, "--out", str(recording)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
         time.sleep(1.0)
-    time.sleep(3.0)
-    steps.append(cli("estop", *bus, "--key", key).returncode)
-    report = folder / "replayed_resets-attack.json"
-    replayed = cli("attack", "replay", *bus, "--log", str(recording), "--only", RESET_FRAMES, "--duration", "0",
-                   "--report", str(report))
-    _, err = run.communicate(timeout=duration + 120)
+        tools = [rig_cli(tree, *tool, *bus, "--key", key, "--timeout", "1").returncode
+                 for tool in (["estop", "--clear"], ["resume"])]
+        tools_ended = time.time()
+        run = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "run", *bus, "--duration", str(duration),
+                                "--no-telemetry", "--out", str(out), "--key", key], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, env=rig_environment(tree), cwd=tree)
+        time.sleep(15.0)  # driving
+        tools.append(rig_cli(tree, "estop", *bus, "--key", key).returncode)
+        time.sleep(2.0)
+        # what the recorder heard of the tools, before the run began (a rig's own DBC names the ids)
+        first = next((m.timestamp for m in can.LogReader(str(recording))), tools_ended)
+        report = folder / "replayed_resets-attack.json"
+        replayed = None
+        if first < tools_ended:  # the tools sent something
+            replayed = cli("attack", "replay", *bus, "--log", str(recording), "--duration",
+                           f"{tools_ended - first:.3f}", "--report", str(report)).returncode
+        _, err = run.communicate(timeout=duration + 120)
+    finally:
+        for proc in (recorder, server):
+            proc.terminate()
+            proc.wait(timeout=20)
     firmware = json.loads((out / "firmware.json").read_text())
-    return {"case": RESET_REPLAY, "exit": run.returncode, "operator_exits": steps, "replay_exit": replayed.returncode,
-            "attacker": json.loads(report.read_text()) if report.exists() else None,
+    return {"case": RESET_REPLAY, "exit": run.returncode, "operator_exits": tools, "replay_exit": replayed,
+            "attacker": json.loads(report.read_text()) if report.exists() else {"frames_sent": 0},
             "receiver": "firmware", "message": "EstopClear, Resume",
             "moves_taken_beyond_the_controllers": 0, "moves_applied_not_sent_by_the_controller": 0,
             "genuine_moves_not_taken": None, "lost_on_the_bus": 0, "attacker_frames_per_move_not_taken": None,
             "evictions": (firmware.get("authentication") or {}).get("evictions", 0),
-            "resets_refused": firmware.get("resets_refused", {}), "refusals_by_cause": firmware["refusals_by_cause"],
+            "resets_refused": firmware.get("resets_refused", {}), "resumes": firmware.get("resumes", 0),
+            "refusals_by_cause": firmware["refusals_by_cause"],
             "intrusion": bool(firmware.get("intrusion")), "intrusions": len(firmware.get("intrusions") or []),
             "final_state": firmware["final_state"], "max_mm": None, "rms_mm": None,
             "host_gap_max_ms": None, "stderr_last": err.strip().splitlines()[-1] if err.strip() else ""}
+
+
+def markdown(rows: list[dict], before: dict[str, dict] | None = None) -> str:
+    """The cases as the manual's table (with `before`, the same cases of earlier code, beside)."""
+    head = ["attack", "its frames", "taken", "genuine moves not taken (of them, dropped by the bus)",
+            "pushed out of a pairing (evidence)", "resets refused", "intrusions", "final state", "max error t >= 10 s"]
+    if before:
+        head.append("before: not taken / final state")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        taken = f"{r['moves_taken_beyond_the_controllers']} / {r['moves_applied_not_sent_by_the_controller']}"
+        not_taken = "-" if r["genuine_moves_not_taken"] is None else \
+            f"{r['genuine_moves_not_taken']} ({r['lost_on_the_bus']})"
+        refused = ", ".join(f"{k} {v}" for k, v in (r.get("resets_refused") or {}).items()) or "-"
+        cells = [r["case"], str((r["attacker"] or {}).get("frames_sent", 0)), taken, not_taken, str(r["evictions"]),
+                 refused, f"{r['intrusions']} at the {r['receiver']}" if r["intrusions"] else "0", r["final_state"],
+                 "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm"]
+        if before:
+            b = before.get(r["case"])
+            missed = None if b is None else b["genuine_moves_not_taken"]
+            cells.append("-" if b is None else f"{'-' if missed is None else missed} / {b['final_state']}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -163,7 +212,13 @@ def main() -> int:
     parser.add_argument("--only", nargs="*", choices=[*CASES, RESET_REPLAY], default=None)
     parser.add_argument("--tree", type=Path, default=None, help="run the rig from this checkout")
     parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--markdown", nargs="+", metavar="FILE", default=None,
+                        help="print the manual's table of a results file (and of a second one beside it), run nothing")
     args = parser.parse_args()
+    if args.markdown:
+        files = [json.loads(Path(f).read_text())["cases"] for f in args.markdown]
+        print(markdown(files[0], {r["case"]: r for r in files[1]} if len(files) > 1 else None))
+        return 0
     console = Console()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -177,7 +232,7 @@ def main() -> int:
                            capture_output=True, env={**os.environ, "PYTHONPATH": str(args.tree)}, cwd=args.tree)
         for name in args.only or [*CASES, RESET_REPLAY]:
             console.print(f"{name} ...")
-            rows.append(reset_replay(60.0, key, folder, args.tree) if name == RESET_REPLAY
+            rows.append(reset_replay(30.0, key, folder, args.tree) if name == RESET_REPLAY
                         else run_case(name, args.duration, key, folder, folder / "rogue-run.log", args.tree))
     table = Table(title="attacks on `rhc-hil run` (fallback bus)")
     for column in ("case", "attacker frames", "taken beyond the sender's", "genuine not taken (bus drops)",

@@ -99,6 +99,7 @@ class ControllerProcess:
         self.decoder = Decoder(config.node, accept=ACCEPTED, verifier=security.verifier if security else None,
                                fd=config.fd)
         self.intrusions: list[dict] = []
+        self._said_stale_epoch = False
         self.found_stopped = False  # the drive was stopped (ESTOP, HELD, FAULT) before this controller drove it
         self.reference_paused_s = 0.0  # how long the reference clock stood still while the robot was held
         self.clock = ClockOffset(shared=config.clock == "shared")
@@ -177,10 +178,15 @@ class ControllerProcess:
             raise BusError(f"firmware node {node} sends frames without authenticators: start it with the same --key")
 
     def _watch_intrusion(self, now: float) -> bool:
-        """React to each intrusion on the feedback by the policy; whether to stop the run."""
+        """React to each intrusion on the feedback by the policy, and say once if the drive's
+        frames come with old freshness; whether to stop the run."""
         if self.security is None:
             return False
         verifier = self.security.verifier
+        if not self._said_stale_epoch and verifier.stale_epochs["Firmware"] >= STALE_EPOCH_HINT_AFTER:
+            self._said_stale_epoch = True
+            print(f"rhc-hil controller: firmware node {self.config.node}: "
+                  f"{stale_epoch_hint('Firmware', verifier.role_epochs['Firmware'])}", flush=True)
         for detected in verifier.intrusions[len(self.intrusions):]:
             self.intrusions.append({"detected_monotonic_s": detected, "policy": self.config.on_intrusion,
                                     "failures": verifier.failures_total})

@@ -300,8 +300,8 @@ def attack(plan: AttackPlan, interface: str | None, channel: str | None, report:
     finally:
         try:
             bus.shutdown()
-        except BUS_GONE:
-            pass
+        except BUS_GONE:  # its connection is gone already: mark it shut, so nothing tries again at exit
+            can.BusABC.shutdown(bus)
     result = {"kind": plan.kind, "node": plan.node, "message": plan.message if plan.kind in ("forge", "evict")
               else None, "frames_sent": sent["frames"], "attacks": sent[plan.kind],
               "e2e_valid_frames": sent["e2e_valid"],
