@@ -33,6 +33,7 @@ from rich.console import Console
 from rich.table import Table
 
 RESULTS = Path(__file__).with_name("results") / "secoc.json"
+WAVE3 = RESULTS.with_name("secoc-wave3.json")  # the wave-3 layout's figures
 BITS_NOMINAL, BITS_WORST = 47 + 64, 55 + 80  # a classic 8-byte data frame with its interframe space
 BITRATE = 500_000
 
@@ -98,6 +99,32 @@ def hil_run(variant: str, duration: float, key: str, folder: Path) -> dict:
             "rms_mm": summary["rms_position_error_m"] * 1e3, "max_mm": summary["max_position_error_m"] * 1e3}
 
 
+# (label, keys, format, timed): a timed row is this run's only, since times from another
+# day's host do not compare
+ROWS = (("frames on the bus per second", ("frames_per_s",), "{:.0f}", False),
+        ("load of a 500 kbit/s bus, %", ("bus_load_pct_nominal",), "{:.1f}", False),
+        ("tracking RMS / max t >= 10 s, mm", ("rms_mm", "max_mm"), "{:.2f} / {:.2f}", False),
+        ("pose-to-command p50, ms (signing the plan included)", ("pose_to_command_us_p50",), "{:.1f}", True))
+
+
+def markdown(results: dict, before: dict) -> str:
+    """The README's table: each variant's medians, wave 3's beside (`before`, the same bench
+    on the earlier layout, another day: its counts only)."""
+    columns = [("wave 3, no key", before["medians"]["no key"], False), ("wave 3, key", before["medians"]["key"], False),
+               *((variant, medians, True) for variant, medians in results["medians"].items())]
+    lines = ["| measured (`python -m bench.secoc`) | " + " | ".join(c for c, _, _ in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for label, keys, fmt, timed in ROWS:
+        scale = 1e-3 if keys[0].endswith("_us_p50") else 1.0
+        cells = [fmt.format(*(m[k] * scale for k in keys)) if (now or not timed) else "-" for _, m, now in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    per = results["per_message"]
+    cells = ["-", "-", *(f"{per[f'WheelCmd {v}']['build_us_p50']:.0f} / {per[f'WheelCmd {v}']['check_us_p50']:.0f}"
+                         for v in ("no key", "key", "key, FD"))]
+    lines.append("| build / check one WheelCmd, us (median of 20000) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     """Measure, print, write."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -105,7 +132,12 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--frames", type=int, default=20000)
     parser.add_argument("--results", default=str(RESULTS))
+    parser.add_argument("--markdown", action="store_true",
+                        help="print the README's table of the results and of secoc-wave3.json, run nothing")
     args = parser.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(Path(args.results).read_text()), json.loads(WAVE3.read_text())))
+        return 0
     console = Console()
     frame_costs = per_frame(args.frames)
     table = Table(title="per message (median)")
