@@ -113,9 +113,11 @@ def run_case(name: str, duration: float, key: str, folder: Path, recording: Path
             "moves_taken_beyond_the_controllers": max(0, taken - sent),
             "moves_applied_not_sent_by_the_controller": summary["unmatched_reports"],
             "genuine_moves_not_taken": not_taken,
+            # genuine frames missing between two the receiver took (gaps in its freshness values)
+            "genuine_lost_mid_run": auth.get("lost") if keyed else None,
             "lost_on_the_bus": bus_drops(summary, message),
             "attacker_frames_per_move_not_taken": attacker_report["frames_sent"] / not_taken if not_taken else None,
-            "evictions": auth.get("evictions", 0),
+            "evictions": auth.get("evictions", 0), "recovered_after_eviction": auth.get("recovered_after_eviction", 0),
             "refusals_by_cause": receiver["refusals_by_cause"],
             "intrusion": bool(receiver.get("intrusion")), "intrusions": len(receiver.get("intrusions") or []),
             "final_state": firmware["final_state"],
@@ -126,11 +128,14 @@ def run_case(name: str, duration: float, key: str, folder: Path, recording: Path
 
 
 def bus_drops(summary: dict, message: str) -> int:
-    """Frames of `message` the bit-timed bus dropped from full transmit queues (0 on others)."""
-    bus = summary.get("bus") or {}
-    from rhc_hil.bus.protocol import frame_id
+    """Frames of `message`'s id and of its sender's authenticators that the bit-timed bus
+    dropped from full transmit queues (0 on other buses)."""
+    from rhc_hil.bus.protocol import database, frame_id
+    from rhc_hil.bus.secoc import AUTH_MESSAGE
 
-    return (bus.get("per_id") or {}).get(f"0x{frame_id(message, 1):03X}", {}).get("dropped", 0)
+    per_id = (summary.get("bus") or {}).get("per_id") or {}
+    ids = (message, AUTH_MESSAGE[database().get_message_by_name(message).senders[0]])
+    return sum(per_id.get(f"0x{frame_id(name, 1):03X}", {}).get("dropped", 0) for name in ids)
 
 
 def reset_replay(duration: float, key: str, folder: Path, tree: Path | None = None) -> dict:
@@ -184,22 +189,23 @@ def reset_replay(duration: float, key: str, folder: Path, tree: Path | None = No
 
 def markdown(rows: list[dict], before: dict[str, dict] | None = None) -> str:
     """The cases as the manual's table (with `before`, the same cases of earlier code, beside)."""
-    head = ["attack", "its frames", "taken", "genuine moves not taken (of them, dropped by the bus)",
+    head = ["attack", "its frames", "taken", "genuine moves not taken; lost mid-run (dropped by the bus)",
             "pushed out of a pairing (evidence)", "resets refused", "intrusions", "final state", "max error t >= 10 s"]
     if before:
-        head.append("before: not taken / final state")
+        head.append("wave 3: lost mid-run / final state")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         taken = f"{r['moves_taken_beyond_the_controllers']} / {r['moves_applied_not_sent_by_the_controller']}"
+        mid = r.get("genuine_lost_mid_run")
         not_taken = "-" if r["genuine_moves_not_taken"] is None else \
-            f"{r['genuine_moves_not_taken']} ({r['lost_on_the_bus']})"
+            f"{r['genuine_moves_not_taken']}; {'-' if mid is None else mid} ({r['lost_on_the_bus']})"
         refused = ", ".join(f"{k} {v}" for k, v in (r.get("resets_refused") or {}).items()) or "-"
         cells = [r["case"], str((r["attacker"] or {}).get("frames_sent", 0)), taken, not_taken, str(r["evictions"]),
                  refused, f"{r['intrusions']} at the {r['receiver']}" if r["intrusions"] else "0", r["final_state"],
                  "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm"]
         if before:
             b = before.get(r["case"])
-            missed = None if b is None else b["genuine_moves_not_taken"]
+            missed = None if b is None else b.get("genuine_lost_mid_run", b["genuine_moves_not_taken"])
             cells.append("-" if b is None else f"{'-' if missed is None else missed} / {b['final_state']}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

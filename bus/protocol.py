@@ -386,8 +386,11 @@ class Decoder:
                 return self._reject("unknown_id")
         elif message is None or (self.accept is not None and name not in self.accept):
             return self._reject("unknown_id")
-        if self.fd and self.verifier is not None and name in SECURED:
-            return self._secured_fd(message, msg, now)
+        if self.fd and name in SECURED:
+            if self.verifier is not None:
+                return self._secured_fd(message, msg, now)
+            if len(msg.data) == message.length + FD_TRAILER_BYTES:
+                return self._reject("auth_without_key")  # a secured FD frame: the peer authenticates
         if msg.dlc != message.length or len(msg.data) != message.length or (message.is_fd and not msg.is_fd):
             return self._reject("dlc")
         data = bytearray(msg.data)

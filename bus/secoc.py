@@ -31,7 +31,8 @@ The data id is the authentic frame's 11-bit id, so the node is in it.
   value of that role below epoch E is taken on any stream (a recording of an older start is
   refused whatever stream it is on, and whether or not that stream was ever verified).
 - Evidence of an intruder: a MAC that fails for a new value on a stream in sync, a sync
-  whose MAC fails, and a frame pushed out of a pairing on a stream in sync. A MAC that fails
+  whose MAC fails, and a frame pushed out of a pairing on a stream in sync. A pushed-out
+  frame is kept a while yet: its authenticator, when it comes, still verifies it. A MAC that fails
   on a stream out of sync is held for SUSPECT_HOLD_S: it is forgiven if the stream's sync
   verifies by then (a sender that restarted), and is evidence otherwise. A burst of evidence
   (the threshold, N within a window) is an intrusion.
@@ -91,6 +92,9 @@ TAG_FOLLOWS_S = 0.02
 # frames to push the genuine one out, and that push is evidence; the MAC rate limit below
 # bounds the work
 TRIES_PER_ARRIVAL = PENDING_KEPT
+# a frame pushed out is kept this many deep (per message, within PENDING_S) for an
+# authenticator that finds no partner waiting: a pushed genuine move is still taken
+PUSHED_KEPT = 64
 RATE_PER_S = 20000.0        # MACs computed per second at most (a token bucket): ~7 % of a core
 RATE_BURST = 2000.0
 INTRUSION_FAILURES = 8      # the default threshold: this much evidence within the window ...
@@ -373,6 +377,7 @@ class Verifier:
                 self._state[role, message] = _Stream(fv=int(value), fresh_above=int(value))
         self.role_epochs: dict[str, int] = {r: int(e) for r, e in floors.epochs.items() if r in streams}
         self._frames: dict[str, deque[_Frame]] = {}
+        self._pushed: dict[str, deque[_Frame]] = {}   # frames pushed out of their pairing, newest last
         self._tags: dict[tuple[str, str], deque[_Tag]] = {}
         self.refused = Counter()        # mac, freshness, rate, unauthenticated, evicted, format
         self.verified = Counter()       # per message
@@ -381,6 +386,7 @@ class Verifier:
         self.lost = 0
         self.late = 0
         self.evictions = 0              # frames and authenticators pushed out of a pairing, in sync
+        self.recovered = 0              # pushed-out frames that their authenticator still verified
         self.stale_epochs: Counter = Counter()  # per role: MACs that verified on a value below its epoch
         self.dirty = False              # a stored value moved since floors() was last read
         self._tokens = RATE_BURST
@@ -418,9 +424,14 @@ class Verifier:
         frames.append(frame)
         if len(frames) > PENDING_KEPT:
             pushed = frames.popleft()
-            self.refused["unauthenticated"] += 1
             if now - pushed.arrived <= TAG_FOLLOWS_S and self._message_in_sync(name, now):
                 self._evicted(now)
+            kept = self._pushed.setdefault(name, deque())
+            self._expire_frames(kept, now)
+            kept.append(pushed)
+            if len(kept) > PUSHED_KEPT:
+                kept.popleft()
+                self.refused["unauthenticated"] += 1
         return None
 
     def on_tag(self, role: str, signals: dict, now: float) -> Released | None:
@@ -431,12 +442,13 @@ class Verifier:
             self.refused["format"] += 1
             return None
         tag = _Tag(role, cmd, int(signals["Link"]), int(signals["Fv"]), int(signals["Mac"]), now)
-        frames = self._frames.get(name)
-        if frames:
-            self._expire_frames(frames, now)
-            paired, released = self._pair(frames, tag.link, now, lambda frame: self._try(frame, tag, now))
-            if paired:
-                return released
+        for waiting in (self._frames.get(name), self._pushed.get(name)):
+            if waiting:
+                self._expire_frames(waiting, now)
+                paired, released = self._pair(waiting, tag.link, now, lambda frame: self._try(frame, tag, now))
+                if paired:
+                    self.recovered += waiting is self._pushed.get(name)
+                    return released
         tags = self._tags.setdefault((role, name), deque())
         self._expire_tags(tags, now)
         tags.append(tag)
@@ -688,7 +700,7 @@ class Verifier:
         failure whose stream did not sync within SUSPECT_HOLD_S of it by `judged_at` (default
         `now`; each a time on the arrival clock that frames are stamped with). Call now and
         then: failures are counted on expiry."""
-        for frames in self._frames.values():
+        for frames in (*self._frames.values(), *self._pushed.values()):
             self._expire_frames(frames, now)
         for tags in self._tags.values():
             self._expire_tags(tags, now)
@@ -722,7 +734,8 @@ class Verifier:
         """Counts for the summaries."""
         return {"verified": dict(self.verified), "refused": dict(self.refused), "syncs": dict(self.synced),
                 "unpaired_authenticators": self.unpaired_tags, "lost": self.lost, "late": self.late,
-                "evictions": self.evictions, "stale_epochs": dict(self.stale_epochs),
+                "evictions": self.evictions, "recovered_after_eviction": self.recovered,
+                "stale_epochs": dict(self.stale_epochs),
                 "suspects_forgiven": self.suspects_forgiven,
                 "authentication_failures": self.failures_total,
                 "intrusion_threshold": {"failures": self.threshold[0], "window_s": self.threshold[1]},

@@ -65,6 +65,8 @@ FOUND_AWAY_FROM_START = ("ESTOP", "HELD", "FAULT", "RUNNING")
 MAX_LATENCY_S = 5.0        # the largest latency the learning phase waits out (rhc.delay_s's range)
 UNAUTHENTICATED_PEER_AFTER = 20  # frames without authenticators, and none with: the firmware has no key
 STALE_EPOCH_HINT_AFTER = 3  # verified frames of the drive below its epoch before the one-line error
+LOST_STATE_HINT = (" (with --key: a drive refuses a sender whose freshness state was lost, and says so in its "
+                   "output)")
 # what the controller reads of its drive's frames; the bus filter leaves OBSERVER_FEEDBACK out
 ACCEPTED = frozenset({"Heartbeat", "Pose", "PoseTime", "PoseSample", "CmdTiming", "ClockEcho"})
 
@@ -238,9 +240,13 @@ class ControllerProcess:
                 return
             time.sleep(0.05)
         if not self.stop_event.is_set():
+            node, waited = self.config.node, self.config.heartbeat_timeout
+            if first_state is not None and self.clock.known:
+                raise BusError(f"firmware node {node} stayed {self.feedback.snapshot().state} for {waited:.0f} s, "
+                               f"not READY: it took no ClearErrors of ours{LOST_STATE_HINT if self.security else ''}")
             what = "heartbeat" if self.clock.known else "heartbeat and clock answer"
-            raise BusError(f"no {what} from firmware node {self.config.node} within "
-                           f"{self.config.heartbeat_timeout:.0f} s: is `rhc-hil firmware` running on this bus?")
+            raise BusError(f"no {what} from firmware node {node} within {waited:.0f} s: is `rhc-hil firmware` "
+                           "running on this bus?")
 
     def _fold_reports(self) -> None:
         """Clock answers into the offset; move reports into the latency estimate and the
@@ -290,10 +296,8 @@ class ControllerProcess:
         while not self.latency.learnt and not self.stop_event.is_set():
             now = time.monotonic()
             if now > deadline:
-                lost = (" (with --key: a drive refuses a sender whose freshness state was lost, and says so in "
-                        "its output)") if self.security is not None else ""
-                raise BusError(f"no move reports from firmware node {self.config.node} within "
-                               f"{patience:.0f} s: its actuation latency cannot be measured{lost}")
+                raise BusError(f"no move reports from firmware node {self.config.node} within {patience:.0f} s: its "
+                               f"actuation latency cannot be measured{LOST_STATE_HINT if self.security else ''}")
             if self._hold_still(now) and self.policy.waiting_for_operator:
                 deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
             self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))

@@ -529,8 +529,9 @@ def print_summary(summary: dict) -> None:
         table.add_row("authentication failures (controller / firmware)",
                       f"{(auth or {}).get('authentication_failures', 0)} / "
                       f"{(fw_auth or {}).get('authentication_failures', 0)}")
-        table.add_row("frames pushed out of a pairing, evidence (controller / firmware)",
-                      f"{(auth or {}).get('evictions', 0)} / {(fw_auth or {}).get('evictions', 0)}")
+        table.add_row("frames pushed out of a pairing, evidence; of them taken after all (controller / firmware)",
+                      " / ".join(f"{a.get('evictions', 0)}; {a.get('recovered_after_eviction', 0)}"
+                                 for a in (auth or {}, fw_auth or {})))
         table.add_row("intrusions", ", ".join(f"{w} {len(p['intrusions'])}" for w, p in
                                               (("controller", summary), ("firmware", fw)) if p.get("intrusions"))
                       or "none")

@@ -13,7 +13,7 @@ import time
 
 import pytest
 from rhc_hil.bus.connect import free_port, port_open
-from rhc_hil.bus.protocol import FAULT_INTRUSION
+from rhc_hil.bus.protocol import FAULT_INTRUSION, frame_id
 
 from tests.bounds import ATTACKED_MAX_ERROR_M
 from tests.hil_helpers import rhc_hil, tracking_from_log
@@ -218,12 +218,22 @@ def test_a_move_pushed_out_of_its_pairing_is_counted_and_on_fd_none_can_be(fd, k
     firmware = summary["firmware"]
     auth = firmware["authentication"]
     sent, taken = summary["frames_sent"]["WheelCmd"], auth["verified"]["WheelCmd"]
-    lost_on_the_bus = summary["bus"]["per_id"].get(f"0x{0x20 | 13:03X}", {}).get("dropped", 0)
+    # moves the bus itself lost: frames of the WheelCmd id (the attacker's too) or of the
+    # controller's authenticators that a full transmit queue dropped
+    per_id = summary["bus"]["per_id"]
+    lost_on_the_bus = sum(per_id.get(f"0x{frame_id(name, 1):03X}", {}).get("dropped", 0)
+                          for name in ("WheelCmd", "AuthController"))
     assert_nothing_of_theirs_acted(summary)
+    # a genuine move missing between two the drive took shows as a gap in its stream's
+    # freshness values (lost); the last plans, sent as the run stops, may also be left in the
+    # bus's queues when the drive ends
+    final_plans = 2 * max(2, min(summary["horizon"], 16))
+    assert auth["lost"] <= lost_on_the_bus and sent - taken <= lost_on_the_bus + final_plans, (sent, taken, auth)
     if fd:
-        assert sent - lost_on_the_bus <= taken <= sent and auth["evictions"] == 0
+        assert auth["evictions"] == 0
         assert firmware["refusals_by_cause"].get("unauthenticated", 0) >= 0.9 * evict["frames_sent"]
     else:
-        assert sent - taken <= lost_on_the_bus  # not one genuine move pushed out
-        assert auth["evictions"] >= 0.5 * evict["attacks"] and firmware["intrusions"]  # the pushes, each evidence
+        # not one genuine move lost to the pushes (a pushed-out move is still verified by its
+        # authenticator), and each push is evidence
+        assert auth["evictions"] >= 0.5 * evict["attacks"] and firmware["intrusions"]
     assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M

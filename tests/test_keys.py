@@ -294,8 +294,8 @@ def test_a_drive_whose_state_cannot_be_written_mid_run_takes_every_move_and_says
 def test_a_controller_that_lost_its_sending_state_is_refused_and_the_drive_says_why(tmp_path, state):
     """A controller whose sending state is gone refuses to start; started anyway with
     --new-state, it repeats freshness values from epoch 0, which the drive has seen: every
-    move is refused, the drive says what that means, and the controller gives up in one
-    line."""
+    frame of it is refused (its ClearErrors too), the drive says what that means, and the
+    controller gives up in one line."""
     port = free_port()
     server = start_fallback_server(port)
     key = tmp_path / "k"
@@ -310,13 +310,14 @@ def test_a_controller_that_lost_its_sending_state_is_refused_and_the_drive_says_
         (state / f"key-{identity}" / "node1-controller.send.json").unlink()
         _one_line_error(_cli("controller", *bus), "sending freshness state", "new key")
         lost = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "controller", *bus, "--new-state",
-                               "--heartbeat-timeout", "2"], capture_output=True, text=True, timeout=120)
+                               "--heartbeat-timeout", "5"], capture_output=True, text=True, timeout=120)
     finally:
         firmware.terminate()
         said, _ = firmware.communicate(timeout=30)
         server.terminate()
         server.wait(timeout=10)
-    assert lost.returncode == 2 and "no move reports" in lost.stdout and "freshness state was lost" in lost.stdout
+    # the drive in FAULT since the last controller left, and none of this one's ClearErrors taken
+    assert lost.returncode == 2 and "stayed FAULT" in lost.stdout and "freshness state was lost" in lost.stdout
     hint = [line for line in said.splitlines() if "older than its epoch" in line]
     assert len(hint) == 1 and "controller's freshness state was lost" in hint[0] and "new key" in hint[0], said
 

@@ -314,8 +314,9 @@ def test_mac_failures_on_a_stream_out_of_sync_count_unless_its_sync_comes():
 # ----- pushing a frame out of its pairing -------------------------------------------------------
 def test_rogue_frames_between_a_genuine_frame_and_its_tag_do_not_displace_it_or_are_evidence():
     """Fewer than PENDING_KEPT rogue frames with the genuine link between a frame and its
-    authenticator leave the pair to verify; more push it out, and each push is counted as
-    evidence of an intruder (never a silent drop)."""
+    authenticator leave the pair to verify; more push it out of the pairing, and each push is
+    counted as evidence of an intruder. The pushed frame is kept: its authenticator still
+    verifies it, so the genuine move is taken all the same."""
     rng = random.Random(7)
     encoder, decoder = sender(), receiver(threshold=(10_000, 1.0))
     feed(decoder, move(encoder, 0.0), 0.0)
@@ -329,14 +330,14 @@ def test_rogue_frames_between_a_genuine_frame_and_its_tag_do_not_displace_it_or_
         assert all(d.signals["LeftSpeed"] == 1.0 for d in out)
         taken += len(out)
     assert taken == 200 and decoder.verifier.evictions == 0
-    dropped = 0
+    taken = 0
     for i in range(20):
         now = 10.1 + 0.01 * i
         frame, tag = move(encoder, now)
         out = feed(decoder, [frame, *[forged_move(rng.randrange(15)) for _ in range(PENDING_KEPT)], tag], now)
-        dropped += not out
-    assert dropped == 20 and decoder.verifier.evictions >= 20  # each push counted
-    assert decoder.rejected["evicted"] == decoder.verifier.evictions
+        taken += [d.signals["LeftSpeed"] for d in out] == [1.0]
+    assert taken == 20 and decoder.verifier.recovered == 20  # every pushed move still taken
+    assert decoder.verifier.evictions >= 20 and decoder.rejected["evicted"] == decoder.verifier.evictions
 
 
 def test_on_can_fd_a_secured_frame_is_one_frame_and_nothing_can_push_it_out():
@@ -417,3 +418,10 @@ def test_an_intrusion_is_detected_again_only_once_rearmed():
     assert len(verifier.intrusions) == 2
     _burst(decoder, encoder, 5.1, 5)
     assert len(verifier.intrusions) == 3
+
+
+def test_a_receiver_without_the_key_names_a_secured_fd_frame_as_such():
+    # what makes a peer's one-line "... authenticates its frames, but this ... has no --key"
+    plain = Decoder(NODE, accept=ACCEPT, fd=True)
+    assert feed(plain, move(sender(fd=True), 0.0), 0.0) == []
+    assert plain.rejected == {"auth_without_key": 2}
