@@ -191,7 +191,7 @@ MUTANTS = (
            (C_RESUME_TEST,)),
     Mutant("the C controller resumes its reference where it stood and not where the robot is",
            "controller/c/rhc_controller.c",
-           "rhc_nearest_time(pose[0], pose[1], around, window) - delay_s", "stood",
+           "rhc_nearest_time(pose[0], pose[1], around, window) - delay_s", "stood + 0.0 * (around + window)",
            (C_RESUME_TEST,)),
     Mutant("the C timeline takes a move the drive dropped 5 ms before as acting", "controller/c/timeline.c",
            "#define DROPPED_WITHIN_S 5e-3", "#define DROPPED_WITHIN_S 1e-3",

@@ -148,11 +148,9 @@ def stop_and_watch(rig: Rig, watcher: Listener) -> None:
     watcher.samples(worst_stop_time(PARAMS) + 0.3)
 
 
-def reset_and_resume(rig: Rig) -> None:
-    cleared = rig.operator("clear")
-    assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
-    resumed = rig.operator("resume")
-    assert resumed.returncode == 0 and "resumed" in resumed.stdout, resumed.stderr
+def reset_and_resume(rig: Rig, seen: dict, episode: str) -> None:
+    """The operator's genuine reset and resume; what each tool said, for the tests."""
+    seen.setdefault("resets", {})[episode] = (rig.operator("clear"), rig.operator("resume"))
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +176,7 @@ def episodes(tmp_path_factory):
         seen["normal_start"] += watcher.samples(8.0)
         # 2: genuine resets, recorded
         stop_and_watch(rig, watcher)
-        reset_and_resume(rig)
+        reset_and_resume(rig, seen, "2: recorded")
         watcher.samples(3.0)
         # 3: a reset withheld by a node between the operator and the drive, recorded there
         withheld_port = free_port()
@@ -191,7 +189,7 @@ def episodes(tmp_path_factory):
         beyond.samples(30.0, until=lambda state, speed: state == "ESTOP")
         beyond.bus.shutdown()
         seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=3.0)
-        reset_and_resume(rig)
+        reset_and_resume(rig, seen, "3: after the withheld one")
         watcher.samples(3.0)
         for recorder in recorders:
             recorder.terminate()
@@ -202,7 +200,7 @@ def episodes(tmp_path_factory):
         seen["latch_before_replay"] = watcher.latch
         seen["replay"] = replay(rig, base / "resets.log")
         seen["after_replay"] = watcher.samples(3.0)
-        reset_and_resume(rig)
+        reset_and_resume(rig, seen, "4: after the replay")
         seen["resumed"] = watcher.samples(6.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
         # 5: the drive restarts without what it had verified
         rig.firmware.terminate()
@@ -228,7 +226,7 @@ def episodes(tmp_path_factory):
             if burst == 0:
                 seen["replay_new_state"] = replay(rig, base / "resets.log")
                 seen["after_replay_new_state"] = watcher.samples(3.0)
-            reset_and_resume(rig)
+            reset_and_resume(rig, seen, f"5: after burst {burst + 1}")
             watcher.samples(20.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
         watcher.samples(6.0)  # well on its way round the eight
         # 6: a controller restarted while its drive is stopped
@@ -237,7 +235,7 @@ def episodes(tmp_path_factory):
         rig.controller.wait(timeout=10)
         rig.start_controller("ctrl1")
         watcher.samples(6.0)  # it comes up and finds the drive stopped
-        reset_and_resume(rig)
+        reset_and_resume(rig, seen, "6: for the new controller")
         watcher.drain()
         seen["rejoin"] = watcher.samples(10.0)
         rig.controller.terminate()
@@ -252,6 +250,12 @@ def episodes(tmp_path_factory):
         patch.undo()
     yield seen
     shutil.rmtree(base, ignore_errors=True)
+
+
+def test_the_operator_s_genuine_reset_and_resume_work_after_every_stop(episodes):
+    for episode, (cleared, resumed) in episodes["resets"].items():
+        assert cleared.returncode == 0 and "HELD" in cleared.stdout, (episode, cleared.stdout, cleared.stderr)
+        assert resumed.returncode == 0 and "resumed" in resumed.stdout, (episode, resumed.stdout, resumed.stderr)
 
 
 def test_a_reset_tool_that_sees_no_drive_sends_nothing(episodes):
