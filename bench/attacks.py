@@ -190,7 +190,7 @@ def reset_replay(duration: float, key: str, folder: Path, tree: Path | None = No
 def markdown(rows: list[dict], before: dict[str, dict] | None = None) -> str:
     """The cases as the manual's table (with `before`, the same cases of earlier code, beside)."""
     head = ["attack", "its frames", "taken", "genuine moves not taken; lost mid-run (dropped by the bus)",
-            "pushed out of a pairing (evidence)", "resets refused", "intrusions", "final state", "max error t >= 10 s"]
+            "pushed out of a pairing (evidence)", "intrusions", "final state", "max error t >= 10 s"]
     if before:
         head.append("wave 3: lost mid-run / final state")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -199,9 +199,8 @@ def markdown(rows: list[dict], before: dict[str, dict] | None = None) -> str:
         mid = r.get("genuine_lost_mid_run")
         not_taken = "-" if r["genuine_moves_not_taken"] is None else \
             f"{r['genuine_moves_not_taken']}; {'-' if mid is None else mid} ({r['lost_on_the_bus']})"
-        refused = ", ".join(f"{k} {v}" for k, v in (r.get("resets_refused") or {}).items()) or "-"
         cells = [r["case"], str((r["attacker"] or {}).get("frames_sent", 0)), taken, not_taken, str(r["evictions"]),
-                 refused, f"{r['intrusions']} at the {r['receiver']}" if r["intrusions"] else "0", r["final_state"],
+                 f"{r['intrusions']} at the {r['receiver']}" if r["intrusions"] else "0", r["final_state"],
                  "n/a" if r["max_mm"] is None else f"{r['max_mm']:.1f} mm"]
         if before:
             b = before.get(r["case"])
