@@ -303,6 +303,9 @@ def test_a_drive_without_its_verified_state_refuses_to_start_and_after_new_state
 def test_a_controller_started_while_its_drive_is_stopped_rejoins_without_a_sprint(episodes):
     normal = time_above(episodes["normal_start"], SPRINT_RAD_S)
     rejoin = time_above(episodes["rejoin"], SPRINT_RAD_S)
+    print(f"a wheel above {SPRINT_RAD_S:g} rad/s: {normal:.2f} s in the normal start, {rejoin:.2f} s after the "
+          f"rejoin; fastest {states_and_fastest(episodes['normal_start'])[1]:.1f} / "
+          f"{states_and_fastest(episodes['rejoin'])[1]:.1f} rad/s")
     assert states_and_fastest(episodes["rejoin"])[1] > 1.0  # it drives again
     assert rejoin <= normal, (rejoin, normal)
 
