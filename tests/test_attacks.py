@@ -192,7 +192,10 @@ def test_forged_feedback_stops_the_run_at_the_controller_and_none_of_it_is_belie
     assert forge["message"] == "Pose" and forge["frames_sent"] >= 24
     assert code == 1 and "INTRUSION seen by the controller" in err, err
     assert summary["intrusion"]["policy"] == "stop"
-    assert summary["refusals_by_cause"].get("mac", 0) >= 8  # the burst that made it an intrusion
+    # the burst that made it an intrusion: its forged MACs, and, when a stalled host hands the
+    # controller a bunch of forged poses at once, the genuine ones they push out of pairing
+    refused = summary["refusals_by_cause"]
+    assert refused.get("mac", 0) >= 1 and refused.get("mac", 0) + refused.get("evicted", 0) >= 8, refused
     # no forged pose believed: the controller verified no more poses than the drive sent
     assert summary["authentication"]["verified"].get("Pose", 0) <= summary["firmware"]["frames_sent"]["Pose"]
     # and the controller stopped the drive, which latched it

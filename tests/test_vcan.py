@@ -398,7 +398,8 @@ def test_a_keyed_firmware_on_socketcan_takes_an_authenticated_move_and_none_of_a
     report = json.loads((tmp_path / "firmware.json").read_text())
     verified = report["authentication"]["verified"]["WheelCmd"]
     assert 1 <= verified <= sent and report["applied_commands"] <= verified  # nothing of the forger's
-    assert report["refusals_by_cause"].get("mac", 0) >= 8
+    refused = report["refusals_by_cause"]  # forged MACs, and genuine moves they pushed out of pairing
+    assert refused.get("mac", 0) >= 1 and refused.get("mac", 0) + refused.get("evicted", 0) >= 8, refused
     assert report["final_state"] == "ESTOP" and report["faults"] & FAULT_INTRUSION  # the default: stop
 
 
