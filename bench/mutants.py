@@ -1,12 +1,19 @@
 """Planted regressions: each mutant is one deliberate defect, applied to a scratch copy of
-the repository, and the tests that should catch it are run against that copy.
+the repository, and judged by the whole lane of the suite it belongs to.
 
-    python -m bench.mutants [--only NAME,...] [--list] [--timeout S] [--results FILE]
+    python -m bench.mutants [--only NAME,...] [--list] [--timeout S] [--named-only] [--results FILE]
 
-A mutant is caught when at least one of its tests fails. A mutant whose text no longer
-matches the code is an error of this script (the code moved: update the mutant), never a
-catch. Prints the table and writes bench/results/mutants.json; exits 1 if any mutant
-survived or could not be applied.
+The lanes are the suite's two: the unit lane (`-m "not slow"`, run in parallel as the README
+runs it) and the HIL lane (`-m slow`, serial). A mutant belongs to the lanes of the tests it
+names; those run first, as a hint, and the rest of the lane after them, up to the first
+failure. Verdicts:
+- caught: a test of the lane failed;
+- broken: the lane did not pass, but no test failed (a timeout, a collection or import error,
+  a fixture error): the defect stopped the suite, and says nothing of what the tests guard;
+- survived: the lane passed;
+- stale: the mutant's text no longer matches the code (this script's error: update the mutant).
+Prints the table and writes bench/results/mutants.json with the commit and the date; exits 1
+if any mutant survived, was broken or stale.
 """
 
 from __future__ import annotations
@@ -39,12 +46,14 @@ C_RESUME_TEST = "tests/test_codegen.py::test_after_an_estop_and_reset_a_resume_r
 OFF_GRID_TEST = "tests/test_codegen.py::test_poses_off_the_moves_grid_give_the_same_commands_in_c"
 MIRROR_TEST = "tests/test_codegen.py::test_the_mirrored_history_keeps_its_c_copy_move_for_move"
 RESETS = "tests/test_resets.py"  # one rig through every episode of stops and resets (about 2 minutes)
+DEFAULTS_TEST = "tests/test_documented_defaults.py"
 EVICT_TEST = "tests/test_attacks.py::test_a_move_pushed_out_of_its_pairing_is_counted_and_on_fd_none_can_be"
 
 
 @dataclass(frozen=True)
 class Mutant:
-    """One defect: in `path`, `old` (exactly once) becomes `new`; `tests` should catch it."""
+    """One defect: in `path`, `old` (exactly once) becomes `new`; `tests` should catch it (they
+    run first, and name the lanes that judge it)."""
 
     name: str
     path: str
@@ -424,6 +433,16 @@ MUTANTS = (
     Mutant("the controller's ClearErrors names no latch", "controller/process.py",
            'self.link.send("ClearErrors", Latch=self.feedback.snapshot().latch)',
            'self.link.send("ClearErrors", Latch=0)', ("tests/test_faults.py::test_bus_disappears_and_comes_back",)),
+    Mutant("rhc-hil run's default delay is not the documented 0.56 s", "rhc_hil/commands/run.py",
+           'run.add_argument("--delay", type=nonnegative_seconds, default=0.56,',
+           'run.add_argument("--delay", type=nonnegative_seconds, default=0.5,', (DEFAULTS_TEST,)),
+    Mutant("the controller's default fault recovery is hold and not the documented clear",
+           "rhc_hil/commands/controller.py",
+           'parser.add_argument("--fault-recovery", choices=("clear", "hold"), default="clear",',
+           'parser.add_argument("--fault-recovery", choices=("clear", "hold"), default="hold",', (DEFAULTS_TEST,)),
+    Mutant("the firmware's default loop rate is not its config's", "rhc_hil/commands/firmware.py",
+           'parser.add_argument("--rate", type=positive_hz, default=500.0,',
+           'parser.add_argument("--rate", type=positive_hz, default=250.0,', (DEFAULTS_TEST,)),
     Mutant("a state write that fails mid-run ends the receive thread", "bus/keys.py",
            "        except StateError as exc:\n            self.state_errors += 1",
            "        except ZeroDivisionError as exc:\n            self.state_errors += 1",
@@ -457,17 +476,80 @@ def apply(mutant: Mutant, tree: Path) -> None:
     path.write_text(text.replace(mutant.old, mutant.new, 1))
 
 
-def run_tests(tree: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, str, float]:
-    """(some test failed, the failing tests' names, seconds) for `tests` run in `tree`."""
-    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
+LANES = {"unit": ["-m", "not slow", "-n", "2"], "hil": ["-m", "slow"]}
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What a lane's run says of a mutant."""
+
+    verdict: str          # caught | broken | survived
+    detail: str           # the failing tests, or why it broke
+    seconds: float
+
+
+def lanes_of(tests: tuple[str, ...], slow_ids: frozenset[str], unit_ids: frozenset[str]) -> list[str]:
+    """The lanes that hold any of `tests` (node ids or their prefixes: a file, a test)."""
+    def holds(ids: frozenset[str]) -> bool:
+        return any(i == t or i.startswith(t + "::") or i.startswith(t + "[") for t in tests for i in ids)
+    return [lane for lane, ids in (("unit", unit_ids), ("hil", slow_ids)) if holds(ids)]
+
+
+def collected(tree: Path, marker: str) -> frozenset[str]:
+    """The node ids of the suite's tests under `-m marker`, collected in `tree`."""
+    proc = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
+                           "-m", marker], cwd=tree, env=tree_environment(tree), capture_output=True, text=True)
+    return frozenset(line for line in proc.stdout.splitlines() if "::" in line)
+
+
+def tree_environment(tree: Path, first: tuple[str, ...] = ()) -> dict[str, str]:
+    """The environment that runs `tree`'s own code; `first`: the tests tests/conftest.py runs first."""
+    return {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1",
+            "RHC_HIL_TESTS_FIRST": ",".join(first)}
+
+
+def run_lane(tree: Path, lane: str | None, tests: tuple[str, ...], timeout_s: float) -> Verdict:
+    """Run `lane` of the suite in `tree` (its `tests` first), or with `lane` None only `tests`,
+    up to the first failure; the verdict."""
+    target = ["tests"] if lane else list(tests)
+    argv = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--no-header", "-rfE",
+            *(LANES[lane] if lane else []), *target]
     began = time.monotonic()
     try:
-        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--no-header",
-                               "-rf", *tests], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
+        proc = subprocess.run(argv, cwd=tree, env=tree_environment(tree, tests), capture_output=True, text=True,
+                              timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        return True, "timed out (counted as caught: the suite did not pass)", time.monotonic() - began
-    failed = [line.split(" ", 2)[1] for line in proc.stdout.splitlines() if line.startswith("FAILED ")]
-    return proc.returncode != 0, ", ".join(failed) or proc.stdout.strip().splitlines()[-1], time.monotonic() - began
+        return Verdict("broken", f"timed out after {timeout_s:g} s", time.monotonic() - began)
+    seconds = time.monotonic() - began
+    lines = proc.stdout.splitlines()
+    failed = [line.split(" ", 2)[1] for line in lines if line.startswith("FAILED ")]
+    errors = [line.split(" ", 2)[1] for line in lines if line.startswith("ERROR ")]
+    if failed:
+        return Verdict("caught", ", ".join(failed), seconds)
+    if proc.returncode == 0:
+        return Verdict("survived", "", seconds)
+    last_words = (lines or proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return Verdict("broken", f"exit {proc.returncode}: {', '.join(errors) or last_words}", seconds)
+
+
+def judge(tree: Path, mutant: Mutant, lanes: list[str], timeout_s: float) -> Verdict:
+    """The mutant's verdict over its lanes: caught by the first lane that catches it."""
+    total, last = 0.0, Verdict("survived", "", 0.0)
+    for lane in lanes or [None]:
+        last = run_lane(tree, lane, mutant.tests, timeout_s)
+        total += last.seconds
+        if last.verdict != "survived":
+            return Verdict(last.verdict, f"{lane or 'named'}: {last.detail}", total)
+    return Verdict(last.verdict, last.detail, total)
+
+
+def provenance() -> dict:
+    """The commit the mutants were planted in (with + if the tree had edits) and the date."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {"commit": git("rev-parse", "HEAD") + ("+" if dirty else ""),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def table_problem(mutants: list[Mutant]) -> str | None:
@@ -482,20 +564,23 @@ def table_problem(mutants: list[Mutant]) -> str | None:
     return None
 
 
-def preflight(console: Console, mutants: list[Mutant]) -> str | None:
+def preflight(console: Console, mutants: list[Mutant], named_only: bool, timeout_s: float) -> str | None:
     """Why the mutants cannot be judged, or None: a scratch copy must import its own code
-    (not the installed rhc_hil), and its tests must pass before any defect is planted."""
+    (not the installed rhc_hil), and its lanes must pass before any defect is planted."""
     with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
         tree = scratch_copy(Path(tmp))
-        env = {**os.environ, "PYTHONPATH": str(tree)}
         where = subprocess.run([sys.executable, "-c", "import rhc_hil.bus.protocol as p; print(p.__file__)"],
-                               cwd=tree, env=env, capture_output=True, text=True).stdout.strip()
+                               cwd=tree, env=tree_environment(tree), capture_output=True, text=True).stdout.strip()
         if not where.startswith(str(tree)):
             return f"the scratch copy imports rhc_hil from {where or 'nowhere'}, not from itself"
-        tests = sorted({t for m in mutants for t in m.tests})
-        console.print(f"control: the unmutated copy against {len(tests)} test targets")
-        failed, detail, _ = run_tests(tree, tuple(tests), 1800)
-        return f"the unmutated copy fails its tests: {detail}" if failed else None
+        tests = tuple(sorted({t for m in mutants for t in m.tests}))
+        lanes = [None] if named_only else list(LANES)
+        console.print(f"control: the unmutated copy, {'the named tests' if named_only else 'both lanes'}")
+        for lane in lanes:
+            verdict = run_lane(tree, lane, tests, timeout_s)
+            if verdict.verdict != "survived":
+                return f"the unmutated copy fails its {lane or 'named'} tests: {verdict.detail}"
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -505,6 +590,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=900.0, help="s per mutant's tests")
     parser.add_argument("--results", default=str(RESULTS))
     parser.add_argument("--list", action="store_true", help="print the mutants' names and stop")
+    parser.add_argument("--named-only", action="store_true",
+                        help="judge each mutant by its named tests alone (quick; not the lanes' verdict)")
     args = parser.parse_args(argv)
     problem = table_problem(MUTANTS)
     if problem:
@@ -518,32 +605,41 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     chosen = [m for m in MUTANTS if not wanted or m.name in wanted]
     console = Console(width=max(150, Console().width))
-    problem = preflight(console, chosen)
+    began = time.monotonic()
+    problem = preflight(console, chosen, args.named_only, max(args.timeout, 1800.0))
     if problem:
         console.print(f"bench.mutants: error: {problem}")
         return 2
+    control_s = time.monotonic() - began
     rows = []
     try:
         for i, mutant in enumerate(chosen, 1):
-            console.print(f"[{i}/{len(chosen)}] {mutant.name}: {', '.join(mutant.tests)}")
             with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
                 tree = scratch_copy(Path(tmp))
+                if args.named_only:
+                    lanes: list[str] = []
+                else:
+                    lanes = lanes_of(mutant.tests, collected(tree, "slow"), collected(tree, "not slow"))
+                console.print(f"[{i}/{len(chosen)}] {mutant.name}: {'+'.join(lanes) or 'named'} lane, "
+                              f"first {', '.join(mutant.tests)}")
                 try:
                     apply(mutant, tree)
                 except ValueError as exc:
-                    rows.append({"mutant": mutant.name, "caught": False, "error": str(exc), "tests": mutant.tests})
+                    rows.append({"mutant": mutant.name, "verdict": "stale", "detail": str(exc), "tests": mutant.tests})
                     continue
-                caught, detail, seconds = run_tests(tree, mutant.tests, args.timeout)
-            rows.append({"mutant": mutant.name, "file": mutant.path, "tests": mutant.tests, "caught": caught,
-                         "failing": detail, "seconds": round(seconds, 1)})
+                verdict = judge(tree, mutant, lanes, args.timeout)
+            rows.append({"mutant": mutant.name, "file": mutant.path, "tests": mutant.tests, "lanes": lanes,
+                         "verdict": verdict.verdict, "detail": verdict.detail, "seconds": round(verdict.seconds, 1)})
     except KeyboardInterrupt:
         console.print(f"interrupted after {len(rows)} mutants")
+    colour = {"caught": "yes", "survived": "[red]SURVIVED[/red]", "broken": "[yellow]broken[/yellow]",
+              "stale": "[red]stale[/red]"}
     table = Table(title="planted regressions")
-    for heading in ("mutant", "file", "caught", "by", "s"):
+    for heading in ("mutant", "file", "lanes", "verdict", "by", "s"):
         table.add_column(heading)
     for row in rows:
-        table.add_row(row["mutant"], row.get("file", ""), "yes" if row["caught"] else "[red]NO[/red]",
-                      row.get("failing") or row.get("error", ""), str(row.get("seconds", "")))
+        table.add_row(row["mutant"], row.get("file", ""), "+".join(row.get("lanes", [])), colour[row["verdict"]],
+                      row["detail"], str(row.get("seconds", "")))
     console.print(table)
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     saved = rows
@@ -552,10 +648,17 @@ def main(argv: list[str] | None = None) -> int:
         order = [m.name for m in MUTANTS]
         earlier = [r for r in json.loads(Path(args.results).read_text()).get("mutants", []) if r["mutant"] not in ran]
         saved = sorted(earlier + rows, key=lambda r: order.index(r["mutant"]) if r["mutant"] in order else len(order))
-    Path(args.results).write_text(json.dumps({"mutants": saved}, indent=2) + "\n")
-    survived = [r["mutant"] for r in rows if not r["caught"]]
-    console.print(f"wrote {args.results}" + (f"; survived: {survived}" if survived else "; every mutant was caught"))
-    return 1 if survived else 0
+    counts = {v: sum(r.get("verdict") == v for r in saved) for v in colour}
+    Path(args.results).write_text(json.dumps({
+        **provenance(), "judged_by": "named tests" if args.named_only else "lanes", "control_s": round(control_s),
+        "mutants_s": round(sum(r.get("seconds", 0) for r in rows)), "counts": counts, "mutants": saved},
+        indent=2) + "\n")
+    bad = {v: [r["mutant"] for r in rows if r["verdict"] == v] for v in ("survived", "broken", "stale")}
+    console.print(f"wrote {args.results}: " + ", ".join(f"{n} {v}" for v, n in counts.items()))
+    for verdict, names in bad.items():
+        if names:
+            console.print(f"{verdict}: {names}")
+    return 1 if any(bad.values()) else 0
 
 
 if __name__ == "__main__":

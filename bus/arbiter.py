@@ -31,6 +31,9 @@ def arbitration_key(msg: can.Message) -> tuple[int, ...]:
     return ident, remote, 0, 0, 0
 
 
+DEFAULT_TX_QUEUE = 32        # frames a node's controller holds before it drops the oldest
+
+
 @dataclass
 class Queued:
     """A frame waiting in a node's transmit queue."""
@@ -91,7 +94,7 @@ def window_loads(windows: dict[int, float], window_s: float, until: int) -> list
 class Arbiter:
     """The bus: the nodes' transmit queues, the frame on the wire, and the counts."""
 
-    def __init__(self, bitrate: float, data_bitrate: float | None = None, tx_queue: int = 32) -> None:
+    def __init__(self, bitrate: float, data_bitrate: float | None = None, tx_queue: int = DEFAULT_TX_QUEUE) -> None:
         if not bitrate > 0 or (data_bitrate is not None and not data_bitrate > 0) or tx_queue < 1:
             raise ValueError("a bit-timed bus needs bitrate > 0, data_bitrate > 0 and tx_queue >= 1")
         self.bitrate, self.data_bitrate, self.tx_queue = float(bitrate), data_bitrate, tx_queue

@@ -23,9 +23,8 @@ from pathlib import Path
 from queue import Empty, SimpleQueue
 
 import can
-from rhc_hil.bus.arbiter import Arbiter
+from rhc_hil.bus.arbiter import DEFAULT_TX_QUEUE, Arbiter
 
-DEFAULT_TX_QUEUE = 32        # frames a node's controller holds before it drops the oldest
 REPORT_EVERY_S = 1.0
 # The thread that hands frames on wakes at most this often: a frame reaches its receivers up
 # to this late (its time stamp stays its last bit's), and the host is spared a wake-up per

@@ -16,3 +16,17 @@ os.environ.setdefault("RHC_HIL_FIGURES", "0")
 def params() -> Params:
     """The shipped defaults (Section 5.2 and Eq. 54)."""
     return load_params()
+
+
+def pytest_collection_modifyitems(config, items):
+    """RHC_HIL_TESTS_FIRST (comma-separated node ids or their prefixes: a file, a test) runs
+    those tests first, in the order collected; bench.mutants names a mutant's likely catchers
+    so that a lane stops at its first failure early."""
+    first = [t for t in os.environ.get("RHC_HIL_TESTS_FIRST", "").split(",") if t]
+    if not first:
+        return
+
+    def named(item) -> bool:
+        return any(item.nodeid == t or item.nodeid.startswith((t + "::", t + "[")) for t in first)
+
+    items[:] = [i for i in items if named(i)] + [i for i in items if not named(i)]
