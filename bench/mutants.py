@@ -47,6 +47,9 @@ OFF_GRID_TEST = "tests/test_codegen.py::test_poses_off_the_moves_grid_give_the_s
 MIRROR_TEST = "tests/test_codegen.py::test_the_mirrored_history_keeps_its_c_copy_move_for_move"
 RESETS = "tests/test_resets.py"  # one rig through every episode of stops and resets (about 2 minutes)
 DEFAULTS_TEST = "tests/test_documented_defaults.py"
+HIL_TEST = "tests/test_hil.py::test_hil_run_tracks_and_measures_latency"
+INJECTION_TEST = "tests/test_injection.py::test_estimate_and_tracking_under_injected_delay"
+STOP_TEST = "tests/test_hil.py::test_wheels_stop_on_a_dead_controller_or_an_estop"
 EVICT_TEST = "tests/test_attacks.py::test_a_move_pushed_out_of_its_pairing_is_counted_and_on_fd_none_can_be"
 
 
@@ -433,6 +436,21 @@ MUTANTS = (
     Mutant("the controller's ClearErrors names no latch", "controller/process.py",
            'self.link.send("ClearErrors", Latch=self.feedback.snapshot().latch)',
            'self.link.send("ClearErrors", Latch=0)', ("tests/test_faults.py::test_bus_disappears_and_comes_back",)),
+    # aimed at the HIL bounds themselves: each is judged by the HIL tests that hold the bound
+    Mutant("the drive acts 10 ms later than its injected delay", "firmware_sim/driver.py",
+           "available = max(self._last_available, now + max(0.0, self.delay_s + jitter))",
+           "available = max(self._last_available, now + max(0.0, self.delay_s + 0.010 + jitter))",
+           (INJECTION_TEST + "[0.0-firmware]", HIL_TEST)),
+    Mutant("the drive's brake is 30 % weaker", "firmware_sim/dynamics.py",
+           "    torque_max: float = 0.5     # N m per wheel", "    torque_max: float = 0.35    # N m per wheel",
+           (STOP_TEST, "tests/test_dynamics.py")),
+    Mutant("the controller's reference clock runs 1 % fast", "controller/process.py",
+           "            t = tick - start\n", "            t = (tick - start) * 1.01\n", (HIL_TEST,)),
+    Mutant("the controller takes each pose 20 ms older than its stamp", "controller/feedback.py",
+           '                    self._pose_sampled = float(s["SampleTime"])\n'
+           '                    self._pending_pose = None',
+           '                    self._pose_sampled = float(s["SampleTime"]) - 0.020\n'
+           '                    self._pending_pose = None', (HIL_TEST,)),
     Mutant("rhc-hil run's default delay is not the documented 0.56 s", "rhc_hil/commands/run.py",
            'run.add_argument("--delay", type=nonnegative_seconds, default=0.56,',
            'run.add_argument("--delay", type=nonnegative_seconds, default=0.5,', (DEFAULTS_TEST,)),
@@ -564,23 +582,30 @@ def table_problem(mutants: list[Mutant]) -> str | None:
     return None
 
 
-def preflight(console: Console, mutants: list[Mutant], named_only: bool, timeout_s: float) -> str | None:
-    """Why the mutants cannot be judged, or None: a scratch copy must import its own code
-    (not the installed rhc_hil), and its lanes must pass before any defect is planted."""
+def preflight(console: Console, mutants: list[Mutant], named_only: bool,
+              timeout_s: float) -> tuple[str | None, dict[str, list[str]]]:
+    """(why the mutants cannot be judged, or None; each mutant's lanes). A scratch copy must
+    import its own code (not the installed rhc_hil), and the lanes the mutants belong to must
+    pass on it before any defect is planted."""
     with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
         tree = scratch_copy(Path(tmp))
         where = subprocess.run([sys.executable, "-c", "import rhc_hil.bus.protocol as p; print(p.__file__)"],
                                cwd=tree, env=tree_environment(tree), capture_output=True, text=True).stdout.strip()
         if not where.startswith(str(tree)):
-            return f"the scratch copy imports rhc_hil from {where or 'nowhere'}, not from itself"
+            return f"the scratch copy imports rhc_hil from {where or 'nowhere'}, not from itself", {}
+        slow_ids, unit_ids = collected(tree, "slow"), collected(tree, "not slow")
+        lanes = {m.name: [] if named_only else lanes_of(m.tests, slow_ids, unit_ids) for m in mutants}
+        orphans = [name for name, held in lanes.items() if not named_only and not held]
+        if orphans:
+            return f"mutant {orphans[0]!r} names no test the suite collects", lanes
         tests = tuple(sorted({t for m in mutants for t in m.tests}))
-        lanes = [None] if named_only else list(LANES)
-        console.print(f"control: the unmutated copy, {'the named tests' if named_only else 'both lanes'}")
-        for lane in lanes:
+        needed = [None] if named_only else [lane for lane in LANES if any(lane in held for held in lanes.values())]
+        for lane in needed:
+            console.print(f"control: the unmutated copy, {lane or 'the named tests'}{' lane' if lane else ''}")
             verdict = run_lane(tree, lane, tests, timeout_s)
             if verdict.verdict != "survived":
-                return f"the unmutated copy fails its {lane or 'named'} tests: {verdict.detail}"
-        return None
+                return f"the unmutated copy fails its {lane or 'named'} tests: {verdict.detail}", lanes
+        return None, lanes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -606,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [m for m in MUTANTS if not wanted or m.name in wanted]
     console = Console(width=max(150, Console().width))
     began = time.monotonic()
-    problem = preflight(console, chosen, args.named_only, max(args.timeout, 1800.0))
+    problem, lanes_by_name = preflight(console, chosen, args.named_only, max(args.timeout, 1800.0))
     if problem:
         console.print(f"bench.mutants: error: {problem}")
         return 2
@@ -616,10 +641,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, mutant in enumerate(chosen, 1):
             with tempfile.TemporaryDirectory(prefix="rhc-mutant-") as tmp:
                 tree = scratch_copy(Path(tmp))
-                if args.named_only:
-                    lanes: list[str] = []
-                else:
-                    lanes = lanes_of(mutant.tests, collected(tree, "slow"), collected(tree, "not slow"))
+                lanes = lanes_by_name[mutant.name]
                 console.print(f"[{i}/{len(chosen)}] {mutant.name}: {'+'.join(lanes) or 'named'} lane, "
                               f"first {', '.join(mutant.tests)}")
                 try:
@@ -629,7 +651,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 verdict = judge(tree, mutant, lanes, args.timeout)
             rows.append({"mutant": mutant.name, "file": mutant.path, "tests": mutant.tests, "lanes": lanes,
-                         "verdict": verdict.verdict, "detail": verdict.detail, "seconds": round(verdict.seconds, 1)})
+                         "judged_by": "named tests" if args.named_only else "lanes", "verdict": verdict.verdict,
+                         "detail": verdict.detail, "seconds": round(verdict.seconds, 1)})
     except KeyboardInterrupt:
         console.print(f"interrupted after {len(rows)} mutants")
     colour = {"caught": "yes", "survived": "[red]SURVIVED[/red]", "broken": "[yellow]broken[/yellow]",
@@ -648,9 +671,12 @@ def main(argv: list[str] | None = None) -> int:
         order = [m.name for m in MUTANTS]
         earlier = [r for r in json.loads(Path(args.results).read_text()).get("mutants", []) if r["mutant"] not in ran]
         saved = sorted(earlier + rows, key=lambda r: order.index(r["mutant"]) if r["mutant"] in order else len(order))
+    # rows of an earlier format (no verdict: judged by named tests, a timeout counted as caught)
+    # are kept, and counted apart
     counts = {v: sum(r.get("verdict") == v for r in saved) for v in colour}
+    counts["unjudged"] = sum("verdict" not in r for r in saved)
     Path(args.results).write_text(json.dumps({
-        **provenance(), "judged_by": "named tests" if args.named_only else "lanes", "control_s": round(control_s),
+        **provenance(), "control_s": round(control_s),
         "mutants_s": round(sum(r.get("seconds", 0) for r in rows)), "counts": counts, "mutants": saved},
         indent=2) + "\n")
     bad = {v: [r["mutant"] for r in rows if r["verdict"] == v] for v in ("survived", "broken", "stale")}

@@ -1,21 +1,56 @@
 """Every bound the tests hold the rig to, in one place, each with the figures it comes from.
 
 HIL bounds come from `python -m bench.spread` (bench/results/spread.json): each test's own
-run, repeated, on this kind of 2-core shared host; a bound is the worst run plus a stated
-margin, at most 3x it. Deterministic offline runs are held to their exact figures. A figure
-that has no honest bound on a shared host is a benchmark's (bench/), not a test's. No bound
-here is computed by the code under test.
+run, repeated, on this kind of 2-core shared host. Where a scenario has 10 runs or more its
+bound is read from them here (scenario_bound: 3x its own worst); the others are still
+pooled over scenarios, each said below. Deterministic offline runs are held to their exact
+figures. A figure that has no honest bound on a shared host is a benchmark's (bench/), not a
+test's. Two bounds take a figure of the model under test: plan_buffer_s (the controller's
+plan lead, h and Ts) and STOP_TIME_BOUND_S (read once from the drive model's worst stop).
 """
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 
 from rhc_hil.controller.config import PLAN_LEAD_S
 from rhc_hil.controller.params import load_params
 
 PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
+
+# --- per scenario, read from bench/results/spread.json ------------------------------------
+# A scenario's bound is SCENARIO_MARGIN x its own worst run (python -m bench.spread --runs 10
+# writes them; a scenario with fewer than MIN_RUNS runs has no bound of its own here).
+SPREAD_RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results" / "spread.json"
+SCENARIO_MARGIN = 3.0
+MIN_RUNS = 10
+
+
+def scenario_worst(scenario: str, figure: str) -> float:
+    """The worst (largest) `figure` of `scenario`'s runs in spread.json, in SI units (the file
+    holds mm and ms). KeyError if the scenario has fewer than MIN_RUNS runs."""
+    runs = json.loads(SPREAD_RESULTS.read_text())["scenarios"][scenario]["runs"]
+    values = [run[figure] for run in runs if run.get(figure) is not None]
+    if len(values) < MIN_RUNS:
+        raise KeyError(f"{scenario}: {len(values)} runs of {figure} in {SPREAD_RESULTS.name}, fewer than {MIN_RUNS}")
+    return max(values) * 1e-3
+
+
+def scenario_bound(scenario: str, figure: str) -> float:
+    """SCENARIO_MARGIN x the scenario's worst run of `figure` (SI units)."""
+    return SCENARIO_MARGIN * scenario_worst(scenario, figure)
+
+
+# The drive's side of a clean run (tests/hil_helpers.tracking_from_bus: the poses the drive
+# put on the bus, at its own sample instants) against the controller's log of the same run:
+# RMS over the last 10 s. In 6 clean runs with the bus recorded (2026-12-23) the drive read
+# 0.83-0.98 mm and the log 0.81-1.03 mm, differing by 0.023-0.056 mm; 0.2 mm is about 3x the
+# worst. (A controller that takes each pose 20 ms older than its stamp reads 0.92 mm in its
+# log and 6.1 mm from the drive's side.)
+DRIVE_LOG_AGREE_M = 0.0002
 
 # --- offline (deterministic: the law on an exact plant) -----------------------------------
 # The exact figures of tests/test_tracking.py's runs (t in [10, 60] s, 30 s for the paper

@@ -116,3 +116,46 @@ def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0,
     (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
     return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last,
             "run_max_m": max(e for _, e in rows)}
+
+
+def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monotonic_s: float,
+                      settle_s: float = 10.0, last_s: float = 10.0, node: int = 1) -> dict:
+    """Tracking errors from the drive's side: each pose the drive put on the bus (Pose, paired
+    by counter with its PoseTime) at the instant the drive sampled it on its own clock, against
+    the closed-form eight at that instant less the reference's start (`start_monotonic_s`, the
+    controller's t = 0). Nothing the controller computed or logged enters but that start.
+    The capture is a python-can log with wall-clock stamps; `wall_minus_monotonic_s` takes
+    them to the monotonic clock, to unwrap the 6.5536 s SampleTime stamps (0.1 ms steps)."""
+    import can
+    import cantools
+
+    db = cantools.database.load_file(str(Path(__file__).resolve().parents[1] / "bus" / "rhc.dbc"))
+    pose_msg, time_msg = db.get_message_by_name("Pose"), db.get_message_by_name("PoseTime")
+    # a node's ids: node << 5 | the message's command number (the DBC's low 5 bits)
+    pose_id, time_id = ((node << 5) | (m.frame_id & 0x1F) for m in (pose_msg, time_msg))
+    wrap = 6.5536
+    pending: dict[int, tuple[float, float]] = {}
+    rows = []
+    for msg in can.LogReader(str(capture)):
+        if msg.arbitration_id == pose_id:
+            s = pose_msg.decode(msg.data, decode_choices=False)
+            pending[int(s["Counter"])] = (s["X"], s["Y"])
+        elif msg.arbitration_id == time_id:
+            s = time_msg.decode(msg.data, decode_choices=False)
+            xy = pending.pop(int(s["PoseCounter"]), None)
+            if xy is None:
+                continue
+            near = msg.timestamp - wall_minus_monotonic_s
+            sampled = near + ((float(s["SampleTime"]) - near % wrap + wrap / 2) % wrap - wrap / 2)
+            t = sampled - start_monotonic_s
+            x_r, y_r = eight_reference(t)
+            rows.append((t, math.hypot(xy[0] - x_r, xy[1] - y_r)))
+    rows.sort()
+    t_end = rows[-1][0]
+
+    def rms_max(since: float) -> tuple[float, float]:
+        errors = [e for t, e in rows if t >= since]
+        return math.sqrt(sum(e * e for e in errors) / len(errors)), max(errors)
+
+    (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
+    return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last, "poses": len(rows)}

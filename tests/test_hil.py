@@ -15,39 +15,53 @@ from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decod
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
 from tests.bounds import (
-    CLEAN_HIL_MAX_BOUND_M,
-    CLEAN_HIL_RMS_BOUND_M,
-    LATENCY_TOL_S,
+    DRIVE_LOG_AGREE_M,
     LEARNT_AFTER_S,
     STARTUP_ON_PATH_MAX_M,
     STARTUP_PAPER_MAX_M,
     plan_buffer_s,
+    scenario_bound,
     watchdog_bound_s,
 )
-from tests.hil_helpers import orphans_mentioning, processes_mentioning, rhc_hil, tracking_from_log
+from tests.hil_helpers import orphans_mentioning, processes_mentioning, rhc_hil, tracking_from_bus, tracking_from_log
 
 pytestmark = pytest.mark.slow
 
 
 
 def test_hil_run_tracks_and_measures_latency(tmp_path):
+    """The main job (bench.spread's "clean" scenario), judged from the drive's side: the poses
+    the drive put on the bus at its own sample instants against the closed-form eight, each
+    bound 3x the scenario's own worst run; the controller's log must agree with the drive."""
     out = tmp_path / "run"
     orphans_before = set(orphans_mentioning("rhc_hil.bus.wire_server"))
     injected_s = 0.56
+    latency_bound_s = scenario_bound("clean", "latency_error_ms")
+    wall_minus_monotonic_s = time.time() - time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--trajectory", "eight",
                            "--delay", str(injected_s), "--duration", "22", "--out", str(out), "--figures",
-                           "--expect", f"trips==0,latency_error<={LATENCY_TOL_S}s"],
+                           "--record-bus", str(out / "capture.log"),
+                           "--expect", f"trips==0,latency_error<={latency_bound_s:.4f}s"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((out / "summary.json").read_text())
-    assert abs(summary["latency_measured_s"] - injected_s) <= LATENCY_TOL_S  # against what was injected
+    controller = json.loads((out / "controller.json").read_text())
+    # against what was injected: the bus and the drive's loop only add to it
+    assert 0.0 <= summary["latency_measured_s"] - injected_s <= latency_bound_s
     planned = summary["latency_measured_s"] + summary["latency_spread_s"] + summary["plan_lead_s"]
     assert summary["delay_s"] == pytest.approx(planned, abs=0.0051)  # D moves past a 5 ms drift
-    tracking = tracking_from_log(out)  # against the closed-form eight, not the logged reference
-    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    assert controller["reference_paused_s"] == 0.0  # the reference's t is the time since its start
+    drive = tracking_from_bus(out / "capture.log", controller["start_monotonic_s"], wall_minus_monotonic_s)
+    assert drive["poses"] > 1500  # 100 Hz over the run
+    assert drive["rms_last10s_m"] <= scenario_bound("clean", "rms_last10s_mm")
+    assert drive["max_last10s_m"] <= scenario_bound("clean", "max_last10s_mm")
+    logged = tracking_from_log(out)  # the controller's poses, at the instants it logged
+    assert abs(logged["rms_last10s_m"] - drive["rms_last10s_m"]) <= DRIVE_LOG_AGREE_M
     assert summary["watchdog_trips_mid_run"] == 0
     assert sum(summary["frames_rejected"].values()) == 0
+    # telemetry on, with no Zenoh peer to hear it: it published, and tracked within the bounds
+    # that bench.spread's runs of this scenario without telemetry set
+    assert summary["telemetry_published"] > 0
     assert (out / "log.csv").exists() and (out / "path.png").exists()
     assert processes_mentioning(str(out)) == []  # no orphan after a normal end
     assert set(orphans_mentioning("rhc_hil.bus.wire_server")) <= orphans_before  # and no stale bus server

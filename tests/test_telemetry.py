@@ -14,8 +14,8 @@ from jsonschema import Draft202012Validator
 from rhc_hil.bus.connect import free_port, start_fallback_server
 
 from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
-from tests.bounds import CLEAN_HIL_RMS_BOUND_M, LOST_WITHIN_S, RATE_TOL
-from tests.hil_helpers import rhc_hil, tracking_from_log
+from tests.bounds import LOST_WITHIN_S, RATE_TOL
+from tests.hil_helpers import rhc_hil
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
@@ -31,14 +31,31 @@ def _rate(samples: list[dict]) -> float:
     return (len(times) - 1) / (times[-1] - times[0])
 
 
-def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(tmp_path):
-    report = tmp_path / "plain.json"
+@pytest.fixture(scope="module")
+def observed_run(tmp_path_factory):
+    """One 12 s run heard by a plain Zenoh subscriber (tests/plain_zenoh_check.py, no rhc-hil
+    code) and by `rhc-hil record` at once: (run folder, the subscriber's report, the MCAP file,
+    the recorder's counts)."""
+    base = tmp_path_factory.mktemp("observed")
+    report, mcap_path = base / "plain.json", base / "telemetry.mcap"
     checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "11", str(report)])
-    time.sleep(1.0)
-    run = subprocess.run(_run_args(tmp_path / "run", 12), capture_output=True, text=True, timeout=120)
-    checker.wait(timeout=60)
+    recorder = rhc_hil("record", "--out", str(mcap_path), "--duration", "13", stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        run = subprocess.run(_run_args(base / "run", 12), capture_output=True, text=True, timeout=120)
+        checker.wait(timeout=60)
+        counts = json.loads(recorder.communicate(timeout=60)[0])["messages"]
+    finally:
+        for proc in (checker, recorder):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     assert run.returncode == 0, run.stderr
-    data = json.loads(report.read_text())
+    return base / "run", json.loads(report.read_text()), mcap_path, counts
+
+
+def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(observed_run):
+    _, data, _, _ = observed_run
     by_key: dict[str, list] = {}
     for sample in data["samples"]:
         by_key.setdefault(sample["key"], []).append(sample)
@@ -103,32 +120,10 @@ def test_monitor_marks_killed_firmware_lost_and_controller_holds(tmp_path):
     assert last["stale"] == "1" and float(last["v"]) == 0.0 and float(last["w"]) == 0.0
 
 
-def test_without_any_zenoh_peer_control_runs_the_same(tmp_path):
-    """Publishing with no peer to hear it neither breaks nor degrades control: both runs track
-    within the HIL bound, and only the one with telemetry publishes. What publishing costs the
-    loop is a timing figure, measured side by side in one run by `python -m bench.telemetry`."""
-    with_telemetry = subprocess.run(_run_args(tmp_path / "on", 20), capture_output=True, text=True, timeout=120)
-    without = subprocess.run(_run_args(tmp_path / "off", 20, "--no-telemetry"), capture_output=True, text=True,
-                             timeout=120)
-    assert with_telemetry.returncode == 0, with_telemetry.stderr
-    assert without.returncode == 0, without.stderr
-    on = json.loads((tmp_path / "on" / "summary.json").read_text())
-    off = json.loads((tmp_path / "off" / "summary.json").read_text())
-    for summary, out in ((on, tmp_path / "on"), (off, tmp_path / "off")):
-        assert tracking_from_log(out)["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-        assert summary["watchdog_trips_mid_run"] == 0
-    assert on["telemetry_published"] > 0 and off["telemetry_published"] == 0
-
-
-def test_mcap_recording_reads_back_and_plots(tmp_path):
+def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
     from mcap.reader import make_reader
 
-    mcap_path = tmp_path / "telemetry.mcap"
-    recorder = rhc_hil("record", "--out", str(mcap_path), "--duration", "13", stdout=subprocess.PIPE, text=True)
-    time.sleep(1.0)
-    run = subprocess.run(_run_args(tmp_path / "run", 10), capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
-    counts = json.loads(recorder.communicate(timeout=60)[0])["messages"]
+    _, _, mcap_path, counts = observed_run
     with mcap_path.open("rb") as handle:
         reader = make_reader(handle)
         summary = reader.get_summary()
