@@ -451,6 +451,9 @@ MUTANTS = (
            '                    self._pending_pose = None',
            '                    self._pose_sampled = float(s["SampleTime"]) - 0.020\n'
            '                    self._pending_pose = None', (HIL_TEST,)),
+    Mutant("the firmware moves the controller's robot and not its plant file's", "firmware_sim/process.py",
+           "        plant = load_plant(params, config.plant)", "        plant = params",
+           ("tests/test_plant.py::test_a_plant_5_percent_off_the_controller_s_model_shows_as_a_mismatch",)),
     Mutant("rhc-hil run's default delay is not the documented 0.56 s", "rhc_hil/commands/run.py",
            'run.add_argument("--delay", type=nonnegative_seconds, default=0.56,',
            'run.add_argument("--delay", type=nonnegative_seconds, default=0.5,', (DEFAULTS_TEST,)),

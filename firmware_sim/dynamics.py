@@ -7,7 +7,9 @@ For this robot Eq. 10 reduces to
 
 (docs/control-law.md), with viscous friction b_v, b_w standing in for F-bar. Each wheel has a PI
 speed loop with anti-windup whose torque is limited to +-torque_max, and whose target is
-limited to +-w~max. The pose follows the unicycle kinematics (Eq. 7).
+limited to +-w~max. The pose follows the unicycle kinematics (Eq. 7), integrated here with
+the drive's own rule (the midpoint heading over each step of at most MAX_STEP_S), apart from
+the controller's exact solution of the same equations, which its predictor uses.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
 from rhc_hil.controller.params import Params
 
 STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
@@ -60,8 +61,12 @@ class DifferentialDrive:
         return self.x, self.y, self.theta
 
     def wheel_speeds(self) -> tuple[float, float]:
-        """Measured wheel angular speeds (left, right), rad/s."""
-        return wheel_speeds(self.v, self.w, self.robot.track_width_m, self.robot.wheel_radius_m)
+        """Measured wheel angular speeds (left, right), rad/s: each rim at v -+ w L / 2."""
+        return self._rim_speeds(self.v, self.w)
+
+    def _rim_speeds(self, v: float, w: float) -> tuple[float, float]:
+        rim, radius = 0.5 * w * self.robot.track_width_m, self.robot.wheel_radius_m
+        return (v - rim) / radius, (v + rim) / radius
 
     def set_wheel_targets(self, left: float, right: float) -> None:
         """Set the wheel speed targets, clipped to +-w~max."""
@@ -71,7 +76,7 @@ class DifferentialDrive:
 
     def set_body_targets(self, v: float, w: float) -> None:
         """Set the wheel targets that realise (v, w)."""
-        self.set_wheel_targets(*wheel_speeds(v, w, self.robot.track_width_m, self.robot.wheel_radius_m))
+        self.set_wheel_targets(*self._rim_speeds(v, w))
 
     def _pi(self, target: float, measured: float, integral: float, dt: float) -> tuple[float, float]:
         error = target - measured
@@ -97,7 +102,10 @@ class DifferentialDrive:
             - self.drive.viscous_w * self.w
         self.v += dt * force / rob.mass_kg
         self.w += dt * moment / rob.inertia_kg_m2
-        self.x, self.y, self.theta = integrate_unicycle(self.x, self.y, self.theta, self.v, self.w, dt)
+        heading = self.theta + 0.5 * self.w * dt
+        self.x += self.v * dt * math.cos(heading)
+        self.y += self.v * dt * math.sin(heading)
+        self.theta += self.w * dt
         left, right = self.wheel_speeds()
         self.position_left += left * dt
         self.position_right += right * dt

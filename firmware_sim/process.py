@@ -45,6 +45,7 @@ from rhc_hil.controller.periods import came_due
 
 from .driver import Driver, DriverConfig
 from .dynamics import DifferentialDrive
+from .plant import load_plant
 
 # After the buffered plan runs out, its last move holds this long before the watchdog trips.
 # With a plan of h moves Ts apart, a controller stall of up to (h - 1) Ts beyond its period
@@ -70,6 +71,7 @@ class FirmwareConfig:
     duration: float = 0.0                 # 0: run on
     seed: int = 1
     config: str | None = None             # TOML parameter file
+    plant: str | None = None              # the simulated robot's plant file (None: firmware_sim/plant.toml)
     out: str | None = None
     zenoh_config: str | None = None
     robot: str | None = None
@@ -129,7 +131,8 @@ class Firmware:
         security = self.security
         driver_config = DriverConfig(delay_s=config.delay, jitter_s=config.jitter, watchdog_s=config.watchdog,
                               delay_steps=tuple(config.delay_step or ()), seed=config.seed)
-        self.driver = Driver(DifferentialDrive(params, tuple(config.start)), driver_config, self.t0,
+        plant = load_plant(params, config.plant)  # the robot it moves: its own parameters
+        self.driver = Driver(DifferentialDrive(plant, tuple(config.start)), driver_config, self.t0,
                              latches=LatchNumbers(security))
         self.encoder = Encoder(config.node, security.authenticator if security else None, fd=config.fd)
         # a command beyond w~max (plus one DBC LSB of rounding) is not clipped: it is refused

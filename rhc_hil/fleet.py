@@ -101,7 +101,7 @@ def check_fleet_arguments(args: argparse.Namespace) -> None:
     clashing = [flag for flag, given in (("--gateway", args.gateway), ("--stall", args.stall),
                                          ("--start", args.start), ("--record-bus", args.record_bus),
                                          ("--expect", args.expect), ("--robot", args.robot),
-                                         ("--netns", args.netns)) if given]
+                                         ("--netns", args.netns), ("--plant", args.plant)) if given]
     if args.node != 1:
         clashing.append("--node")
     if clashing:

@@ -36,6 +36,7 @@ from rhc_hil.bus.connect import (
 from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
+from rhc_hil.firmware_sim.plant import load_plant
 
 from .argtypes import raise_interrupt, wants_figures
 from .run_keys import RunKeys, security_options, with_run_keys
@@ -217,7 +218,8 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
     console = Console(stderr=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    load_params(args.config)  # a bad file is a one-line error here, before any process starts
+    # a bad file is a one-line error here, before any process starts
+    load_plant(load_params(args.config), args.plant)
     trajectory = make_trajectory(args.trajectory)
     start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
     check_netns(args)
@@ -271,7 +273,8 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
                            "--feedback-rate", str(args.feedback_rate), f"--start={start}",
-                           "--out", str(out), *config, *keys.options("Firmware", args.node),
+                           "--out", str(out), *config, *(["--plant", args.plant] if args.plant else []),
+                           *keys.options("Firmware", args.node),
                            f"--clock-offset={args.clock_offset!r}",
                            *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
                           out / "firmware.out", netns=args.netns[1] if args.netns else None)

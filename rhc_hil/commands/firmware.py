@@ -40,6 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--config", default=None)
+    parser.add_argument("--plant", default=None, metavar="FILE",
+                        help="the simulated robot's [robot] parameters (default: firmware_sim/plant.toml)")
     parser.add_argument("--out", default=None, help="folder for firmware.json")
     add_clock_offset_argument(parser)
     add_fd_argument(parser)

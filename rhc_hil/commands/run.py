@@ -70,6 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "Zenoh router in DRV (bus/netns-up.sh makes them)")
     add_wire_arguments(run)
     run.add_argument("--config", default=None)
+    run.add_argument("--plant", default=None, metavar="FILE",
+                     help="the simulated robot's [robot] parameters, for the firmware alone (default: "
+                          "firmware_sim/plant.toml, the controller's robot)")
     run.add_argument("--out", default="out/run")
     add_figures_argument(run)
     run.add_argument("--record-bus", default=None, metavar="FILE",
