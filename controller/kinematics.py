@@ -4,21 +4,17 @@ from __future__ import annotations
 
 import math
 
-TURN_EPS = 1e-9  # rad/s: below this a segment is integrated as a straight line
+SINC_SERIES_BELOW = 1e-4  # |half-turn| in rad below which sin(h)/h is 1 - h^2/6 (error < 1e-17)
 
 
 def integrate_unicycle(x: float, y: float, theta: float, v: float, w: float, dt: float) -> tuple[float, float, float]:
-    """Pose after dt seconds of constant (v, w): the exact solution of Eq. 7."""
-    if abs(w) < TURN_EPS:
-        mid = theta + 0.5 * w * dt
-        return x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), theta + w * dt
-    theta_end = theta + w * dt
-    radius = v / w
-    return (
-        x + radius * (math.sin(theta_end) - math.sin(theta)),
-        y - radius * (math.cos(theta_end) - math.cos(theta)),
-        theta_end,
-    )
+    """Pose after dt seconds of constant (v, w): the exact solution of Eq. 7, as the chord
+    v dt sin(h)/h along the mid heading theta + h, h = w dt / 2. Equal to the arc
+    (v/w)(sin(theta + w dt) - sin(theta)), ..., and free of its cancellation at small w."""
+    half = 0.5 * w * dt
+    chord = v * dt * (1.0 - half * half / 6.0 if abs(half) < SINC_SERIES_BELOW else math.sin(half) / half)
+    mid = theta + half
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), theta + w * dt
 
 
 def wheel_speeds(v: float, w: float, track_width: float, wheel_radius: float) -> tuple[float, float]:

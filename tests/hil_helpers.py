@@ -105,6 +105,12 @@ def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0,
                 x_r, y_r = eight_reference(t_pose)
                 x_r, y_r = x_r + offset[0], y_r + offset[1]
                 rows.append((float(r["t"]), math.hypot(float(r["x"]) - x_r, float(r["y"]) - y_r)))
+    return {**window_stats(rows, settle_s, last_s), "run_max_m": max(e for _, e in rows)}
+
+
+def window_stats(rows: list[tuple[float, float]], settle_s: float, last_s: float) -> dict:
+    """RMS and max of the errors in `rows` ((t, error), in time order) over t >= settle_s and
+    over the last `last_s` seconds; NaN for a window with no sample."""
     t_end = rows[-1][0]
 
     def rms_max(since: float) -> tuple[float, float]:
@@ -114,8 +120,7 @@ def tracking_from_log(out: Path, settle_s: float = 10.0, last_s: float = 10.0,
         return math.sqrt(sum(e * e for e in errors) / len(errors)), max(errors)
 
     (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
-    return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last,
-            "run_max_m": max(e for _, e in rows)}
+    return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last}
 
 
 def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monotonic_s: float,
@@ -151,11 +156,4 @@ def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monoto
             x_r, y_r = eight_reference(t)
             rows.append((t, math.hypot(xy[0] - x_r, xy[1] - y_r)))
     rows.sort()
-    t_end = rows[-1][0]
-
-    def rms_max(since: float) -> tuple[float, float]:
-        errors = [e for t, e in rows if t >= since]
-        return math.sqrt(sum(e * e for e in errors) / len(errors)), max(errors)
-
-    (rms, worst), (rms_last, worst_last) = rms_max(settle_s), rms_max(t_end - last_s)
-    return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last, "poses": len(rows)}
+    return {**window_stats(rows, settle_s, last_s), "poses": len(rows)}

@@ -14,7 +14,7 @@
 
 #define SERIES_BELOW 1e-2  /* |x| below which f1, f2, f3 use their Taylor series */
 #define SPEED_EPS 1e-9     /* m/s: below this the reference stands still */
-#define TURN_EPS 1e-9      /* rad/s: below this a move is integrated as a straight line */
+#define SINC_SERIES_BELOW 1e-4 /* |half-turn| in rad below which sin(h)/h is 1 - h^2/6 */
 #define GUARD_EPS 1e-12    /* a guard that moves a command less than this has not changed it */
 #define TWO_PI 6.283185307179586
 #define PI 3.141592653589793
@@ -117,20 +117,15 @@ static void tracking_error(const double pose[3], double rx, double ry, double rt
   e[2] = wrap_angle(rtheta - pose[2]);
 }
 
-/* the exact solution of Eq. 7 under constant (v, w) for dt */
+/* the exact solution of Eq. 7 under constant (v, w) for dt: the chord v dt sin(h)/h along
+   the mid heading, h = w dt / 2 (controller/kinematics.py) */
 static void integrate_unicycle(double pose[3], double v, double w, double dt) {
-  if (fabs(w) < TURN_EPS) {
-    const double mid = pose[2] + 0.5 * w * dt;
-    pose[0] += v * dt * cos(mid);
-    pose[1] += v * dt * sin(mid);
-    pose[2] += w * dt;
-    return;
-  }
-  const double theta_end = pose[2] + w * dt;
-  const double radius = v / w;
-  pose[0] += radius * (sin(theta_end) - sin(pose[2]));
-  pose[1] -= radius * (cos(theta_end) - cos(pose[2]));
-  pose[2] = theta_end;
+  const double half = 0.5 * w * dt;
+  const double chord = v * dt * (fabs(half) < SINC_SERIES_BELOW ? 1.0 - half * half / 6.0 : sin(half) / half);
+  const double mid = pose[2] + half;
+  pose[0] += chord * cos(mid);
+  pose[1] += chord * sin(mid);
+  pose[2] += w * dt;
 }
 
 /* The pose at `until` from `pose` at t through the moves (CommandHistory.replay). */
