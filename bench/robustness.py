@@ -97,7 +97,7 @@ def table(rows: list[dict], path: str, delay_s: float) -> Table:
 
 
 def markdown(rows: list[dict], path: str, delay_s: float) -> str:
-    """The same table in Markdown, for the README."""
+    """The same table in Markdown, for docs/guide.md."""
     lines = ["| mode | " + " | ".join(f"{m:+.0%}" for m in MISMATCHES) + " |",
              "|---|" + "---|" * len(MISMATCHES)]
     for variant in VARIANTS:
