@@ -132,12 +132,11 @@ def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monoto
     The capture is a python-can log with wall-clock stamps; `wall_minus_monotonic_s` takes
     them to the monotonic clock, to unwrap the 6.5536 s SampleTime stamps (0.1 ms steps)."""
     import can
-    import cantools
+    from rhc_hil.bus.protocol import database
 
-    db = cantools.database.load_file(str(Path(__file__).resolve().parents[1] / "bus" / "rhc.dbc"))
+    db = database()  # the DBC itself, decoded by cantools
     pose_msg, time_msg = db.get_message_by_name("Pose"), db.get_message_by_name("PoseTime")
-    # a node's ids: node << 5 | the message's command number (the DBC's low 5 bits)
-    pose_id, time_id = ((node << 5) | (m.frame_id & 0x1F) for m in (pose_msg, time_msg))
+    pose_id, time_id = frame_id("Pose", node), frame_id("PoseTime", node)
     wrap = 6.5536
     pending: dict[int, tuple[float, float]] = {}
     rows = []
