@@ -1,9 +1,10 @@
 """Every bound the tests hold the rig to, in one place, each with the figures it comes from.
 
 HIL bounds come from `python -m bench.spread` (bench/results/spread.json): each test's own
-run, repeated, on this kind of 2-core shared host. Where a scenario has 10 runs or more its
-bound is read from them here (scenario_bound: 3x its own worst); the others are still
-pooled over scenarios, each said below. Deterministic offline runs are held to their exact
+run, repeated, on this kind of 2-core shared host. A scenario's bounds are read from its
+own 10 runs or more (scenario_bound: a stated margin, at most 3x its worst; the table is
+docs/bounds.md); the runs with no scenario of their own yet are held to pooled bounds,
+each said below. Deterministic offline runs are held to their exact
 figures. A figure that has no honest bound on a shared host is a benchmark's (bench/), not a
 test's. Two bounds take a figure of the model under test: plan_buffer_s (the controller's
 plan lead, h and Ts) and STOP_TIME_BOUND_S (read once from the drive model's worst stop).
@@ -22,26 +23,21 @@ PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm
 
 # --- per scenario, read from bench/results/spread.json ------------------------------------
-# A scenario's bound is SCENARIO_MARGIN x its own worst run (python -m bench.spread --runs 10
-# writes them; a scenario with fewer than MIN_RUNS runs has no bound of its own here).
+# `python -m bench.spread` runs each test's own scenario 10 times or more and writes, for each
+# bound in its BOUNDS, the scenario's worst run and a margin over it (at most 3x); the table is
+# docs/bounds.md. A bound not there (too few runs) is a KeyError, not a default.
 SPREAD_RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results" / "spread.json"
-SCENARIO_MARGIN = 3.0
 MIN_RUNS = 10
-
-
-def scenario_worst(scenario: str, figure: str) -> float:
-    """The worst (largest) `figure` of `scenario`'s runs in spread.json, in SI units (the file
-    holds mm and ms). KeyError if the scenario has fewer than MIN_RUNS runs."""
-    runs = json.loads(SPREAD_RESULTS.read_text())["scenarios"][scenario]["runs"]
-    values = [run[figure] for run in runs if run.get(figure) is not None]
-    if len(values) < MIN_RUNS:
-        raise KeyError(f"{scenario}: {len(values)} runs of {figure} in {SPREAD_RESULTS.name}, fewer than {MIN_RUNS}")
-    return max(values) * 1e-3
+MAX_MARGIN = 3.0
 
 
 def scenario_bound(scenario: str, figure: str) -> float:
-    """SCENARIO_MARGIN x the scenario's worst run of `figure` (SI units)."""
-    return SCENARIO_MARGIN * scenario_worst(scenario, figure)
+    """The bound bench.spread set on `scenario`'s `figure`, in SI units (spread.json holds mm,
+    ms and s). KeyError if it has none."""
+    entry = json.loads(SPREAD_RESULTS.read_text()).get("bounds", {})[f"{scenario}/{figure}"]
+    if entry["runs"] < MIN_RUNS or entry["margin"] > MAX_MARGIN:
+        raise KeyError(f"{scenario}/{figure}: {entry['runs']} runs, margin {entry['margin']}")
+    return entry["bound"] * (1.0 if figure.endswith("_s") else 1e-3)
 
 
 # The drive's side of a clean run (tests/hil_helpers.tracking_from_bus: the poses the drive
@@ -77,46 +73,29 @@ CIRCLE_SETTLE_S = 5.0
 MATCH_TOL = 1e-9            # closed-form discretisation vs an integrator at rtol 1e-12
 AGREE_TOL = 1e-5            # OSQP at eps 1e-9 vs a dense solve (its own error is ~1e-8)
 
-# --- HIL tracking over the last 10 s, fallback bus -----------------------------------------
-# Every figure below is from `python -m bench.spread --runs 10` (bench/results/spread.json):
-# each scenario is the `rhc-hil run` of the test that uses the bound, run 10 times in a row on
-# this 2-core shared host. A bound is the worst run plus a stated margin, at most 3x it.
-# Fault-free runs, 40 of them: "clean" (the main job at D = 0.56 s, 22 s) 10 runs read
-# 0.85-1.26 mm RMS and 1.54-2.50 mm max; D = 0 and 0.8 s at the firmware 10 runs each,
-# 0.52-0.66 / 0.87-2.05 mm RMS and 0.99-1.38 / 1.61-4.71 mm max; at the gateway 5 runs each,
-# 0.56-0.64 / 0.89-1.00 mm RMS and 1.06-1.51 / 1.53-1.86 mm max. The worst, 2.05 / 4.71 mm
-# (D = 0.8 s, beside a 27 ms host stall), x 2:
+# --- HIL tracking over the last 10 s, pooled -----------------------------------------------
+# The runs of the main job, the injection, the faults, the step and the fleet are bounded by
+# their own scenarios (scenario_bound above, docs/bounds.md). The codegen, clock and netns runs
+# have no scenario of their own in bench.spread yet: they are held to the fault-free runs of
+# 2026-12-15 pooled: "clean" (D = 0.56 s, 22 s) 10 runs read 0.85-1.26 mm RMS and 1.54-2.50 mm
+# max; D = 0 and 0.8 s at the firmware 10 runs each, 0.52-0.66 / 0.87-2.05 mm RMS and
+# 0.99-1.38 / 1.61-4.71 mm max. The worst, 2.05 / 4.71 mm (D = 0.8 s, beside a 27 ms host
+# stall), x 2:
 CLEAN_HIL_RMS_BOUND_M = 0.004
 CLEAN_HIL_MAX_BOUND_M = 0.0095
-# Runs through a lossy gateway, 20 of them (5 each): 5 % loss each way 0.87-0.92 mm RMS,
-# 20 % loss 1.91-2.24 mm, 10 % corruption 1.41-1.78 mm, 10 % duplication with 5 % reordering
-# 0.78-1.19 mm; max 1.60-4.11 mm; no mid-run watchdog trip in any. The worst, 2.24 / 4.11 mm,
-# x 2:
-FAULTED_HIL_RMS_BOUND_M = 0.0045
-FAULTED_HIL_MAX_BOUND_M = 0.0085
-# D steps 0.1 -> 0.5 s at 12 s of a 30 s run, 10 runs: 0.83-0.92 mm RMS over the last 10 s
-# (8 s after the step); x 2. Following it takes at least D_new = 0.5 s (no sample at the new
-# delay comes back before) plus 5 samples in a row at Ts = 0.1 s to restart the estimate's
-# window, 1.0 s by construction; 2 s leaves a second for lost reports and a stalled host.
-STEP_RMS_BOUND_M = 0.00185
+# D steps 0.1 -> 0.5 s at 12 s of a 30 s run. Following it takes at least D_new = 0.5 s (no
+# sample at the new delay comes back before) plus 5 samples in a row at Ts = 0.1 s to restart
+# the estimate's window, 1.0 s by construction; 2 s leaves a second for lost reports and a
+# stalled host.
 STEP_FOLLOW_S = 2.0
-# Start-up at D = 0.8 s with the latency unknown, the worst error of the whole 8 s run, 10
-# runs each. From on the path: 23.8-24.7 mm (the robot reaching speed); x 2. From the paper's
-# start, 0.412 m off: 422.2-423.8 mm, so it never moves more than 11.5 mm further off; the
-# offset + 2 x that:
-STARTUP_ON_PATH_MAX_M = 0.050
-STARTUP_PAPER_MAX_M = 0.436
-# From the first still plan to the latency learnt: 0.901-0.903 s in those 20 runs. No sample
-# can come back before D = 0.8 s; above, the worst + a third
-LEARNT_AFTER_S = (0.8, 1.2)
 # Inside the VM (bus/vm/vcan-vm, qemu TCG) runs read 0.75-1.3 mm with 1-18 overruns in 140
 # periods, the drive following the buffered plan; 2 cm is the bound there.
 VM_HIL_RMS_BOUND_M = 0.02
 
 # --- latency --------------------------------------------------------------------------------
-# The estimate against the injected delay, over all 60 runs above: +0.66..+7.71 ms (the
-# bus and the drive's loop add to every sample; the 7.71 ms run had a 48 ms host stall).
-# The worst x 2:
+# The estimate against the injected delay, over the 60 fault-free runs of 2026-12-15 pooled:
+# +0.66..+7.71 ms (the bus and the drive's loop add to every sample; the 7.71 ms run had a
+# 48 ms host stall). The worst x 2, for the runs with no scenario of their own:
 LATENCY_TOL_S = 0.015
 # Under emulation a frame also waits for its process to be scheduled: 5-13 ms in quiet VM runs
 # and 20 ms in a CI run whose VM was heavily loaded; 40 ms is 2x the worst seen. Below the
@@ -183,6 +162,8 @@ RESUME_ALONG_TRACK_BOUND_M = 0.015
 
 # --- attacks -------------------------------------------------------------------------------------
 # Under attack (a rogue sender with a key, forged MACs, a replay, a flood with or without a key)
-# the robot must stay within the single-run bound: max <= 5 mm over t >= 10 s, the figure the
-# rig is asked to reach. Measured: 1.6-2.5 mm max (python -m bench.attacks, docs/manual.md).
+# the robot must stay within the single-run bound: max <= 5 mm once on its path, the figure the
+# rig is asked to reach. The attack runs (16 s) judge it from t = 6 s on, through the attack
+# (from t ~ 5 s): from the paper's start the clean run is within 2 mm of its path by t = 4 s.
+# Measured: 1.6-2.5 mm max over t >= 10 s (python -m bench.attacks, docs/manual.md).
 ATTACKED_MAX_ERROR_M = 0.005

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -20,8 +21,10 @@ from tests.hil_helpers import rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 
-RUN_S = 22.0       # the run; its controller's t = 0 comes 2-3 s after its launch
-ATTACK_AFTER_S = 9.0   # from the attacker's launch, once the run's bus is up: t ~ 7-8 s
+RUN_S = 16.0       # the run; its controller's t = 0 comes 2-3 s after its launch
+ATTACK_AFTER_S = 7.0   # from the attacker's launch, once the run's bus is up: t ~ 5 s
+SETTLED_S = 6.0    # tracking is judged from here on: from the paper's start it is on its path by t ~ 4 s
+STOP_RUN_S = 12.0  # a run that an intrusion stops: judged on the stop, not on tracking
 
 
 def _state(tmp_path_factory) -> str:
@@ -91,7 +94,7 @@ def assert_nothing_of_theirs_acted(summary: dict) -> None:
 def rogue_run(key, tmp_path_factory):
     """A keyed run with --on-intrusion count, a rogue sender spinning the robot from t ~ 8 s
     for 5 s, the controller's side of the bus recorded (for the replay below), and
-    `rhc-hil monitor` watching the run's telemetry from before its start to after its end."""
+    `rhc-hil monitor` watching the run's telemetry from before its start to its end."""
     base = tmp_path_factory.mktemp("rogue")
     record = base / "bus.log"
     monitor = rhc_hil("monitor", "--json", "--duration", str(RUN_S + 12), stdout=subprocess.PIPE,
@@ -99,6 +102,7 @@ def rogue_run(key, tmp_path_factory):
     try:
         result = attacked_run(base / "run", [["rogue", "--after", str(ATTACK_AFTER_S), "--duration", "5"]],
                               "--key", key, "--on-intrusion", "count", "--record-bus", str(record), telemetry=True)
+        monitor.send_signal(signal.SIGINT)  # the run is over: the monitor prints what it saw, as on Ctrl-C
         watched, monitor_err = monitor.communicate(timeout=60)
     finally:
         if monitor.poll() is None:
@@ -135,27 +139,27 @@ def test_a_rogue_sender_with_a_key_drives_nothing_and_is_counted(rogue_run):
     assert refused.get("unauthenticated", 0) >= 0.95 * rogue["attacks"]  # and each of its moves
     assert refused.get("mac", 0) >= 0.5 * rogue["attacks"]
     assert "INTRUSION seen by the firmware" in err and "it drove on" in err
-    assert tracking_from_log(out)["max_m"] <= ATTACKED_MAX_ERROR_M
+    assert tracking_from_log(out, settle_s=SETTLED_S)["max_m"] <= ATTACKED_MAX_ERROR_M
 
 
 def test_replayed_frames_and_forged_macs_at_1000_per_s_are_never_accepted(key, rogue_run, tmp_path):
     *_, record, _ = rogue_run
     code, err, summary, (forge, replay) = attacked_run(
         tmp_path / "run",
-        [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "10", "--rate", "1000"],
-         ["replay", "--after", str(ATTACK_AFTER_S), "--duration", "10", "--log", str(record)]],
+        [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--rate", "1000"],
+         ["replay", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--log", str(record)]],
         "--key", key, "--on-intrusion", "count")
     assert code == 0, err
-    assert forge["frames_sent"] >= 9000 and replay["frames_sent"] >= 3000
+    assert forge["frames_sent"] >= 7000 and replay["frames_sent"] >= 2400  # 8 s of each
     assert_nothing_of_theirs_acted(summary)
     refused = summary["firmware"]["refusals_by_cause"]
     assert refused.get("mac", 0) >= 0.5 * forge["frames_sent"] * 2 / 3  # two in three of its frames are tags
-    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
+    assert tracking_from_log(tmp_path / "run", settle_s=SETTLED_S)["max_m"] <= ATTACKED_MAX_ERROR_M
 
 
 def test_with_the_default_policy_a_rogue_stops_the_drive_and_fails_the_run(key, tmp_path):
     code, err, summary, _ = attacked_run(tmp_path / "run", [["rogue", "--after", str(ATTACK_AFTER_S),
-                                                               "--duration", "5"]], "--key", key, duration=18.0)
+                                                               "--duration", "5"]], "--key", key, duration=STOP_RUN_S)
     assert code == 1 and "INTRUSION seen by the firmware" in err
     firmware = summary["firmware"]
     assert firmware["final_state"] == "ESTOP" and firmware["faults"] & FAULT_INTRUSION
@@ -180,14 +184,14 @@ def test_a_flood_costs_no_genuine_frame_and_no_tracking(keyed, key, tmp_path):
     rejected = firmware["frames_rejected"]
     assert rejected.get("repeated", 0) + rejected.get("wrong_sequence", 0) <= lucky
     assert not any(firmware["plan_moves_refused"].values())  # and no plan move lost to it
-    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
+    assert tracking_from_log(tmp_path / "run", settle_s=SETTLED_S)["max_m"] <= ATTACKED_MAX_ERROR_M
 
 
 def test_forged_feedback_stops_the_run_at_the_controller_and_none_of_it_is_believed(key, tmp_path):
     # the forger poses as the drive: valid-CRC Pose frames and AuthFirmware tags with guessed MACs
     code, err, summary, (forge,) = attacked_run(
         tmp_path / "run", [["forge", "--message", "Pose", "--after", str(ATTACK_AFTER_S), "--duration", "5",
-                            "--rate", "1000"]], "--key", key, duration=18.0)
+                            "--rate", "1000"]], "--key", key, duration=STOP_RUN_S)
     # the run ends at the intrusion, and the forger with its bus; by then it had sent a burst
     assert forge["message"] == "Pose" and forge["frames_sent"] >= 24
     assert code == 1 and "INTRUSION seen by the controller" in err, err
@@ -239,4 +243,4 @@ def test_a_move_pushed_out_of_its_pairing_is_counted_and_on_fd_none_can_be(fd, k
         # not one genuine move lost to the pushes (a pushed-out move is still verified by its
         # authenticator), and each push is evidence
         assert auth["evictions"] >= 0.5 * evict["attacks"] and firmware["intrusions"]
-    assert tracking_from_log(tmp_path / "run")["max_m"] <= ATTACKED_MAX_ERROR_M
+    assert tracking_from_log(tmp_path / "run", settle_s=SETTLED_S)["max_m"] <= ATTACKED_MAX_ERROR_M

@@ -41,7 +41,7 @@ def test_a_shared_clock_needs_no_exchange():
 
 
 @pytest.mark.slow
-def test_a_drive_with_its_own_clock_over_an_asymmetric_link_tracks_within_the_single_host_bound(tmp_path):
+def test_a_drive_with_its_own_clock_over_an_asymmetric_link_tracks_as_on_one_clock(tmp_path):
     """The drive's time base 1234.5 s ahead (--clock-offset), the controller mapping it by
     ClockSync (--clock separate), and a gateway that delays 0.3 s towards the drive and
     0.01 s back. The exchange cannot see the asymmetry, so its offset is off by half of it
@@ -54,15 +54,17 @@ def test_a_drive_with_its_own_clock_over_an_asymmetric_link_tracks_within_the_si
 
     from rhc_hil.bus.protocol import signed_wrapped
 
-    from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M
+    from bench.spread import SCENARIOS
+    from tests.bounds import scenario_bound
     from tests.hil_helpers import tracking_from_log
 
     forward_s, back_s, offset_s = 0.3, 0.01, 1234.5
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--clock", "separate",
-                           "--clock-offset", str(offset_s), "--delay", "0", "--duration", "22",
-                           "--gateway", f"--fwd-delay {forward_s} --back-delay {back_s}", "--no-telemetry",
-                           "--out", str(out)], capture_output=True, text=True, timeout=180)
+    options = ["--clock", "separate", "--clock-offset", str(offset_s), "--delay", "0", "--duration", "16",
+               "--gateway", f"--fwd-delay {forward_s} --back-delay {back_s}"]
+    assert options == SCENARIOS["clock_separate"][1]  # the run its bounds were measured on
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", *options, "--no-telemetry", "--out", str(out)],
+                          capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["firmware"]["clock_offset_s"] == offset_s
@@ -70,7 +72,7 @@ def test_a_drive_with_its_own_clock_over_an_asymmetric_link_tracks_within_the_si
     # known modulo the stamps' period; 20 ms: the gateway's and the host's scheduling
     assert signed_wrapped(summary["clock_offset_s"] - (offset_s + half_asymmetry)) == pytest.approx(0.0, abs=0.02)
     assert summary["latency_measured_s"] == pytest.approx(forward_s - half_asymmetry, abs=0.02)
-    tracking = tracking_from_log(out)
-    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    tracking = tracking_from_log(out)  # bench.spread's clock_separate
+    assert tracking["rms_last10s_m"] <= scenario_bound("clock_separate", "rms_last10s_mm")
+    assert tracking["max_last10s_m"] <= scenario_bound("clock_separate", "max_last10s_mm")
     assert summary["watchdog_trips_mid_run"] == 0

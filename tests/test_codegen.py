@@ -22,9 +22,10 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
+from bench.spread import SCENARIOS
 from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
-from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M, LATENCY_TOL_S
+from tests.bounds import scenario_bound
 from tests.hil_helpers import rhc_hil, tracking_from_log
 from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, shut_down
 
@@ -386,40 +387,40 @@ def test_bad_requests_are_one_line_errors(tmp_path):
 
 @pytest.mark.slow
 def test_hil_run_with_the_compiled_step(generated, tmp_path):
-    """`rhc-hil run --solver codegen`: the C step in the real loop, over the real bus."""
+    """`rhc-hil run --solver codegen` (bench.spread's codegen_step): the C step in the real
+    loop, over the real bus."""
     cache = tmp_path / "cache"
     env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(cache)}
     out = tmp_path / "run"
-    done = cli("run", "--solver", "codegen", "--delay", str(DELAY_S), "--duration", "22", "--out", str(out),
-               env=env, timeout=240)
+    done = cli("run", *SCENARIOS["codegen_step"][1], "--out", str(out), env=env, timeout=240)
     assert done.returncode == 0, done.stderr + done.stdout
     assert "building it in" in done.stderr  # built once, by run, before any process started
     summary = json.loads((out / "summary.json").read_text())
     controller = json.loads((out / "controller.json").read_text())
     assert controller["solver"] == "codegen" and summary["solver_failures"] == 0
     tracking = tracking_from_log(out)
-    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
+    assert tracking["rms_last10s_m"] <= scenario_bound("codegen_step", "rms_last10s_mm")
+    assert tracking["max_last10s_m"] <= scenario_bound("codegen_step", "max_last10s_mm")
 
 
 @pytest.mark.slow
 def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(tmp_path):
     """rhc-controller in the loop (the law, the protocol and the loop in C) against the Python
-    firmware, D = 0.3 s: it tracks within the Python controller's bound on this bus, learns the
-    latency within the same tolerance, and neither side refuses a frame (E2E, counters, ranges)."""
+    firmware, D = 0.3 s (bench.spread's c_controller): it tracks and learns the latency within
+    its scenario's bounds, and neither side refuses a frame (E2E, counters, ranges)."""
     env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(tmp_path / "cache")}
     out = tmp_path / "run"
-    done = cli("run", "--controller", "c", "--delay", "0.3", "--duration", "22", "--out", str(out), env=env,
-               timeout=240)
+    done = cli("run", *SCENARIOS["c_controller"][1], "--out", str(out), env=env, timeout=240)
     assert done.returncode == 0, done.stderr + done.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solver"] == "c-controller" and summary["solver_failures"] == 0
-    assert abs(summary["latency_measured_s"] - 0.3) <= LATENCY_TOL_S
+    assert 0.0 <= summary["latency_measured_s"] - 0.3 <= scenario_bound("c_controller", "latency_error_ms")
     assert sum(summary["frames_rejected"].values()) == 0
     assert sum(summary["firmware"]["frames_rejected"].values()) == 0
     assert not any(summary["firmware"].get("plan_moves_refused", {}).values())
     tracking = tracking_from_log(out)  # against the closed-form eight, not the logged reference
-    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    assert tracking["rms_last10s_m"] <= scenario_bound("c_controller", "rms_last10s_mm")
+    assert tracking["max_last10s_m"] <= scenario_bound("c_controller", "max_last10s_mm")
     assert summary["watchdog_trips_mid_run"] == 0
 
 

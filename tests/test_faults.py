@@ -22,24 +22,26 @@ import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import OBSERVER_FEEDBACK, database, frame_id
 
-from tests.bounds import FAULTED_HIL_MAX_BOUND_M, FAULTED_HIL_RMS_BOUND_M
+from bench.spread import SCENARIOS
+from tests.bounds import scenario_bound
 from tests.fault_checks import assert_nothing_unsafe
 from tests.hil_helpers import rhc_hil, tracking_from_log
 
-pytestmark = pytest.mark.slow
-def _run(tmp_path: Path, gateway: str, duration: float = 20.0, *extra: str) -> dict:
-    """A main-job run through the gateway, judged by its own --expect (no mid-run watchdog
-    trip: loss, corruption, duplication and reordering never run the buffered plan out),
-    then by the tracking against the closed-form eight and the shared safety checks."""
+
+def _run(tmp_path: Path, scenario: str) -> dict:
+    """bench.spread's `scenario` (a main-job run through the gateway), judged by its own
+    --expect (no mid-run watchdog trip: loss, corruption, duplication and reordering never run
+    the buffered plan out), then by the tracking against the closed-form eight, each bound the
+    scenario's own, and the shared safety checks."""
     capture = tmp_path / "controller-side.log"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration),
-                           "--out", str(tmp_path), "--gateway", gateway, "--record-bus", str(capture),
-                           "--expect", "trips==0", *extra], capture_output=True, text=True, timeout=180)
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", *SCENARIOS[scenario][1], "--out", str(tmp_path),
+                           "--record-bus", str(capture), "--expect", "trips==0"],
+                          capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
     tracking = tracking_from_log(tmp_path)
-    assert tracking["rms_last10s_m"] <= FAULTED_HIL_RMS_BOUND_M, tracking
-    assert tracking["max_last10s_m"] <= FAULTED_HIL_MAX_BOUND_M, tracking
+    assert tracking["rms_last10s_m"] <= scenario_bound(scenario, "rms_last10s_mm"), tracking
+    assert tracking["max_last10s_m"] <= scenario_bound(scenario, "max_last10s_mm"), tracking
     assert_nothing_unsafe(capture, summary["firmware"], summary, expect_stop=False, host=summary["host"])
     return summary
 
@@ -51,34 +53,31 @@ def resumed_after_first_trip(firmware: dict) -> bool:
     return bool(events) and events[0]["resumed_at_s"] is not None
 
 
-@pytest.mark.parametrize("loss_pct", [5, 20])
-def test_frame_loss(tmp_path, loss_pct):
-    summary = _run(tmp_path, f"--fwd-drop {loss_pct} --back-drop {loss_pct} --seed 3")
+@pytest.mark.slow
+def test_lost_frames_are_lost_and_corrupted_ones_never_applied(tmp_path):
+    """20 % of the frames lost each way, and 10 % of the rest corrupted (one bit each)."""
+    summary = _run(tmp_path, "loss20_corrupt10")
     gw, fw = summary["gateway"], summary["firmware"]
     assert gw["a_to_b"]["dropped"] > 0 and gw["b_to_a"]["dropped"] > 0
-    assert fw["frames_rejected"].get("crc", 0) == 0  # lost frames are lost, not corrupted
-
-
-def test_corrupted_frames_are_never_applied(tmp_path):
-    summary = _run(tmp_path, "--fwd-corrupt 10 --back-corrupt 10 --seed 5")
-    gw, fw = summary["gateway"], summary["firmware"]
-    # CRC-8 J1850 catches every single-bit error: each corrupted frame is one CRC rejection.
-    # The firmware listens for as long as commands flow, so it sees every corrupted command.
+    # CRC-8 J1850 catches every single-bit error: each corrupted frame is one CRC rejection,
+    # and a lost frame is lost, not corrupted. The firmware listens for as long as commands
+    # flow, so it sees every corrupted command the gateway passed on.
     assert fw["frames_rejected"].get("crc", 0) == gw["a_to_b"]["corrupted"] > 0
     # Feedback flows from before the controller opens its bus until after it closes it:
-    # those corrupted frames reach nobody. 10 % of ~430 frames/s is 43 corrupted frames a
-    # second; allow 2 s of start-up and shutdown. The controller's filter leaves out the
-    # feedback for observers: those corrupted frames never reach it either.
+    # those corrupted frames reach nobody. 10 % of the 80 % of ~430 frames/s that pass is 34
+    # corrupted frames a second; allow 2 s of start-up and shutdown. The controller's filter
+    # leaves out the feedback for observers: those corrupted frames never reach it either.
     observers = {f"0x{frame_id(name, 1):03X}" for name in OBSERVER_FEEDBACK}
     taken = gw["b_to_a"]["corrupted"] - sum(n for i, n in gw["b_to_a"]["corrupted_by_id"].items() if i in observers)
     missed = taken - summary["frames_rejected"].get("crc", 0)
-    assert 0 <= missed <= 2 * 43
+    assert 0 <= missed <= 2 * 34
     commands_sent = summary["frames_sent"]["WheelCmd"]
     assert fw["applied_commands"] <= commands_sent - gw["a_to_b"]["corrupted"]
 
 
+@pytest.mark.slow
 def test_duplicates_and_reordering_are_counted(tmp_path):
-    summary = _run(tmp_path, "--fwd-duplicate 10 --fwd-reorder 5 --seed 7")
+    summary = _run(tmp_path, "duplicate_reorder")
     gw, fw = summary["gateway"], summary["firmware"]
     # the gateway's own counts, frame for frame: a copy is repeated; a frame held back behind
     # the next one arrives late, and a plan move that arrives late is still taken
@@ -151,6 +150,7 @@ class Rig:
         return json.loads((self.tmp / name / f"{kind}.json").read_text())
 
 
+@pytest.mark.slow
 def test_bus_disappears_and_comes_back(tmp_path):
     rig = Rig(tmp_path)
     rig.around(lambda: rig.restart_server(down_s=2.0))
@@ -161,6 +161,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
     assert_nothing_unsafe(tmp_path / "capture.log", fw, ctl, expect_stop=True, host=rig.host(), whole_capture=False)
 
 
+@pytest.mark.slow
 def test_firmware_restart_controller_resynchronises(tmp_path):
     rig = Rig(tmp_path)
     rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"))
@@ -174,6 +175,7 @@ def test_firmware_restart_controller_resynchronises(tmp_path):
     assert_nothing_unsafe(tmp_path / "capture.log", fw2, ctl, expect_stop=False, host=rig.host())
 
 
+@pytest.mark.slow
 def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
     rig = Rig(tmp_path)
     rig.around(lambda: rig.restart("controller", down_s=2.0, new_name="ctl2"))

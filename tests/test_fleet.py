@@ -14,8 +14,9 @@ from rhc_hil.bus.protocol import frame_id, node_filters
 from rhc_hil.bus.wire import frame_bits
 from rhc_hil.controller.trajectory import FigureEight, Shifted
 
+from bench.spread import SCENARIOS
 from rhc_hil.fleet import offsets
-from tests.bounds import CLEAN_HIL_MAX_BOUND_M, CLEAN_HIL_RMS_BOUND_M
+from tests.bounds import scenario_bound
 from tests.hil_helpers import tracking_from_log
 
 
@@ -76,14 +77,14 @@ def test_bad_fleet_and_wire_options_are_one_line_errors(argv, needle):
 
 
 @pytest.mark.slow
-def test_three_robots_on_a_bit_timed_bus_each_track_their_own_path(tmp_path):
-    """Three robots (six processes) on a 500 kbit/s bit-timed fallback bus: each tracks its
-    own moved eight within the single-run bounds, each process saw its own node's frames
-    only, and the bus's load is the exact bit count of what it carried."""
+def test_three_robots_on_a_bit_timed_fd_bus_each_track_their_own_path(tmp_path):
+    """Three robots (six processes), `--fd`, on a 500 kbit/s / 2 Mbit/s bit-timed fallback bus
+    (bench.spread's fleet3_fd): each tracks its own moved eight within the scenario's bounds,
+    each process saw its own node's frames only, the pose goes as one PoseSample FD frame,
+    and the bus's load is the exact bit count of what it carried, most of it at the data rate."""
     out = tmp_path / "fleet"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--robots", "3", "--duration", "20",
-                           "--bitrate", "500k", "--no-telemetry", "--out", str(out)],
-                          capture_output=True, text=True, timeout=180)
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", *SCENARIOS["fleet3_fd"][1], "--no-telemetry",
+                           "--out", str(out)], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
     fleet = json.loads((out / "fleet.json").read_text())
     assert [r["robot"] for r in fleet["robots"]] == [1, 2, 3]
@@ -92,47 +93,34 @@ def test_three_robots_on_a_bit_timed_bus_each_track_their_own_path(tmp_path):
     # stalls), where one after another they would be each process's start-up apart (seconds)
     starts = [json.loads((out / f"robot{k}" / "controller.json").read_text())["start_monotonic_s"] for k in (1, 2, 3)]
     assert max(starts) - min(starts) <= 1.0, starts
+    bus = fleet["bus"]
     for robot in fleet["robots"]:
         folder = out / f"robot{robot['robot']}"
         tracking = tracking_from_log(folder, offset=tuple(robot["offset_m"]))  # against its own moved eight
-        assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-        assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+        assert tracking["rms_last10s_m"] <= scenario_bound("fleet3_fd", "rms_last10s_mm")
+        assert tracking["max_last10s_m"] <= scenario_bound("fleet3_fd", "max_last10s_mm")
         assert robot["watchdog_trips_mid_run"] == 0
         for name in ("controller.json", "firmware.json"):
             figures = json.loads((folder / name).read_text())
             assert figures["frames_seen"] > 0 and figures["frames_other_node"] == 0  # filtered before it
-    bus = fleet["bus"]
+        sent = json.loads((folder / "firmware.json").read_text())["frames_sent"]
+        received = json.loads((folder / "controller.json").read_text())["frames_received"]
+        assert sent.get("PoseSample", 0) > 1000 and "Pose" not in sent and "PoseTime" not in sent
+        assert received["PoseSample"] > 1000
+        pose_id = f"0x{frame_id('PoseSample', robot['node']):03X}"
+        # the wire carried what the drive sent, but for what was still in flight when it stopped
+        assert 0.99 * sent["PoseSample"] <= bus["per_id"][pose_id]["frames"] <= sent["PoseSample"]
     nodes = {int(ident, 16) >> 5 for ident in bus["per_id"]}
     assert nodes == {1, 2, 3}
-    # the load is the frames' exact bits over the bit rate: the busy time the wire counted
-    assert bus["busy_s"] == pytest.approx((bus["bits_nominal"] + bus["bits_data"]) / 500_000, rel=1e-9)
-    assert 0 < bus["load_pct"] < 70.0 and bus["dropped"] == 0
-    shortest = frame_bits(can.Message(arbitration_id=0, data=b"", is_extended_id=False)).total
-    assert bus["bits_nominal"] >= shortest * bus["frames"]
-
-
-@pytest.mark.slow
-def test_the_fd_variant_tracks_on_a_bit_timed_fd_bus_and_carries_fd_frames(tmp_path):
-    """`--fd` on a 500 kbit/s / 2 Mbit/s bit-timed fallback bus: the pose goes as one
-    PoseSample FD frame, every frame spends most of its bits at the data rate, and the robot
-    tracks within the single-run bounds."""
-    out = tmp_path / "fd"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--fd", "--bitrate", "500k",
-                           "--data-bitrate", "2M", "--duration", "20", "--no-telemetry", "--out", str(out)],
-                          capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
-    summary = json.loads((out / "summary.json").read_text())
-    sent = summary["firmware"]["frames_sent"]
-    assert sent.get("PoseSample", 0) > 1000 and "Pose" not in sent and "PoseTime" not in sent
-    assert summary["frames_received"]["PoseSample"] > 1000
-    bus = summary["bus"]
+    # the load is the frames' exact bits over the bit rates: the busy time the wire counted
     assert bus["data_bitrate"] == 2_000_000 and bus["bits_data"] > bus["bits_nominal"]
-    pose_id = f"0x{frame_id('PoseSample', 1):03X}"
-    # the wire carried what the drive sent, but for what was still in flight when it stopped
-    assert 0.99 * sent["PoseSample"] <= bus["per_id"][pose_id]["frames"] <= sent["PoseSample"]
-    tracking = tracking_from_log(out)
-    assert tracking["rms_last10s_m"] <= CLEAN_HIL_RMS_BOUND_M
-    assert tracking["max_last10s_m"] <= CLEAN_HIL_MAX_BOUND_M
+    assert bus["busy_s"] == pytest.approx(bus["bits_nominal"] / 500_000 + bus["bits_data"] / 2_000_000, rel=1e-9)
+    assert 0 < bus["load_pct"] < 70.0 and bus["dropped"] == 0
+    # at least an empty FD frame's bits in each phase, for the id that stuffs least
+    nominal, data = (min(getattr(frame_bits(can.Message(arbitration_id=i, data=b"", is_extended_id=False, is_fd=True,
+                                                        bitrate_switch=True)), phase) for i in range(0x800))
+                     for phase in ("nominal", "data"))
+    assert bus["bits_nominal"] >= nominal * bus["frames"] and bus["bits_data"] >= data * bus["frames"]
 
 
 @pytest.mark.slow

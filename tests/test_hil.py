@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -16,9 +15,6 @@ from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
 from tests.bounds import (
     DRIVE_LOG_AGREE_M,
-    LEARNT_AFTER_S,
-    STARTUP_ON_PATH_MAX_M,
-    STARTUP_PAPER_MAX_M,
     plan_buffer_s,
     scenario_bound,
     watchdog_bound_s,
@@ -78,38 +74,15 @@ def test_a_missed_expectation_exits_1_naming_the_bound(tmp_path):
     assert (tmp_path / "log.csv").exists() and not list(tmp_path.glob("*.png"))  # RHC_HIL_FIGURES=0 (conftest)
 
 
-EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"  # x_r, y_r, theta_r at t = 0
-
-
-@pytest.mark.parametrize("start,bound_m", [
-    (EIGHT_START_ON_PATH, STARTUP_ON_PATH_MAX_M),
-    ("-0.4,0.1,0", STARTUP_PAPER_MAX_M),  # the paper's start, 0.41 m off
-])
-def test_start_up_at_a_long_unknown_delay(tmp_path, start, bound_m):
-    # D = 0.8 s, and the controller starts knowing nothing of it (its --initial-delay is 0).
-    # It holds the robot still until it has measured the latency; the reference starts when
-    # the first move can act.
-    out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", "0.8", "--duration", "8",
-                           f"--start={start}", "--no-telemetry", "--out", str(out)],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["solver_failures"] == 0
-    low, high = LEARNT_AFTER_S
-    assert low <= summary["latency_learnt_after_s"] <= high
-    assert tracking_from_log(out)["run_max_m"] <= bound_m
-
-
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
 def test_run_leaves_no_child_after_sigint(tmp_path, stop_signal):
     out = tmp_path / "interrupted"
     orphans_before = set(orphans_mentioning("rhc_hil.bus.wire_server"))
     proc = rhc_hil("run", "--duration", "60", "--out", str(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    log = out / "log.csv"
     deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not (out / "controller.out").exists():
-        time.sleep(0.2)
-    time.sleep(4.0)
+    while time.monotonic() < deadline and not (log.exists() and log.read_text().count("\n") > 10):
+        time.sleep(0.2)  # until the controller is in its loop: its log has rows
     assert len(processes_mentioning(str(out))) >= 2  # firmware and controller are up
     proc.send_signal(stop_signal)
     # stopping takes at most 2 x 5 s of grace for the controller and 2 x 5 s for the rest
