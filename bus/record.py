@@ -13,7 +13,8 @@ FORMATS = (".log", ".asc", ".blf")
 
 
 def record(interface: str | None, channel: str | None, out: str, duration: float) -> int:
-    """Write every frame seen until --duration or Ctrl-C/SIGTERM; print the count.
+    """Write every frame seen until --duration or Ctrl-C/SIGTERM. Prints a line once the bus is
+    open and the log with it (from then on every frame is recorded), and the count at the end.
 
     The recording survives the bus going away and coming back (it reopens it)."""
     if not out.endswith(FORMATS):
@@ -24,6 +25,7 @@ def record(interface: str | None, channel: str | None, out: str, duration: float
     frames = 0
     end = time.monotonic() + duration if duration else None
     with can.Logger(out) as logger:
+        print(f"recording {interface or 'configured'}:{channel or ''} to {out}", flush=True)  # it hears the bus
         try:
             while not stop["now"] and (end is None or time.monotonic() < end):
                 msg = bus.recv(timeout=0.1)

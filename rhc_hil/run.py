@@ -104,6 +104,16 @@ def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | N
                             start_new_session=True, env=child_environment())
 
 
+def wait_until_recording(recorder: subprocess.Popen, output: Path, timeout_s: float = 30.0) -> None:
+    """Return once `rhc-hil record-bus` said it hears the bus (its first line in `output`), or
+    it ended, or `timeout_s` passed: whichever comes first."""
+    deadline = time.monotonic() + timeout_s
+    while recorder.poll() is None and time.monotonic() < deadline:
+        if output.read_text().startswith("recording "):
+            return
+        time.sleep(0.05)
+
+
 class Staller(threading.Thread):
     """Freezes processes with SIGSTOP and thaws them with SIGCONT, at times after each started."""
 
@@ -270,6 +280,7 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
             gateway = _spawn(gateway_argv, out / "gateway.out")
         if args.record_bus:  # what the controller's side of the bus carried, as python-can logs it
             recorder = _spawn(["record-bus", *bus_args, "--out", args.record_bus], out / "record-bus.out")
+            wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
         firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
                            "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
                            "--feedback-rate", str(args.feedback_rate), f"--start={start}",

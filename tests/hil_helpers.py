@@ -53,6 +53,21 @@ def rhc_hil(*argv: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", *argv], **kwargs)
 
 
+def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 30.0) -> str:
+    """The first line starting with `prefix` on `proc`'s stdout (a text pipe): a process's
+    ready line. AssertionError if none comes within `timeout_s`, or the process ends first."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0 and select.select([proc.stdout], [], [], left)[0]:
+        line = proc.stdout.readline()
+        if not line:  # it ended
+            break
+        if line.startswith(prefix):
+            return line
+    raise AssertionError(f"no line starting {prefix!r} from {' '.join(map(str, proc.args))}")
+
+
 @contextmanager
 def drive_on_its_own_bus(*firmware_args: str) -> Iterator[tuple[subprocess.Popen, str]]:
     """A fallback bus of its own and `rhc-hil firmware` (node 1) on it, started with

@@ -25,7 +25,7 @@ from rhc_hil.bus.protocol import OBSERVER_FEEDBACK, database, frame_id
 from bench.spread import SCENARIOS
 from tests.bounds import scenario_bound
 from tests.fault_checks import assert_nothing_unsafe
-from tests.hil_helpers import rhc_hil, tracking_from_log
+from tests.hil_helpers import rhc_hil, tracking_from_log, wait_for_line
 
 
 def _run(tmp_path: Path, scenario: str) -> dict:
@@ -97,7 +97,9 @@ class Rig:
         self.port = free_port()
         self.server = start_fallback_server(self.port)
         self.bus = ["--interface", "remote", "--channel", f"127.0.0.1:{self.port}"]
-        self.recorder = rhc_hil("record-bus", *self.bus, "--out", str(tmp_path / "capture.log"))
+        self.recorder = rhc_hil("record-bus", *self.bus, "--out", str(tmp_path / "capture.log"),
+                                stdout=subprocess.PIPE, text=True)
+        wait_for_line(self.recorder, "recording ")  # the capture holds every frame from here on
         self.sentinel = subprocess.Popen([sys.executable, "-m", "rhc_hil.sentinel", "--out",
                                           str(tmp_path / "sentinel.json")])
         self.firmware = self.start_firmware("fw1")

@@ -34,7 +34,7 @@ from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
 
 from tests.fault_checks import PARAMS
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import rhc_hil, wait_for_line
 from tests.resume_checks import Listener
 
 pytestmark = pytest.mark.slow
@@ -164,7 +164,7 @@ def episodes(tmp_path_factory):
     recorders = [rig.spawn("record-bus", *rig.bus(), "--out", str(base / "bus.log"))]
     watcher = None
     try:
-        time.sleep(1.0)
+        wait_for_line(recorders[0], "recording ")  # it hears the bus from here on
         # 0: no drive answers; the reset tools send nothing
         seen["no_drive"] = [rig.operator(c, timeout=1.0) for c in ("clear", "resume")]
         seen["no_drive_until"], seen["bus_log"] = time.time(), base / "bus.log"
@@ -184,6 +184,7 @@ def episodes(tmp_path_factory):
         withheld = f"127.0.0.1:{withheld_port}"
         rig.spawn("inject", "--from", f"remote:{withheld}", "--to", f"remote:{rig.channel}", "--fwd-drop", "100")
         recorders.append(rig.spawn("record-bus", *rig.bus(withheld), "--out", str(base / "withheld.log")))
+        wait_for_line(recorders[-1], "recording ")
         stop_and_watch(rig, watcher)
         beyond = Listener(withheld)  # the gateway and its recorder are up once heartbeats pass it
         beyond.samples(30.0, until=lambda state, speed: state == "ESTOP")
