@@ -10,6 +10,7 @@ import can
 from .connect import BusError, ReconnectingBus
 
 FORMATS = (".log", ".asc", ".blf")
+READY = "recording "  # how the line that says the recorder hears the bus begins
 
 
 def record(interface: str | None, channel: str | None, out: str, duration: float) -> int:
@@ -25,7 +26,7 @@ def record(interface: str | None, channel: str | None, out: str, duration: float
     frames = 0
     end = time.monotonic() + duration if duration else None
     with can.Logger(out) as logger:
-        print(f"recording {interface or 'configured'}:{channel or ''} to {out}", flush=True)  # it hears the bus
+        print(f"{READY}{interface or 'configured'}:{channel or ''} to {out}", flush=True)
         try:
             while not stop["now"] and (end is None or time.monotonic() < end):
                 msg = bus.recv(timeout=0.1)

@@ -34,6 +34,7 @@ from rhc_hil.bus.connect import (
     vcan_exists,
 )
 from rhc_hil.bus.lifetime import child_environment
+from rhc_hil.bus.record import READY as RECORDING
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.plant import load_plant
@@ -109,7 +110,7 @@ def wait_until_recording(recorder: subprocess.Popen, output: Path, timeout_s: fl
     it ended, or `timeout_s` passed: whichever comes first."""
     deadline = time.monotonic() + timeout_s
     while recorder.poll() is None and time.monotonic() < deadline:
-        if output.read_text().startswith("recording "):
+        if output.read_text().startswith(RECORDING):
             return
         time.sleep(0.05)
 

@@ -99,10 +99,6 @@ def drive_on_its_own_bus(*firmware_args: str) -> Iterator[tuple[subprocess.Popen
         server.wait(timeout=10)
 
 
-# the eight's pose at t = 0, on the path and facing along it: x_r, y_r, theta_r
-EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"
-
-
 def eight_reference(t: float) -> tuple[float, float]:
     """The paper's figure-eight in closed form (Section 5): x_r = 0.8 sin(4 pi t / 30),
     y_r = sin(2 pi t / 30); before t = 0 it stands at its start."""

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import OBSERVER_FEEDBACK, database, frame_id
+from rhc_hil.bus.record import READY as RECORDING
 
 from bench.spread import SCENARIOS
 from tests.bounds import scenario_bound
@@ -99,7 +100,7 @@ class Rig:
         self.bus = ["--interface", "remote", "--channel", f"127.0.0.1:{self.port}"]
         self.recorder = rhc_hil("record-bus", *self.bus, "--out", str(tmp_path / "capture.log"),
                                 stdout=subprocess.PIPE, text=True)
-        wait_for_line(self.recorder, "recording ")  # the capture holds every frame from here on
+        wait_for_line(self.recorder, RECORDING)  # the capture holds every frame from here on
         self.sentinel = subprocess.Popen([sys.executable, "-m", "rhc_hil.sentinel", "--out",
                                           str(tmp_path / "sentinel.json")])
         self.firmware = self.start_firmware("fw1")

@@ -15,9 +15,10 @@ import math
 
 import pytest
 
+from bench.spread import EIGHT_START_ON_PATH
 from rhc_hil.campaign import run_case, run_step
 from tests.bounds import STEP_FOLLOW_S, scenario_bound
-from tests.hil_helpers import EIGHT_START_ON_PATH, eight_reference, tracking_from_log
+from tests.hil_helpers import eight_reference, tracking_from_log
 
 pytestmark = pytest.mark.slow
 DURATION_S = 20.0

@@ -29,6 +29,7 @@ import can
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import database, frame_id
+from rhc_hil.bus.record import READY as RECORDING
 from rhc_hil.bus.secoc import key_id
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
@@ -164,7 +165,7 @@ def episodes(tmp_path_factory):
     recorders = [rig.spawn("record-bus", *rig.bus(), "--out", str(base / "bus.log"))]
     watcher = None
     try:
-        wait_for_line(recorders[0], "recording ")  # it hears the bus from here on
+        wait_for_line(recorders[0], RECORDING)  # it hears the bus from here on
         # 0: no drive answers; the reset tools send nothing
         seen["no_drive"] = [rig.operator(c, timeout=1.0) for c in ("clear", "resume")]
         seen["no_drive_until"], seen["bus_log"] = time.time(), base / "bus.log"
@@ -184,7 +185,7 @@ def episodes(tmp_path_factory):
         withheld = f"127.0.0.1:{withheld_port}"
         rig.spawn("inject", "--from", f"remote:{withheld}", "--to", f"remote:{rig.channel}", "--fwd-drop", "100")
         recorders.append(rig.spawn("record-bus", *rig.bus(withheld), "--out", str(base / "withheld.log")))
-        wait_for_line(recorders[-1], "recording ")
+        wait_for_line(recorders[-1], RECORDING)
         stop_and_watch(rig, watcher)
         beyond = Listener(withheld)  # the gateway and its recorder are up once heartbeats pass it
         beyond.samples(30.0, until=lambda state, speed: state == "ESTOP")
