@@ -468,6 +468,13 @@ MUTANTS = (
            "        except StateError as exc:\n            self.state_errors += 1",
            "        except ZeroDivisionError as exc:\n            self.state_errors += 1",
            ("tests/test_keys.py::test_a_drive_whose_state_cannot_be_written_mid_run_takes_every_move_and_says_so",)),
+    Mutant("bench.spread sets the FD fleet's bounds at 4x its worst run", "bench/spread.py",
+           '**{("fleet3_fd", f): (3.0, "test_fleet") for f in _TRACKING},',
+           '**{("fleet3_fd", f): (4.0, "test_fleet") for f in _TRACKING},', ("tests/test_bounds_table.py",)),
+    Mutant("an FD frame's data phase is timed at the nominal rate", "bus/wire.py",
+           "(self.data / (data_bitrate or bitrate) if self.data else 0.0)",
+           "(self.data / bitrate if self.data else 0.0)",
+           ("tests/test_fleet.py::test_three_robots_on_a_bit_timed_fd_bus_each_track_their_own_path",)),
 )
 
 
