@@ -28,6 +28,8 @@ def test_each_bound_is_a_margin_of_at_most_3x_over_its_own_scenario_s_worst_of_1
 
 def test_every_bound_bench_spread_names_was_measured_with_the_scenario_as_it_stands():
     assert set(RESULTS["bounds"]) == {f"{s}/{f}" for s, f in spread.BOUNDS}
+    for (scenario, figure), (margin, _) in spread.BOUNDS.items():  # as written, and as bench.spread states it
+        assert RESULTS["bounds"][f"{scenario}/{figure}"]["margin"] == margin <= MAX_MARGIN, (scenario, figure)
     for scenario in {s for s, _ in spread.BOUNDS}:
         delay_s, options = spread.SCENARIOS[scenario]
         assert RESULTS["scenarios"][scenario]["options"] == options, scenario
