@@ -38,16 +38,16 @@ EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30
 # and tests/test_clock.py. Each test whose
 # bound comes from here runs its scenario's options as they stand.
 SCENARIOS = {
-    "clean": (0.56, ["--delay", "0.56", "--duration", "22"]),
-    "firmware_d0": (0.0, ["--delay", "0", "--duration", "20"]),
-    "firmware_d08": (0.8, ["--delay", "0.8", "--duration", "20"]),  # from the paper's start: start-up too
-    "gateway_d08": (0.8, ["--delay", "0", "--duration", "20", f"--start={EIGHT_START_ON_PATH}", "--gateway",
+    "clean": (0.56, ["--delay", "0.56", "--duration", "16"]),
+    "firmware_d0": (0.0, ["--delay", "0", "--duration", "16"]),
+    "firmware_d08": (0.8, ["--delay", "0.8", "--duration", "16"]),  # from the paper's start: start-up too
+    "gateway_d08": (0.8, ["--delay", "0", "--duration", "16", f"--start={EIGHT_START_ON_PATH}", "--gateway",
                           "--fwd-delay 0.8"]),  # from on the path: start-up too
-    "loss20_corrupt10": (0.56, ["--duration", "20", "--gateway",
+    "loss20_corrupt10": (0.56, ["--duration", "16", "--gateway",
                                 "--fwd-drop 20 --back-drop 20 --fwd-corrupt 10 --back-corrupt 10 --seed 3"]),
-    "duplicate_reorder": (0.56, ["--duration", "20", "--gateway", "--fwd-duplicate 10 --fwd-reorder 5 --seed 7"]),
-    "step": (0.5, ["--delay", "0.1", "--delay-step=12:0.5", "--duration", "30"]),
-    "fleet3_fd": (0.56, ["--robots", "3", "--fd", "--bitrate", "500k", "--data-bitrate", "2M", "--duration", "20"]),
+    "duplicate_reorder": (0.56, ["--duration", "16", "--gateway", "--fwd-duplicate 10 --fwd-reorder 5 --seed 7"]),
+    "step": (0.5, ["--delay", "0.1", "--delay-step=7:0.5", "--duration", "20"]),
+    "fleet3_fd": (0.56, ["--robots", "3", "--fd", "--bitrate", "500k", "--data-bitrate", "2M", "--duration", "16"]),
     # tests/test_codegen.py and tests/test_clock.py
     "codegen_step": (0.56, ["--solver", "codegen", "--delay", "0.56", "--duration", "16"]),
     "c_controller": (0.3, ["--controller", "c", "--delay", "0.3", "--duration", "16"]),

@@ -4,7 +4,7 @@ horizon, the step of controller/c/ around it, and a CMake tree that builds with 
     DIR/c/osqp/          the generated solver (matrices mode: the LTV rows change every step)
     DIR/c/rhc_layout.h   the problem's sizes; rhc_layout_data.h the fixed pattern it fills
     DIR/c/*.c, CMakeLists.txt   the step library and the replay check
-    DIR/build/           librhc_step.a, librhc_step.so, replay
+    DIR/build/           librhc_step.a, librhc_step.so, replay, rhc-controller, protocol_check
 
 The QP's weights, its pattern and OSQP's settings are frozen into the generated code; Ts,
 the limits and the path are the step's run-time configuration.
@@ -37,7 +37,7 @@ from rhc_hil.controller.trajectory import Line
 C_SOURCES = Path(controller_package.__file__).resolve().parent / "c"
 STEP_FILES = ("rhc_step.c", "rhc_step.h", "replay.c", "CMakeLists.txt", "rhc_controller.c", "can_link.c", "can_link.h",
               "rhc_protocol.c", "rhc_protocol.h", "timeline.c", "timeline.h", "timeline_step.c", "timeline_step.h",
-              "latency.c", "latency.h")
+              "latency.c", "latency.h", "rhc_moves.c", "rhc_moves.h", "protocol_check.c")
 TOOLS = {"cmake": "cmake", "cc": "gcc", "size": "binutils"}  # tool -> the Debian package that has it
 CACHE_ENV = "RHC_HIL_CODEGEN_CACHE"
 # the CPU features of x86-64 level 3 (AVX2, FMA, BMI2 ...), as /proc/cpuinfo names them
@@ -201,6 +201,7 @@ def generate(params: Params, out: Path, progress: Callable[[str], None] = print,
     run_tool(["cmake", "-S", str(tree), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release",
               f"-DRHC_TARGET_FLAGS={flags}"], "cmake configure")
     run_tool(["cmake", "--build", str(build), "-j", "2"], "cmake build")
+    run_tool([str(build / "protocol_check")], "the C frames' known answers (protocol_check)")
     report = {"horizon": params.rhc.horizon, "dir": str(out), "library": str(build / "librhc_step.so"),
               "replay": str(build / "replay"), "controller": str(build / "rhc-controller"),
               "target_flags": flags, **memory_report(build / "librhc_step.a")}

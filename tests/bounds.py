@@ -6,8 +6,8 @@ own 10 runs or more (scenario_bound: a stated margin, at most 3x its worst; the 
 docs/bounds.md); the runs with no scenario of their own yet are held to pooled bounds,
 each said below. Deterministic offline runs are held to their exact
 figures. A figure that has no honest bound on a shared host is a benchmark's (bench/), not a
-test's. Two bounds take a figure of the model under test: plan_buffer_s (the controller's
-plan lead, h and Ts) and STOP_TIME_BOUND_S (read once from the drive model's worst stop).
+test's. One bound takes figures of the code under test: plan_buffer_s (the controller's
+plan lead, h and Ts); the stop's are in closed form from the drive's rated figures.
 """
 
 from __future__ import annotations
@@ -38,6 +38,16 @@ def scenario_bound(scenario: str, figure: str) -> float:
     if entry["runs"] < MIN_RUNS or entry["margin"] > MAX_MARGIN:
         raise KeyError(f"{scenario}/{figure}: {entry['runs']} runs, margin {entry['margin']}")
     return entry["bound"] * (1.0 if figure.endswith("_s") else 1e-3)
+
+
+def scenario_option(scenario: str, option: str) -> str:
+    """The value of `option` (say "--duration") in the `rhc-hil run` options of bench.spread's
+    `scenario`: a test that builds its own argv runs its scenario's."""
+    from bench.spread import SCENARIOS
+
+    options = SCENARIOS[scenario][1]
+    return next(o.split("=", 1)[1] if "=" in o else options[i + 1] for i, o in enumerate(options)
+                if o == option or o.startswith(option + "="))
 
 
 # The drive's side of a clean run (tests/hil_helpers.tracking_from_bus: the poses the drive
@@ -74,16 +84,17 @@ MATCH_TOL = 1e-9            # closed-form discretisation vs an integrator at rto
 AGREE_TOL = 1e-5            # OSQP at eps 1e-9 vs a dense solve (its own error is ~1e-8)
 
 # --- HIL tracking over the last 10 s, pooled -----------------------------------------------
-# The runs of the main job, the injection, the faults, the step and the fleet are bounded by
-# their own scenarios (scenario_bound above, docs/bounds.md). The codegen, clock and netns runs
-# have no scenario of their own in bench.spread yet: they are held to the fault-free runs of
+# The runs of the main job, the injection, the faults, the step, the fleet, codegen, the C
+# controller and the clock are bounded by their own scenarios (scenario_bound above,
+# docs/bounds.md). The netns run has no scenario of its own in bench.spread yet (it needs root
+# and namespaces): it is held to the fault-free runs of
 # 2026-12-15 pooled: "clean" (D = 0.56 s, 22 s) 10 runs read 0.85-1.26 mm RMS and 1.54-2.50 mm
 # max; D = 0 and 0.8 s at the firmware 10 runs each, 0.52-0.66 / 0.87-2.05 mm RMS and
 # 0.99-1.38 / 1.61-4.71 mm max. The worst, 2.05 / 4.71 mm (D = 0.8 s, beside a 27 ms host
 # stall), x 2:
 CLEAN_HIL_RMS_BOUND_M = 0.004
 CLEAN_HIL_MAX_BOUND_M = 0.0095
-# D steps 0.1 -> 0.5 s at 12 s of a 30 s run. Following it takes at least D_new = 0.5 s (no
+# D steps 0.1 -> 0.5 s (bench.spread's "step"). Following it takes at least D_new = 0.5 s (no
 # sample at the new delay comes back before) plus 5 samples in a row at Ts = 0.1 s to restart
 # the estimate's window, 1.0 s by construction; 2 s leaves a second for lost reports and a
 # stalled host.
@@ -118,14 +129,51 @@ LOST_WITHIN_S = 1.0         # a killed process is marked lost within 1 s (liveli
 
 
 # --- stopping -------------------------------------------------------------------------------
-# From a watchdog trip or an e-stop to both wheels below 0.05 rad/s. Saturated braking alone
-# takes w~max r^2 m / (2 tau_max) = 75 ms from the wheel limit (closed form, tests/test_dynamics);
-# the PI loops' linear tail makes the worst over the feasible (v, w) 0.258 s at the defaults
-# (firmware_sim.dynamics.worst_stop_time, read once, 2026-12-15). 0.30 s is that + 16 %. A
-# brake with half the torque doubles the saturated phase, which tests/test_dynamics catches
-# against the closed form (that tail, oddly, gets shorter).
-STOP_TIME_BOUND_S = 0.30
+# From a watchdog trip or an e-stop to both wheels below STOPPED_BELOW_RAD_S for good, in
+# closed form from the simulated drive's rated figures (written here, not read from the model
+# under test). For this robot I = m L^2 / 4, so each wheel brakes alone with inertia
+# J = m r^2 / 2 (Eq. 10, docs/control-law.md). A stop zeroes its PI loop's target and integral:
+# - saturated, from w0 down to w_s = tau_max / kp, at tau_max / J (viscous friction, which only
+#   adds braking, is left out);
+# - then linear, J w' = -kp w - ki theta from theta = 0, w = w_s: an overdamped pair of poles
+#   -a, -b (a < b) with |w(t)| <= w_s (a + b) / (b - a) e^(-a t), and the wheel turning on by
+#   at most w_s (e^(-a t*) - e^(-b t*)) / (b - a) at t* = ln(b / a) / (b - a) before it turns
+#   back to where the linear phase began.
+# From the wheel limit that is 0.060 s + 0.272 s; firmware_sim.dynamics.worst_stop_time, the
+# first instant both wheels are below the threshold, reads 0.258 s inside the limits.
 DRIVE_TORQUE_MAX_NM = 0.5   # the simulated drive's rated torque per wheel: the closed form's tau_max
+DRIVE_KP_NM_S = 0.15        # its speed loop's gain, N m per rad/s
+DRIVE_KI_NM = 2.0           # and integral gain, N m per rad
+DRIVE_VISCOUS_PER_WHEEL = max(0.05 * PARAMS.robot.wheel_radius_m ** 2 / 2,  # b_v = 0.05 N s/m, b_w = 0.002
+                              0.002 * 2 * PARAMS.robot.wheel_radius_m ** 2 / PARAMS.robot.track_width_m ** 2)
+
+
+def wheel_inertia_kg_m2() -> float:
+    """J = m r^2 / 2, each wheel's share of the robot (the wheels decouple: I = m L^2 / 4)."""
+    rob = PARAMS.robot
+    assert abs(rob.inertia_kg_m2 - rob.mass_kg * rob.track_width_m ** 2 / 4) <= 1e-9, "the wheels do not decouple"
+    return rob.mass_kg * rob.wheel_radius_m ** 2 / 2
+
+
+def stop_closed_form(wheel_speed: float, threshold: float = 0.05) -> tuple[float, float]:
+    """(seconds until the wheel stays below `threshold` rad/s, radians it turns on at most)
+    after a stop from `wheel_speed` rad/s, in closed form (see above)."""
+    import math
+
+    j, w0 = wheel_inertia_kg_m2(), abs(wheel_speed)
+    w_s = min(w0, DRIVE_TORQUE_MAX_NM / DRIVE_KP_NM_S)
+    saturated_s = j * (w0 - w_s) / DRIVE_TORQUE_MAX_NM
+    saturated_rad = j * (w0 ** 2 - w_s ** 2) / (2 * DRIVE_TORQUE_MAX_NM)
+    damping = DRIVE_KP_NM_S + DRIVE_VISCOUS_PER_WHEEL  # more damping: a slower slow pole, the bound holds
+    root = math.sqrt(damping ** 2 - 4 * j * DRIVE_KI_NM)
+    a, b = (damping - root) / (2 * j), (damping + root) / (2 * j)
+    linear_s = max(0.0, math.log(w_s * (a + b) / ((b - a) * threshold)) / a) if w_s > 0 else 0.0
+    peak_at = math.log(b / a) / (b - a)
+    linear_rad = w_s * (math.exp(-a * peak_at) - math.exp(-b * peak_at)) / (b - a)
+    return saturated_s + linear_s, saturated_rad + linear_rad
+
+
+STOP_TIME_BOUND_S = stop_closed_form(PARAMS.limits.wheel_speed_max)[0]
 
 
 def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float = 0.06) -> float:

@@ -8,7 +8,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -138,6 +138,22 @@ def window_stats(rows: list[tuple[float, float]], settle_s: float, last_s: float
     return {"rms_m": rms, "max_m": worst, "rms_last10s_m": rms_last, "max_last10s_m": worst_last}
 
 
+def sample_timed_poses(frames: Iterable[tuple[float, str, dict]]) -> list[tuple[float, float, float]]:
+    """(CLOCK_MONOTONIC instant the drive sampled it, x, y) of each Pose paired by counter with
+    its PoseTime. `frames` are (monotonic instant near its receipt, message name, signals);
+    the 6.5536 s SampleTime stamps (0.1 ms steps) are unwrapped against the receipt."""
+    wrap = 6.5536
+    pending: dict[int, tuple[float, float]] = {}
+    poses = []
+    for near, name, signals in frames:
+        if name == "Pose":
+            pending[int(signals["Counter"])] = (signals["X"], signals["Y"])
+        elif name == "PoseTime" and (xy := pending.pop(int(signals["PoseCounter"]), None)) is not None:
+            sampled = near + ((float(signals["SampleTime"]) - near % wrap + wrap / 2) % wrap - wrap / 2)
+            poses.append((sampled, *xy))
+    return sorted(poses)
+
+
 def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monotonic_s: float,
                       settle_s: float = 10.0, last_s: float = 10.0, node: int = 1) -> dict:
     """Tracking errors from the drive's side: each pose the drive put on the bus (Pose, paired
@@ -150,24 +166,13 @@ def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monoto
     from rhc_hil.bus.protocol import database
 
     db = database()  # the DBC itself, decoded by cantools
-    pose_msg, time_msg = db.get_message_by_name("Pose"), db.get_message_by_name("PoseTime")
-    pose_id, time_id = frame_id("Pose", node), frame_id("PoseTime", node)
-    wrap = 6.5536
-    pending: dict[int, tuple[float, float]] = {}
+    names = {frame_id(n, node): db.get_message_by_name(n) for n in ("Pose", "PoseTime")}
+    frames = ((msg.timestamp - wall_minus_monotonic_s, names[msg.arbitration_id].name,
+               names[msg.arbitration_id].decode(msg.data, decode_choices=False))
+              for msg in can.LogReader(str(capture)) if msg.arbitration_id in names)
     rows = []
-    for msg in can.LogReader(str(capture)):
-        if msg.arbitration_id == pose_id:
-            s = pose_msg.decode(msg.data, decode_choices=False)
-            pending[int(s["Counter"])] = (s["X"], s["Y"])
-        elif msg.arbitration_id == time_id:
-            s = time_msg.decode(msg.data, decode_choices=False)
-            xy = pending.pop(int(s["PoseCounter"]), None)
-            if xy is None:
-                continue
-            near = msg.timestamp - wall_minus_monotonic_s
-            sampled = near + ((float(s["SampleTime"]) - near % wrap + wrap / 2) % wrap - wrap / 2)
-            t = sampled - start_monotonic_s
-            x_r, y_r = eight_reference(t)
-            rows.append((t, math.hypot(xy[0] - x_r, xy[1] - y_r)))
-    rows.sort()
+    for sampled, x, y in sample_timed_poses(frames):
+        t = sampled - start_monotonic_s
+        x_r, y_r = eight_reference(t)
+        rows.append((t, math.hypot(x - x_r, y - y_r)))
     return {**window_stats(rows, settle_s, last_s), "poses": len(rows)}

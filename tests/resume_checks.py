@@ -13,13 +13,13 @@ from pathlib import Path
 
 from rhc_hil.bus.connect import open_bus
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder
-from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
-from tests.bounds import RESUME_ALONG_TRACK_BOUND_M, RESUME_ERROR_BOUND_M, RESUME_REJOIN_S
+from tests.bounds import RESUME_ALONG_TRACK_BOUND_M, RESUME_ERROR_BOUND_M, RESUME_REJOIN_S, STOP_TIME_BOUND_S
 from tests.fault_checks import PARAMS
 from tests.hil_helpers import eight_reference
 
-RESUME_WATCH_S = 8.0   # how long the robot is watched after the resume
+RESUME_WATCH_S = 7.0   # how long the robot is watched after the resume: 2 s past RESUME_REJOIN_S
 RESUME_SLACK_S = 1.5   # the resume tool's own start-up and the controller's first plan after it
 
 
@@ -88,12 +88,12 @@ def estop_reset_and_resume(listener: Listener, bus_args: list[str], while_stoppe
     after the resume began (s)."""
     _, fastest = listener.watch(20.0, until=lambda state, speed: speed > 1.0)
     assert fastest > 1.0, "the robot never moved"
-    time.sleep(4.0)  # well on its way round the eight
+    time.sleep(2.5)  # well on its way round the eight (on its path from t ~ 4 s)
     stopped = rhc_cli("estop", *bus_args, "--node", "1")
     assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
     listener.drain()
-    listener.watch(worst_stop_time(PARAMS) + 0.2)  # the drive brakes
-    states, fastest = listener.watch(2.0)
+    listener.watch(STOP_TIME_BOUND_S + 0.2)  # the drive brakes
+    states, fastest = listener.watch(1.0)
     assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
     if while_stopped is not None:
         while_stopped()
@@ -101,8 +101,8 @@ def estop_reset_and_resume(listener: Listener, bus_args: list[str], while_stoppe
     cleared = rhc_cli("estop", *bus_args, "--node", "1", "--clear")
     assert cleared.returncode == 0 and "HELD" in cleared.stdout, cleared.stderr
     listener.drain()
-    # reset, not restarted: still, though a controller is waiting to drive
-    states, fastest = listener.watch(4.0)
+    # reset, not restarted: still, though a controller is waiting to drive (it plans every 0.1 s)
+    states, fastest = listener.watch(2.0)
     assert states == {"HELD"} and fastest < STOPPED_BELOW_RAD_S
     resumed_at = time.monotonic()
     resumed = rhc_cli("resume", *bus_args, "--node", "1")

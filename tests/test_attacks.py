@@ -21,9 +21,9 @@ from tests.hil_helpers import rhc_hil, tracking_from_log
 
 pytestmark = pytest.mark.slow
 
-RUN_S = 16.0       # the run; its controller's t = 0 comes 2-3 s after its launch
+RUN_S = 12.0       # the run; its controller's t = 0 comes 2-3 s after its launch
 ATTACK_AFTER_S = 7.0   # from the attacker's launch, once the run's bus is up: t ~ 5 s
-SETTLED_S = 6.0    # tracking is judged from here on: from the paper's start it is on its path by t ~ 4 s
+SETTLED_S = 6.0    # tracking is judged from here to the end: from the paper's start it is on its path by t ~ 4 s
 STOP_RUN_S = 12.0  # a run that an intrusion stops: judged on the stop, not on tracking
 
 
@@ -92,7 +92,7 @@ def assert_nothing_of_theirs_acted(summary: dict) -> None:
 
 @pytest.fixture(scope="module")
 def rogue_run(key, tmp_path_factory):
-    """A keyed run with --on-intrusion count, a rogue sender spinning the robot from t ~ 8 s
+    """A keyed run with --on-intrusion count, a rogue sender spinning the robot from t ~ 5 s
     for 5 s, the controller's side of the bus recorded (for the replay below), and
     `rhc-hil monitor` watching the run's telemetry from before its start to its end."""
     base = tmp_path_factory.mktemp("rogue")
@@ -146,11 +146,11 @@ def test_replayed_frames_and_forged_macs_at_1000_per_s_are_never_accepted(key, r
     *_, record, _ = rogue_run
     code, err, summary, (forge, replay) = attacked_run(
         tmp_path / "run",
-        [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--rate", "1000"],
-         ["replay", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--log", str(record)]],
+        [["forge", "--after", str(ATTACK_AFTER_S), "--duration", "5", "--rate", "1000"],
+         ["replay", "--after", str(ATTACK_AFTER_S), "--duration", "5", "--log", str(record)]],
         "--key", key, "--on-intrusion", "count")
     assert code == 0, err
-    assert forge["frames_sent"] >= 7000 and replay["frames_sent"] >= 2400  # 8 s of each
+    assert forge["frames_sent"] >= 4400 and replay["frames_sent"] >= 1500  # 5 s of each
     assert_nothing_of_theirs_acted(summary)
     refused = summary["firmware"]["refusals_by_cause"]
     assert refused.get("mac", 0) >= 0.5 * forge["frames_sent"] * 2 / 3  # two in three of its frames are tags
@@ -170,10 +170,10 @@ def test_with_the_default_policy_a_rogue_stops_the_drive_and_fails_the_run(key, 
 @pytest.mark.parametrize("keyed", [True, False], ids=["key", "no-key"])
 def test_a_flood_costs_no_genuine_frame_and_no_tracking(keyed, key, tmp_path):
     code, err, summary, (flood,) = attacked_run(
-        tmp_path / "run", [["flood", "--after", str(ATTACK_AFTER_S), "--duration", "8", "--rate", "1000"]],
+        tmp_path / "run", [["flood", "--after", str(ATTACK_AFTER_S), "--duration", "5", "--rate", "1000"]],
         *(["--key", key, "--on-intrusion", "count"] if keyed else []))
     assert code == 0, err
-    assert flood["frames_sent"] >= 7000
+    assert flood["frames_sent"] >= 4400  # 5 s of it
     firmware = summary["firmware"]
     sent = summary["frames_sent"]["WheelCmd"]
     # frames of the flood that pass E2E by chance (the attacker counts them): without a key

@@ -11,7 +11,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ from bench.spread import SCENARIOS
 from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import scenario_bound
-from tests.hil_helpers import rhc_hil, tracking_from_log
+from tests.hil_helpers import rhc_hil, tracking_from_log, wait_for_line
 from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, shut_down
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
@@ -39,12 +38,16 @@ def cli(*argv: str, env: dict | None = None, timeout: float = 300) -> subprocess
                           timeout=timeout, env=env)
 
 
+BUILDS: dict[Path, subprocess.CompletedProcess] = {}
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory) -> Path:
-    """`rhc-hil codegen` at the defaults (h = 4), its 1000 recorded steps replayed once."""
+    """`rhc-hil codegen` at the defaults (h = 4), its 1000 recorded steps replayed once. Its
+    exit is judged by the first test below: a build that failed (its own checks included)
+    fails the tests that use it, rather than erring in their set-up."""
     out = tmp_path_factory.mktemp("codegen") / "h4"
-    done = cli("codegen", "--out", str(out), "--passes", "1")
-    assert done.returncode == 0, done.stderr + done.stdout
+    BUILDS[out] = cli("codegen", "--out", str(out), "--passes", "1")
     return out
 
 
@@ -53,6 +56,8 @@ def library(generated: Path) -> StepLibrary:
 
 
 def test_codegen_sizes_the_step_and_its_replay_agrees_with_python(generated):
+    done = BUILDS[generated]
+    assert done.returncode == 0, done.stderr + done.stdout  # its C frames' known answers included
     report = json.loads((generated / "codegen.json").read_text())
     assert report["code_bytes"] > 10_000 and report["static_bytes"] > 0
     assert 0 < report["workspace_static_bytes"] < report["static_bytes"]
@@ -75,6 +80,10 @@ def test_the_c_tree_builds_alone_with_werror_and_replays(generated, tmp_path):
         done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
         assert done.returncode == 0, done.stdout + done.stderr
     assert "-Werror" in (tree / "CMakeLists.txt").read_text()
+    # C's own test: its frames against E2E Profile 1's example and a frozen frame of Python's
+    done = subprocess.run(["ctest", "--test-dir", str(tmp_path / "build"), "--output-on-failure"],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0 and "100% tests passed" in done.stdout, done.stdout + done.stderr
     done = subprocess.run([str(tmp_path / "build" / "replay"), str(tree / "recording.bin")], capture_output=True,
                           text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -450,7 +459,7 @@ def test_after_an_estop_and_reset_a_resume_rejoins_the_c_controller_to_its_path(
         controllers[0].kill()
         controllers[0].wait(timeout=10)
         controllers.append(controller(tmp_path / "ctrl2"))
-        time.sleep(2.0)  # it comes up, and finds the drive stopped
+        wait_for_line(controllers[-1], "rhc-controller: firmware node 1 is ESTOP")  # it finds the drive stopped
 
     listener = Listener(channel)
     try:

@@ -12,7 +12,7 @@ from rhc_hil.firmware_sim.dynamics import (
     worst_stop_time,
 )
 
-from tests.bounds import DRIVE_TORQUE_MAX_NM, STOP_TIME_BOUND_S
+from tests.bounds import DRIVE_TORQUE_MAX_NM, STOP_TIME_BOUND_S, stop_closed_form
 
 PARAMS = load_params()
 
@@ -71,3 +71,31 @@ def test_braking_from_the_wheel_limit_decelerates_as_the_torque_limit_allows():
     for was, now in zip(before, after, strict=True):
         # viscous friction adds a little to the torque's braking (0.2 % here)
         assert abs(was - now) / 0.03 == pytest.approx(closed_form, rel=0.01)
+
+
+@pytest.mark.parametrize("v,w", [(0.4, 0.0), (0.25, 2.0), (0.1, 2.0), (0.0, 4.0), (-0.3, 1.0)])
+def test_a_stop_is_within_its_closed_form_and_close_to_it(v, w):
+    """The model's stop against tests/bounds.stop_closed_form, written from the drive's rated
+    figures: each wheel rests below the threshold for good within the closed-form time, and
+    turns on no further than the closed-form angle. From a fast wheel the saturated phase
+    dominates and the bound is tight (within 3 %: a brake 30 % weaker turns 1.4x as far)."""
+    drive = DifferentialDrive(PARAMS)
+    drive.set_body_targets(v, w)
+    drive.advance(2.0)
+    speeds, start = drive.wheel_speeds(), (drive.position_left, drive.position_right)
+    drive.stop_now()
+    dt, t, last_turning, furthest = 0.001, 0.0, 0.0, [0.0, 0.0]
+    while t < 1.0:
+        drive.step(dt)
+        t += dt
+        if max(abs(s) for s in drive.wheel_speeds()) >= STOPPED_BELOW_RAD_S:
+            last_turning = t
+        for side, (now, was, speed) in enumerate(zip((drive.position_left, drive.position_right), start, speeds,
+                                                     strict=True)):
+            furthest[side] = max(furthest[side], (now - was) * (1 if speed >= 0 else -1))
+    closed = [stop_closed_form(speed) for speed in speeds]
+    assert last_turning <= max(time_s for time_s, _ in closed)
+    for side, (_, travel_rad) in enumerate(closed):
+        assert furthest[side] <= travel_rad
+        if abs(speeds[side]) > 10.0:
+            assert furthest[side] >= 0.97 * travel_rad

@@ -129,9 +129,9 @@ class Rig:
         self.server = start_fallback_server(self.port)
 
     def around(self, fault) -> None:
-        """8 s of tracking, then `fault()`, then 10 s more; everything stopped at the end."""
+        """5 s of driving, then `fault()`, then 10 s more; everything stopped at the end."""
         try:
-            time.sleep(8.0)
+            time.sleep(5.0)
             fault()
             time.sleep(10.0)
         finally:

@@ -17,14 +17,14 @@ import pytest
 
 from bench.spread import EIGHT_START_ON_PATH
 from rhc_hil.campaign import run_case, run_step
-from tests.bounds import STEP_FOLLOW_S, scenario_bound
+from tests.bounds import STEP_FOLLOW_S, scenario_bound, scenario_option
 from tests.hil_helpers import eight_reference, tracking_from_log
 
 pytestmark = pytest.mark.slow
-DURATION_S = 20.0
 # (place, D) -> bench.spread's scenario, and the start pose its run begins at (None: the paper's)
 CASES = {("firmware", 0.0): ("firmware_d0", None), ("firmware", 0.8): ("firmware_d08", None),
          ("gateway", 0.8): ("gateway_d08", EIGHT_START_ON_PATH)}
+DURATION_S = float(scenario_option("firmware_d0", "--duration"))  # each case's run as long as its scenario's
 PAPER_START = (-0.4, 0.1, 0.0)  # the trajectory's default start (Section 5)
 
 
@@ -50,6 +50,7 @@ def injected(tmp_path_factory):
 def test_estimate_and_tracking_under_injected_delay(injected, place, delay_s):
     out, summary = injected(place, delay_s)
     scenario = CASES[place, delay_s][0]
+    assert float(scenario_option(scenario, "--duration")) == DURATION_S
     assert not summary["expect"]["missed"]
     assert summary["telemetry_published"] == 0  # --no-telemetry: nothing published
     # The estimate against what was injected: the bus and the drive's loop only add to it.
@@ -84,11 +85,14 @@ def test_start_up_at_a_long_unknown_delay(injected, place):
 
 
 def test_delay_step_is_followed_and_tracking_recovers(tmp_path):
-    step = run_step(tmp_path, before_s=0.1, after_s=0.5, at_s=12.0, duration_s=30.0,
-                    within_s=scenario_bound("step", "latency_error_ms"))
+    at_s, after_s = (float(v) for v in scenario_option("step", "--delay-step").split(":"))
+    duration_s = float(scenario_option("step", "--duration"))
+    step = run_step(tmp_path, before_s=float(scenario_option("step", "--delay")), after_s=after_s, at_s=at_s,
+                    duration_s=duration_s, within_s=scenario_bound("step", "latency_error_ms"))
     # The first sample at the new delay can only arrive D_new = 0.5 s after the step; 5 in a
     # row (0.4 s more at Ts = 0.1 s) restart the estimate's window.
     assert step["follow_time_s"] is not None and step["follow_time_s"] <= STEP_FOLLOW_S
-    assert 0.0 <= step["final_estimate_s"] - 0.5 <= scenario_bound("step", "latency_error_ms")
-    # the last 10 s begin 8 s after the step: tracking is back
+    assert 0.0 <= step["final_estimate_s"] - after_s <= scenario_bound("step", "latency_error_ms")
+    # the last 10 s begin about 4.5 s after the step (at 7 s on the firmware's clock, which
+    # starts about 1.5 s before the controller's): tracking is back
     assert tracking_from_log(tmp_path)["rms_last10s_m"] <= scenario_bound("step", "rms_last10s_mm"), step

@@ -304,13 +304,13 @@ def test_a_controller_that_lost_its_sending_state_is_refused_and_the_drive_says_
     firmware = rhc_hil("firmware", *bus, "--out", str(tmp_path / "fw"), stdout=subprocess.PIPE, text=True)
     try:
         for _ in range(2):  # two starts: epochs 0 and 1 verified at the drive
-            first = rhc_hil("controller", *bus, "--duration", "2", stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            first = rhc_hil("controller", *bus, "--duration", "1", stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
             assert first.wait(timeout=120) == 0, first.stderr.read()
         (state / f"key-{identity}" / "node1-controller.send.json").unlink()
         _one_line_error(_cli("controller", *bus), "sending freshness state", "new key")
         lost = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "controller", *bus, "--new-state",
-                               "--heartbeat-timeout", "5"], capture_output=True, text=True, timeout=120)
+                               "--heartbeat-timeout", "3"], capture_output=True, text=True, timeout=120)
     finally:
         firmware.terminate()
         said, _ = firmware.communicate(timeout=30)

@@ -20,9 +20,9 @@ def test_a_run_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     run = rhc_hil("run", "--duration", "60", "--bitrate", "500k", "--no-telemetry", "--out", str(out),
                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out / "controller.out").exists():
+    log = out / "log.csv"
+    while time.monotonic() < deadline and not (log.exists() and log.stat().st_size):  # rows: it is driving
         time.sleep(0.2)
-    time.sleep(3.0)  # the drive and the controller are up and driving
     children = [pid for pid in processes_mentioning(str(out)) if pid != run.pid]
     # the sentinel, the bus server (its report is in OUT), the drive and the controller
     assert len(children) >= 4, children

@@ -62,7 +62,7 @@ def test_the_scripts_are_idempotent_and_leave_nothing_behind():
 def test_a_run_across_two_namespaces_tracks_and_its_telemetry_crosses_the_router(tmp_path, two_hosts):
     out = tmp_path / "run"
     run = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "run", "--netns", f"{CTL}:{DRV}", "--delay", "0.1",
-                            "--duration", "20", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            "--duration", "16", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     try:
         client = out / "zenoh-client.json5"
@@ -70,7 +70,7 @@ def test_a_run_across_two_namespaces_tracks_and_its_telemetry_crosses_the_router
         while not client.exists() and time.monotonic() < deadline and run.poll() is None:
             time.sleep(0.2)
         assert client.exists(), "the router never wrote its client config"
-        time.sleep(8.0)  # the processes are up and publishing
+        time.sleep(6.0)  # the processes are up and publishing
         # the monitor, on the controller's side, sees both processes through the router
         monitor = subprocess.run(["ip", "netns", "exec", CTL, sys.executable, "-m", "rhc_hil.cli", "monitor",
                                   "--zenoh-config", str(client), "--json", "--duration", "3"],

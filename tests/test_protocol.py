@@ -46,6 +46,29 @@ def test_sae_j1850_check_value():
     assert calculate_crc8(b"123456789") == 0x4B
 
 
+def test_e2e_profile_1_gives_its_example_s_crcs():
+    """AUTOSAR E2E Profile 1's example (data id 0x123, both id bytes, eight zero bytes): CRC
+    0xCC at counter 0 and 0x91 at counter 1. Node 9's Estop with reason 0 is that frame: id
+    0x123 (9 << 5 | 3), every payload bit zero, so the Encoder must give exactly those bytes."""
+    for counter, crc in ((0, 0xCC), (1, 0x91)):
+        encoder = Encoder(9)
+        encoder.seed_counter("Estop", counter - 1)
+        frame = encoder.encode("Estop", Reason=0)
+        assert frame.arbitration_id == 0x123
+        assert bytes(frame.data) == bytes([crc, counter, 0, 0, 0, 0, 0, 0])
+        assert e2e_p01_check(bytearray(frame.data), 0x123)
+
+
+def test_a_frozen_wheel_cmd_frame():
+    """The frame controller/c/protocol_check.c holds the C encoder to, from the Python one:
+    node 1, plan 5, 3 moves after it, 1.25 and -2.5 rad/s, acting at 12.3456 s, counter 7."""
+    encoder = Encoder(1)
+    encoder.seed_counter("WheelCmd", 6)
+    frame = encoder.encode("WheelCmd", Plan=5, Remaining=3, LeftSpeed=1.25, RightSpeed=-2.5,
+                           ActAt=(round(12.3456 / 1e-4) % 65536) * 1e-4)
+    assert frame.arbitration_id == 0x2D and bytes(frame.data).hex() == "0a57431f60f040e2"
+
+
 @pytest.mark.parametrize("name", [m.name for m in database().messages if m.name not in SECOC_NAMES])
 @pytest.mark.parametrize("fd", [False, True])
 def test_every_message_round_trips(name, fd):

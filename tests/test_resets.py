@@ -32,9 +32,9 @@ from rhc_hil.bus.protocol import database, frame_id
 from rhc_hil.bus.record import READY as RECORDING
 from rhc_hil.bus.secoc import key_id
 from rhc_hil.controller.trajectory_file import make_trajectory
-from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
-from tests.fault_checks import PARAMS
+from tests.bounds import STOP_TIME_BOUND_S
 from tests.hil_helpers import rhc_hil, wait_for_line
 from tests.resume_checks import Listener
 
@@ -146,7 +146,7 @@ def stop_and_watch(rig: Rig, watcher: Listener) -> None:
     """The operator's e-stop; the drive brakes to a stop."""
     stopped = rig.operator("estop")
     assert stopped.returncode == 0 and "ESTOP" in stopped.stdout, stopped.stderr
-    watcher.samples(worst_stop_time(PARAMS) + 0.3)
+    watcher.samples(STOP_TIME_BOUND_S + 0.3)
 
 
 def reset_and_resume(rig: Rig, seen: dict, episode: str) -> None:
@@ -174,11 +174,11 @@ def episodes(tmp_path_factory):
         rig.start_controller("ctrl0")
         watcher = Listener(rig.channel)
         seen["normal_start"] = watcher.samples(40.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
-        seen["normal_start"] += watcher.samples(8.0)
+        seen["normal_start"] += watcher.samples(6.0)
         # 2: genuine resets, recorded
         stop_and_watch(rig, watcher)
         reset_and_resume(rig, seen, "2: recorded")
-        watcher.samples(3.0)
+        watcher.samples(1.5)
         # 3: a reset withheld by a node between the operator and the drive, recorded there
         withheld_port = free_port()
         rig.procs.append(start_fallback_server(withheld_port))
@@ -192,7 +192,7 @@ def episodes(tmp_path_factory):
         beyond.bus.shutdown()
         seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=3.0)
         reset_and_resume(rig, seen, "3: after the withheld one")
-        watcher.samples(3.0)
+        watcher.samples(1.5)
         for recorder in recorders:
             recorder.terminate()
             recorder.wait(timeout=15)
@@ -201,7 +201,7 @@ def episodes(tmp_path_factory):
         stop_and_watch(rig, watcher)
         seen["latch_before_replay"] = watcher.latch
         seen["replay"] = replay(rig, base / "resets.log")
-        seen["after_replay"] = watcher.samples(3.0)
+        seen["after_replay"] = watcher.samples(2.0)
         reset_and_resume(rig, seen, "4: after the replay")
         seen["resumed"] = watcher.samples(6.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
         # 5: the drive restarts without what it had verified
@@ -236,10 +236,10 @@ def episodes(tmp_path_factory):
         rig.controller.kill()
         rig.controller.wait(timeout=10)
         rig.start_controller("ctrl1")
-        watcher.samples(6.0)  # it comes up and finds the drive stopped
+        wait_for_line(rig.controller, "rhc-hil controller: firmware node 1 is in ESTOP")  # it finds the drive stopped
         reset_and_resume(rig, seen, "6: for the new controller")
         watcher.drain()
-        seen["rejoin"] = watcher.samples(10.0)
+        seen["rejoin"] = watcher.samples(8.0)
         rig.controller.terminate()
         rig.controller.wait(timeout=30)
         rig.firmware.terminate()

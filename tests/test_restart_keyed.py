@@ -16,13 +16,14 @@ import can
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import database
+from rhc_hil.bus.record import READY as RECORDING
 from rhc_hil.controller.trajectory_file import make_trajectory
 
-from tests.hil_helpers import eight_reference, rhc_hil
+from tests.hil_helpers import eight_reference, rhc_hil, wait_for_line
 
 pytestmark = pytest.mark.slow
 
-DRIVE_S = 12.0  # each controller drives this long before its restart is judged
+DRIVE_S = 9.0  # each life between restarts: the robot is back on its path within 5 s of one
 
 
 def _rebuilt_freshness(capture) -> list[tuple[str, int, int]]:
@@ -73,7 +74,9 @@ def test_a_restarted_controller_or_firmware_resumes_under_a_key_and_no_freshness
     server = start_fallback_server(port)
     bus_args = ["--interface", "remote", "--channel", f"127.0.0.1:{port}", "--key", str(key)]
     capture = tmp_path / "bus.log"
-    recorder = rhc_hil("record-bus", "--interface", "remote", "--channel", f"127.0.0.1:{port}", "--out", str(capture))
+    recorder = rhc_hil("record-bus", "--interface", "remote", "--channel", f"127.0.0.1:{port}", "--out", str(capture),
+                       stdout=subprocess.PIPE, text=True)
+    wait_for_line(recorder, RECORDING)  # the capture holds every frame from here on
     start = ",".join(f"{v:g}" for v in make_trajectory("eight").start_pose)
     firmware = [rhc_hil("firmware", *bus_args, f"--start={start}", "--no-telemetry")]
     outs = [tmp_path / f"ctrl{i}" for i in range(2)]

@@ -11,10 +11,9 @@ import time
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.controller.trajectory_file import make_trajectory
-from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S, worst_stop_time
+from rhc_hil.firmware_sim.dynamics import STOPPED_BELOW_RAD_S
 
-from tests.bounds import LOG_LOSS_BOUND_S
-from tests.fault_checks import PARAMS
+from tests.bounds import LOG_LOSS_BOUND_S, STOP_TIME_BOUND_S
 from tests.hil_helpers import rhc_hil
 from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, rhc_cli, shut_down
 
@@ -48,7 +47,7 @@ def test_estop_latches_through_a_new_controller_and_its_reset_holds_until_a_resu
         controllers[0].kill()
         controllers.append(rhc_hil("controller", *bus_args, "--initial-delay", "0.1", "--no-telemetry",
                                    "--out", str(tmp_path), stdout=subprocess.PIPE, text=True))
-        listener.watch(worst_stop_time(PARAMS) + 0.2)  # the drive brakes
+        listener.watch(STOP_TIME_BOUND_S + 0.2)  # the drive brakes
         # a fresh controller comes up, finds the e-stop and must not clear it
         states, fastest = listener.watch(8.0)
         assert states == {"ESTOP"} and fastest < STOPPED_BELOW_RAD_S
@@ -114,9 +113,9 @@ def test_a_run_whose_firmware_dies_ends_non_zero_naming_it(tmp_path):
                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "log.csv").exists():
+        log = out / "log.csv"
+        while time.monotonic() < deadline and not (log.exists() and log.stat().st_size):  # rows: it is driving
             time.sleep(0.2)
-        time.sleep(3.0)
         pids = subprocess.run(["pgrep", "-f", f"firmware .*--out {out}"], capture_output=True, text=True).stdout
         assert pids.split(), "no firmware process found"
         for pid in pids.split():
@@ -148,7 +147,7 @@ def test_a_killed_controller_loses_at_most_the_last_second_of_its_log(tmp_path):
                          stdout=subprocess.PIPE, text=True)
     try:
         started = json.loads(controller.stdout.readline())["started_monotonic_s"]
-        time.sleep(6.0)
+        time.sleep(4.0)  # four flush periods of the log
         controller.kill()
         killed = time.monotonic()
         controller.wait(timeout=10)
@@ -160,4 +159,4 @@ def test_a_killed_controller_loses_at_most_the_last_second_of_its_log(tmp_path):
     with (tmp_path / "log.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     last_logged = started + float(rows[-1]["t"])
-    assert killed - last_logged <= LOG_LOSS_BOUND_S and len(rows) >= 45  # 6 s at 10 Hz, less the last second
+    assert killed - last_logged <= LOG_LOSS_BOUND_S and len(rows) >= 28  # 4 s at 10 Hz, less the last 1.1 s

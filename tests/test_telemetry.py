@@ -92,16 +92,17 @@ def test_monitor_marks_killed_firmware_lost_and_controller_holds(tmp_path):
     port = free_port()
     server = start_fallback_server(port)
     bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
-    monitor = rhc_hil("monitor", "--json", "--duration", "12", stdout=subprocess.PIPE, text=True)
+    monitor = rhc_hil("monitor", "--json", "--duration", "60", stdout=subprocess.PIPE, text=True)
     time.sleep(1.0)
     firmware = rhc_hil("firmware", *bus, "--start=-0.4,0.1,0")
     controller = rhc_hil("controller", *bus, "--trajectory", "eight", "--out", str(tmp_path))
     try:
-        time.sleep(7.0)
+        time.sleep(5.0)  # both up, and the controller driving
         firmware.kill()
         killed_at = time.time()
+        time.sleep(LOST_WITHIN_S + 0.5)
+        monitor.send_signal(signal.SIGINT)  # it prints what it saw, as on Ctrl-C
         report = json.loads(monitor.communicate(timeout=60)[0])
-        time.sleep(0.5)
         controller.send_signal(signal.SIGTERM)
         controller.wait(timeout=30)
     finally:

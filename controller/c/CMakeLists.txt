@@ -46,9 +46,16 @@ add_executable(replay replay.c)
 target_compile_options(replay PRIVATE ${WARNINGS})
 target_link_libraries(replay PRIVATE rhc_step)
 
+# The frames' known answers (E2E Profile 1's example, a frozen WheelCmd): `ctest`, or run it.
+add_executable(protocol_check protocol_check.c rhc_moves.c rhc_protocol.c rhc_dbc.c)
+target_compile_options(protocol_check PRIVATE ${WARNINGS})
+target_link_libraries(protocol_check PRIVATE m)
+enable_testing()
+add_test(NAME protocol_check COMMAND protocol_check)
+
 # The controller process in C: SocketCAN (Linux), or the loopback bus server.
 if(CMAKE_SYSTEM_NAME STREQUAL "Linux")
-  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c latency.c rhc_dbc.c)
+  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c rhc_moves.c latency.c rhc_dbc.c)
   target_compile_options(rhc-controller PRIVATE ${WARNINGS})
   target_link_libraries(rhc-controller PRIVATE rhc_step m)
 endif()

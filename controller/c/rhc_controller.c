@@ -28,6 +28,7 @@
 #include "can_link.h"
 #include "latency.h"
 #include "rhc_dbc.h"
+#include "rhc_moves.h"
 #include "rhc_params.h"
 #include "rhc_protocol.h"
 #include "rhc_step.h"
@@ -168,27 +169,18 @@ static void send_clear_errors(void) {
   send_frame(RHC_CLEAR_ERRORS, data);
 }
 
-static double clamp(double value, double low, double high) { return value < low ? low : value > high ? high : value; }
-
 /* One numbered plan: move j, (left, right) wheel speeds, acts from first_at + j ts. */
 static void send_plan(double first_at, const double wheels[][2], int count, double now) {
   plan_number = (plan_number + 1) % PLAN_MODULO;
   if (count > MAX_PLAN_MOVES) count = MAX_PLAN_MOVES;
   for (int j = 0; j < count; ++j) {
     const double planned = first_at + j * opt.ts;
-    struct rhc_dbc_wheel_cmd_t msg;
-    rhc_dbc_wheel_cmd_init(&msg);
-    msg.plan = (uint8_t)plan_number;
-    msg.remaining = (uint8_t)(count - 1 - j);
-    msg.left_speed = rhc_dbc_wheel_cmd_left_speed_encode(clamp(wheels[j][0], -20.48, 20.4775));
-    msg.right_speed = rhc_dbc_wheel_cmd_right_speed_encode(clamp(wheels[j][1], -20.48, 20.4775));
-    msg.act_at = rhc_stamp(planned);
     uint8_t data[8];
-    rhc_dbc_wheel_cmd_pack(data, &msg, sizeof(data));
+    rhc_wheel_cmd_payload(data, plan_number, count - 1 - j, wheels[j][0], wheels[j][1], planned);
     send_frame(RHC_WHEEL_CMD, data);
     sent_move *s = &sent[sent_next];
     sent_next = (sent_next + 1) % SENT_MAX;
-    s->stamp = msg.act_at;
+    s->stamp = rhc_stamp(planned);
     s->plan = plan_number;
     s->sent_s = now;
     s->planned_s = planned;
@@ -335,8 +327,10 @@ static void fold_reports(void) {
 /* The safety policy (controller/firmware_policy.py): whether to hold this period. */
 static int hold_for(int state, double now) {
   if (state == STATE_ESTOP || state == STATE_HELD) {
-    if (episode != state)
+    if (episode != state) {
       printf("rhc-controller: firmware node %d is %s: waiting for the operator\n", opt.node, STATE_NAMES[state]);
+      fflush(stdout); /* an operator's terminal, or a pipe, sees it now */
+    }
     episode = state;
     return 1;
   }
@@ -353,8 +347,10 @@ static int hold_for(int state, double now) {
     return 1;
   }
   if (episode >= 0 && (state == STATE_READY || state == STATE_RUNNING)) {
-    if (episode != STATE_FAULT) printf("rhc-controller: firmware node %d is %s again: driving\n", opt.node,
-                                       STATE_NAMES[state]);
+    if (episode != STATE_FAULT) {
+      printf("rhc-controller: firmware node %d is %s again: driving\n", opt.node, STATE_NAMES[state]);
+      fflush(stdout);
+    }
     episode = -1;
   }
   return 0;
