@@ -28,14 +28,15 @@ from rich.progress import Progress
 from rich.table import Table
 
 RESULTS = Path(__file__).with_name("results") / "spread.json"
-BOUNDS_DOC = Path(__file__).resolve().parents[1] / "docs" / "bounds.md"
+REPO = Path(__file__).resolve().parents[1]  # each run's working folder: scenarios name files from here
+BOUNDS_DOC = REPO / "docs" / "bounds.md"
 MIN_RUNS = 10      # a scenario's bound needs this many runs of it
 MAX_MARGIN = 3.0   # and is at most this many times its worst run
 EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30):.6f}"  # x_r, y_r, theta_r at t = 0
 
 # name -> (injected delay D, `rhc-hil run` options): the scenarios of tests/test_hil.py,
-# tests/test_injection.py, tests/test_faults.py, tests/test_fleet.py, tests/test_codegen.py
-# and tests/test_clock.py. Each test whose
+# tests/test_injection.py, tests/test_faults.py, tests/test_fleet.py, tests/test_codegen.py,
+# tests/test_plant.py and tests/test_clock.py. Each test whose
 # bound comes from here runs its scenario's options as they stand.
 SCENARIOS = {
     "clean": (0.56, ["--delay", "0.56", "--duration", "16"]),
@@ -51,6 +52,8 @@ SCENARIOS = {
     # tests/test_codegen.py and tests/test_clock.py
     "codegen_step": (0.56, ["--solver", "codegen", "--delay", "0.56", "--duration", "16"]),
     "c_controller": (0.3, ["--controller", "c", "--delay", "0.3", "--duration", "16"]),
+    # tests/test_plant.py: the robot 5 % off the controller's model (a path from the repository's root)
+    "plant_off5": (0.56, ["--delay", "0.56", "--duration", "16", "--plant", "bench/plants/off5.toml"]),
     # the drive 1234.5 s ahead, 0.3 s towards it and 0.01 s back: the latency it sees is 0.155 s
     "clock_separate": (0.155, ["--clock", "separate", "--clock-offset", "1234.5", "--delay", "0", "--duration", "16",
                                "--gateway", "--fwd-delay 0.3 --back-delay 0.01"]),
@@ -76,6 +79,7 @@ BOUNDS: dict[tuple[str, str], tuple[float, str]] = {
     **{("codegen_step", f): (3.0, "test_codegen") for f in _TRACKING},
     **{("c_controller", f): (3.0, "test_codegen") for f in (*_TRACKING, "latency_error_ms")},
     **{("clock_separate", f): (3.0, "test_clock") for f in _TRACKING},
+    ("plant_off5", "rms_last10s_mm"): (3.0, "test_plant"),
 }
 
 
@@ -84,7 +88,7 @@ def run_once(out: Path, delay_s: float, options: list[str]) -> dict:
     """One run of a scenario; its figures (of a fleet, each the worst of its robots'), or
     {"error": ...} if it did not complete."""
     argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--no-telemetry", "--out", str(out), *options]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=REPO)
     folders = [out] if (out / "summary.json").exists() else sorted(out.glob("robot*"))
     try:
         rows = [robot_figures(folder, delay_s) for folder in folders]

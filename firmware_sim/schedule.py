@@ -16,11 +16,12 @@ belongs to and where that plan ends, whatever the bus did to the others:
   one step, computed from any of its moves.
 
 Sequence numbers compare within half the modulo: with 16 numbers, a plan up to 7 ahead of
-the newest is newer, anything else is older, with one exception. Once every buffered move
-has acted, a move timed at or after the newest plan's end is newer whatever its number:
-the plans between were lost, 8 or more of them, so the number wrapped. Every plan the
-controller sends is timed from its own wake-up plus D, so a move of an older plan lies
-before that end.
+the newest is newer, anything else is older, with two exceptions where the plans between
+were lost, 8 or more of them, so the number wrapped. Once every buffered move has acted, a
+move timed at or after the newest plan's end is newer whatever its number; and once every
+move of the plan in force has acted, a move timed at or after that plan's end is newer than
+it (a newer plan may be buffered already, out of order). Every plan the controller sends is
+timed from its own wake-up plus D, so a move of an older plan lies before those ends.
 Times are the firmware's monotonic clock, in seconds. No I/O, no clock of its own.
 """
 
@@ -86,10 +87,11 @@ class PlanSchedule:
     def plan_end(self) -> float | None:
         """When the newest plan received ends: its last move's instant (or, if that move came
         after its instant, its arrival) plus one step; None with no plan."""
-        if not self._plans:
-            return None
-        step = self.step_s
-        return max(runs_from + (after + 1) * step for _, after, runs_from in self._plans[-1].known)
+        return self._end(self._plans[-1]) if self._plans else None
+
+    def _end(self, plan: _Plan) -> float:
+        """Where `plan` ends: its last move's instant (or that move's arrival, if later) plus one step."""
+        return max(runs_from + (after + 1) * self.step_s for _, after, runs_from in plan.known)
 
     def add(self, move: Move) -> bool:
         """Take `move` into its plan; False (and counted) if a newer plan has begun, or a later
@@ -107,8 +109,10 @@ class PlanSchedule:
                 while at and plan_is_newer(plans[at - 1].seq, move.plan):
                     at -= 1
                 if at == 0 and plans[0].applied_at > float("-inf"):
-                    self.refused_old += 1  # older than the plan in force
-                    return False
+                    if plans[0].moves or move.act_at < self._end(plans[0]) - 1e-4:
+                        self.refused_old += 1  # older than the plan in force
+                        return False
+                    at = 1  # after the end of the plan in force, which has run out: the number wrapped
                 plan = _Plan(move.plan)
                 plans.insert(at, plan)
         if any(act_at == move.act_at and after == move.remaining for act_at, after, _ in plan.known):

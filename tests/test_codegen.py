@@ -394,16 +394,23 @@ def test_bad_requests_are_one_line_errors(tmp_path):
     assert done.returncode == 2 and len(errors) == 1 and "no-such-cpu-option" in errors[0]
 
 
+@pytest.fixture(scope="module")
+def run_cache(tmp_path_factory) -> dict:
+    """The environment of the module's `rhc-hil run`s: a codegen cache of their own, empty
+    until the first of them builds the C tree there (the step and rhc-controller)."""
+    return {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(tmp_path_factory.mktemp("run-cache"))}
+
+
 @pytest.mark.slow
-def test_hil_run_with_the_compiled_step(generated, tmp_path):
+def test_hil_run_with_the_compiled_step(generated, run_cache, tmp_path):
     """`rhc-hil run --solver codegen` (bench.spread's codegen_step): the C step in the real
     loop, over the real bus."""
-    cache = tmp_path / "cache"
-    env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(cache)}
     out = tmp_path / "run"
-    done = cli("run", *SCENARIOS["codegen_step"][1], "--out", str(out), env=env, timeout=240)
+    built_before = any(Path(run_cache["RHC_HIL_CODEGEN_CACHE"]).glob("*/build/librhc_step.so"))
+    done = cli("run", *SCENARIOS["codegen_step"][1], "--out", str(out), env=run_cache, timeout=240)
     assert done.returncode == 0, done.stderr + done.stdout
-    assert "building it in" in done.stderr  # built once, by run, before any process started
+    # built once, by run, before any process started; not again where it was built already
+    assert ("building it in" in done.stderr) != built_before
     summary = json.loads((out / "summary.json").read_text())
     controller = json.loads((out / "controller.json").read_text())
     assert controller["solver"] == "codegen" and summary["solver_failures"] == 0
@@ -413,13 +420,12 @@ def test_hil_run_with_the_compiled_step(generated, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(tmp_path):
+def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(run_cache, tmp_path):
     """rhc-controller in the loop (the law, the protocol and the loop in C) against the Python
     firmware, D = 0.3 s (bench.spread's c_controller): it tracks and learns the latency within
     its scenario's bounds, and neither side refuses a frame (E2E, counters, ranges)."""
-    env = {**os.environ, "RHC_HIL_CODEGEN_CACHE": str(tmp_path / "cache")}
     out = tmp_path / "run"
-    done = cli("run", *SCENARIOS["c_controller"][1], "--out", str(out), env=env, timeout=240)
+    done = cli("run", *SCENARIOS["c_controller"][1], "--out", str(out), env=run_cache, timeout=240)
     assert done.returncode == 0, done.stderr + done.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solver"] == "c-controller" and summary["solver_failures"] == 0

@@ -98,11 +98,14 @@ def test_rhc_hil_run_passes_its_processes_their_own_defaults():
 
 def test_ci_runs_the_readme_s_test_command():
     """.ci/run runs the README's second command (adding only --durations, which names the
-    slowest tests in CI's output)."""
+    slowest tests in CI's output), each lane a statement of its own: under `set -e` a failure
+    inside an && list does not end the script, and CI would pass a failed lane."""
     readme = (ROOT / "README.md").read_text()
     command = re.search(r"^# 2\. run the tests.*\n(.*)$", readme, re.M).group(1)
     readme_runs = [part.strip() for part in command.split("&&") if "pytest" in part]
     ci = (ROOT / ".ci/run").read_text()
-    ci_line = next(line for line in ci.splitlines() if line.startswith("python -m pytest"))
-    ci_runs = [re.sub(r" --durations=\d+", "", part).strip() for part in ci_line.split("&&")]
+    assert "set -euo pipefail" in ci
+    ci_lines = [line for line in ci.splitlines() if line.startswith("python -m pytest")]
+    assert all("&&" not in line and "||" not in line for line in ci_lines)
+    ci_runs = [re.sub(r" --durations=\d+", "", line).strip() for line in ci_lines]
     assert readme_runs and ci_runs == readme_runs

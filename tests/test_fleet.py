@@ -129,7 +129,8 @@ def test_an_overloaded_bus_starves_the_lower_priority_node_and_says_so(tmp_path)
     every arbitration, so robot 1 still drives, while node 2's frames wait until its queues
     overflow: the drops are counted, and the run fails naming robot 2. Nothing is silent."""
     out = tmp_path / "overload"
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--robots", "2", "--duration", "16",
+    # robot 1 waits for robot 2, which never learns its latency, then drives for the duration
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--robots", "2", "--duration", "8",
                            "--bitrate", "50k", "--delay", "0.1", "--no-telemetry", "--out", str(out)],
                           capture_output=True, text=True, timeout=180)
     assert (out / "fleet.json").exists(), proc.stderr[-2000:]

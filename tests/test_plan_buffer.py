@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from rhc_hil.bus.protocol import wrapped_time
 from rhc_hil.firmware_sim.driver import BOOT_TIME_S, Driver, DriverConfig
@@ -80,8 +80,14 @@ def _covering_plan(extents: dict[int, list[float]], now: float) -> int | None:
     return None
 
 
+# Plans 1-10 lost (the number wrapped), then 12 before 11: 11 acts from its instant until 12 begins
+WRAPPED_AND_REORDERED = (0.01, [Frame(0, 0, 2, 51.0156, 51.0), Frame(0, 1, 2, 51.0256, 51.0),
+                                Frame(12, 0, 1, 51.1356, 51.12), Frame(11, 0, 1, 51.1256, 51.125625)])
+
+
 @settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(links())
+@example(WRAPPED_AND_REORDERED)
 def test_the_newest_plan_received_is_in_force_and_the_watchdog_waits_for_it(params, link):
     ts, frames = link
     driver = Driver(DifferentialDrive(params, (0.0, 0.0, 0.0)), DriverConfig(watchdog_s=WATCHDOG_S), started=T0)

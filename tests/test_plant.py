@@ -7,18 +7,18 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from rhc_hil.controller.params import ConfigError, load_params
 from rhc_hil.firmware_sim.plant import PLANT_FILE, load_plant
 
-from tests.bounds import DRIVE_LOG_AGREE_M, scenario_bound
+from bench.spread import SCENARIOS
+from tests.bounds import DRIVE_LOG_AGREE_M, scenario_bound, scenario_option
 from tests.hil_helpers import tracking_from_bus, tracking_from_log
 
 ROBOT = "[robot]\nmass_kg = 5.0\ninertia_kg_m2 = 0.05\ntrack_width_m = {track}\nwheel_radius_m = {radius}\n"
-# 5 % off in wheel radius and track width. Two runs read 18.02-18.09 mm RMS over the last
-# 10 s from the drive's side (0.83-0.98 mm with the plant the controller's); 3x that worst:
-OFF_5_PERCENT_RMS_BOUND_M = 0.055
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_shipped_plant_is_the_controller_s_robot_read_from_its_own_file():
@@ -52,13 +52,16 @@ def test_a_bad_plant_file_stops_a_run_before_anything_starts(tmp_path):
 
 @pytest.mark.slow
 def test_a_plant_5_percent_off_the_controller_s_model_shows_as_a_mismatch(tmp_path):
-    plant = tmp_path / "plant.toml"
-    plant.write_text(ROBOT.format(track=0.21, radius=0.0315))
+    """bench.spread's plant_off5: wheel radius and track width 5 % off the controller's model
+    (bench/plants/off5.toml), scored from the drive's side."""
+    plant = REPO / scenario_option("plant_off5", "--plant")
+    assert load_plant(load_params(), plant).robot.wheel_radius_m == pytest.approx(1.05 * load_params().robot
+                                                                                   .wheel_radius_m)
     out = tmp_path / "run"
     wall_minus_monotonic_s = time.time() - time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", "0.56", "--duration", "22",
-                           "--no-telemetry", "--plant", str(plant), "--record-bus", str(out / "capture.log"),
-                           "--out", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", *SCENARIOS["plant_off5"][1],
+                           "--no-telemetry", "--record-bus", str(out / "capture.log"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     controller = json.loads((out / "controller.json").read_text())
@@ -67,7 +70,7 @@ def test_a_plant_5_percent_off_the_controller_s_model_shows_as_a_mismatch(tmp_pa
     # the drive moved the robot it was given: beyond what the matched plant ever reads ...
     assert drive["rms_last10s_m"] > scenario_bound("clean", "rms_last10s_mm")
     # ... and the controller, with no integral action, holds the error it makes bounded
-    assert drive["rms_last10s_m"] <= OFF_5_PERCENT_RMS_BOUND_M
+    assert drive["rms_last10s_m"] <= scenario_bound("plant_off5", "rms_last10s_mm")
     logged = tracking_from_log(out)
     # the two sides differed by 0.23-0.24 mm at this error (1.3 %) in those runs
     assert abs(logged["rms_last10s_m"] - drive["rms_last10s_m"]) <= DRIVE_LOG_AGREE_M + 0.02 * drive["rms_last10s_m"]
