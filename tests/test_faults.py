@@ -128,12 +128,12 @@ class Rig:
         time.sleep(down_s)
         self.server = start_fallback_server(self.port)
 
-    def around(self, fault) -> None:
-        """5 s of driving, then `fault()`, then 10 s more; everything stopped at the end."""
+    def around(self, fault, after_s: float = 8.0) -> None:
+        """5 s of driving, then `fault()`, then `after_s` more; everything stopped at the end."""
         try:
             time.sleep(5.0)
             fault()
-            time.sleep(10.0)
+            time.sleep(after_s)
         finally:
             self.stop()
 
@@ -167,7 +167,7 @@ def test_bus_disappears_and_comes_back(tmp_path):
 @pytest.mark.slow
 def test_firmware_restart_controller_resynchronises(tmp_path):
     rig = Rig(tmp_path)
-    rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"))
+    rig.around(lambda: rig.restart("firmware", down_s=1.0, new_name="fw2"), after_s=10.0)  # 5 s of it driving
     fw2, ctl = rig.report("fw2", "firmware"), rig.report("ctl1", "controller")
     assert ctl["firmware_plan_drops"] >= 1
     assert fw2["applied_commands"] > 50  # it drives on the running controller's commands

@@ -174,7 +174,7 @@ def episodes(tmp_path_factory):
         rig.start_controller("ctrl0")
         watcher = Listener(rig.channel)
         seen["normal_start"] = watcher.samples(40.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
-        seen["normal_start"] += watcher.samples(6.0)
+        seen["normal_start"] += watcher.samples(4.5)  # from the paper's start it is on its path by t ~ 4 s
         # 2: genuine resets, recorded
         stop_and_watch(rig, watcher)
         reset_and_resume(rig, seen, "2: recorded")
@@ -227,10 +227,10 @@ def episodes(tmp_path_factory):
             seen["bursts"].append(samples[-1][1] if samples else None)
             if burst == 0:
                 seen["replay_new_state"] = replay(rig, base / "resets.log")
-                seen["after_replay_new_state"] = watcher.samples(3.0)
+                seen["after_replay_new_state"] = watcher.samples(2.0)
             reset_and_resume(rig, seen, f"5: after burst {burst + 1}")
             watcher.samples(20.0, until=lambda state, speed: state == "RUNNING" and speed > 1.0)
-        watcher.samples(6.0)  # well on its way round the eight
+        watcher.samples(4.0)  # well on its way round the eight
         # 6: a controller restarted while its drive is stopped
         stop_and_watch(rig, watcher)
         rig.controller.kill()
