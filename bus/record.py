@@ -20,12 +20,16 @@ def record(interface: str | None, channel: str | None, out: str, duration: float
     The recording survives the bus going away and coming back (it reopens it)."""
     if not out.endswith(FORMATS):
         raise BusError(f"--out must end in one of {', '.join(FORMATS)}, got {out}")
+    try:
+        logger = can.Logger(out)
+    except OSError as exc:
+        raise BusError(f"--out {out}: {exc.strerror or exc}") from None
     bus = ReconnectingBus(interface, channel)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     frames = 0
     end = time.monotonic() + duration if duration else None
-    with can.Logger(out) as logger:
+    with logger:
         print(f"{READY}{interface or 'configured'}:{channel or ''} to {out}", flush=True)
         try:
             while not stop["now"] and (end is None or time.monotonic() < end):

@@ -106,13 +106,21 @@ def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | N
 
 
 def wait_until_recording(recorder: subprocess.Popen, output: Path, timeout_s: float = 30.0) -> None:
-    """Return once `rhc-hil record-bus` said it hears the bus (its first line in `output`), or
-    it ended, or `timeout_s` passed: whichever comes first."""
+    """Return once `rhc-hil record-bus` said it hears the bus (its first line in `output`).
+    BusError if it ended first, or said nothing within `timeout_s`: a run asked to record is
+    not driven unrecorded."""
     deadline = time.monotonic() + timeout_s
-    while recorder.poll() is None and time.monotonic() < deadline:
-        if output.read_text().startswith(RECORDING):
+    while time.monotonic() < deadline:
+        said = output.read_text()
+        if said.startswith(RECORDING):
             return
+        if recorder.poll() is not None:
+            lines = said.strip().splitlines()
+            why = next((line for line in reversed(lines) if "error" in line), lines[-1] if lines else
+                       f"exit {recorder.returncode}")
+            raise BusError(f"--record-bus: the recorder ended before it recorded: {why.split('error: ', 1)[-1]}")
         time.sleep(0.05)
+    raise BusError(f"--record-bus: the recorder was not recording within {timeout_s:g} s (see {output})")
 
 
 class Staller(threading.Thread):

@@ -201,6 +201,7 @@ def test_controller_restart_firmware_resumes_on_valid_commands_only(tmp_path):
      "--fwd-drop: must be a percentage"),
     (["inject", "--from", "nonsense", "--to", "remote:127.0.0.1:2"], "bus must be INTERFACE:CHANNEL"),
     (["run", "--duration", "-3"], "--duration"),
+    (["record-bus", "--interface", "virtual", "--channel", "x", "--out", "/etc/passwd/x.log"], "Not a directory"),
     (["controller", "--ts", "0.5", "--interface", "virtual", "--channel", "x"], "--ts must be between"),
 ])
 def test_bad_cli_values_are_one_line(argv, needle):
@@ -216,3 +217,18 @@ def test_malformed_config_file_is_one_line(tmp_path):
                            "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
     out = (proc.stdout + proc.stderr).strip()
     assert proc.returncode == 2 and "limits.v_max must be a number" in out and "Traceback" not in out
+
+
+def test_a_run_whose_recorder_cannot_record_stops_before_anything_drives(tmp_path):
+    """--record-bus to a file that cannot be made: the run says so in one line, exits 2, and
+    no drive or controller ever started (a run asked to record is not driven unrecorded)."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = tmp_path / "o"
+    proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", "2", "--no-telemetry",
+                           "--record-bus", str(blocker / "capture.log"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=60)
+    errors = [line for line in proc.stderr.splitlines() if "error" in line]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(errors) == 1 and "the recorder ended before it recorded" in errors[0], proc.stderr
+    assert not (out / "firmware.out").exists() and not (out / "controller.out").exists()
