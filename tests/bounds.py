@@ -13,6 +13,7 @@ plan lead, h and Ts); the stop's are in closed form from the drive's rated figur
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -158,8 +159,6 @@ def wheel_inertia_kg_m2() -> float:
 def stop_closed_form(wheel_speed: float, threshold: float = 0.05) -> tuple[float, float]:
     """(seconds until the wheel stays below `threshold` rad/s, radians it turns on at most)
     after a stop from `wheel_speed` rad/s, in closed form (see above)."""
-    import math
-
     j, w0 = wheel_inertia_kg_m2(), abs(wheel_speed)
     w_s = min(w0, DRIVE_TORQUE_MAX_NM / DRIVE_KP_NM_S)
     saturated_s = j * (w0 - w_s) / DRIVE_TORQUE_MAX_NM

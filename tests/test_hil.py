@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from rhc_hil.bus.connect import free_port, open_bus, start_fallback_server
 from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_WATCHDOG, STATE_NAMES, Decoder, Encoder
@@ -188,7 +189,8 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
     # the WheelState that shows a wheel still turning was sampled before its receipt
     assert last_turning - braked_at <= max(c[0] for c in closed) + reaction_s + 0.005
     poses = sample_timed_poses(frames)
-    x0, y0 = _pose_at(poses, braked_at)
+    times, xs, ys = zip(*poses, strict=True)
+    x0, y0 = float(np.interp(braked_at, times, xs)), float(np.interp(braked_at, times, ys))  # the pose at the brake
     went_on_m = max(math.dist((x0, y0), (x, y)) for t, x, y in poses if t >= braked_at)  # the furthest it got
     # the robot's centre goes at most as far as its faster wheel's rim; Pose's X and Y are in
     # whole mm, so each end of the distance may be off by half a mm in each
@@ -197,14 +199,6 @@ def test_wheels_stop_on_a_dead_controller_or_an_estop(tmp_path, stop_by):
     print(f"{stop_by}: braking from {max(wheel_speeds) / 1.05:.2f} rad/s, the robot went on {went_on_m * 1e3:.1f} mm "
           f"(closed-form bound {went_on_bound_m * 1e3:.1f} mm), a wheel turned {last_turning - braked_at:.3f} s")
     assert went_on_m <= went_on_bound_m
-
-
-def _pose_at(poses: list[tuple[float, float, float]], at: float) -> tuple[float, float]:
-    """(x, y) at `at`, interpolated between the sample-timed poses on either side of it."""
-    i = next(i for i, p in enumerate(poses) if p[0] >= at)
-    (t0, x0, y0), (t1, x1, y1) = poses[max(i - 1, 0)], poses[i]
-    k = 0.0 if t1 == t0 else (at - t0) / (t1 - t0)
-    return x0 + k * (x1 - x0), y0 + k * (y1 - y0)
 
 
 def test_record_bus_writes_a_candump_log_that_cantools_decodes(tmp_path):

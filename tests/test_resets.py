@@ -178,7 +178,7 @@ def episodes(tmp_path_factory):
         # 2: genuine resets, recorded
         stop_and_watch(rig, watcher)
         reset_and_resume(rig, seen, "2: recorded")
-        watcher.samples(1.5)
+        watcher.samples(3.0)
         # 3: a reset withheld by a node between the operator and the drive, recorded there
         withheld_port = free_port()
         rig.procs.append(start_fallback_server(withheld_port))
@@ -192,7 +192,7 @@ def episodes(tmp_path_factory):
         beyond.bus.shutdown()
         seen["withheld_clear"] = rig.operator("clear", channel=withheld, timeout=3.0)
         reset_and_resume(rig, seen, "3: after the withheld one")
-        watcher.samples(1.5)
+        watcher.samples(3.0)
         for recorder in recorders:
             recorder.terminate()
             recorder.wait(timeout=15)

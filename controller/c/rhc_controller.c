@@ -176,11 +176,12 @@ static void send_plan(double first_at, const double wheels[][2], int count, doub
   for (int j = 0; j < count; ++j) {
     const double planned = first_at + j * opt.ts;
     uint8_t data[8];
-    rhc_wheel_cmd_payload(data, plan_number, count - 1 - j, wheels[j][0], wheels[j][1], planned);
+    const uint16_t stamp = rhc_wheel_cmd_payload(data, plan_number, count - 1 - j, wheels[j][0], wheels[j][1],
+                                                 planned);
     send_frame(RHC_WHEEL_CMD, data);
     sent_move *s = &sent[sent_next];
     sent_next = (sent_next + 1) % SENT_MAX;
-    s->stamp = rhc_stamp(planned);
+    s->stamp = stamp;
     s->plan = plan_number;
     s->sent_s = now;
     s->planned_s = planned;

@@ -5,7 +5,7 @@
 
 static double clamp(double value, double low, double high) { return value < low ? low : value > high ? high : value; }
 
-void rhc_wheel_cmd_payload(uint8_t data[8], int plan, int remaining, double left, double right, double act_at_s) {
+uint16_t rhc_wheel_cmd_payload(uint8_t data[8], int plan, int remaining, double left, double right, double act_at_s) {
   struct rhc_dbc_wheel_cmd_t msg;
   rhc_dbc_wheel_cmd_init(&msg);
   msg.plan = (uint8_t)plan;
@@ -14,4 +14,5 @@ void rhc_wheel_cmd_payload(uint8_t data[8], int plan, int remaining, double left
   msg.right_speed = rhc_dbc_wheel_cmd_right_speed_encode(clamp(right, -20.48, 20.4775));
   msg.act_at = rhc_stamp(act_at_s);
   rhc_dbc_wheel_cmd_pack(data, &msg, 8);
+  return msg.act_at;
 }

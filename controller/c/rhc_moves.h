@@ -8,7 +8,7 @@
 #include <stdint.h>
 
 /* Pack move `remaining` (moves after it) of plan `plan`: wheel speeds in rad/s, clamped to the
-   DBC's range, acting at the monotonic instant `act_at_s`. */
-void rhc_wheel_cmd_payload(uint8_t data[8], int plan, int remaining, double left, double right, double act_at_s);
+   DBC's range, acting at the monotonic instant `act_at_s`. Returns the ActAt stamp it carries. */
+uint16_t rhc_wheel_cmd_payload(uint8_t data[8], int plan, int remaining, double left, double right, double act_at_s);
 
 #endif /* RHC_MOVES_H */
