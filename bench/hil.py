@@ -11,7 +11,7 @@ how badly changes by the hour. Each run is held to three bounds:
 * wake-up lateness p99 within LATENESS_MARGIN_S of the sentinel's;
 * tracking: RMS position error over t >= 10 s within RMS_BOUND_M.
 
-Each run is one case of the campaign engine (rhc_hil/campaign.py). Prints one row per run
+Each run is one injection case (rhc_hil/campaign/injection.py). Prints one row per run
 and writes bench/results/hil.json. A run that fails to complete is a row with its error,
 and the bench exits 1.
 """
@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.fleet import OVERRUN_EXCESS
-from rhc_hil.campaign import CaseFailed, run_case
+from rhc_hil.campaign.injection import CaseFailed, run_case
 
 RESULTS = Path(__file__).with_name("results") / "hil.json"
 LATENESS_MARGIN_S = 0.001

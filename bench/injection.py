@@ -8,7 +8,7 @@ For each place, D and mode it runs `rhc-hil run` (firmware and controller as sep
 processes over the fallback bus) and records the controller's latency estimate, the
 tracking error and the timing counters. One run steps D from 0.1 s to 0.5 s mid-run and
 measures how long the estimate takes to follow. Then every combination of impairments in
-rhc_hil.campaign.IMPAIRMENTS, on a 0.3 s / 0.01 s link, runs --runs times with the
+rhc_hil.campaign.injection.IMPAIRMENTS, on a 0.3 s / 0.01 s link, runs --runs times with the
 --expect verdict. Prints tables and writes bench/results/injection.json (or --results).
 tests/test_injection.py runs a subset with the same functions.
 """
@@ -26,7 +26,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from rhc_hil.campaign import IMPAIRMENTS, LINK, case_row, run_case, run_step
+from rhc_hil.campaign.injection import IMPAIRMENTS, LINK, case_row, run_case, run_step
 
 RESULTS = Path(__file__).with_name("results") / "injection.json"
 DELAYS_S = (0.0, 0.1, 0.3, 0.56, 0.8)

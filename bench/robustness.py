@@ -1,32 +1,40 @@
 """The robustness map: tracking RMS against delay mismatch and D, for every mode, offline.
 
-    python -m bench.robustness [--duration 60] [--jobs 2] [--results FILE] [--figure FILE]
+    python -m bench.robustness [--duration 60] [--jobs 2] [--out DIR] [--results FILE] [--figure FILE]
 
-Each cell is `rhc-hil simulate --trajectory T --mode M --delay D --plant-delay P` with
-P = D (1 + mismatch): the controller plans for D, the plant delays every input by P. RMS
+A campaign (rhc_hil.campaign) of offline runs, one named cell per (mode, path, D, mismatch):
+the plant delays every input by D (1 + mismatch) while the controller plans for D. RMS
 and max of the position error over t >= 10 s (the simulator's settling time), and over the
 whole run. `robust (filter only)` is the robust mode with the hidden-delay estimate off
-(rhc.hidden_delay_max_s = 0): what the prediction-error filter alone holds. Runs in
-parallel with joblib, prints the D = 0.56 s table per path, writes bench/results/
-robustness.json and the figure docs/figures/robustness.png.
+(rhc.hidden_delay_max_s = 0): what the prediction-error filter alone holds. Runs on joblib
+workers into --out (out/bench/robustness: every run's log.csv, results.csv), prints the
+D = 0.56 s table per path, writes bench/results/robustness.json and the figure
+docs/figures/robustness.png.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
-from joblib import Parallel, delayed
 from rich.console import Console
 from rich.table import Table
+
+from rhc_hil.campaign.orchestrate import run_campaign
+from rhc_hil.campaign.plan import Campaign, campaign_from
+from rhc_hil.campaign.results import read_rows
+from rhc_hil.simulate import SETTLE_TIME_S
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).with_name("results") / "robustness.json"
 FIGURE = ROOT / "docs" / "figures" / "robustness.png"
+CAMPAIGN_DIR = ROOT / "out" / "bench" / "robustness"
+METRICS = ("rms_position_error_m", "max_position_error_m", "max_position_error_whole_run_m", "solver_failures",
+           "constraint_violations", "step_time_us_p50")
 MISMATCHES = (-0.5, -0.3, -0.2, -0.1, -0.05, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
 DELAYS_S = (0.0, 0.1, 0.2, 0.4, 0.56, 0.8)
 PATHS = ("eight", "circle")
@@ -42,38 +50,35 @@ VARIANTS = {  # name -> (mode, [rhc] overrides)
 LOST_M = 0.1  # an RMS past this over t >= 10 s: the track is lost, not followed badly
 
 
-def run_cell(variant: str, path: str, delay_s: float, mismatch: float, duration_s: float) -> dict:
-    """One offline run; its row."""
-    from rhc_hil.controller.factory import make_controller
-    from rhc_hil.controller.params import load_params
-    from rhc_hil.controller.trajectory_file import make_trajectory
-
-    from rhc_hil.simulate import position_errors, simulate
-
-    mode, overrides = VARIANTS[variant]
-    params = load_params().replace("rhc", delay_s=delay_s, **overrides)
-    trajectory = make_trajectory(path)
-    controller = make_controller(params, trajectory, mode)
-    plant_delay = delay_s * (1.0 + mismatch)
-    result = simulate(controller, trajectory.start_pose, duration_s, plant_delay)
-    summary = result.summary
-    _, err = position_errors(result)
-    return {"variant": variant, "mode": mode, "path": path, "delay_s": delay_s, "mismatch": mismatch,
-            "plant_delay_s": plant_delay, "rms_m": summary["rms_position_error_m"],
-            "max_m": summary["max_position_error_m"], "max_whole_run_m": float(np.max(err)),
-            "solver_failures": summary["solver_failures"], "constraint_violations": summary["constraint_violations"],
-            "step_time_us_p50": summary["step_time_us_p50"]}
-
-
-def cells(duration_s: float) -> list[tuple]:
-    """Every (variant, path, D, mismatch) to run; at D = 0 a mismatch is no mismatch, so once."""
-    grid = []
-    for variant in VARIANTS:
+def campaign(duration_s: float) -> Campaign:
+    """The map as a campaign: one named cell per (variant, path, D, mismatch); at D = 0 a
+    mismatch is no mismatch, so that cell is run once."""
+    cells = []
+    for mode, overrides in VARIANTS.values():
         for path in PATHS:
             for delay_s in DELAYS_S:
                 for mismatch in (MISMATCHES if delay_s > 0 else (0.0,)):
-                    grid.append((variant, path, delay_s, mismatch, duration_s))
-    return grid
+                    cells.append({"mode": mode, **{f"rhc.{k}": v for k, v in overrides.items()}, "trajectory": path,
+                                  "delay_s": delay_s, "delay_mismatch": mismatch})
+    return campaign_from({"kind": "simulate", "name": "robustness", "metrics": list(METRICS),
+                          "base": {"duration_s": duration_s}, "cells": cells}, source="bench.robustness")
+
+
+def variant_of(row: dict) -> str:
+    """The variant a campaign row ran (its mode, and the filter-only override)."""
+    overrides = {"hidden_delay_max_s": row["rhc.hidden_delay_max_s"]} if row["rhc.hidden_delay_max_s"] is not None \
+        else {}
+    return next(name for name, held in VARIANTS.items() if held == (row["mode"], overrides))
+
+
+def map_row(row: dict) -> dict:
+    """A campaign row as the map's row."""
+    return {"variant": variant_of(row), "mode": row["mode"], "path": row["trajectory"], "delay_s": row["delay_s"],
+            "mismatch": row["delay_mismatch"], "plant_delay_s": row["delay_s"] * (1.0 + row["delay_mismatch"]),
+            "rms_m": row["rms_position_error_m"], "max_m": row["max_position_error_m"],
+            "max_whole_run_m": row["max_position_error_whole_run_m"],
+            "solver_failures": int(row["solver_failures"]), "constraint_violations": int(row["constraint_violations"]),
+            "step_time_us_p50": row["step_time_us_p50"]}
 
 
 def cell_text(row: dict) -> str:
@@ -154,26 +159,31 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.robustness", description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per cell")
     parser.add_argument("--jobs", type=int, default=2, help="parallel workers (joblib)")
+    parser.add_argument("--out", type=Path, default=CAMPAIGN_DIR, help="the campaign's folder (its runs and tables)")
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--figure", type=Path, default=FIGURE)
     args = parser.parse_args(argv)
     console = Console()
-    grid = cells(args.duration)
-    console.print(f"{len(grid)} offline runs of {args.duration:g} s on {args.jobs} workers")
-    began = time.monotonic()
-    try:
-        rows = Parallel(n_jobs=args.jobs, verbose=5)(delayed(run_cell)(*cell) for cell in grid)
-    except KeyboardInterrupt:
+    planned = campaign(args.duration)
+    console.print(f"{len(planned.runs)} offline runs of {args.duration:g} s on {args.jobs} workers, into {args.out}")
+    result = run_campaign(planned, args.out, workers=args.jobs, restart=True, figures=False)
+    if result.interrupted:
         console.print("interrupted: nothing written")
         return 130
-    wall = time.monotonic() - began
+    with (args.out / "results.csv").open() as handle:
+        failed = [r for r in csv.DictReader(handle) if r["status"] != "done"]
+    if failed:
+        console.print(f"{len(failed)} runs failed, e.g. {failed[0]['id']}: {failed[0]['error']}")
+        return 1
+    rows = [map_row(row) for row in read_rows(args.out)]
     for path in PATHS:
         console.print(table(rows, path, 0.56))
     args.results.parent.mkdir(parents=True, exist_ok=True)
-    args.results.write_text(json.dumps({"duration_s": args.duration, "wall_time_s": wall, "lost_rms_m": LOST_M,
-                                        "settle_time_s": 10.0, "rows": rows}, indent=1) + "\n")
+    args.results.write_text(json.dumps({"duration_s": args.duration, "wall_time_s": result.wall_s, "jobs": args.jobs,
+                                        "lost_rms_m": LOST_M, "settle_time_s": SETTLE_TIME_S, "rows": rows},
+                                       indent=1) + "\n")
     figure(rows, args.figure)
-    console.print(f"wrote {args.results} and {args.figure} ({wall:.0f} s)")
+    console.print(f"wrote {args.results} and {args.figure} ({result.wall_s:.0f} s)")
     return 0
 
 

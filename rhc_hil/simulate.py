@@ -173,6 +173,7 @@ def summarise(result: SimResult, controller: TrackingController, violation_count
         "duration_s": float(t[-1]) if t.size else 0.0,
         "rms_position_error_m": rms,
         "max_position_error_m": worst,
+        "max_position_error_whole_run_m": float(np.max(err)) if err.size else math.nan,
         "constraint_violations": violation_count,
         "solver_failures": controller.solver_failures,
         "capped_solves": controller.capped_solves,

@@ -7,6 +7,7 @@ The tests elsewhere pass their own values, so a changed default would pass them 
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from rhc_hil.controller.params import load_params
 from rhc_hil.firmware_sim.process import WATCHDOG_S, FirmwareConfig
 
 from rhc_hil.argtypes import intrusion_threshold
+from rhc_hil.campaign.orchestrate import default_workers
 from rhc_hil.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +52,8 @@ DOCUMENTED = [
      lambda: re.search(r"RHC_HIL_VM_CPU:-(\w+)", (ROOT / "bus/vm/vcan-vm").read_text()).group(1), "max"),
     ("docs/manual.md", "`[rhc] prediction_filter_ratio` (default 1.0)", lambda: PARAMS.rhc.prediction_filter_ratio,
      1.0),
+    ("docs/campaigns.md", "`--workers N` (default: one per core)", lambda: (ns("campaign").workers, default_workers()),
+     (None, os.cpu_count())),
     ("docs/manual.md", "At the defaults (h = 4, Ts = 0.1 s)",
      lambda: (PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s, ns("run").ts, ns("controller").ts), (4, 0.1, 0.1, 0.1)),
 ]

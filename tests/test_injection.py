@@ -16,7 +16,7 @@ import math
 import pytest
 
 from bench.spread import EIGHT_START_ON_PATH
-from rhc_hil.campaign import run_case, run_step
+from rhc_hil.campaign.injection import run_case, run_step
 from tests.bounds import STEP_FOLLOW_S, scenario_bound, scenario_option
 from tests.hil_helpers import eight_reference, tracking_from_log
 

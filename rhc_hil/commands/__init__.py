@@ -11,6 +11,7 @@ from . import (
     bench,
     bus_load,
     bus_server,
+    campaign,
     codegen,
     controller,
     estop,
@@ -28,8 +29,8 @@ from . import (
     zenoh_router,
 )
 
-SUBCOMMANDS = (simulate, paper, run, estop, resume, keygen, inject, monitor, record, plot, firmware, controller,
-               bus_server, bus_load, record_bus, bench, attack, zenoh_router, codegen)
+SUBCOMMANDS = (simulate, paper, run, campaign, estop, resume, keygen, inject, monitor, record, plot, firmware,
+               controller, bus_server, bus_load, record_bus, bench, attack, zenoh_router, codegen)
 
 
 def register_all(sub: argparse._SubParsersAction) -> None:

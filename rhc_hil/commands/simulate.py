@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from rhc_hil.argtypes import (
+    UsageError,
     add_figures_argument,
     add_solver_argument,
     nonnegative_seconds,
@@ -38,24 +39,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Offline closed loop: log.csv, summary.json and figures in --out."""
-    from rhc_hil.controller.factory import make_controller
-    from rhc_hil.controller.params import load_params
-    from rhc_hil.controller.trajectory_file import make_trajectory
-    from rhc_hil.simulate import simulate, write_outputs
+    import sys
 
-    params = load_params(args.config).replace("rhc", delay_s=args.delay, mode=args.mode)
-    trajectory = make_trajectory(args.trajectory, reverse=args.reverse)
-    start = parse_pose(args.start) if args.start else trajectory.start_pose
-    plant_delay = args.delay if args.plant_delay is None else args.plant_delay
-    if args.solver == "codegen":
-        import sys
+    from rhc_hil.sim_spec import SimSpec, SpecError, run_simulation
+    from rhc_hil.simulate import write_outputs
 
-        from rhc_hil.codegen import compiled_controller
-
-        controller = compiled_controller(params, trajectory, args.mode, lambda line: print(line, file=sys.stderr))
-    else:
-        controller = make_controller(params, trajectory, args.mode)
-    result = simulate(controller, start, args.duration, plant_delay, wheel_dynamics=args.wheel_dynamics)
+    try:
+        spec = SimSpec(trajectory=args.trajectory, reverse=args.reverse, mode=args.mode, delay_s=args.delay,
+                       plant_delay_s=args.plant_delay, duration_s=args.duration,
+                       start=parse_pose(args.start) if args.start else None, wheel_dynamics=args.wheel_dynamics,
+                       config=args.config, solver=args.solver)
+    except SpecError as exc:
+        raise UsageError(str(exc)) from None
+    result = run_simulation(spec, lambda line: print(line, file=sys.stderr))
     write_outputs(result, Path(args.out), figures=wants_figures(args))
     print(json.dumps(result.summary, indent=2))
     return 0

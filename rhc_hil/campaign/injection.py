@@ -1,4 +1,4 @@
-"""The campaign engine: one `rhc-hil run` per case (firmware and controller as separate
+"""Latency-injection cases: one `rhc-hil run` per case (firmware and controller as separate
 processes over the fallback bus), its summary, and the figures a campaign tabulates.
 bench/injection.py runs the whole matrix with it; tests/test_injection.py runs its ends.
 It states no bound: a case's verdict is the `--expect` its caller passes.
