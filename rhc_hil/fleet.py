@@ -22,18 +22,21 @@ from rich.table import Table
 from rhc_hil.controller.trajectory_file import make_trajectory
 
 from .argtypes import raise_interrupt
+from .child_argv import options_of
 from .run import (
     _spawn,
     bus_rows,
     child_failure,
     choose_bus,
+    controller_config,
+    firmware_config,
     intrusion_lines,
     show_progress,
     stop_process,
     stop_processes,
     write_run_summary,
 )
-from .run_keys import RunKeys, security_options, with_run_keys
+from .run_keys import RunKeys, with_run_keys
 
 MAX_ROBOTS = 16
 # how long the fleet waits for all its controllers to be ready before starting those that are
@@ -125,11 +128,6 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
                   + f"; {args.robots} robots, nodes 1..{args.robots}")
     bus_args = ["--interface", interface, "--channel", channel]
-    config = ["--config", args.config] if args.config else []
-    config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
-    config += ["--no-telemetry"] if args.no_telemetry else []
-    config += security_options(args)
-    config += ["--fd"] if args.fd else []
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
     cpu: list[dict] = [{} for _ in shifts]  # CPU s of each robot's processes, so far
@@ -156,10 +154,9 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
             robot_out.mkdir(exist_ok=True)
-            drives.append(["--node", str(k), "--delay", str(args.delay), "--jitter", str(args.jitter),
-                           "--rate", str(args.firmware_rate), "--feedback-rate", str(args.feedback_rate),
-                           f"--start={x0 + dx:g},{y0 + dy:g},{theta0:g}", "--out", str(robot_out),
-                           f"--clock-offset={args.clock_offset!r}", *config, *keys.options("Firmware", k)])
+            start = tuple(float(f"{v:g}") for v in (x0 + dx, y0 + dy, theta0))
+            drive = firmware_config(args, k, start, robot_out, keys.key_file("Firmware", k), args.zenoh_config)
+            drives.append(options_of("firmware", drive))
         if racked:
             (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
             firmwares = [_spawn(["firmware", *bus_args, "--rack", str(out / "rack.json")], out / "drives.out")] * share
@@ -168,12 +165,10 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
                          for k, drive in enumerate(drives, start=1)]
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
-            controllers.append(_spawn(["controller", *bus_args, "--node", str(k), "--trajectory", args.trajectory,
-                                       f"--offset={dx:g},{dy:g}", "--mode", args.mode, "--solver", args.solver,
-                                       "--ts", str(args.ts),
-                                       "--duration", str(args.duration), "--clock", args.clock,
-                                       "--begin-on-signal", "--out", str(robot_out), *config,
-                                       *keys.options("Controller", k)],
+            control = controller_config(args, k, robot_out, keys.key_file("Controller", k), args.zenoh_config,
+                                        interface, channel, offset=(float(f"{dx:g}"), float(f"{dy:g}")),
+                                        begin_on_signal=True)
+            controllers.append(_spawn(["controller", *options_of("controller", control)],
                                       robot_out / "controller.out"))
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:

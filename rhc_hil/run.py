@@ -35,12 +35,15 @@ from rhc_hil.bus.connect import (
 )
 from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.bus.record import READY as RECORDING
+from rhc_hil.controller.config import ControllerConfig
 from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.plant import load_plant
+from rhc_hil.firmware_sim.process import FirmwareConfig
 
-from .argtypes import raise_interrupt, wants_figures
-from .run_keys import RunKeys, security_options, with_run_keys
+from .argtypes import parse_pose, raise_interrupt, wants_figures
+from .child_argv import options_of
+from .run_keys import RunKeys, with_run_keys
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -228,6 +231,36 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
         proc.wait(timeout=grace)
 
 
+def _shared(args: argparse.Namespace, zenoh_config: str | None) -> dict:
+    """The options every child of a run shares: the parameter file, telemetry, the intrusion
+    policy and freshness state, CAN FD."""
+    return {"config": args.config, "zenoh_config": zenoh_config, "robot": args.robot,
+            "telemetry_rate": args.telemetry_rate, "no_telemetry": args.no_telemetry,
+            "on_intrusion": args.on_intrusion, "intrusion_threshold": args.intrusion_threshold,
+            "new_state": args.new_state, "fd": args.fd}
+
+
+def firmware_config(args: argparse.Namespace, node: int, start: tuple[float, float, float], out: Path,
+                    key: str | None, zenoh_config: str | None, interface: str | None = None,
+                    channel: str | None = None) -> FirmwareConfig:
+    """One drive's config, from a run's options (`interface` None: a rack's drive, whose
+    process holds the bus)."""
+    return FirmwareConfig(interface=interface, channel=channel, node=node, delay=args.delay, jitter=args.jitter,
+                          delay_step=tuple(args.delay_step) if args.delay_step else None, rate=args.firmware_rate,
+                          feedback_rate=args.feedback_rate, start=start, out=str(out), plant=args.plant, key=key,
+                          clock_offset=args.clock_offset, **_shared(args, zenoh_config))
+
+
+def controller_config(args: argparse.Namespace, node: int, out: Path, key: str | None, zenoh_config: str | None,
+                      interface: str, channel: str, offset: tuple[float, float] = (0.0, 0.0),
+                      begin_on_signal: bool = False) -> ControllerConfig:
+    """One controller's config, from a run's options."""
+    return ControllerConfig(interface=interface, channel=channel, node=node, trajectory=args.trajectory,
+                            offset=offset, mode=args.mode, solver=args.solver, ts=args.ts, duration=args.duration,
+                            clock=args.clock, out=str(out), key=key, begin_on_signal=begin_on_signal,
+                            **_shared(args, zenoh_config))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
     return with_run_keys(args, _run)
@@ -246,26 +279,22 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
     servers = [server]
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
                   + (f"; controller in {args.netns[0]}, drive in {args.netns[1]}" if args.netns else ""))
-    bus_args = firmware_bus = ["--interface", interface, "--channel", channel]
+    bus_args = ["--interface", interface, "--channel", channel]
+    firmware_bus = (interface, channel)
     gateway_argv = None
     if args.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
         second_interface, second_channel, second_server = second_bus(interface)
         servers.append(second_server)
-        firmware_bus = ["--interface", second_interface, "--channel", second_channel]
+        firmware_bus = (second_interface, second_channel)
         console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {args.gateway}")
         gateway_argv = ["inject", "--from", f"{interface}:{channel}", "--to", f"{second_interface}:{second_channel}",
                         "--report", str(out / "gateway.json"), *shlex.split(args.gateway)]
-    config = ["--config", args.config] if args.config else []
-    config += ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
-    config += ["--robot", args.robot] if args.robot else []
-    config += ["--no-telemetry"] if args.no_telemetry else []
-    config += security_options(args)
-    config += ["--fd"] if args.fd else []
+    zenoh_config = args.zenoh_config
     router = None
     if args.netns and not args.no_telemetry and not args.zenoh_config:
         router, client = start_router(args.netns[1], out)
         servers.append(router)
-        config += ["--zenoh-config", str(client)]
+        zenoh_config = str(client)
         console.print(f"telemetry: through the Zenoh router in {args.netns[1]} ({client})")
     if not keys.keyed:
         console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can drive "
@@ -290,24 +319,18 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
         if args.record_bus:  # what the controller's side of the bus carried, as python-can logs it
             recorder = _spawn(["record-bus", *bus_args, "--out", args.record_bus], out / "record-bus.out")
             wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
-        firmware = _spawn(["firmware", *firmware_bus, "--node", str(args.node), "--delay", str(args.delay),
-                           "--jitter", str(args.jitter), "--rate", str(args.firmware_rate),
-                           "--feedback-rate", str(args.feedback_rate), f"--start={start}",
-                           "--out", str(out), *config, *(["--plant", args.plant] if args.plant else []),
-                           *keys.options("Firmware", args.node),
-                           f"--clock-offset={args.clock_offset!r}",
-                           *[f"--delay-step={at:g}:{delay:g}" for at, delay in args.delay_step or []]],
-                          out / "firmware.out", netns=args.netns[1] if args.netns else None)
+        drive = firmware_config(args, args.node, parse_pose(start), out, keys.key_file("Firmware", args.node),
+                                zenoh_config, *firmware_bus)
+        firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",
+                          netns=args.netns[1] if args.netns else None)
         firmware_started = time.monotonic()
         if args.controller == "c":
             controller = _spawn(c_controller_argv(args, interface, channel, out), out / "controller.out",
                                 netns=args.netns[0] if args.netns else None, program=True)
         else:
-            controller = _spawn(["controller", *bus_args, "--node", str(args.node), "--trajectory", args.trajectory,
-                                 "--mode", args.mode, "--solver", args.solver, "--ts", str(args.ts),
-                                 "--duration", str(args.duration),
-                                 "--clock", args.clock, "--out", str(out), *config,
-                                 *keys.options("Controller", args.node)], out / "controller.out",
+            control = controller_config(args, args.node, out, keys.key_file("Controller", args.node), zenoh_config,
+                                        interface, channel)
+            controller = _spawn(["controller", *options_of("controller", control)], out / "controller.out",
                                 netns=args.netns[0] if args.netns else None)
         if args.stall:
             staller = Staller(args.stall, {"controller": (controller, time.monotonic()),

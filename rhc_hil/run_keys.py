@@ -32,10 +32,10 @@ class RunKeys:
         """Whether the run authenticates its frames."""
         return self.master is not None
 
-    def options(self, role: str, node: int) -> list[str]:
-        """The --key option of one child: its role's key file for `node` (none unkeyed)."""
+    def key_file(self, role: str, node: int) -> str | None:
+        """One child's key file: its role's for `node` (None unkeyed)."""
         if self.master is None:
-            return []
+            return None
         from rhc_hil.bus.keys import role_file_path, role_file_text, write_private
 
         if self._folder is None:
@@ -43,22 +43,13 @@ class RunKeys:
         path = role_file_path(self._folder, role, node)
         if not path.exists():
             write_private(str(path), role_file_text(self.master, role, node))
-        return ["--key", str(path)]
+        return str(path)
 
     def close(self) -> None:
         """Remove the children's key files."""
         if self._folder is not None:
             shutil.rmtree(self._folder, ignore_errors=True)
             self._folder = None
-
-
-def security_options(args) -> list[str]:
-    """The intrusion policy and state options every child that verifies frames gets."""
-    options = ["--on-intrusion", args.on_intrusion]
-    if args.intrusion_threshold is not None:
-        count, window = args.intrusion_threshold
-        options += ["--intrusion-threshold", f"{count}/{window!r}"]
-    return options + (["--new-state"] if args.new_state else [])
 
 
 def with_run_keys(args, body) -> int:

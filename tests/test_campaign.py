@@ -175,6 +175,7 @@ def test_a_run_that_fails_is_tried_again_then_recorded_failed_with_its_reason(tm
      "delay_s"),
     ('kind = "simulate"\n[base]\ndelay_s = 0.1\n[grid]\ndelay_s = [0.2]\n', "delay_s"),
     ('kind = "simulate"\n[base\n', "not TOML"),
+    ('kind = "simulate"\nrepeats = 1000\n[grid]\ndelay_s = [' + ", ".join(["0.1"] * 101) + "]\n", "101000 runs"),
 ])
 def test_a_bad_campaign_file_is_one_line_naming_the_key_and_exit_2(tmp_path, text, named):
     file = tmp_path / "bad.toml"

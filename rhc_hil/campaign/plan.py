@@ -29,6 +29,7 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,12 +156,13 @@ def campaign_from(data: dict[str, Any], source: str = "campaign", name: str = "c
     clash = sorted({k for (_, a), (_, b) in itertools.combinations(sources, 2) for k in a & b})
     if clash:
         raise CampaignError(f"{source}: {clash[0]} is given in more than one of base, grid, random and cells")
+    repeats = data.get("repeats", 1)
+    count = len(named) * math.prod(len(values) for values in grid.values()) * (random["draws"] if random else 1)
+    if count * repeats > MAX_RUNS:
+        raise CampaignError(f"{source}: {count * repeats} runs: at most {MAX_RUNS} in one campaign")
     points = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())] or [{}]
     draws = _draws(random, source) if random else [{}]
-    repeats = data.get("repeats", 1)
     cells = [{**one, **point, **draw} for one in named for point in points for draw in draws]
-    if len(cells) * repeats > MAX_RUNS:
-        raise CampaignError(f"{source}: {len(cells) * repeats} runs: at most {MAX_RUNS} in one campaign")
     runs = []
     for index, varied in enumerate(cells):
         fields = {**base, **varied}

@@ -1,0 +1,79 @@
+"""A child process's command line, made from its typed config: the inverse of parsing it
+(rhc_hil.argtypes.config_from). One function serves every kind of process: each field of
+the config that differs from the command line's default becomes its option, written as the
+option's own type reads it. A new option is a field of the config and an option of the
+command; nothing else assembles a child's argv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Callable
+from functools import cache
+from typing import Any
+
+from .argtypes import intrusion_threshold, offset_xy, parse_delay_step, parse_pose
+
+
+def _numbers(values: Any) -> str:
+    return ",".join(repr(float(v)) for v in values)
+
+
+# the option types whose text is not str(value), each with the writer its parser reads back
+WRITERS: dict[Callable, Callable[[Any], str]] = {
+    parse_pose: _numbers,
+    offset_xy: _numbers,
+    parse_delay_step: lambda step: f"{float(step[0])!r}:{float(step[1])!r}",
+    intrusion_threshold: lambda threshold: f"{int(threshold[0])}/{float(threshold[1])!r}",
+}
+
+
+@cache
+def _options(command: str) -> dict[str, argparse.Action]:
+    """The options of `rhc-hil COMMAND`, by destination."""
+    from .cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return {action.dest: action for action in sub.choices[command]._actions if action.option_strings}
+
+
+def _text(action: argparse.Action, value: Any) -> str:
+    writer = WRITERS.get(action.type)
+    if writer is not None:
+        return writer(value)
+    if isinstance(value, float):
+        return repr(value)  # read back to the same float
+    if isinstance(value, tuple | list | dict):
+        raise ValueError(f"{action.option_strings[-1]}: no writer for {value!r}")
+    return str(value)
+
+
+def options_of(command: str, config: Any) -> list[str]:
+    """The options of `rhc-hil COMMAND` that make its process's config `config` (a
+    dataclass whose fields are the command's options by name). A field that the command has
+    no option for must hold its default; ValueError otherwise."""
+    actions = _options(command)
+    argv: list[str] = []
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        action = actions.get(field.name)
+        if action is None:
+            if value != field.default:
+                raise ValueError(f"rhc-hil {command} has no option for {field.name} = {value!r}")
+            continue
+        if value == action.default or (value is None and action.default is None):
+            continue
+        flag = next(s for s in action.option_strings if s.startswith("--"))
+        if isinstance(action, argparse.BooleanOptionalAction):
+            argv.append(flag if value else f"--no-{flag[2:]}")
+        elif action.nargs == 0:  # store_true
+            if value is not True:
+                raise ValueError(f"{flag} is a flag: it can only be set, not given {value!r}")
+            argv.append(flag)
+        elif isinstance(action, argparse._AppendAction):
+            argv.extend(f"{flag}={_text(action, item)}" for item in value)
+        else:
+            argv.append(f"{flag}={_text(action, value)}")
+    return argv
