@@ -150,13 +150,16 @@ def test_ctrl_c_stops_the_workers_keeps_what_ended_and_a_rerun_goes_on(tmp_path)
     assert again.returncode == 0 and f"6 done ({len(ended)} of them before)" in again.stderr
 
 
-def test_a_run_that_fails_is_tried_again_then_recorded_failed_with_its_reason(tmp_path):
+@pytest.mark.parametrize("on", ["joblib", "dask"])
+def test_a_run_that_fails_is_tried_again_then_recorded_failed_with_its_reason(tmp_path, on, request):
     config = tmp_path / "tuned.toml"
     config.write_text("[rhc]\nhorizon = 6\n")
     campaign = campaign_from({"kind": "simulate", "base": {"duration_s": 12.0},
                               "grid": {"config": [str(config)], "delay_s": [0.1, 0.3]}})
     config.unlink()  # checked when planned, gone when run: each run's spec fails in its worker
-    result = run_campaign(campaign, tmp_path / "out", workers=2, figures=False)
+    scheduler = request.getfixturevalue("cluster").address if on == "dask" else None
+    result = run_campaign(campaign, tmp_path / "out", workers=None if scheduler else 2, scheduler=scheduler,
+                          figures=False)
     assert (result.done, result.failed) == (0, 2)
     failed = rows(tmp_path / "out")
     assert [r["status"] for r in failed] == ["failed", "failed"]

@@ -41,7 +41,7 @@ def changed(config_type, **values):
 
 def test_every_field_of_the_drive_s_config_reads_back(key):
     config = changed(FirmwareConfig, interface="remote", channel="127.0.0.1:1234", node=3, delay=0.56,
-                     clock_offset=-12.25, jitter=0.013, delay_step=((7.0, 0.5), (12.5, 0.1)), rate=250.0,
+                     clock_offset=-12.25, jitter=0.0123456789, delay_step=((7.0, 0.5), (12.5, 0.1)), rate=250.0,
                      feedback_rate=50.0, watchdog=0.3, start=(-0.4, 0.1, 1e-3), duration=16.0, seed=7,
                      config="a.toml", plant="b.toml", out="out/x", zenoh_config="z.json5", robot="r9",
                      telemetry_rate=5.0, no_telemetry=True, key=key, on_intrusion="count",
@@ -68,3 +68,38 @@ def test_the_defaults_make_no_option_and_a_field_without_one_is_refused():
     assert options_of("controller", ControllerConfig()) == []
     with pytest.raises(ValueError, match="compiled_library"):
         options_of("controller", ControllerConfig(compiled_library="/tmp/librhc_step.so"))
+
+
+# the run's option of each child's field, where the names differ; and the fields the run sets
+# per process itself (its bus, node, start, folder and key)
+RUN_NAME = {(FirmwareConfig, "rate"): "firmware_rate"}
+PER_PROCESS = {"interface", "channel", "node", "start", "out", "key", "offset", "begin_on_signal"}
+KEPT = {(FirmwareConfig, "duration")}  # the drive runs on until the run stops it
+
+
+@pytest.mark.parametrize("config_type", [FirmwareConfig, ControllerConfig], ids=["firmware", "controller"])
+def test_every_run_option_a_child_takes_reaches_it(config_type):
+    """Each option of `rhc-hil run` that names a field of a child's config, set to a value
+    of its own, is in the config the run builds for that child: no run option is dropped."""
+    from rhc_hil.run import controller_config, firmware_config
+
+    run = build_parser().parse_args(["run"])
+    values = {"delay": 0.31, "jitter": 0.002, "delay_step": [(3.0, 0.2)], "firmware_rate": 250.0,
+              "feedback_rate": 50.0, "config": "p.toml", "plant": "q.toml", "clock_offset": 2.5, "zenoh_config": "z",
+              "robot": "r7", "telemetry_rate": 4.0, "no_telemetry": True, "on_intrusion": "count",
+              "intrusion_threshold": (3, 0.5), "new_state": True, "fd": True, "trajectory": "circle",
+              "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate"}
+    for name, value in values.items():
+        setattr(run, name, value)
+    if config_type is FirmwareConfig:
+        built = firmware_config(run, 2, (0.0, 0.0, 0.0), "out", None, run.zenoh_config)
+    else:
+        built = controller_config(run, 2, "out", None, run.zenoh_config, "remote", "127.0.0.1:1")
+    taken = {f.name for f in dataclasses.fields(config_type)
+             if RUN_NAME.get((config_type, f.name), f.name) in vars(run) and f.name not in PER_PROCESS
+             and (config_type, f.name) not in KEPT}
+    assert taken  # the run passes options down
+    missed = {name: getattr(built, name) for name in taken
+              if getattr(built, name) != (tuple(v) if isinstance(v := values.get(RUN_NAME.get((config_type, name),
+                                                                                           name)), list) else v)}
+    assert missed == {}
