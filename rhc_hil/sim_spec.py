@@ -45,6 +45,12 @@ class SimSpec:
     params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name in ("reverse", "wheel_dynamics"):
+            if not isinstance(getattr(self, name), bool):
+                raise SpecError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        for name in ("trajectory", "config"):
+            if not isinstance(getattr(self, name), str) and not (name == "config" and self.config is None):
+                raise SpecError(f"{name} must be text, got {getattr(self, name)!r}")
         if self.mode not in MODES:
             raise SpecError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.solver not in SOLVERS:

@@ -265,7 +265,8 @@ def test_a_spec_runs_as_the_command_line_does_and_refuses_bad_fields(tmp_path):
                        ({"plant_delay_s": 0.1, "delay_mismatch": 0.1}, "plant_delay_s"),
                        ({"start": (0.0, 1.0)}, "start"), ({"params": {"rhc.nothing": 1}}, "rhc.nothing"),
                        ({"params": {"horizon": 4}}, "horizon"), ({"trajectory": "spiral"}, "spiral"),
-                       ({"solver": "codegen", "mode": "paper"}, "codegen")]:
+                       ({"solver": "codegen", "mode": "paper"}, "codegen"), ({"reverse": 1}, "reverse"),
+                       ({"trajectory": 8}, "trajectory")]:
         with pytest.raises(SpecError, match=named):
             SimSpec(**bad)
     with pytest.raises(CampaignError, match="cannot read"):
