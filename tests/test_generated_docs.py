@@ -7,11 +7,11 @@ import json
 
 import pytest
 
-from bench import campaign_speedup, mutants
+from bench import campaign_speedup, mutants, repeat
 from bench.docblock import read_block
 
 
-@pytest.mark.parametrize("bench", [campaign_speedup, mutants], ids=["campaign_speedup", "mutants"])
+@pytest.mark.parametrize("bench", [campaign_speedup, mutants, repeat], ids=["campaign_speedup", "mutants", "repeat"])
 def test_a_generated_block_is_the_one_its_results_give(bench):
     shown = read_block(bench.DOC, bench.BEGIN, bench.END)
     assert shown == bench.doc_block(json.loads(bench.RESULTS.read_text())).strip()
