@@ -1,0 +1,37 @@
+"""Every generated table of the documents, written again from bench/results alone: the
+bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
+bench.repeat), the campaign speed-up (docs/campaigns.md) and the planted regressions
+(docs/manual.md, bench.mutants). Runs nothing.
+
+    python -m bench.report
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from bench import campaign_speedup, mutants, repeat, spread
+
+# the benches whose results fill a block of a document, each with its DOC, RESULTS and write_doc
+BLOCKS = (repeat, campaign_speedup, mutants)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Write each generated block from its results file; say which."""
+    if argv:
+        print("python -m bench.report takes no options", file=sys.stderr)
+        return 2
+    spread.write_results(json.loads(spread.RESULTS.read_text()), spread.RESULTS)
+    print(f"{spread.BOUNDS_DOC} from {spread.RESULTS}")
+    for bench in BLOCKS:
+        if not bench.RESULTS.exists():
+            print(f"{bench.DOC}: no {bench.RESULTS} yet, left as it is")
+            continue
+        bench.write_doc(json.loads(bench.RESULTS.read_text()))
+        print(f"{bench.DOC} from {bench.RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
