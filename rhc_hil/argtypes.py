@@ -109,9 +109,12 @@ def node_list(text: str) -> list[int]:
     return sorted(set(nodes))
 
 
+MAX_ROBOTS = 16  # robots on one bus: nodes 1..16
+
+
 def robot_count(text: str) -> int:
-    """argparse type: how many robots share the bus, 1..16."""
-    return _whole(text, 1, 16, "a robot count")
+    """argparse type: how many robots share the bus, 1..MAX_ROBOTS."""
+    return _whole(text, 1, MAX_ROBOTS, "a robot count")
 
 
 def port_number(text: str) -> int:
@@ -221,22 +224,25 @@ def add_fd_argument(parser: argparse.ArgumentParser) -> None:
                              "one PoseSample frame (SocketCAN needs mtu 72: bus/vcan-up.sh --fd)")
 
 
+def wire_problem(fd: bool | None, bitrate: int | None, data_bitrate: int | None, tx_queue: int | None) -> str | None:
+    """What does not fit together in a bit-timed bus's options, in one line; None if they do
+    (`fd` None: a command without --fd)."""
+    if fd is not None and data_bitrate is not None and not fd:
+        return "--data-bitrate is the CAN FD data phase's: give --fd too"
+    if fd and bitrate is not None and data_bitrate is None:
+        return "--fd on a bit-timed bus needs --data-bitrate (e.g. --bitrate 500k --data-bitrate 2M)"
+    if bitrate is None and (data_bitrate is not None or tx_queue is not None):
+        return "--data-bitrate and --tx-queue need --bitrate"
+    if data_bitrate is not None and data_bitrate < bitrate:
+        return f"--data-bitrate ({data_bitrate}) is below --bitrate ({bitrate})"
+    return None
+
+
 def check_wire_arguments(args: argparse.Namespace, program: str) -> None:
     """The combinations argparse cannot check; a one-line error and exit 2."""
-    fd = getattr(args, "fd", None)
-    if fd is not None and args.data_bitrate is not None and not fd:
-        print(f"{program}: error: --data-bitrate is the CAN FD data phase's: give --fd too", file=sys.stderr)
-        raise SystemExit(2)
-    if fd and args.bitrate is not None and args.data_bitrate is None:
-        print(f"{program}: error: --fd on a bit-timed bus needs --data-bitrate (e.g. --bitrate 500k --data-bitrate 2M)",
-              file=sys.stderr)
-        raise SystemExit(2)
-    if args.bitrate is None and (args.data_bitrate is not None or args.tx_queue is not None):
-        print(f"{program}: error: --data-bitrate and --tx-queue need --bitrate", file=sys.stderr)
-        raise SystemExit(2)
-    if args.data_bitrate is not None and args.data_bitrate < args.bitrate:
-        print(f"{program}: error: --data-bitrate ({args.data_bitrate}) is below --bitrate ({args.bitrate})",
-              file=sys.stderr)
+    problem = wire_problem(getattr(args, "fd", None), args.bitrate, args.data_bitrate, args.tx_queue)
+    if problem:
+        print(f"{program}: error: {problem}", file=sys.stderr)
         raise SystemExit(2)
 
 

@@ -6,7 +6,6 @@ one table, and exits non-zero naming every robot that failed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -21,24 +20,24 @@ from rich.table import Table
 
 from rhc_hil.controller.trajectory_file import make_trajectory
 
-from .argtypes import raise_interrupt
 from .child_argv import options_of
 from .run import (
     _spawn,
     bus_rows,
     child_failure,
     choose_bus,
-    controller_config,
-    firmware_config,
+    controller_for,
+    drive_for,
     intrusion_lines,
     show_progress,
     stop_process,
     stop_processes,
+    take_stop_signals,
     write_run_summary,
 )
-from .run_keys import RunKeys, with_run_keys
+from .run_keys import RunKeys
+from .run_spec import RunSpec, RunSummary
 
-MAX_ROBOTS = 16
 # how long the fleet waits for all its controllers to be ready before starting those that are
 # (16 robots' 32 processes started up in 19-22 s on this 2-core host, bench/results/fleet.json)
 READY_WAIT_S = 120.0
@@ -99,34 +98,17 @@ class FleetStart:
         return self.all_started
 
 
-def check_fleet_arguments(args: argparse.Namespace) -> None:
-    """What a fleet run cannot take; a one-line error and exit 2."""
-    clashing = [flag for flag, given in (("--gateway", args.gateway), ("--stall", args.stall),
-                                         ("--start", args.start), ("--record-bus", args.record_bus),
-                                         ("--expect", args.expect), ("--robot", args.robot),
-                                         ("--netns", args.netns), ("--plant", args.plant)) if given]
-    if args.node != 1:
-        clashing.append("--node")
-    if clashing:
-        print(f"rhc-hil run: error: --robots {args.robots} does not take {', '.join(clashing)} "
-              "(each robot k is node k, at its own offset)", file=sys.stderr)
-        raise SystemExit(2)
-
-
-def cmd_fleet(args: argparse.Namespace) -> int:
-    """Run the fleet, then summarise each robot and the bus."""
-    return with_run_keys(args, _fleet)
-
-
-def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
+def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
+    """Run the fleet of `spec` (its robots, each its own drive and controller, on one bus),
+    then summarise each robot and the bus; the fleet's outcome."""
     console = Console(stderr=True)
-    out = Path(args.out)
+    out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
-    trajectory = make_trajectory(args.trajectory)
-    shifts = offsets(args.robots)
-    interface, channel, server = choose_bus(args)
+    trajectory = make_trajectory(spec.controller.trajectory)
+    shifts = offsets(spec.robots)
+    interface, channel, server = choose_bus(spec.bus, out)
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
-                  + f"; {args.robots} robots, nodes 1..{args.robots}")
+                  + f"; {spec.robots} robots, nodes 1..{spec.robots}")
     bus_args = ["--interface", interface, "--channel", channel]
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
@@ -135,18 +117,17 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
     server_cpu = [None, None]  # the bus server's CPU s when the fleet started, and last read
     spawned_at, began = time.monotonic(), None  # when the processes were started, and the robots
     interrupted = False
-    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
+    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out", str(out / "sentinel.json")],
                       out / "sentinel.out", module=True)
-    signal.signal(signal.SIGTERM, raise_interrupt)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    take_stop_signals()
     died: set[int] = set()
     publisher = None
-    if args.bitrate and not args.no_telemetry:
+    if spec.bus.bitrate and not spec.drive.no_telemetry:
         from .load_telemetry import BusLoadPublisher
 
-        publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
+        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config)
         publisher.start()
-    racked = args.drive_rack
+    racked = spec.drive_rack
     share = len(shifts) if racked else 1  # a rack's CPU is split evenly among its drives
     try:
         x0, y0, theta0 = trajectory.start_pose
@@ -155,7 +136,7 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
             robot_out = out / f"robot{k}"
             robot_out.mkdir(exist_ok=True)
             start = tuple(float(f"{v:g}") for v in (x0 + dx, y0 + dy, theta0))
-            drive = firmware_config(args, k, start, robot_out, keys.key_file("Firmware", k), args.zenoh_config)
+            drive = drive_for(spec, k, start, robot_out, keys.key_file("Firmware", k), spec.drive.zenoh_config)
             drives.append(options_of("firmware", drive))
         if racked:
             (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
@@ -165,16 +146,16 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
                          for k, drive in enumerate(drives, start=1)]
         for k, (dx, dy) in enumerate(shifts, start=1):
             robot_out = out / f"robot{k}"
-            control = controller_config(args, k, robot_out, keys.key_file("Controller", k), args.zenoh_config,
-                                        interface, channel, offset=(float(f"{dx:g}"), float(f"{dy:g}")),
-                                        begin_on_signal=True)
+            control = controller_for(spec, k, robot_out, keys.key_file("Controller", k), spec.drive.zenoh_config,
+                                     interface, channel, offset=(float(f"{dx:g}"), float(f"{dy:g}")),
+                                     begin_on_signal=True)
             controllers.append(_spawn(["controller", *options_of("controller", control)],
                                       robot_out / "controller.out"))
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task(f"fleet of {args.robots}: starting", total=args.duration or None)
-            start = FleetStart(controllers, [out / f"robot{k}" / "controller.out" for k in range(1, args.robots + 1)],
-                               args.ts)
+            task = progress.add_task(f"fleet of {spec.robots}: starting", total=spec.duration or None)
+            start = FleetStart(controllers, [out / f"robot{k}" / "controller.out" for k in range(1, spec.robots + 1)],
+                               spec.controller.ts)
             while any(c.poll() is None for c in controllers):
                 for k, firmware in enumerate(firmwares, start=1):
                     if firmware.poll() is not None and k not in died:
@@ -191,13 +172,13 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
                     began = time.monotonic()
                     cpu_at_start = [dict(c) for c in cpu]
                     server_cpu[0] = server_cpu[1]
-                    progress.update(task, description=f"fleet of {args.robots}")
+                    progress.update(task, description=f"fleet of {spec.robots}")
                 elif began is not None:
                     start.poll(time.monotonic())  # one that came ready late starts at once
                 if began is None:
                     time.sleep(0.5)
                 else:
-                    show_progress(progress, task, began, args.duration)
+                    show_progress(progress, task, began, spec.duration)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the fleet")
@@ -221,27 +202,27 @@ def _fleet(args: argparse.Namespace, keys: RunKeys) -> int:
             if f]
         if k in died and not problems:
             problems.append("firmware ended before the controller")
-        summary = write_run_summary(robot_out, args, shared=out)
+        summary = write_run_summary(robot_out, spec, shared=out)
         if summary is None:
             problems.append("controller wrote no summary")
         elif not summary.get("latency_samples"):
             problems.append("the firmware never reported a move it applied")
-        if summary is not None and args.on_intrusion == "stop":
+        if summary is not None and spec.controller.on_intrusion == "stop":
             problems += intrusion_lines(summary)
         run_cpu = {name: used - cpu_at_start[k - 1].get(name, 0.0) for name, used in cpu[k - 1].items()}
         robots.append(_robot_entry(k, shifts[k - 1], summary, cpu[k - 1], run_cpu, problems))
         failures += [f"robot {k}: {p}" for p in problems]
-    fleet = _fleet_summary(out, args, robots)
+    fleet = _fleet_summary(out, spec, robots)
     fleet["start_up_s"] = None if began is None else began - spawned_at  # spawned to started together
     if None not in server_cpu:
         fleet["bus_server_cpu_run_s"] = server_cpu[1] - server_cpu[0]
     (out / "fleet.json").write_text(json.dumps(fleet, indent=1) + "\n")
     print_fleet(fleet)
     if interrupted:
-        return 130
+        return RunSummary.read(out, 130, failures, [], fleet)
     for failure in failures:
         print(f"rhc-hil run: error: {failure}", file=sys.stderr)
-    return 1 if failures else 0
+    return RunSummary.read(out, 1 if failures else 0, failures, [], fleet)
 
 
 def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: dict, run_cpu: dict,
@@ -260,16 +241,16 @@ def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: 
             "cpu_s": cpu, "cpu_run_s": run_cpu, "failures": problems}
 
 
-def _fleet_summary(out: Path, args: argparse.Namespace, robots: list[dict]) -> dict:
+def _fleet_summary(out: Path, spec: RunSpec, robots: list[dict]) -> dict:
     def read(name: str) -> dict | None:
         try:
             return json.loads((out / name).read_text())
         except (OSError, ValueError):
             return None
 
-    return {"robots": robots, "count": len(robots), "duration_s": args.duration, "ts": args.ts,
-            "delay_s": args.delay, "trajectory": args.trajectory, "host": read("sentinel.json"),
-            "bus": read("bus.json") if args.bitrate else None}
+    return {"robots": robots, "count": len(robots), "duration_s": spec.duration, "ts": spec.controller.ts,
+            "delay_s": spec.drive.delay, "trajectory": spec.controller.trajectory, "host": read("sentinel.json"),
+            "bus": read("bus.json") if spec.bus.bitrate else None}
 
 
 def _mm(value: float | None) -> str:

@@ -4,8 +4,8 @@ separate OS processes, show progress, stop everything cleanly, summarise.
 
 from __future__ import annotations
 
-import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -41,9 +41,10 @@ from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.plant import load_plant
 from rhc_hil.firmware_sim.process import FirmwareConfig
 
-from .argtypes import parse_pose, raise_interrupt, wants_figures
+from .argtypes import raise_interrupt
 from .child_argv import options_of
 from .run_keys import RunKeys, with_run_keys
+from .run_spec import BusSpec, RunSpec, RunSummary
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -52,32 +53,33 @@ NETNS_ZENOH_PORT = 7447
 LAST_WINDOW_S = 10.0
 
 
-def choose_bus(args: argparse.Namespace) -> tuple[str, str, subprocess.Popen | None]:
+def choose_bus(bus: BusSpec, out: Path) -> tuple[str, str, subprocess.Popen | None]:
     """(interface, channel, server process or None): vcan0 if present, else the fallback;
-    with --bitrate always a fallback bus of its own, bit-timed (vcan has no bit timing);
-    with --netns a fallback bus inside the drive's namespace, on its veth address."""
-    netns = getattr(args, "netns", None)
+    with a bitrate always a fallback bus of its own, bit-timed (vcan has no bit timing);
+    with netns a fallback bus inside the drive's namespace, on its veth address. A bit-timed
+    bus reports to out/bus.json."""
+    netns = bus.netns
     if netns is not None:
-        host, port = namespace_address(netns[1]), args.port or DEFAULT_NETNS_PORT
-        report = str(Path(args.out) / "bus.json") if args.bitrate else None
+        host, port = namespace_address(netns[1]), bus.port or DEFAULT_NETNS_PORT
+        report = str(out / "bus.json") if bus.bitrate else None
         return "remote", f"{host}:{port}", start_fallback_server(
-            port, host=host, bitrate=args.bitrate, data_bitrate=args.data_bitrate, tx_queue=args.tx_queue,
+            port, host=host, bitrate=bus.bitrate, data_bitrate=bus.data_bitrate, tx_queue=bus.tx_queue,
             report=report, netns=netns[1])
-    if args.bitrate is not None:
-        if args.interface:
+    if bus.bitrate is not None:
+        if bus.interface:
             raise BusError(f"--bitrate times a fallback bus that the run starts itself; drop --interface "
-                           f"{args.interface} (vcan and a server already running have no bit timing)")
-        port = args.port or free_port()
+                           f"{bus.interface} (vcan and a server already running have no bit timing)")
+        port = bus.port or free_port()
         return "remote", f"{FALLBACK_HOST}:{port}", start_fallback_server(
-            port, bitrate=args.bitrate, data_bitrate=args.data_bitrate, tx_queue=args.tx_queue,
-            report=str(Path(args.out) / "bus.json"))
-    if args.interface:
-        return args.interface, args.channel or "", None
+            port, bitrate=bus.bitrate, data_bitrate=bus.data_bitrate, tx_queue=bus.tx_queue,
+            report=str(out / "bus.json"))
+    if bus.interface:
+        return bus.interface, bus.channel or "", None
     if os.environ.get("CAN_INTERFACE"):
         return os.environ["CAN_INTERFACE"], os.environ.get("CAN_CHANNEL", ""), None
     if vcan_exists("vcan0"):
         return "socketcan", "vcan0", None
-    port = args.port or free_port()
+    port = bus.port or free_port()
     if port_open(FALLBACK_HOST, port):
         return "remote", f"{FALLBACK_HOST}:{port}", None
     server = start_fallback_server(port)
@@ -157,17 +159,18 @@ class Staller(threading.Thread):
         self.join(timeout=5)
 
 
-def check_netns(args: argparse.Namespace) -> None:
+def check_netns(spec: RunSpec) -> None:
     """--netns needs root, both namespaces, and the fallback bus (it starts its own)."""
-    if not args.netns:
+    netns = spec.bus.netns
+    if not netns:
         return
     if os.geteuid() != 0:
         raise BusError("--netns runs processes in network namespaces: it needs root")
-    missing = [ns for ns in args.netns if ns not in namespaces()]
+    missing = [ns for ns in netns if ns not in namespaces()]
     if missing:
-        raise BusError(f"no network namespace {', '.join(missing)}: run bus/netns-up.sh {' '.join(args.netns)}")
-    clashing = [flag for flag, given in (("--interface", args.interface), ("--gateway", args.gateway),
-                                         ("--record-bus", args.record_bus)) if given]
+        raise BusError(f"no network namespace {', '.join(missing)}: run bus/netns-up.sh {' '.join(netns)}")
+    clashing = [flag for flag, given in (("--interface", spec.bus.interface), ("--gateway", spec.gateway),
+                                         ("--record-bus", spec.record_bus)) if given]
     if clashing:
         raise BusError(f"--netns starts its own bus across the namespaces; drop {', '.join(clashing)}")
 
@@ -187,6 +190,15 @@ def start_router(netns: str, out: Path) -> tuple[subprocess.Popen, Path]:
             raise BusError(f"the Zenoh router in {netns} did not start: see {out / 'zenoh-router.out'}")
         time.sleep(0.1)
     return router, client
+
+
+def take_stop_signals() -> None:
+    """SIGTERM stops a run as cleanly as Ctrl-C, and Ctrl-C stops it even where it was started
+    with SIGINT ignored (a background job). Only the main thread can take signals: a run
+    called from another thread is stopped by its caller."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, raise_interrupt)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def show_progress(progress: Progress, task, began: float, duration: float) -> None:
@@ -231,122 +243,113 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
         proc.wait(timeout=grace)
 
 
-def _shared(args: argparse.Namespace, zenoh_config: str | None) -> dict:
-    """The options every child of a run shares: the parameter file, telemetry, the intrusion
-    policy and freshness state, CAN FD."""
-    return {"config": args.config, "zenoh_config": zenoh_config, "robot": args.robot,
-            "telemetry_rate": args.telemetry_rate, "no_telemetry": args.no_telemetry,
-            "on_intrusion": args.on_intrusion, "intrusion_threshold": args.intrusion_threshold,
-            "new_state": args.new_state, "fd": args.fd}
+def drive_for(spec: RunSpec, node: int, start: tuple[float, float, float], out: Path, key: str | None,
+              zenoh_config: str | None, interface: str | None = None, channel: str | None = None) -> FirmwareConfig:
+    """One drive's config: the spec's, with this process's bus, node, start, folder, key file
+    and Zenoh config (`interface` None: a rack's drive, whose process holds the bus)."""
+    return dataclasses.replace(spec.drive, interface=interface, channel=channel, node=node, start=start, out=str(out),
+                               key=key, zenoh_config=zenoh_config)
 
 
-def firmware_config(args: argparse.Namespace, node: int, start: tuple[float, float, float], out: Path,
-                    key: str | None, zenoh_config: str | None, interface: str | None = None,
-                    channel: str | None = None) -> FirmwareConfig:
-    """One drive's config, from a run's options (`interface` None: a rack's drive, whose
-    process holds the bus)."""
-    return FirmwareConfig(interface=interface, channel=channel, node=node, delay=args.delay, jitter=args.jitter,
-                          delay_step=tuple(args.delay_step) if args.delay_step else None, rate=args.firmware_rate,
-                          feedback_rate=args.feedback_rate, start=start, out=str(out), plant=args.plant, key=key,
-                          clock_offset=args.clock_offset, **_shared(args, zenoh_config))
+def controller_for(spec: RunSpec, node: int, out: Path, key: str | None, zenoh_config: str | None, interface: str,
+                   channel: str, offset: tuple[float, float] = (0.0, 0.0),
+                   begin_on_signal: bool = False) -> ControllerConfig:
+    """One controller's config: the spec's, with this process's bus, node, folder, key file,
+    Zenoh config and offset."""
+    return dataclasses.replace(spec.controller, interface=interface, channel=channel, node=node, out=str(out),
+                               key=key, zenoh_config=zenoh_config, offset=offset, begin_on_signal=begin_on_signal)
 
 
-def controller_config(args: argparse.Namespace, node: int, out: Path, key: str | None, zenoh_config: str | None,
-                      interface: str, channel: str, offset: tuple[float, float] = (0.0, 0.0),
-                      begin_on_signal: bool = False) -> ControllerConfig:
-    """One controller's config, from a run's options."""
-    return ControllerConfig(interface=interface, channel=channel, node=node, trajectory=args.trajectory,
-                            offset=offset, mode=args.mode, solver=args.solver, ts=args.ts, duration=args.duration,
-                            clock=args.clock, out=str(out), key=key, begin_on_signal=begin_on_signal,
-                            **_shared(args, zenoh_config))
+def run(spec: RunSpec) -> RunSummary:
+    """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
+    then write log.csv, summary.json and the figures; what it measured."""
+    if spec.robots > 1:
+        from .fleet import run_fleet
+
+        return with_run_keys(spec, run_fleet)
+    return with_run_keys(spec, _run)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    """Run firmware and controller over CAN, then write log.csv, summary.json and figures."""
-    return with_run_keys(args, _run)
-
-
-def _run(args: argparse.Namespace, keys: RunKeys) -> int:
+def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
     console = Console(stderr=True)
-    out = Path(args.out)
+    out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
     # a bad file is a one-line error here, before any process starts
-    load_plant(load_params(args.config), args.plant)
-    trajectory = make_trajectory(args.trajectory)
-    start = args.start or ",".join(f"{v:g}" for v in trajectory.start_pose)
-    check_netns(args)
-    interface, channel, server = choose_bus(args)
+    load_plant(load_params(spec.drive.config), spec.drive.plant)
+    trajectory = make_trajectory(spec.controller.trajectory)
+    start = spec.start or trajectory.start_pose
+    check_netns(spec)
+    netns = spec.bus.netns
+    interface, channel, server = choose_bus(spec.bus, out)
     servers = [server]
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
-                  + (f"; controller in {args.netns[0]}, drive in {args.netns[1]}" if args.netns else ""))
+                  + (f"; controller in {netns[0]}, drive in {netns[1]}" if netns else ""))
     bus_args = ["--interface", interface, "--channel", channel]
     firmware_bus = (interface, channel)
     gateway_argv = None
-    if args.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
+    if spec.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
         second_interface, second_channel, second_server = second_bus(interface)
         servers.append(second_server)
         firmware_bus = (second_interface, second_channel)
-        console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {args.gateway}")
+        console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {spec.gateway}")
         gateway_argv = ["inject", "--from", f"{interface}:{channel}", "--to", f"{second_interface}:{second_channel}",
-                        "--report", str(out / "gateway.json"), *shlex.split(args.gateway)]
-    zenoh_config = args.zenoh_config
+                        "--report", str(out / "gateway.json"), *shlex.split(spec.gateway)]
+    zenoh_config = spec.drive.zenoh_config
     router = None
-    if args.netns and not args.no_telemetry and not args.zenoh_config:
-        router, client = start_router(args.netns[1], out)
+    if netns and not spec.drive.no_telemetry and not zenoh_config:
+        router, client = start_router(netns[1], out)
         servers.append(router)
         zenoh_config = str(client)
-        console.print(f"telemetry: through the Zenoh router in {args.netns[1]} ({client})")
+        console.print(f"telemetry: through the Zenoh router in {netns[1]} ({client})")
     if not keys.keyed:
         console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can drive "
                       "the robot")
     firmware = controller = gateway = recorder = staller = None
     interrupted = False
     ended_early: set[str] = set()
-    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(args.ts), "--out", str(out / "sentinel.json")],
+    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out", str(out / "sentinel.json")],
                       out / "sentinel.out", module=True)
-    signal.signal(signal.SIGTERM, raise_interrupt)  # SIGTERM stops as cleanly as Ctrl-C
-    # Ctrl-C stops the run even where it was started with SIGINT ignored (a background job)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    take_stop_signals()
     publisher = None
-    if args.bitrate and not args.no_telemetry:
+    if spec.bus.bitrate and not spec.drive.no_telemetry:
         from .load_telemetry import BusLoadPublisher
 
-        publisher = BusLoadPublisher(out / "bus.json", args.zenoh_config)
+        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config)
         publisher.start()
     try:
         if gateway_argv:
             gateway = _spawn(gateway_argv, out / "gateway.out")
-        if args.record_bus:  # what the controller's side of the bus carried, as python-can logs it
-            recorder = _spawn(["record-bus", *bus_args, "--out", args.record_bus], out / "record-bus.out")
+        if spec.record_bus:  # what the controller's side of the bus carried, as python-can logs it
+            recorder = _spawn(["record-bus", *bus_args, "--out", spec.record_bus], out / "record-bus.out")
             wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
-        drive = firmware_config(args, args.node, parse_pose(start), out, keys.key_file("Firmware", args.node),
-                                zenoh_config, *firmware_bus)
+        drive = drive_for(spec, spec.node, start, out, keys.key_file("Firmware", spec.node), zenoh_config,
+                          *firmware_bus)
         firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",
-                          netns=args.netns[1] if args.netns else None)
+                          netns=netns[1] if netns else None)
         firmware_started = time.monotonic()
-        if args.controller == "c":
-            controller = _spawn(c_controller_argv(args, interface, channel, out), out / "controller.out",
-                                netns=args.netns[0] if args.netns else None, program=True)
+        if spec.program == "c":
+            controller = _spawn(c_controller_argv(spec, interface, channel, out), out / "controller.out",
+                                netns=netns[0] if netns else None, program=True)
         else:
-            control = controller_config(args, args.node, out, keys.key_file("Controller", args.node), zenoh_config,
-                                        interface, channel)
+            control = controller_for(spec, spec.node, out, keys.key_file("Controller", spec.node), zenoh_config,
+                                     interface, channel)
             controller = _spawn(["controller", *options_of("controller", control)], out / "controller.out",
-                                netns=args.netns[0] if args.netns else None)
-        if args.stall:
-            staller = Staller(args.stall, {"controller": (controller, time.monotonic()),
-                                           "firmware": (firmware, firmware_started)})
+                                netns=netns[0] if netns else None)
+        if spec.stall:
+            staller = Staller(list(spec.stall), {"controller": (controller, time.monotonic()),
+                                                 "firmware": (firmware, firmware_started)})
             staller.start()
         columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
         # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
         with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task("HIL run" if args.duration else "HIL run (until Ctrl-C)",
-                                     total=args.duration or None)
+            task = progress.add_task("HIL run" if spec.duration else "HIL run (until Ctrl-C)",
+                                     total=spec.duration or None)
             began = time.monotonic()
             while controller.poll() is None:
                 if firmware.poll() is not None:
                     ended_early.add("firmware")
                     break
-                show_progress(progress, task, began, args.duration)
+                show_progress(progress, task, began, spec.duration)
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: stopping the processes")
@@ -365,7 +368,7 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
         child_failure("gateway", gateway, out / "gateway.out", stopped_by_us=True)) if f]
     if "firmware" in ended_early and not failures:
         failures.append("firmware ended before the controller")
-    summary = write_run_summary(out, args, staller.done if staller else [])
+    summary = write_run_summary(out, spec, staller.done if staller else [])
     if summary is None and not failures:
         text = (out / "controller.out").read_text().strip().splitlines() if (out / "controller.out").exists() else []
         failures.append("controller wrote no summary" + (f": {text[-1]}" if text else ""))
@@ -374,34 +377,34 @@ def _run(args: argparse.Namespace, keys: RunKeys) -> int:
             failures.append("the firmware never reported a move it applied")
         print_summary(summary)
         for line in intrusion_lines(summary):
-            if args.on_intrusion == "stop":
+            if spec.controller.on_intrusion == "stop":
                 failures.append(line)
             else:
                 print(f"rhc-hil run: {line} (--on-intrusion count: it drove on)", file=sys.stderr)
     if interrupted:
-        return 130
+        return RunSummary.read(out, 130, failures, [], summary)
     if failures:
         for failure in failures:
             print(f"rhc-hil run: error: {failure}", file=sys.stderr)
-        return 1
-    if args.expect:
+        return RunSummary.read(out, 1, failures, [], summary)
+    missed = []
+    if spec.expect:
         from .verdict import check
 
-        missed = check(args.expect, summary)
-        summary["expect"] = {"bounds": [b.text for b in args.expect], "missed": missed}
+        missed = check(list(spec.expect), summary)
+        summary["expect"] = {"bounds": [b.text for b in spec.expect], "missed": missed}
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         for line in missed:
             print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
-        if missed:
-            return 1
-        console.print(f"every expectation met: {', '.join(b.text for b in args.expect)}")
-    return 0
+        if not missed:
+            console.print(f"every expectation met: {', '.join(b.text for b in spec.expect)}")
+    return RunSummary.read(out, 1 if missed else 0, failures, missed, summary)
 
 
 C_HEARTBEAT_WAIT_S = 180.0
 
 
-def c_controller_argv(args: argparse.Namespace, interface: str, channel: str, out: Path) -> list[str]:
+def c_controller_argv(spec: RunSpec, interface: str, channel: str, out: Path) -> list[str]:
     """The C controller's command line for this run (`rhc-hil codegen` built it)."""
     if interface == "socketcan":
         bus = ["--channel", channel]
@@ -411,8 +414,10 @@ def c_controller_argv(args: argparse.Namespace, interface: str, channel: str, ou
         raise BusError(f"the C controller speaks SocketCAN and the fallback bus, not {interface!r}")
     # it is up at once, the Python drive beside it may take many seconds to import (minutes under
     # emulation): the wait for its heartbeat is long, and the run sees a drive that died
-    return [args.c_controller, *bus, "--node", str(args.node), "--trajectory", args.trajectory, "--ts", str(args.ts),
-            "--duration", str(args.duration), "--heartbeat-timeout", str(C_HEARTBEAT_WAIT_S), "--out", str(out)]
+    control = spec.controller
+    return [spec.c_controller, *bus, "--node", str(spec.node), "--trajectory", control.trajectory,
+            "--ts", str(control.ts), "--duration", str(control.duration), "--heartbeat-timeout",
+            str(C_HEARTBEAT_WAIT_S), "--out", str(out)]
 
 
 def split_watchdog_trips(firmware: dict, controller: dict) -> tuple[list[dict], list[dict]]:
@@ -434,7 +439,7 @@ def _stalls_on_trajectory_time(stalls: list[dict], ctrl: dict) -> list[dict]:
             for s in stalls]
 
 
-def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = (),
+def write_run_summary(out: Path, spec: RunSpec, stalls: list[dict] = (),
                       shared: Path | None = None) -> dict | None:
     """Merge controller.json and firmware.json, add tracking errors; figures from log.csv.
     The sentinel's and the bus's figures are read from `shared` (a fleet's folder), else `out`."""
@@ -456,7 +461,7 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
     except (OSError, ValueError):
         host = None
     try:
-        bus = json.loads((shared / "bus.json").read_text()) if args.bitrate else None
+        bus = json.loads((shared / "bus.json").read_text()) if spec.bus.bitrate else None
     except (OSError, ValueError):
         bus = None
     rows = []
@@ -470,15 +475,15 @@ def write_run_summary(out: Path, args: argparse.Namespace, stalls: list[dict] = 
     rms_last, worst_last = (_none_if_nan(v) for v in tracking_stats(t, err, t_end - LAST_WINDOW_S))
     summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
-               "injected_delay_s": args.delay, "firmware": fw,
+               "injected_delay_s": spec.drive.delay, "firmware": fw,
                "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
-               "bus": bus, "netns": list(args.netns) if getattr(args, "netns", None) else None,
+               "bus": bus, "netns": list(spec.bus.netns) if spec.bus.netns else None,
                "stalls": _stalls_on_trajectory_time(list(stalls), ctrl),
                "watchdog_trips": len(fw.get("watchdog_events", []))}
     mid_run, at_end = split_watchdog_trips(fw, ctrl)
     summary["watchdog_trips_mid_run"], summary["watchdog_trips_at_end"] = len(mid_run), len(at_end)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if rows and wants_figures(args):
+    if rows and spec.figures:
         from .figures import plot_run
 
         for r in rows:

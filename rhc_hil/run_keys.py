@@ -52,11 +52,11 @@ class RunKeys:
             self._folder = None
 
 
-def with_run_keys(args, body) -> int:
-    """`body(args, keys)` with the run's keys (a bad key or state is a one-line error here,
+def with_run_keys(spec, body):
+    """`body(spec, keys)` with the run's keys (a bad key or state is a one-line error here,
     before any process starts), the children's key files removed afterwards."""
-    keys = RunKeys(args.key, args.new_state)
+    keys = RunKeys(spec.key, spec.drive.new_state)
     try:
-        return body(args, keys)
+        return body(spec, keys)
     finally:
         keys.close()

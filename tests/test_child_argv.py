@@ -81,7 +81,8 @@ KEPT = {(FirmwareConfig, "duration")}  # the drive runs on until the run stops i
 def test_every_run_option_a_child_takes_reaches_it(config_type):
     """Each option of `rhc-hil run` that names a field of a child's config, set to a value
     of its own, is in the config the run builds for that child: no run option is dropped."""
-    from rhc_hil.run import controller_config, firmware_config
+    from rhc_hil.commands.run import spec_from_args
+    from rhc_hil.run import controller_for, drive_for
 
     run = build_parser().parse_args(["run"])
     values = {"delay": 0.31, "jitter": 0.002, "delay_step": [(3.0, 0.2)], "firmware_rate": 250.0,
@@ -91,10 +92,11 @@ def test_every_run_option_a_child_takes_reaches_it(config_type):
               "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate"}
     for name, value in values.items():
         setattr(run, name, value)
+    spec = spec_from_args(run)  # through the run's typed spec, as `rhc-hil run` goes
     if config_type is FirmwareConfig:
-        built = firmware_config(run, 2, (0.0, 0.0, 0.0), "out", None, run.zenoh_config)
+        built = drive_for(spec, 2, (0.0, 0.0, 0.0), "out", None, run.zenoh_config)
     else:
-        built = controller_config(run, 2, "out", None, run.zenoh_config, "remote", "127.0.0.1:1")
+        built = controller_for(spec, 2, "out", None, run.zenoh_config, "remote", "127.0.0.1:1")
     taken = {f.name for f in dataclasses.fields(config_type)
              if RUN_NAME.get((config_type, f.name), f.name) in vars(run) and f.name not in PER_PROCESS
              and (config_type, f.name) not in KEPT}

@@ -19,9 +19,8 @@ from rhc_hil.argtypes import (
     positive_count,
     positive_seconds,
 )
+from rhc_hil.controller.config import TS_RANGE_S
 from rhc_hil.controller.params import MODES
-
-TS_RANGE_S = (0.01, 0.1)
 
 
 def check_ts(ts: float) -> None:

@@ -15,21 +15,20 @@ from rhc_hil.argtypes import (
     add_solver_argument,
     add_telemetry_arguments,
     add_wire_arguments,
-    check_wire_arguments,
     expectations,
     gateway_options,
     node_id,
     nonnegative_seconds,
     parse_delay_step,
+    parse_pose,
     parse_stall,
     port_number,
     positive_hz,
     positive_seconds,
     robot_count,
+    wants_figures,
 )
 from rhc_hil.controller.params import MODES
-
-from .controller import check_ts
 
 
 def netns_pair(text: str) -> tuple[str, str]:
@@ -100,41 +99,46 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.set_defaults(func=main)
 
 
-def check_c_controller(args: argparse.Namespace) -> None:
-    """What the C controller does not do, as a one-line error before anything starts."""
-    import os
+def spec_from_args(args: argparse.Namespace):
+    """The typed run that the options stand for (rhc_hil.run_spec.RunSpec); SpecError names
+    what does not fit together."""
+    from rhc_hil.controller.config import ControllerConfig
+    from rhc_hil.firmware_sim.process import FirmwareConfig
+    from rhc_hil.run_spec import SHARED, BusSpec, RunSpec
 
-    missing = [what for what, asked in (
-        ("--key (it sends and takes unauthenticated frames only)", args.key or os.environ.get("RHC_HIL_KEY_FILE")),
-        ("--fd", args.fd), ("--clock separate", args.clock != "shared"), ("--robots", args.robots > 1),
-        (f"--mode {args.mode}", args.mode != "robust")) if asked]
-    if missing:
-        raise UsageError(f"the C controller does not take {missing[0]}")
+    shared = {name: getattr(args, name) for name in SHARED}
+    drive = FirmwareConfig(delay=args.delay, jitter=args.jitter,
+                           delay_step=tuple(args.delay_step) if args.delay_step else None, rate=args.firmware_rate,
+                           feedback_rate=args.feedback_rate, plant=args.plant, clock_offset=args.clock_offset, **shared)
+    controller = ControllerConfig(trajectory=args.trajectory, mode=args.mode, solver=args.solver, ts=args.ts,
+                                  duration=args.duration, clock=args.clock, **shared)
+    bus = BusSpec(interface=args.interface, channel=args.channel, port=args.port, bitrate=args.bitrate,
+                  data_bitrate=args.data_bitrate, tx_queue=args.tx_queue, netns=args.netns)
+    return RunSpec(drive=drive, controller=controller, bus=bus, node=args.node,
+                   start=parse_pose(args.start) if args.start else None, robots=args.robots,
+                   drive_rack=args.drive_rack, gateway=args.gateway, stall=tuple(args.stall or ()),
+                   record_bus=args.record_bus, out=args.out, expect=tuple(args.expect or ()),
+                   figures=wants_figures(args), program=args.controller,
+                   c_controller=getattr(args, "c_controller", None), key=args.key)
 
 
 def main(args: argparse.Namespace) -> int:
-    """Check the values that argparse cannot, then run."""
-    from rhc_hil.run import cmd_run
+    """Check the values that argparse cannot, build the run's spec, then run it."""
+    from rhc_hil.run import run
+    from rhc_hil.sim_spec import SpecError
 
-    check_ts(args.ts)
-    check_wire_arguments(args, "rhc-hil run")
-    if args.clock_offset and args.clock == "shared":
-        print("rhc-hil run: error: --clock-offset gives the drive a clock of its own: add --clock separate",
-              file=sys.stderr)
-        return 2
-    if args.controller == "c":
-        check_c_controller(args)
+    try:
+        spec = spec_from_args(args)
+    except SpecError as exc:
+        raise UsageError(str(exc)) from None
     if args.solver == "codegen" or args.controller == "c":  # built here, once, before any process starts
+        import dataclasses
+
         from rhc_hil.codegen import ensure_built
         from rhc_hil.controller.compiled import check_compiled_mode
         from rhc_hil.controller.params import load_params
 
         check_compiled_mode(args.mode)
         library, _ = ensure_built(load_params(args.config), lambda line: print(line, file=sys.stderr))
-        args.c_controller = str(library.parent / "rhc-controller")
-    if args.robots > 1:
-        from rhc_hil.fleet import check_fleet_arguments, cmd_fleet
-
-        check_fleet_arguments(args)
-        return cmd_fleet(args)
-    return cmd_run(args)
+        spec = dataclasses.replace(spec, c_controller=str(library.parent / "rhc-controller"))
+    return run(spec).exit_code

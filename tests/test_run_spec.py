@@ -1,0 +1,67 @@
+"""A HIL run as a typed library call: `run(RunSpec(...))` starts the real processes over the
+fallback bus and returns a typed `RunSummary`; a spec that does not fit together is refused
+before anything starts."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+from rhc_hil.controller.config import ControllerConfig
+from rhc_hil.firmware_sim.process import FirmwareConfig
+
+from rhc_hil.cli import build_parser
+from rhc_hil.commands.run import spec_from_args
+from rhc_hil.run import run
+from rhc_hil.run_spec import BusSpec, RunSpec, RunSummary
+from rhc_hil.sim_spec import SpecError
+from rhc_hil.verdict import parse_expectations
+
+QUIET = {"no_telemetry": True}
+
+
+def test_a_run_is_a_library_call_that_returns_its_figures(tmp_path):
+    spec = RunSpec(drive=FirmwareConfig(delay=0.1, **QUIET), controller=ControllerConfig(duration=3.0, **QUIET),
+                   out=str(tmp_path), figures=False, expect=tuple(parse_expectations("latency<=1us")))
+    result = run(spec)
+    assert isinstance(result, RunSummary) and result.out == tmp_path
+    # the verdict it was given: missed, and said so, with the figure
+    assert result.exit_code == 1 and len(result.expect_missed) == 1 and "latency = " in result.expect_missed[0]
+    assert result.failures == ()
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert result.summary == written and result.latency_measured_s == written["latency_measured_s"]
+    assert result.latency_measured_s >= 0.1 and result.injected_delay_s == 0.1  # the drive held what it was told
+    assert isinstance(result.rms_last10s_m, float) and result.watchdog_trips_mid_run == 0
+
+
+@pytest.mark.parametrize("change,says", [
+    ({"controller": ControllerConfig(ts=0.5)}, "--ts must be between"),
+    ({"drive": FirmwareConfig(fd=True)}, "told different fd"),
+    ({"drive": FirmwareConfig(clock_offset=2.0)}, "--clock separate"),
+    ({"robots": 3, "gateway": "--fwd-delay 0.1"}, "--robots 3 does not take --gateway"),
+    ({"robots": 17}, "--robots must be 1..16"),
+    ({"program": "c", "key": "k"}, "the C controller does not take --key"),
+    ({"bus": BusSpec(data_bitrate=2_000_000)}, "give --fd too"),
+    ({"stall": (("gateway", 1.0, 1.0),)}, "PROCESS:T:S"),
+])
+def test_a_spec_that_does_not_fit_together_is_refused_in_one_line(change, says):
+    with pytest.raises(SpecError, match=says) as refused:
+        RunSpec(**change)
+    assert "\n" not in str(refused.value)
+
+
+def test_the_command_line_only_builds_the_spec():
+    args = build_parser().parse_args(["run", "--delay", "0.3", "--trajectory", "circle", "--duration", "12",
+                                      "--bitrate", "500k", "--robots", "2", "--no-drive-rack", "--no-telemetry",
+                                      "--expect", "rms<=5mm"])
+    with pytest.raises(SpecError, match="does not take --expect"):
+        spec_from_args(args)
+    args.expect = None
+    spec = spec_from_args(args)
+    assert (spec.drive.delay, spec.controller.trajectory, spec.duration) == (0.3, "circle", 12.0)
+    assert spec.bus.bitrate == 500_000 and spec.robots == 2 and not spec.drive_rack
+    assert spec.drive.no_telemetry and spec.controller.no_telemetry
+    # the spec's defaults are the command line's
+    defaults = spec_from_args(build_parser().parse_args(["run"]))
+    assert dataclasses.replace(defaults, figures=True) == RunSpec()
