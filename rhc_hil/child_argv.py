@@ -77,3 +77,38 @@ def options_of(command: str, config: Any) -> list[str]:
         else:
             argv.append(f"{flag}={_text(action, value)}")
     return argv
+
+
+def options_namespace(command: str, values: dict[str, Any]) -> argparse.Namespace:
+    """The parsed options of `rhc-hil COMMAND` with `values` (by destination) given, each read
+    by the option's own type and checked against its choices, as the command line would;
+    ValueError in one line naming the option otherwise."""
+    from .cli import build_parser
+
+    actions = _options(command)
+    parsed = build_parser().parse_args([command])
+    for name, value in values.items():
+        action = actions.get(name)
+        if action is None or name == "help":
+            raise ValueError(f"{name}: not an option of rhc-hil {command}")
+        flag = next(s for s in action.option_strings if s.startswith("--"))
+        if action.nargs == 0 or isinstance(action, argparse.BooleanOptionalAction):
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} ({flag}) is true or false, got {value!r}")
+            setattr(parsed, name, value)
+            continue
+        items = value if isinstance(action, argparse._AppendAction) else [value]
+        if not isinstance(items, list):
+            raise ValueError(f"{name} ({flag}) takes a list, got {value!r}")
+        read = []
+        for item in items:
+            try:
+                item = action.type(str(item)) if action.type else str(item)
+            except (argparse.ArgumentTypeError, ValueError) as exc:
+                raise ValueError(f"{name} ({flag}): {str(exc).splitlines()[0]}") from None
+            if action.choices is not None and item not in action.choices:
+                raise ValueError(f"{name} ({flag}) must be one of {', '.join(map(str, action.choices))}, "
+                                 f"got {item!r}")
+            read.append(item)
+        setattr(parsed, name, read if isinstance(action, argparse._AppendAction) else read[0])
+    return parsed

@@ -101,7 +101,7 @@ class FleetStart:
 def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     """Run the fleet of `spec` (its robots, each its own drive and controller, on one bus),
     then summarise each robot and the bus; the fleet's outcome."""
-    console = Console(stderr=True)
+    console = Console(stderr=True, quiet=not spec.report)
     out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
     trajectory = make_trajectory(spec.controller.trajectory)
@@ -217,7 +217,8 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     if None not in server_cpu:
         fleet["bus_server_cpu_run_s"] = server_cpu[1] - server_cpu[0]
     (out / "fleet.json").write_text(json.dumps(fleet, indent=1) + "\n")
-    print_fleet(fleet)
+    if spec.report:
+        print_fleet(fleet)
     if interrupted:
         return RunSummary.read(out, 130, failures, [], fleet)
     for failure in failures:
@@ -248,7 +249,15 @@ def _fleet_summary(out: Path, spec: RunSpec, robots: list[dict]) -> dict:
         except (OSError, ValueError):
             return None
 
-    return {"robots": robots, "count": len(robots), "duration_s": spec.duration, "ts": spec.controller.ts,
+    def worst(key: str) -> float | None:
+        values = [r[key] for r in robots if r.get(key) is not None]
+        return max(values) if values else None
+
+    # the worst robot's tracking and the fleet's trips, under the names a single run's summary uses
+    trips = sum(r.get("watchdog_trips_mid_run") or 0 for r in robots)
+    return {"rms_position_error_m": worst("rms_position_error_m"),
+            "max_position_error_m": worst("max_position_error_m"), "watchdog_trips_mid_run": trips,
+            "robots": robots, "count": len(robots), "duration_s": spec.duration, "ts": spec.controller.ts,
             "delay_s": spec.drive.delay, "trajectory": spec.controller.trajectory, "host": read("sentinel.json"),
             "bus": read("bus.json") if spec.bus.bitrate else None}
 

@@ -75,6 +75,9 @@ def choose_bus(bus: BusSpec, out: Path) -> tuple[str, str, subprocess.Popen | No
             report=str(out / "bus.json"))
     if bus.interface:
         return bus.interface, bus.channel or "", None
+    if not bus.shared:
+        port = bus.port or free_port()
+        return "remote", f"{FALLBACK_HOST}:{port}", start_fallback_server(port)
     if os.environ.get("CAN_INTERFACE"):
         return os.environ["CAN_INTERFACE"], os.environ.get("CAN_CHANNEL", ""), None
     if vcan_exists("vcan0"):
@@ -260,6 +263,20 @@ def controller_for(spec: RunSpec, node: int, out: Path, key: str | None, zenoh_c
                                key=key, zenoh_config=zenoh_config, offset=offset, begin_on_signal=begin_on_signal)
 
 
+def with_compiled(spec: RunSpec, say) -> RunSpec:
+    """The spec, with the C code it needs built (once, before any process starts; `say`
+    hears the build): the C step for solver codegen, rhc-controller for program c."""
+    if spec.controller.solver != "codegen" and spec.program != "c":
+        return spec
+    from rhc_hil.controller.compiled import check_compiled_mode
+
+    from .codegen import ensure_built
+
+    check_compiled_mode(spec.controller.mode)
+    library, _ = ensure_built(load_params(spec.controller.config), say)
+    return dataclasses.replace(spec, c_controller=str(library.parent / "rhc-controller"))
+
+
 def run(spec: RunSpec) -> RunSummary:
     """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
     then write log.csv, summary.json and the figures; what it measured."""
@@ -271,7 +288,7 @@ def run(spec: RunSpec) -> RunSummary:
 
 
 def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
-    console = Console(stderr=True)
+    console = Console(stderr=True, quiet=not spec.report)
     out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
     # a bad file is a one-line error here, before any process starts
@@ -375,7 +392,8 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
     if summary is not None:
         if not summary.get("latency_samples"):
             failures.append("the firmware never reported a move it applied")
-        print_summary(summary)
+        if spec.report:
+            print_summary(summary)
         for line in intrusion_lines(summary):
             if spec.controller.on_intrusion == "stop":
                 failures.append(line)

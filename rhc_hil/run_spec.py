@@ -21,7 +21,7 @@ from rhc_hil.controller.config import TS_RANGE_S, ControllerConfig
 from rhc_hil.controller.params import MODES
 from rhc_hil.firmware_sim.process import FirmwareConfig
 
-from .argtypes import MAX_ROBOTS, wire_problem
+from .argtypes import MAX_ROBOTS, UsageError, parse_pose, wire_problem
 from .sim_spec import SpecError
 from .verdict import Bound
 
@@ -45,6 +45,7 @@ class BusSpec:
     data_bitrate: int | None = None
     tx_queue: int | None = None
     netns: tuple[str, str] | None = None
+    shared: bool = True               # False: never a bus others are on (vcan0, $CAN_INTERFACE), always one's own
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class RunSpec:
     program: str = "python"           # the controller process: python, or c (rhc-controller)
     c_controller: str | None = None   # the built rhc-controller, for program c
     key: str | None = None            # the master key file (None: RHC_HIL_KEY_FILE, else unauthenticated)
+    report: bool = True               # show progress and the summary's table (a campaign's runs do not)
 
     def __post_init__(self) -> None:
         drive, control = self.drive, self.controller
@@ -165,3 +167,26 @@ class RunSummary:
                    watchdog_trips_mid_run=summary.get("watchdog_trips_mid_run", 0),
                    solver_failures=summary.get("solver_failures", 0), frames_rejected=rejected, summary=summary)
 
+
+
+def spec_from_options(options, figures: bool = True) -> RunSpec:
+    """The run that `rhc-hil run`'s parsed options stand for (by their names); SpecError
+    names what does not fit together."""
+    shared = {name: getattr(options, name) for name in SHARED}
+    try:
+        start = parse_pose(options.start) if isinstance(options.start, str) else options.start
+    except UsageError as exc:
+        raise SpecError(str(exc)) from None
+    drive = FirmwareConfig(delay=options.delay, jitter=options.jitter,
+                           delay_step=tuple(options.delay_step) if options.delay_step else None,
+                           rate=options.firmware_rate, feedback_rate=options.feedback_rate, plant=options.plant,
+                           clock_offset=options.clock_offset, **shared)
+    controller = ControllerConfig(trajectory=options.trajectory, mode=options.mode, solver=options.solver,
+                                  ts=options.ts, duration=options.duration, clock=options.clock, **shared)
+    bus = BusSpec(interface=options.interface, channel=options.channel, port=options.port, bitrate=options.bitrate,
+                  data_bitrate=options.data_bitrate, tx_queue=options.tx_queue, netns=options.netns)
+    return RunSpec(drive=drive, controller=controller, bus=bus, node=options.node,
+                   start=start, robots=options.robots,
+                   drive_rack=options.drive_rack, gateway=options.gateway, stall=tuple(options.stall or ()),
+                   record_bus=options.record_bus, out=options.out, expect=tuple(options.expect or ()),
+                   figures=figures, program=options.controller, key=options.key)

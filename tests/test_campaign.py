@@ -32,9 +32,9 @@ delay_mismatch = [-0.2, 0.0, 0.2, 0.4]
 """
 
 
-def campaign_cli(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def campaign_cli(*argv: str, timeout: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rhc_hil.cli", "campaign", *argv], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=env)
 
 
 def rows(folder: Path) -> list[dict]:
@@ -178,6 +178,11 @@ def test_a_run_that_fails_is_tried_again_then_recorded_failed_with_its_reason(tm
      "delay_s"),
     ('kind = "simulate"\n[base]\ndelay_s = 0.1\n[grid]\ndelay_s = [0.2]\n', "delay_s"),
     ('kind = "simulate"\n[base\n', "not TOML"),
+    ('kind = "run"\n[base]\nout = "x"\n', "out: a campaign sets it"),
+    ('kind = "run"\n[grid]\ndelay = [0.1, -1]\n', "delay (--delay)"),
+    ('kind = "run"\n[base]\nbogus = 1\n', "bogus: not an option of rhc-hil run"),
+    ('kind = "run"\n[base]\nrobots = 2\nnode = 3\n', "does not take --node"),
+    ('kind = "run"\nmetrics = ["step_time_us_p50"]\n', "step_time_us_p50 is not a figure of a run run"),
     ('kind = "simulate"\nrepeats = 1000\n[grid]\ndelay_s = [' + ", ".join(["0.1"] * 101) + "]\n", "101000 runs"),
 ])
 def test_a_bad_campaign_file_is_one_line_naming_the_key_and_exit_2(tmp_path, text, named):
@@ -227,6 +232,36 @@ def test_a_missed_expect_exits_1_and_plot_draws_the_heatmap_again(tmp_path):
     assert wrong.returncode == 2 and "not a swept field" in wrong.stderr
     empty = campaign_cli("--plot", str(tmp_path))
     assert empty.returncode == 2 and "holds no campaign" in empty.stderr
+
+
+def test_a_hil_campaign_runs_real_runs_side_by_side_each_on_a_bus_of_its_own(tmp_path):
+    """Two HIL runs at once (kind "run": rhc_hil.run.run in each worker), each with its drive
+    and controller as OS processes on a fallback bus of its own, even where the environment
+    names a bus for every run (CAN_INTERFACE, as vcan0 would be)."""
+    import os
+
+    from rhc_hil.bus.connect import start_fallback_server
+
+    file = tmp_path / "hil.toml"
+    file.write_text('kind = "run"\nmetrics = ["latency_measured_s", "rms_position_error_last10s_m"]\n'
+                    '[base]\nduration = 4\n[grid]\ndelay = [0.1, 0.3]\n')
+    port = free_port()
+    common = start_fallback_server(port)
+    try:
+        proc = campaign_cli(str(file), "--out", str(tmp_path / "out"), "--workers", "2",
+                            env={**os.environ, "CAN_INTERFACE": "remote", "CAN_CHANNEL": f"127.0.0.1:{port}"})
+    finally:
+        common.terminate()
+        common.wait(timeout=10)
+    assert proc.returncode == 0, proc.stderr
+    ran = rows(tmp_path / "out")
+    assert [r["status"] for r in ran] == ["done", "done"]
+    for row in ran:  # each measured the delay its own drive held, not the other's
+        assert float(row["delay"]) <= float(row["latency_measured_s"]) < float(row["delay"]) + 0.1
+        folder = tmp_path / "out" / "runs" / row["id"]
+        controller, drive = (json.loads((folder / f"{who}.json").read_text()) for who in ("controller", "firmware"))
+        # its drive saw its own controller's frames and nobody else's: no bus was shared
+        assert 0 < drive["frames_seen"] <= sum(controller["frames_sent"].values())
 
 
 def test_the_printed_schema_is_a_valid_json_schema_that_refuses_a_bad_file():

@@ -81,8 +81,8 @@ KEPT = {(FirmwareConfig, "duration")}  # the drive runs on until the run stops i
 def test_every_run_option_a_child_takes_reaches_it(config_type):
     """Each option of `rhc-hil run` that names a field of a child's config, set to a value
     of its own, is in the config the run builds for that child: no run option is dropped."""
-    from rhc_hil.commands.run import spec_from_args
     from rhc_hil.run import controller_for, drive_for
+    from rhc_hil.run_spec import spec_from_options
 
     run = build_parser().parse_args(["run"])
     values = {"delay": 0.31, "jitter": 0.002, "delay_step": [(3.0, 0.2)], "firmware_rate": 250.0,
@@ -92,7 +92,7 @@ def test_every_run_option_a_child_takes_reaches_it(config_type):
               "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate"}
     for name, value in values.items():
         setattr(run, name, value)
-    spec = spec_from_args(run)  # through the run's typed spec, as `rhc-hil run` goes
+    spec = spec_from_options(run)  # through the run's typed spec, as `rhc-hil run` goes
     if config_type is FirmwareConfig:
         built = drive_for(spec, 2, (0.0, 0.0, 0.0), "out", None, run.zenoh_config)
     else:

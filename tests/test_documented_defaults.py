@@ -52,8 +52,9 @@ DOCUMENTED = [
      lambda: re.search(r"RHC_HIL_VM_CPU:-(\w+)", (ROOT / "bus/vm/vcan-vm").read_text()).group(1), "max"),
     ("docs/manual.md", "`[rhc] prediction_filter_ratio` (default 1.0)", lambda: PARAMS.rhc.prediction_filter_ratio,
      1.0),
-    ("docs/campaigns.md", "`--workers N` (default: one per core)", lambda: (ns("campaign").workers, default_workers()),
-     (None, os.cpu_count())),
+    ("docs/campaigns.md", "`--workers N` (default: one per core; for HIL runs one per 2 cores)",
+     lambda: (ns("campaign").workers, default_workers(), default_workers("run")),
+     (None, os.cpu_count(), max(1, os.cpu_count() // 2))),
     ("docs/manual.md", "At the defaults (h = 4, Ts = 0.1 s)",
      lambda: (PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s, ns("run").ts, ns("controller").ts), (4, 0.1, 0.1, 0.1)),
 ]

@@ -12,9 +12,8 @@ from rhc_hil.controller.config import ControllerConfig
 from rhc_hil.firmware_sim.process import FirmwareConfig
 
 from rhc_hil.cli import build_parser
-from rhc_hil.commands.run import spec_from_args
 from rhc_hil.run import run
-from rhc_hil.run_spec import BusSpec, RunSpec, RunSummary
+from rhc_hil.run_spec import BusSpec, RunSpec, RunSummary, spec_from_options
 from rhc_hil.sim_spec import SpecError
 from rhc_hil.verdict import parse_expectations
 
@@ -56,12 +55,12 @@ def test_the_command_line_only_builds_the_spec():
                                       "--bitrate", "500k", "--robots", "2", "--no-drive-rack", "--no-telemetry",
                                       "--expect", "rms<=5mm"])
     with pytest.raises(SpecError, match="does not take --expect"):
-        spec_from_args(args)
+        spec_from_options(args)
     args.expect = None
-    spec = spec_from_args(args)
+    spec = spec_from_options(args)
     assert (spec.drive.delay, spec.controller.trajectory, spec.duration) == (0.3, "circle", 12.0)
     assert spec.bus.bitrate == 500_000 and spec.robots == 2 and not spec.drive_rack
     assert spec.drive.no_telemetry and spec.controller.no_telemetry
     # the spec's defaults are the command line's
-    defaults = spec_from_args(build_parser().parse_args(["run"]))
+    defaults = spec_from_options(build_parser().parse_args(["run"]))
     assert dataclasses.replace(defaults, figures=True) == RunSpec()

@@ -38,17 +38,36 @@ class Outcome:
 def run_cell(kind: str, fields: dict[str, Any], run_dir: str) -> tuple[dict[str, Any], float]:
     """One run, in whichever process runs it: (its summary, its wall time in s). It writes
     log.csv and summary.json in `run_dir` (on a cluster: on the worker's file system)."""
+    began = time.monotonic()
+    if kind == "run":
+        return run_hil(fields, run_dir), time.monotonic() - began
     from rhc_hil.sim_spec import run_simulation
     from rhc_hil.simulate import write_outputs
 
     from .plan import spec_of
 
-    if kind != "simulate":
-        raise ValueError(f"unknown campaign kind {kind!r}")
-    began = time.monotonic()
     result = run_simulation(spec_of(fields))
     write_outputs(result, Path(run_dir), figures=False)
     return result.summary, time.monotonic() - began
+
+
+class RunFailed(RuntimeError):
+    """A HIL run that did not complete (not one that completed and missed a bound)."""
+
+
+def run_hil(fields: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """One HIL run (rhc_hil.run.run) in `run_dir`; its summary. RunFailed names why a run
+    did not complete."""
+    from rhc_hil.run import run, with_compiled
+
+    from .plan import run_spec_of
+
+    result = run(with_compiled(run_spec_of(fields, run_dir), lambda line: None))
+    if result.exit_code == 130:
+        raise KeyboardInterrupt
+    if result.failures or not result.summary:
+        raise RunFailed("; ".join(result.failures) or "the run wrote no summary")
+    return result.summary
 
 
 def one_line(exc: BaseException) -> str:

@@ -33,9 +33,11 @@ class CampaignResult:
     interrupted: bool
 
 
-def default_workers() -> int:
-    """Offline runs: one per core."""
-    return max(1, os.cpu_count() or 1)
+def default_workers(kind: str = "simulate") -> int:
+    """Offline runs: one per core. HIL runs are real time, so half as many: each has a drive
+    and a controller that must keep their periods."""
+    cores = os.cpu_count() or 1
+    return max(1, cores // 2 if kind == "run" else cores)
 
 
 def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, scheduler: str | None = None,
@@ -70,7 +72,7 @@ def _run(campaign: Campaign, out: Path, workers: int | None, client, restart: bo
     interrupted = False
     try:
         if tasks:
-            execute(tasks, workers or default_workers(), client, report)
+            execute(tasks, workers or default_workers(campaign.kind), client, report)
     except KeyboardInterrupt:
         interrupted = True
     finally:

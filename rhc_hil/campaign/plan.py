@@ -39,17 +39,26 @@ import numpy as np
 from jsonschema import Draft202012Validator
 from jsonschema.exceptions import best_match
 
+from rhc_hil.run_spec import RunSpec, spec_from_options
 from rhc_hil.sim_spec import SimSpec, SpecError
 from rhc_hil.verdict import parse_expectations
 
-KINDS = ("simulate",)
-# the figures of a simulate run's summary that a campaign can collect (rhc_hil.simulate.summarise)
-METRICS = ("rms_position_error_m", "max_position_error_m", "max_position_error_whole_run_m",
-           "constraint_violations", "solver_failures",
-           "capped_solves", "guard_activations", "step_time_us_p50", "step_time_us_p99")
+# the figures of each kind's summary that a campaign can collect: an offline run's
+# (rhc_hil.simulate.summarise) and a HIL run's (its summary.json, rhc_hil.run)
+METRICS = {
+    "simulate": ("rms_position_error_m", "max_position_error_m", "max_position_error_whole_run_m",
+                 "constraint_violations", "solver_failures", "capped_solves", "guard_activations",
+                 "step_time_us_p50", "step_time_us_p99"),
+    "run": ("rms_position_error_m", "max_position_error_m", "rms_position_error_last10s_m",
+            "max_position_error_last10s_m", "latency_measured_s", "latency_s_p50", "latency_s_p99",
+            "watchdog_trips_mid_run", "solver_failures", "capped_solves", "overruns", "stale_periods"),
+}
+KINDS = tuple(METRICS)
 DEFAULT_METRICS = ("rms_position_error_m", "max_position_error_m", "solver_failures")
 SPEC_FIELDS = tuple(f.name for f in dataclasses.fields(SimSpec) if f.name != "params")
-FIELD_NAME = "^(" + "|".join(SPEC_FIELDS) + r"|[a-z_]+\.[a-z_0-9]+)$"
+FIELD_NAME = r"^[a-z_]+(\.[a-z_0-9]+)?$"  # a run's field, or SECTION.KEY of the parameter file (simulate)
+# what a HIL campaign sets for each run itself
+RUN_OWN = ("out", "expect", "figures")
 _VALUE = {"type": ["number", "string", "boolean", "array"]}
 CAMPAIGN_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -60,7 +69,8 @@ CAMPAIGN_SCHEMA = {
         "kind": {"enum": list(KINDS)},
         "name": {"type": "string"},
         "repeats": {"type": "integer", "minimum": 1, "maximum": 1000},
-        "metrics": {"type": "array", "items": {"enum": list(METRICS)}, "minItems": 1, "uniqueItems": True},
+        "metrics": {"type": "array", "items": {"enum": sorted({m for ms in METRICS.values() for m in ms})},
+                    "minItems": 1, "uniqueItems": True},
         "expect": {"type": "string"},
         "base": {"type": "object", "propertyNames": {"pattern": FIELD_NAME}, "additionalProperties": _VALUE},
         "grid": {"type": "object", "propertyNames": {"pattern": FIELD_NAME},
@@ -117,11 +127,39 @@ class Campaign:
 
 
 def spec_of(fields: dict[str, Any]) -> SimSpec:
-    """The SimSpec of a run's fields ("section.key" ones go to its params)."""
+    """The SimSpec of an offline run's fields ("section.key" ones go to its params)."""
     plain = {k: v for k, v in fields.items() if "." not in k}
+    unknown = sorted(set(plain) - set(SPEC_FIELDS))
+    if unknown:
+        raise SpecError(f"{unknown[0]}: not a field of an offline run (fields: {', '.join(SPEC_FIELDS)})")
     if isinstance(plain.get("start"), list):
         plain["start"] = tuple(plain["start"])
     return SimSpec(**plain, params={k: v for k, v in fields.items() if "." in k})
+
+
+def run_spec_of(fields: dict[str, Any], out: str = "out/campaign-run") -> RunSpec:
+    """The RunSpec of a HIL run's fields: `rhc-hil run`'s options by name, each read as the
+    command line reads it. The run is on a bus of its own, with its telemetry off unless a
+    field turns it on, and reports nothing."""
+    from rhc_hil.child_argv import options_namespace
+
+    own = sorted(set(fields) & set(RUN_OWN))
+    if own:
+        raise SpecError(f"{own[0]}: a campaign sets it for each run itself")
+    try:
+        options = options_namespace("run", {"no_telemetry": True, **fields, "out": out})
+    except ValueError as exc:
+        raise SpecError(str(exc)) from None
+    spec = spec_from_options(options, figures=False)
+    return dataclasses.replace(spec, report=False, bus=dataclasses.replace(spec.bus, shared=False))
+
+
+def check_fields(kind: str, fields: dict[str, Any]) -> None:
+    """SpecError if the fields do not make a run of `kind`."""
+    if kind == "run":
+        run_spec_of(fields)
+    else:
+        spec_of(fields)
 
 
 def load_campaign(path: str | Path) -> Campaign:
@@ -142,6 +180,10 @@ def campaign_from(data: dict[str, Any], source: str = "campaign", name: str = "c
     if error is not None:
         where = ".".join(str(p) for p in error.absolute_path) or "the file"
         raise CampaignError(f"{source}: {where}: {error.message}")
+    unknown = [m for m in data.get("metrics", ()) if m not in METRICS[data["kind"]]]
+    if unknown:
+        raise CampaignError(f"{source}: metrics: {unknown[0]} is not a figure of a {data['kind']} run "
+                            f"(its figures: {', '.join(METRICS[data['kind']])})")
     expect = data.get("expect")
     if expect is not None:
         try:
@@ -167,7 +209,7 @@ def campaign_from(data: dict[str, Any], source: str = "campaign", name: str = "c
     for index, varied in enumerate(cells):
         fields = {**base, **varied}
         try:
-            spec_of(fields)
+            check_fields(data["kind"], fields)
         except (SpecError, TypeError) as exc:
             label = ", ".join(f"{k}={v}" for k, v in varied.items()) or "base"
             raise CampaignError(f"{source}: cell {index} ({label}): {exc}") from None

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("file", nargs="?", help="the campaign file (TOML; see docs/campaigns.md)")
     parser.add_argument("--out", default=None, help="the campaign's folder (default: out/campaign/<file's name>)")
     parser.add_argument("--workers", type=positive_count, default=None,
-                        help="joblib processes on this host (default: one per core)")
+                        help="joblib processes on this host (default: one per core; HIL runs, one per 2 cores)")
     parser.add_argument("--scheduler", type=scheduler_address, default=None, metavar="tcp://HOST:PORT",
                         help="run on the Dask cluster of this scheduler (`dask scheduler`, `dask worker`)")
     parser.add_argument("--restart", action="store_true",
@@ -76,8 +76,10 @@ def run(campaign, out: Path, workers: int | None, scheduler: str | None, restart
 
     check_folder(out, campaign, restart)  # before anything is said or run
     console = Console(stderr=True)
-    where = f"the Dask cluster at {scheduler}" if scheduler else f"{workers or default_workers()} joblib workers"
-    console.print(f"campaign {campaign.name}: {len(campaign.runs)} {campaign.kind} runs "
+    count = workers or default_workers(campaign.kind)
+    where = f"the Dask cluster at {scheduler}" if scheduler else f"{count} joblib workers"
+    what = "HIL" if campaign.kind == "run" else "offline"
+    console.print(f"campaign {campaign.name}: {len(campaign.runs)} {what} runs "
                   f"({len(campaign.runs) // campaign.repeats} cells x {campaign.repeats}) on {where}, into {out}")
     columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[failed]} failed"), TimeRemainingColumn()]

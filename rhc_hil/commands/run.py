@@ -20,7 +20,6 @@ from rhc_hil.argtypes import (
     node_id,
     nonnegative_seconds,
     parse_delay_step,
-    parse_pose,
     parse_stall,
     port_number,
     positive_hz,
@@ -99,46 +98,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.set_defaults(func=main)
 
 
-def spec_from_args(args: argparse.Namespace):
-    """The typed run that the options stand for (rhc_hil.run_spec.RunSpec); SpecError names
-    what does not fit together."""
-    from rhc_hil.controller.config import ControllerConfig
-    from rhc_hil.firmware_sim.process import FirmwareConfig
-    from rhc_hil.run_spec import SHARED, BusSpec, RunSpec
-
-    shared = {name: getattr(args, name) for name in SHARED}
-    drive = FirmwareConfig(delay=args.delay, jitter=args.jitter,
-                           delay_step=tuple(args.delay_step) if args.delay_step else None, rate=args.firmware_rate,
-                           feedback_rate=args.feedback_rate, plant=args.plant, clock_offset=args.clock_offset, **shared)
-    controller = ControllerConfig(trajectory=args.trajectory, mode=args.mode, solver=args.solver, ts=args.ts,
-                                  duration=args.duration, clock=args.clock, **shared)
-    bus = BusSpec(interface=args.interface, channel=args.channel, port=args.port, bitrate=args.bitrate,
-                  data_bitrate=args.data_bitrate, tx_queue=args.tx_queue, netns=args.netns)
-    return RunSpec(drive=drive, controller=controller, bus=bus, node=args.node,
-                   start=parse_pose(args.start) if args.start else None, robots=args.robots,
-                   drive_rack=args.drive_rack, gateway=args.gateway, stall=tuple(args.stall or ()),
-                   record_bus=args.record_bus, out=args.out, expect=tuple(args.expect or ()),
-                   figures=wants_figures(args), program=args.controller,
-                   c_controller=getattr(args, "c_controller", None), key=args.key)
-
-
 def main(args: argparse.Namespace) -> int:
     """Check the values that argparse cannot, build the run's spec, then run it."""
-    from rhc_hil.run import run
+    from rhc_hil.run import run, with_compiled
+    from rhc_hil.run_spec import spec_from_options
     from rhc_hil.sim_spec import SpecError
 
     try:
-        spec = spec_from_args(args)
+        spec = spec_from_options(args, figures=wants_figures(args))
     except SpecError as exc:
         raise UsageError(str(exc)) from None
-    if args.solver == "codegen" or args.controller == "c":  # built here, once, before any process starts
-        import dataclasses
-
-        from rhc_hil.codegen import ensure_built
-        from rhc_hil.controller.compiled import check_compiled_mode
-        from rhc_hil.controller.params import load_params
-
-        check_compiled_mode(args.mode)
-        library, _ = ensure_built(load_params(args.config), lambda line: print(line, file=sys.stderr))
-        spec = dataclasses.replace(spec, c_controller=str(library.parent / "rhc-controller"))
-    return run(spec).exit_code
+    return run(with_compiled(spec, lambda line: print(line, file=sys.stderr))).exit_code
