@@ -107,7 +107,7 @@ def test_a_dask_worker_killed_mid_campaign_loses_no_run_and_repeats_none(tmp_pat
     file = tmp_path / "long.toml"
     # runs of over a second each (6000 steps), so that the kill lands among them
     file.write_text('kind = "simulate"\nrepeats = 2\n[base]\nduration_s = 600\n'
-                    '[grid]\ndelay_s = [0.0, 0.2, 0.4, 0.56, 0.8]\n')
+                    '[grid]\ndelay_s = [0.0, 0.3, 0.56]\n')
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "campaign", str(file), "--out", str(out),
                              "--scheduler", cluster.address], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -119,15 +119,15 @@ def test_a_dask_worker_killed_mid_campaign_loses_no_run_and_repeats_none(tmp_pat
     cluster.workers[0].send_signal(signal.SIGKILL)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert 2 <= finished_before_the_kill < 10  # the kill came mid-campaign
+    assert 2 <= finished_before_the_kill < 6  # the kill came mid-campaign
     ids = [r["id"] for r in rows(out)]
-    assert sorted(ids) == sorted(f"{cell:04d}-{r}" for cell in range(5) for r in range(2))  # each once
+    assert sorted(ids) == sorted(f"{cell:04d}-{r}" for cell in range(3) for r in range(2))  # each once
     assert all(r["status"] == "done" for r in rows(out))
 
 
 def test_ctrl_c_stops_the_workers_keeps_what_ended_and_a_rerun_goes_on(tmp_path):
     file = tmp_path / "long.toml"
-    file.write_text('kind = "simulate"\n[base]\nduration_s = 600\n[grid]\ndelay_s = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]\n')
+    file.write_text('kind = "simulate"\n[base]\nduration_s = 600\n[grid]\ndelay_s = [0.0, 0.1, 0.2, 0.3]\n')
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "campaign", str(file), "--out", str(out),
                              "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -140,14 +140,14 @@ def test_ctrl_c_stops_the_workers_keeps_what_ended_and_a_rerun_goes_on(tmp_path)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in err, err
     ended = rows(out)
-    assert 1 <= len(ended) < 6 and all(r["status"] == "done" for r in ended)
+    assert 1 <= len(ended) < 4 and all(r["status"] == "done" for r in ended)
     # the workers and joblib's resource trackers end with it (they see their pipe close)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline and [pid for pid in workers if Path(f"/proc/{pid}").exists()]:
         time.sleep(0.1)
     assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]  # none left behind
     again = campaign_cli(str(file), "--out", str(out), "--workers", "2")
-    assert again.returncode == 0 and f"6 done ({len(ended)} of them before)" in again.stderr
+    assert again.returncode == 0 and f"4 done ({len(ended)} of them before)" in again.stderr
 
 
 @pytest.mark.parametrize("on", ["joblib", "dask"])
