@@ -110,6 +110,8 @@ def node_list(text: str) -> list[int]:
 
 
 MAX_ROBOTS = 16  # robots on one bus: nodes 1..16
+RUN_DELAY_S = 0.56     # the main job's injected delay: the paper's D (Section 5)
+RUN_DURATION_S = 40.0  # and its length
 
 
 def robot_count(text: str) -> int:

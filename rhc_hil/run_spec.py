@@ -21,7 +21,7 @@ from rhc_hil.controller.config import TS_RANGE_S, ControllerConfig
 from rhc_hil.controller.params import MODES
 from rhc_hil.firmware_sim.process import FirmwareConfig
 
-from .argtypes import MAX_ROBOTS, UsageError, parse_pose, wire_problem
+from .argtypes import MAX_ROBOTS, RUN_DELAY_S, RUN_DURATION_S, UsageError, parse_pose, wire_problem
 from .sim_spec import SpecError
 from .verdict import Bound
 
@@ -52,8 +52,8 @@ class BusSpec:
 class RunSpec:
     """One run: a drive and a controller per robot (nodes 1..robots, or `node` alone)."""
 
-    drive: FirmwareConfig = field(default_factory=lambda: FirmwareConfig(delay=0.56))
-    controller: ControllerConfig = field(default_factory=lambda: ControllerConfig(duration=40.0))
+    drive: FirmwareConfig = field(default_factory=lambda: FirmwareConfig(delay=RUN_DELAY_S))
+    controller: ControllerConfig = field(default_factory=lambda: ControllerConfig(duration=RUN_DURATION_S))
     bus: BusSpec = field(default_factory=BusSpec)
     node: int = 1
     start: tuple[float, float, float] | None = None   # None: the trajectory's start (Section 5)

@@ -6,6 +6,8 @@ import argparse
 import sys
 
 from rhc_hil.argtypes import (
+    RUN_DELAY_S,
+    RUN_DURATION_S,
     UsageError,
     add_bus_arguments,
     add_clock_offset_argument,
@@ -44,11 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(run)
     run.add_argument("--trajectory", default="eight")
     run.add_argument("--mode", choices=MODES, default="robust")
-    run.add_argument("--delay", type=nonnegative_seconds, default=0.56, help="injected actuation delay, s")
+    run.add_argument("--delay", type=nonnegative_seconds, default=RUN_DELAY_S, help="injected actuation delay, s")
     run.add_argument("--jitter", type=nonnegative_seconds, default=0.0)
     run.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
                      help="the firmware injects D s from T s after its start (repeatable)")
-    run.add_argument("--duration", type=nonnegative_seconds, default=40.0, help="s (0: until Ctrl-C or SIGTERM)")
+    run.add_argument("--duration", type=nonnegative_seconds, default=RUN_DURATION_S,
+                     help="s (0: until Ctrl-C or SIGTERM)")
     run.add_argument("--ts", type=positive_seconds, default=0.1)
     run.add_argument("--firmware-rate", type=positive_hz, default=500.0,
                      help="the firmware's internal loop, Hz (lower it on a slow or emulated host)")
