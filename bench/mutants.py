@@ -313,7 +313,7 @@ MUTANTS = (
     Mutant("feedback frames at the pose rate instead of their DBC cycles", "firmware_sim/process.py",
            "max(self._pose_every, round(rate * cycle_time_s(name))) for name in PERIODIC_FEEDBACK}",
            "self._pose_every for name in PERIODIC_FEEDBACK}", ("tests/test_firmware_loop.py",)),
-    Mutant("a late drive loop sends a frame only when it lands on the tick", "controller/periods.py",
+    Mutant("a late drive loop sends a frame only when it lands on the tick", "rhc_hil/runtime/periods.py",
            "    return tick // every > previous_tick // every", "    return tick % every == 0",
            ("tests/test_firmware_loop.py", "tests/test_periods.py")),
     Mutant("a run killed outright leaves its drive running", "bus/lifetime.py",

@@ -38,16 +38,17 @@ from rhc_hil.bus.protocol import (
 )
 from rhc_hil.bus.secoc import SYNC_PERIOD_S
 
+from rhc_hil.runtime.heap import freeze_start_up_heap
+from rhc_hil.runtime.periods import came_due
+
 from .clock import ClockOffset
 from .config import ControllerConfig
 from .feedback import FeedbackListener
 from .firmware_policy import FirmwarePolicy
-from .heap import freeze_start_up_heap
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
 from .link import CommandLink
 from .params import load_params
-from .periods import came_due
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
 from .trajectory import Shifted

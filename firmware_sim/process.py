@@ -39,9 +39,10 @@ from rhc_hil.bus.protocol import (
     signal_lsb,
     wrapped_time,
 )
-from rhc_hil.controller.heap import freeze_start_up_heap
 from rhc_hil.controller.params import load_params
-from rhc_hil.controller.periods import came_due
+
+from rhc_hil.runtime.heap import freeze_start_up_heap
+from rhc_hil.runtime.periods import came_due
 
 from .driver import Driver, DriverConfig
 from .dynamics import DifferentialDrive

@@ -15,7 +15,7 @@ FOLDERS = {"rhc_hil.controller": ROOT / "controller", "rhc_hil.firmware_sim": RO
            "rhc_hil.bus": ROOT / "bus", "rhc_hil": ROOT / "rhc_hil"}
 LAW = {f"rhc_hil.controller.{name}" for name in (
     "trajectory", "error_model", "predictor", "delay_id", "limits", "qp", "rhc", "base", "baselines", "params",
-    "factory", "kinematics", "latency", "periods")}
+    "factory", "kinematics", "latency")}
 PROCESS_PREFIXES = ("rhc_hil.firmware_sim", "rhc_hil.controller")  # the controller's modules not in LAW
 TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.run", "rhc_hil.estop",
                 "rhc_hil.simulate", "rhc_hil.sim_spec", "rhc_hil.paper", "rhc_hil.figures", "rhc_hil.sentinel",
@@ -36,6 +36,8 @@ def layer(module: str) -> str:
         return "bus"
     if module == "rhc_hil.telemetry" or module.startswith("rhc_hil.telemetry."):
         return "telemetry"
+    if module == "rhc_hil.runtime" or module.startswith("rhc_hil.runtime."):
+        return "runtime"
     if module.startswith(PROCESS_PREFIXES):
         return "process"
     if module.startswith(TOP_PREFIXES) or module == "rhc_hil":
@@ -44,11 +46,12 @@ def layer(module: str) -> str:
 
 
 ALLOWED = {  # what each layer may import of ours
+    "runtime": set(),
     "law": {"law"},
     "bus": {"bus"},
     "telemetry": {"telemetry"},
-    "process": {"law", "bus", "telemetry", "process"},
-    "top": {"law", "bus", "telemetry", "process", "top"},
+    "process": {"runtime", "law", "bus", "telemetry", "process"},
+    "top": {"runtime", "law", "bus", "telemetry", "process", "top"},
 }
 
 
@@ -122,5 +125,5 @@ def test_an_upward_import_is_caught(tmp_path):
 
 
 def test_the_layers_cover_the_tree():
-    assert {layer(name) for name in MODULES} == {"law", "bus", "telemetry", "process", "top"}
+    assert {layer(name) for name in MODULES} == {"runtime", "law", "bus", "telemetry", "process", "top"}
     assert LAW <= set(MODULES)

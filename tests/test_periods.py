@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import random
 
-from rhc_hil.controller.periods import came_due
+from rhc_hil.runtime.periods import came_due
 
 
 def test_a_loop_on_time_runs_a_job_on_each_multiple():
