@@ -675,10 +675,15 @@ def doc_block(results: dict) -> str:
     rows = results["mutants"]
     judged = sorted({r.get("judged_by", "named tests") for r in rows if "verdict" in r}) or ["none"]
     minutes = (results["control_s"] + results["mutants_s"]) / 60
-    lines = [f"The last run ({results['commit'][:7]}, {results['date'][:10]}; judged by {' and '.join(judged)}): "
-             f"{len(rows)} mutants, " + ", ".join(f"{n} {verdict}" for verdict, n in counts.items() if n) + ".",
-             f"It took {minutes:.0f} minutes: the control run of the unmutated lanes "
+    lines = [f"The last whole run ({results['commit'][:7]}, {results['date'][:10]}; judged by "
+             f"{' and '.join(judged)}) took {minutes:.0f} minutes: the control run of the unmutated lanes "
              f"{results['control_s'] / 60:.0f}, the mutants {results['mutants_s'] / 60:.0f}."]
+    for partial in results.get("partial_runs", []):
+        lines.append(f"Then {len(partial['mutants'])} mutants again or new, at {partial['commit'][:7]} "
+                     f"({partial['date'][:10]}, {(partial['control_s'] + partial['mutants_s']) / 60:.0f} minutes): "
+                     + ", ".join(partial["mutants"]) + ".")
+    lines.append(f"Now: {len(rows)} mutants, " + ", ".join(f"{n} {verdict}" for verdict, n in counts.items() if n)
+                 + ".")
     for verdict in ("survived", "broken", "stale"):
         names = [r for r in rows if r.get("verdict") == verdict]
         if names:
@@ -754,19 +759,22 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table)
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     saved = rows
+    header = {**provenance(), "control_s": round(control_s), "mutants_s": round(sum(r.get("seconds", 0) for r in rows))}
     if args.only and Path(args.results).exists():  # a partial run replaces only its own rows
         ran = {r["mutant"] for r in rows}
         order = [m.name for m in MUTANTS]
-        earlier = [r for r in json.loads(Path(args.results).read_text()).get("mutants", []) if r["mutant"] not in ran]
+        held = json.loads(Path(args.results).read_text())
+        earlier = [r for r in held.get("mutants", []) if r["mutant"] not in ran]
         saved = sorted(earlier + rows, key=lambda r: order.index(r["mutant"]) if r["mutant"] in order else len(order))
+        # the whole run's provenance stays; this one is listed after it, with the mutants it judged
+        partial = {**header, "mutants": sorted(ran)}
+        header = {k: held[k] for k in ("commit", "date", "control_s", "mutants_s") if k in held}
+        header["partial_runs"] = [*held.get("partial_runs", []), partial]
     # rows of an earlier format (no verdict: judged by named tests, a timeout counted as caught)
     # are kept, and counted apart
     counts = {v: sum(r.get("verdict") == v for r in saved) for v in colour}
     counts["unjudged"] = sum("verdict" not in r for r in saved)
-    Path(args.results).write_text(json.dumps({
-        **provenance(), "control_s": round(control_s),
-        "mutants_s": round(sum(r.get("seconds", 0) for r in rows)), "counts": counts, "mutants": saved},
-        indent=2) + "\n")
+    Path(args.results).write_text(json.dumps({**header, "counts": counts, "mutants": saved}, indent=2) + "\n")
     if Path(args.results) == RESULTS:
         write_doc(json.loads(RESULTS.read_text()))
     bad = {v: [r["mutant"] for r in rows if r["verdict"] == v] for v in ("survived", "broken", "stale")}
