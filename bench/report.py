@@ -2,7 +2,7 @@
 bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
 bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 (docs/campaigns.md) and the planted regressions
-(docs/manual.md, bench.mutants). Runs nothing.
+(docs/manual.md, bench.mutants), the robustness map's tables (docs/manual.md). Runs nothing.
 
     python -m bench.report
 """
@@ -12,10 +12,10 @@ from __future__ import annotations
 import json
 import sys
 
-from bench import campaign_hil, campaign_speedup, mutants, repeat, spread
+from bench import campaign_hil, campaign_speedup, mutants, repeat, robustness, spread
 
 # the benches whose results fill a block of a document, each with its DOC, RESULTS and write_doc
-BLOCKS = (repeat, campaign_speedup, campaign_hil, mutants)
+BLOCKS = (repeat, robustness, campaign_speedup, campaign_hil, mutants)
 
 
 def main(argv: list[str] | None = None) -> int:
