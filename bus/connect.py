@@ -38,8 +38,10 @@ def vcan_exists(channel: str = "vcan0") -> bool:
     return Path("/sys/class/net", channel).exists()
 
 
-def open_bus(interface: str | None = None, channel: str | None = None, **kwargs) -> can.BusABC:
-    """Open a python-can bus; interface/channel default to python-can's configuration."""
+def resolve_bus(interface: str | None = None, channel: str | None = None, fd: bool = False) -> tuple[str, str | None]:
+    """The (interface, channel) a bus would open on (python-can's configuration fills what is
+    not given), checked as far as can be without opening it: a SocketCAN channel that does
+    not exist, or carries classic frames only for CAN FD, is a BusError now."""
     config = {}
     if interface:
         config["interface"] = interface
@@ -57,11 +59,17 @@ def open_bus(interface: str | None = None, channel: str | None = None, **kwargs)
                        "or a python-can config file")
     if iface == "socketcan" and chan and not vcan_exists(str(chan)):
         raise BusError(f"{chan} does not exist: run bus/vcan-up.sh {chan}")
-    if iface == "socketcan" and chan and kwargs.get("fd"):
+    if iface == "socketcan" and chan and fd:
         mtu = Path(f"/sys/class/net/{chan}/mtu")
         if mtu.exists() and int(mtu.read_text()) < 72:
             raise BusError(f"{chan} carries classic frames only (mtu {int(mtu.read_text())}); CAN FD needs mtu 72: "
                            f"run bus/vcan-up.sh {chan} --fd")
+    return iface, chan
+
+
+def open_bus(interface: str | None = None, channel: str | None = None, **kwargs) -> can.BusABC:
+    """Open a python-can bus; interface/channel default to python-can's configuration."""
+    iface, chan = resolve_bus(interface, channel, bool(kwargs.get("fd")))
     try:
         return can.Bus(interface=iface, channel=chan, **kwargs)
     except (can.CanError, OSError, ValueError) as exc:
