@@ -547,8 +547,9 @@ def main(config: ControllerConfig) -> int:
     """Run the controller until its duration, SIGTERM or SIGINT. The command line checked
     every value before this starts."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    try:  # a bus that cannot be there fails before anything starts (no Zenoh session to end)
-        resolve_bus(config.interface, config.channel, config.fd)
+    try:  # a bus named that cannot be there fails before anything starts (no Zenoh session to end)
+        if config.interface:
+            resolve_bus(config.interface, config.channel, config.fd)
     except BusError as exc:
         print(f"rhc-hil controller: error: {exc}", flush=True)
         return 2

@@ -409,8 +409,9 @@ def main_rack(configs: list[FirmwareConfig]) -> int:
     offset and FD are the first drive's; each drive keeps its own node, robot, key and out."""
     first = configs[0]
     filters = [f for config in configs for f in node_filters(config.node)]
-    try:  # a bus that cannot be there fails before anything starts (no Zenoh session to end)
-        resolve_bus(first.interface, first.channel, first.fd)
+    try:  # a bus named that cannot be there fails before anything starts (no Zenoh session to end)
+        if first.interface:
+            resolve_bus(first.interface, first.channel, first.fd)
     except BusError as exc:
         print(f"rhc-hil firmware: error: {exc}", flush=True)
         return 2
