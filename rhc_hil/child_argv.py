@@ -73,10 +73,17 @@ def options_of(command: str, config: Any) -> list[str]:
                 raise ValueError(f"{flag} is a flag: it can only be set, not given {value!r}")
             argv.append(flag)
         elif isinstance(action, argparse._AppendAction):
-            argv.extend(f"{flag}={_text(action, item)}" for item in value)
+            for item in value:
+                argv.extend(_pair(flag, _text(action, item)))
         else:
-            argv.append(f"{flag}={_text(action, value)}")
+            argv.extend(_pair(flag, _text(action, value)))
     return argv
+
+
+def _pair(flag: str, text: str) -> list[str]:
+    """`--flag value`, as a person types it; `--flag=value` where the value starts with a
+    dash (a negative start), which argparse would take for an option."""
+    return [f"{flag}={text}"] if text.startswith("-") else [flag, text]
 
 
 def options_namespace(command: str, values: dict[str, Any]) -> argparse.Namespace:
