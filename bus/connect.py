@@ -67,6 +67,19 @@ def resolve_bus(interface: str | None = None, channel: str | None = None, fd: bo
     return iface, chan
 
 
+def named_bus_can_be_there(args, program: str) -> bool:
+    """For a bus named by --interface: whether it can be there (resolve_bus); if not, print
+    one line for `program` and say False. A process checks this before it starts anything
+    (a Zenoh session, the solver), so that it ends at once, in one line."""
+    try:
+        if args.interface:
+            resolve_bus(args.interface, args.channel, args.fd)
+        return True
+    except BusError as exc:
+        print(f"rhc-hil {program}: error: {exc}", flush=True)
+        return False
+
+
 def open_bus(interface: str | None = None, channel: str | None = None, **kwargs) -> can.BusABC:
     """Open a python-can bus; interface/channel default to python-can's configuration."""
     iface, chan = resolve_bus(interface, channel, bool(kwargs.get("fd")))

@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from rhc_hil.bus.connect import BusError, ReconnectingBus, open_bus_or_report, resolve_bus, start_receiver
+from rhc_hil.bus.connect import BusError, ReconnectingBus, named_bus_can_be_there, open_bus_or_report, start_receiver
 from rhc_hil.bus.keys import open_security, stale_epoch_hint
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
@@ -547,11 +547,7 @@ def main(config: ControllerConfig) -> int:
     """Run the controller until its duration, SIGTERM or SIGINT. The command line checked
     every value before this starts."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    try:  # a bus named that cannot be there fails before anything starts (no Zenoh session to end)
-        if config.interface:
-            resolve_bus(config.interface, config.channel, config.fd)
-    except BusError as exc:
-        print(f"rhc-hil controller: error: {exc}", flush=True)
+    if not named_bus_can_be_there(config, "controller"):  # before anything starts: no Zenoh session to end
         return 2
     # Set up first, then open the bus: frames arriving at an open socket that nobody reads
     # pile up until the kernel drops the newest, and the first poses read would be stale.

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import can
-from rhc_hil.bus.connect import BusError, open_bus_or_report, resolve_bus, start_receiver
+from rhc_hil.bus.connect import named_bus_can_be_there, open_bus_or_report, start_receiver
 from rhc_hil.bus.keys import Security, open_security, stale_epoch_hint
 from rhc_hil.bus.protocol import (
     ESTOP_REASON_INTRUSION,
@@ -409,11 +409,7 @@ def main_rack(configs: list[FirmwareConfig]) -> int:
     offset and FD are the first drive's; each drive keeps its own node, robot, key and out."""
     first = configs[0]
     filters = [f for config in configs for f in node_filters(config.node)]
-    try:  # a bus named that cannot be there fails before anything starts (no Zenoh session to end)
-        if first.interface:
-            resolve_bus(first.interface, first.channel, first.fd)
-    except BusError as exc:
-        print(f"rhc-hil firmware: error: {exc}", flush=True)
+    if not named_bus_can_be_there(first, "firmware"):  # before anything starts: no Zenoh session to end
         return 2
     drives = [Firmware(config) for config in configs]  # a bad key or state is a one-line error before the bus
     bus = open_bus_or_report(first, "firmware", can_filters=filters, fd=first.fd)

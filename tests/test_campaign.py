@@ -234,6 +234,7 @@ def test_a_missed_expect_exits_1_and_plot_draws_the_heatmap_again(tmp_path):
     assert empty.returncode == 2 and "holds no campaign" in empty.stderr
 
 
+@pytest.mark.slow  # real-time processes: in the serial lane, away from the unit lane's timing tests
 def test_a_hil_campaign_runs_real_runs_side_by_side_each_on_a_bus_of_its_own(tmp_path):
     """Two HIL runs at once (kind "run": rhc_hil.run.run in each worker), each with its drive
     and controller as OS processes on a fallback bus of its own, even where the environment

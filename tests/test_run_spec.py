@@ -20,6 +20,7 @@ from rhc_hil.verdict import parse_expectations
 QUIET = {"no_telemetry": True}
 
 
+@pytest.mark.slow  # a real-time run: in the serial lane, away from the unit lane's timing tests
 def test_a_run_is_a_library_call_that_returns_its_figures(tmp_path):
     spec = RunSpec(drive=FirmwareConfig(delay=0.1, **QUIET), controller=ControllerConfig(duration=3.0, **QUIET),
                    out=str(tmp_path), figures=False, expect=tuple(parse_expectations("latency<=1us")))
