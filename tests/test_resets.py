@@ -114,17 +114,34 @@ def compressed(recordings: list[Path], out: Path) -> int:
     db = database()
     cmds = {db.get_message_by_name(n).frame_id & 0x1F: n for n in RESET_MESSAGES}
     resets = {db.get_message_by_name(n).frame_id & 0x1F for n in ("EstopClear", "Resume")}
+    auth = db.get_message_by_name("AuthOperator")
     sync = db.get_message_by_name("FvSync")
 
     def wanted(msg: can.Message) -> bool:  # the resets, their authenticators, and the syncs of their streams
         name = cmds.get(msg.arbitration_id & 0x1F)
         return name is not None and (name != "FvSync" or int(sync.decode(bytes(msg.data))["Msg"]) in resets)
 
+    def identities(msgs: list[can.Message]) -> list[tuple]:
+        """A frame is named by its bytes and those of the authenticator after it. Two resets of
+        one latch can match byte for byte (a tool draws its E2E counter at random, 1 in 15);
+        their authenticators never do (each carries its own freshness value)."""
+        named = []
+        for i, msg in enumerate(msgs):
+            own = (msg.arbitration_id, bytes(msg.data))
+            if msg.arbitration_id & 0x1F != auth.frame_id & 0x1F:
+                cmd = msg.arbitration_id & 0x1F
+                after = next((bytes(m.data) for m in msgs[i + 1:] if m.arbitration_id & 0x1F == auth.frame_id & 0x1F
+                              and int(auth.decode(bytes(m.data))["Msg"]) == cmd), None)
+                own += (after,)
+            named.append(own)
+        return named
+
     frames, kept = [], set()
     for path in recordings:  # a frame both recorders heard (the gateway passes the drive's side back) once
-        for msg in can.LogReader(str(path)):
-            if wanted(msg) and (msg.arbitration_id, bytes(msg.data)) not in kept:
-                kept.add((msg.arbitration_id, bytes(msg.data)))
+        msgs = [m for m in can.LogReader(str(path)) if wanted(m)]
+        for msg, identity in zip(msgs, identities(msgs), strict=True):
+            if identity not in kept:
+                kept.add(identity)
                 frames.append(msg)
     with can.Logger(str(out)) as logger:
         for i, msg in enumerate(frames):
