@@ -493,7 +493,7 @@ class ControllerProcess:
         return {
             "mode": self.controller.mode, "solver": self.config.solver, "trajectory": self.trajectory.name,
             "sample_time_s": self.config.ts,
-            "node": self.config.node, "offset_m": list(self.config.offset),
+            "node": self.config.node, "offset_m": list(self.config.offset), "robot": self.telemetry.robot,
             "start_monotonic_s": self.start_monotonic, "loop_ended_monotonic_s": self.loop_ended,
             "clock": self.config.clock,
             "delay_s": self.controller.delay, "latency_measured_s": self.latency.measured_s,

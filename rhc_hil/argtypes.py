@@ -308,12 +308,21 @@ def add_security_arguments(parser: argparse.ArgumentParser, intrusion: bool = Tr
                                  "forger must send to stop the robot with --on-intrusion stop")
 
 
+def robot_name(text: str) -> str:
+    """argparse type: a robot's name, one chunk of a Zenoh key expression (rhc/<robot>/...)."""
+    if not text or any(c in text for c in "/*$#?") or text.startswith("@"):
+        raise argparse.ArgumentTypeError(f"a robot name is one key chunk (no / * $ # ? and no leading @), got {text!r}")
+    return text
+
+
 def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = True) -> None:
     """--zenoh-config (all); --robot, --telemetry-rate, --no-telemetry (publishing processes)."""
     parser.add_argument("--zenoh-config", default=None,
                         help="Zenoh json5 config (router, TLS, access control); default: peer on 127.0.0.1")
     if publisher:
-        parser.add_argument("--robot", default=None, help="robot name in the key expressions (default robotN)")
+        parser.add_argument("--robot", type=robot_name, default=None,
+                            help="robot name in the key expressions (default robotN; under `rhc-hil run`, "
+                                 "robotN-TAG, the run's own)")
         parser.add_argument("--telemetry-rate", type=nonnegative_hz, default=0.0,
                             help="state messages per second (default: the control rate; firmware 10 Hz)")
         parser.add_argument("--no-telemetry", action="store_true", help="publish nothing on Zenoh")

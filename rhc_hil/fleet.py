@@ -109,6 +109,8 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     interface, channel, server = choose_bus(spec.bus, out)
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
                   + f"; {spec.robots} robots, nodes 1..{spec.robots}")
+    if not spec.drive.no_telemetry:
+        console.print(f"telemetry: rhc/{spec.robot(1)}/** .. rhc/{spec.robot(spec.robots)}/** on Zenoh")
     bus_args = ["--interface", interface, "--channel", channel]
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
@@ -125,7 +127,7 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     if spec.bus.bitrate and not spec.drive.no_telemetry:
         from .load_telemetry import BusLoadPublisher
 
-        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config)
+        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
         publisher.start()
     racked = spec.drive_rack
     share = len(shifts) if racked else 1  # a rack's CPU is split evenly among its drives

@@ -1,6 +1,6 @@
 """The bit-timed bus's load on Zenoh: a thread that reads the wire server's report (written
-each second) and publishes it as rhc/bus/wire/state, which `rhc-hil monitor` shows under its
-table of robots."""
+each second) and publishes it as rhc/bus-<tag>/wire/state (the run's tag), which
+`rhc-hil monitor` shows under its table of robots."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 from rhc_hil.telemetry.publisher import Telemetry
+from rhc_hil.telemetry.schemas import WIRE
 
 PUBLISH_EVERY_S = 1.0
 
@@ -16,10 +17,10 @@ PUBLISH_EVERY_S = 1.0
 class BusLoadPublisher(threading.Thread):
     """Publishes the load, drops and worst queueing delay of the bus report at `path`."""
 
-    def __init__(self, path: Path, zenoh_config: str | None) -> None:
+    def __init__(self, path: Path, zenoh_config: str | None, tag: str | None = None) -> None:
         super().__init__(name="bus-load", daemon=True)
         self.path = path
-        self.telemetry = Telemetry("bus", "wire", zenoh_config)
+        self.telemetry = Telemetry(f"bus-{tag}" if tag else "bus", WIRE, zenoh_config)
         self._stopping = threading.Event()
 
     def run(self) -> None:

@@ -4,11 +4,14 @@ separate OS processes, show progress, stop everything cleanly, summarise.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import json
 import math
 import os
+import secrets
 import shlex
 import signal
 import subprocess
@@ -251,7 +254,7 @@ def drive_for(spec: RunSpec, node: int, start: tuple[float, float, float], out: 
     """One drive's config: the spec's, with this process's bus, node, start, folder, key file
     and Zenoh config (`interface` None: a rack's drive, whose process holds the bus)."""
     return dataclasses.replace(spec.drive, interface=interface, channel=channel, node=node, start=start, out=str(out),
-                               key=key, zenoh_config=zenoh_config)
+                               key=key, zenoh_config=zenoh_config, robot=spec.robot(node))
 
 
 def controller_for(spec: RunSpec, node: int, out: Path, key: str | None, zenoh_config: str | None, interface: str,
@@ -260,7 +263,8 @@ def controller_for(spec: RunSpec, node: int, out: Path, key: str | None, zenoh_c
     """One controller's config: the spec's, with this process's bus, node, folder, key file,
     Zenoh config and offset."""
     return dataclasses.replace(spec.controller, interface=interface, channel=channel, node=node, out=str(out),
-                               key=key, zenoh_config=zenoh_config, offset=offset, begin_on_signal=begin_on_signal)
+                               key=key, zenoh_config=zenoh_config, offset=offset, begin_on_signal=begin_on_signal,
+                               robot=spec.robot(node))
 
 
 def with_compiled(spec: RunSpec, say) -> RunSpec:
@@ -277,14 +281,41 @@ def with_compiled(spec: RunSpec, say) -> RunSpec:
     return dataclasses.replace(spec, c_controller=str(library.parent / "rhc-controller"))
 
 
+def fresh_tag() -> str:
+    """A run's own tag: 6 hex digits, drawn at random (two runs share one in 16 million)."""
+    return secrets.token_hex(3)
+
+
+def with_identity(spec: RunSpec) -> RunSpec:
+    """The spec with its tag (its robots' Zenoh names, RunSpec.robot) and folder: the ones
+    given, else a fresh tag and out/run-<tag>."""
+    tag = spec.tag or fresh_tag()
+    return dataclasses.replace(spec, tag=tag, out=spec.out or f"out/run-{tag}")
+
+
+@contextlib.contextmanager
+def held_folder(out: Path):
+    """`out`, made and held for one run: BusError if another live run holds it (its files
+    would be written over while it writes them)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / ".run.lock").open("a+") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BusError(f"--out {out} is the folder of a run still going: give another --out") from None
+        yield out
+
+
 def run(spec: RunSpec) -> RunSummary:
     """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
     then write log.csv, summary.json and the figures; what it measured."""
-    if spec.robots > 1:
-        from .fleet import run_fleet
+    spec = with_identity(spec)
+    with held_folder(Path(spec.out)):
+        if spec.robots > 1:
+            from .fleet import run_fleet
 
-        return with_run_keys(spec, run_fleet)
-    return with_run_keys(spec, _run)
+            return with_run_keys(spec, run_fleet)
+        return with_run_keys(spec, _run)
 
 
 def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
@@ -318,6 +349,8 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
         servers.append(router)
         zenoh_config = str(client)
         console.print(f"telemetry: through the Zenoh router in {netns[1]} ({client})")
+    if not spec.drive.no_telemetry:
+        console.print(f"telemetry: rhc/{spec.robot(spec.node)}/** on Zenoh")
     if not keys.keyed:
         console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can drive "
                       "the robot")
@@ -331,7 +364,7 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
     if spec.bus.bitrate and not spec.drive.no_telemetry:
         from .load_telemetry import BusLoadPublisher
 
-        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config)
+        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
         publisher.start()
     try:
         if gateway_argv:

@@ -62,7 +62,8 @@ class RunSpec:
     gateway: str | None = None        # `rhc-hil inject` options between the controller and the drive
     stall: tuple[tuple[str, float, float], ...] = ()  # (process, s after its start, s frozen)
     record_bus: str | None = None     # the controller's side of the bus, as python-can logs it
-    out: str = "out/run"
+    out: str | None = None            # None: out/run-<tag>
+    tag: str | None = None            # the run's own: its robots' Zenoh names, robot<k>-<tag> (None: a fresh one)
     expect: tuple[Bound, ...] = ()
     figures: bool = True
     program: str = "python"           # the controller process: python, or c (rhc-controller)
@@ -121,6 +122,11 @@ class RunSpec:
         if clashing:
             raise SpecError(f"--robots {self.robots} does not take {', '.join(clashing)} "
                             "(each robot k is node k, at its own offset)")
+
+    def robot(self, node: int) -> str:
+        """The name of node `node`'s robot in the Zenoh keys: the one given, else robot<node>-<tag>,
+        so that runs side by side on one host never publish under one name."""
+        return self.drive.robot or (f"robot{node}-{self.tag}" if self.tag else f"robot{node}")
 
     @property
     def duration(self) -> float:

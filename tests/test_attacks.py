@@ -118,8 +118,8 @@ def test_the_monitor_shows_the_rogue_s_refused_frames_as_an_intrusion_at_the_fir
     controller."""
     from rhc_hil.telemetry.monitor import refused
 
-    *_, watched = rogue_run
-    robot = watched["robots"]["robot1"]
+    *_, run, _, watched = rogue_run
+    robot = watched["robots"][json.loads((run / "summary.json").read_text())["robot"]]
     firmware, controller = robot["firmware"]["last_health"], robot["controller"]["last_health"]
     causes = firmware["refusals_by_cause"]
     assert firmware["intrusion"] and causes.get("mac", 0) >= 350  # half the rogue's 700 and more, as above

@@ -82,9 +82,9 @@ def test_a_run_across_two_namespaces_tracks_and_its_telemetry_crosses_the_router
             run.wait(timeout=30)
     assert run.returncode == 0, stderr[-2000:]
     assert monitor.returncode == 0, monitor.stderr
-    seen = json.loads(monitor.stdout)["robots"]["robot1"]
-    assert seen["controller"]["alive"] and seen["firmware"]["alive"]
     summary = json.loads((out / "summary.json").read_text())
+    seen = json.loads(monitor.stdout)["robots"][summary["robot"]]
+    assert seen["controller"]["alive"] and seen["firmware"]["alive"]
     assert summary["netns"] == [CTL, DRV]
     # the drive holds each move 0.1 s; the link and the bus server add what they add, and the
     # estimate must see at least the hold

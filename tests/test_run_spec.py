@@ -65,3 +65,48 @@ def test_the_command_line_only_builds_the_spec():
     # the spec's defaults are the command line's
     defaults = spec_from_options(build_parser().parse_args(["run"]))
     assert dataclasses.replace(defaults, figures=True) == RunSpec()
+
+
+def test_each_run_has_names_and_a_folder_of_its_own():
+    from rhc_hil.run import with_identity
+
+    first, second = with_identity(RunSpec()), with_identity(RunSpec(robots=3))
+    assert first.tag != second.tag and first.out == f"out/run-{first.tag}" and second.out != first.out
+    assert first.robot(1) == f"robot1-{first.tag}"
+    assert [second.robot(k) for k in (1, 3)] == [f"robot1-{second.tag}", f"robot3-{second.tag}"]
+    # told to share: the name and the folder given are the ones used
+    given = with_identity(RunSpec(drive=FirmwareConfig(robot="arm"), controller=ControllerConfig(robot="arm"),
+                                  out="somewhere"))
+    assert given.robot(1) == "arm" and given.out == "somewhere"
+
+
+def test_a_run_refuses_the_folder_of_a_run_still_going(tmp_path):
+    """A second `rhc-hil run` into the folder a live run holds (here another OS process
+    holding it as a run does) is one line and exit 2, and leaves that folder alone."""
+    import subprocess
+    import sys
+
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom pathlib import Path\n"
+                               "from rhc_hil.run import held_folder\n"
+                               f"with held_folder(Path({str(tmp_path)!r})):\n"
+                               "    print('held', flush=True)\n    time.sleep(60)\n"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        second = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", "1", "--no-telemetry",
+                                 "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    finally:
+        holder.kill()
+        holder.wait(timeout=10)
+    assert second.returncode == 2 and "is the folder of a run still going" in second.stderr, second.stderr
+    assert second.stderr.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".run.lock"]
+
+
+@pytest.mark.parametrize("name", ["a/b", "robot*", "", "@x"])
+def test_a_robot_name_is_one_key_chunk(capsys, name):
+    from rhc_hil.cli import main
+
+    with pytest.raises(SystemExit) as refused:
+        main(["run", "--robot", name])
+    assert refused.value.code == 2 and "one key chunk" in capsys.readouterr().err

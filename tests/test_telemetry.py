@@ -34,39 +34,49 @@ def _rate(samples: list[dict]) -> float:
 @pytest.fixture(scope="module")
 def observed_run(tmp_path_factory):
     """One 12 s run heard by a plain Zenoh subscriber (tests/plain_zenoh_check.py, no rhc-hil
-    code) and by `rhc-hil record` at once: (run folder, the subscriber's report, the MCAP file,
-    the recorder's counts)."""
+    code) and by `rhc-hil record` at once, with a second `rhc-hil run` of its own beside it on
+    the same host and Zenoh network: (run folder, the subscriber's report, the MCAP file, the
+    recorder's counts, the second run's folder)."""
     base = tmp_path_factory.mktemp("observed")
     report, mcap_path = base / "plain.json", base / "telemetry.mcap"
     checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "11", str(report)])
     recorder = rhc_hil("record", "--out", str(mcap_path), "--duration", "13", stdout=subprocess.PIPE, text=True)
+    beside = subprocess.Popen(_run_args(base / "beside", 12, "--no-figures"), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(1.0)
         run = subprocess.run(_run_args(base / "run", 12), capture_output=True, text=True, timeout=120)
         checker.wait(timeout=60)
         counts = json.loads(recorder.communicate(timeout=60)[0])["messages"]
+        beside_err = beside.communicate(timeout=60)[1]
     finally:
-        for proc in (checker, recorder):
+        for proc in (checker, recorder, beside):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
     assert run.returncode == 0, run.stderr
-    return base / "run", json.loads(report.read_text()), mcap_path, counts
+    assert beside.returncode == 0, beside_err
+    return base / "run", json.loads(report.read_text()), mcap_path, counts, base / "beside"
 
 
 def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(observed_run):
-    _, data, _, _ = observed_run
+    run, data, _, _, beside = observed_run
+    robot = json.loads((run / "summary.json").read_text())["robot"]
+    other = json.loads((beside / "summary.json").read_text())["robot"]
+    # each run publishes under a name of its own; the one beside was heard too, apart
+    assert robot.startswith("robot1-") and other.startswith("robot1-") and robot != other
+    assert any(s["key"].startswith(f"rhc/{other}/") for s in data["samples"])
     by_key: dict[str, list] = {}
     for sample in data["samples"]:
         by_key.setdefault(sample["key"], []).append(sample)
-    assert {"rhc/robot1/controller/state", "rhc/robot1/firmware/state", "rhc/robot1/controller/health",
-            "rhc/robot1/firmware/health"} <= set(by_key)
+    assert {f"rhc/{robot}/controller/state", f"rhc/{robot}/firmware/state", f"rhc/{robot}/controller/health",
+            f"rhc/{robot}/firmware/health"} <= set(by_key)
     assert all(s["encoding"] == "application/json" for s in data["samples"])
     # every payload, stale or not, against the schema it names, with a real JSON Schema validator
     validators = {schema_name(*k): Draft202012Validator(v) for k, v in SCHEMAS.items()}
     for sample in data["samples"]:
         validators[sample["payload"]["schema"]].validate(sample["payload"])
-    ctrl = [s for s in by_key["rhc/robot1/controller/state"] if not s["payload"]["stale"]]
+    ctrl = [s for s in by_key[f"rhc/{robot}/controller/state"] if not s["payload"]["stale"]]
     for sample in ctrl:
         p = sample["payload"]
         assert p["schema"] == "rhc-hil.controller.state.v3"
@@ -77,14 +87,14 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(observed_ru
         assert isinstance(p["qp"]["status"], str) and isinstance(p["qp"]["iterations"], int)
         assert isinstance(p["latency"]["delay_s"], float) and isinstance(p["latency"]["d"], int)
         assert isinstance(p["overruns"], int)
-    fw = by_key["rhc/robot1/firmware/state"]
+    fw = by_key[f"rhc/{robot}/firmware/state"]
     for sample in fw:
         p = sample["payload"]
         assert p["schema"] == "rhc-hil.firmware.state.v3" and isinstance(p["state"], str)
         assert isinstance(p["torques"]["left"], float) and isinstance(p["faults"], int)
-    for samples in (ctrl, fw):
+    for samples in (ctrl, fw):  # this run's own, not the one beside it as well
         assert abs(_rate(samples) - NOMINAL_RATE_HZ) <= RATE_TOL * NOMINAL_RATE_HZ
-    assert {"rhc/robot1/controller", "rhc/robot1/firmware"} <= {t["key"] for t in data["tokens"]}
+    assert {f"rhc/{robot}/controller", f"rhc/{robot}/firmware"} <= {t["key"] for t in data["tokens"]}
     assert data["config"] and data["config"][0]["params"]["rhc"]["horizon"] == 4
 
 
@@ -124,7 +134,7 @@ def test_monitor_marks_killed_firmware_lost_and_controller_holds(tmp_path):
 def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
     from mcap.reader import make_reader
 
-    _, _, mcap_path, counts = observed_run
+    run, _, mcap_path, counts, _ = observed_run
     with mcap_path.open("rb") as handle:
         reader = make_reader(handle)
         summary = reader.get_summary()
@@ -135,7 +145,15 @@ def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
             assert summary.schemas[channel.schema_id].encoding == "jsonschema"
         read = sum(1 for _ in reader.iter_messages())
     assert read == sum(counts.values())
-    plot = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path), "--out",
+    # it holds the run beside too: a plot names the robot it draws, or is refused in one line
+    robot = json.loads((run / "summary.json").read_text())["robot"]
+    refused = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path)], capture_output=True,
+                             text=True, timeout=120)
+    assert refused.returncode == 2 and robot in refused.stderr and refused.stderr.count("\n") == 1
+    from rhc_hil.telemetry.record import rows_from_mcap
+
+    assert 0 < len(rows_from_mcap(mcap_path, robot)) <= counts[f"rhc/{robot}/controller/state"]  # its own only
+    plot = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path), "--robot", robot, "--out",
                            str(tmp_path / "plots")], capture_output=True, text=True, timeout=120)
     assert plot.returncode == 0, plot.stderr
     assert (tmp_path / "plots" / "path.png").stat().st_size > 1000
@@ -155,9 +173,12 @@ def test_the_monitor_shows_the_bus_load_under_its_robots_and_not_as_a_robot():
 
     state = {"load_pct": 41.5, "load_pct_last_window": 44.0, "load_pct_window_max": 52.0, "frames": 1000,
              "dropped": 3, "queue_delay_us_p99_worst": 812.0, "bitrate": 500000.0, "data_bitrate": None}
-    snapshot = {"robots": {"robot1": {}, "bus": {"wire": {"alive": True, "last_state": state}}}}
-    line = bus_line(snapshot)
-    assert "41.5 %" in line and "44.0 %" in line and "dropped 3" in line and "812 us" in line
+    other = {**state, "load_pct": 12.0, "dropped": 0}
+    snapshot = {"robots": {"robot1": {}, "bus-a1": {"wire": {"alive": True, "last_state": state}},
+                           "bus-b2": {"wire": {"alive": False, "last_state": other}}}}
+    first, second = bus_line(snapshot).splitlines()  # a line per bus: two runs' buses, apart
+    assert first.startswith("bus-a1") and "41.5 %" in first and "44.0 %" in first and "dropped 3" in first
+    assert "812 us" in first and second.startswith("bus-b2") and "12.0 %" in second and "LOST" in second
     assert render(snapshot).row_count == 1  # robot1 only
     assert bus_line({"robots": {"robot1": {}}}) is None
 

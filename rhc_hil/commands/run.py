@@ -74,7 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--plant", default=None, metavar="FILE",
                      help="the simulated robot's [robot] parameters, for the firmware alone (default: "
                           "firmware_sim/plant.toml, the controller's robot)")
-    run.add_argument("--out", default="out/run")
+    run.add_argument("--out", default=None, help="the run's folder (default out/run-TAG, TAG the run's own, "
+                                                 "as in its robots' Zenoh names robotN-TAG)")
     add_figures_argument(run)
     run.add_argument("--record-bus", default=None, metavar="FILE",
                      help="record the controller's side of the bus (.log candump, .asc, .blf)")

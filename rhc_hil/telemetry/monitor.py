@@ -15,8 +15,9 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+from .schemas import WIRE
+
 RATE_WINDOW_S = 2.0
-BUS = "bus"  # rhc/bus/wire/*: the bit-timed bus's own figures, not a robot
 
 
 @dataclass
@@ -137,22 +138,26 @@ def render(snapshot: dict):
                 "driver state", "refused (ctl / fw)"):
         table.add_column(col)
     for robot, processes in snapshot["robots"].items():
-        if robot != BUS:
+        if WIRE not in processes:
             table.add_row(*_row(robot, processes))
     return table
 
 
 def bus_line(snapshot: dict) -> str | None:
-    """The bit-timed bus's load, drops and worst queueing delay (rhc/bus/wire/state), if it publishes."""
-    wire = snapshot["robots"].get(BUS, {}).get("wire")
-    state = (wire or {}).get("last_state")
-    if not state:
-        return None
-    last, worst = state.get("load_pct_last_window"), state.get("queue_delay_us_p99_worst")
-    return (f"bus {state['bitrate'] / 1e3:g} kbit/s: load {state['load_pct']:.1f} % over the run, "
-            f"{'-' if last is None else f'{last:.1f}'} % in the last 100 ms; dropped {state['dropped']}; "
-            f"worst queueing p99 {'-' if worst is None else f'{worst:.0f}'} us"
-            + ("" if wire["alive"] else " [red](LOST)[/]"))
+    """Each bit-timed bus's load, drops and worst queueing delay (rhc/<bus>/wire/state), a line
+    each, if one publishes."""
+    lines = []
+    for name, processes in snapshot["robots"].items():
+        wire = processes.get(WIRE)
+        state = (wire or {}).get("last_state")
+        if not state:
+            continue
+        last, worst = state.get("load_pct_last_window"), state.get("queue_delay_us_p99_worst")
+        lines.append(f"{name} {state['bitrate'] / 1e3:g} kbit/s: load {state['load_pct']:.1f} % over the run, "
+                     f"{'-' if last is None else f'{last:.1f}'} % in the last 100 ms; dropped {state['dropped']}; "
+                     f"worst queueing p99 {'-' if worst is None else f'{worst:.0f}'} us"
+                     + ("" if wire["alive"] else " [red](LOST)[/]"))
+    return "\n".join(lines) or None
 
 
 def run_monitor(zenoh_config: str | None, duration: float, as_json: bool) -> int:

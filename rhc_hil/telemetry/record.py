@@ -87,15 +87,36 @@ def record_telemetry(out: Path, duration: float, zenoh_config: str | None) -> di
     return recorder.counts
 
 
-def rows_from_mcap(path: Path) -> list[dict]:
-    """Controller state messages as log rows (the columns plot_run needs); torques from the firmware."""
+class RecordingError(ValueError):
+    """A recording does not hold what was asked of it; the message is one line."""
+
+
+def robots_in(path: Path) -> list[str]:
+    """The robots whose controller state a recording holds, by name."""
     from mcap.reader import make_reader
 
+    with path.open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+    topics = [c.topic.split("/") for c in summary.channels.values()] if summary else []
+    return sorted({parts[1] for parts in topics if len(parts) == 4 and parts[2:] == ["controller", "state"]})
+
+
+def rows_from_mcap(path: Path, robot: str | None = None) -> list[dict]:
+    """One robot's controller state messages as log rows (the columns plot_run needs), torques
+    from its firmware. `robot` None: the recording's one robot (RecordingError if it holds
+    several: runs side by side on one host are recorded together)."""
+    from mcap.reader import make_reader
+
+    if robot is None:
+        names = robots_in(path)
+        if len(names) > 1:
+            raise RecordingError(f"{path} holds {len(names)} robots ({', '.join(names)}): choose one with --robot")
+        robot = names[0] if names else None
     rows, torques = [], []
     with path.open("rb") as handle:
         for _, channel, message in make_reader(handle).iter_messages():
             parts = channel.topic.split("/")
-            if len(parts) != 4 or parts[3] != "state":
+            if len(parts) != 4 or parts[3] != "state" or parts[1] != robot:
                 continue
             payload = json.loads(message.data)
             if parts[2] == "firmware":

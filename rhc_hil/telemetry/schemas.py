@@ -9,6 +9,9 @@ from __future__ import annotations
 SCHEMA_VERSION = 3
 
 
+WIRE = "wire"  # the process a bit-timed bus publishes as (rhc/bus-<tag>/wire/state): a bus, not a robot
+
+
 def key(robot: str, process: str, topic: str) -> str:
     """The key expression of a topic."""
     return f"rhc/{robot}/{process}/{topic}"
