@@ -26,7 +26,6 @@ import numpy as np
 import osqp
 from rhc_hil.controller.base import StepResult, TrackingController
 from rhc_hil.controller.error_model import tracking_error
-from rhc_hil.controller.params import load_params
 from rhc_hil.controller.qp import QpSolution
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory_file import make_trajectory
@@ -34,6 +33,7 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.acados_nmpc import ACADOS_QP_NOTE, ACADOS_WHEEL, AcadosNmpc
+from rhc_hil.params import load_params
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 
 RESULTS = Path(__file__).with_name("results") / "controller.json"

@@ -380,7 +380,7 @@ MUTANTS = (
            "return figures_by_default() if chosen is None else bool(chosen)", "return figures_by_default()",
            ("tests/test_params_cli.py::test_simulate_writes_log_summary_and_figures",)),
     Mutant("an expected failure's class is missing from the one-line errors", "rhc_hil/cli.py",
-           ', ("rhc_hil.controller.params", "ConfigError"),', ",",
+           ', ("rhc_hil.params", "ConfigError"),', ",",
            ("tests/test_params_cli.py", "tests/test_cli_fuzz.py")),
     Mutant("a reset is taken whatever latch it names", "firmware_sim/driver.py",
            "        if int(latch) != self.latch_wire:", "        if False:", ("tests/test_driver.py",)),

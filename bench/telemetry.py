@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 from rhc_hil.controller.factory import make_controller
-from rhc_hil.controller.params import load_params
 from rhc_hil.controller.report import controller_state_payload
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rich.console import Console
 from rich.table import Table
 
+from rhc_hil.params import load_params
 from rhc_hil.simulate import KinematicPlant
 from rhc_hil.telemetry.publisher import Telemetry
 

@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rhc_hil.params import Params
+
 from .delay_id import HiddenDelayEstimate
 from .error_model import split_delay, tracking_error
 from .limits import CommandLimits, guard_plan
-from .params import Params
 from .predictor import CommandHistory, FilteredStart
 from .trajectory import Trajectory
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from rhc_hil.params import MODES, Params
+
 from .base import TrackingController
 from .baselines import KanayamaController, OneStepNonlinearController
-from .params import MODES, Params
 from .rhc import RHC_MODES, RecedingHorizonController
 from .trajectory import Trajectory
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .params import Params
+from rhc_hil.params import Params
 
 LIMIT_TOL = 1e-9  # relative slack when checking a command against a limit (float rounding)
 

@@ -38,6 +38,7 @@ from rhc_hil.bus.protocol import (
 )
 from rhc_hil.bus.secoc import SYNC_PERIOD_S
 
+from rhc_hil.params import load_params
 from rhc_hil.runtime.heap import freeze_start_up_heap
 from rhc_hil.runtime.periods import came_due
 
@@ -48,7 +49,6 @@ from .firmware_policy import FirmwarePolicy
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
 from .link import CommandLink
-from .params import load_params
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
 from .trajectory import Shifted
@@ -146,7 +146,7 @@ class ControllerProcess:
 
     def active_config(self) -> dict:
         """The active parameters, for the rhc/<robot>/controller/config queryable."""
-        from .params import params_as_dict
+        from rhc_hil.params import params_as_dict
 
         return {"params": params_as_dict(self.params), "mode": self.controller.mode, "solver": self.config.solver,
                 "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,

@@ -27,8 +27,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from rhc_hil.params import OsqpParams
+
 from .limits import CommandLimits
-from .params import OsqpParams
 
 N_STATE, N_INPUT = 3, 2
 SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)

@@ -16,11 +16,12 @@ import math
 
 import numpy as np
 
+from rhc_hil.params import HIDDEN_DELAY_GRID_S, Params
+
 from .base import StepResult, TrackingController
 from .delay_id import HiddenDelayEstimate
 from .error_model import delay_free_rows, discretise, error_state
 from .limits import saturate
-from .params import HIDDEN_DELAY_GRID_S, Params
 from .predictor import FilteredStart
 from .qp import TrackingQp
 from .trajectory import Trajectory

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rhc_hil.controller.params import Params
+from rhc_hil.params import Params
 
 STOPPED_BELOW_RAD_S = 0.05  # a wheel slower than this counts as stopped (watchdog and e-stop bounds)
 MAX_STEP_S = 0.01           # the longest single step: 0.6 rad at the PI loops' ~60 rad/s bandwidth

@@ -1,6 +1,6 @@
 """The robot the simulated drive moves: its physical parameters, read from a plant file of
 their own (firmware_sim/plant.toml, or the user's), apart from the controller's model of the
-same robot (controller/defaults.toml [robot])."""
+same robot (rhc_hil/defaults.toml [robot])."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import dataclasses
 import tomllib
 from pathlib import Path
 
-from rhc_hil.controller.params import ConfigError, Params, RobotParams
+from rhc_hil.params import ConfigError, Params, RobotParams
 
 PLANT_FILE = Path(__file__).with_name("plant.toml")
 

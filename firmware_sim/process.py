@@ -39,8 +39,8 @@ from rhc_hil.bus.protocol import (
     signal_lsb,
     wrapped_time,
 )
-from rhc_hil.controller.params import load_params
 
+from rhc_hil.params import load_params
 from rhc_hil.runtime.heap import freeze_start_up_heap
 from rhc_hil.runtime.periods import came_due
 

@@ -16,7 +16,7 @@ from rhc_hil.bus.lifetime import stop_with_parent
 ONE_LINE_ERRORS = (
     ("rhc_hil.argtypes", "UsageError"), ("rhc_hil.bus.connect", "BusError"), ("rhc_hil.bus.keys", "KeyFileError"),
     ("rhc_hil.bus.secoc", "SecOCError"), ("rhc_hil.codegen", "CodegenError"),
-    ("rhc_hil.controller.compiled", "CompiledStepError"), ("rhc_hil.controller.params", "ConfigError"),
+    ("rhc_hil.controller.compiled", "CompiledStepError"), ("rhc_hil.params", "ConfigError"),
     ("rhc_hil.controller.trajectory", "TrajectoryError"), ("rhc_hil.telemetry.session", "TelemetryConfigError"),
 )
 

@@ -30,9 +30,9 @@ import rhc_hil.controller as controller_package
 from rhc_hil.bus.protocol import DBC_PATH
 from rhc_hil.controller.error_model import discretise
 from rhc_hil.controller.limits import CommandLimits
-from rhc_hil.controller.params import Params
 from rhc_hil.controller.qp import ROWS_PER_INPUT, TrackingQp
 from rhc_hil.controller.trajectory import Line
+from rhc_hil.params import Params
 
 C_SOURCES = Path(controller_package.__file__).resolve().parent / "c"
 STEP_FILES = ("rhc_step.c", "rhc_step.h", "replay.c", "CMakeLists.txt", "rhc_controller.c", "can_link.c", "can_link.h",

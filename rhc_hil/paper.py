@@ -18,8 +18,8 @@ from rich.progress import Progress
 
 from rhc_hil.controller.error_model import split_delay
 from rhc_hil.controller.factory import make_controller
-from rhc_hil.controller.params import MODES, Params
 from rhc_hil.controller.trajectory_file import make_trajectory
+from rhc_hil.params import MODES, Params
 
 from .simulate import position_errors, simulate, write_outputs
 

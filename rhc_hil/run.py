@@ -39,10 +39,10 @@ from rhc_hil.bus.connect import (
 from rhc_hil.bus.lifetime import child_environment
 from rhc_hil.bus.record import READY as RECORDING
 from rhc_hil.controller.config import ControllerConfig
-from rhc_hil.controller.params import load_params
 from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.plant import load_plant
 from rhc_hil.firmware_sim.process import FirmwareConfig
+from rhc_hil.params import load_params
 
 from .argtypes import raise_interrupt
 from .child_argv import options_of

@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from rhc_hil.controller.config import TS_RANGE_S, ControllerConfig
-from rhc_hil.controller.params import MODES
 from rhc_hil.firmware_sim.process import FirmwareConfig
+from rhc_hil.params import MODES
 
 from .argtypes import MAX_ROBOTS, RUN_DELAY_S, RUN_DURATION_S, UsageError, parse_pose, wire_problem
 from .sim_spec import SpecError

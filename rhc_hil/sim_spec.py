@@ -11,9 +11,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from rhc_hil.controller.params import MODES, ConfigError, Params, load_params
 from rhc_hil.controller.trajectory import Trajectory, TrajectoryError
 from rhc_hil.controller.trajectory_file import make_trajectory
+from rhc_hil.params import MODES, ConfigError, Params, load_params
 
 from .simulate import SimResult, simulate
 

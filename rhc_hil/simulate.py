@@ -19,8 +19,8 @@ import numpy as np
 from rhc_hil.controller.base import TrackingController
 from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
 from rhc_hil.controller.limits import violations
-from rhc_hil.controller.params import Params
 from rhc_hil.firmware_sim.dynamics import DifferentialDrive
+from rhc_hil.params import Params
 
 LOG_COLUMNS = ("t", "x", "y", "theta", "x_ref", "y_ref", "theta_ref", "e1", "e2", "e3", "v", "w",
                "wheel_left", "wheel_right", "torque_left", "torque_right", "qp_iterations",

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from rhc_hil.controller.compiled import FALLBACKS, MOVES_MAX, CompiledStepError, step_config
-from rhc_hil.controller.params import Params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Trajectory
+from rhc_hil.params import Params
 from rhc_hil.simulate import simulate
 
 MAGIC = b"RHCREC01"

@@ -18,7 +18,8 @@ import os
 from pathlib import Path
 
 from rhc_hil.controller.config import PLAN_LEAD_S
-from rhc_hil.controller.params import load_params
+
+from rhc_hil.params import load_params
 
 PARAMS = load_params()
 EMULATED = bool(os.environ.get("RHC_VM_OUT"))  # inside bus/vm/vcan-vm

@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 
 import pytest
-from rhc_hil.controller.params import Params, load_params
+
+from rhc_hil.params import Params, load_params
 
 # Runs started by the tests draw no PNGs (about a second each) unless a test asks with
 # --figures; the tests that check the figures do.

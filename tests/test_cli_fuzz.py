@@ -15,9 +15,9 @@ import tomllib
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rhc_hil.controller.params import DEFAULTS_FILE, MODES, ConfigError, load_params
 
 from rhc_hil.cli import build_parser
+from rhc_hil.params import DEFAULTS_FILE, MODES, ConfigError, load_params
 
 # What each kind of value may be: (low, high, low included, high included, whole numbers only)
 KINDS = {

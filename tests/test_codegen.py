@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.controller.compiled import MOVES_MAX, TIMELINE_CDEF, CompiledRhc, StepLibrary
-from rhc_hil.controller.params import load_params
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
 from bench.spread import SCENARIOS
 from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
+from rhc_hil.params import load_params
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import scenario_bound
 from tests.hil_helpers import rhc_hil, tracking_from_log, wait_for_line

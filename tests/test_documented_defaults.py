@@ -15,12 +15,12 @@ import pytest
 from rhc_hil.bus.arbiter import DEFAULT_TX_QUEUE
 from rhc_hil.bus.secoc import INTRUSION_FAILURES, INTRUSION_WINDOW_S
 from rhc_hil.controller.config import ControllerConfig
-from rhc_hil.controller.params import load_params
 from rhc_hil.firmware_sim.process import WATCHDOG_S, FirmwareConfig
 
 from rhc_hil.argtypes import intrusion_threshold
 from rhc_hil.campaign.orchestrate import default_workers
 from rhc_hil.cli import build_parser
+from rhc_hil.params import load_params
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = load_params()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-from rhc_hil.controller.params import load_params
 from rhc_hil.firmware_sim.dynamics import (
     MAX_CATCH_UP_S,
     MAX_STEP_S,
@@ -12,6 +11,7 @@ from rhc_hil.firmware_sim.dynamics import (
     worst_stop_time,
 )
 
+from rhc_hil.params import load_params
 from tests.bounds import DRIVE_TORQUE_MAX_NM, STOP_TIME_BOUND_S, stop_closed_form
 
 PARAMS = load_params()

@@ -14,8 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"rhc_hil.controller": ROOT / "controller", "rhc_hil.firmware_sim": ROOT / "firmware_sim",
            "rhc_hil.bus": ROOT / "bus", "rhc_hil": ROOT / "rhc_hil"}
 LAW = {f"rhc_hil.controller.{name}" for name in (
-    "trajectory", "error_model", "predictor", "delay_id", "limits", "qp", "rhc", "base", "baselines", "params",
-    "factory", "kinematics", "latency")}
+    "trajectory", "error_model", "predictor", "delay_id", "limits", "qp", "rhc", "base", "baselines",
+    "factory", "kinematics", "latency")} | {"rhc_hil.params"}
 PROCESS_PREFIXES = ("rhc_hil.firmware_sim", "rhc_hil.controller")  # the controller's modules not in LAW
 TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.run", "rhc_hil.estop",
                 "rhc_hil.simulate", "rhc_hil.sim_spec", "rhc_hil.paper", "rhc_hil.figures", "rhc_hil.sentinel",
@@ -127,3 +127,11 @@ def test_an_upward_import_is_caught(tmp_path):
 def test_the_layers_cover_the_tree():
     assert {layer(name) for name in MODULES} == {"runtime", "law", "bus", "telemetry", "process", "top"}
     assert LAW <= set(MODULES)
+
+
+def test_the_drive_imports_nothing_of_the_controller_s():
+    """The simulated drive stands on its own, as a real drive does: what both processes use
+    (the rig's parameters, the run-time helpers, the bus) lies outside controller/."""
+    drive = {name: path for name, path in MODULES.items() if name.startswith("rhc_hil.firmware_sim")}
+    assert drive and {name: sorted(t for t in imports_of(name, path) if t.startswith("rhc_hil.controller"))
+                      for name, path in drive.items()} == {name: [] for name in drive}

@@ -8,9 +8,9 @@ import subprocess
 import sys
 
 import pytest
-from rhc_hil.controller.params import ConfigError, load_params
 
 from rhc_hil.cli import main
+from rhc_hil.params import ConfigError, load_params
 from tests.bounds import OFFLINE_FIGURES_M, OFFLINE_REL_TOL
 
 REQUIRED_COLUMNS = "t,x,y,theta,x_ref,y_ref,theta_ref,e1,e2,e3,v,w,wheel_left,wheel_right".split(",")

@@ -10,10 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
-from rhc_hil.controller.params import ConfigError, load_params
 from rhc_hil.firmware_sim.plant import PLANT_FILE, load_plant
 
 from bench.spread import SCENARIOS
+from rhc_hil.params import ConfigError, load_params
 from tests.bounds import DRIVE_LOG_AGREE_M, scenario_bound, scenario_option
 from tests.hil_helpers import tracking_from_bus, tracking_from_log
 

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rhc_hil.controller.factory import make_controller
-from rhc_hil.controller.params import MODES
 from rhc_hil.controller.trajectory_file import make_trajectory
 
+from rhc_hil.params import MODES
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 from tests.bounds import (
     CIRCLE_BOUND_M,

@@ -40,8 +40,8 @@ def main(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from rhc_hil.codegen import default_dir, generate
-    from rhc_hil.controller.params import load_params
     from rhc_hil.controller.trajectory import FigureEight
+    from rhc_hil.params import load_params
     from rhc_hil.step_recording import record_run, write_recording
 
     params = load_params(args.config)

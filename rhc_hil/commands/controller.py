@@ -20,7 +20,7 @@ from rhc_hil.argtypes import (
     positive_seconds,
 )
 from rhc_hil.controller.config import TS_RANGE_S
-from rhc_hil.controller.params import MODES
+from rhc_hil.params import MODES
 
 
 def check_ts(ts: float) -> None:
@@ -82,7 +82,7 @@ def main(args: argparse.Namespace) -> int:
     if args.solver == "codegen":
         from rhc_hil.codegen import ensure_built
         from rhc_hil.controller.compiled import check_compiled_mode
-        from rhc_hil.controller.params import load_params
+        from rhc_hil.params import load_params
 
         check_compiled_mode(args.mode)
         args.compiled_library = str(ensure_built(load_params(args.config), lambda line: print(line, flush=True))[0])

@@ -22,8 +22,8 @@ def main(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.markdown import Markdown
 
-    from rhc_hil.controller.params import load_params
     from rhc_hil.paper import results_markdown, run_paper
+    from rhc_hil.params import load_params
 
     table = run_paper(load_params(args.config), Path(args.out), figures=wants_figures(args))
     Console().print(Markdown(results_markdown(table)))

@@ -29,7 +29,7 @@ from rhc_hil.argtypes import (
     robot_count,
     wants_figures,
 )
-from rhc_hil.controller.params import MODES
+from rhc_hil.params import MODES
 
 
 def netns_pair(text: str) -> tuple[str, str]:

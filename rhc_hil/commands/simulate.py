@@ -15,7 +15,7 @@ from rhc_hil.argtypes import (
     positive_seconds,
     wants_figures,
 )
-from rhc_hil.controller.params import MODES
+from rhc_hil.params import MODES
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,4 +1,5 @@
-"""Controller parameters: one TOML file whose defaults are the paper's Section 5.2 and Eq. 54.
+"""The rig's parameters, read by the controller and the drive alike (so that neither imports
+the other's): one TOML file whose defaults are the paper's Section 5.2 and Eq. 54.
 
 Every key has a type and a valid range. `load_params` reads a user file on top
 of the shipped defaults and raises `ConfigError` with a one-line message that
