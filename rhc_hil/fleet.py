@@ -10,7 +10,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -25,14 +24,13 @@ from .run import (
     _spawn,
     bus_rows,
     child_failure,
-    choose_bus,
     controller_for,
     drive_for,
     intrusion_lines,
+    outcome,
+    run_frame,
     show_progress,
-    stop_process,
     stop_processes,
-    take_stop_signals,
     write_run_summary,
 )
 from .run_keys import RunKeys
@@ -103,15 +101,8 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     then summarise each robot and the bus; the fleet's outcome."""
     console = Console(stderr=True, quiet=not spec.report)
     out = Path(spec.out)
-    out.mkdir(parents=True, exist_ok=True)
     trajectory = make_trajectory(spec.controller.trajectory)
     shifts = offsets(spec.robots)
-    interface, channel, server = choose_bus(spec.bus, out)
-    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
-                  + f"; {spec.robots} robots, nodes 1..{spec.robots}")
-    if not spec.drive.no_telemetry:
-        console.print(f"telemetry: rhc/{spec.robot(1)}/** .. rhc/{spec.robot(spec.robots)}/** on Zenoh")
-    bus_args = ["--interface", interface, "--channel", channel]
     firmwares: list[subprocess.Popen] = []
     controllers: list[subprocess.Popen] = []
     cpu: list[dict] = [{} for _ in shifts]  # CPU s of each robot's processes, so far
@@ -119,81 +110,75 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     server_cpu = [None, None]  # the bus server's CPU s when the fleet started, and last read
     spawned_at, began = time.monotonic(), None  # when the processes were started, and the robots
     interrupted = False
-    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out", str(out / "sentinel.json")],
-                      out / "sentinel.out", module=True)
-    take_stop_signals()
     died: set[int] = set()
-    publisher = None
-    if spec.bus.bitrate and not spec.drive.no_telemetry:
-        from .load_telemetry import BusLoadPublisher
-
-        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
-        publisher.start()
     racked = spec.drive_rack
     share = len(shifts) if racked else 1  # a rack's CPU is split evenly among its drives
-    try:
-        x0, y0, theta0 = trajectory.start_pose
-        drives = []
-        for k, (dx, dy) in enumerate(shifts, start=1):
-            robot_out = out / f"robot{k}"
-            robot_out.mkdir(exist_ok=True)
-            start = tuple(float(f"{v:g}") for v in (x0 + dx, y0 + dy, theta0))
-            drive = drive_for(spec, k, start, robot_out, keys.key_file("Firmware", k), spec.drive.zenoh_config)
-            drives.append(options_of("firmware", drive))
-        if racked:
-            (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
-            firmwares = [_spawn(["firmware", *bus_args, "--rack", str(out / "rack.json")], out / "drives.out")] * share
-        else:
-            firmwares = [_spawn(["firmware", *bus_args, *drive], out / f"robot{k}" / "firmware.out")
-                         for k, drive in enumerate(drives, start=1)]
-        for k, (dx, dy) in enumerate(shifts, start=1):
-            robot_out = out / f"robot{k}"
-            control = controller_for(spec, k, robot_out, keys.key_file("Controller", k), spec.drive.zenoh_config,
-                                     interface, channel, offset=(float(f"{dx:g}"), float(f"{dy:g}")),
-                                     begin_on_signal=True)
-            controllers.append(_spawn(["controller", *options_of("controller", control)],
-                                      robot_out / "controller.out"))
-        columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
-        with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task(f"fleet of {spec.robots}: starting", total=spec.duration or None)
-            start = FleetStart(controllers, [out / f"robot{k}" / "controller.out" for k in range(1, spec.robots + 1)],
-                               spec.controller.ts)
-            while any(c.poll() is None for c in controllers):
-                for k, firmware in enumerate(firmwares, start=1):
-                    if firmware.poll() is not None and k not in died:
-                        died.add(k)
-                        console.print(f"robot {k}: its firmware ended early (code {firmware.returncode})")
-                for k, proc in enumerate(controllers):
-                    for name, p, part in (("controller", proc, 1), ("firmware", firmwares[k], share)):
-                        used = _cpu_s(p.pid)
-                        if used is not None:
-                            cpu[k][name] = used / part
-                if server is not None and (used := _cpu_s(server.pid)) is not None:
-                    server_cpu[1] = used
-                if began is None and start.poll(time.monotonic()):
-                    began = time.monotonic()
-                    cpu_at_start = [dict(c) for c in cpu]
-                    server_cpu[0] = server_cpu[1]
-                    progress.update(task, description=f"fleet of {spec.robots}")
-                elif began is not None:
-                    start.poll(time.monotonic())  # one that came ready late starts at once
-                if began is None:
-                    time.sleep(0.5)
-                else:
-                    show_progress(progress, task, began, spec.duration)
-    except KeyboardInterrupt:
-        interrupted = True
-        console.print("interrupted: stopping the fleet")
-    finally:
-        for k, firmware in enumerate(firmwares):
-            used = _cpu_s(firmware.pid)
-            if used is not None:
-                cpu[k]["firmware"] = used / share
-        stop_processes(controllers)
-        stop_processes(list(dict.fromkeys([*firmwares, sentinel])))  # a rack is every robot's firmware
-        stop_process(server)
-        if publisher is not None:
-            publisher.stop()
+    with run_frame(spec, out, console, f"; {spec.robots} robots, nodes 1..{spec.robots}") as frame:
+        server = frame.servers[0]
+        if not spec.drive.no_telemetry:
+            console.print(f"telemetry: rhc/{spec.robot(1)}/** .. rhc/{spec.robot(spec.robots)}/** on Zenoh")
+        frame.watch(spec, out)
+        try:
+            x0, y0, theta0 = trajectory.start_pose
+            drives = []
+            for k, (dx, dy) in enumerate(shifts, start=1):
+                robot_out = out / f"robot{k}"
+                robot_out.mkdir(exist_ok=True)
+                start = tuple(float(f"{v:g}") for v in (x0 + dx, y0 + dy, theta0))
+                drive = drive_for(spec, k, start, robot_out, keys.key_file("Firmware", k), spec.drive.zenoh_config)
+                drives.append(options_of("firmware", drive))
+            if racked:
+                (out / "rack.json").write_text(json.dumps(drives, indent=1) + "\n")
+                firmwares = [_spawn(["firmware", *frame.bus_args, "--rack", str(out / "rack.json")],
+                                    out / "drives.out")] * share
+            else:
+                firmwares = [_spawn(["firmware", *frame.bus_args, *drive], out / f"robot{k}" / "firmware.out")
+                             for k, drive in enumerate(drives, start=1)]
+            for k, (dx, dy) in enumerate(shifts, start=1):
+                robot_out = out / f"robot{k}"
+                control = controller_for(spec, k, robot_out, keys.key_file("Controller", k), spec.drive.zenoh_config,
+                                         frame.interface, frame.channel, offset=(float(f"{dx:g}"), float(f"{dy:g}")),
+                                         begin_on_signal=True)
+                controllers.append(_spawn(["controller", *options_of("controller", control)],
+                                          robot_out / "controller.out"))
+            columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
+            with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
+                task = progress.add_task(f"fleet of {spec.robots}: starting", total=spec.duration or None)
+                start = FleetStart(controllers, [out / f"robot{k}" / "controller.out"
+                                                 for k in range(1, spec.robots + 1)], spec.controller.ts)
+                while any(c.poll() is None for c in controllers):
+                    for k, firmware in enumerate(firmwares, start=1):
+                        if firmware.poll() is not None and k not in died:
+                            died.add(k)
+                            console.print(f"robot {k}: its firmware ended early (code {firmware.returncode})")
+                    for k, proc in enumerate(controllers):
+                        for name, p, part in (("controller", proc, 1), ("firmware", firmwares[k], share)):
+                            used = _cpu_s(p.pid)
+                            if used is not None:
+                                cpu[k][name] = used / part
+                    if server is not None and (used := _cpu_s(server.pid)) is not None:
+                        server_cpu[1] = used
+                    if began is None and start.poll(time.monotonic()):
+                        began = time.monotonic()
+                        cpu_at_start = [dict(c) for c in cpu]
+                        server_cpu[0] = server_cpu[1]
+                        progress.update(task, description=f"fleet of {spec.robots}")
+                    elif began is not None:
+                        start.poll(time.monotonic())  # one that came ready late starts at once
+                    if began is None:
+                        time.sleep(0.5)
+                    else:
+                        show_progress(progress, task, began, spec.duration)
+        except KeyboardInterrupt:
+            interrupted = True
+            console.print("interrupted: stopping the fleet")
+        finally:
+            for k, firmware in enumerate(firmwares):
+                used = _cpu_s(firmware.pid)
+                if used is not None:
+                    cpu[k]["firmware"] = used / share
+            stop_processes(controllers)
+            stop_processes(list(dict.fromkeys(firmwares)))  # a rack is every robot's firmware
     robots, failures = [], []
     for k in range(1, len(controllers) + 1):
         robot_out = out / f"robot{k}"
@@ -221,11 +206,7 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
     (out / "fleet.json").write_text(json.dumps(fleet, indent=1) + "\n")
     if spec.report:
         print_fleet(fleet)
-    if interrupted:
-        return RunSummary.read(out, 130, failures, [], fleet)
-    for failure in failures:
-        print(f"rhc-hil run: error: {failure}", file=sys.stderr)
-    return RunSummary.read(out, 1 if failures else 0, failures, [], fleet)
+    return outcome(out, failures, interrupted, fleet)
 
 
 def _robot_entry(k: int, shift: tuple[float, float], summary: dict | None, cpu: dict, run_cpu: dict,

@@ -249,6 +249,63 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
         proc.wait(timeout=grace)
 
 
+@dataclasses.dataclass
+class RunFrame:
+    """What every run holds around its drives and controllers: its bus and the servers it
+    started, the sentinel loop beside them, and the bus's load on Zenoh."""
+
+    interface: str
+    channel: str
+    servers: list[subprocess.Popen | None]
+    sentinel: subprocess.Popen | None = None
+    publisher: object | None = None
+
+    @property
+    def bus_args(self) -> list[str]:
+        """The bus, as the processes' options."""
+        return ["--interface", self.interface, "--channel", self.channel]
+
+    def watch(self, spec: RunSpec, out: Path) -> None:
+        """Start the sentinel (the host's own timing, beside the run) and the bus-load
+        publisher, and take the stop signals."""
+        self.sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out",
+                                str(out / "sentinel.json")], out / "sentinel.out", module=True)
+        take_stop_signals()
+        if spec.bus.bitrate and not spec.drive.no_telemetry:
+            from .load_telemetry import BusLoadPublisher
+
+            self.publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
+            self.publisher.start()
+
+
+@contextlib.contextmanager
+def run_frame(spec: RunSpec, out: Path, console: Console, what: str = ""):
+    """The run's bus chosen (and its server started), said; on the way out, whatever happened,
+    the sentinel, the servers and the publisher stopped (the body stops its own processes
+    first, so that the last moves reach a live bus)."""
+    interface, channel, server = choose_bus(spec.bus, out)
+    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "") + what)
+    frame = RunFrame(interface, channel, [server])
+    try:
+        yield frame
+    finally:
+        stop_processes([frame.sentinel])
+        stop_processes(frame.servers)
+        if frame.publisher is not None:
+            frame.publisher.stop()
+
+
+def outcome(out: Path, failures: list[str], interrupted: bool, summary: dict | None,
+            missed: list[str] = ()) -> RunSummary:
+    """The run's RunSummary: 130 when interrupted, 1 (each failure said in a line) when a
+    process failed or a bound was missed, else 0."""
+    if interrupted:
+        return RunSummary.read(out, 130, failures, [], summary)
+    for failure in failures:
+        print(f"rhc-hil run: error: {failure}", file=sys.stderr)
+    return RunSummary.read(out, 1 if failures or missed else 0, failures, list(missed), summary)
+
+
 def drive_for(spec: RunSpec, node: int, start: tuple[float, float, float], out: Path, key: str | None,
               zenoh_config: str | None, interface: str | None = None, channel: str | None = None) -> FirmwareConfig:
     """One drive's config: the spec's, with this process's bus, node, start, folder, key file
@@ -310,7 +367,7 @@ def run(spec: RunSpec) -> RunSummary:
     """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
     then write log.csv, summary.json and the figures; what it measured."""
     spec = with_identity(spec)
-    with held_folder(Path(spec.out)):
+    with held_folder(Path(spec.out)):  # made, and this run's alone
         if spec.robots > 1:
             from .fleet import run_fleet
 
@@ -321,97 +378,83 @@ def run(spec: RunSpec) -> RunSummary:
 def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
     console = Console(stderr=True, quiet=not spec.report)
     out = Path(spec.out)
-    out.mkdir(parents=True, exist_ok=True)
     # a bad file is a one-line error here, before any process starts
     load_plant(load_params(spec.drive.config), spec.drive.plant)
     trajectory = make_trajectory(spec.controller.trajectory)
     start = spec.start or trajectory.start_pose
     check_netns(spec)
     netns = spec.bus.netns
-    interface, channel, server = choose_bus(spec.bus, out)
-    servers = [server]
-    console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "")
-                  + (f"; controller in {netns[0]}, drive in {netns[1]}" if netns else ""))
-    bus_args = ["--interface", interface, "--channel", channel]
-    firmware_bus = (interface, channel)
-    gateway_argv = None
-    if spec.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
-        second_interface, second_channel, second_server = second_bus(interface)
-        servers.append(second_server)
-        firmware_bus = (second_interface, second_channel)
-        console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {spec.gateway}")
-        gateway_argv = ["inject", "--from", f"{interface}:{channel}", "--to", f"{second_interface}:{second_channel}",
-                        "--report", str(out / "gateway.json"), *shlex.split(spec.gateway)]
-    zenoh_config = spec.drive.zenoh_config
-    router = None
-    if netns and not spec.drive.no_telemetry and not zenoh_config:
-        router, client = start_router(netns[1], out)
-        servers.append(router)
-        zenoh_config = str(client)
-        console.print(f"telemetry: through the Zenoh router in {netns[1]} ({client})")
-    if not spec.drive.no_telemetry:
-        console.print(f"telemetry: rhc/{spec.robot(spec.node)}/** on Zenoh")
-    if not keys.keyed:
-        console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can drive "
-                      "the robot")
     firmware = controller = gateway = recorder = staller = None
     interrupted = False
     ended_early: set[str] = set()
-    sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out", str(out / "sentinel.json")],
-                      out / "sentinel.out", module=True)
-    take_stop_signals()
-    publisher = None
-    if spec.bus.bitrate and not spec.drive.no_telemetry:
-        from .load_telemetry import BusLoadPublisher
-
-        publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
-        publisher.start()
-    try:
-        if gateway_argv:
-            gateway = _spawn(gateway_argv, out / "gateway.out")
-        if spec.record_bus:  # what the controller's side of the bus carried, as python-can logs it
-            recorder = _spawn(["record-bus", *bus_args, "--out", spec.record_bus], out / "record-bus.out")
-            wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
-        drive = drive_for(spec, spec.node, start, out, keys.key_file("Firmware", spec.node), zenoh_config,
-                          *firmware_bus)
-        firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",
-                          netns=netns[1] if netns else None)
-        firmware_started = time.monotonic()
-        if spec.program == "c":
-            controller = _spawn(c_controller_argv(spec, interface, channel, out), out / "controller.out",
-                                netns=netns[0] if netns else None, program=True)
-        else:
-            control = controller_for(spec, spec.node, out, keys.key_file("Controller", spec.node), zenoh_config,
-                                     interface, channel)
-            controller = _spawn(["controller", *options_of("controller", control)], out / "controller.out",
-                                netns=netns[0] if netns else None)
-        if spec.stall:
-            staller = Staller(list(spec.stall), {"controller": (controller, time.monotonic()),
-                                                 "firmware": (firmware, firmware_started)})
-            staller.start()
-        columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
-        # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
-        with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
-            task = progress.add_task("HIL run" if spec.duration else "HIL run (until Ctrl-C)",
-                                     total=spec.duration or None)
-            began = time.monotonic()
-            while controller.poll() is None:
-                if firmware.poll() is not None:
-                    ended_early.add("firmware")
-                    break
-                show_progress(progress, task, began, spec.duration)
-    except KeyboardInterrupt:
-        interrupted = True
-        console.print("interrupted: stopping the processes")
-    finally:
-        if staller is not None:
-            staller.stop()
-        # the controller first, so that its last move (a stop) reaches a live firmware
-        stop_process(controller)
-        stop_processes([firmware, gateway, recorder, sentinel])
-        stop_processes(servers)
-        if publisher is not None:
-            publisher.stop()
+    where = f"; controller in {netns[0]}, drive in {netns[1]}" if netns else ""
+    with run_frame(spec, out, console, where) as frame:
+        interface, channel = frame.interface, frame.channel
+        firmware_bus = (interface, channel)
+        gateway_argv = None
+        if spec.gateway is not None:  # controller on one bus, firmware on a second, the gateway between
+            second_interface, second_channel, second_server = second_bus(interface)
+            frame.servers.append(second_server)
+            firmware_bus = (second_interface, second_channel)
+            console.print(f"gateway: {interface}:{channel} <-> {second_interface}:{second_channel}: {spec.gateway}")
+            gateway_argv = ["inject", "--from", f"{interface}:{channel}", "--to",
+                            f"{second_interface}:{second_channel}", "--report", str(out / "gateway.json"),
+                            *shlex.split(spec.gateway)]
+        zenoh_config = spec.drive.zenoh_config
+        if netns and not spec.drive.no_telemetry and not zenoh_config:
+            router, client = start_router(netns[1], out)
+            frame.servers.append(router)
+            zenoh_config = str(client)
+            console.print(f"telemetry: through the Zenoh router in {netns[1]} ({client})")
+        if not spec.drive.no_telemetry:
+            console.print(f"telemetry: rhc/{spec.robot(spec.node)}/** on Zenoh")
+        if not keys.keyed:
+            console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can "
+                          "drive the robot")
+        frame.watch(spec, out)
+        try:
+            if gateway_argv:
+                gateway = _spawn(gateway_argv, out / "gateway.out")
+            if spec.record_bus:  # what the controller's side of the bus carried, as python-can logs it
+                recorder = _spawn(["record-bus", *frame.bus_args, "--out", spec.record_bus], out / "record-bus.out")
+                wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
+            drive = drive_for(spec, spec.node, start, out, keys.key_file("Firmware", spec.node), zenoh_config,
+                              *firmware_bus)
+            firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",
+                              netns=netns[1] if netns else None)
+            firmware_started = time.monotonic()
+            if spec.program == "c":
+                controller = _spawn(c_controller_argv(spec, interface, channel, out), out / "controller.out",
+                                    netns=netns[0] if netns else None, program=True)
+            else:
+                control = controller_for(spec, spec.node, out, keys.key_file("Controller", spec.node), zenoh_config,
+                                         interface, channel)
+                controller = _spawn(["controller", *options_of("controller", control)], out / "controller.out",
+                                    netns=netns[0] if netns else None)
+            if spec.stall:
+                staller = Staller(list(spec.stall), {"controller": (controller, time.monotonic()),
+                                                     "firmware": (firmware, firmware_started)})
+                staller.start()
+            columns = [TextColumn("[progress.description]{task.description}"), BarColumn(), TimeRemainingColumn()]
+            # one refresh a second: the bar moves in whole seconds, and the processes need the CPU
+            with Progress(*columns, console=console, transient=True, refresh_per_second=1) as progress:
+                task = progress.add_task("HIL run" if spec.duration else "HIL run (until Ctrl-C)",
+                                         total=spec.duration or None)
+                began = time.monotonic()
+                while controller.poll() is None:
+                    if firmware.poll() is not None:
+                        ended_early.add("firmware")
+                        break
+                    show_progress(progress, task, began, spec.duration)
+        except KeyboardInterrupt:
+            interrupted = True
+            console.print("interrupted: stopping the processes")
+        finally:
+            if staller is not None:
+                staller.stop()
+            # the controller first, so that its last move (a stop) reaches a live firmware
+            stop_process(controller)
+            stop_processes([firmware, gateway, recorder])
     failures = [f for f in (
         child_failure("controller", controller, out / "controller.out", stopped_by_us=interrupted),
         child_failure("firmware", firmware, out / "firmware.out", stopped_by_us="firmware" not in ended_early),
@@ -432,12 +475,8 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
                 failures.append(line)
             else:
                 print(f"rhc-hil run: {line} (--on-intrusion count: it drove on)", file=sys.stderr)
-    if interrupted:
-        return RunSummary.read(out, 130, failures, [], summary)
-    if failures:
-        for failure in failures:
-            print(f"rhc-hil run: error: {failure}", file=sys.stderr)
-        return RunSummary.read(out, 1, failures, [], summary)
+    if interrupted or failures:
+        return outcome(out, failures, interrupted, summary)
     missed = []
     if spec.expect:
         from .verdict import check
@@ -449,7 +488,7 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
             print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
         if not missed:
             console.print(f"every expectation met: {', '.join(b.text for b in spec.expect)}")
-    return RunSummary.read(out, 1 if missed else 0, failures, missed, summary)
+    return outcome(out, failures, interrupted, summary, missed)
 
 
 C_HEARTBEAT_WAIT_S = 180.0
