@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+
+from rhc_hil.run import run_quietly, spec_of
 
 RESULTS = Path(__file__).with_name("results") / "fleet.json"
 RMS_BOUND_M, MAX_BOUND_M = 0.002, 0.005
@@ -36,25 +37,22 @@ BUS_LIMIT_PCT = 70.0
 
 def one_case(robots: int, fd: bool, args: argparse.Namespace, out: Path) -> dict:
     """Run one fleet and read its fleet.json."""
-    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--robots", str(robots), "--duration", str(args.duration),
-            "--bitrate", args.bitrate, "--no-telemetry", "--out", str(out), *args.run_options]
+    argv = ["--robots", str(robots), "--duration", str(args.duration), "--bitrate", args.bitrate, "--no-telemetry",
+            "--out", str(out), *args.run_options]
     if fd:
         argv += ["--fd", "--data-bitrate", args.data_bitrate]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=args.duration * 6 + 120)
-    if robots == 1:  # a single run writes summary.json, not fleet.json
-        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
-        fleet = _fleet_of_one(summary, out) if summary else None
-    else:
-        fleet = json.loads((out / "fleet.json").read_text()) if (out / "fleet.json").exists() else None
-    if fleet is None:
-        return {"robots": robots, "fd": fd, "exit": proc.returncode, "error": proc.stderr.strip()[-400:]}
+    result = run_quietly(spec_of(argv))
+    if not result.summary:
+        return {"robots": robots, "fd": fd, "exit": result.exit_code, "error": "; ".join(result.failures)[-400:]}
+    # a single run's summary is not a fleet's: it is made one of one
+    fleet = _fleet_of_one(result.summary, out) if robots == 1 else result.summary
     bots, bus, host = fleet["robots"], fleet.get("bus") or {}, fleet.get("host") or {}
     duration = max(1e-9, args.duration)
     periods = sum(r["periods"] or 0 for r in bots)
     overruns = sum(r["overruns"] or 0 for r in bots)
     cpu = [sum(r["cpu_run_s"].values()) / duration for r in bots if r.get("cpu_run_s")]
     return {
-        "robots": robots, "fd": fd, "exit": proc.returncode,
+        "robots": robots, "fd": fd, "exit": result.exit_code,
         "load_pct": bus.get("load_pct"), "load_pct_window_p50": bus.get("load_pct_window_p50"),
         "load_pct_window_max": bus.get("load_pct_window_max"), "dropped": bus.get("dropped"),
         "frames_per_s": bus.get("frames", 0) / max(1e-9, bus.get("elapsed_s", 0) or 1e-9),

@@ -32,6 +32,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from rhc_hil.run import run_quietly, spec_of
+
 RESULTS = Path(__file__).with_name("results") / "secoc.json"
 WAVE3 = RESULTS.with_name("secoc-wave3.json")  # the wave-3 layout's figures
 BITS_NOMINAL, BITS_WORST = 47 + 64, 55 + 80  # a classic 8-byte data frame with its interframe space
@@ -79,10 +81,11 @@ def hil_run(variant: str, duration: float, key: str, folder: Path) -> dict:
     """One `rhc-hil run` of a variant, and what it cost."""
     keyed, options = VARIANTS[variant]
     out = folder / variant.replace(" ", "_").replace(",", "").replace("/", "-")
-    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--no-telemetry",
-            "--out", str(out), *options, *(["--key", key] if keyed else [])]
-    subprocess.run(argv, capture_output=True, text=True, timeout=duration + 180)
-    summary = json.loads((out / "summary.json").read_text())
+    result = run_quietly(spec_of(["--duration", str(duration), "--no-telemetry", "--out", str(out), *options,
+                                  *(["--key", key] if keyed else [])]))
+    if not result.summary:
+        raise SystemExit(f"bench.secoc: the {variant} run wrote no summary: {'; '.join(result.failures)}")
+    summary = result.summary
     firmware = summary["firmware"]
     frames = sum(summary["frames_sent"].values()) + sum(firmware["frames_sent"].values())
     seconds = firmware["ended_at_s"]

@@ -14,10 +14,9 @@ worst run), and docs/bounds.md, the table of them; tests/bounds.py reads each bo
 from __future__ import annotations
 
 import argparse
-import csv
+import contextlib
 import json
 import math
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,6 +25,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
+
+from rhc_hil.run import run_quietly, spec_of
 
 RESULTS = Path(__file__).with_name("results") / "spread.json"
 REPO = Path(__file__).resolve().parents[1]  # each run's working folder: scenarios name files from here
@@ -87,36 +88,34 @@ BOUNDS: dict[tuple[str, str], tuple[float, str]] = {
 def run_once(out: Path, delay_s: float, options: list[str]) -> dict:
     """One run of a scenario; its figures (of a fleet, each the worst of its robots'), or
     {"error": ...} if it did not complete."""
-    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--no-telemetry", "--out", str(out), *options]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=REPO)
+    with contextlib.chdir(REPO):
+        result = run_quietly(spec_of(["--no-telemetry", "--out", str(out), *options]))
     folders = [out] if (out / "summary.json").exists() else sorted(out.glob("robot*"))
     try:
         rows = [robot_figures(folder, delay_s) for folder in folders]
     except (OSError, ValueError, KeyError):
         rows = []
     if not rows:
-        return {"error": (proc.stderr.strip().splitlines() or ["no summary"])[-1], "exit_code": proc.returncode}
+        return {"error": (list(result.failures) or ["no summary"])[-1], "exit_code": result.exit_code}
     worst = {key: max((r[key] for r in rows if r[key] is not None), default=None) for key in rows[0]}
-    return {"exit_code": proc.returncode, **worst}
+    return {"exit_code": result.exit_code, **worst}
 
 
 def robot_figures(folder: Path, delay_s: float) -> dict:
-    """The figures of one robot's run from its summary.json and log.csv."""
+    """The figures of one robot's run, from its summary.json."""
     s = json.loads((folder / "summary.json").read_text())
-    with (folder / "log.csv").open() as handle:
-        errors = [math.hypot(float(r["x"]) - float(r["x_ref"]), float(r["y"]) - float(r["y_ref"]))
-                  for r in csv.DictReader(handle) if r["stale"] == "0"]
 
     def mm(value):
         return None if value is None else value * 1e3
 
     measured = s.get("latency_measured_s")
+    whole, first = s.get("max_position_error_whole_run_m"), s.get("position_error_first_m")
     return {
         "rms_mm": mm(s["rms_position_error_m"]), "max_mm": mm(s["max_position_error_m"]),
         "rms_last10s_mm": mm(s["rms_position_error_last10s_m"]),
-        "max_last10s_mm": mm(s["max_position_error_last10s_m"]), "run_max_mm": mm(max(errors)) if errors else None,
+        "max_last10s_mm": mm(s["max_position_error_last10s_m"]), "run_max_mm": mm(whole),
         # how much further off the robot ever got than where it started
-        "start_excess_mm": mm(max(errors) - errors[0]) if errors else None,
+        "start_excess_mm": None if whole is None or first is None else mm(whole - first),
         "latency_error_ms": None if measured is None else (measured - delay_s) * 1e3,
         "learnt_after_s": s.get("latency_learnt_after_s"), "trips_mid_run": s.get("watchdog_trips_mid_run"),
         "solver_failures": s.get("solver_failures"),

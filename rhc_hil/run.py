@@ -338,6 +338,29 @@ def with_compiled(spec: RunSpec, say) -> RunSpec:
     return dataclasses.replace(spec, c_controller=str(library.parent / "rhc-controller"))
 
 
+def spec_of(argv: list[str], **changes) -> RunSpec:
+    """The spec that `rhc-hil run ARGV` stands for, with `changes` made (report=False, say):
+    a bench writes each case as the command line its document shows. SpecError names what
+    does not fit; a bad option is argparse's own error."""
+    from .argtypes import wants_figures
+    from .cli import build_parser
+    from .run_spec import spec_from_options
+
+    options = build_parser().parse_args(["run", *argv])
+    return dataclasses.replace(spec_from_options(options, figures=wants_figures(options)), **changes)
+
+
+def run_quietly(spec: RunSpec) -> RunSummary:
+    """`run(spec)` with no table and no build output, whatever went wrong as a RunSummary: a
+    refused spec or a bus that could not be had is exit 2 with its one line as the failure."""
+    from .cli import one_line_errors
+
+    try:
+        return run(with_compiled(dataclasses.replace(spec, report=False), lambda _: None))
+    except one_line_errors() as exc:
+        return RunSummary.read(Path(spec.out or "."), 2, [str(exc)], [], None)
+
+
 def fresh_tag() -> str:
     """A run's own tag: 6 hex digits, drawn at random (two runs share one in 16 million)."""
     return secrets.token_hex(3)
@@ -565,6 +588,8 @@ def write_run_summary(out: Path, spec: RunSpec, stalls: list[dict] = (),
     rms_last, worst_last = (_none_if_nan(v) for v in tracking_stats(t, err, t_end - LAST_WINDOW_S))
     summary = {**ctrl, "rms_position_error_m": rms, "max_position_error_m": worst,
                "rms_position_error_last10s_m": rms_last, "max_position_error_last10s_m": worst_last,
+               "max_position_error_whole_run_m": float(err.max()) if err.size else None,
+               "position_error_first_m": float(err[0]) if err.size else None,
                "injected_delay_s": spec.drive.delay, "firmware": fw,
                "firmware_hold_delay_s_p50": fw.get("hold_delay_s_p50"), "gateway": gateway, "host": host,
                "bus": bus, "netns": list(spec.bus.netns) if spec.bus.netns else None,

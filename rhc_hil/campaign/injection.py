@@ -6,9 +6,6 @@ It states no bound: a case's verdict is the `--expect` its caller passes.
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 # A lossy, jittery link: the gateway's forward delay and its way back, in every combined cell
@@ -37,8 +34,7 @@ def run_case(out: Path, delay_s: float, place: str, mode: str = "robust", durati
     """One `rhc-hil run` with D injected at `place` ("firmware" or "gateway", where `gateway`
     adds impairments to the forward delay); its summary, with the verdict of `expect` under
     "expect" when one is given. A run that did not complete raises CaseFailed."""
-    argv = [sys.executable, "-m", "rhc_hil.cli", "run", "--mode", mode, "--duration", str(duration_s),
-            "--out", str(out), "--no-telemetry", *extra]
+    argv = ["--mode", mode, "--duration", str(duration_s), "--out", str(out), "--no-telemetry", *extra]
     if place == "firmware":
         argv += ["--delay", str(delay_s)]
         if gateway:
@@ -49,15 +45,12 @@ def run_case(out: Path, delay_s: float, place: str, mode: str = "robust", durati
         raise ValueError(f"place must be firmware or gateway, got {place!r}")
     if expect:
         argv += ["--expect", expect]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=duration_s + 120)
-    try:
-        summary = json.loads((out / "summary.json").read_text())
-    except (OSError, ValueError):
-        summary = None
-    missed_only = proc.returncode == 1 and summary is not None and summary.get("expect", {}).get("missed")
-    if proc.returncode != 0 and not missed_only:
-        raise CaseFailed(f"rhc-hil run failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
-    return summary
+    from rhc_hil.run import run_quietly, spec_of
+
+    result = run_quietly(spec_of(argv))
+    if result.exit_code != 0 and not (result.exit_code == 1 and result.expect_missed):
+        raise CaseFailed(f"rhc-hil run failed ({result.exit_code}): {'; '.join(result.failures) or 'no summary'}")
+    return result.summary
 
 
 def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
