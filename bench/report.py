@@ -2,7 +2,9 @@
 bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
 bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 (docs/campaigns.md) and the planted regressions
-(docs/manual.md, bench.mutants), the robustness map's tables (docs/manual.md). Runs nothing.
+(docs/results.md, bench.mutants), the robustness map's tables and the 100 Hz HIL runs
+(docs/results.md, bench.robustness and bench.hil), what a key costs and the attacks'
+table (docs/protocol.md, bench.secoc and bench.attacks). Runs nothing.
 
     python -m bench.report
 """
@@ -12,10 +14,10 @@ from __future__ import annotations
 import json
 import sys
 
-from bench import campaign_hil, campaign_speedup, mutants, repeat, robustness, spread
+from bench import attacks, campaign_hil, campaign_speedup, hil, mutants, repeat, robustness, secoc, spread
 
 # the benches whose results fill a block of a document, each with its DOC, RESULTS and write_doc
-BLOCKS = (repeat, robustness, campaign_speedup, campaign_hil, mutants)
+BLOCKS = (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, mutants)
 
 
 def main(argv: list[str] | None = None) -> int:

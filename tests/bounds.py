@@ -196,7 +196,7 @@ def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon:
 # --- resuming after a stop ---------------------------------------------------------------------
 # After `rhc-hil resume` the robot must be back on its path within 5 s, by under 5 mm: the
 # figures the rig is asked to reach (a requirement, not a measured spread). Measured with
-# python -m bench.attacks (the resume case): see docs/manual.md, "Stop, reset, resume".
+# python -m bench.attacks (the resume case): see docs/results.md.
 RESUME_REJOIN_S = 5.0
 RESUME_ERROR_BOUND_M = 0.005
 # From its first move after the resume on, the robot keeps its path's pace, with no sprint to
@@ -213,5 +213,5 @@ RESUME_ALONG_TRACK_BOUND_M = 0.015
 # the robot must stay within the single-run bound: max <= 5 mm once on its path, the figure the
 # rig is asked to reach. The attack runs (16 s) judge it from t = 6 s on, through the attack
 # (from t ~ 5 s): from the paper's start the clean run is within 2 mm of its path by t = 4 s.
-# Measured: 1.6-2.5 mm max over t >= 10 s (python -m bench.attacks, docs/manual.md).
+# Measured: 1.6-2.5 mm max over t >= 10 s (python -m bench.attacks, docs/results.md).
 ATTACKED_MAX_ERROR_M = 0.005

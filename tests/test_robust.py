@@ -1,6 +1,6 @@
 """The robust mode: the prediction-error filter, the hidden-delay estimate, and what the law
 holds under a delay it does not know. Offline and deterministic: the bounds are the robust
-mode's targets (docs/manual.md, "Delay error"), not measured spreads."""
+mode's targets (docs/results.md, "Delay error"), not measured spreads."""
 
 from __future__ import annotations
 
@@ -104,7 +104,7 @@ def test_no_move_is_taken_to_act_before_it_was_sent():
 @pytest.mark.parametrize("path", ["eight", "circle"])
 @pytest.mark.parametrize("mismatch,bound_m", [(-0.3, 0.03), (-0.2, 0.01), (0.0, 0.001), (0.2, 0.01), (0.3, 0.03)])
 def test_robust_mode_holds_the_delay_error(params, path, mismatch, bound_m):
-    # the targets at D = 0.56 s (docs/manual.md, "Delay error"): nominal <= 1 mm, +-20 % <= 1 cm, +-30 % <= 3 cm
+    # the targets at D = 0.56 s (docs/results.md, "Delay error"): nominal <= 1 mm, +-20 % <= 1 cm, +-30 % <= 3 cm
     _, _, rms = _run(params, path, "robust", D * (1 + mismatch))
     assert rms <= bound_m
 
