@@ -27,9 +27,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from bench.docblock import marker, write_block
 from rhc_hil.run import run_quietly, spec_of
 
 RESULTS = Path(__file__).with_name("results") / "fleet.json"
+DOC = Path(__file__).resolve().parents[1] / "docs" / "operations.md"
+BEGIN, END = marker("fleet", "python -m bench.fleet", "bench/results/fleet.json")
 RMS_BOUND_M, MAX_BOUND_M = 0.002, 0.005
 OVERRUN_EXCESS = 0.001   # controller overruns beyond the sentinel's, as a fraction of periods
 BUS_LIMIT_PCT = 70.0
@@ -97,6 +100,32 @@ def limit_of(case: dict) -> str:
     if max(case.get("load_pct") or 0.0, case.get("load_pct_window_p50") or 0.0) > BUS_LIMIT_PCT:
         return "bus"
     return "CPU"
+
+
+def _sig(value: float) -> str:
+    """A length in mm: two decimals below 10 mm, whole mm above."""
+    return f"{value:.2f}" if value < 10 else f"{value:.0f}"
+
+
+def doc_block(results: dict) -> str:
+    """The table docs/operations.md shows: a row per case."""
+    lines = ["| variant | robots | load % (run / 100 ms p50 / max) | dropped | worst latency p99 | CPU per robot | "
+             "bus server CPU | overruns % (sentinel) | worst RMS / max | within |", "|" + "---|" * 10]
+    for case in results["cases"]:
+        variant = "fd" if case["fd"] else "classic"
+        if "error" in case:
+            lines.append(f"| {variant} | {case['robots']} | | | | | | | | exit {case['exit']} |")
+            continue
+        trips = f", {case['trips_mid_run']} trips" if case["trips_mid_run"] else ""
+        cpu, server = case["cpu_per_robot_per_s"], case.get("bus_server_cpu_per_s")
+        lines.append(
+            f"| {variant} | {case['robots']} | {case['load_pct']:.1f} / {case['load_pct_window_p50']:.3g} / "
+            f"{case['load_pct_window_max']:.3g} | {case['dropped']} | {case['worst_latency_p99_s'] * 1e3:.0f} ms | "
+            f"{'-' if cpu is None else f'{cpu:.3f}'} | {'-' if server is None else f'{server:.3f}'} | "
+            f"{100 * (case['overrun_fraction'] or 0):.2f} ({100 * (case['sentinel_overrun_fraction'] or 0):.2f}) | "
+            f"{_sig(case['worst_rms_m'] * 1e3)} / {_sig(case['worst_max_m'] * 1e3)} mm{trips} | "
+            f"{'yes' if within(case) else 'no'} |")
+    return "\n".join(lines)
 
 
 def render(cases: list[dict], bitrate: str, duration: float, run_options: list[str]) -> dict:
@@ -177,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     Path(args.results).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.results}")
+    if Path(args.results) == RESULTS:
+        write_block(DOC, BEGIN, END, doc_block(result))
+        print(f"wrote its table into {DOC}")
     return 0
 
 

@@ -26,9 +26,14 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from bench.docblock import Block, marker
 from rhc_hil.campaign.injection import IMPAIRMENTS, LINK, case_row, run_case, run_step
 
 RESULTS = Path(__file__).with_name("results") / "injection.json"
+COMBINED_RESULTS = RESULTS.with_name("injection-combined.json")
+DOC = Path(__file__).resolve().parents[1] / "docs" / "operations.md"
+LOST_M = 0.5  # a run whose max error over its last 10 s exceeds this has left the track
+MATRIX_MODES = ("predictor", "paper", "none", "kanayama", "nonlinear")
 DELAYS_S = (0.0, 0.1, 0.3, 0.56, 0.8)
 PLACES = ("firmware", "gateway")
 # What a combined cell must read: the single-run figures stay within these on a lossy link
@@ -38,6 +43,59 @@ COMBINED_DURATION_S = 30.0
 
 def _fmt(value, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
+
+
+def matrix_cell(row: dict) -> str:
+    """One cell of the matrix: RMS / max over the last 10 s in mm; the RMS in m where the robot
+    never settles (1 cm or more), and "lost" where it has left the track."""
+    rms, worst = row["rms_last10s_m"], row["max_last10s_m"]
+    if rms < 0.01:
+        return f"{rms * 1e3:.1f} / {worst * 1e3:.0f}"
+    return f"{rms:.2f} m" + (", lost" if worst > LOST_M else "")
+
+
+def matrix_block(results: dict) -> str:
+    """The matrix as docs/operations.md shows it: a table per place, a row per mode."""
+    rows, out = results["rows"], []
+    delays = sorted({r["delay_s"] for r in rows})
+    for place in PLACES:
+        here = [r for r in rows if r["place"] == place]
+        if not here:
+            continue
+        errors = [r["estimate_error_ms"] for r in here if r["estimate_error_ms"] is not None]
+        out += [f"D injected at the {place} (latency measured minus D, all modes: {min(errors):+.1f} to "
+                f"{max(errors):+.1f} ms):", "", "| mode | " + " | ".join(f"D = {d:g} s" for d in delays) + " |",
+                "|---|" + "---|" * len(delays)]
+        for mode in (m for m in MATRIX_MODES if any(r["mode"] == m for r in here)):
+            cells = {r["delay_s"]: matrix_cell(r) for r in here if r["mode"] == mode}
+            out.append(f"| {mode} | " + " | ".join(cells.get(d, "-") for d in delays) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _span_mm(values: list[float]) -> str:
+    return f"{min(values) * 1e3:.2f}-{max(values) * 1e3:.2f} mm"
+
+
+def combined_block(results: dict) -> str:
+    """The combined impairments as docs/operations.md shows them: a row per combination."""
+    rows = results["combined"]
+    lines = [f"| impairments (`rhc-hil inject` options) | RMS, {results.get('runs', 3)} runs | max | mid-run trips | "
+             "verdict |", "|---|---|---|---|---|"]
+    for name in dict.fromkeys(r["impairments"] for r in rows):
+        runs = [r for r in rows if r["impairments"] == name]
+        met = sum(1 for r in runs if not r["missed"])
+        lines.append(f"| {name}: `{IMPAIRMENTS[name]}` | {_span_mm([r['rms_m'] for r in runs])} | "
+                     f"{_span_mm([r['max_m'] for r in runs])} | {sum(r['watchdog_trips_mid_run'] or 0 for r in runs)} "
+                     f"| {met} of {len(runs)} met |")
+    return "\n".join(lines)
+
+
+BLOCKS = (Block("injection", DOC, *marker("injection", "python -m bench.injection", "bench/results/injection.json"),
+                RESULTS, matrix_block),
+          Block("injection_combined", DOC, *marker("injection_combined", "python -m bench.injection --combined-only",
+                                                   "bench/results/injection-combined.json"),
+                COMBINED_RESULTS, combined_block))
 
 
 def _matrix(args, progress, task, tmp: Path) -> list[dict]:
@@ -149,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
                                   indent=2) + "\n")
     missed = [r for r in combined_rows if r["missed"]]
     print(f"wrote {results}" + (f"; {len(missed)} combined runs missed {args.expect}" if missed else ""))
+    for block in BLOCKS:  # a results file of the documents' own: its table too
+        if results == block.results:
+            block.write()
+            print(f"wrote its table into {block.doc}")
     return 1 if missed else 0
 
 

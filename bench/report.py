@@ -4,7 +4,8 @@ bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 (docs/campaigns.md) and the planted regressions
 (docs/results.md, bench.mutants), the robustness map's tables and the 100 Hz HIL runs
 (docs/results.md, bench.robustness and bench.hil), what a key costs and the attacks'
-table (docs/protocol.md, bench.secoc and bench.attacks). Runs nothing.
+table (docs/protocol.md, bench.secoc and bench.attacks), the injection matrix, the
+combined impairments and the fleet's scaling (docs/operations.md). Runs nothing.
 
     python -m bench.report
 """
@@ -14,10 +15,24 @@ from __future__ import annotations
 import json
 import sys
 
-from bench import attacks, campaign_hil, campaign_speedup, hil, mutants, repeat, robustness, secoc, spread
+from bench import (
+    attacks,
+    campaign_hil,
+    campaign_speedup,
+    fleet,
+    hil,
+    injection,
+    mutants,
+    repeat,
+    robustness,
+    secoc,
+    spread,
+)
+from bench.docblock import Block
 
-# the benches whose results fill a block of a document, each with its DOC, RESULTS and write_doc
-BLOCKS = (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, mutants)
+# every generated block of the documents
+BLOCKS = (*(Block.of(b) for b in (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, fleet,
+                                  mutants)), *injection.BLOCKS)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,12 +42,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     spread.write_results(json.loads(spread.RESULTS.read_text()), spread.RESULTS)
     print(f"{spread.BOUNDS_DOC} from {spread.RESULTS}")
-    for bench in BLOCKS:
-        if not bench.RESULTS.exists():
-            print(f"{bench.DOC}: no {bench.RESULTS} yet, left as it is")
+    for block in BLOCKS:
+        if not block.results.exists():
+            print(f"{block.doc}: no {block.results} yet, left as it is")
             continue
-        bench.write_doc(json.loads(bench.RESULTS.read_text()))
-        print(f"{bench.DOC} from {bench.RESULTS}")
+        block.write()
+        print(f"{block.doc} ({block.name}) from {block.results}")
     return 0
 
 
