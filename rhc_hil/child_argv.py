@@ -8,6 +8,7 @@ command; nothing else assembles a child's argv.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 from collections.abc import Callable
 from functools import cache
@@ -37,6 +38,14 @@ def _options(command: str) -> dict[str, argparse.Action]:
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     return {action.dest: action for action in sub.choices[command]._actions if action.option_strings}
+
+
+@cache
+def _defaults(command: str) -> argparse.Namespace:
+    """`rhc-hil COMMAND`'s options as the command line alone gives them."""
+    from .cli import build_parser
+
+    return build_parser().parse_args([command])
 
 
 def _text(action: argparse.Action, value: Any) -> str:
@@ -90,10 +99,8 @@ def options_namespace(command: str, values: dict[str, Any]) -> argparse.Namespac
     """The parsed options of `rhc-hil COMMAND` with `values` (by destination) given, each read
     by the option's own type and checked against its choices, as the command line would;
     ValueError in one line naming the option otherwise."""
-    from .cli import build_parser
-
     actions = _options(command)
-    parsed = build_parser().parse_args([command])
+    parsed = copy.copy(_defaults(command))  # its values are set, never changed in place
     for name, value in values.items():
         action = actions.get(name)
         if action is None or name == "help":
