@@ -33,7 +33,7 @@ class Block:
     doc: Path
     begin: str
     end: str
-    results: Path
+    results: Path | tuple[Path, ...]   # several: render is given {file stem: its contents}
     render: Callable[[dict], str]
 
     @classmethod
@@ -46,7 +46,13 @@ class Block:
         """What the block must read, from its results file."""
         import json
 
+        if isinstance(self.results, tuple):
+            return self.render({path.stem: json.loads(path.read_text()) for path in self.results}).strip()
         return self.render(json.loads(self.results.read_text())).strip()
+
+    def ready(self) -> bool:
+        """Whether every results file it is made from is there."""
+        return all(p.exists() for p in (self.results if isinstance(self.results, tuple) else (self.results,)))
 
     def shown(self) -> str:
         """What the block reads now."""

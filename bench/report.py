@@ -1,5 +1,5 @@
-"""Every generated table of the documents, written again from bench/results alone: the
-bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
+"""Every generated table of the documents and the README's headline figures, written again
+from bench/results alone: the bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
 bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 (docs/campaigns.md) and the planted regressions
 (docs/results.md, bench.mutants), the robustness map's tables and the 100 Hz HIL runs
@@ -29,10 +29,11 @@ from bench import (
     spread,
 )
 from bench.docblock import Block
+from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
 BLOCKS = (*(Block.of(b) for b in (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, fleet,
-                                  mutants)), *injection.BLOCKS)
+                                  mutants)), *injection.BLOCKS, HEADLINES)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,11 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     spread.write_results(json.loads(spread.RESULTS.read_text()), spread.RESULTS)
     print(f"{spread.BOUNDS_DOC} from {spread.RESULTS}")
     for block in BLOCKS:
-        if not block.results.exists():
+        if not block.ready():
             print(f"{block.doc}: no {block.results} yet, left as it is")
             continue
         block.write()
-        print(f"{block.doc} ({block.name}) from {block.results}")
+        print(f"{block.doc}: {block.name}")
     return 0
 
 
