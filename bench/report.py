@@ -27,13 +27,14 @@ from bench import (
     robustness,
     secoc,
     spread,
+    stalls,
 )
 from bench.docblock import Block
 from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
-BLOCKS = (*(Block.of(b) for b in (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, fleet,
-                                  mutants)), *injection.BLOCKS, HEADLINES)
+BENCHES = (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, stalls, fleet, mutants)
+BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, HEADLINES)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -49,8 +49,8 @@ from .dynamics import DifferentialDrive
 from .plant import load_plant
 
 # After the buffered plan runs out, its last move holds this long before the watchdog trips.
-# With a plan of h moves Ts apart, a controller stall of up to (h - 1) Ts beyond its period
-# is followed as planned, and up to (h - 1) Ts + WATCHDOG_S before the drive brakes.
+# With a plan of h moves Ts apart timed for a latency D, a controller stall of up to
+# (h - 1) Ts + WATCHDOG_S + D is ridden out before the drive brakes (docs/protocol.md).
 WATCHDOG_S = 0.1
 
 

@@ -55,8 +55,9 @@ DOCUMENTED = [
     ("docs/campaigns.md", "`--workers N` (default: one per core; for HIL runs one per 2 cores)",
      lambda: (ns("campaign").workers, default_workers(), default_workers("run")),
      (None, os.cpu_count(), max(1, os.cpu_count() // 2))),
-    ("docs/protocol.md", "At the defaults (h = 4, Ts = 0.1 s)",
-     lambda: (PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s, ns("run").ts, ns("controller").ts), (4, 0.1, 0.1, 0.1)),
+    ("docs/protocol.md", "At the defaults (h = 4, Ts = 0.1 s, D = 0.56 s)",
+     lambda: (PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s, ns("run").ts, ns("controller").ts, ns("run").delay),
+     (4, 0.1, 0.1, 0.1, 0.56)),
 ]
 
 
