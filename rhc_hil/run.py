@@ -92,6 +92,41 @@ def choose_bus(bus: BusSpec, out: Path) -> tuple[str, str, subprocess.Popen | No
     return "remote", f"{FALLBACK_HOST}:{port}", server
 
 
+HEARD_FOR_S = 0.35  # how long a run listens for drives already on a bus it joins: 3 heartbeats
+
+
+def drives_heard(interface: str, channel: str, nodes: list[int], fd: bool = False,
+                 listen_s: float = HEARD_FOR_S) -> list[int]:
+    """Those of `nodes` whose drive already sends heartbeats on the bus."""
+    from rhc_hil.bus.connect import open_bus
+    from rhc_hil.bus.protocol import frame_id
+
+    ids = {frame_id("Heartbeat", node): node for node in nodes}
+    bus = open_bus(interface, channel, **({"fd": True} if fd else {}))
+    heard: set[int] = set()
+    try:
+        end = time.monotonic() + listen_s
+        while time.monotonic() < end:
+            msg = bus.recv(timeout=max(0.0, end - time.monotonic()))
+            if msg is not None and msg.arbitration_id in ids:
+                heard.add(ids[msg.arbitration_id])
+    finally:
+        bus.shutdown()
+    return sorted(heard)
+
+
+def check_bus_free(spec: RunSpec, interface: str, channel: str) -> None:
+    """On a bus the run did not start (vcan0, a server already running), BusError if a drive
+    already answers on one of the run's nodes: two runs on one node would drive each other's
+    robot."""
+    nodes = [spec.node] if spec.robots == 1 else list(range(1, spec.robots + 1))
+    taken = drives_heard(interface, channel, nodes, spec.drive.fd)
+    if taken:
+        raise BusError(f"{interface}:{channel} already carries a drive on node {', '.join(map(str, taken))} "
+                       "(another run, or a drive of yours): give the run another --node, or a bus of its own "
+                       "(--channel, or --port for a fallback bus of its own)")
+
+
 def second_bus(interface: str) -> tuple[str, str, subprocess.Popen | None]:
     """The firmware's side of a gateway run: vcan1 next to vcan0, or a second fallback server."""
     if interface == "socketcan":
@@ -285,6 +320,8 @@ def run_frame(spec: RunSpec, out: Path, console: Console, what: str = ""):
     first, so that the last moves reach a live bus)."""
     interface, channel, server = choose_bus(spec.bus, out)
     console.print(f"bus: {interface} {channel}" + (" (fallback server started)" if server else "") + what)
+    if server is None:
+        check_bus_free(spec, interface, channel)
     frame = RunFrame(interface, channel, [server])
     try:
         yield frame

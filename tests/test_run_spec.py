@@ -110,3 +110,33 @@ def test_a_robot_name_is_one_key_chunk(capsys, name):
     with pytest.raises(SystemExit) as refused:
         main(["run", "--robot", name])
     assert refused.value.code == 2 and "one key chunk" in capsys.readouterr().err
+
+
+def test_a_run_refuses_a_bus_where_a_drive_already_answers_on_its_node(tmp_path):
+    """A run joining a bus it did not start (here a fallback server already running, as
+    vcan0 is) listens first: with a drive of another process already on node 1 there it is
+    one line and exit 2, before any process of its own starts."""
+    import subprocess
+    import sys
+
+    from rhc_hil.bus.connect import free_port, start_fallback_server
+
+    from tests.hil_helpers import rhc_hil, wait_for_line
+
+    port = free_port()
+    server = start_fallback_server(port)
+    drive = rhc_hil("firmware", "--interface", "remote", "--channel", f"127.0.0.1:{port}", "--no-telemetry",
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for_line(drive, "rhc-hil firmware")  # it is up, and sends its heartbeats
+        second = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--port", str(port), "--duration", "1",
+                                 "--no-telemetry", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                                timeout=60)
+    finally:
+        for proc in (drive, server):
+            proc.terminate()
+            proc.wait(timeout=15)
+    assert second.returncode == 2 and "already carries a drive on node 1" in second.stderr, second.stderr
+    assert [line for line in second.stderr.splitlines() if "error" in line] == second.stderr.splitlines()[-1:]
+    assert "Traceback" not in second.stderr
+    assert not (tmp_path / "run" / "firmware.out").exists()  # nothing of its own started
