@@ -175,24 +175,40 @@ class RunSummary:
 
 
 
+# the options of `rhc-hil run` that a process's config field takes under another name
+RUN_OPTION_OF = {(FirmwareConfig, "rate"): "firmware_rate"}
+# what the run sets for each process itself (drive_for, controller_for), whatever its options say;
+# and the run's --duration, which is its controllers' (a run's drive runs until stopped)
+PER_PROCESS = frozenset({"interface", "channel", "node", "start", "out", "key"})
+NOT_FROM_RUN = {FirmwareConfig: PER_PROCESS | {"duration"}, ControllerConfig: PER_PROCESS}
+
+
+def process_config(config_type, options):
+    """A process's config from `rhc-hil run`'s options: every field the run has an option for,
+    by its name (RUN_OPTION_OF where the run's differs), but the ones set per process. So a
+    field of the config and its option in the run's parser are all a new option needs."""
+    from dataclasses import fields
+
+    values = {}
+    for f in fields(config_type):
+        name = RUN_OPTION_OF.get((config_type, f.name), f.name)
+        if f.name not in NOT_FROM_RUN[config_type] and hasattr(options, name):
+            value = getattr(options, name)
+            values[f.name] = tuple(value) if isinstance(value, list) else value
+    return config_type(**values)
+
+
 def spec_from_options(options, figures: bool = True) -> RunSpec:
     """The run that `rhc-hil run`'s parsed options stand for (by their names); SpecError
     names what does not fit together."""
-    shared = {name: getattr(options, name) for name in SHARED}
     try:
         start = parse_pose(options.start) if isinstance(options.start, str) else options.start
     except UsageError as exc:
         raise SpecError(str(exc)) from None
-    drive = FirmwareConfig(delay=options.delay, jitter=options.jitter,
-                           delay_step=tuple(options.delay_step) if options.delay_step else None,
-                           rate=options.firmware_rate, feedback_rate=options.feedback_rate, plant=options.plant,
-                           clock_offset=options.clock_offset, **shared)
-    controller = ControllerConfig(trajectory=options.trajectory, mode=options.mode, solver=options.solver,
-                                  ts=options.ts, duration=options.duration, clock=options.clock, **shared)
     bus = BusSpec(interface=options.interface, channel=options.channel, port=options.port, bitrate=options.bitrate,
                   data_bitrate=options.data_bitrate, tx_queue=options.tx_queue, netns=options.netns)
-    return RunSpec(drive=drive, controller=controller, bus=bus, node=options.node,
-                   start=start, robots=options.robots,
+    return RunSpec(drive=process_config(FirmwareConfig, options), controller=process_config(ControllerConfig, options),
+                   bus=bus, node=options.node, start=start, robots=options.robots,
                    drive_rack=options.drive_rack, gateway=options.gateway, stall=tuple(options.stall or ()),
                    record_bus=options.record_bus, out=options.out, expect=tuple(options.expect or ()),
                    figures=figures, program=options.controller, key=options.key)
