@@ -248,6 +248,14 @@ def check_wire_arguments(args: argparse.Namespace, program: str) -> None:
         raise SystemExit(2)
 
 
+def add_watchdog_argument(parser: argparse.ArgumentParser) -> None:
+    """--watchdog: how long the drive holds the last move of a plan that ran out."""
+    from rhc_hil.firmware_sim.process import WATCHDOG_S
+
+    parser.add_argument("--watchdog", type=positive_seconds, default=WATCHDOG_S,
+                        help="how long the drive holds the last move of a plan that ran out before FAULT, s")
+
+
 def add_clock_offset_argument(parser: argparse.ArgumentParser) -> None:
     """--clock-offset: the drive's time base moved, to test --clock separate on one host."""
     parser.add_argument("--clock-offset", type=clock_offset_seconds, default=0.0, metavar="S",

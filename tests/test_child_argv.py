@@ -89,7 +89,8 @@ def test_every_run_option_a_child_takes_reaches_it(config_type):
               "feedback_rate": 50.0, "config": "p.toml", "plant": "q.toml", "clock_offset": 2.5, "zenoh_config": "z",
               "robot": "r7", "telemetry_rate": 4.0, "no_telemetry": True, "on_intrusion": "count",
               "intrusion_threshold": (3, 0.5), "new_state": True, "fd": True, "trajectory": "circle",
-              "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate"}
+              "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate",
+              "watchdog": 0.25}
     for name, value in values.items():
         setattr(run, name, value)
     spec = spec_from_options(run)  # through the run's typed spec, as `rhc-hil run` goes

@@ -10,20 +10,18 @@ from rhc_hil.argtypes import (
     add_fd_argument,
     add_security_arguments,
     add_telemetry_arguments,
+    add_watchdog_argument,
     config_from,
     node_id,
     nonnegative_seconds,
     parse_delay_step,
     parse_pose,
     positive_hz,
-    positive_seconds,
 )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """The firmware's options."""
-    from rhc_hil.firmware_sim.process import WATCHDOG_S
-
     parser = sub.add_parser("firmware", help="the simulated motor driver / robot process")
     add_bus_arguments(parser)
     parser.add_argument("--node", type=node_id, default=1)
@@ -34,8 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--rate", type=positive_hz, default=500.0, help="internal loop rate, Hz")
     parser.add_argument("--feedback-rate", type=positive_hz, default=100.0,
                         help="pose frames, Hz (wheel speeds, encoders, torques: their DBC cycle times, never faster)")
-    parser.add_argument("--watchdog", type=positive_seconds, default=WATCHDOG_S,
-                        help="how long the last move of a plan that ran out may hold before FAULT, s")
+    add_watchdog_argument(parser)
     parser.add_argument("--start", type=parse_pose, default=(0.0, 0.0, 0.0), help="X,Y,THETA")
     parser.add_argument("--duration", type=nonnegative_seconds, default=0.0, help="stop after, s (0: run on)")
     parser.add_argument("--seed", type=int, default=1)

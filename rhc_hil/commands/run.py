@@ -16,6 +16,7 @@ from rhc_hil.argtypes import (
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
+    add_watchdog_argument,
     add_wire_arguments,
     expectations,
     gateway_options,
@@ -92,6 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="the controller's view of the drive's clock: shared (one host's monotonic clock) or "
                           "separate (mapped by ClockSync exchanges, as for a drive with a clock of its own)")
     add_clock_offset_argument(run)
+    add_watchdog_argument(run)
     add_fd_argument(run)
     add_solver_argument(run)
     run.add_argument("--controller", choices=("python", "c"), default="python",
