@@ -33,10 +33,14 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.acados_nmpc import ACADOS_QP_NOTE, ACADOS_WHEEL, AcadosNmpc
+from bench.docblock import marker
 from rhc_hil.params import load_params
 from rhc_hil.simulate import position_errors, simulate, tracking_stats
 
 RESULTS = Path(__file__).with_name("results") / "controller.json"
+DOC = Path(__file__).resolve().parents[1] / "docs" / "results.md"
+BEGIN, END = marker("controller", "python -m bench.controller", "bench/results/controller.json")
+OTHERS_BEGIN, OTHERS_END = marker("controller_others", "python -m bench.controller", "bench/results/controller.json")
 DELAY_S = 0.56
 HORIZONS = (4, 10, 20, 50, 100)
 OTHER_HORIZONS = (4, 10, 20)  # cvxpy and IPOPT are run where they finish in reasonable time
@@ -384,6 +388,67 @@ def main(argv: list[str] | None = None) -> int:
                                    "python": sys.version.split()[0]}, indent=2, default=_json_safe) + "\n")
     console.print(f"wrote {RESULTS}")
     return 0
+
+
+def doc_block(results: dict) -> str:
+    """The step's table in docs/results.md: a column per horizon, each figure of one run."""
+    rows = [r for r in results["rows"] if r["horizon"] in (4, 10, 20)]
+    ratio = results["ratios"]
+
+    def cells(pick) -> str:
+        out = []
+        for r in rows:
+            try:
+                out.append(pick(r, r["horizon"]))
+            except (KeyError, TypeError):
+                out.append("-")
+        return " | ".join(out)
+
+    def q(name: str, h: int) -> float:
+        return ratio[f"{name}_h{h}"]
+
+    table = [
+        ("step p50, Python", lambda r, h: f"{r['ours']['step_us_p50']:.0f} us"),
+        ("OSQP's own Python update + solve on the same QP, beside it (the floor)",
+         lambda r, h: f"{r['osqp_floor']['update_plus_solve_wall_us_p50']:.0f} us"),
+        ("**Python step / floor**", lambda r, h: f"**{q('python_step_over_osqp_floor', h):.2f}**"),
+        ("the floor on the last QP repeated alone, and the step over it",
+         lambda r, h: f"{r['osqp_floor']['last_problem_repeated_wall_us_p50']:.0f} us, "
+                      f"{q('python_step_over_repeated_problem_floor', h):.2f}"),
+        ("step p50, compiled through cffi, beside it", lambda r, h: f"{r['codegen']['step_us_p50']:.0f} us"),
+        ("of which the C call, QP solve included", lambda r, h: f"{r['codegen']['solver_us_p50']:.0f} us"),
+        ("compiled step / Python step (the C call alone / Python)",
+         lambda r, h: f"{q('codegen_step_over_python_step', h):.2f} ({q('codegen_c_call_over_python_step', h):.2f})"),
+        ("the C call / floor", lambda r, h: f"{q('codegen_c_call_over_osqp_floor', h):.2f}"),
+        ("step p99 / p50, Python: all steps / t >= 10 s (the floor's, all)",
+         lambda r, h: f"{q('python_step_p99_over_p50', h):.2f} / {q('python_step_settled_p99_over_p50', h):.2f} "
+                      f"({q('osqp_floor_p99_over_p50', h):.2f})"),
+        ("step p99 / p50, compiled: t >= 10 s", lambda r, h: f"{q('codegen_step_settled_p99_over_p50', h):.2f}"),
+        ("acados' `solve()` p50 beside it, and the C call / acados",
+         lambda r, h: f"{r['acados']['solver_us_p50']:.0f} us, {q('codegen_c_call_over_acados_rti', h):.2f}"),
+        ("solves capped at the budget", lambda r, h: str(r["ours"]["capped_solves"])),
+        ("RMS t >= 10 s, Python / compiled / acados (each its own closed loop)",
+         lambda r, h: " / ".join(f"{r[k]['rms_position_error_m'] * 1e3:.3f}" for k in ("ours", "codegen", "acados"))
+                      + " mm"),
+    ]
+    lines = ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    lines += [f"| {label} | {cells(pick)} |" for label, pick in table]
+    return "\n".join(lines + ["", f"Python {results.get('python', '?')}, D = {results['delay_s']:g} s."])
+
+
+def others_block(results: dict) -> str:
+    """cvxpy and CasADi/IPOPT beside our step, where the bench extra was installed."""
+    rows = [r for r in results["rows"] if "cvxpy" in r or "casadi_ipopt" in r]
+    if not rows:
+        return "Not in the last run: " + "; ".join(f"{k} ({v})" for k, v in results.get("skipped", {}).items())
+    lines = ["| h | cvxpy (rebuilt), and its ratio to our Python step | CasADi/IPOPT NMPC, and its ratio |",
+             "|---|---|---|"]
+    for r in rows:
+        h = r["horizon"]
+        cells = [f"{r[k]['step_us_p50'] / 1e3:.1f} ms ({results['ratios'][f'{k}_over_ours_h{h}']:.0f}x)"
+                 if k in r else "-" for k in ("cvxpy", "casadi_ipopt")]
+        lines.append(f"| {h} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _json_safe(value):

@@ -19,10 +19,13 @@ from bench import (
     attacks,
     campaign_hil,
     campaign_speedup,
+    controller,
     fleet,
+    frame_budget,
     hil,
     injection,
     mutants,
+    paper,
     repeat,
     robustness,
     secoc,
@@ -33,8 +36,14 @@ from bench.docblock import Block
 from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
-BENCHES = (repeat, robustness, campaign_speedup, campaign_hil, hil, secoc, attacks, stalls, fleet, mutants)
-BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, HEADLINES)
+BENCHES = (repeat, robustness, paper, controller, campaign_speedup, campaign_hil, hil, secoc, attacks, stalls, fleet,
+           mutants)
+CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
+                          controller.RESULTS, controller.others_block)
+MUTANT_SELECTION = Block("mutant_selection", mutants.DOC, mutants.SELECTION_BEGIN, mutants.SELECTION_END,
+                         mutants.RESULTS, mutants.selection_block)
+BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, *frame_budget.BLOCKS, CONTROLLER_OTHERS, MUTANT_SELECTION,
+          HEADLINES)
 
 
 def main(argv: list[str] | None = None) -> int:

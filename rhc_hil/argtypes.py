@@ -27,6 +27,18 @@ def raise_interrupt(*_) -> None:
     raise KeyboardInterrupt
 
 
+def take_stop_signals() -> None:
+    """SIGTERM stops a command as cleanly as Ctrl-C, and Ctrl-C stops it even where it was
+    started with SIGINT ignored (a background job, whose children inherit that). Only the
+    main thread can take signals: a call from another thread is stopped by its caller."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, raise_interrupt)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def parse_pose(text: str) -> tuple[float, float, float]:
     """Parse 'X,Y,THETA' into three finite floats."""
     parts = text.split(",")

@@ -44,7 +44,7 @@ from rhc_hil.firmware_sim.plant import load_plant
 from rhc_hil.firmware_sim.process import FirmwareConfig
 from rhc_hil.params import load_params
 
-from .argtypes import raise_interrupt
+from .argtypes import take_stop_signals
 from .child_argv import options_of
 from .run_keys import RunKeys, with_run_keys
 from .run_spec import BusSpec, RunSpec, RunSummary
@@ -231,15 +231,6 @@ def start_router(netns: str, out: Path) -> tuple[subprocess.Popen, Path]:
             raise BusError(f"the Zenoh router in {netns} did not start: see {out / 'zenoh-router.out'}")
         time.sleep(0.1)
     return router, client
-
-
-def take_stop_signals() -> None:
-    """SIGTERM stops a run as cleanly as Ctrl-C, and Ctrl-C stops it even where it was started
-    with SIGINT ignored (a background job). Only the main thread can take signals: a run
-    called from another thread is stopped by its caller."""
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, raise_interrupt)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def show_progress(progress: Progress, task, began: float, duration: float) -> None:

@@ -127,13 +127,12 @@ def test_a_dask_worker_killed_mid_campaign_loses_no_run_and_repeats_none(tmp_pat
 
 def test_ctrl_c_stops_the_workers_keeps_what_ended_and_a_rerun_goes_on(tmp_path):
     file = tmp_path / "long.toml"
-    # 8 runs of 2-4 s each on 2 workers: the Ctrl-C, sent once the first has ended, comes long
-    # before the last would end, even on a loaded host (beside a run, 4 runs were all done first)
-    file.write_text('kind = "simulate"\n[base]\nduration_s = 600\n[grid]\n'
-                    'delay_s = [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35]\n')
+    file.write_text('kind = "simulate"\n[base]\nduration_s = 600\n[grid]\ndelay_s = [0.0, 0.1, 0.2, 0.3]\n')
     out = tmp_path / "out"
+    # started with SIGINT ignored, as a background job's children are: Ctrl-C must still stop it
     proc = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "campaign", str(file), "--out", str(out),
-                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not list(out.glob("runs/*/row.json")):
         time.sleep(0.05)
@@ -143,14 +142,14 @@ def test_ctrl_c_stops_the_workers_keeps_what_ended_and_a_rerun_goes_on(tmp_path)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in err, err
     ended = rows(out)
-    assert 1 <= len(ended) < 8 and all(r["status"] == "done" for r in ended)
+    assert 1 <= len(ended) < 4 and all(r["status"] == "done" for r in ended)
     # the workers and joblib's resource trackers end with it (they see their pipe close)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline and [pid for pid in workers if Path(f"/proc/{pid}").exists()]:
         time.sleep(0.1)
     assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]  # none left behind
     again = campaign_cli(str(file), "--out", str(out), "--workers", "2")
-    assert again.returncode == 0 and f"8 done ({len(ended)} of them before)" in again.stderr
+    assert again.returncode == 0 and f"4 done ({len(ended)} of them before)" in again.stderr
 
 
 @pytest.mark.parametrize("on", ["joblib", "dask"])

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 
-from rhc_hil.argtypes import UsageError, raise_interrupt
+from rhc_hil.argtypes import UsageError, take_stop_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,7 +34,7 @@ def main(args: argparse.Namespace) -> int:
     config.insert_json5("mode", '"router"')
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps([args.listen]))
-    signal.signal(signal.SIGTERM, raise_interrupt)
+    take_stop_signals()
     session = zenoh.open(config)
     if args.client_config:
         with open(args.client_config, "w") as handle:
