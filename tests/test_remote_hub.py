@@ -18,18 +18,21 @@ import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
 from rhc_hil.bus.protocol import node_filters
 
-# frames of nodes 1 and 2, numbered, 1 ms apart, through ReconnectingBus (which stamps each)
+# frames of nodes 1 and 2, numbered, `spacing` apart, through ReconnectingBus (which stamps
+# each). A sender the host held back goes on from where it is, without catching up: a burst
+# of its own would fill its node's transmit queue, which is not what the tests look at.
 SENDER = """
 import sys, time, can
 from rhc_hil.bus.connect import ReconnectingBus
 bus = ReconnectingBus("remote", sys.argv[1])
 count, spacing = int(sys.argv[2]), float(sys.argv[3])
 time.sleep(0.3)
-start = time.monotonic()
+due = time.monotonic()
 for k in range(count):
     for ident in (0x2B, 0x4B, 0x2C):
         bus.send(can.Message(arbitration_id=ident, data=k.to_bytes(8, "little"), is_extended_id=False))
-    while time.monotonic() < start + (k + 1) * spacing:
+    due = max(due + spacing, time.monotonic())
+    while time.monotonic() < due:
         pass
 time.sleep(0.5)
 bus.shutdown()
