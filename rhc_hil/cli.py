@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rhc_hil.argtypes import OneLineArgumentParser
+from rhc_hil.argtypes import OneLineArgumentParser, take_stop_signals
 from rhc_hil.bus.lifetime import stop_with_parent
 
 # The expected failures, each a one-line error and exit 2: (module, class). They are looked up
@@ -41,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     stop_with_parent()
     parser = build_parser()
     args = parser.parse_args(argv)
+    take_stop_signals()  # Ctrl-C stops any command, even one started with SIGINT ignored; so does SIGTERM
     try:
         return int(args.func(args) or 0)
     except one_line_errors() as exc:

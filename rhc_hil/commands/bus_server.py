@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from rhc_hil.argtypes import add_wire_arguments, check_wire_arguments, port_number, take_stop_signals
+from rhc_hil.argtypes import add_wire_arguments, check_wire_arguments, port_number
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +30,6 @@ def main(args: argparse.Namespace) -> int:
         print("rhc-hil bus-server: error: --report needs --bitrate (an untimed bus has no load to report)",
               file=sys.stderr)
         return 2
-    take_stop_signals()  # so the finally below stops the server process too
     server = start_fallback_server(args.port, bitrate=args.bitrate, data_bitrate=args.data_bitrate,
                                    tx_queue=args.tx_queue, report=args.report)
     timed = f", timed at {args.bitrate} bit/s" if args.bitrate else ""

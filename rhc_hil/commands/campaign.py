@@ -9,7 +9,7 @@ import re
 import sys
 from pathlib import Path
 
-from rhc_hil.argtypes import UsageError, positive_count, take_stop_signals, wants_figures
+from rhc_hil.argtypes import UsageError, positive_count, wants_figures
 
 SCHEDULER = re.compile(r"^(tcp|tls|inproc|ucx)://[^\s/]+(:\d+)?$")
 
@@ -61,7 +61,6 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError("--workers sets joblib's processes here; with --scheduler the cluster's workers run")
         campaign = load_campaign(args.file)
         out = Path(args.out or Path("out/campaign") / Path(args.file).stem)
-        take_stop_signals()  # Ctrl-C and SIGTERM stop it, and what ended is written
         return run(campaign, out, args.workers, args.scheduler, args.restart, wants_figures(args))
     except CampaignError as exc:
         raise UsageError(str(exc)) from None

@@ -7,7 +7,7 @@ import argparse
 import json
 import threading
 
-from rhc_hil.argtypes import UsageError, take_stop_signals
+from rhc_hil.argtypes import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +34,6 @@ def main(args: argparse.Namespace) -> int:
     config.insert_json5("mode", '"router"')
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps([args.listen]))
-    take_stop_signals()
     session = zenoh.open(config)
     if args.client_config:
         with open(args.client_config, "w") as handle:
