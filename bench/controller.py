@@ -40,6 +40,7 @@ from rhc_hil.simulate import position_errors, simulate, tracking_stats
 RESULTS = Path(__file__).with_name("results") / "controller.json"
 DOC = Path(__file__).resolve().parents[1] / "docs" / "results.md"
 BEGIN, END = marker("controller", "python -m bench.controller", "bench/results/controller.json")
+ACADOS_BEGIN, ACADOS_END = marker("controller_acados", "python -m bench.controller", "bench/results/controller.json")
 OTHERS_BEGIN, OTHERS_END = marker("controller_others", "python -m bench.controller", "bench/results/controller.json")
 DELAY_S = 0.56
 HORIZONS = (4, 10, 20, 50, 100)
@@ -434,6 +435,26 @@ def doc_block(results: dict) -> str:
     lines = ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
     lines += [f"| {label} | {cells(pick)} |" for label, pick in table]
     return "\n".join(lines + ["", f"Python {results.get('python', '?')}, D = {results['delay_s']:g} s."])
+
+
+def acados_block(results: dict) -> str:
+    """acados' SQP-RTI solve beside our compiled step, from the same run."""
+    rows = [r for r in results["rows"] if r["horizon"] in (4, 10, 20) and "acados" in r]
+    if not rows:
+        return "Not in the last run: " + "; ".join(f"{k} ({v})" for k, v in results.get("skipped", {}).items())
+    ratio = results["ratios"]
+    table = [
+        ("acados `solve()` p50", lambda r, h: f"{r['acados']['solver_us_p50']:.0f} us"),
+        ("our C call p50, beside it", lambda r, h: f"{r['codegen']['solver_us_p50']:.0f} us"),
+        ("**C call / acados solve**", lambda r, h: f"**{ratio[f'codegen_c_call_over_acados_rti_h{h}']:.2f}**"),
+        ("compiled step / acados step (each with its Python)",
+         lambda r, h: f"{ratio[f'codegen_step_over_acados_step_h{h}']:.2f}"),
+        ("RMS t >= 10 s, acados / ours (each its own closed loop)",
+         lambda r, h: " / ".join(f"{r[k]['rms_position_error_m'] * 1e3:.2f}" for k in ("acados", "ours")) + " mm"),
+    ]
+    lines = ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    lines += [f"| {label} | " + " | ".join(pick(r, r["horizon"]) for r in rows) + " |" for label, pick in table]
+    return "\n".join(lines)
 
 
 def others_block(results: dict) -> str:

@@ -40,10 +40,12 @@ BENCHES = (repeat, robustness, paper, controller, campaign_speedup, campaign_hil
            mutants)
 CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
                           controller.RESULTS, controller.others_block)
+CONTROLLER_ACADOS = Block("controller_acados", controller.DOC, controller.ACADOS_BEGIN, controller.ACADOS_END,
+                          controller.RESULTS, controller.acados_block)
 MUTANT_SELECTION = Block("mutant_selection", mutants.DOC, mutants.SELECTION_BEGIN, mutants.SELECTION_END,
                          mutants.RESULTS, mutants.selection_block)
-BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, *frame_budget.BLOCKS, CONTROLLER_OTHERS, MUTANT_SELECTION,
-          HEADLINES)
+BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, *frame_budget.BLOCKS, CONTROLLER_OTHERS,
+          CONTROLLER_ACADOS, MUTANT_SELECTION, HEADLINES)
 
 
 def main(argv: list[str] | None = None) -> int:
