@@ -20,7 +20,9 @@ pytestmark = pytest.mark.slow
 
 PARAMS = load_params()
 H, TS = PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s
-DELAY_S = 0.1
+# D = 3 Ts: the rule with D and the rule without it (the watchdog fed by a move's act) lie
+# three periods apart, so the short stall is inside the one and beyond the other
+DELAY_S = 0.3
 # a period's margin on each side of the rule: a host stall of up to Ts after the wake-up
 # does not trip the first; the second trips whatever the phase
 RIDDEN_OUT_S = (H - 1) * TS + WATCHDOG_S + DELAY_S - TS
@@ -33,7 +35,7 @@ def stalled(tmp_path_factory):
     out = tmp_path_factory.mktemp("stalls")
     proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--delay", str(DELAY_S), "--duration", "18",
                            "--no-telemetry", "--no-figures", "--out", str(out),
-                           f"--stall=controller:8:{RIDDEN_OUT_S:.3f}", f"--stall=controller:13:{TRIPPING_S:.3f}"],
+                           f"--stall=controller:8:{RIDDEN_OUT_S:.3f}", f"--stall=controller:14:{TRIPPING_S:.3f}"],
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return json.loads((out / "summary.json").read_text())
