@@ -391,11 +391,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def doc_block(results: dict) -> str:
-    """The step's table in docs/results.md: a column per horizon, each figure of one run."""
-    rows = [r for r in results["rows"] if r["horizon"] in (4, 10, 20)]
-    ratio = results["ratios"]
-
+def by_horizon(rows: list[dict], table: list[tuple]) -> list[str]:
+    """A markdown table with a column per horizon: each (label, pick(row, h)) a line, "-"
+    where a row lacks the figure."""
     def cells(pick) -> str:
         out = []
         for r in rows:
@@ -404,6 +402,15 @@ def doc_block(results: dict) -> str:
             except (KeyError, TypeError):
                 out.append("-")
         return " | ".join(out)
+
+    return ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows),
+            *(f"| {label} | {cells(pick)} |" for label, pick in table)]
+
+
+def doc_block(results: dict) -> str:
+    """The step's table in docs/results.md: a column per horizon, each figure of one run."""
+    rows = [r for r in results["rows"] if r["horizon"] in (4, 10, 20)]
+    ratio = results["ratios"]
 
     def q(name: str, h: int) -> float:
         return ratio[f"{name}_h{h}"]
@@ -432,9 +439,8 @@ def doc_block(results: dict) -> str:
          lambda r, h: " / ".join(f"{r[k]['rms_position_error_m'] * 1e3:.3f}" for k in ("ours", "codegen", "acados"))
                       + " mm"),
     ]
-    lines = ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
-    lines += [f"| {label} | {cells(pick)} |" for label, pick in table]
-    return "\n".join(lines + ["", f"Python {results.get('python', '?')}, D = {results['delay_s']:g} s."])
+    caption = f"Python {results.get('python', '?')}, D = {results['delay_s']:g} s."
+    return "\n".join([*by_horizon(rows, table), "", caption])
 
 
 def acados_block(results: dict) -> str:
@@ -452,9 +458,7 @@ def acados_block(results: dict) -> str:
         ("RMS t >= 10 s, acados / ours (each its own closed loop)",
          lambda r, h: " / ".join(f"{r[k]['rms_position_error_m'] * 1e3:.2f}" for k in ("acados", "ours")) + " mm"),
     ]
-    lines = ["| | " + " | ".join(f"h = {r['horizon']}" for r in rows) + " |", "|---|" + "---|" * len(rows)]
-    lines += [f"| {label} | " + " | ".join(pick(r, r["horizon"]) for r in rows) + " |" for label, pick in table]
-    return "\n".join(lines)
+    return "\n".join(by_horizon(rows, table))
 
 
 def others_block(results: dict) -> str:
