@@ -26,7 +26,7 @@ def render(results: dict) -> str:
     carried = [v for v in variants if v not in fleet["knee"]]
     keyed = [c for c in attacks["cases"] if "no key" not in c["case"]]
     taken = sum(c["moves_taken_beyond_the_controllers"] + c["moves_applied_not_sent_by_the_controller"] for c in keyed)
-    caught = mutants["counts"].get("caught", 0)
+    caught, partial = mutants["counts"].get("caught", 0), mutants.get("partial_runs", [])
     return "\n".join([
         f"- the main job (D = {run['delay_s']:g} s, Ts = {run['ts_s']:g} s, {run['duration_s']:g} s runs): "
         f"{rms['median']:.2f} mm RMS over t >= 10 s at the median, {rms['min']:.2f}-{rms['max']:.2f} over "
@@ -42,7 +42,8 @@ def render(results: dict) -> str:
         f"- campaigns: {speedup['speedup']:.2f}x on {speedup['cores']} joblib workers, identical figures "
         f"(`bench.campaign_speedup`);",
         f"- the suite: {caught} of {sum(mutants['counts'].values())} planted defects caught by its lanes "
-        f"(`bench.mutants`, {mutants['commit'][:7]})."])
+        f"(`bench.mutants`: all at {mutants['commit'][:7]}"
+        + (f", new or moved ones again at {partial[-1]['commit'][:7]}" if partial else "") + ")."])
 
 
 BLOCK = Block("headlines", ROOT / "README.md",
