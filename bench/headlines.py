@@ -42,8 +42,9 @@ def render(results: dict) -> str:
         f"- campaigns: {speedup['speedup']:.2f}x on {speedup['cores']} joblib workers, identical figures "
         f"(`bench.campaign_speedup`);",
         f"- the suite: {caught} of {sum(mutants['counts'].values())} planted defects caught by its lanes "
-        f"(`bench.mutants`: all at {mutants['commit'][:7]}"
-        + (f", new or moved ones again at {partial[-1]['commit'][:7]}" if partial else "") + ")."])
+        f"(`bench.mutants`: a whole run at {mutants['commit'][:7]}"
+        + (f"; the new or moved ones in {len(partial)} runs since, the last at {partial[-1]['commit'][:7]}"
+           if partial else "") + ")."])
 
 
 BLOCK = Block("headlines", ROOT / "README.md",
