@@ -14,6 +14,7 @@ Writes bench/results/frame_budget.json and its two tables in docs/operations.md.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import tempfile
@@ -42,10 +43,15 @@ WHY = {  # what each frame is for (prose, not a figure)
 }
 
 
+@functools.cache
+def _names() -> dict[int, str]:
+    """Each message by its command, the low 5 bits of its id (the node is above them)."""
+    return {m.frame_id & 0x1F: m.name for m in database().messages}
+
+
 def _name(ident: str) -> str:
-    """The message an id carries (its low 5 bits; the node is above them)."""
-    names = {m.frame_id & 0x1F: m.name for m in database().messages}
-    return names.get(int(ident, 16) & 0x1F, ident)
+    """The message an id carries."""
+    return _names().get(int(ident, 16) & 0x1F, ident)
 
 
 def _node(ident: str) -> int:
