@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -213,17 +214,44 @@ def params_from_dict(data: dict[str, Any], source: str = "config") -> Params:
     return params
 
 
-def load_params(path: str | Path | None = None) -> Params:
-    """Read the shipped defaults, then the user's TOML file on top (Section 5.2, Eq. 54)."""
-    base = _read_toml(DEFAULTS_FILE)
-    if path is not None:
-        user = _read_toml(Path(path))
-        for section, table in user.items():
-            if isinstance(table, dict) and isinstance(base.get(section), dict):
-                base[section] = {**base[section], **table}
-            else:
-                base[section] = table
-    return params_from_dict(base, source=str(path) if path else str(DEFAULTS_FILE))
+def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Params:
+    """Read the shipped defaults, then the user's TOML file on top (Section 5.2, Eq. 54),
+    then `overrides` ("section.key" = value) on top of both."""
+    base = _merged(_read_toml(DEFAULTS_FILE), _read_toml(Path(path)) if path is not None else {})
+    source = str(path) if path else str(DEFAULTS_FILE)
+    if overrides:
+        base = _merged(base, override_tables(overrides))
+        source = f"{source} with {', '.join(overrides)}"
+    return params_from_dict(base, source=source)
+
+
+def override_tables(overrides: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """"section.key" = value pairs as TOML tables; ConfigError for a key not of that shape."""
+    tables: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        section, _, name = key.partition(".")
+        if not section or not name or "." in name:
+            raise ConfigError(f"{key!r} is not SECTION.KEY of the TOML file (e.g. rhc.horizon)")
+        tables.setdefault(section, {})[name] = value
+    return tables
+
+
+def config_with(path: str | Path | None, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The user's TOML file (none: empty) with `overrides` on top, as tables to write out as
+    a file of its own; checked as load_params would read it."""
+    load_params(path, overrides)
+    return _merged(_read_toml(Path(path)) if path is not None else {}, override_tables(overrides))
+
+
+def _merged(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """`top`'s tables over `base`'s, key by key."""
+    merged = dict(base)
+    for section, table in top.items():
+        if isinstance(table, dict) and isinstance(merged.get(section), dict):
+            merged[section] = {**merged[section], **table}
+        else:
+            merged[section] = table
+    return merged
 
 
 def _read_toml(path: Path) -> dict[str, Any]:

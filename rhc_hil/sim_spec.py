@@ -5,7 +5,6 @@ build specs; nothing else assembles an offline run.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -79,10 +78,6 @@ class SimSpec:
             if len(self.start) != 3 or not all(_finite(v) for v in self.start):
                 raise SpecError(f"start must be three finite numbers X, Y, THETA, got {self.start!r}")
             object.__setattr__(self, "start", tuple(float(v) for v in self.start))
-        for key in self.params:
-            section, _, name = key.partition(".")
-            if not name or section not in {f.name for f in dataclasses.fields(Params)}:
-                raise SpecError(f"params key {key!r} is not SECTION.KEY of the TOML file (e.g. rhc.horizon)")
         self.resolve()  # the delay, the parameters and the trajectory, checked now
 
     @property
@@ -94,17 +89,7 @@ class SimSpec:
         """The parameters (the file, its overrides, D and the mode) and the trajectory;
         SpecError naming what is wrong."""
         try:
-            params = load_params(self.config)
-            by_section: dict[str, dict[str, Any]] = {}
-            for key, value in self.params.items():
-                section, _, name = key.partition(".")
-                by_section.setdefault(section, {})[name] = tuple(value) if isinstance(value, list) else value
-            for section, values in by_section.items():
-                known = {f.name for f in dataclasses.fields(getattr(params, section))}
-                unknown = sorted(set(values) - known)
-                if unknown:
-                    raise SpecError(f"params key {section}.{unknown[0]} is not a key of [{section}]")
-                params = params.replace(section, **values)
+            params = load_params(self.config, self.params)
             params = params.replace("rhc", delay_s=self.delay_s, mode=self.mode)
             trajectory = make_trajectory(self.trajectory, reverse=self.reverse)
         except (ConfigError, TrajectoryError, OSError, TypeError) as exc:

@@ -183,6 +183,8 @@ def test_a_run_that_fails_is_tried_again_then_recorded_failed_with_its_reason(tm
     ('kind = "run"\n[base]\nout = "x"\n', "out: a campaign sets it"),
     ('kind = "run"\n[grid]\ndelay = [0.1, -1]\n', "delay (--delay)"),
     ('kind = "run"\n[base]\nbogus = 1\n', "bogus: not an option of rhc-hil run"),
+    ('kind = "run"\n[base]\n"rhc.horizon" = 0\n', "rhc.horizon"),            # a key the parameter file refuses
+    ('kind = "run"\n[grid]\n"rhc.bogus" = [1]\n', "rhc.bogus"),
     ('kind = "run"\n[base]\nrobots = 2\nnode = 3\n', "does not take --node"),
     ('kind = "run"\nmetrics = ["step_time_us_p50"]\n', "step_time_us_p50 is not a figure of a run run"),
     ('kind = "simulate"\nrepeats = 1000\n[grid]\ndelay_s = [' + ", ".join(["0.1"] * 101) + "]\n", "101000 runs"),
@@ -247,7 +249,7 @@ def test_a_hil_campaign_runs_real_runs_side_by_side_each_on_a_bus_of_its_own(tmp
 
     file = tmp_path / "hil.toml"
     file.write_text('kind = "run"\nmetrics = ["latency_measured_s", "rms_position_error_last10s_m"]\n'
-                    '[base]\nduration = 4\n[grid]\ndelay = [0.1, 0.3]\n')
+                    '[base]\nduration = 4\n"rhc.horizon" = 6\n[grid]\ndelay = [0.1, 0.3]\n')
     port = free_port()
     common = start_fallback_server(port)
     try:
@@ -265,6 +267,29 @@ def test_a_hil_campaign_runs_real_runs_side_by_side_each_on_a_bus_of_its_own(tmp
         controller, drive = (json.loads((folder / f"{who}.json").read_text()) for who in ("controller", "firmware"))
         # its drive saw its own controller's frames and nobody else's: no bus was shared
         assert 0 < drive["frames_seen"] <= sum(controller["frames_sent"].values())
+        assert controller["horizon"] == 6  # the campaign's parameter key, read by the run's controller
+
+
+def test_a_hil_run_reads_its_parameter_keys_over_its_own_file_and_nothing_is_written_to_check_them(tmp_path):
+    import tomllib
+
+    from rhc_hil.campaign.plan import run_spec_of
+    from rhc_hil.params import load_params
+
+    user = tmp_path / "user.toml"
+    user.write_text("[rhc]\nhorizon = 6\nprediction_filter_ratio = 0.8\n[robot]\nmass_kg = 7.0\n")
+    fields = {"config": str(user), "rhc.horizon": 8, "robot.track_width_m": 0.25, "delay": 0.2}
+    checked = run_spec_of(fields, str(tmp_path / "checked"))
+    assert checked.controller.config == str(user) and not (tmp_path / "checked").exists()
+    spec = run_spec_of(fields, str(tmp_path / "run"), write_config=True)
+    written = tmp_path / "run" / "params.toml"
+    assert spec.controller.config == spec.drive.config == str(written)
+    assert tomllib.loads(written.read_text()) == {"rhc": {"horizon": 8, "prediction_filter_ratio": 0.8},
+                                                  "robot": {"mass_kg": 7.0, "track_width_m": 0.25}}
+    params = load_params(written)
+    assert (params.rhc.horizon, params.rhc.prediction_filter_ratio, params.robot.mass_kg,
+            params.robot.track_width_m) == (8, 0.8, 7.0, 0.25)
+    assert spec.drive.delay == 0.2
 
 
 def test_the_printed_schema_is_a_valid_json_schema_that_refuses_a_bad_file():

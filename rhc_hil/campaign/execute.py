@@ -62,7 +62,7 @@ def run_hil(fields: dict[str, Any], run_dir: str) -> dict[str, Any]:
 
     from .plan import run_spec_of
 
-    result = run(with_compiled(run_spec_of(fields, run_dir), lambda line: None))
+    result = run(with_compiled(run_spec_of(fields, run_dir, write_config=True), lambda line: None))
     if result.exit_code == 130:
         raise KeyboardInterrupt
     if result.failures or not result.summary:

@@ -5,7 +5,7 @@
     metrics = ["rms_position_error_m", "max_position_error_m"]
     expect = "rms<=5cm"        # each run's verdict (rhc_hil.verdict)
 
-    [base]                     # every run's fields: SimSpec fields, or "section.key" of the TOML
+    [base]                     # every run's fields: SimSpec (or RunSpec) fields, or "section.key" of the TOML
     trajectory = "eight"
 
     [grid]                     # every combination of these values
@@ -36,9 +36,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 from jsonschema import Draft202012Validator
 from jsonschema.exceptions import best_match
 
+from rhc_hil.params import ConfigError, config_with
 from rhc_hil.run_spec import RunSpec, spec_from_options
 from rhc_hil.sim_spec import SimSpec, SpecError
 from rhc_hil.verdict import parse_expectations
@@ -56,7 +58,7 @@ METRICS = {
 KINDS = tuple(METRICS)
 DEFAULT_METRICS = ("rms_position_error_m", "max_position_error_m", "solver_failures")
 SPEC_FIELDS = tuple(f.name for f in dataclasses.fields(SimSpec) if f.name != "params")
-FIELD_NAME = r"^[a-z_]+(\.[a-z_0-9]+)?$"  # a run's field, or SECTION.KEY of the parameter file (simulate)
+FIELD_NAME = r"^[a-z_]+(\.[a-z_0-9]+)?$"  # a run's field, or SECTION.KEY of the parameter file
 # what a HIL campaign sets for each run itself
 RUN_OWN = ("out", "expect", "figures")
 _VALUE = {"type": ["number", "string", "boolean", "array"]}
@@ -137,15 +139,29 @@ def spec_of(fields: dict[str, Any]) -> SimSpec:
     return SimSpec(**plain, params={k: v for k, v in fields.items() if "." in k})
 
 
-def run_spec_of(fields: dict[str, Any], out: str = "out/campaign-run") -> RunSpec:
+def run_spec_of(fields: dict[str, Any], out: str = "out/campaign-run", write_config: bool = False) -> RunSpec:
     """The RunSpec of a HIL run's fields: `rhc-hil run`'s options by name, each read as the
-    command line reads it. The run is on a bus of its own, with its telemetry off unless a
-    field turns it on, and reports nothing."""
+    command line reads it, and "section.key" fields over its parameter file. The run is on a
+    bus of its own, with its telemetry off unless a field turns it on, and reports nothing.
+    With `write_config`, the parameter file with those keys on top is written as
+    `out`/params.toml and the run reads it (without, the keys are only checked)."""
     from rhc_hil.child_argv import options_namespace
 
     own = sorted(set(fields) & set(RUN_OWN))
     if own:
         raise SpecError(f"{own[0]}: a campaign sets it for each run itself")
+    keys = {name: value for name, value in fields.items() if "." in name}
+    fields = {name: value for name, value in fields.items() if "." not in name}
+    if keys:
+        try:
+            tables = config_with(fields.get("config"), keys)
+        except ConfigError as exc:
+            raise SpecError(str(exc).splitlines()[0]) from None
+        if write_config:
+            path = Path(out) / "params.toml"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(tomli_w.dumps(tables))
+            fields["config"] = str(path)
     try:
         options = options_namespace("run", {"no_telemetry": True, **fields, "out": out})
     except ValueError as exc:
