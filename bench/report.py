@@ -2,8 +2,9 @@
 from bench/results alone: the bounds (docs/bounds.md, bench.spread), the repeatability table (docs/guide.md,
 bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 (docs/campaigns.md) and the planted regressions
-(docs/results.md, bench.mutants), the robustness map's tables and the 100 Hz HIL runs
-(docs/results.md, bench.robustness and bench.hil), what a key costs and the attacks'
+(docs/results.md, bench.mutants), the robustness map's tables, the filter's ratio, the C
+step per h, the plain predictor beside the robust mode and the 100 Hz HIL runs
+(docs/results.md, bench.robustness, filter_ratio, codegen, modes_hil and hil), what a key costs and the attacks'
 table (docs/protocol.md, bench.secoc and bench.attacks), the injection matrix, the
 combined impairments and the fleet's scaling (docs/operations.md). Runs nothing.
 
@@ -19,11 +20,14 @@ from bench import (
     attacks,
     campaign_hil,
     campaign_speedup,
+    codegen,
     controller,
+    filter_ratio,
     fleet,
     frame_budget,
     hil,
     injection,
+    modes_hil,
     mutants,
     paper,
     repeat,
@@ -36,16 +40,18 @@ from bench.docblock import Block
 from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
-BENCHES = (repeat, robustness, paper, controller, campaign_speedup, campaign_hil, hil, secoc, attacks, stalls, fleet,
-           mutants)
+BENCHES = (repeat, robustness, filter_ratio, paper, controller, codegen, campaign_speedup, campaign_hil, hil, modes_hil,
+           secoc, attacks, stalls, fleet, mutants)
 CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
                           controller.RESULTS, controller.others_block)
 CONTROLLER_ACADOS = Block("controller_acados", controller.DOC, controller.ACADOS_BEGIN, controller.ACADOS_END,
                           controller.RESULTS, controller.acados_block)
 MUTANT_SELECTION = Block("mutant_selection", mutants.DOC, mutants.SELECTION_BEGIN, mutants.SELECTION_END,
                          mutants.RESULTS, mutants.selection_block)
+MUTANTS_AT_THE_BOUNDS = Block("mutants_at_the_bounds", mutants.DOC, mutants.BOUNDS_BEGIN, mutants.BOUNDS_END,
+                              mutants.RESULTS, mutants.at_the_bounds_block)
 BLOCKS = (*(Block.of(b) for b in BENCHES), *injection.BLOCKS, *frame_budget.BLOCKS, CONTROLLER_OTHERS,
-          CONTROLLER_ACADOS, MUTANT_SELECTION, HEADLINES)
+          CONTROLLER_ACADOS, MUTANT_SELECTION, MUTANTS_AT_THE_BOUNDS, HEADLINES)
 
 
 def main(argv: list[str] | None = None) -> int:

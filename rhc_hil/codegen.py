@@ -209,6 +209,33 @@ def generate(params: Params, out: Path, progress: Callable[[str], None] = print,
     return report
 
 
+RECORDING = "recording.bin"
+
+
+def checked_build(params: Params, out: Path, *, record_steps: int = 1000, passes: int = 100,
+                  target_flags: str | None = None, delay_s: float = 0.56,
+                  progress: Callable[[str], None] = print) -> dict:
+    """Generate and build the step (`generate`), record `record_steps` closed-loop steps of
+    the Python step on the eight at D = `delay_s`, and replay them `passes` times in C: the
+    build's report with the replay's (its agreement, sizes and step times) as
+    `replay_check`, also written as out/codegen.json. CodegenError if the replay cannot run."""
+    from rhc_hil.controller.trajectory import FigureEight
+    from rhc_hil.step_recording import record_run, write_recording
+
+    out = Path(out)
+    report = generate(params, out, progress, target_flags)
+    progress(f"recording {record_steps} closed-loop steps of the Python step (eight, D = {delay_s} s)")
+    recording = out / "c" / RECORDING
+    write_recording(record_run(params, FigureEight(), record_steps, delay_s), recording)
+    progress(f"replaying them {passes} times in C")
+    done = subprocess.run([report["replay"], str(recording), "--passes", str(passes)], capture_output=True, text=True)
+    if done.returncode not in (0, 1) or not done.stdout.strip():
+        raise CodegenError(f"replay failed: {done.stderr.strip() or done.returncode}")
+    report["replay_check"] = json.loads(done.stdout)
+    (out / "codegen.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
 def run_tool(argv: list[str], what: str) -> None:
     """Run a build tool; its failure is one line with the last line it printed."""
     done = subprocess.run(argv, capture_output=True, text=True)

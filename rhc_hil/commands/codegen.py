@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 from rhc_hil.argtypes import nonnegative_seconds, positive_count
-
-RECORDING = "recording.bin"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,37 +31,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Generate, build, record, replay; print the figures and write DIR/codegen.json.
+    """Generate, build, record, replay (rhc_hil.codegen.checked_build); print the figures.
     Exit 1 if the C step disagrees with the Python step on the recording."""
     from rich.console import Console
     from rich.table import Table
 
-    from rhc_hil.codegen import default_dir, generate
-    from rhc_hil.controller.trajectory import FigureEight
+    from rhc_hil.codegen import checked_build, default_dir
     from rhc_hil.params import load_params
-    from rhc_hil.step_recording import record_run, write_recording
 
     params = load_params(args.config)
     if args.horizon is not None:
         params = params.replace("rhc", horizon=args.horizon)
     console = Console(stderr=True)
     out = Path(args.out) if args.out else default_dir(params, args.target_flags)
-    report = generate(params, out, progress=lambda line: console.print(line, style="dim"),
-                      target_flags=args.target_flags)
-    console.print(f"recording {args.record_steps} closed-loop steps of the Python step (eight, D = {args.delay} s)",
-                  style="dim")
-    recorded = record_run(params, FigureEight(), args.record_steps, args.delay)
-    recording = out / "c" / RECORDING
-    write_recording(recorded, recording)
-    console.print(f"replaying them {args.passes} times in C", style="dim")
-    done = subprocess.run([report["replay"], str(recording), "--passes", str(args.passes)], capture_output=True,
-                          text=True)
-    if done.returncode not in (0, 1) or not done.stdout.strip():
-        console.print(f"rhc-hil: error: replay failed: {done.stderr.strip() or done.returncode}")
-        return 2
-    replay = json.loads(done.stdout)
-    report["replay_check"] = replay
-    (out / "codegen.json").write_text(json.dumps(report, indent=2) + "\n")
+    report = checked_build(params, out, record_steps=args.record_steps, passes=args.passes,
+                           target_flags=args.target_flags, delay_s=args.delay,
+                           progress=lambda line: console.print(line, style="dim"))
+    replay = report["replay_check"]
     table = Table(title=f"embedded step, h = {params.rhc.horizon}")
     table.add_column("figure")
     table.add_column("value", justify="right")
