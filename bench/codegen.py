@@ -12,13 +12,12 @@ docs/results.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bench.docblock import marker, write_block
+from bench.docblock import marker, publish, write_block
 from rhc_hil.argtypes import positive_count
 from rhc_hil.codegen import CodegenError, checked_build
 from rhc_hil.params import load_params
@@ -82,9 +81,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append({key: value for key, value in report.items()
                              if key not in ("dir", "library", "replay", "controller")})
     results = {"date": time.strftime("%Y-%m-%d"), "builds": rows}
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    write_doc(results)
-    print(f"wrote {RESULTS} and its table in {DOC}")
+    publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 
 

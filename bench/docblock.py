@@ -16,6 +16,16 @@ def read_block(doc: Path, begin: str, end: str) -> str:
     return text.split(begin, 1)[1].split(end, 1)[0].strip()
 
 
+def publish(results: dict, path: Path, doc: Path, begin: str, end: str, body: str) -> None:
+    """Write a bench's results to `path` (JSON) and `body`, its table made from them, between
+    the document's markers; say so."""
+    import json
+
+    path.write_text(json.dumps(results, indent=1) + "\n")
+    write_block(doc, begin, end, body)
+    print(f"wrote {path} and its table in {doc}")
+
+
 def write_block(doc: Path, begin: str, end: str, body: str) -> None:
     """Put `body` between the markers, in place of what was there."""
     read_block(doc, begin, end)

@@ -13,12 +13,11 @@ rhc.prediction_filter_ratio = tau / D and rhc.hidden_delay_max_s = 0, at D = 0.2
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-from bench.docblock import marker, write_block
+from bench.docblock import marker, publish, write_block
 from rhc_hil.campaign.orchestrate import run_campaign
 from rhc_hil.campaign.plan import Campaign, campaign_from
 from rhc_hil.campaign.results import read_rows
@@ -94,10 +93,8 @@ def main(argv: list[str] | None = None) -> int:
              "mismatch": row["delay_mismatch"], "rms_m": row["rms_position_error_m"]} for row in read_rows(args.out)]
     results = {"date": time.strftime("%Y-%m-%d"), "duration_s": args.duration, "wall_time_s": result.wall_s,
                "default_ratio": load_params().rhc.prediction_filter_ratio, "rows": rows}
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    write_doc(results)
     print(doc_block(results))
-    print(f"wrote {RESULTS} and its table in {DOC}")
+    publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 
 

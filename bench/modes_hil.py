@@ -14,14 +14,13 @@ Writes bench/results/modes_hil.json and its table in docs/results.md.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bench.docblock import marker, write_block
+from bench.docblock import marker, publish, write_block
 from rhc_hil.argtypes import positive_count, positive_seconds
 from rhc_hil.run import run_quietly, spec_of
 
@@ -117,10 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             runs.append(row)
     results = {"date": time.strftime("%Y-%m-%d"), "duration_s": args.duration, "runs": runs}
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    write_doc(results)
     print(doc_block(results))
-    print(f"wrote {RESULTS} and its table in {DOC}")
+    publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 
 

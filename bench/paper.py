@@ -8,14 +8,13 @@ Writes bench/results/paper.json and its table in docs/results.md.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bench.docblock import marker, write_block
+from bench.docblock import marker, publish, write_block
 from rhc_hil.paper import run_paper
 from rhc_hil.params import load_params
 
@@ -58,9 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [{**row, "settle_time_1cm_s": None if math.isinf(row["settle_time_1cm_s"]) else row["settle_time_1cm_s"]}
             for row in table]
     results = {"date": time.strftime("%Y-%m-%d"), "scenarios": rows}
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    write_doc(results)
-    print(f"wrote {RESULTS} and its table in {DOC}")
+    publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 
 

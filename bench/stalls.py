@@ -20,7 +20,7 @@ from pathlib import Path
 
 from rhc_hil.firmware_sim.process import WATCHDOG_S
 
-from bench.docblock import marker, write_block
+from bench.docblock import marker, publish, write_block
 from rhc_hil.campaign.orchestrate import run_campaign
 from rhc_hil.campaign.plan import load_campaign
 from rhc_hil.campaign.results import read_rows
@@ -116,14 +116,12 @@ def main(argv: list[str] | None = None) -> int:
             "date": time.strftime("%Y-%m-%d"),
             "runs": [stall_row(row, file.get("base", {}), horizon)
                      for row in read_rows(folder) if row["status"] == "done"]}
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
-    write_doc(results)
     for row in limits(results):
         print(f"Ts {row['ts']:g} s, D {row['delay_s']:g} s, h {row['horizon']}: rule {row['rule_s']:.2f} s, "
               f"ridden out up to "
               f"{row['longest_ridden_out_s']} s, tripped from {row['shortest_tripped_s']} s"
               + ("" if row["agrees"] else "  <- the rule does not hold"))
-    print(f"wrote {RESULTS} and its table in {DOC}")
+    publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 
 

@@ -450,7 +450,7 @@ class ControllerProcess:
 
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {
-            "t": tick, "frames_rejected": dict(self.decoder.rejected),
+            "t": tick, "offset_m": list(self.config.offset), "frames_rejected": dict(self.decoder.rejected),
             "refusals_by_cause": refusals_by_cause(self.decoder.rejected), "intrusion": bool(self.intrusions),
             "intrusions": len(self.intrusions),
             "evictions": self.security.verifier.evictions if self.security else 0,

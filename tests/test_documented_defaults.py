@@ -28,6 +28,8 @@ PARAMS = load_params()
 # (document, the sentence's words as written there, what the code uses, the documented value).
 # The words are matched with any run of white space between them (the documents wrap lines).
 DOCUMENTED = [
+    ("docs/operations.md", "`rhc-hil foxglove [--host 127.0.0.1] [--port 8765]`",
+     lambda: (ns("foxglove").host, ns("foxglove").port), ("127.0.0.1", 8765)),
     ("README.md", "D = 0.56 s injected, figure-eight, 40 s",
      lambda: (ns("run").delay, ns("run").trajectory, ns("run").duration), (0.56, "eight", 40.0)),
     ("docs/guide.md", "`--intrusion-threshold N/WINDOW` (default 8/1s)",

@@ -79,7 +79,7 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(observed_ru
     ctrl = [s for s in by_key[f"rhc/{robot}/controller/state"] if not s["payload"]["stale"]]
     for sample in ctrl:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.controller.state.v3"
+        assert p["schema"] == "rhc-hil.controller.state.v4"
         assert all(isinstance(p["pose"][k], float) for k in ("x", "y", "theta"))
         assert all(isinstance(p["ref"][k], float) for k in ("x", "y", "theta"))
         assert len(p["error"]) == 3 and all(isinstance(e, float) for e in p["error"])
@@ -90,7 +90,7 @@ def test_plain_zenoh_subscriber_sees_every_field_at_the_control_rate(observed_ru
     fw = by_key[f"rhc/{robot}/firmware/state"]
     for sample in fw:
         p = sample["payload"]
-        assert p["schema"] == "rhc-hil.firmware.state.v3" and isinstance(p["state"], str)
+        assert p["schema"] == "rhc-hil.firmware.state.v4" and isinstance(p["state"], str)
         assert isinstance(p["torques"]["left"], float) and isinstance(p["faults"], int)
     for samples in (ctrl, fw):  # this run's own, not the one beside it as well
         assert abs(_rate(samples) - NOMINAL_RATE_HZ) <= RATE_TOL * NOMINAL_RATE_HZ

@@ -16,6 +16,7 @@ from . import (
     controller,
     estop,
     firmware,
+    foxglove,
     inject,
     keygen,
     monitor,
@@ -29,7 +30,7 @@ from . import (
     zenoh_router,
 )
 
-SUBCOMMANDS = (simulate, paper, run, campaign, estop, resume, keygen, inject, monitor, record, plot, firmware,
+SUBCOMMANDS = (simulate, paper, run, campaign, estop, resume, keygen, inject, monitor, foxglove, record, plot, firmware,
                controller, bus_server, bus_load, record_bus, bench, attack, zenoh_router, codegen)
 
 

@@ -6,7 +6,7 @@ application/json encoding and a "schema" field naming the schema and its version
 
 from __future__ import annotations
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 
 WIRE = "wire"  # the process a bit-timed bus publishes as (rhc/bus-<tag>/wire/state): a bus, not a robot
@@ -58,6 +58,7 @@ SCHEMAS = {
         "overruns": {"type": "integer"}, "stale": {"type": "boolean"}, "loop_rate_hz": _NUMBER},
         measured=("ref", "pose", "error", "qp")),
     ("controller", "health"): _schema("controller", "health", {
+        "offset_m": {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2},
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},

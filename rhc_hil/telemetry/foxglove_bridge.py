@@ -1,0 +1,128 @@
+"""`rhc-hil foxglove`: the rig's telemetry served live to Foxglove over its WebSocket
+protocol, in its well-known schemas (rhc_hil.telemetry.scene).
+
+Its own process, fed only by Zenoh: it subscribes to rhc/** and never reaches a control loop.
+Zenoh's threads only queue the samples; one thread turns them into messages and logs them, so
+a slow Foxglove client costs the subscriber nothing (the SDK gives each client its own queue).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+
+from .scene import SceneBook, schema_of
+
+QUEUE_SAMPLES = 10_000  # samples waiting for the bridge's thread; beyond, the oldest are counted and dropped
+
+
+def exposure_warning(host: str) -> str | None:
+    """The line to say when `host` is not a loopback address (None when it is)."""
+    import ipaddress
+
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    return None if loopback else (f"rhc-hil foxglove: listening on {host}, not loopback: anyone who can reach it "
+                                  "can watch the robots")
+
+
+class FoxgloveBridge:
+    """Zenoh samples in, Foxglove channels out: one channel per (robot, view), made on first use."""
+
+    def __init__(self, context=None) -> None:
+        self.epoch_offset_s = time.time() - time.monotonic()
+        self.book = SceneBook(self.epoch_offset_s)
+        self.context = context
+        self.channels: dict[str, object] = {}
+        self.samples: queue.Queue = queue.Queue(maxsize=QUEUE_SAMPLES)
+        self.dropped = 0
+        self.logged = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="foxglove-bridge", daemon=True)
+
+    def start(self) -> None:
+        """Start the thread that logs the messages."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Log what is queued, then stop the thread."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def on_sample(self, sample) -> None:
+        """Queue one Zenoh sample (called on Zenoh's threads; never blocks)."""
+        try:
+            self.samples.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            self.dropped += 1
+
+    def _channel(self, name: str, message: object):
+        channel = self.channels.get(name)
+        if channel is None:
+            import foxglove
+            import foxglove.channels as typed
+
+            if isinstance(message, dict):
+                channel = foxglove.Channel(name, schema=schema_of(name) or {"type": "object"},
+                                           message_encoding="json", context=self.context)
+            else:
+                kind = getattr(typed, f"{type(message).__name__}Channel")
+                channel = kind(name, context=self.context)
+            self.channels[name] = channel
+        return channel
+
+    def handle(self, key: str, data: bytes) -> int:
+        """Log the messages of one sample, each at the payload's own time; how many."""
+        try:
+            payload = json.loads(data)
+        except ValueError:
+            return 0
+        messages = self.book.on_payload(key, payload)
+        log_time = int((payload["t"] + self.epoch_offset_s) * 1e9) if messages else 0
+        for name, message in messages:
+            self._channel(name, message).log(message, log_time=log_time)
+        self.logged += len(messages)
+        return len(messages)
+
+    def _work(self) -> None:
+        while not (self._stop.is_set() and self.samples.empty()):
+            try:
+                key, data = self.samples.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.handle(key, data)
+
+
+def serve(host: str, port: int, zenoh_config: str | None, duration: float, say=print) -> int:
+    """Serve the telemetry on ws://host:port until `duration` (0: on) or Ctrl-C."""
+    import foxglove
+
+    from .session import open_session
+
+    server = foxglove.start_server(name="rhc-hil", host=host, port=port)
+    bridge = FoxgloveBridge()
+    bridge.start()
+    session = open_session(zenoh_config)
+    subscriber = session.declare_subscriber("rhc/**", bridge.on_sample)
+    say(f"rhc-hil foxglove: serving on ws://{host}:{server.port} (in Foxglove: Open connection, "
+        f"Foxglove WebSocket, ws://{host}:{server.port})")
+    warning = exposure_warning(host)
+    if warning:
+        say(warning)
+    end = time.monotonic() + duration if duration else None
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        subscriber.undeclare()
+        session.close()
+        bridge.stop()
+        server.stop()
+    say(f"rhc-hil foxglove: {bridge.logged} messages served, {bridge.dropped} samples dropped")
+    return 0

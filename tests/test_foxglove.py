@@ -1,0 +1,137 @@
+"""`rhc-hil foxglove` during a real two-robot run, heard by a plain WebSocket client that speaks
+Foxglove's protocol (subprotocol foxglove.sdk.v1) and decodes every message with the schema
+the server advertised; the drive's poses are heard on Zenoh by tests/plain_zenoh_check.py."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import math
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import websockets
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from jsonschema import Draft202012Validator
+from rhc_hil.bus.connect import free_port
+
+from tests.hil_helpers import rhc_hil
+
+pytestmark = pytest.mark.slow
+HERE = Path(__file__).parent
+MESSAGE_DATA = 1  # the server's binary opcode of a message on a subscription
+
+
+def protobuf_decoder(channel: dict):
+    """The message class of a protobuf channel, built from the schema the server advertised."""
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for proto in files.file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, bytes]]]:
+    """Every channel the server advertised (by id), and every message received (channel id,
+    log time in ns, payload), subscribing to each channel as it is advertised."""
+    channels: dict[int, dict] = {}
+    subscribed: dict[int, int] = {}
+    received: list[tuple[int, int, bytes]] = []
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), timeout=max(0.01, end - time.monotonic()))
+            except TimeoutError:
+                break
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op.get("op") == "advertise":
+                    new = [c for c in op["channels"] if c["id"] not in channels]
+                    channels.update({c["id"]: c for c in new})
+                    subscriptions = [{"id": len(subscribed) + i + 1, "channelId": c["id"]} for i, c in enumerate(new)]
+                    subscribed.update({s["id"]: s["channelId"] for s in subscriptions})
+                    if subscriptions:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+            elif frame[0] == MESSAGE_DATA:
+                subscription, log_time = struct.unpack_from("<IQ", frame, 1)
+                received.append((subscribed[subscription], log_time, bytes(frame[13:])))
+    return channels, received
+
+
+def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
+    port = free_port()
+    checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "16", str(tmp_path / "plain.json")])
+    bridge = rhc_hil("foxglove", "--port", str(port), "--duration", "40", stdout=subprocess.PIPE, text=True)
+    run = None
+    try:
+        assert "serving on ws://127.0.0.1:" in bridge.stdout.readline()
+        run = rhc_hil("run", "--robots", "2", "--duration", "8", "--out", str(tmp_path / "run"),
+                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        channels, received = asyncio.run(listen(f"ws://127.0.0.1:{port}", 15.0))
+        assert run.wait(timeout=60) == 0, run.stderr.read()
+        checker.wait(timeout=60)
+    finally:
+        for proc in (run, bridge, checker):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=10)
+    fleet = json.loads((tmp_path / "run" / "fleet.json").read_text())
+    by_topic = {c["topic"]: c for c in channels.values()}
+    names = sorted({t.split("/")[1] for t in by_topic if t.count("/") >= 2})
+    assert len(names) == 2, sorted(by_topic)
+    for name in names:
+        assert by_topic.get(f"/{name}/scene", {}).get("schemaName") == "foxglove.SceneUpdate", sorted(by_topic)
+        assert by_topic.get(f"/{name}/frame", {}).get("schemaName") == "foxglove.FrameTransform", sorted(by_topic)
+    assert len(received) >= 100
+
+    # every message decodes with its channel's advertised schema
+    decoders = {cid: protobuf_decoder(c) for cid, c in channels.items() if c["encoding"] == "protobuf"}
+    validators = {cid: Draft202012Validator(json.loads(c["schema"]))
+                  for cid, c in channels.items() if c["encoding"] == "json"}
+    decoded: dict[str, list] = {}
+    for cid, _, data in received:
+        if cid in decoders:
+            message = decoders[cid].FromString(data)
+        else:
+            message = json.loads(data)
+            validators[cid].validate(message)
+        decoded.setdefault(channels[cid]["topic"], []).append(message)
+
+    # the drive's own poses on Zenoh, by robot and by the instant it sampled them (its clock)
+    plain = json.loads((tmp_path / "plain.json").read_text())
+    drive_poses: dict[str, dict[float, dict]] = {}
+    for sample in plain["samples"]:
+        parts = sample["key"].split("/")
+        if parts[2:] == ["firmware", "state"]:
+            drive_poses.setdefault(parts[1], {})[round(sample["payload"]["t"], 6)] = sample["payload"]["pose"]
+    epoch_offset_s = time.time() - time.monotonic()  # as the bridge measured it, on this host
+    offsets = {}
+    for name in names:
+        frames = decoded[f"/{name}/frame"]
+        assert all(f.parent_frame_id == "world" and f.child_frame_id == name for f in frames)
+        dx, dy = frames[-1].translation.x, frames[-1].translation.y
+        offsets[name] = (dx, dy)
+        matched = 0
+        for update in decoded[f"/{name}/scene"]:
+            (entity,) = update.entities
+            assert entity.frame_id in (name, "world")  # the world's until the robot's offset is known
+            shift = (dx, dy) if entity.frame_id == name else (0.0, 0.0)
+            t = entity.timestamp.seconds + entity.timestamp.nanos * 1e-9 - epoch_offset_s
+            truth = next((pose for at, pose in drive_poses.get(name, {}).items() if abs(at - t) < 1e-3), None)
+            if truth is None:
+                continue
+            arrow = entity.arrows[0].pose.position
+            assert math.dist((arrow.x + shift[0], arrow.y + shift[1]), (truth["x"], truth["y"])) <= 0.01
+            matched += 1
+        assert matched >= 20, (name, matched)
+    # the fleet's second robot's frame sits at its offset from the first
+    placed = sorted(offsets.values())
+    assert placed[0] == pytest.approx((0.0, 0.0), abs=1e-9)
+    expected = sorted(tuple(r["offset_m"]) for r in fleet["robots"])
+    assert placed == [pytest.approx(e, abs=1e-9) for e in expected], (placed, expected)
