@@ -6,7 +6,8 @@ bench.repeat), the campaigns' speed-up and the cost of parallel HIL runs
 step per h, the plain predictor beside the robust mode and the 100 Hz HIL runs
 (docs/results.md, bench.robustness, filter_ratio, codegen, modes_hil and hil), what a key costs and the attacks'
 table (docs/protocol.md, bench.secoc and bench.attacks), the injection matrix, the
-combined impairments and the fleet's scaling (docs/operations.md). Runs nothing.
+combined impairments, the fleet's scaling and the Foxglove bridge's cost (docs/operations.md). Runs
+nothing.
 
     python -m bench.report
 """
@@ -24,6 +25,7 @@ from bench import (
     controller,
     filter_ratio,
     fleet,
+    foxglove,
     frame_budget,
     hil,
     injection,
@@ -41,7 +43,7 @@ from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
 BENCHES = (repeat, robustness, filter_ratio, paper, controller, codegen, campaign_speedup, campaign_hil, hil, modes_hil,
-           secoc, attacks, stalls, fleet, mutants)
+           secoc, attacks, stalls, fleet, foxglove, mutants)
 CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
                           controller.RESULTS, controller.others_block)
 CONTROLLER_ACADOS = Block("controller_acados", controller.DOC, controller.ACADOS_BEGIN, controller.ACADOS_END,

@@ -50,7 +50,7 @@ def offsets(robots: int) -> list[tuple[float, float]]:
     return [(SPACING_M[0] * (k % ROW), SPACING_M[1] * (k // ROW)) for k in range(robots)]
 
 
-def _cpu_s(pid: int) -> float | None:
+def process_cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of a live process so far (Linux /proc)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -117,7 +117,7 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
         server = frame.servers[0]
         if not spec.drive.no_telemetry:
             console.print(f"telemetry: rhc/{spec.robot(1)}/** .. rhc/{spec.robot(spec.robots)}/** on Zenoh")
-        frame.watch(spec, out)
+        frame.watch(spec, out, console.print)
         try:
             x0, y0, theta0 = trajectory.start_pose
             drives = []
@@ -153,10 +153,10 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
                             console.print(f"robot {k}: its firmware ended early (code {firmware.returncode})")
                     for k, proc in enumerate(controllers):
                         for name, p, part in (("controller", proc, 1), ("firmware", firmwares[k], share)):
-                            used = _cpu_s(p.pid)
+                            used = process_cpu_s(p.pid)
                             if used is not None:
                                 cpu[k][name] = used / part
-                    if server is not None and (used := _cpu_s(server.pid)) is not None:
+                    if server is not None and (used := process_cpu_s(server.pid)) is not None:
                         server_cpu[1] = used
                     if began is None and start.poll(time.monotonic()):
                         began = time.monotonic()
@@ -174,7 +174,7 @@ def run_fleet(spec: RunSpec, keys: RunKeys) -> RunSummary:
             console.print("interrupted: stopping the fleet")
         finally:
             for k, firmware in enumerate(firmwares):
-                used = _cpu_s(firmware.pid)
+                used = process_cpu_s(firmware.pid)
                 if used is not None:
                     cpu[k]["firmware"] = used / share
             stop_processes(controllers)

@@ -43,6 +43,7 @@ from rhc_hil.controller.trajectory_file import make_trajectory
 from rhc_hil.firmware_sim.plant import load_plant
 from rhc_hil.firmware_sim.process import FirmwareConfig
 from rhc_hil.params import load_params
+from rhc_hil.telemetry.foxglove_bridge import SERVING
 
 from .argtypes import take_stop_signals
 from .child_argv import options_of
@@ -151,22 +152,24 @@ def _spawn(argv: list[str], log_path: Path, module: bool = False, netns: str | N
                             start_new_session=True, env=child_environment())
 
 
-def wait_until_recording(recorder: subprocess.Popen, output: Path, timeout_s: float = 30.0) -> None:
-    """Return once `rhc-hil record-bus` said it hears the bus (its first line in `output`).
-    BusError if it ended first, or said nothing within `timeout_s`: a run asked to record is
-    not driven unrecorded."""
+def wait_until_said(proc: subprocess.Popen, output: Path, first_words: str, what: str,
+                    timeout_s: float = 30.0) -> str:
+    """The first line of `output` once it starts with `first_words` (the child `proc` is ready:
+    `rhc-hil record-bus` hears the bus, `rhc-hil foxglove` serves). BusError, naming `what`, if
+    the child ended first or said nothing within `timeout_s`: a run is not driven without what
+    it was asked for."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         said = output.read_text()
-        if said.startswith(RECORDING):
-            return
-        if recorder.poll() is not None:
+        if said.startswith(first_words):
+            return said.splitlines()[0]
+        if proc.poll() is not None:
             lines = said.strip().splitlines()
             why = next((line for line in reversed(lines) if "error" in line), lines[-1] if lines else
-                       f"exit {recorder.returncode}")
-            raise BusError(f"--record-bus: the recorder ended before it recorded: {why.split('error: ', 1)[-1]}")
+                       f"exit {proc.returncode}")
+            raise BusError(f"{what} ended before it was ready: {why.split('error: ', 1)[-1]}")
         time.sleep(0.05)
-    raise BusError(f"--record-bus: the recorder was not recording within {timeout_s:g} s (see {output})")
+    raise BusError(f"{what} was not ready within {timeout_s:g} s (see {output})")
 
 
 class Staller(threading.Thread):
@@ -291,17 +294,27 @@ class RunFrame:
         """The bus, as the processes' options."""
         return ["--interface", self.interface, "--channel", self.channel]
 
-    def watch(self, spec: RunSpec, out: Path) -> None:
-        """Start the sentinel (the host's own timing, beside the run) and the bus-load
-        publisher, and take the stop signals."""
+    def watch(self, spec: RunSpec, out: Path, say=print) -> None:
+        """Start the sentinel (the host's own timing, beside the run), the bus-load publisher
+        and the Foxglove bridge if asked (`say` its address), and take the stop signals."""
         self.sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out",
                                 str(out / "sentinel.json")], out / "sentinel.out", module=True)
         take_stop_signals()
+        if spec.foxglove is not None and not spec.drive.no_telemetry:
+            bridge = _spawn(foxglove_argv(spec), out / "foxglove.out")
+            self.servers.append(bridge)
+            say(wait_until_said(bridge, out / "foxglove.out", SERVING, "--foxglove: rhc-hil foxglove"))
         if spec.bus.bitrate and not spec.drive.no_telemetry:
             from .load_telemetry import BusLoadPublisher
 
             self.publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
             self.publisher.start()
+
+
+def foxglove_argv(spec: RunSpec) -> list[str]:
+    """`rhc-hil foxglove` beside a run: on the run's Zenoh network, on its port, on loopback."""
+    zenoh = ["--zenoh-config", spec.drive.zenoh_config] if spec.drive.zenoh_config else []
+    return ["foxglove", "--port", str(spec.foxglove), *zenoh]
 
 
 @contextlib.contextmanager
@@ -462,13 +475,14 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
         if not keys.keyed:
             console.print("unauthenticated: E2E only (no --key, no RHC_HIL_KEY_FILE): any node on the bus can "
                           "drive the robot")
-        frame.watch(spec, out)
+        frame.watch(spec, out, console.print)
         try:
             if gateway_argv:
                 gateway = _spawn(gateway_argv, out / "gateway.out")
             if spec.record_bus:  # what the controller's side of the bus carried, as python-can logs it
                 recorder = _spawn(["record-bus", *frame.bus_args, "--out", spec.record_bus], out / "record-bus.out")
-                wait_until_recording(recorder, out / "record-bus.out")  # before any frame of the run goes out
+                # before any frame of the run goes out
+                wait_until_said(recorder, out / "record-bus.out", RECORDING, "--record-bus: the recorder")
             drive = drive_for(spec, spec.node, start, out, keys.key_file("Firmware", spec.node), zenoh_config,
                               *firmware_bus)
             firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",

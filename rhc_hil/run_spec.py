@@ -62,6 +62,7 @@ class RunSpec:
     gateway: str | None = None        # `rhc-hil inject` options between the controller and the drive
     stall: tuple[tuple[str, float, float], ...] = ()  # (process, s after its start, s frozen)
     record_bus: str | None = None     # the controller's side of the bus, as python-can logs it
+    foxglove: int | None = None       # serve the run live to Foxglove on this port (`rhc-hil foxglove`; 0: a free one)
     out: str | None = None            # None: out/run-<tag>
     tag: str | None = None            # the run's own: its robots' Zenoh names, robot<k>-<tag> (None: a fresh one)
     expect: tuple[Bound, ...] = ()
@@ -210,5 +211,6 @@ def spec_from_options(options, figures: bool = True) -> RunSpec:
     return RunSpec(drive=process_config(FirmwareConfig, options), controller=process_config(ControllerConfig, options),
                    bus=bus, node=options.node, start=start, robots=options.robots,
                    drive_rack=options.drive_rack, gateway=options.gateway, stall=tuple(options.stall or ()),
-                   record_bus=options.record_bus, out=options.out, expect=tuple(options.expect or ()),
+                   record_bus=options.record_bus, foxglove=options.foxglove, out=options.out,
+                   expect=tuple(options.expect or ()),
                    figures=figures, program=options.controller, key=options.key)

@@ -230,5 +230,5 @@ def test_a_run_whose_recorder_cannot_record_stops_before_anything_drives(tmp_pat
                           capture_output=True, text=True, timeout=60)
     errors = [line for line in proc.stderr.splitlines() if "error" in line]
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert len(errors) == 1 and "the recorder ended before it recorded" in errors[0], proc.stderr
+    assert len(errors) == 1 and "the recorder ended before it was ready" in errors[0], proc.stderr
     assert not (out / "firmware.out").exists() and not (out / "controller.out").exists()

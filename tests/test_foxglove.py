@@ -8,6 +8,7 @@ import asyncio
 import base64
 import json
 import math
+import socket
 import struct
 import subprocess
 import sys
@@ -42,12 +43,20 @@ async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, b
     channels: dict[int, dict] = {}
     subscribed: dict[int, int] = {}
     received: list[tuple[int, int, bytes]] = []
-    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
-        end = time.monotonic() + seconds
+    end = time.monotonic() + seconds
+    while True:  # until the run's bridge listens
+        try:
+            ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
+            break
+        except OSError:
+            if time.monotonic() > end:
+                raise
+            await asyncio.sleep(0.1)
+    async with ws:
         while time.monotonic() < end:
             try:
                 frame = await asyncio.wait_for(ws.recv(), timeout=max(0.01, end - time.monotonic()))
-            except TimeoutError:
+            except (TimeoutError, websockets.ConnectionClosed):  # the run's end stops its bridge
                 break
             if isinstance(frame, str):
                 op = json.loads(frame)
@@ -65,22 +74,24 @@ async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, b
 
 
 def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
+    """`rhc-hil run --robots 2 --foxglove PORT`: the run starts `rhc-hil foxglove` beside it."""
     port = free_port()
     checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "16", str(tmp_path / "plain.json")])
-    bridge = rhc_hil("foxglove", "--port", str(port), "--duration", "40", stdout=subprocess.PIPE, text=True)
     run = None
     try:
-        assert "serving on ws://127.0.0.1:" in bridge.stdout.readline()
-        run = rhc_hil("run", "--robots", "2", "--duration", "8", "--out", str(tmp_path / "run"),
-                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        run = rhc_hil("run", "--robots", "2", "--duration", "8", "--foxglove", str(port), "--out",
+                      str(tmp_path / "run"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         channels, received = asyncio.run(listen(f"ws://127.0.0.1:{port}", 15.0))
         assert run.wait(timeout=60) == 0, run.stderr.read()
         checker.wait(timeout=60)
     finally:
-        for proc in (run, bridge, checker):
+        for proc in (run, checker):
             if proc is not None and proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=10)
+    said = (tmp_path / "run" / "foxglove.out").read_text().splitlines()
+    assert said[0].startswith(f"rhc-hil foxglove: serving on ws://127.0.0.1:{port}")
+    assert said[-1].endswith(" 0 samples dropped"), said  # the run stopped it, and it said what it served
     fleet = json.loads((tmp_path / "run" / "fleet.json").read_text())
     by_topic = {c["topic"]: c for c in channels.values()}
     names = sorted({t.split("/")[1] for t in by_topic if t.count("/") >= 2})
@@ -135,3 +146,18 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
     assert placed[0] == pytest.approx((0.0, 0.0), abs=1e-9)
     expected = sorted(tuple(r["offset_m"]) for r in fleet["robots"])
     assert placed == [pytest.approx(e, abs=1e-9) for e in expected], (placed, expected)
+
+
+def test_a_run_whose_bridge_cannot_serve_stops_before_anything_drives(tmp_path):
+    """--foxglove on a port that is taken: one line, exit 2, and no drive or controller started."""
+    out = tmp_path / "o"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        proc = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "run", "--duration", "2", "--foxglove",
+                               str(taken.getsockname()[1]), "--out", str(out)], capture_output=True, text=True,
+                              timeout=60)
+    errors = [line for line in proc.stderr.splitlines() if "error" in line]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(errors) == 1 and "--foxglove" in errors[0] and "in use" in errors[0], proc.stderr
+    assert not (out / "firmware.out").exists() and not (out / "controller.out").exists()

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -24,6 +26,27 @@ NOMINAL_RATE_HZ = 10.0   # default telemetry rate = the control rate 1/Ts (contr
 
 def _run_args(out: Path, duration: float, *extra: str) -> list[str]:
     return [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--out", str(out), *extra]
+
+
+def protobuf_class(name: str, descriptors: bytes):
+    """The message class `name` from a serialised FileDescriptorSet."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for proto in descriptor_pb2.FileDescriptorSet.FromString(descriptors).file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def distance_to_path(point: tuple[float, float], path: list[tuple[float, float]]) -> float:
+    """The distance from `point` to the polyline through `path`."""
+    best = math.inf
+    for (ax, ay), (bx, by) in zip(path, path[1:], strict=False):
+        dx, dy = bx - ax, by - ay
+        span = dx * dx + dy * dy
+        f = 0.0 if span == 0 else min(1.0, max(0.0, ((point[0] - ax) * dx + (point[1] - ay) * dy) / span))
+        best = min(best, math.hypot(point[0] - ax - f * dx, point[1] - ay - f * dy))
+    return best
 
 
 def _rate(samples: list[dict]) -> float:
@@ -141,12 +164,34 @@ def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
         by_topic = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
         assert by_topic == counts
         for channel in summary.channels.values():
-            assert channel.message_encoding == "json"
-            assert summary.schemas[channel.schema_id].encoding == "jsonschema"
-        read = sum(1 for _ in reader.iter_messages())
+            schema = summary.schemas[channel.schema_id]
+            if channel.topic.startswith("rhc/") or channel.message_encoding == "json":
+                assert (channel.message_encoding, schema.encoding) == ("json", "jsonschema")
+            else:  # the Foxglove views in its well-known schemas
+                assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
+                assert schema.name.startswith("foxglove.")
+        robot = json.loads((run / "summary.json").read_text())["robot"]
+        assert {f"/{robot}/scene", f"/{robot}/frame", f"/{robot}/pose", f"/{robot}/tracking"} <= set(counts)
+        read, last_scene = 0, None
+        for schema, channel, message in reader.iter_messages():
+            read += 1
+            if channel.message_encoding == "protobuf":  # decodes with the descriptors the file holds
+                decoded = protobuf_class(schema.name, schema.data).FromString(message.data)
+                if channel.topic == f"/{robot}/scene":
+                    last_scene = decoded
+            else:
+                Draft202012Validator(json.loads(schema.data)).validate(json.loads(message.data))
     assert read == sum(counts.values())
+    # the scene's driven trail lies on the path the controller's log shows (the drive's poses
+    # at 10 Hz against the poses the controller used at 10 Hz: the same path, sampled apart;
+    # a 5 cm chord on the eight's tightest turn is within 1 mm of it, and Pose is in whole mm)
+    (entity,) = last_scene.entities
+    trail = [(p.x, p.y) for p in entity.lines[0].points]
+    with (run / "log.csv").open() as handle:
+        logged = [(float(r["x"]), float(r["y"])) for r in csv.DictReader(handle) if r["stale"] == "0"]
+    assert len(trail) > 50
+    assert max(distance_to_path(point, logged) for point in trail) <= 0.005
     # it holds the run beside too: a plot names the robot it draws, or is refused in one line
-    robot = json.loads((run / "summary.json").read_text())["robot"]
     refused = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path)], capture_output=True,
                              text=True, timeout=120)
     assert refused.returncode == 2 and robot in refused.stderr and refused.stderr.count("\n") == 1

@@ -30,6 +30,7 @@ from rhc_hil.argtypes import (
     robot_count,
     wants_figures,
 )
+from rhc_hil.commands.foxglove import DEFAULT_PORT as FOXGLOVE_PORT
 from rhc_hil.params import MODES
 
 
@@ -80,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_figures_argument(run)
     run.add_argument("--record-bus", default=None, metavar="FILE",
                      help="record the controller's side of the bus (.log candump, .asc, .blf)")
+    run.add_argument("--foxglove", type=port_number, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
+                     help=f"serve the run live to Foxglove beside it (`rhc-hil foxglove`, port {FOXGLOVE_PORT} "
+                          "unless given)")
     run.add_argument("--gateway", type=gateway_options, default=None, metavar="INJECT_OPTIONS",
                      help='put `rhc-hil inject` between controller and firmware, e.g. "--fwd-delay 0.3 --fwd-drop 5"')
     run.add_argument("--stall", type=parse_stall, action="append", metavar="PROCESS:T:S",

@@ -13,8 +13,7 @@ import queue
 import threading
 import time
 
-from .scene import SceneBook, schema_of
-
+SERVING = "rhc-hil foxglove: serving on ws://"  # the bridge's first line, once it listens
 QUEUE_SAMPLES = 10_000  # samples waiting for the bridge's thread; beyond, the oldest are counted and dropped
 
 
@@ -34,6 +33,8 @@ class FoxgloveBridge:
     """Zenoh samples in, Foxglove channels out: one channel per (robot, view), made on first use."""
 
     def __init__(self, context=None) -> None:
+        from .scene import SceneBook
+
         self.epoch_offset_s = time.time() - time.monotonic()
         self.book = SceneBook(self.epoch_offset_s)
         self.context = context
@@ -65,6 +66,8 @@ class FoxgloveBridge:
         if channel is None:
             import foxglove
             import foxglove.channels as typed
+
+            from .scene import schema_of
 
             if isinstance(message, dict):
                 channel = foxglove.Channel(name, schema=schema_of(name) or {"type": "object"},
@@ -108,7 +111,7 @@ def serve(host: str, port: int, zenoh_config: str | None, duration: float, say=p
     bridge.start()
     session = open_session(zenoh_config)
     subscriber = session.declare_subscriber("rhc/**", bridge.on_sample)
-    say(f"rhc-hil foxglove: serving on ws://{host}:{server.port} (in Foxglove: Open connection, "
+    say(f"{SERVING}{host}:{server.port} (in Foxglove: Open connection, "
         f"Foxglove WebSocket, ws://{host}:{server.port})")
     warning = exposure_warning(host)
     if warning:

@@ -1,4 +1,7 @@
-"""`rhc-hil record --out FILE.mcap`: every telemetry message, with JSON schemas, for Foxglove.
+"""`rhc-hil record --out FILE.mcap`: every telemetry message, with JSON schemas, and beside them
+the same views the live bridge serves (rhc_hil.telemetry.scene: a scene per robot, its frame
+and pose, Log lines, in Foxglove's well-known schemas), so that a recording opens in Foxglove
+as the live view does.
 
 `rhc-hil plot FILE.mcap` redraws the figures of a run (path, inputs, errors, torques)
 from such a recording.
@@ -12,11 +15,14 @@ import threading
 import time
 from pathlib import Path
 
+from .scene import SceneBook, schema_of
 from .schemas import SCHEMAS
 
 
 class McapRecorder:
-    """Writes Zenoh samples to MCAP: one channel per key expression, JSON with a schema."""
+    """Writes Zenoh samples to MCAP: one channel per key expression, JSON with a schema; and
+    each sample's Foxglove views, one channel per view topic (protobuf for the well-known
+    types, with their descriptors as the schema; JSON with a JSON schema for ours)."""
 
     def __init__(self, path: Path) -> None:
         from mcap.writer import Writer
@@ -27,6 +33,8 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[str, int] = {}
+        self._views: dict[str, int] = {}
+        self._book = SceneBook(time.time() - time.monotonic())
         self.counts: dict[str, int] = {}
 
     def _channel(self, key: str) -> int:
@@ -45,8 +53,26 @@ class McapRecorder:
         self._channels[key] = channel
         return channel
 
+    def _view_channel(self, name: str, message: object) -> int:
+        channel = self._views.get(name)
+        if channel is None:
+            if isinstance(message, dict):
+                schema_id = self._writer.register_schema(name=f"rhc-hil{name.replace('/', '.')}", encoding="jsonschema",
+                                                         data=json.dumps(schema_of(name) or {}).encode())
+                channel = self._writer.register_channel(topic=name, message_encoding="json", schema_id=schema_id)
+            else:
+                schema = message.get_schema()
+                schema_id = self._schemas.get((schema.name, "protobuf"))
+                if schema_id is None:
+                    schema_id = self._writer.register_schema(name=schema.name, encoding=schema.encoding,
+                                                             data=bytes(schema.data))
+                    self._schemas[(schema.name, "protobuf")] = schema_id
+                channel = self._writer.register_channel(topic=name, message_encoding="protobuf", schema_id=schema_id)
+            self._views[name] = channel
+        return channel
+
     def on_sample(self, sample) -> None:
-        """Write one sample (called on Zenoh's threads)."""
+        """Write one sample and its Foxglove views (called on Zenoh's threads)."""
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         now = time.time_ns()
@@ -55,6 +81,15 @@ class McapRecorder:
                 return
             self._writer.add_message(channel_id=self._channel(key), log_time=now, data=data, publish_time=now)
             self.counts[key] = self.counts.get(key, 0) + 1
+            try:
+                views = self._book.on_payload(key, json.loads(data))
+            except ValueError:
+                views = []
+            for name, message in views:
+                encoded = json.dumps(message).encode() if isinstance(message, dict) else message.encode()
+                self._writer.add_message(channel_id=self._view_channel(name, message), log_time=now, data=encoded,
+                                         publish_time=now)
+                self.counts[name] = self.counts.get(name, 0) + 1
 
     def close(self) -> None:
         """Finish the file (summary, statistics) and close it."""
