@@ -1,12 +1,15 @@
 """The Foxglove bridge's cost: its CPU while it serves a run of 1 and of 8 robots to a client
-that takes every channel, and the tracking of the runs beside it.
+that takes every channel, and the tracking of the runs beside it; and the scene of the
+largest run drawn from its recording.
 
     python -m bench.foxglove [--robots 1,8] [--duration 20]
 
 For each fleet size: `rhc-hil foxglove` on a free port, a WebSocket client (subprotocol
 foxglove.sdk.v1) in this process subscribed to every channel it advertises, and the run
 (rhc_hil.run.run) with telemetry on. The bridge's CPU is its user + system time from /proc
-over the run's wall time. Writes bench/results/foxglove.json and its table in
+over the run's wall time. `rhc-hil record` records the largest run too, and the last scene
+of each robot in that MCAP (decoded with the descriptors it holds) is drawn into
+docs/figures/foxglove-scene.png. Writes bench/results/foxglove.json and its table in
 docs/operations.md.
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -31,7 +35,65 @@ from rhc_hil.run import run_quietly, spec_of
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).with_name("results") / "foxglove.json"
 DOC = ROOT / "docs" / "operations.md"
+FIGURE = ROOT / "docs" / "figures" / "foxglove-scene.png"
 BEGIN, END = marker("foxglove", "python -m bench.foxglove", "bench/results/foxglove.json")
+
+
+def message_class(name: str, descriptors: bytes):
+    """The protobuf message class `name` from a serialised FileDescriptorSet (the schema a
+    Foxglove server advertises, or an MCAP holds, for a well-known type)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for proto in descriptor_pb2.FileDescriptorSet.FromString(descriptors).file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def draw_scene(recording: Path, png: Path) -> int:
+    """Each robot's last scene in `recording` (its driven trail, its reference's trail and its
+    arrow, placed by its frame's transform), drawn into `png`; how many robots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mcap.reader import make_reader
+
+    scenes, frames, classes = {}, {}, {}
+    with recording.open("rb") as handle:
+        for schema, channel, message in make_reader(handle).iter_messages():
+            if schema is None or schema.name not in ("foxglove.SceneUpdate", "foxglove.FrameTransform"):
+                continue
+            kind = classes.setdefault(schema.name, message_class(schema.name, schema.data))
+            decoded = kind.FromString(message.data)
+            if schema.name == "foxglove.SceneUpdate":
+                scenes[channel.topic] = decoded
+            else:
+                frames[decoded.child_frame_id] = (decoded.translation.x, decoded.translation.y)
+    fig, ax = plt.subplots(figsize=(10, 5.5))
+    for _, update in sorted(scenes.items()):
+        for entity in update.entities:
+            dx, dy = frames.get(entity.frame_id, (0.0, 0.0)) if entity.frame_id != "world" else (0.0, 0.0)
+            trail, reference = entity.lines[0].points, entity.lines[1].points
+            ax.plot([p.x + dx for p in reference], [p.y + dy for p in reference], color="tab:orange", lw=4,
+                    alpha=0.45)
+            ax.plot([p.x + dx for p in trail], [p.y + dy for p in trail], color="tab:blue", lw=1.5)
+            pose = entity.arrows[0].pose
+            heading = 2 * math.atan2(pose.orientation.z, pose.orientation.w)
+            ax.quiver(pose.position.x + dx, pose.position.y + dy, math.cos(heading), math.sin(heading),
+                      color="tab:blue", scale=25, width=0.005)
+            ax.annotate(entity.id, (dx, dy + 1.08), ha="center", va="bottom", fontsize=8)
+    ax.plot([], [], color="tab:blue", label="driven trail (the drive's poses)")
+    ax.plot([], [], color="tab:orange", lw=4, alpha=0.45, label="reference's trail")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x in world (m)")
+    ax.set_ylabel("y in world (m)")
+    ax.set_title(f"The Foxglove scene of {len(scenes)} robots, drawn from their rhc-hil record MCAP")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return len(scenes)
 
 
 class Client(threading.Thread):
@@ -66,11 +128,14 @@ class Client(threading.Thread):
                     self.messages += 1
 
 
-def measure(robots: int, duration_s: float, tmp: Path) -> dict:
-    """One run of `robots` robots beside the bridge and its client: the figures."""
+def measure(robots: int, duration_s: float, tmp: Path, recording: Path | None = None) -> dict:
+    """One run of `robots` robots beside the bridge and its client (and `rhc-hil record` into
+    `recording`, if given): the figures."""
     port = free_port()
     bridge = subprocess.Popen([sys.executable, "-m", "rhc_hil.cli", "foxglove", "--port", str(port)],
                               stdout=subprocess.PIPE, text=True)
+    recorder = None if recording is None else subprocess.Popen(
+        [sys.executable, "-m", "rhc_hil.cli", "record", "--out", str(recording)], stdout=subprocess.DEVNULL)
     try:
         bridge.stdout.readline()  # it serves
         client = Client(f"ws://127.0.0.1:{port}")
@@ -83,8 +148,10 @@ def measure(robots: int, duration_s: float, tmp: Path) -> dict:
         client.done.set()
         client.join(timeout=5)
     finally:
-        bridge.terminate()
-        bridge.wait(timeout=10)
+        for proc in (recorder, bridge):
+            if proc is not None:
+                proc.terminate()
+                proc.wait(timeout=10)
     folders = [tmp / f"run{robots}"] if robots == 1 else [tmp / f"run{robots}" / f"robot{k}"
                                                            for k in range(1, robots + 1)]
     rms = [json.loads((f / "summary.json").read_text()).get("rms_position_error_last10s_m") for f in folders]
@@ -103,8 +170,9 @@ def doc_block(results: dict) -> str:
         rms = row["rms_last10s_m_worst"]
         lines.append(f"| {row['robots']} | {row['bridge_cpu_pct_of_a_core']:.1f} % | {row['messages_to_client']} "
                      f"| {row['channels']} | {'-' if rms is None else f'{rms * 1e3:.2f} mm'} |")
-    return "\n".join(lines + ["", f"One run of {results['duration_s']:g} s each, a client taking every channel "
-                                  f"(`python -m bench.foxglove`, {results['date']})."])
+    return "\n".join(lines + ["", f"One run of {results['duration_s']:g} s each, a client taking every channel, "
+                                  f"`rhc-hil record` beside the largest (`python -m bench.foxglove`, "
+                                  f"{results['date']})."])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,16 +182,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="s per run")
     args = parser.parse_args(argv)
     runs = []
+    sizes = [int(n) for n in args.robots.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
-        for robots in (int(n) for n in args.robots.split(",")):
-            row = measure(robots, args.duration, Path(tmp))
+        recording = Path(tmp) / "largest.mcap"
+        for robots in sizes:
+            row = measure(robots, args.duration, Path(tmp), recording if robots == max(sizes) else None)
             print(f"{robots} robots: bridge {row['bridge_cpu_pct_of_a_core']:.1f} % of a core, "
                   f"{row['messages_to_client']} messages, exit {row['exit_code']}", flush=True)
             if row["exit_code"] != 0:
                 print(f"python -m bench.foxglove: the run of {robots} robots failed", file=sys.stderr)
                 return 1
             runs.append(row)
-    results = {"date": time.strftime("%Y-%m-%d"), "duration_s": args.duration, "runs": runs}
+        drawn = draw_scene(recording, FIGURE)
+        print(f"drew the scenes of {drawn} robots from the recording into {FIGURE}")
+    results = {"date": time.strftime("%Y-%m-%d"), "duration_s": args.duration, "runs": runs,
+               "figure": {"file": str(FIGURE.relative_to(ROOT)), "robots": drawn}}
     publish(results, RESULTS, DOC, BEGIN, END, doc_block(results))
     return 0
 

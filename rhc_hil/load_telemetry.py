@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 from rhc_hil.telemetry.publisher import Telemetry
@@ -33,7 +34,7 @@ class BusLoadPublisher(threading.Thread):
             delays = [v["queue_delay_us_p99"] for v in report.get("per_id", {}).values()
                       if v["queue_delay_us_p99"] is not None]
             self.telemetry.publish("state", {
-                "load_pct": report["load_pct"], "load_pct_last_window": windows[-1],
+                "t": time.monotonic(), "load_pct": report["load_pct"], "load_pct_last_window": windows[-1],
                 "load_pct_window_max": report.get("load_pct_window_max"), "frames": report["frames"],
                 "dropped": report["dropped"], "queue_delay_us_p99_worst": max(delays, default=None),
                 "bitrate": report["bitrate"], "data_bitrate": report["data_bitrate"]})

@@ -312,9 +312,11 @@ class RunFrame:
 
 
 def foxglove_argv(spec: RunSpec) -> list[str]:
-    """`rhc-hil foxglove` beside a run: on the run's Zenoh network, on its port, on loopback."""
+    """`rhc-hil foxglove` beside a run: on the run's Zenoh network, on its port, on loopback,
+    serving the run's own robots under their short names."""
     zenoh = ["--zenoh-config", spec.drive.zenoh_config] if spec.drive.zenoh_config else []
-    return ["foxglove", "--port", str(spec.foxglove), *zenoh]
+    tag = ["--tag", spec.tag] if spec.tag and not spec.drive.robot else []
+    return ["foxglove", "--port", str(spec.foxglove), *tag, *zenoh]
 
 
 @contextlib.contextmanager

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 import websockets
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from jsonschema import Draft202012Validator
 from rhc_hil.bus.connect import free_port
 
+from bench.foxglove import message_class
 from tests.hil_helpers import rhc_hil
 
 pytestmark = pytest.mark.slow
@@ -30,11 +30,7 @@ MESSAGE_DATA = 1  # the server's binary opcode of a message on a subscription
 
 def protobuf_decoder(channel: dict):
     """The message class of a protobuf channel, built from the schema the server advertised."""
-    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
-    pool = descriptor_pool.DescriptorPool()
-    for proto in files.file:
-        pool.Add(proto)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+    return message_class(channel["schemaName"], base64.b64decode(channel["schema"]))
 
 
 async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, bytes]]]:
@@ -95,7 +91,7 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
     fleet = json.loads((tmp_path / "run" / "fleet.json").read_text())
     by_topic = {c["topic"]: c for c in channels.values()}
     names = sorted({t.split("/")[1] for t in by_topic if t.count("/") >= 2})
-    assert len(names) == 2, sorted(by_topic)
+    assert names == ["robot1", "robot2"], sorted(by_topic)  # the run's own robots, by their short names
     for name in names:
         assert by_topic.get(f"/{name}/scene", {}).get("schemaName") == "foxglove.SceneUpdate", sorted(by_topic)
         assert by_topic.get(f"/{name}/frame", {}).get("schemaName") == "foxglove.FrameTransform", sorted(by_topic)
@@ -120,7 +116,8 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
     for sample in plain["samples"]:
         parts = sample["key"].split("/")
         if parts[2:] == ["firmware", "state"]:
-            drive_poses.setdefault(parts[1], {})[round(sample["payload"]["t"], 6)] = sample["payload"]["pose"]
+            short = parts[1].rsplit("-", 1)[0]  # robot<k>-<tag>: the run's tag is its only suffix
+            drive_poses.setdefault(short, {})[round(sample["payload"]["t"], 6)] = sample["payload"]["pose"]
     epoch_offset_s = time.time() - time.monotonic()  # as the bridge measured it, on this host
     offsets = {}
     for name in names:

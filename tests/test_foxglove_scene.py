@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 from foxglove.messages import Log
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+from bench.foxglove import message_class
 from rhc_hil.telemetry.foxglove_bridge import exposure_warning
-from rhc_hil.telemetry.scene import WORLD, SceneBook, stamp
+from rhc_hil.telemetry.scene import WORLD, SceneBook, schema_of, stamp
 
 FW = {"t": 100.25, "pose": {"x": 3.0, "y": 1.0, "theta": 0.5}, "wheels": {"left": 1.0, "right": 2.0},
       "torques": {"left": 0.1, "right": 0.2}, "state": "RUNNING", "faults": 0, "applied_delay_s": 0.56}
@@ -19,10 +21,7 @@ FW = {"t": 100.25, "pose": {"x": 3.0, "y": 1.0, "theta": 0.5}, "wheels": {"left"
 def _read(message):
     """A well-known message as Foxglove reads it: its encoding, decoded with its own schema."""
     schema = message.get_schema()
-    pool = descriptor_pool.DescriptorPool()
-    for proto in descriptor_pb2.FileDescriptorSet.FromString(bytes(schema.data)).file:
-        pool.Add(proto)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(message.encode())
+    return message_class(schema.name, bytes(schema.data)).FromString(message.encode())
 
 
 def _on(book, key, payload, topic):
@@ -66,10 +65,28 @@ def test_a_refusal_cause_that_grows_is_logged_once_per_growth_and_a_drive_state_
 
 def test_what_is_not_a_robot_s_telemetry_gives_no_message():
     book = SceneBook()
-    assert book.on_payload("rhc/bus-ab12cd/wire/state", {"t": 1.0}) == []
+    assert book.on_payload("rhc/bus-ab12cd/wire/health", {"t": 1.0}) == []
     assert book.on_payload("rhc/r1/firmware/state", ["not", "an", "object"]) == []
     assert book.on_payload("elsewhere/r1/firmware/state", FW) == []
     assert book.on_payload("rhc/r1/controller/state", {"t": 1.0, "stale": True}) == []
+
+
+def test_with_a_run_s_tag_only_its_robots_are_shown_each_by_its_short_name():
+    book = SceneBook(tag="ab12cd")
+    assert book.on_payload("rhc/robot1-ff0000/firmware/state", FW) == []  # another run's robot
+    topics = {t for t, _ in book.on_payload("rhc/robot1-ab12cd/firmware/state", FW)}
+    assert {"/robot1/scene", "/robot1/frame", "/robot1/pose", "/robot1/drive"} <= topics
+    (scene,) = _on(book, "rhc/robot1-ab12cd/firmware/state", FW, "/robot1/scene")
+    assert scene.entities[0].id == "robot1"
+
+
+def test_the_run_s_bus_load_is_a_topic_of_its_own():
+    wire = {"t": 1.0, "bitrate": 500000, "load_pct": 31.5, "load_pct_last_window": 40.2, "dropped": 3,
+            "queue_delay_us_p99_worst": 812.0}
+    assert SceneBook(tag="ab12cd").on_payload("rhc/bus-ff0000/wire/state", wire) == []  # another run's bus
+    ((topic, load),) = SceneBook(tag="ab12cd").on_payload("rhc/bus-ab12cd/wire/state", wire)
+    assert topic == "/bus/load" and load["load_pct_last_window"] == 40.2 and load["dropped_frames"] == 3
+    assert SceneBook().on_payload("rhc/bus-ab12cd/wire/state", wire)[0][0] == "/bus-ab12cd/load"
 
 
 def test_a_stamp_never_carries_a_whole_second_in_its_nanoseconds():
@@ -98,3 +115,21 @@ def test_a_bind_address_other_than_loopback_is_said_to_expose_the_robots():
     assert exposure_warning("localhost") is None and exposure_warning("127.0.0.2") is None
     for host in ("0.0.0.0", "192.168.1.5", "robot-host.lan"):
         assert "anyone who can reach it can watch" in exposure_warning(host)
+
+
+def test_the_shipped_layout_plots_only_fields_the_bridge_publishes():
+    """docs/foxglove-layout.json against the topics and schemas of rhc_hil.telemetry.scene."""
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    placed = json.dumps(layout["layout"])
+    assert all(panel_id in placed for panel_id in panels)  # every panel is on the page
+    kinds = {panel_id.split("!")[0] for panel_id in panels}
+    assert {"3D", "Plot", "Log"} <= kinds
+    for panel_id, config in panels.items():
+        for path in config.get("paths", []):
+            topic, field = path["value"].split(".", 1)
+            schema = schema_of(topic)
+            assert schema is not None and field in schema["properties"], (panel_id, path["value"])
+        for topic in config.get("topics", {}):
+            assert topic.endswith("/scene"), (panel_id, topic)
+    assert panels["Log!log"]["topicToRender"] == "/log"

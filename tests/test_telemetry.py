@@ -15,6 +15,7 @@ import pytest
 from jsonschema import Draft202012Validator
 from rhc_hil.bus.connect import free_port, start_fallback_server
 
+from bench.foxglove import message_class
 from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
 from tests.bounds import LOST_WITHIN_S, RATE_TOL
 from tests.hil_helpers import rhc_hil
@@ -26,16 +27,6 @@ NOMINAL_RATE_HZ = 10.0   # default telemetry rate = the control rate 1/Ts (contr
 
 def _run_args(out: Path, duration: float, *extra: str) -> list[str]:
     return [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--out", str(out), *extra]
-
-
-def protobuf_class(name: str, descriptors: bytes):
-    """The message class `name` from a serialised FileDescriptorSet."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    pool = descriptor_pool.DescriptorPool()
-    for proto in descriptor_pb2.FileDescriptorSet.FromString(descriptors).file:
-        pool.Add(proto)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
 def distance_to_path(point: tuple[float, float], path: list[tuple[float, float]]) -> float:
@@ -176,7 +167,7 @@ def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
         for schema, channel, message in reader.iter_messages():
             read += 1
             if channel.message_encoding == "protobuf":  # decodes with the descriptors the file holds
-                decoded = protobuf_class(schema.name, schema.data).FromString(message.data)
+                decoded = message_class(schema.name, schema.data).FromString(message.data)
                 if channel.topic == f"/{robot}/scene":
                     last_scene = decoded
             else:

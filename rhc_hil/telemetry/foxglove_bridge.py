@@ -32,11 +32,11 @@ def exposure_warning(host: str) -> str | None:
 class FoxgloveBridge:
     """Zenoh samples in, Foxglove channels out: one channel per (robot, view), made on first use."""
 
-    def __init__(self, context=None) -> None:
+    def __init__(self, tag: str | None = None, context=None) -> None:
         from .scene import SceneBook
 
         self.epoch_offset_s = time.time() - time.monotonic()
-        self.book = SceneBook(self.epoch_offset_s)
+        self.book = SceneBook(self.epoch_offset_s, tag)
         self.context = context
         self.channels: dict[str, object] = {}
         self.samples: queue.Queue = queue.Queue(maxsize=QUEUE_SAMPLES)
@@ -100,14 +100,16 @@ class FoxgloveBridge:
             self.handle(key, data)
 
 
-def serve(host: str, port: int, zenoh_config: str | None, duration: float, say=print) -> int:
-    """Serve the telemetry on ws://host:port until `duration` (0: on) or Ctrl-C."""
+def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: str | None = None,
+          say=print) -> int:
+    """Serve the telemetry on ws://host:port until `duration` (0: on) or Ctrl-C; with `tag`,
+    one run's robots only, by their short names (rhc_hil.telemetry.scene.SceneBook)."""
     import foxglove
 
     from .session import open_session
 
     server = foxglove.start_server(name="rhc-hil", host=host, port=port)
-    bridge = FoxgloveBridge()
+    bridge = FoxgloveBridge(tag)
     bridge.start()
     session = open_session(zenoh_config)
     subscriber = session.declare_subscriber("rhc/**", bridge.on_sample)

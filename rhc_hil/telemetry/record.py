@@ -24,7 +24,7 @@ class McapRecorder:
     each sample's Foxglove views, one channel per view topic (protobuf for the well-known
     types, with their descriptors as the schema; JSON with a JSON schema for ours)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, tag: str | None = None) -> None:
         from mcap.writer import Writer
 
         self._handle = path.open("wb")
@@ -34,7 +34,7 @@ class McapRecorder:
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[str, int] = {}
         self._views: dict[str, int] = {}
-        self._book = SceneBook(time.time() - time.monotonic())
+        self._book = SceneBook(time.time() - time.monotonic(), tag)
         self.counts: dict[str, int] = {}
 
     def _channel(self, key: str) -> int:
@@ -98,13 +98,14 @@ class McapRecorder:
             self._handle.close()
 
 
-def record_telemetry(out: Path, duration: float, zenoh_config: str | None) -> dict:
-    """Record rhc/** into the MCAP file `out` until `duration` (0: on), Ctrl-C or SIGTERM;
-    the count of messages by key."""
+def record_telemetry(out: Path, duration: float, zenoh_config: str | None, tag: str | None = None) -> dict:
+    """Record rhc/** into the MCAP file `out` until `duration` (0: on), Ctrl-C or SIGTERM,
+    with the Foxglove views (of the run `tag`'s robots only, if given); the count of
+    messages by key and by view topic."""
     from .session import open_session
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    recorder = McapRecorder(out)
+    recorder = McapRecorder(out, tag)
     session = open_session(zenoh_config)
     sub = session.declare_subscriber("rhc/**", recorder.on_sample)
     stop = threading.Event()

@@ -76,6 +76,17 @@ DRIVE_SCHEMA = {
         "applied_delay_s": {"type": ["number", "null"], "description": "the last move's hold, s"},
     },
 }
+BUS_SCHEMA = {
+    "type": "object", "title": "rhc-hil.bus",
+    "properties": {
+        "bitrate_bit_per_s": {"type": "number", "description": "the bus's nominal bit rate, bit/s"},
+        "load_pct_last_window": {"type": ["number", "null"], "description": "bus load over the last window, %"},
+        "load_pct_run": {"type": "number", "description": "bus load over the run so far, %"},
+        "dropped_frames": {"type": "integer", "description": "frames dropped at full transmit queues so far"},
+        "queue_delay_us_p99_worst": {"type": ["number", "null"],
+                                     "description": "the worst node's p99 queueing delay, us"},
+    },
+}
 HEALTH_SCHEMA = {
     "type": "object", "title": "rhc-hil.health",
     "properties": {
@@ -222,7 +233,7 @@ class RobotScene:
 
 
 JSON_TOPICS = {"tracking": TRACKING_SCHEMA, "drive": DRIVE_SCHEMA, "controller/health": HEALTH_SCHEMA,
-               "firmware/health": HEALTH_SCHEMA}
+               "firmware/health": HEALTH_SCHEMA, "load": BUS_SCHEMA}
 
 
 def schema_of(foxglove_topic: str) -> dict | None:
@@ -231,10 +242,13 @@ def schema_of(foxglove_topic: str) -> dict | None:
 
 
 class SceneBook:
-    """Every robot's RobotScene, as they come: one call per Zenoh sample."""
+    """Every robot's RobotScene, as they come: one call per Zenoh sample. With a run's `tag`,
+    only that run's robots (robot<k>-<tag>), each under its short name robot<k>, so that one
+    layout (docs/foxglove-layout.json) serves every run."""
 
-    def __init__(self, epoch_offset_s: float = 0.0) -> None:
+    def __init__(self, epoch_offset_s: float = 0.0, tag: str | None = None) -> None:
         self.epoch_offset_s = epoch_offset_s
+        self.suffix = f"-{tag}" if tag else None
         self.robots: dict[str, RobotScene] = {}
 
     def on_payload(self, key: str, payload: dict) -> list[tuple[str, object]]:
@@ -244,7 +258,11 @@ class SceneBook:
             return []
         robot, process, name = parts[1], parts[2], parts[3]
         if robot.startswith("bus-"):
-            return []
+            return self._bus(robot, payload) if (process, name) == ("wire", "state") else []
+        if self.suffix is not None:
+            if not robot.endswith(self.suffix):
+                return []
+            robot = robot.removesuffix(self.suffix)
         scene = self.robots.get(robot)
         if scene is None:
             scene = self.robots[robot] = RobotScene(robot, self.epoch_offset_s)
@@ -255,3 +273,13 @@ class SceneBook:
         if name == "health" and process in ("controller", "firmware"):
             return scene.on_health(process, payload)
         return []
+
+    def _bus(self, bus: str, payload: dict) -> list[tuple[str, object]]:
+        """A bit-timed bus's load (rhc/bus-<tag>/wire/state): /bus/load for the run's own bus
+        with a tag, /bus-<tag>/load without."""
+        if self.suffix is not None and bus != f"bus{self.suffix}":
+            return []
+        return [("/bus/load" if self.suffix else f"/{bus}/load", {
+            "bitrate_bit_per_s": payload.get("bitrate"), "load_pct_last_window": payload.get("load_pct_last_window"),
+            "load_pct_run": payload.get("load_pct"), "dropped_frames": payload.get("dropped"),
+            "queue_delay_us_p99_worst": payload.get("queue_delay_us_p99_worst")})]
