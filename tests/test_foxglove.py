@@ -12,6 +12,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -69,22 +70,48 @@ async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, b
     return channels, received
 
 
+def send_queue_to(server_port: int, client_port: int) -> int | None:
+    """The bytes the server's socket to one client holds unsent (its Send-Q, from `ss`)."""
+    listed = subprocess.run(["ss", "-tnH", "state", "established", f"( sport = :{server_port} )"],
+                            capture_output=True, text=True).stdout
+    for line in listed.splitlines():
+        fields = line.split()
+        if fields[-1].rsplit(":", 1)[-1] == str(client_port):
+            return int(fields[1])
+    return None
+
+
 def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
-    """`rhc-hil run --robots 2 --foxglove PORT`: the run starts `rhc-hil foxglove` beside it."""
+    """`rhc-hil run --robots 2 --foxglove PORT`: the run starts `rhc-hil foxglove` beside it.
+    A second client subscribes to everything and then stops reading (its own OS process): the
+    server's sends to it back up, and this client still gets every scene at the drive's rate."""
     port = free_port()
     checker = subprocess.Popen([sys.executable, str(HERE / "plain_zenoh_check.py"), "16", str(tmp_path / "plain.json")])
-    run = None
+    run = stalled = None
+    backed_up: list[int | None] = []
     try:
         run = rhc_hil("run", "--robots", "2", "--duration", "8", "--foxglove", str(port), "--out",
                       str(tmp_path / "run"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        stalled = subprocess.Popen([sys.executable, str(HERE / "stalled_ws_client.py"), str(port), "30"],
+                                   stdout=subprocess.PIPE, text=True)
+
+        def look() -> None:  # late in the run, what the server holds for the stalled client
+            stalled_port = int(stalled.stdout.readline())
+            time.sleep(6.0)
+            backed_up.append(send_queue_to(port, stalled_port))
+
+        looker = threading.Thread(target=look, daemon=True)
+        looker.start()
         channels, received = asyncio.run(listen(f"ws://127.0.0.1:{port}", 15.0))
         assert run.wait(timeout=60) == 0, run.stderr.read()
         checker.wait(timeout=60)
+        looker.join(timeout=30)
     finally:
-        for proc in (run, checker):
+        for proc in (run, checker, stalled):
             if proc is not None and proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=10)
+    assert backed_up and backed_up[0] is not None and backed_up[0] > 0, backed_up  # the stall reached the server
     said = (tmp_path / "run" / "foxglove.out").read_text().splitlines()
     assert said[0].startswith(f"rhc-hil foxglove: serving on ws://127.0.0.1:{port}")
     assert said[-1].endswith(" 0 samples dropped"), said  # the run stopped it, and it said what it served
@@ -126,7 +153,10 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
         dx, dy = frames[-1].translation.x, frames[-1].translation.y
         offsets[name] = (dx, dy)
         matched = 0
-        for update in decoded[f"/{name}/scene"]:
+        updates = decoded[f"/{name}/scene"]
+        # the drive's liveliness token goes as the run stops it, before the bridge: it leaves the scene
+        assert [d.id for u in updates for d in u.deletions] == [name], name
+        for update in (u for u in updates if u.entities):
             (entity,) = update.entities
             assert entity.frame_id in (name, "world")  # the world's until the robot's offset is known
             shift = (dx, dy) if entity.frame_id == name else (0.0, 0.0)
@@ -138,6 +168,12 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
             assert math.dist((arrow.x + shift[0], arrow.y + shift[1]), (truth["x"], truth["y"])) <= 0.01
             matched += 1
         assert matched >= 20, (name, matched)
+        # every drive state sample of the time this client was served reached it as a scene
+        stamps = [u.entities[0].timestamp for u in decoded[f"/{name}/scene"] if u.entities]
+        first, last = (min(stamps, key=lambda s: (s.seconds, s.nanos)), max(stamps, key=lambda s: (s.seconds, s.nanos)))
+        span = [first.seconds + first.nanos * 1e-9 - epoch_offset_s, last.seconds + last.nanos * 1e-9 - epoch_offset_s]
+        sampled = [at for at in drive_poses[name] if span[0] - 1e-3 <= at <= span[1] + 1e-3]
+        assert len(stamps) >= len(sampled) >= 50, (name, len(stamps), len(sampled))
     # the fleet's second robot's frame sits at its offset from the first
     placed = sorted(offsets.values())
     assert placed[0] == pytest.approx((0.0, 0.0), abs=1e-9)

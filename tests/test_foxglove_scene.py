@@ -63,6 +63,27 @@ def test_a_refusal_cause_that_grows_is_logged_once_per_growth_and_a_drive_state_
     assert not _on(book, "rhc/r1/firmware/health", _health([0, 0], {"mac": 3}), "/log")
 
 
+def test_a_drive_that_goes_leaves_the_scene_and_each_coming_and_going_is_logged_once():
+    book = SceneBook(tag="ab12cd")
+    joined = [_read(m) for t, m in book.on_liveliness("rhc/robot1-ab12cd/firmware", True, 5.0) if t == "/log"]
+    assert [m.message for m in joined] == ["firmware joined"]
+    assert book.on_liveliness("rhc/robot1-ab12cd/firmware", True, 5.5) == []  # the history replayed
+    gone = dict(book.on_liveliness("rhc/robot1-ab12cd/firmware", False, 9.0))
+    assert "LOST" in _read(gone["/log"]).message
+    (deletion,) = _read(gone["/robot1/scene"]).deletions
+    assert deletion.id == "robot1"
+    assert book.on_liveliness("rhc/robot1-ff0000/firmware", False, 9.0) == []  # another run's
+
+
+def test_an_intrusion_is_logged_as_an_error_when_it_begins():
+    book = SceneBook()
+    calm = _on(book, "rhc/r1/firmware/health", _health([0, 0]), "/log")
+    alarmed = _on(book, "rhc/r1/firmware/health", {**_health([0, 0], {"mac": 9}), "intrusion": True}, "/log")
+    again = _on(book, "rhc/r1/firmware/health", {**_health([0, 0], {"mac": 9}), "intrusion": True}, "/log")
+    assert calm == [] and again == []
+    assert any("INTRUSION" in m.message for m in alarmed)
+
+
 def test_what_is_not_a_robot_s_telemetry_gives_no_message():
     book = SceneBook()
     assert book.on_payload("rhc/bus-ab12cd/wire/health", {"t": 1.0}) == []

@@ -56,8 +56,15 @@ class FoxgloveBridge:
 
     def on_sample(self, sample) -> None:
         """Queue one Zenoh sample (called on Zenoh's threads; never blocks)."""
+        self._queue((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def on_liveliness(self, sample) -> None:
+        """Queue a liveliness token's coming or going (called on Zenoh's threads)."""
+        self._queue((str(sample.key_expr), "DELETE" not in str(sample.kind), time.monotonic()))
+
+    def _queue(self, item: tuple) -> None:
         try:
-            self.samples.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+            self.samples.put_nowait(item)
         except queue.Full:
             self.dropped += 1
 
@@ -85,7 +92,10 @@ class FoxgloveBridge:
         except ValueError:
             return 0
         messages = self.book.on_payload(key, payload)
-        log_time = int((payload["t"] + self.epoch_offset_s) * 1e9) if messages else 0
+        return self._log(messages, payload["t"] if messages else 0.0)
+
+    def _log(self, messages: list, t: float) -> int:
+        log_time = int((t + self.epoch_offset_s) * 1e9)
         for name, message in messages:
             self._channel(name, message).log(message, log_time=log_time)
         self.logged += len(messages)
@@ -94,10 +104,13 @@ class FoxgloveBridge:
     def _work(self) -> None:
         while not (self._stop.is_set() and self.samples.empty()):
             try:
-                key, data = self.samples.get(timeout=0.1)
+                item = self.samples.get(timeout=0.1)
             except queue.Empty:
                 continue
-            self.handle(key, data)
+            if len(item) == 3:  # a liveliness token: (key, alive, when)
+                self._log(self.book.on_liveliness(*item), item[2])
+            else:
+                self.handle(*item)
 
 
 def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: str | None = None,
@@ -113,6 +126,7 @@ def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: 
     bridge.start()
     session = open_session(zenoh_config)
     subscriber = session.declare_subscriber("rhc/**", bridge.on_sample)
+    tokens = session.liveliness().declare_subscriber("rhc/**", handler=bridge.on_liveliness, history=True)
     say(f"{SERVING}{host}:{server.port} (in Foxglove: Open connection, "
         f"Foxglove WebSocket, ws://{host}:{server.port})")
     warning = exposure_warning(host)
@@ -126,6 +140,7 @@ def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: 
         pass
     finally:
         subscriber.undeclare()
+        tokens.undeclare()
         session.close()
         bridge.stop()
         server.stop()

@@ -31,6 +31,8 @@ from foxglove.messages import (
     PoseInFrame,
     Quaternion,
     SceneEntity,
+    SceneEntityDeletion,
+    SceneEntityDeletionType,
     SceneUpdate,
     SpherePrimitive,
     Timestamp,
@@ -128,6 +130,8 @@ class RobotScene:
         self.reference_point: tuple[float, float] | None = None  # world x, y, m
         self.drive_state: str | None = None
         self.refused: dict[str, int] = {}
+        self.intrusion: dict[str, bool] = {}
+        self.alive: dict[str, bool] = {}
 
     def stamp(self, t: float) -> Timestamp:
         """The Foxglove timestamp of the payload time `t`."""
@@ -188,6 +192,21 @@ class RobotScene:
             self.drive_state = payload["state"]
         return out
 
+    def on_liveliness(self, process: str, alive: bool, t: float) -> list[tuple[str, object]]:
+        """A process's liveliness token came (`alive`) or went, at `t` (the caller's monotonic
+        clock): a Log line; when the drive goes, its robot leaves the scene."""
+        if self.alive.get(process) == alive:
+            return []
+        self.alive[process] = alive
+        out: list[tuple[str, object]] = [("/log", Log(
+            timestamp=self.stamp(t), level=LogLevel.Info if alive else LogLevel.Warning,
+            name=f"{self.robot}/{process}", message=f"{process} {'joined' if alive else 'LOST'}"))]
+        if process == "firmware" and not alive:
+            out.append((topic(self.robot, "scene"), SceneUpdate(deletions=[SceneEntityDeletion(
+                timestamp=self.stamp(t), type=SceneEntityDeletionType.MatchingId, id=self.robot)])))
+            self.drive_state = None
+        return out
+
     def on_controller_state(self, payload: dict) -> list[tuple[str, object]]:
         """The controller's step: the reference's point and trail, and the tracking topic."""
         out: list[tuple[str, object]] = []
@@ -220,6 +239,11 @@ class RobotScene:
             self.offset_known = True
             out.append(self.frame(t))
         causes = payload.get("refusals_by_cause", {})
+        intrusion = bool(payload.get("intrusion", False))
+        if intrusion and not self.intrusion.get(process):
+            out.append(("/log", Log(timestamp=self.stamp(t), level=LogLevel.Error, name=f"{self.robot}/{process}",
+                                    message=f"INTRUSION: a burst of authentication failures at the {process}")))
+        self.intrusion[process] = intrusion
         out.append((topic(self.robot, f"{process}/health"), {
             "process": process, "refused_frames": sum(causes.values()), "refusals_by_cause": causes,
             "intrusion": payload.get("intrusion", False), "intrusions": payload.get("intrusions", 0)}))
@@ -259,13 +283,9 @@ class SceneBook:
         robot, process, name = parts[1], parts[2], parts[3]
         if robot.startswith("bus-"):
             return self._bus(robot, payload) if (process, name) == ("wire", "state") else []
-        if self.suffix is not None:
-            if not robot.endswith(self.suffix):
-                return []
-            robot = robot.removesuffix(self.suffix)
-        scene = self.robots.get(robot)
+        scene = self._scene(robot)
         if scene is None:
-            scene = self.robots[robot] = RobotScene(robot, self.epoch_offset_s)
+            return []
         if (process, name) == ("firmware", "state"):
             return scene.on_firmware_state(payload)
         if (process, name) == ("controller", "state"):
@@ -273,6 +293,26 @@ class SceneBook:
         if name == "health" and process in ("controller", "firmware"):
             return scene.on_health(process, payload)
         return []
+
+    def on_liveliness(self, key: str, alive: bool, t: float) -> list[tuple[str, object]]:
+        """A liveliness token rhc/<robot>/<process> came or went at `t` (the caller's
+        monotonic clock): RobotScene.on_liveliness."""
+        parts = key.split("/")
+        if len(parts) != 3 or parts[0] != "rhc" or parts[1].startswith("bus-"):
+            return []
+        scene = self._scene(parts[1])
+        return [] if scene is None else scene.on_liveliness(parts[2], alive, t)
+
+    def _scene(self, robot: str) -> RobotScene | None:
+        """The robot's scene, made on first sight; None for another run's robot."""
+        if self.suffix is not None:
+            if not robot.endswith(self.suffix):
+                return None
+            robot = robot.removesuffix(self.suffix)
+        scene = self.robots.get(robot)
+        if scene is None:
+            scene = self.robots[robot] = RobotScene(robot, self.epoch_offset_s)
+        return scene
 
     def _bus(self, bus: str, payload: dict) -> list[tuple[str, object]]:
         """A bit-timed bus's load (rhc/bus-<tag>/wire/state): /bus/load for the run's own bus
