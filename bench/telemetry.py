@@ -64,10 +64,11 @@ def main(argv: list[str] | None = None) -> int:
                 if publishing:  # exactly what the controller process queues each step
                     x, y, theta = plant.pose
                     measured = (result.ref_pose[0], result.ref_pose[1], result.ref_pose[2], x, y, theta,
-                                result.error, result.status, result.iterations, result.solve_time_s)
+                                result.error, result.status, result.iterations, result.solve_time_s,
+                                result.step_time_s)
                     telemetry.publish("state", controller_state_payload, time.monotonic(), False, 0, PERIOD_S,
                                       result.v, result.w, 0.0, 0.0, controller.delay, controller.d,
-                                      controller.gamma, measured)
+                                      controller.gamma, measured, 0.0, DELAY_S)
                 times[publishing].append(time.perf_counter() - start)
                 plant.schedule(t + DELAY_S, result.v, result.w)
                 k += 1

@@ -476,9 +476,10 @@ class ControllerProcess:
         c = self.controller
         measured = None if result is None else (
             row["x_ref"], row["y_ref"], row["theta_ref"], row["x"], row["y"], row["theta"], result.error,
-            result.status, result.iterations, result.solve_time_s)
+            result.status, result.iterations, result.solve_time_s, result.step_time_s)
         self.telemetry.publish("state", controller_state_payload, tick, stale, self.overruns, period, row["v"],
-                               row["w"], row["wheel_left"], row["wheel_right"], c.delay, c.d, c.gamma, measured)
+                               row["w"], row["wheel_left"], row["wheel_right"], c.delay, c.d, c.gamma, measured,
+                               row["lateness_s"], self.latency.measured_s)
 
     def summary(self) -> dict:
         """Latency, timing and frame counts, for the run summary."""

@@ -60,6 +60,9 @@ TRACKING_SCHEMA = {
         "delay_in_use_s": {"type": "number", "description": "D, the delay the plan is timed for, s"},
         "delay_whole_periods": {"type": "integer", "description": "d, where D = (d - 1) Ts + gamma (eq. 25)"},
         "delay_fraction_s": {"type": "number", "description": "gamma, D's part within a period, s (eq. 25)"},
+        "latency_measured_s": {"type": ["number", "null"], "description": "the measured latency behind D, s"},
+        "step_time_us": {"type": "number", "description": "the whole control step's time, us"},
+        "lateness_s": {"type": "number", "description": "how late the loop woke for this period, s"},
         "qp_iterations": {"type": "integer", "description": "OSQP iterations of this step"},
         "qp_solve_time_us": {"type": "number", "description": "OSQP's solve time of this step, us"},
         "loop_rate_hz": {"type": "number", "description": "the control loop's rate, Hz"},
@@ -224,7 +227,8 @@ class RobotScene:
             "cmd_v_m_per_s": cmd.get("v"), "cmd_w_rad_per_s": cmd.get("w"),
             "cmd_wheel_left_rad_per_s": wheels.get("left"), "cmd_wheel_right_rad_per_s": wheels.get("right"),
             "delay_in_use_s": latency.get("delay_s"), "delay_whole_periods": latency.get("d"),
-            "delay_fraction_s": latency.get("gamma_s"),
+            "delay_fraction_s": latency.get("gamma_s"), "latency_measured_s": latency.get("measured_s"),
+            "step_time_us": payload.get("step_time_us"), "lateness_s": payload.get("lateness_s"),
             "qp_iterations": qp.get("iterations"), "qp_solve_time_us": qp.get("solve_time_us"),
             "loop_rate_hz": payload.get("loop_rate_hz"), "overruns": payload.get("overruns")}))
         return out
