@@ -151,7 +151,17 @@ class ControllerProcess:
         return {"params": params_as_dict(self.params), "mode": self.controller.mode, "solver": self.config.solver,
                 "delay_s": self.controller.delay, "d": self.controller.d, "gamma_s": self.controller.gamma,
                 "trajectory": self.trajectory.name, "node": self.config.node,
-                "offset_m": list(self.config.offset)}
+                "offset_m": list(self.config.offset), "path_m": self.reference_path()}
+
+    def reference_path(self, step_s: float = 0.1, beyond_s: float = 2.0) -> list[list[float]]:
+        """The reference's (x, y) in the world, m, every `step_s` over the run (60 s when it
+        runs until stopped) and `beyond_s` more, as far as its last plans, acting D later,
+        still drive the robot: the path it is asked to follow, for viewers."""
+        import numpy as np
+
+        end_s = (self.config.duration or 60.0) + beyond_s
+        reference = self.trajectory.sample(np.arange(0.0, end_s + step_s / 2, step_s))
+        return [[round(float(x), 4), round(float(y), 4)] for x, y in zip(reference.x, reference.y, strict=True)]
 
     def rx_loop(self) -> None:
         """Hand every accepted feedback frame to the listener."""
@@ -450,7 +460,8 @@ class ControllerProcess:
 
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {
-            "t": tick, "offset_m": list(self.config.offset), "frames_rejected": dict(self.decoder.rejected),
+            "t": tick, "offset_m": list(self.config.offset), "authenticated": self.security is not None,
+            "frames_rejected": dict(self.decoder.rejected),
             "refusals_by_cause": refusals_by_cause(self.decoder.rejected), "intrusion": bool(self.intrusions),
             "intrusions": len(self.intrusions),
             "evictions": self.security.verifier.evictions if self.security else 0,

@@ -292,7 +292,8 @@ class Firmware:
                 "refusals_by_cause": refusals_by_cause(self.decoder.rejected),
                 "intrusion": bool(self.intrusions), "intrusions": len(self.intrusions),
                 "evictions": self.security.verifier.evictions if self.security else 0,
-                "latch": self.driver.latch_wire, "send_errors": self.send_errors})
+                "latch": self.driver.latch_wire, "send_errors": self.send_errors,
+                "authenticated": self.security is not None})
 
     def _send_pose(self, now: float) -> None:
         """The pose as the robot was at `now`, then the instant it was sampled (on an FD bus

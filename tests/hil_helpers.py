@@ -176,3 +176,14 @@ def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monoto
         x_r, y_r = eight_reference(t)
         rows.append((t, math.hypot(x - x_r, y - y_r)))
     return {**window_stats(rows, settle_s, last_s), "poses": len(rows)}
+
+
+def distance_to_path(point: tuple[float, float], path: list[tuple[float, float]]) -> float:
+    """The distance from `point` to the polyline through `path`."""
+    best = math.inf
+    for (ax, ay), (bx, by) in zip(path, path[1:], strict=False):
+        dx, dy = bx - ax, by - ay
+        span = dx * dx + dy * dy
+        f = 0.0 if span == 0 else min(1.0, max(0.0, ((point[0] - ax) * dx + (point[1] - ay) * dy) / span))
+        best = min(best, math.hypot(point[0] - ax - f * dx, point[1] - ay - f * dy))
+    return best

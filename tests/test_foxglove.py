@@ -22,7 +22,7 @@ from jsonschema import Draft202012Validator
 from rhc_hil.bus.connect import free_port
 
 from bench.foxglove import message_class
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import distance_to_path, rhc_hil
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
@@ -168,6 +168,14 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
             assert math.dist((arrow.x + shift[0], arrow.y + shift[1]), (truth["x"], truth["y"])) <= 0.01
             matched += 1
         assert matched >= 20, (name, matched)
+        # the reference path its controller answered, drawn whole: the drive's last 2 s of trail lie
+        # along it. Not a tracking bound (the runs read 1 mm): a path in the wrong frame, at the
+        # wrong offset or cut short puts them decimetres off it
+        last = [u for u in updates if u.entities][-1].entities[0]
+        path = [(p.x + shift[0], p.y + shift[1]) for p in last.lines[2].points]
+        assert len(path) >= 80, (name, len(path))
+        late = [(p.x + shift[0], p.y + shift[1]) for p in last.lines[0].points][-20:]
+        assert max(distance_to_path(point, path) for point in late) <= 0.01
         # every drive state sample of the time this client was served reached it as a scene
         stamps = [u.entities[0].timestamp for u in decoded[f"/{name}/scene"] if u.entities]
         first, last = (min(stamps, key=lambda s: (s.seconds, s.nanos)), max(stamps, key=lambda s: (s.seconds, s.nanos)))

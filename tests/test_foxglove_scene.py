@@ -53,6 +53,17 @@ def test_the_robot_is_drawn_in_the_world_until_its_offset_is_known_then_in_its_o
     assert [(p.x, p.y) for p in trail] == [(0.5, 1.0), (0.5, 1.0)]  # both samples, redrawn in the robot's frame
 
 
+def test_the_reference_path_is_drawn_in_the_robot_s_frame_and_how_it_takes_frames_is_logged_once():
+    book = SceneBook()
+    keyed = _on(book, "rhc/r2/controller/health", {**_health([2.5, 0.0]), "authenticated": True}, "/log")
+    assert [m.message for m in keyed] == ["controller: authenticated frames only (SecOC-shaped MACs)"]
+    assert not _on(book, "rhc/r2/controller/health", {**_health([2.5, 0.0]), "authenticated": True}, "/log")
+    book.set_path("r2", [[2.5, 0.0], [2.6, 0.1]])
+    (scene,) = _on(book, "rhc/r2/firmware/state", FW, "/r2/scene")
+    path = scene.entities[0].lines[2].points
+    assert [(round(p.x, 9), round(p.y, 9)) for p in path] == [(0.0, 0.0), (0.1, 0.1)]
+
+
 def test_a_refusal_cause_that_grows_is_logged_once_per_growth_and_a_drive_state_change_once():
     book = SceneBook()
     logs = _on(book, "rhc/r1/firmware/state", FW, "/log")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -18,7 +17,7 @@ from rhc_hil.bus.connect import free_port, start_fallback_server
 from bench.foxglove import message_class
 from rhc_hil.telemetry.schemas import SCHEMAS, schema_name
 from tests.bounds import LOST_WITHIN_S, RATE_TOL
-from tests.hil_helpers import rhc_hil
+from tests.hil_helpers import distance_to_path, rhc_hil
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).parent
@@ -27,17 +26,6 @@ NOMINAL_RATE_HZ = 10.0   # default telemetry rate = the control rate 1/Ts (contr
 
 def _run_args(out: Path, duration: float, *extra: str) -> list[str]:
     return [sys.executable, "-m", "rhc_hil.cli", "run", "--duration", str(duration), "--out", str(out), *extra]
-
-
-def distance_to_path(point: tuple[float, float], path: list[tuple[float, float]]) -> float:
-    """The distance from `point` to the polyline through `path`."""
-    best = math.inf
-    for (ax, ay), (bx, by) in zip(path, path[1:], strict=False):
-        dx, dy = bx - ax, by - ay
-        span = dx * dx + dy * dy
-        f = 0.0 if span == 0 else min(1.0, max(0.0, ((point[0] - ax) * dx + (point[1] - ay) * dy) / span))
-        best = min(best, math.hypot(point[0] - ax - f * dx, point[1] - ay - f * dy))
-    return best
 
 
 def _rate(samples: list[dict]) -> float:

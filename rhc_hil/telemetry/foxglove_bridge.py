@@ -32,16 +32,19 @@ def exposure_warning(host: str) -> str | None:
 class FoxgloveBridge:
     """Zenoh samples in, Foxglove channels out: one channel per (robot, view), made on first use."""
 
-    def __init__(self, tag: str | None = None, context=None) -> None:
+    def __init__(self, tag: str | None = None, session=None, context=None) -> None:
         from .scene import SceneBook
 
         self.epoch_offset_s = time.time() - time.monotonic()
         self.book = SceneBook(self.epoch_offset_s, tag)
         self.context = context
+        self.session = session  # for the controllers' config queryables (the reference path)
+        self.asked: set[str] = set()
         self.channels: dict[str, object] = {}
         self.samples: queue.Queue = queue.Queue(maxsize=QUEUE_SAMPLES)
         self.dropped = 0
         self.logged = 0
+        self.last_sample_at = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._work, name="foxglove-bridge", daemon=True)
 
@@ -63,10 +66,18 @@ class FoxgloveBridge:
         self._queue((str(sample.key_expr), "DELETE" not in str(sample.kind), time.monotonic()))
 
     def _queue(self, item: tuple) -> None:
+        self.last_sample_at = time.monotonic()
         try:
             self.samples.put_nowait(item)
         except queue.Full:
             self.dropped += 1
+
+    def wait_quiet(self, quiet_s: float = 0.2, at_most_s: float = 1.0) -> None:
+        """Wait until no sample came for `quiet_s` (at most `at_most_s`): on a stop, what the
+        processes said as they ended (their liveliness tokens going) is still shown."""
+        end = time.monotonic() + at_most_s
+        while time.monotonic() < end and time.monotonic() - self.last_sample_at < quiet_s:
+            time.sleep(0.02)
 
     def _channel(self, name: str, message: object):
         channel = self.channels.get(name)
@@ -92,7 +103,21 @@ class FoxgloveBridge:
         except ValueError:
             return 0
         messages = self.book.on_payload(key, payload)
+        if messages and key.endswith("/controller/health"):
+            self._ask_path(key.split("/")[1])
         return self._log(messages, payload["t"] if messages else 0.0)
+
+    def _ask_path(self, robot: str) -> None:
+        """Once per robot, its controller's reference path (rhc/<robot>/controller/config)."""
+        if self.session is None or robot in self.asked:
+            return
+        self.asked.add(robot)
+        for reply in self.session.get(f"rhc/{robot}/controller/config", timeout=2.0):
+            if reply.ok is not None:
+                try:
+                    self.book.set_path(robot, json.loads(reply.ok.payload.to_bytes()).get("path_m", []))
+                except (ValueError, TypeError):
+                    pass
 
     def _log(self, messages: list, t: float) -> int:
         log_time = int((t + self.epoch_offset_s) * 1e9)
@@ -122,9 +147,9 @@ def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: 
     from .session import open_session
 
     server = foxglove.start_server(name="rhc-hil", host=host, port=port)
-    bridge = FoxgloveBridge(tag)
-    bridge.start()
     session = open_session(zenoh_config)
+    bridge = FoxgloveBridge(tag, session)
+    bridge.start()
     subscriber = session.declare_subscriber("rhc/**", bridge.on_sample)
     tokens = session.liveliness().declare_subscriber("rhc/**", handler=bridge.on_liveliness, history=True)
     say(f"{SERVING}{host}:{server.port} (in Foxglove: Open connection, "
@@ -137,7 +162,7 @@ def serve(host: str, port: int, zenoh_config: str | None, duration: float, tag: 
         while end is None or time.monotonic() < end:
             time.sleep(0.2)
     except KeyboardInterrupt:
-        pass
+        bridge.wait_quiet()
     finally:
         subscriber.undeclare()
         tokens.undeclare()

@@ -44,6 +44,7 @@ TRAIL_POINTS = 2000  # per trail: 200 s of the drive's state at its default 10 H
 ROBOT_COLOR = Color(r=0.1, g=0.5, b=0.9, a=1.0)
 TRAIL_COLOR = Color(r=0.1, g=0.5, b=0.9, a=0.6)
 REFERENCE_COLOR = Color(r=0.9, g=0.4, b=0.1, a=0.8)
+PATH_COLOR = Color(r=0.6, g=0.6, b=0.6, a=0.6)
 
 # JSON schemas of the plottable topics: each field's unit is in its name and its description
 TRACKING_SCHEMA = {
@@ -98,6 +99,8 @@ HEALTH_SCHEMA = {
         "process": {"type": "string"},
         "refused_frames": {"type": "integer", "description": "frames refused so far, all causes"},
         "refusals_by_cause": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "authenticated": {"type": ["boolean", "null"],
+                          "description": "the process takes authenticated frames only (a key)"},
         "intrusion": {"type": "boolean", "description": "a burst of authentication failures was seen"},
         "intrusions": {"type": "integer"},
     },
@@ -131,6 +134,7 @@ class RobotScene:
         self.trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_POINTS)      # world x, y, m
         self.reference: deque[tuple[float, float]] = deque(maxlen=TRAIL_POINTS)  # world x, y, m
         self.reference_point: tuple[float, float] | None = None  # world x, y, m
+        self.path: list[tuple[float, float]] = []                # the whole reference path, world x, y, m
         self.drive_state: str | None = None
         self.refused: dict[str, int] = {}
         self.intrusion: dict[str, bool] = {}
@@ -174,7 +178,9 @@ class RobotScene:
             lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.01, points=self._points(self.trail),
                                  color=TRAIL_COLOR),
                    LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.01,
-                                 points=self._points(self.reference), color=REFERENCE_COLOR)],
+                                 points=self._points(self.reference), color=REFERENCE_COLOR),
+                   LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.005,
+                                 points=self._points(self.path), color=PATH_COLOR)],
             spheres=[SpherePrimitive(pose=Pose(position=Vector3(x=rx, y=ry, z=0.0), orientation=heading(0.0)),
                                      size=Vector3(x=0.05, y=0.05, z=0.05), color=REFERENCE_COLOR)
                      for rx, ry in ([self._local(*self.reference_point)] if self.reference_point else [])])
@@ -194,6 +200,10 @@ class RobotScene:
                                     message=f"drive {payload['state']} (faults 0x{payload['faults']:x})")))
             self.drive_state = payload["state"]
         return out
+
+    def set_path(self, points: list) -> None:
+        """The whole reference path (world x, y pairs, m), as its controller answers it."""
+        self.path = [(float(x), float(y)) for x, y in points]
 
     def on_liveliness(self, process: str, alive: bool, t: float) -> list[tuple[str, object]]:
         """A process's liveliness token came (`alive`) or went, at `t` (the caller's monotonic
@@ -243,6 +253,14 @@ class RobotScene:
             self.offset_known = True
             out.append(self.frame(t))
         causes = payload.get("refusals_by_cause", {})
+        if process not in self.intrusion:  # the first health sample: how it takes frames
+            keyed = payload.get("authenticated")
+            if keyed is not None:
+                out.append(("/log", Log(
+                    timestamp=self.stamp(t), level=LogLevel.Info if keyed else LogLevel.Warning,
+                    name=f"{self.robot}/{process}",
+                    message=f"{process}: " + ("authenticated frames only (SecOC-shaped MACs)" if keyed else
+                                              "unauthenticated: E2E only, any node on the bus can drive it"))))
         intrusion = bool(payload.get("intrusion", False))
         if intrusion and not self.intrusion.get(process):
             out.append(("/log", Log(timestamp=self.stamp(t), level=LogLevel.Error, name=f"{self.robot}/{process}",
@@ -250,6 +268,7 @@ class RobotScene:
         self.intrusion[process] = intrusion
         out.append((topic(self.robot, f"{process}/health"), {
             "process": process, "refused_frames": sum(causes.values()), "refusals_by_cause": causes,
+            "authenticated": payload.get("authenticated"),
             "intrusion": payload.get("intrusion", False), "intrusions": payload.get("intrusions", 0)}))
         for cause, count in sorted(causes.items()):
             before = self.refused.get(f"{process}/{cause}", 0)
@@ -306,6 +325,12 @@ class SceneBook:
             return []
         scene = self._scene(parts[1])
         return [] if scene is None else scene.on_liveliness(parts[2], alive, t)
+
+    def set_path(self, robot: str, points: list) -> None:
+        """Robot `robot`'s (its Zenoh name) whole reference path: RobotScene.set_path."""
+        scene = self._scene(robot)
+        if scene is not None:
+            scene.set_path(points)
 
     def _scene(self, robot: str) -> RobotScene | None:
         """The robot's scene, made on first sight; None for another run's robot."""

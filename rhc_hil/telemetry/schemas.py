@@ -61,6 +61,7 @@ SCHEMAS = {
         measured=("ref", "pose", "error", "qp", "step_time_us")),
     ("controller", "health"): _schema("controller", "health", {
         "offset_m": {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2},
+        "authenticated": {"type": "boolean"},
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "solver_failures": {"type": "integer"}, "overruns": {"type": "integer"},
@@ -75,5 +76,6 @@ SCHEMAS = {
         "frames_rejected": _COUNTS, "frames_received": _COUNTS, "frames_sent": _COUNTS,
         "frames_seen": {"type": "integer"}, "frames_other_node": {"type": "integer"},
         "send_errors": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"},
-        "intrusions": {"type": "integer"}, "evictions": {"type": "integer"}, "latch": {"type": "integer"}}),
+        "intrusions": {"type": "integer"}, "evictions": {"type": "integer"}, "latch": {"type": "integer"},
+        "authenticated": {"type": "boolean"}}),
 }
