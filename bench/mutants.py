@@ -548,6 +548,19 @@ MUTANTS = (
            'if self.state != "RUNNING" or plan_end is None or self.schedule or self._inbox:',
            'if self.state != "RUNNING" or plan_end is None or self.schedule:',
            ("tests/test_stalls.py",)),
+    Mutant("Foxglove draws a robot's poses in its frame without taking off the frame's offset",
+           "rhc_hil/telemetry/scene.py", "dx, dy = self.offset_m if self.offset_known else (0.0, 0.0)",
+           "dx, dy = (0.0, 0.0)", ("tests/test_foxglove_scene.py",)),
+    Mutant("the Foxglove bridge given a run's tag shows other runs' robots too", "rhc_hil/telemetry/scene.py",
+           "            if not robot.endswith(self.suffix):", "            if False:",
+           ("tests/test_foxglove_scene.py",)),
+    Mutant("a lost drive's robot stays in the Foxglove scene", "rhc_hil/telemetry/scene.py",
+           'if process == "firmware" and not alive:', "if False:", ("tests/test_foxglove_scene.py",)),
+    Mutant("rhc-hil foxglove on a non-loopback address does not say who can watch",
+           "rhc_hil/telemetry/foxglove_bridge.py", "return None if loopback else (", "return None if True else (",
+           ("tests/test_foxglove_scene.py",)),
+    Mutant("rhc-hil foxglove on a taken port ends in a traceback", "rhc_hil/commands/foxglove.py",
+           "    except RuntimeError as exc:", "    except OverflowError as exc:", ("tests/test_foxglove_scene.py",)),
 )
 
 
