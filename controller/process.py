@@ -57,6 +57,7 @@ from .trajectory_file import make_trajectory
 CLOCK_SYNC_EVERY_S = 1.0
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
 DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
+ESTIMATE_LOG_RESOLUTION_S = 0.0005  # the estimate_log notes each move of the estimate beyond this
 DOUBT_AFTER_S = 1.0        # after a move the timeline did not hold acted, what acted is unsure this long
 REJOIN_WINDOW_S = 1.0      # after a hold, the path is searched this far either side of where it stood for the robot
 # a controller that found its drive stopped knows nothing of where on its path the robot
@@ -113,6 +114,7 @@ class ControllerProcess:
         self.latency = LatencyEstimator(config.latency_window, config.latency_threshold, config.latency_change_run)
         self.delay_updates = 0
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
+        self.estimate_log: list[dict] = []  # each move of the latency estimate, to 0.5 ms
         self.resyncs_handled = 0
         self.overruns = 0
         self.periods = 0
@@ -285,6 +287,10 @@ class ControllerProcess:
         new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
         if not self.learnt_at and self.latency.learnt:
             self.learnt_at = time.monotonic()
+        measured = self.latency.measured_s
+        if measured is not None and (not self.estimate_log or abs(
+                measured - self.estimate_log[-1]["measured_s"]) > ESTIMATE_LOG_RESOLUTION_S):
+            self.estimate_log.append({"monotonic_s": time.monotonic(), "measured_s": measured})
         if new_latency is not None:
             before = self.controller.delay
             self.controller.set_delay(new_latency + self.config.plan_lead)
@@ -544,7 +550,7 @@ class ControllerProcess:
             "feedback_latency_s": st["feedback_one_way"].percentile(50),
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,
             "clock_offset_s": self.clock.offset_s, "clock_round_trip_s": self.clock.round_trip_s,
-            "delay_log": self.delay_log, "firmware_plan_drops": self.resyncs_handled,
+            "delay_log": self.delay_log, "estimate_log": self.estimate_log, "firmware_plan_drops": self.resyncs_handled,
             "fault_recovery": self.config.fault_recovery, "fault_clears": self.policy.fault_clears,
             "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,

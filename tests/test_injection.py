@@ -91,8 +91,8 @@ def test_delay_step_is_followed_and_tracking_recovers(tmp_path):
                     duration_s=duration_s, within_s=scenario_bound("step", "latency_error_ms"))
     # The first sample at the new delay can only arrive D_new = 0.5 s after the step; 5 in a
     # row (0.4 s more at Ts = 0.1 s) restart the estimate's window.
-    assert step["follow_time_s"] is not None and step["follow_time_s"] <= STEP_FOLLOW_S
-    assert 0.0 <= step["final_estimate_s"] - after_s <= scenario_bound("step", "latency_error_ms")
+    assert step["follow_time_s"] is not None and step["follow_time_s"] <= STEP_FOLLOW_S, step
+    assert 0.0 <= step["final_estimate_s"] - after_s <= scenario_bound("step", "latency_error_ms"), step
     # the last 10 s begin about 4.5 s after the step (at 7 s on the firmware's clock, which
     # starts about 1.5 s before the controller's): tracking is back
     assert tracking_from_log(tmp_path)["rms_last10s_m"] <= scenario_bound("step", "rms_last10s_mm"), step

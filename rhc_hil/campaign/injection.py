@@ -70,14 +70,15 @@ def case_row(summary: dict, delay_s: float, place: str, mode: str) -> dict:
 
 
 def step_follow_time(summary: dict, new_delay_s: float, within_s: float) -> float | None:
-    """Seconds from the firmware's delay step to the controller's estimate within `within_s`
-    of the new delay (both stamped on the host's CLOCK_MONOTONIC), or None if it never got there."""
+    """Seconds from the firmware's delay step to the controller's estimate (the window's median,
+    not the latency it plans for, which adds the spread) within `within_s` of the new delay,
+    both stamped on the host's CLOCK_MONOTONIC; None if it never got there."""
     changes = summary["firmware"]["delay_changes"]
     if not changes:
         return None
     stepped_at = changes[0]["monotonic_s"]
-    for update in summary.get("delay_log", []):
-        if update["monotonic_s"] >= stepped_at and abs(update["latency_s"] - new_delay_s) <= within_s:
+    for update in summary.get("estimate_log", []):
+        if update["monotonic_s"] >= stepped_at and abs(update["measured_s"] - new_delay_s) <= within_s:
             return update["monotonic_s"] - stepped_at
     return None
 
