@@ -51,8 +51,8 @@ def message_class(name: str, descriptors: bytes):
 
 
 def draw_scene(recording: Path, png: Path) -> int:
-    """Each robot's last scene in `recording` (its driven trail, its reference's trail and its
-    arrow, placed by its frame's transform), drawn into `png`; how many robots."""
+    """Each robot's last scene in `recording` (its driven trail, its reference's trail, its
+    whole path and its arrow, placed by its frame's transform), drawn into `png`; how many robots."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -67,14 +67,16 @@ def draw_scene(recording: Path, png: Path) -> int:
             kind = classes.setdefault(schema.name, message_class(schema.name, schema.data))
             decoded = kind.FromString(message.data)
             if schema.name == "foxglove.SceneUpdate":
-                scenes[channel.topic] = decoded
+                if decoded.entities:  # not the deletion of a robot whose drive went
+                    scenes[channel.topic] = decoded
             else:
                 frames[decoded.child_frame_id] = (decoded.translation.x, decoded.translation.y)
     fig, ax = plt.subplots(figsize=(10, 5.5))
     for _, update in sorted(scenes.items()):
         for entity in update.entities:
             dx, dy = frames.get(entity.frame_id, (0.0, 0.0)) if entity.frame_id != "world" else (0.0, 0.0)
-            trail, reference = entity.lines[0].points, entity.lines[1].points
+            trail, reference, path = entity.lines[0].points, entity.lines[1].points, entity.lines[2].points
+            ax.plot([p.x + dx for p in path], [p.y + dy for p in path], color="0.6", lw=0.8, ls="--")
             ax.plot([p.x + dx for p in reference], [p.y + dy for p in reference], color="tab:orange", lw=4,
                     alpha=0.45)
             ax.plot([p.x + dx for p in trail], [p.y + dy for p in trail], color="tab:blue", lw=1.5)
@@ -85,15 +87,46 @@ def draw_scene(recording: Path, png: Path) -> int:
             ax.annotate(entity.id, (dx, dy + 1.08), ha="center", va="bottom", fontsize=8)
     ax.plot([], [], color="tab:blue", label="driven trail (the drive's poses)")
     ax.plot([], [], color="tab:orange", lw=4, alpha=0.45, label="reference's trail")
+    ax.plot([], [], color="0.6", lw=0.8, ls="--", label="whole reference path (its controller's answer)")
     ax.set_aspect("equal")
     ax.set_xlabel("x in world (m)")
     ax.set_ylabel("y in world (m)")
     ax.set_title(f"The Foxglove scene of {len(scenes)} robots, drawn from their rhc-hil record MCAP")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8)
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return len(scenes)
+
+
+class Subscriptions:
+    """A Foxglove client's subscriptions to every channel a server advertises.
+
+    foxglove-sdk's server sends a channel's advertisement before it takes subscriptions to the
+    channel, so a subscription that reaches it in between is refused with the status "Unknown
+    channel ID: N"; such a channel is asked for once more. `channel_of` maps each subscription
+    id to its channel id."""
+
+    UNKNOWN = "Unknown channel ID: "
+
+    def __init__(self) -> None:
+        self.channel_of: dict[int, int] = {}
+        self.retried: set[int] = set()
+
+    def answer(self, op: dict) -> list[dict]:
+        """The subscriptions to send for one of the server's JSON messages (none: send nothing)."""
+        if op.get("op") == "advertise":
+            wanted = [c["id"] for c in op["channels"] if c["id"] not in self.channel_of.values()]
+        elif op.get("op") == "status" and str(op.get("message", "")).startswith(self.UNKNOWN):
+            channel = int(op["message"].removeprefix(self.UNKNOWN))
+            wanted = [] if channel in self.retried else [channel]
+            self.retried.update(wanted)
+        else:
+            return []
+        first = max(self.channel_of, default=0) + 1
+        subscriptions = [{"id": first + i, "channelId": channel} for i, channel in enumerate(wanted)]
+        self.channel_of.update({s["id"]: s["channelId"] for s in subscriptions})
+        return subscriptions
 
 
 class Client(threading.Thread):
@@ -110,6 +143,7 @@ class Client(threading.Thread):
     async def _listen(self) -> None:
         import websockets
 
+        subscriptions = Subscriptions()
         async with websockets.connect(self.url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
             while not self.done.is_set():
                 try:
@@ -120,9 +154,9 @@ class Client(threading.Thread):
                     return
                 if isinstance(frame, str):
                     op = json.loads(frame)
-                    if op.get("op") == "advertise":
-                        subs = [{"id": c["id"], "channelId": c["id"]} for c in op["channels"]]
-                        self.channels += len(subs)
+                    self.channels += len(op["channels"]) if op.get("op") == "advertise" else 0
+                    subs = subscriptions.answer(op)
+                    if subs:
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
                 else:
                     self.messages += 1

@@ -561,6 +561,17 @@ MUTANTS = (
            ("tests/test_foxglove_scene.py",)),
     Mutant("rhc-hil foxglove on a taken port ends in a traceback", "rhc_hil/commands/foxglove.py",
            "    except RuntimeError as exc:", "    except OverflowError as exc:", ("tests/test_foxglove_scene.py",)),
+    Mutant("the sentinel's status keeps its worst from the start instead of the last second", "rhc_hil/sentinel.py",
+           "        self.window_lateness_max_s = self.window_gap_max_s = 0.0", "        pass",
+           ("tests/test_sentinel.py",)),
+    Mutant("the host's lateness reaches Foxglove in seconds under a name in microseconds",
+           "rhc_hil/telemetry/scene.py", 'payload["lateness_s_max"] * 1e6', 'payload["lateness_s_max"]',
+           ("tests/test_foxglove_scene.py",)),
+    Mutant("a robot may publish under the host's key", "rhc_hil/argtypes.py", "    if is_site(text):",
+           "    if False:", ("tests/test_run_spec.py",)),
+    Mutant("the recorder asks no controller for its reference path", "rhc_hil/telemetry/record.py",
+           "recorder = McapRecorder(out, tag, session)", "recorder = McapRecorder(out, tag)",
+           ("tests/test_telemetry.py::test_mcap_recording_reads_back_and_plots",)),
 )
 
 

@@ -332,6 +332,11 @@ def robot_name(text: str) -> str:
     """argparse type: a robot's name, one chunk of a Zenoh key expression (rhc/<robot>/...)."""
     if not text or any(c in text for c in "/*$#?") or text.startswith("@"):
         raise argparse.ArgumentTypeError(f"a robot name is one key chunk (no / * $ # ? and no leading @), got {text!r}")
+    from .telemetry.schemas import SITES, is_site
+
+    if is_site(text):
+        raise argparse.ArgumentTypeError(f"a robot name may not be {' or '.join(SITES)}, alone or before a '-' "
+                                         f"(those keys are the bus's and the host's), got {text!r}")
     return text
 
 

@@ -281,13 +281,13 @@ def stop_processes(procs: list[subprocess.Popen | None], grace: float = STOP_GRA
 @dataclasses.dataclass
 class RunFrame:
     """What every run holds around its drives and controllers: its bus and the servers it
-    started, the sentinel loop beside them, and the bus's load on Zenoh."""
+    started, the sentinel loop beside them, and its lateness and the bus's load on Zenoh."""
 
     interface: str
     channel: str
     servers: list[subprocess.Popen | None]
     sentinel: subprocess.Popen | None = None
-    publisher: object | None = None
+    publishers: list = dataclasses.field(default_factory=list)  # the sentinel's and the bus's reports on Zenoh
 
     @property
     def bus_args(self) -> list[str]:
@@ -295,20 +295,25 @@ class RunFrame:
         return ["--interface", self.interface, "--channel", self.channel]
 
     def watch(self, spec: RunSpec, out: Path, say=print) -> None:
-        """Start the sentinel (the host's own timing, beside the run), the bus-load publisher
-        and the Foxglove bridge if asked (`say` its address), and take the stop signals."""
+        """Start the sentinel (the host's own timing, beside the run), the publishers of its
+        lateness and of the bus's load, the Foxglove bridge if asked (`say` its address), and
+        take the stop signals."""
+        status = ["--status", str(out / "sentinel-status.json")] if not spec.drive.no_telemetry else []
         self.sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out",
-                                str(out / "sentinel.json")], out / "sentinel.out", module=True)
+                                str(out / "sentinel.json"), *status], out / "sentinel.out", module=True)
         take_stop_signals()
         if spec.foxglove is not None and not spec.drive.no_telemetry:
             bridge = _spawn(foxglove_argv(spec), out / "foxglove.out")
             self.servers.append(bridge)
             say(wait_until_said(bridge, out / "foxglove.out", SERVING, "--foxglove: rhc-hil foxglove"))
-        if spec.bus.bitrate and not spec.drive.no_telemetry:
-            from .load_telemetry import BusLoadPublisher
+        if not spec.drive.no_telemetry:
+            from .load_telemetry import bus_load_publisher, host_publisher
 
-            self.publisher = BusLoadPublisher(out / "bus.json", spec.drive.zenoh_config, spec.tag)
-            self.publisher.start()
+            self.publishers.append(host_publisher(out / "sentinel-status.json", spec.drive.zenoh_config, spec.tag))
+            if spec.bus.bitrate:
+                self.publishers.append(bus_load_publisher(out / "bus.json", spec.drive.zenoh_config, spec.tag))
+            for publisher in self.publishers:
+                publisher.start()
 
 
 def foxglove_argv(spec: RunSpec) -> list[str]:
@@ -334,8 +339,8 @@ def run_frame(spec: RunSpec, out: Path, console: Console, what: str = ""):
     finally:
         stop_processes([frame.sentinel])
         stop_processes(frame.servers)
-        if frame.publisher is not None:
-            frame.publisher.stop()
+        for publisher in frame.publishers:
+            publisher.stop()
 
 
 def outcome(out: Path, failures: list[str], interrupted: bool, summary: dict | None,

@@ -21,7 +21,7 @@ import websockets
 from jsonschema import Draft202012Validator
 from rhc_hil.bus.connect import free_port
 
-from bench.foxglove import message_class
+from bench.foxglove import Subscriptions, message_class
 from tests.hil_helpers import distance_to_path, rhc_hil
 
 pytestmark = pytest.mark.slow
@@ -38,7 +38,7 @@ async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, b
     """Every channel the server advertised (by id), and every message received (channel id,
     log time in ns, payload), subscribing to each channel as it is advertised."""
     channels: dict[int, dict] = {}
-    subscribed: dict[int, int] = {}
+    subscriptions = Subscriptions()
     received: list[tuple[int, int, bytes]] = []
     end = time.monotonic() + seconds
     while True:  # until the run's bridge listens
@@ -58,15 +58,13 @@ async def listen(url: str, seconds: float) -> tuple[dict, list[tuple[int, int, b
             if isinstance(frame, str):
                 op = json.loads(frame)
                 if op.get("op") == "advertise":
-                    new = [c for c in op["channels"] if c["id"] not in channels]
-                    channels.update({c["id"]: c for c in new})
-                    subscriptions = [{"id": len(subscribed) + i + 1, "channelId": c["id"]} for i, c in enumerate(new)]
-                    subscribed.update({s["id"]: s["channelId"] for s in subscriptions})
-                    if subscriptions:
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                    channels.update({c["id"]: c for c in op["channels"]})
+                subscribe = subscriptions.answer(op)  # each new channel; once more, one refused as unknown
+                if subscribe:
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscribe}))
             elif frame[0] == MESSAGE_DATA:
                 subscription, log_time = struct.unpack_from("<IQ", frame, 1)
-                received.append((subscribed[subscription], log_time, bytes(frame[13:])))
+                received.append((subscriptions.channel_of[subscription], log_time, bytes(frame[13:])))
     return channels, received
 
 
@@ -117,7 +115,7 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
     assert said[-1].endswith(" 0 samples dropped"), said  # the run stopped it, and it said what it served
     fleet = json.loads((tmp_path / "run" / "fleet.json").read_text())
     by_topic = {c["topic"]: c for c in channels.values()}
-    names = sorted({t.split("/")[1] for t in by_topic if t.count("/") >= 2})
+    names = sorted({t.split("/")[1] for t in by_topic if t.count("/") >= 2} - {"host", "bus"})
     assert names == ["robot1", "robot2"], sorted(by_topic)  # the run's own robots, by their short names
     for name in names:
         assert by_topic.get(f"/{name}/scene", {}).get("schemaName") == "foxglove.SceneUpdate", sorted(by_topic)
@@ -136,6 +134,10 @@ def test_a_live_two_robot_run_is_served_in_foxglove_s_schemas(tmp_path):
             message = json.loads(data)
             validators[cid].validate(message)
         decoded.setdefault(channels[cid]["topic"], []).append(message)
+
+    # the run's sentinel beside its robots: its worst lateness of each second
+    lateness = decoded.get("/host/lateness", [])
+    assert len(lateness) >= 5 and all(0.0 <= m["lateness_max_us"] < 1e6 for m in lateness), lateness[:3]
 
     # the drive's own poses on Zenoh, by robot and by the instant it sampled them (its clock)
     plain = json.loads((tmp_path / "plain.json").read_text())

@@ -8,9 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from foxglove.messages import Log
 
-from bench.foxglove import message_class
+from bench.foxglove import Subscriptions, message_class
 from rhc_hil.telemetry.foxglove_bridge import exposure_warning
 from rhc_hil.telemetry.scene import WORLD, SceneBook, schema_of, stamp
 
@@ -121,6 +122,18 @@ def test_the_run_s_bus_load_is_a_topic_of_its_own():
     assert SceneBook().on_payload("rhc/bus-ab12cd/wire/state", wire)[0][0] == "/bus-ab12cd/load"
 
 
+def test_the_run_s_sentinel_lateness_is_the_host_s_topic_in_microseconds():
+    status = {"t": 2.0, "sample_time_s": 0.1, "lateness_s_max": 0.0042, "gap_s_max": 0.0061, "periods": 20,
+              "overruns": 1, "stalls_over_20ms": 0}
+    assert SceneBook(tag="ab12cd").on_payload("rhc/host-ff0000/sentinel/state", status) == []  # another run's host
+    ((topic, host),) = SceneBook(tag="ab12cd").on_payload("rhc/host-ab12cd/sentinel/state", status)
+    assert topic == "/host/lateness" and host["lateness_max_us"] == pytest.approx(4200.0)
+    assert host["gap_max_us"] == pytest.approx(6100.0) and (host["overruns"], host["periods"]) == (1, 20)
+    assert set(host) <= set(schema_of(topic)["properties"])
+    assert SceneBook().on_payload("rhc/host-ab12cd/sentinel/state", status)[0][0] == "/host-ab12cd/lateness"
+    assert SceneBook().on_liveliness("rhc/host-ab12cd/sentinel", True, 1.0) == []  # the host is no robot
+
+
 def test_a_stamp_never_carries_a_whole_second_in_its_nanoseconds():
     ts = _read(Log(timestamp=stamp(1.9999999999))).timestamp
     assert (ts.seconds, ts.nanos) == (2, 0)
@@ -165,3 +178,17 @@ def test_the_shipped_layout_plots_only_fields_the_bridge_publishes():
         for topic in config.get("topics", {}):
             assert topic.endswith("/scene"), (panel_id, topic)
     assert panels["Log!log"]["topicToRender"] == "/log"
+
+
+def test_a_client_asks_once_more_for_a_channel_the_server_refused_as_unknown():
+    """foxglove-sdk sends an advertisement before it takes subscriptions to the channel: one
+    that reaches it in between is refused, and the test clients ask for it again, once."""
+    subscriptions = Subscriptions()
+    first = subscriptions.answer({"op": "advertise", "channels": [{"id": 1}, {"id": 2}]})
+    assert [s["channelId"] for s in first] == [1, 2] and len({s["id"] for s in first}) == 2
+    assert subscriptions.answer({"op": "advertise", "channels": [{"id": 2}]}) == []  # already asked for
+    (again,) = subscriptions.answer({"op": "status", "level": 2, "message": "Unknown channel ID: 2"})
+    assert again["channelId"] == 2 and again["id"] not in {s["id"] for s in first}
+    assert subscriptions.channel_of[again["id"]] == 2
+    assert subscriptions.answer({"op": "status", "level": 2, "message": "Unknown channel ID: 2"}) == []  # once only
+    assert subscriptions.answer({"op": "status", "level": 1, "message": "something else"}) == []

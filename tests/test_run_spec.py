@@ -112,6 +112,16 @@ def test_a_robot_name_is_one_key_chunk(capsys, name):
     assert refused.value.code == 2 and "one key chunk" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("name", ["bus", "host", "host-ab12cd"])
+def test_a_robot_may_not_take_the_bus_s_or_the_host_s_key(capsys, name):
+    from rhc_hil.cli import main
+
+    with pytest.raises(SystemExit) as refused:
+        main(["run", "--robot", name])
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and "the bus's and the host's" in err and err.count("\n") == 1
+
+
 def test_a_run_refuses_a_bus_where_a_drive_already_answers_on_its_node(tmp_path):
     """A run joining a bus it did not start (here a fallback server already running, as
     vcan0 is) listens first: with a drive of another process already on node 1 there it is

@@ -150,17 +150,26 @@ def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
                 assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
                 assert schema.name.startswith("foxglove.")
         robot = json.loads((run / "summary.json").read_text())["robot"]
-        assert {f"/{robot}/scene", f"/{robot}/frame", f"/{robot}/pose", f"/{robot}/tracking"} <= set(counts)
-        read, last_scene = 0, None
+        host = f"/host-{robot.split('-', 1)[1]}/lateness"  # the run's sentinel, beside its robot
+        assert {f"/{robot}/scene", f"/{robot}/frame", f"/{robot}/pose", f"/{robot}/tracking", host} <= set(counts)
+        read, last_scene, log_lines, lateness = 0, None, [], []
         for schema, channel, message in reader.iter_messages():
             read += 1
             if channel.message_encoding == "protobuf":  # decodes with the descriptors the file holds
                 decoded = message_class(schema.name, schema.data).FromString(message.data)
-                if channel.topic == f"/{robot}/scene":
+                if channel.topic == f"/{robot}/scene" and decoded.entities:
                     last_scene = decoded
+                elif channel.topic == "/log":
+                    log_lines.append((decoded.name, decoded.message))
             else:
                 Draft202012Validator(json.loads(schema.data)).validate(json.loads(message.data))
+                if channel.topic == host:
+                    lateness.append(json.loads(message.data)["lateness_max_us"])
     assert read == sum(counts.values())
+    # as the live bridge: the processes' comings (the recording ends before the run does), and
+    # the host's lateness once a second
+    assert {(f"{robot}/{p}", f"{p} joined") for p in ("controller", "firmware")} <= set(log_lines)
+    assert len(lateness) >= 8 and all(0.0 <= us < 1e6 for us in lateness)
     # the scene's driven trail lies on the path the controller's log shows (the drive's poses
     # at 10 Hz against the poses the controller used at 10 Hz: the same path, sampled apart;
     # a 5 cm chord on the eight's tightest turn is within 1 mm of it, and Pose is in whole mm)
@@ -170,6 +179,10 @@ def test_mcap_recording_reads_back_and_plots(observed_run, tmp_path):
         logged = [(float(r["x"]), float(r["y"])) for r in csv.DictReader(handle) if r["stale"] == "0"]
     assert len(trail) > 50
     assert max(distance_to_path(point, logged) for point in trail) <= 0.005
+    # and the whole reference path, which the recorder asked the controller for: the robot's
+    # last pose on it (the run's tracking bound is millimetres; 1 cm as the live test's)
+    path = [(p.x, p.y) for p in entity.lines[2].points]
+    assert len(path) > 100 and distance_to_path(trail[-1], path) <= 0.01
     # it holds the run beside too: a plot names the robot it draws, or is refused in one line
     refused = subprocess.run([sys.executable, "-m", "rhc_hil.cli", "plot", str(mcap_path)], capture_output=True,
                              text=True, timeout=120)
@@ -204,6 +217,11 @@ def test_the_monitor_shows_the_bus_load_under_its_robots_and_not_as_a_robot():
     assert first.startswith("bus-a1") and "41.5 %" in first and "44.0 %" in first and "dropped 3" in first
     assert "812 us" in first and second.startswith("bus-b2") and "12.0 %" in second and "LOST" in second
     assert render(snapshot).row_count == 1  # robot1 only
+    sentinel = {"lateness_s_max": 0.0042, "periods": 120, "overruns": 2}
+    snapshot["robots"]["host-a1"] = {"sentinel": {"alive": True, "last_state": sentinel}}
+    host = bus_line(snapshot).splitlines()[-1]
+    assert host.startswith("host-a1 sentinel") and "4.2 ms" in host and "2 of 120" in host
+    assert render(snapshot).row_count == 1  # the host is no robot either
     assert bus_line({"robots": {"robot1": {}}}) is None
 
 

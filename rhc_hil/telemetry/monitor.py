@@ -15,7 +15,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from .schemas import WIRE
+from .schemas import SENTINEL, WIRE, is_site
 
 RATE_WINDOW_S = 2.0
 
@@ -138,16 +138,20 @@ def render(snapshot: dict):
                 "driver state", "refused (ctl / fw)"):
         table.add_column(col)
     for robot, processes in snapshot["robots"].items():
-        if WIRE not in processes:
+        if not is_site(robot):
             table.add_row(*_row(robot, processes))
     return table
 
 
 def bus_line(snapshot: dict) -> str | None:
-    """Each bit-timed bus's load, drops and worst queueing delay (rhc/<bus>/wire/state), a line
-    each, if one publishes."""
+    """Each bit-timed bus's load, drops and worst queueing delay (rhc/<bus>/wire/state), and
+    the host's sentinel lateness (rhc/<host>/sentinel/state), a line each, if one publishes."""
     lines = []
     for name, processes in snapshot["robots"].items():
+        sentinel = (processes.get(SENTINEL) or {}).get("last_state")
+        if sentinel:
+            lines.append(f"{name} sentinel: wake-up lateness up to {sentinel['lateness_s_max'] * 1e3:.1f} ms in the "
+                         f"last second; {sentinel['overruns']} of {sentinel['periods']} periods overran")
         wire = processes.get(WIRE)
         state = (wire or {}).get("last_state")
         if not state:

@@ -15,27 +15,32 @@ import threading
 import time
 from pathlib import Path
 
-from .scene import SceneBook, schema_of
+from .scene import schema_of
 from .schemas import SCHEMAS
 
 
 class McapRecorder:
     """Writes Zenoh samples to MCAP: one channel per key expression, JSON with a schema; and
-    each sample's Foxglove views, one channel per view topic (protobuf for the well-known
-    types, with their descriptors as the schema; JSON with a JSON schema for ours)."""
+    their Foxglove views (rhc_hil.telemetry.views, with each robot's reference path and its
+    processes' comings and goings when given the `session`), one channel per view topic
+    (protobuf for the well-known types, with their descriptors as the schema; JSON with a JSON
+    schema for ours)."""
 
-    def __init__(self, path: Path, tag: str | None = None) -> None:
+    def __init__(self, path: Path, tag: str | None = None, session=None) -> None:
         from mcap.writer import Writer
+
+        from .views import ViewFeed
 
         self._handle = path.open("wb")
         self._writer = Writer(self._handle)
         self._writer.start(profile="", library="rhc-hil")
         self._lock = threading.Lock()
-        self._schemas: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}  # by schema name: ours "rhc-hil.<process>.<topic>", well-known "foxglove.*"
         self._channels: dict[str, int] = {}
         self._views: dict[str, int] = {}
-        self._book = SceneBook(time.time() - time.monotonic(), tag)
         self.counts: dict[str, int] = {}
+        self.feed = ViewFeed(self._write_view, tag, session)
+        self.feed.start()
 
     def _channel(self, key: str) -> int:
         channel = self._channels.get(key)
@@ -44,11 +49,11 @@ class McapRecorder:
         parts = key.split("/")
         process, topic = (parts[2], parts[3]) if len(parts) == 4 else ("unknown", "unknown")
         schema = SCHEMAS.get((process, topic), {"type": "object"})
-        schema_id = self._schemas.get((process, topic))
+        name = schema.get("title", f"rhc-hil.{process}.{topic}")
+        schema_id = self._schemas.get(name)
         if schema_id is None:
-            schema_id = self._writer.register_schema(name=schema.get("title", f"{process}.{topic}"),
-                                                     encoding="jsonschema", data=json.dumps(schema).encode())
-            self._schemas[(process, topic)] = schema_id
+            schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            self._schemas[name] = schema_id
         channel = self._writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id)
         self._channels[key] = channel
         return channel
@@ -62,17 +67,17 @@ class McapRecorder:
                 channel = self._writer.register_channel(topic=name, message_encoding="json", schema_id=schema_id)
             else:
                 schema = message.get_schema()
-                schema_id = self._schemas.get((schema.name, "protobuf"))
+                schema_id = self._schemas.get(schema.name)
                 if schema_id is None:
                     schema_id = self._writer.register_schema(name=schema.name, encoding=schema.encoding,
                                                              data=bytes(schema.data))
-                    self._schemas[(schema.name, "protobuf")] = schema_id
+                    self._schemas[schema.name] = schema_id
                 channel = self._writer.register_channel(topic=name, message_encoding="protobuf", schema_id=schema_id)
             self._views[name] = channel
         return channel
 
     def on_sample(self, sample) -> None:
-        """Write one sample and its Foxglove views (called on Zenoh's threads)."""
+        """Write one sample and queue it for its views (called on Zenoh's threads)."""
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         now = time.time_ns()
@@ -81,18 +86,21 @@ class McapRecorder:
                 return
             self._writer.add_message(channel_id=self._channel(key), log_time=now, data=data, publish_time=now)
             self.counts[key] = self.counts.get(key, 0) + 1
-            try:
-                views = self._book.on_payload(key, json.loads(data))
-            except ValueError:
-                views = []
-            for name, message in views:
-                encoded = json.dumps(message).encode() if isinstance(message, dict) else message.encode()
-                self._writer.add_message(channel_id=self._view_channel(name, message), log_time=now, data=encoded,
-                                         publish_time=now)
-                self.counts[name] = self.counts.get(name, 0) + 1
+        self.feed.queue_payload(key, data)
+
+    def _write_view(self, name: str, message: object, log_time: int) -> None:
+        """The feed's sink: one view message, stamped at its payload's time."""
+        encoded = json.dumps(message).encode() if isinstance(message, dict) else message.encode()
+        with self._lock:
+            if self._handle.closed:
+                return
+            self._writer.add_message(channel_id=self._view_channel(name, message), log_time=log_time, data=encoded,
+                                     publish_time=log_time)
+            self.counts[name] = self.counts.get(name, 0) + 1
 
     def close(self) -> None:
-        """Finish the file (summary, statistics) and close it."""
+        """Write the views still queued, finish the file (summary, statistics) and close it."""
+        self.feed.stop()
         with self._lock:
             self._writer.finish()
             self._handle.close()
@@ -105,21 +113,25 @@ def record_telemetry(out: Path, duration: float, zenoh_config: str | None, tag: 
     from .session import open_session
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    recorder = McapRecorder(out, tag)
     session = open_session(zenoh_config)
+    recorder = McapRecorder(out, tag, session)
     sub = session.declare_subscriber("rhc/**", recorder.on_sample)
+    tokens = session.liveliness().declare_subscriber("rhc/**", handler=recorder.feed.on_liveliness, history=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     end = time.monotonic() + duration if duration else None
     try:
         while not stop.is_set() and (end is None or time.monotonic() < end):
             time.sleep(0.1)
+        if stop.is_set():
+            recorder.feed.wait_quiet()
     except KeyboardInterrupt:
-        pass
+        recorder.feed.wait_quiet()
     finally:
         sub.undeclare()
-        session.close()
+        tokens.undeclare()
         recorder.close()
+        session.close()
     return recorder.counts
 
 

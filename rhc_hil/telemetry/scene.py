@@ -39,6 +39,8 @@ from foxglove.messages import (
     Vector3,
 )
 
+from .schemas import SENTINEL, WIRE, is_site
+
 WORLD = "world"
 TRAIL_POINTS = 2000  # per trail: 200 s of the drive's state at its default 10 Hz
 ROBOT_COLOR = Color(r=0.1, g=0.5, b=0.9, a=1.0)
@@ -91,6 +93,16 @@ BUS_SCHEMA = {
         "dropped_frames": {"type": "integer", "description": "frames dropped at full transmit queues so far"},
         "queue_delay_us_p99_worst": {"type": ["number", "null"],
                                      "description": "the worst node's p99 queueing delay, us"},
+    },
+}
+HOST_SCHEMA = {
+    "type": "object", "title": "rhc-hil.host",
+    "properties": {
+        "lateness_max_us": {"type": "number",
+                            "description": "the bare sentinel loop's worst wake-up lateness over the last second, us"},
+        "gap_max_us": {"type": "number", "description": "its longest gap between two wake-ups in that second, us"},
+        "overruns": {"type": "integer", "description": "the sentinel's periods missed so far"},
+        "periods": {"type": "integer", "description": "the sentinel's periods so far"},
     },
 }
 HEALTH_SCHEMA = {
@@ -280,7 +292,7 @@ class RobotScene:
 
 
 JSON_TOPICS = {"tracking": TRACKING_SCHEMA, "drive": DRIVE_SCHEMA, "controller/health": HEALTH_SCHEMA,
-               "firmware/health": HEALTH_SCHEMA, "load": BUS_SCHEMA}
+               "firmware/health": HEALTH_SCHEMA, "load": BUS_SCHEMA, "lateness": HOST_SCHEMA}
 
 
 def schema_of(foxglove_topic: str) -> dict | None:
@@ -304,8 +316,10 @@ class SceneBook:
         if len(parts) != 4 or parts[0] != "rhc" or not isinstance(payload, dict) or "t" not in payload:
             return []
         robot, process, name = parts[1], parts[2], parts[3]
-        if robot.startswith("bus-"):
-            return self._bus(robot, payload) if (process, name) == ("wire", "state") else []
+        if is_site(robot):
+            if (process, name) == (WIRE, "state"):
+                return self._site(robot, "load", bus_view(payload))
+            return self._site(robot, "lateness", host_view(payload)) if (process, name) == (SENTINEL, "state") else []
         scene = self._scene(robot)
         if scene is None:
             return []
@@ -321,7 +335,7 @@ class SceneBook:
         """A liveliness token rhc/<robot>/<process> came or went at `t` (the caller's
         monotonic clock): RobotScene.on_liveliness."""
         parts = key.split("/")
-        if len(parts) != 3 or parts[0] != "rhc" or parts[1].startswith("bus-"):
+        if len(parts) != 3 or parts[0] != "rhc" or is_site(parts[1]):
             return []
         scene = self._scene(parts[1])
         return [] if scene is None else scene.on_liveliness(parts[2], alive, t)
@@ -343,12 +357,22 @@ class SceneBook:
             scene = self.robots[robot] = RobotScene(robot, self.epoch_offset_s)
         return scene
 
-    def _bus(self, bus: str, payload: dict) -> list[tuple[str, object]]:
-        """A bit-timed bus's load (rhc/bus-<tag>/wire/state): /bus/load for the run's own bus
-        with a tag, /bus-<tag>/load without."""
-        if self.suffix is not None and bus != f"bus{self.suffix}":
-            return []
-        return [("/bus/load" if self.suffix else f"/{bus}/load", {
-            "bitrate_bit_per_s": payload.get("bitrate"), "load_pct_last_window": payload.get("load_pct_last_window"),
+    def _site(self, site: str, view: str, message: dict) -> list[tuple[str, object]]:
+        """A bus's or the host's view (rhc/bus-<tag>/..., rhc/host-<tag>/...): /bus/load or
+        /host/lateness for the run's own with a tag, /<site>/<view> without (another run's: none)."""
+        if self.suffix is not None:
+            return [(f"/{site.removesuffix(self.suffix)}/{view}", message)] if site.endswith(self.suffix) else []
+        return [(f"/{site}/{view}", message)]
+
+
+def bus_view(payload: dict) -> dict:
+    """A bit-timed bus's load (rhc/bus-<tag>/wire/state) as its /bus/load message."""
+    return {"bitrate_bit_per_s": payload.get("bitrate"), "load_pct_last_window": payload.get("load_pct_last_window"),
             "load_pct_run": payload.get("load_pct"), "dropped_frames": payload.get("dropped"),
-            "queue_delay_us_p99_worst": payload.get("queue_delay_us_p99_worst")})]
+            "queue_delay_us_p99_worst": payload.get("queue_delay_us_p99_worst")}
+
+
+def host_view(payload: dict) -> dict:
+    """The sentinel's last second (rhc/host-<tag>/sentinel/state) as its /host/lateness message."""
+    return {"lateness_max_us": payload["lateness_s_max"] * 1e6, "gap_max_us": payload["gap_s_max"] * 1e6,
+            "overruns": payload.get("overruns"), "periods": payload.get("periods")}

@@ -10,6 +10,13 @@ SCHEMA_VERSION = 4
 
 
 WIRE = "wire"  # the process a bit-timed bus publishes as (rhc/bus-<tag>/wire/state): a bus, not a robot
+SENTINEL = "sentinel"  # the host's timing sentinel (rhc/host-<tag>/sentinel/state): the host, not a robot
+SITES = ("bus", "host")  # the names, alone or as <name>-<tag>, that are not robots
+
+
+def is_site(name: str) -> bool:
+    """Whether the second part of a key names a bus or the host, not a robot."""
+    return name.split("-", 1)[0] in SITES
 
 
 def key(robot: str, process: str, topic: str) -> str:
@@ -78,4 +85,7 @@ SCHEMAS = {
         "send_errors": {"type": "integer"}, "refusals_by_cause": _COUNTS, "intrusion": {"type": "boolean"},
         "intrusions": {"type": "integer"}, "evictions": {"type": "integer"}, "latch": {"type": "integer"},
         "authenticated": {"type": "boolean"}}),
+    ("sentinel", "state"): _schema("sentinel", "state", {
+        "sample_time_s": _NUMBER, "lateness_s_max": _NUMBER, "gap_s_max": _NUMBER,
+        "periods": {"type": "integer"}, "overruns": {"type": "integer"}, "stalls_over_20ms": {"type": "integer"}}),
 }
