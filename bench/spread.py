@@ -37,7 +37,7 @@ EIGHT_START_ON_PATH = f"0,0,{math.atan2(2 * math.pi / 30, 0.8 * 4 * math.pi / 30
 
 # name -> (injected delay D, `rhc-hil run` options): the scenarios of tests/test_hil.py,
 # tests/test_injection.py, tests/test_faults.py, tests/test_fleet.py, tests/test_codegen.py,
-# tests/test_plant.py and tests/test_clock.py. Each test whose
+# tests/test_plant.py, tests/test_clock.py and tests/test_realtime_hil.py. Each test whose
 # bound comes from here runs its scenario's options as they stand.
 SCENARIOS = {
     "clean": (0.56, ["--delay", "0.56", "--duration", "16"]),
@@ -58,6 +58,8 @@ SCENARIOS = {
     # the drive 1234.5 s ahead, 0.3 s towards it and 0.01 s back: the latency it sees is 0.155 s
     "clock_separate": (0.155, ["--clock", "separate", "--clock-offset", "1234.5", "--delay", "0", "--duration", "16",
                                "--gateway", "--fwd-delay 0.3 --back-delay 0.01"]),
+    # tests/test_realtime_hil.py: every loop at SCHED_FIFO (needs root, as here)
+    "realtime": (0.3, ["--delay", "0.3", "--duration", "16", "--realtime"]),
 }
 FIGURES = ("rms_mm", "max_mm", "rms_last10s_mm", "max_last10s_mm", "run_max_mm", "start_excess_mm", "latency_error_ms",
            "learnt_after_s", "trips_mid_run", "solver_failures", "host_gap_max_ms")
@@ -81,6 +83,7 @@ BOUNDS: dict[tuple[str, str], tuple[float, str]] = {
     **{("c_controller", f): (3.0, "test_codegen") for f in (*_TRACKING, "latency_error_ms")},
     **{("clock_separate", f): (3.0, "test_clock") for f in _TRACKING},
     ("plant_off5", "rms_last10s_mm"): (3.0, "test_plant"),
+    **{("realtime", f): (3.0, "test_realtime_hil") for f in (*_TRACKING, "latency_error_ms")},
 }
 
 

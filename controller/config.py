@@ -47,3 +47,6 @@ class ControllerConfig:
     begin_on_signal: bool = False         # once ready, hold the robot still until SIGUSR1 (a fleet's start)
     solver: str = "osqp"                  # osqp | codegen
     compiled_library: str | None = None   # the built C step (librhc_step.so) when solver is codegen
+    realtime: str | None = None           # --realtime's value (rhc_hil.runtime.realtime); None: normal priority
+    cpu: int | None = None                # the loop thread's CPU (None: any)
+    spin_after: float = 0.0               # a test's runaway: each step spins past its period from this s (0: off)

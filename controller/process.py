@@ -41,6 +41,7 @@ from rhc_hil.bus.secoc import SYNC_PERIOD_S
 from rhc_hil.params import load_params
 from rhc_hil.runtime.heap import freeze_start_up_heap
 from rhc_hil.runtime.periods import came_due
+from rhc_hil.runtime.realtime import RealtimeLoop, request_of
 
 from .clock import ClockOffset
 from .config import ControllerConfig
@@ -115,6 +116,8 @@ class ControllerProcess:
         self.delay_updates = 0
         self.delay_log: list[dict] = []  # each move of D, on CLOCK_MONOTONIC
         self.estimate_log: list[dict] = []  # each move of the latency estimate, to 0.5 ms
+        self.realtime = RealtimeLoop(request_of(config.realtime, config.cpu),
+                                     lambda line: print(f"rhc-hil controller: {line}", file=sys.stderr, flush=True))
         self.resyncs_handled = 0
         self.overruns = 0
         self.periods = 0
@@ -349,6 +352,9 @@ class ControllerProcess:
 
     def run(self) -> None:
         """The control loop on absolute deadlines start + k Ts; a missed deadline is skipped."""
+        # before the first deadline (locking the memory takes tens of ms); the receiver and the
+        # telemetry run already, at normal priority
+        self.realtime.enter()
         ts = self.config.ts
         robot = self.params.robot
         controller, link, clock = self.controller, self.link, self.clock
@@ -437,6 +443,9 @@ class ControllerProcess:
                 scoring = time.perf_counter()
                 controller.identify()  # the hidden-delay estimate, now that the plan is out
                 self.stats["identify_time"].add(time.perf_counter() - scoring)
+            if self.config.spin_after and t >= self.config.spin_after:
+                while time.monotonic() < tick + 1.2 * ts:  # a test's runaway loop: every period overruns
+                    pass
             v, w = plan[0]
             row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
                         "plan_moves": len(plan), "delay_s": controller.delay,
@@ -460,8 +469,10 @@ class ControllerProcess:
         """The index of the next deadline still ahead: one missed while period k ran is skipped
         and counted as an overrun."""
         self.periods += 1
-        next_k = max(k + 1, math.floor((time.monotonic() - start) / ts) + 1)
+        now = time.monotonic()
+        next_k = max(k + 1, math.floor((now - start) / ts) + 1)
         self.overruns += next_k - (k + 1)
+        self.realtime.note(now, next_k > k + 1)
         return next_k
 
     def _publish_health(self, tick: float) -> None:
@@ -550,7 +561,8 @@ class ControllerProcess:
             "feedback_latency_s": st["feedback_one_way"].percentile(50),
             "heartbeat_one_way_s": statistics.median(one_way) if one_way else None,
             "clock_offset_s": self.clock.offset_s, "clock_round_trip_s": self.clock.round_trip_s,
-            "delay_log": self.delay_log, "estimate_log": self.estimate_log, "firmware_plan_drops": self.resyncs_handled,
+            "delay_log": self.delay_log, "estimate_log": self.estimate_log,
+            "realtime": self.realtime.summary(), "firmware_plan_drops": self.resyncs_handled,
             "fault_recovery": self.config.fault_recovery, "fault_clears": self.policy.fault_clears,
             "held_periods": self.held_periods,
             "bus_outages": self.bus.outages if self.bus else 0,

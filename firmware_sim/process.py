@@ -43,6 +43,7 @@ from rhc_hil.bus.protocol import (
 from rhc_hil.params import load_params
 from rhc_hil.runtime.heap import freeze_start_up_heap
 from rhc_hil.runtime.periods import came_due
+from rhc_hil.runtime.realtime import RealtimeLoop, request_of
 
 from .driver import Driver, DriverConfig
 from .dynamics import DifferentialDrive
@@ -83,6 +84,8 @@ class FirmwareConfig:
     intrusion_threshold: tuple[int, float] | None = None  # (evidence, window s); None: bus.secoc's default
     new_state: bool = False               # start the freshness state afresh (fail closed otherwise)
     fd: bool = False                      # a CAN FD bus: FD frames, the pose in one PoseSample
+    realtime: str | None = None           # --realtime's value (rhc_hil.runtime.realtime); None: normal priority
+    cpu: int | None = None                # the loop thread's CPU (None: any)
 
 ACCEPTED = frozenset({"WheelCmd", "Estop", "EstopClear", "ClearErrors", "ClockSync", "Resume"})
 # the feedback for observers, each at its DBC cycle time (the pose has a rate of its own)
@@ -124,6 +127,8 @@ class Firmware:
     def __init__(self, config: FirmwareConfig, bus: can.BusABC | None = None) -> None:
         self.config = config
         self.bus = bus  # opened once the set-up (keys, state) is done: see main_rack
+        self.realtime = RealtimeLoop(request_of(config.realtime, config.cpu),
+                                     lambda line: print(f"rhc-hil firmware: {line}", file=sys.stderr, flush=True))
         params = load_params(config.config)
         self.clock_offset_s = config.clock_offset
         self.t0 = self.clock()
@@ -327,6 +332,7 @@ class Firmware:
         holds = sorted(driver.holds)
         return {
             "node": self.config.node, "started_monotonic_s": self.t0, "clock_offset_s": self.clock_offset_s,
+            "realtime": self.realtime.summary(),
             "injected_delay_s": self.config.delay,
             "injected_jitter_s": self.config.jitter,
             "delay_changes": driver.delay_changes,
@@ -363,6 +369,10 @@ def run_loop(drives: list[Firmware], stop_event: threading.Event) -> None:
     skipped, not made up in a burst (the dynamics integrate over the real gap)."""
     first = drives[0]
     period = 1.0 / first.config.rate
+    realtime = first.realtime  # one loop for the rack: the first drive's scheduling, in every drive's summary
+    for drive in drives:
+        drive.realtime = realtime
+    realtime.enter()  # the receiver and the telemetry run already, at normal priority
     start = first.clock()
     for drive in drives:
         drive.begin(drive.clock())
@@ -376,6 +386,7 @@ def run_loop(drives: list[Firmware], stop_event: threading.Event) -> None:
             time.sleep(pause)
         else:  # late by more than a period: the ticks missed are gone, as on a real drive
             tick = max(tick, int((first.clock() - start) / period))
+        realtime.note(time.monotonic(), pause <= -period)
         if end is not None and first.clock() >= end:
             break
         for drive in drives:

@@ -340,6 +340,45 @@ def robot_name(text: str) -> str:
     return text
 
 
+def realtime_option(text: str) -> str:
+    """argparse type: --realtime's value (a priority 1-99, require, require:PRIORITY), as given."""
+    from .runtime.realtime import parse_realtime
+
+    try:
+        parse_realtime(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def cpu_number(text: str) -> int:
+    """argparse type: a CPU this process may run on."""
+    import os
+
+    try:
+        cpu = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a CPU number, got {text!r}") from None
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise argparse.ArgumentTypeError(f"CPU {cpu} is not one this process may run on ({allowed})")
+    return cpu
+
+
+def add_realtime_arguments(parser: argparse.ArgumentParser, cpu: bool = True) -> None:
+    """--realtime [PRIORITY|require|require:PRIORITY] and, for one process, --cpu N."""
+    from .runtime.realtime import DEFAULT_PRIORITY, RUNAWAY_S
+
+    parser.add_argument("--realtime", nargs="?", const=str(DEFAULT_PRIORITY), default=None, type=realtime_option,
+                        metavar="PRIORITY|require",
+                        help=f"run the loop thread at SCHED_FIFO PRIORITY (default {DEFAULT_PRIORITY}) with memory "
+                             "locked; unprivileged, one line says so and it runs on at normal priority "
+                             f"(require: exit 2 instead). A loop behind its deadlines for {RUNAWAY_S:g} s "
+                             "in a row goes back to normal priority")
+    if cpu:
+        parser.add_argument("--cpu", type=cpu_number, default=None, help="the loop thread on this CPU only")
+
+
 def add_telemetry_arguments(parser: argparse.ArgumentParser, publisher: bool = True) -> None:
     """--zenoh-config (all); --robot, --telemetry-rate, --no-telemetry (publishing processes)."""
     parser.add_argument("--zenoh-config", default=None,

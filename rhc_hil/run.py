@@ -48,7 +48,7 @@ from rhc_hil.telemetry.foxglove_bridge import SERVING
 from .argtypes import take_stop_signals
 from .child_argv import options_of
 from .run_keys import RunKeys, with_run_keys
-from .run_spec import BusSpec, RunSpec, RunSummary
+from .run_spec import BusSpec, RunSpec, RunSummary, SpecError
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -299,6 +299,8 @@ class RunFrame:
         lateness and of the bus's load, the Foxglove bridge if asked (`say` its address), and
         take the stop signals."""
         status = ["--status", str(out / "sentinel-status.json")] if not spec.drive.no_telemetry else []
+        if spec.controller.realtime is not None:  # the sentinel at the loops' own scheduling
+            status += ["--realtime", spec.controller.realtime]
         self.sentinel = _spawn(["-m", "rhc_hil.sentinel", "--ts", str(spec.controller.ts), "--out",
                                 str(out / "sentinel.json"), *status], out / "sentinel.out", module=True)
         take_stop_signals()
@@ -438,6 +440,11 @@ def run(spec: RunSpec) -> RunSummary:
     """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
     then write log.csv, summary.json and the figures; what it measured."""
     spec = with_identity(spec)
+    from .runtime.realtime import privilege_problem, request_of
+
+    problem = privilege_problem(request_of(spec.controller.realtime, None))
+    if problem:
+        raise SpecError(problem)
     with held_folder(Path(spec.out)):  # made, and this run's alone
         if spec.robots > 1:
             from .fleet import run_fleet
@@ -601,6 +608,13 @@ def _stalls_on_trajectory_time(stalls: list[dict], ctrl: dict) -> list[dict]:
             for s in stalls]
 
 
+def fifo_state(realtime: dict) -> str:
+    """How a loop ran, from its summary's realtime part: at its priority, demoted, or not at all."""
+    if not realtime.get("granted"):
+        return "no (not privileged)" if realtime.get("asked_priority") else "no"
+    return "demoted (it ran away)" if realtime.get("demoted_at_monotonic_s") else f"yes, {realtime['asked_priority']}"
+
+
 def write_run_summary(out: Path, spec: RunSpec, stalls: list[dict] = (),
                       shared: Path | None = None) -> dict | None:
     """Merge controller.json and firmware.json, add tracking errors; figures from log.csv.
@@ -705,6 +719,9 @@ def print_summary(summary: dict) -> None:
     table.add_row("wake-up lateness p99 (controller / sentinel)",
                   f"{'n/a' if late is None else f'{late * 1e3:.2f}'} / "
                   f"{'n/a' if host_late is None else f'{host_late * 1e3:.2f}'} ms")
+    loops = (summary.get("realtime") or {}, (summary.get("firmware") or {}).get("realtime") or {})
+    if any(loop.get("asked_priority") for loop in loops):
+        table.add_row("loops at SCHED_FIFO (controller / drive)", " / ".join(fifo_state(loop) for loop in loops))
     if host:
         table.add_row("host stalls (longest gap, gaps > 20 ms)",
                       f"{host['gap_max_s'] * 1e3:.1f} ms, {host['stalls_over_20ms']}")

@@ -27,7 +27,7 @@ from .verdict import Bound
 
 # what a run's drives and controllers are told alike
 SHARED = ("config", "zenoh_config", "robot", "telemetry_rate", "no_telemetry", "on_intrusion", "intrusion_threshold",
-          "new_state", "fd")
+          "new_state", "fd", "realtime")
 PROGRAMS = ("python", "c")
 
 
@@ -111,6 +111,7 @@ class RunSpec:
         missing = [what for what, asked in (
             ("--key (it sends and takes unauthenticated frames only)", self.key or os.environ.get("RHC_HIL_KEY_FILE")),
             ("--fd", control.fd), ("--clock separate", control.clock != "shared"), ("--robots", self.robots > 1),
+            ("--realtime (rhc-controller has no such option yet)", control.realtime is not None),
             (f"--mode {control.mode}", control.mode != "robust")) if asked]
         if missing:
             raise SpecError(f"the C controller does not take {missing[0]}")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from rhc_hil.bus.lifetime import stop_with_parent
 from rhc_hil.controller.runlog import Window
+from rhc_hil.runtime.realtime import RealtimeRefused, enter_realtime, request_of
 
 POLL_S = 0.002            # the longest sleep between two wake-ups
 STALL_S = 0.020           # a gap this much longer than asked for is a host stall
@@ -116,10 +117,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=0.0, help="s (0: until stopped)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--status", default=None, help="a file rewritten each second with the last second's worst")
+    parser.add_argument("--realtime", default=None, metavar="PRIORITY|require",
+                        help="at SCHED_FIFO, as the loops beside it (rhc_hil.runtime.realtime)")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.ts) and 0 < args.ts <= 10) or not (math.isfinite(args.duration) and args.duration >= 0):
         print("rhc_hil.sentinel: error: --ts must be in (0, 10] s and --duration >= 0", file=sys.stderr)
         return 2
+    try:
+        request = request_of(args.realtime, None)
+        line = enter_realtime(request)
+    except (ValueError, RealtimeRefused) as exc:
+        print(f"rhc_hil.sentinel: error: {exc}", file=sys.stderr)
+        return 2
+    if line:
+        print(f"rhc_hil.sentinel: {line}", file=sys.stderr, flush=True)
     stopped = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stopped.append(True))

@@ -45,7 +45,7 @@ def test_every_field_of_the_drive_s_config_reads_back(key):
                      feedback_rate=50.0, watchdog=0.3, start=(-0.4, 0.1, 1e-3), duration=16.0, seed=7,
                      config="a.toml", plant="b.toml", out="out/x", zenoh_config="z.json5", robot="r9",
                      telemetry_rate=5.0, no_telemetry=True, key=key, on_intrusion="count",
-                     intrusion_threshold=(4, 0.5), new_state=True, fd=True)
+                     intrusion_threshold=(4, 0.5), new_state=True, fd=True, realtime="require:70", cpu=0)
     assert [f.name for f in dataclasses.fields(config) if getattr(config, f.name) == f.default] == []  # all set
     assert read_back("firmware", FirmwareConfig, options_of("firmware", config)) == config
 
@@ -57,7 +57,8 @@ def test_every_field_of_the_controller_s_config_reads_back(key):
                      stale_periods=5, clock="separate", fault_recovery="hold", heartbeat_timeout=30.0,
                      config="c.toml", out="out/y", progress=True, zenoh_config="z.json5", robot="r2",
                      telemetry_rate=2.5, no_telemetry=True, key=key, on_intrusion="count",
-                     intrusion_threshold=(9, 2.0), new_state=True, fd=True, begin_on_signal=True, solver="codegen")
+                     intrusion_threshold=(9, 2.0), new_state=True, fd=True, begin_on_signal=True, solver="codegen",
+                     realtime="20", cpu=0, spin_after=3.5)
     unset = [f.name for f in dataclasses.fields(config) if getattr(config, f.name) == f.default]
     assert unset == ["compiled_library"]  # set by the controller command itself, not an option
     assert read_back("controller", ControllerConfig, options_of("controller", config)) == config
@@ -90,7 +91,7 @@ def test_every_run_option_a_child_takes_reaches_it(config_type):
               "robot": "r7", "telemetry_rate": 4.0, "no_telemetry": True, "on_intrusion": "count",
               "intrusion_threshold": (3, 0.5), "new_state": True, "fd": True, "trajectory": "circle",
               "mode": "paper", "solver": "codegen", "ts": 0.05, "duration": 12.0, "clock": "separate",
-              "watchdog": 0.25}
+              "watchdog": 0.25, "realtime": "30"}
     for name, value in values.items():
         setattr(run, name, value)
     spec = spec_from_options(run)  # through the run's typed spec, as `rhc-hil run` goes

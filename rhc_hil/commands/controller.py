@@ -8,6 +8,7 @@ from rhc_hil.argtypes import (
     UsageError,
     add_bus_arguments,
     add_fd_argument,
+    add_realtime_arguments,
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
@@ -70,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_solver_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
+    add_realtime_arguments(parser)
+    # a test's runaway: from this many s into the run, each step spins past its period (0: off)
+    parser.add_argument("--spin-after", type=nonnegative_seconds, default=0.0, help=argparse.SUPPRESS)
     parser.set_defaults(func=main)
 
 
@@ -79,6 +83,11 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.controller.process import main as run_controller
 
     check_ts(args.ts)
+    from rhc_hil.runtime.realtime import privilege_problem, request_of
+
+    problem = privilege_problem(request_of(args.realtime, args.cpu))
+    if problem:
+        raise UsageError(problem)
     if args.solver == "codegen":
         from rhc_hil.codegen import ensure_built
         from rhc_hil.controller.compiled import check_compiled_mode

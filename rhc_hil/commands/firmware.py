@@ -8,6 +8,7 @@ from rhc_hil.argtypes import (
     add_bus_arguments,
     add_clock_offset_argument,
     add_fd_argument,
+    add_realtime_arguments,
     add_security_arguments,
     add_telemetry_arguments,
     add_watchdog_argument,
@@ -44,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_fd_argument(parser)
     add_security_arguments(parser)
     add_telemetry_arguments(parser)
+    add_realtime_arguments(parser)
     parser.add_argument("--rack", default=None, metavar="FILE",
                         help="run several drives in this process, on this bus: FILE is a JSON list, one list of "
                              "this command's options per drive (its --node, --start, --out, ...)")
@@ -80,9 +82,15 @@ def rack_configs(args: argparse.Namespace) -> list:
 
 def main(args: argparse.Namespace) -> int:
     """Run the process."""
+    from rhc_hil.argtypes import UsageError
     from rhc_hil.firmware_sim.process import FirmwareConfig, main_rack
     from rhc_hil.firmware_sim.process import main as run_firmware
+    from rhc_hil.runtime.realtime import privilege_problem, request_of
 
+    configs = rack_configs(args) if args.rack else [config_from(args, FirmwareConfig)]
+    problem = privilege_problem(request_of(configs[0].realtime, configs[0].cpu))  # the loop is the first drive's
+    if problem:
+        raise UsageError(problem)
     if args.rack:
-        return main_rack(rack_configs(args))
-    return run_firmware(config_from(args, FirmwareConfig))
+        return main_rack(configs)
+    return run_firmware(configs[0])

@@ -13,6 +13,7 @@ from rhc_hil.argtypes import (
     add_clock_offset_argument,
     add_fd_argument,
     add_figures_argument,
+    add_realtime_arguments,
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
@@ -105,6 +106,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "the same protocol and law, compiled; robust mode, no key, one robot, one clock")
     add_security_arguments(run)
     add_telemetry_arguments(run)
+    add_realtime_arguments(run, cpu=False)  # the drive's, the controller's and the sentinel's loops
     run.set_defaults(func=main)
 
 
