@@ -192,3 +192,25 @@ def test_a_client_asks_once_more_for_a_channel_the_server_refused_as_unknown():
     assert subscriptions.channel_of[again["id"]] == 2
     assert subscriptions.answer({"op": "status", "level": 2, "message": "Unknown channel ID: 2"}) == []  # once only
     assert subscriptions.answer({"op": "status", "level": 1, "message": "something else"}) == []
+
+
+def test_the_server_takes_the_sdk_subprotocol_and_refuses_the_older_one():
+    """foxglove-sdk's server speaks `foxglove.sdk.v1`; a client asking for the older
+    `foxglove.websocket.v1` alone gets HTTP 400 (so our clients and docs name the new one)."""
+    import asyncio
+
+    import foxglove
+    import websockets
+
+    server = foxglove.start_server(host="127.0.0.1", port=0)
+
+    async def subprotocol(asked: str) -> str:
+        async with websockets.connect(f"ws://127.0.0.1:{server.port}", subprotocols=[asked]) as ws:
+            return ws.subprotocol
+
+    try:
+        assert asyncio.run(subprotocol("foxglove.sdk.v1")) == "foxglove.sdk.v1"
+        with pytest.raises(websockets.InvalidStatus, match="400"):
+            asyncio.run(subprotocol("foxglove.websocket.v1"))
+    finally:
+        server.stop()
