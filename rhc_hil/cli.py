@@ -18,7 +18,7 @@ ONE_LINE_ERRORS = (
     ("rhc_hil.bus.secoc", "SecOCError"), ("rhc_hil.codegen", "CodegenError"),
     ("rhc_hil.controller.compiled", "CompiledStepError"), ("rhc_hil.params", "ConfigError"),
     ("rhc_hil.controller.trajectory", "TrajectoryError"), ("rhc_hil.telemetry.session", "TelemetryConfigError"),
-    ("rhc_hil.sim_spec", "SpecError"),
+    ("rhc_hil.sim_spec", "SpecError"), ("rhc_hil.runtime.realtime", "RealtimeRefused"),
 )
 
 

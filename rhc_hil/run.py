@@ -48,7 +48,7 @@ from rhc_hil.telemetry.foxglove_bridge import SERVING
 from .argtypes import take_stop_signals
 from .child_argv import options_of
 from .run_keys import RunKeys, with_run_keys
-from .run_spec import BusSpec, RunSpec, RunSummary, SpecError
+from .run_spec import BusSpec, RunSpec, RunSummary
 from .simulate import SETTLE_TIME_S, tracking_stats
 
 STOP_GRACE_S = 5.0
@@ -440,11 +440,9 @@ def run(spec: RunSpec) -> RunSummary:
     """Run the spec's drives and controllers over CAN (a fleet when it has several robots),
     then write log.csv, summary.json and the figures; what it measured."""
     spec = with_identity(spec)
-    from .runtime.realtime import privilege_problem, request_of
+    from .runtime.realtime import request_of, require_privilege
 
-    problem = privilege_problem(request_of(spec.controller.realtime, None))
-    if problem:
-        raise SpecError(problem)
+    require_privilege(request_of(spec.controller.realtime, None))
     with held_folder(Path(spec.out)):  # made, and this run's alone
         if spec.robots > 1:
             from .fleet import run_fleet

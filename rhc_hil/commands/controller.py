@@ -83,11 +83,9 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.controller.process import main as run_controller
 
     check_ts(args.ts)
-    from rhc_hil.runtime.realtime import privilege_problem, request_of
+    from rhc_hil.runtime.realtime import request_of, require_privilege
 
-    problem = privilege_problem(request_of(args.realtime, args.cpu))
-    if problem:
-        raise UsageError(problem)
+    require_privilege(request_of(args.realtime, args.cpu))
     if args.solver == "codegen":
         from rhc_hil.codegen import ensure_built
         from rhc_hil.controller.compiled import check_compiled_mode

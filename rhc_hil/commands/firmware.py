@@ -82,15 +82,12 @@ def rack_configs(args: argparse.Namespace) -> list:
 
 def main(args: argparse.Namespace) -> int:
     """Run the process."""
-    from rhc_hil.argtypes import UsageError
     from rhc_hil.firmware_sim.process import FirmwareConfig, main_rack
     from rhc_hil.firmware_sim.process import main as run_firmware
-    from rhc_hil.runtime.realtime import privilege_problem, request_of
+    from rhc_hil.runtime.realtime import request_of, require_privilege
 
     configs = rack_configs(args) if args.rack else [config_from(args, FirmwareConfig)]
-    problem = privilege_problem(request_of(configs[0].realtime, configs[0].cpu))  # the loop is the first drive's
-    if problem:
-        raise UsageError(problem)
+    require_privilege(request_of(configs[0].realtime, configs[0].cpu))  # the loop is the first drive's
     if args.rack:
         return main_rack(configs)
     return run_firmware(configs[0])

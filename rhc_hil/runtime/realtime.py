@@ -153,15 +153,16 @@ def request_of(realtime: str | None, cpu: int | None) -> RealtimeRequest:
     return RealtimeRequest(priority, required, cpu)
 
 
-def privilege_problem(request: RealtimeRequest) -> str | None:
-    """For --realtime=require, checked before anything starts: the one line if SCHED_FIFO
-    cannot be had here (the calling thread is put back as it was), else None."""
+def require_privilege(request: RealtimeRequest) -> None:
+    """For --realtime=require, checked before anything starts: RealtimeRefused (one line) if
+    SCHED_FIFO cannot be had here; the calling thread is left as it was."""
     if not request.require:
         return None
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(request.priority))
     except PermissionError:
-        return "--realtime=require: not privileged for SCHED_FIFO (CAP_SYS_NICE or an rtprio limit)"
+        raise RealtimeRefused("--realtime=require: not privileged for SCHED_FIFO (CAP_SYS_NICE or an rtprio limit)") \
+            from None
     os.sched_setscheduler(0, policy, param)
     return None
