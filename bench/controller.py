@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import osqp
-from rhc_hil.controller.base import StepResult, TrackingController
+from rhc_hil.controller.base import StepResult, TrackingController, timed_step
 from rhc_hil.controller.error_model import tracking_error
 from rhc_hil.controller.qp import QpSolution
 from rhc_hil.controller.rhc import RecedingHorizonController
@@ -191,14 +191,14 @@ def closed_loop(controller, duration: float, floor: OsqpFloor | None = None,
     beside = beside or {}
     beside_times: dict[str, list[tuple[float, float, float]]] = {name: [] for name in beside}  # (t, step, solver)
     if floor is not None or beside:
-        timed_step = controller.step
+        own_step = controller.step
 
         def step_and_compare(t, pose, pose_age=0.0):
-            result = timed_step(t, pose, pose_age)
+            result = own_step(t, pose, pose_age)
             if floor is not None:
                 floor.solve(controller.qp)
             for name, other in beside.items():
-                taken = other.step(t, pose, pose_age)
+                taken = timed_step(other, t, pose, pose_age, time.perf_counter)
                 beside_times[name].append((t, taken.step_time_s, taken.solve_time_s))
             return result
 

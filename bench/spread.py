@@ -52,7 +52,8 @@ SCENARIOS = {
     "fleet3_fd": (0.56, ["--robots", "3", "--fd", "--bitrate", "500k", "--data-bitrate", "2M", "--duration", "16"]),
     # tests/test_codegen.py and tests/test_clock.py
     "codegen_step": (0.56, ["--solver", "codegen", "--delay", "0.56", "--duration", "16"]),
-    "c_controller": (0.3, ["--controller", "c", "--delay", "0.3", "--duration", "16"]),
+    # the C controller's one thread at SCHED_FIFO as it drives (at normal priority where that is refused)
+    "c_controller": (0.3, ["--controller", "c", "--delay", "0.3", "--duration", "16", "--realtime"]),
     # tests/test_plant.py: the robot 5 % off the controller's model (a path from the repository's root)
     "plant_off5": (0.56, ["--delay", "0.56", "--duration", "16", "--plant", "bench/plants/off5.toml"]),
     # the drive 1234.5 s ahead, 0.3 s towards it and 0.01 s back: the latency it sees is 0.155 s

@@ -5,8 +5,8 @@ guard on each command, and the counters. Subclasses supply `_compute`.
 from __future__ import annotations
 
 import math
-import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,8 +31,8 @@ class StepResult:
     status: str = "ok"           # "solved", OSQP's status on a fallback, or "ok" for closed-form laws
     fallback: str = ""           # "", "plan" or "feedforward"
     iterations: int = 0
-    solve_time_s: float = 0.0
-    step_time_s: float = 0.0
+    solve_time_s: float | None = 0.0  # None: not timed apart from the step (the C step's one call)
+    step_time_s: float = 0.0     # set by the caller, who times the step (see timed_step)
     guarded: bool = False        # the last guard changed the command
     later_moves: list[tuple[float, float]] = field(default_factory=list)  # the plan after (v, w), one Ts apart
     extra: dict = field(default_factory=dict)
@@ -40,6 +40,18 @@ class StepResult:
     def plan(self) -> list[tuple[float, float]]:
         """Every move of the plan, (v, w) first, each one Ts after the one before."""
         return [(self.v, self.w), *self.later_moves]
+
+
+def timed_step(law: TrackingController, t: float, pose: tuple[float, float, float], pose_age: float,
+               stopwatch: Callable[[], float]) -> StepResult:
+    """`law.step(t, pose, pose_age)` timed by the caller's `stopwatch` (seconds): its
+    step_time_s, and its solve_time_s where the law could not time the solve apart."""
+    began = stopwatch()
+    result = law.step(t, pose, pose_age=pose_age)
+    result.step_time_s = stopwatch() - began
+    if result.solve_time_s is None:
+        result.solve_time_s = result.step_time_s
+    return result
 
 
 class TrackingController(ABC):
@@ -94,14 +106,12 @@ class TrackingController(ABC):
         `pose_age` seconds before t (the age of the freshest feedback frame on a real bus).
         A pose the caller has not yet had `identify` score is scored first."""
         self.identify()
-        start = time.perf_counter()
         self.pose_age = max(0.0, pose_age)
         result = self._guarded(t, pose)
         self.guard_activations += result.guarded
         self.prev_command[0], self.prev_command[1] = result.v, result.w
         self.history.record(t + self.delay, result.v, result.w)
         self.steps += 1
-        result.step_time_s = time.perf_counter() - start
         return result
 
     def _guarded(self, t: float, pose: tuple[float, float, float]) -> StepResult:

@@ -17,7 +17,6 @@ import math
 import os
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -233,9 +232,7 @@ class CompiledRhc(RecedingHorizonController):
         doubles[:self._scalars_end] = (t, pose[0], pose[1], pose[2], self.pose_age, self.delay, self.hidden_delta_s)
         doubles[prev_at:prev_at + 2] = self.prev_command
         out = self._output
-        called = time.perf_counter()
         self._lib.timeline_step(self._timeline, self._input, out)
-        c_step_s = time.perf_counter() - called
         n_plan, status, iterations, fallback, guarded = self._output_ints[self._ints_at:self._ints_at + 5].tolist()
         if fallback:
             self.solver_failures += 1
@@ -248,7 +245,8 @@ class CompiledRhc(RecedingHorizonController):
         later_moves = output[plan_at + 2:plan_at + 2 * n_plan].reshape(-1, 2).tolist()
         result = self._last_result = StepResult(
             v=v, w=w, error=vectors[:3], ref_pose=vectors[3:6], status=self._status_text(status),
-            fallback=FALLBACKS[fallback], iterations=iterations, solve_time_s=c_step_s,  # the C call, QP included
+            fallback=FALLBACKS[fallback], iterations=iterations,
+            solve_time_s=None,  # one C call: the step's time holds the QP's
             guarded=bool(guarded), later_moves=later_moves, extra={"e_pred": vectors[6:]})
         return result
 

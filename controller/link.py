@@ -4,7 +4,9 @@ samples and actual instants on the controller's clock."""
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from rhc_hil.bus.protocol import (
@@ -34,12 +36,17 @@ class MoveReport:
 
 
 class CommandLink:
-    """Sends plans; matches the firmware's reports to the moves sent."""
+    """Sends plans; matches the firmware's reports to the moves sent. Each plan is stamped
+    with `send_clock` (CLOCK_MONOTONIC, s) as it goes out: the bus side of the loop owns the
+    send instant, as a receiving bus owns the arrival's."""
 
-    def __init__(self, bus, encoder: Encoder, clock: ClockOffset) -> None:
+    def __init__(self, bus, encoder: Encoder, clock: ClockOffset,
+                 send_clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
         self.encoder = encoder
         self.clock = clock
+        self.send_clock = send_clock
+        self.last_sent_at = 0.0  # the instant the last plan went out
         # (instant stamp, plan) -> (sent at, planned at): plan k's move 1 and plan k+1's move 0 share an instant
         self._sent: OrderedDict[tuple[int, int], tuple[float, float]] = OrderedDict()
         self.plan = -1  # the number of the last plan sent
@@ -52,11 +59,12 @@ class CommandLink:
         self.send_failures += not sent
         return sent
 
-    def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float,
-                  now: float) -> int:
+    def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float) -> int:
         """Each (left, right) move j to act from first_at + j step_s (controller's monotonic
         clock), in order, as one numbered plan of at most MAX_PLAN_MOVES moves (the rest of a
-        longer horizon is not sent). Returns how many frames went out."""
+        longer horizon is not sent), stamped with the instant it went out. Returns how many
+        frames went out."""
+        self.last_sent_at = now = self.send_clock()
         self.plan = plan = (self.plan + 1) % PLAN_MODULO
         count = min(len(wheel_moves), MAX_PLAN_MOVES)
         sent = 0

@@ -13,6 +13,7 @@ feedback returns.
 
 from __future__ import annotations
 
+import enum
 import json
 import math
 import signal
@@ -20,6 +21,7 @@ import statistics
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rhc_hil.bus.connect import BusError, ReconnectingBus, named_bus_can_be_there, open_bus_or_report, start_receiver
@@ -43,6 +45,7 @@ from rhc_hil.runtime.heap import freeze_start_up_heap
 from rhc_hil.runtime.periods import came_due
 from rhc_hil.runtime.realtime import RealtimeLoop, request_of
 
+from .base import timed_step
 from .clock import ClockOffset
 from .config import ControllerConfig
 from .feedback import FeedbackListener
@@ -56,6 +59,7 @@ from .trajectory import Shifted
 from .trajectory_file import make_trajectory
 
 CLOCK_SYNC_EVERY_S = 1.0
+FIRMWARE_POLL_S = 0.05     # how often the loop looks for the drive's heartbeat before it drives
 SWITCH_INTERVAL_S = 0.001  # the GIL hand-over: the loop waits at most this for the receive thread
 DOUBT_STEP_S = 0.02        # a move of D beyond this is a latency step, not a drift
 ESTIMATE_LOG_RESOLUTION_S = 0.0005  # the estimate_log notes each move of the estimate beyond this
@@ -74,11 +78,38 @@ LOST_STATE_HINT = (" (with --key: a drive refuses a sender whose freshness state
 ACCEPTED = frozenset({"Heartbeat", "Pose", "PoseTime", "PoseSample", "CmdTiming", "ClockEcho"})
 
 
-class ControllerProcess:
-    """The control loop, its receive thread and its measurements."""
+class Phase(enum.Enum):
+    """Where the loop core is in a controller's life."""
 
-    def __init__(self, config: ControllerConfig) -> None:
+    FIRMWARE = "waiting for the drive's heartbeat"
+    LEARNING = "holding still while the latency is learnt"
+    GO = "holding still until SIGUSR1"
+    DRIVING = "driving"
+    ENDED = "ended"
+
+
+class ControllerProcess:
+    """The controller: its loop core (`step(now) -> next due`), its receive thread's
+    listener and its measurements. `stopwatch` times the law's step and `send_clock` stamps
+    each plan as it goes out (both CLOCK_MONOTONIC-like, s); the core reads no clock itself."""
+
+    def __init__(self, config: ControllerConfig, stopwatch: Callable[[], float] = time.perf_counter,
+                 send_clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
+        self.stopwatch = stopwatch
+        self.send_clock = send_clock
+        self.phase = Phase.FIRMWARE
+        self._waiting_since: float | None = None  # the first look for the drive
+        self._first_state: str | None = None      # the drive's state when first heard
+        self._learning_deadline = 0.0
+        self._said_ready = False
+        self.driving_began: float | None = None   # the first driving period's instant: deadlines from here
+        self._end_at: float | None = None
+        self._k = 0                               # the period due next
+        self._previous_tick: float | None = None
+        self._published_k = -1                    # the period whose telemetry went out last
+        self._held_since: float | None = None     # while the robot is held, the reference clock stands still
+        self.reference_t = 0.0                    # the reference's instant in the last period driven
         self.bus: ReconnectingBus | None = None  # opened once the slow set-up is done (see main)
         params = load_params(config.config).replace("rhc", sample_time_s=config.ts,
                                                     delay_s=config.initial_delay + config.plan_lead)
@@ -147,7 +178,7 @@ class ControllerProcess:
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
         self.bus = bus
-        self.link = CommandLink(bus, self.encoder, self.clock)
+        self.link = CommandLink(bus, self.encoder, self.clock, self.send_clock)
 
     def active_config(self) -> dict:
         """The active parameters, for the rhc/<robot>/controller/config queryable."""
@@ -235,38 +266,9 @@ class ControllerProcess:
             self.link.send("ClearErrors", Latch=self.feedback.snapshot().latch)
         return action.hold
 
-    def wait_for_firmware(self) -> None:
-        """Block until a heartbeat shows the firmware ready (and the clock offset is known).
-        While it is in ESTOP (or a held FAULT) this waits for as long as it takes. A drive
-        first seen stopped or driven (ESTOP, HELD, FAULT, RUNNING) has its robot somewhere
-        on the path, not at its start: it rejoins the path where it passes nearest."""
-        began = time.monotonic()
-        deadline = began + self.config.heartbeat_timeout
-        first_state = None
-        while (time.monotonic() < deadline or self.policy.waiting_for_operator) and not self.stop_event.is_set():
-            now = time.monotonic()
-            self._check_peer_security(now - began)
-            self._sync_clock(now)
-            self._fold_reports()
-            state = self.feedback.snapshot().state
-            if first_state is None and state is not None:
-                first_state = state
-                self.found_stopped = state in FOUND_AWAY_FROM_START
-            if not self._hold_for(state, now) and state in ("READY", "RUNNING") and self.clock.known:
-                return
-            time.sleep(0.05)
-        if not self.stop_event.is_set():
-            node, waited = self.config.node, self.config.heartbeat_timeout
-            if first_state is not None and self.clock.known:
-                raise BusError(f"firmware node {node} stayed {self.feedback.snapshot().state} for {waited:.0f} s, "
-                               f"not READY: it took no ClearErrors of ours{LOST_STATE_HINT if self.security else ''}")
-            what = "heartbeat" if self.clock.known else "heartbeat and clock answer"
-            raise BusError(f"no {what} from firmware node {node} within {waited:.0f} s: is `rhc-hil firmware` "
-                           "running on this bus?")
-
-    def _fold_reports(self) -> None:
+    def _fold_reports(self, now: float) -> None:
         """Clock answers into the offset; move reports into the latency estimate and the
-        timeline's actual instants; move D when the estimate drifted past the threshold."""
+        timeline's actual instants; move D when the estimate drifted past the threshold. All at `now`."""
         timings, echoes = self.feedback.take_reports()
         for req_time, fw_received, fw_sent, received in echoes:
             self.clock.add_exchange(unwrap_time(req_time, received), fw_received, fw_sent, received)
@@ -289,191 +291,234 @@ class ControllerProcess:
             return  # no new sample: the estimate and D stand
         new_latency = self.latency.update(self.controller.delay - self.config.plan_lead)
         if not self.learnt_at and self.latency.learnt:
-            self.learnt_at = time.monotonic()
+            self.learnt_at = now
         measured = self.latency.measured_s
         if measured is not None and (not self.estimate_log or abs(
                 measured - self.estimate_log[-1]["measured_s"]) > ESTIMATE_LOG_RESOLUTION_S):
-            self.estimate_log.append({"monotonic_s": time.monotonic(), "measured_s": measured})
+            self.estimate_log.append({"monotonic_s": now, "measured_s": measured})
         if new_latency is not None:
             before = self.controller.delay
             self.controller.set_delay(new_latency + self.config.plan_lead)
             if start and abs(self.controller.delay - before) > DOUBT_STEP_S:
                 # the latency stepped: moves sent before it reached the drive late, out of plan
                 # order; until plans sent at the new D act, what acted is not known for sure
-                history.doubt(time.monotonic() - start + self.controller.delay + DOUBT_AFTER_S)
+                history.doubt(now - start + self.controller.delay + DOUBT_AFTER_S)
             self.delay_updates += 1
-            self.delay_log.append({"monotonic_s": time.monotonic(), "delay_s": self.controller.delay,
+            self.delay_log.append({"monotonic_s": now, "delay_s": self.controller.delay,
                                    "latency_s": new_latency})
 
-    def learn_latency(self) -> None:
+    # ----- the loop core: step(now) -> when it is next due ---------------------------------
+    def step(self, now: float) -> float | None:
+        """One call of the loop core at `now` (CLOCK_MONOTONIC, s): what the phase asks for
+        at that instant (waiting for the drive, learning the latency, waiting for the go,
+        driving one period); returns the instant it is next due, or None once the loop has
+        ended. No sleep and no clock: the process waits and calls (see `serve`)."""
+        if self.phase is Phase.FIRMWARE:
+            return self._await_firmware(now)
+        if self.phase is Phase.LEARNING:
+            return self._learn(now)
+        if self.phase is Phase.GO:
+            return self._await_go(now)
+        if self.phase is Phase.DRIVING:
+            return self._drive(now)
+        return None
+
+    def _await_firmware(self, now: float) -> float:
+        """Until a heartbeat shows the firmware ready (and the clock offset is known). While it
+        is in ESTOP (or a held FAULT) this waits for as long as it takes. A drive first seen
+        stopped or driven (ESTOP, HELD, FAULT, RUNNING) has its robot somewhere on the path,
+        not at its start: it rejoins the path where it passes nearest."""
+        if self._waiting_since is None:
+            self._waiting_since = now
+        waited = now - self._waiting_since
+        if waited >= self.config.heartbeat_timeout and not self.policy.waiting_for_operator:
+            node, timeout = self.config.node, self.config.heartbeat_timeout
+            if self._first_state is not None and self.clock.known:
+                raise BusError(f"firmware node {node} stayed {self.feedback.snapshot().state} for {timeout:.0f} s, "
+                               f"not READY: it took no ClearErrors of ours{LOST_STATE_HINT if self.security else ''}")
+            what = "heartbeat" if self.clock.known else "heartbeat and clock answer"
+            raise BusError(f"no {what} from firmware node {node} within {timeout:.0f} s: is `rhc-hil firmware` "
+                           "running on this bus?")
+        self._check_peer_security(waited)
+        self._sync_clock(now)
+        self._fold_reports(now)
+        state = self.feedback.snapshot().state
+        if self._first_state is None and state is not None:
+            self._first_state = state
+            self.found_stopped = state in FOUND_AWAY_FROM_START
+        if not self._hold_for(state, now) and state in ("READY", "RUNNING") and self.clock.known:
+            self.phase = Phase.LEARNING
+            return now
+        return now + FIRMWARE_POLL_S
+
+    def _learn(self, now: float) -> float:
         """Hold the robot still until the latency is learnt: a still plan every Ts, to act at
         once; each one the drive reports is a latency sample. Until then nothing is known of
         when a move would act, so nothing is driven, and the reference has not started."""
-        ts = self.config.ts
         patience = self.config.heartbeat_timeout + 2 * MAX_LATENCY_S
-        began = self.learning_from = time.monotonic()
-        deadline = began + patience
-        while not self.latency.learnt and not self.stop_event.is_set():
-            now = time.monotonic()
-            if now > deadline:
-                raise BusError(f"no move reports from firmware node {self.config.node} within {patience:.0f} s: its "
-                               f"actuation latency cannot be measured{LOST_STATE_HINT if self.security else ''}")
-            if self._hold_still(now) and self.policy.waiting_for_operator:
-                deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
-            self.stop_event.wait(max(0.0, ts - (time.monotonic() - now)))
-        if self.latency.learnt and not self.config.progress:
-            print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "
-                  f"(spread {self.latency.spread_s * 1e3:.1f} ms) after {self.learnt_at - began:.2f} s", flush=True)
+        if not self.learning_from:
+            self.learning_from, self._learning_deadline = now, now + patience
+        if self.latency.learnt:
+            if not self.config.progress:
+                learnt_after = self.learnt_at - self.learning_from
+                print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "
+                      f"(spread {self.latency.spread_s * 1e3:.1f} ms) after {learnt_after:.2f} s", flush=True)
+            freeze_start_up_heap()  # no full collection walks the start-up's objects inside a period
+            self.phase = Phase.GO if self.config.begin_on_signal else Phase.DRIVING
+            return now
+        if now > self._learning_deadline:
+            raise BusError(f"no move reports from firmware node {self.config.node} within {patience:.0f} s: its "
+                           f"actuation latency cannot be measured{LOST_STATE_HINT if self.security else ''}")
+        if self._hold_still(now) and self.policy.waiting_for_operator:
+            self._learning_deadline = now + patience  # ESTOP, HELD, a held FAULT: the wait starts again after it
+        return now + self.config.ts
+
+    def _await_go(self, now: float) -> float:
+        """With --begin-on-signal: say "ready", then hold the robot still until SIGUSR1, so that
+        the robots of a fleet start their references together, each process's start-up over."""
+        if not self._said_ready:
+            self._said_ready = True
+            print(json.dumps({"ready": True}) if self.config.progress else
+                  "rhc-hil controller: ready: holding still until SIGUSR1", flush=True)
+        if self.go_event.is_set():
+            self.phase = Phase.DRIVING
+            return now
+        self._hold_still(now)
+        return now + self.config.ts
 
     def _hold_still(self, now: float) -> bool:
         """One period of holding the robot still: the clock and the reports taken in, the
         safety policy carried out, and a still plan to act at once (each one the drive reports
         is a latency sample) unless the policy holds. Returns whether it held."""
         self._sync_clock(now)
-        self._fold_reports()
+        self._fold_reports(now)
         held = self._hold_for(self.feedback.snapshot().state, now)
         if not held:
-            self.link.send_plan(now, self.still_plan, self.config.ts, now)
+            self.link.send_plan(now, self.still_plan, self.config.ts)
         return held
 
-    def wait_for_go(self) -> None:
-        """With --begin-on-signal: say "ready", then hold the robot still until SIGUSR1 (or a
-        stop), so that the robots of a fleet start their references together, each process's
-        start-up over."""
-        if not self.config.begin_on_signal:
-            return
-        print(json.dumps({"ready": True}) if self.config.progress else
-              "rhc-hil controller: ready: holding still until SIGUSR1", flush=True)
-        ts = self.config.ts
-        while not self.go_event.is_set() and not self.stop_event.is_set():
-            now = time.monotonic()
-            self._hold_still(now)
-            self.go_event.wait(max(0.0, ts - (time.monotonic() - now)))
-
-    def run(self) -> None:
-        """The control loop on absolute deadlines start + k Ts; a missed deadline is skipped."""
-        # before the first deadline (locking the memory takes tens of ms); the receiver and the
-        # telemetry run already, at normal priority
-        self.realtime.enter()
-        ts = self.config.ts
-        robot = self.params.robot
-        controller, link, clock = self.controller, self.link, self.clock
-        # The reference starts (t = 0) when the first move can act, D after the first step:
-        # until then it stands at its start, and the robot is not asked to be where it cannot.
-        began = time.monotonic()
-        start = self.start_monotonic = began + controller.delay
-        end = start + self.config.duration if self.config.duration else None
+    def _begin_driving(self, now: float) -> None:
+        """The reference starts (t = 0) when the first move can act, D after the first
+        period: until then it stands at its start, and the robot is not asked to be where it
+        cannot be. Deadlines from here: now + k Ts."""
+        self.driving_began = now
+        self.start_monotonic = now + self.controller.delay
+        self._end_at = self.start_monotonic + self.config.duration if self.config.duration else None
         if self.config.progress:
-            print(json.dumps({"started_monotonic_s": start, "latency_measured_s": self.latency.measured_s,
+            print(json.dumps({"started_monotonic_s": self.start_monotonic,
+                              "latency_measured_s": self.latency.measured_s,
                               "latency_learnt_after_s": self.learnt_at - self.learning_from}), flush=True)
-        k = 0
-        published_k = -1  # the period whose telemetry went out last
-        per_second = max(1, round(1 / ts))
-        previous_tick = None
-        held_since = None  # while the robot is held, the reference clock stands still
-        while not self.stop_event.is_set():
-            deadline = began + k * ts
-            if end is not None and deadline > end + 1e-9:
-                break
-            pause = deadline - time.monotonic()
-            if pause > 0:
-                time.sleep(pause)
-            tick = time.monotonic()
-            self.stats["lateness"].add(tick - deadline)
-            if previous_tick is not None:
-                self.stats["period"].add(tick - previous_tick)
-            period = ts if previous_tick is None else tick - previous_tick
-            previous_tick = tick
-            self._sync_clock(tick)
-            self._fold_reports()
-            fb = self.feedback.snapshot()
-            if fb.resyncs != self.resyncs_handled:  # the firmware dropped its plan: forget it too
-                self.resyncs_handled = fb.resyncs
-                controller.reset()
-                link.forget()
-            if self._watch_intrusion(tick):
-                break
-            if self.found_stopped and k == 0:
-                held_since = tick  # a drive found stopped: its robot rejoins the path from wherever it stands
-            if self._hold_for(fb.state, tick):
-                held_since = tick if held_since is None else held_since
-                self.held_periods += 1
-                controller.reset()
-                self.log.write({"t": held_since - start, "stale": 1, "lateness_s": tick - deadline})
-                k = self._next_period(k, began, ts)
-                continue
-            stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
-            if held_since is not None:
-                stood = held_since - start
-                rejoin = stood if stale else self._rejoin_time(stood, fb.pose, anywhere=self.found_stopped)
-                self.found_stopped = False
-                self.reference_paused_s += (tick - held_since) - (rejoin - stood)
-                start = self.start_monotonic = tick - rejoin
-                held_since = None
-            t = tick - start
-            result = None
-            if stale:
-                self.stale_periods += 1
-                controller.reset()
-                # a stop, timed as every plan is (from now + D): plans' instants grow with their numbers
-                plan, first_at = self.still_plan, tick + controller.delay
-                row = {"t": t, "stale": 1, "lateness_s": tick - deadline}
-            else:
-                sampled = unwrap_time(clock.from_firmware(fb.pose_sampled), fb.pose_received)
-                pose_age = tick - sampled
-                self.stats["pose_age"].add(pose_age)
-                self.stats["feedback_one_way"].add(fb.pose_received - sampled)
-                result = controller.step(t, fb.pose, pose_age=pose_age)
-                controller.record_later_moves(t, result)
-                self.stats["step_time"].add(result.step_time_s)
-                plan, first_at = result.plan(), start + t + controller.delay
-                ref = result.ref_pose  # ref_pose and error are at the instant the pose was measured
-                row = {"t": t, "stale": 0, "x": fb.pose[0], "y": fb.pose[1], "theta": fb.pose[2],
-                       "x_ref": ref[0], "y_ref": ref[1], "theta_ref": ref[2], "pose_age_s": pose_age,
-                       "lateness_s": tick - deadline, "e1": result.error[0], "e2": result.error[1],
-                       "e3": result.error[2], "qp_iterations": result.iterations,
-                       "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
-                       "fallback": result.fallback,
-                       "hidden_delay_s": controller.hidden_delay.delta_s if controller.hidden_delay else ""}
-            wheels = [wheel_speeds(v, w, robot.track_width_m, robot.wheel_radius_m) for v, w in plan]
-            sent_at = time.monotonic()
-            link.send_plan(first_at, wheels, ts, sent_at)
-            if not stale:
-                self.stats["pose_to_cmd"].add(sent_at - fb.pose_received)
-                scoring = time.perf_counter()
-                controller.identify()  # the hidden-delay estimate, now that the plan is out
-                self.stats["identify_time"].add(time.perf_counter() - scoring)
-            if self.config.spin_after and t >= self.config.spin_after:
-                while time.monotonic() < tick + 1.2 * ts:  # a test's runaway loop: every period overruns
-                    pass
-            v, w = plan[0]
-            row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
-                        "plan_moves": len(plan), "delay_s": controller.delay,
-                        "torque_left": 0.0, "torque_right": 0.0})
-            self.log.write(row)
-            if came_due(published_k, k, self.telemetry_every):
-                self._publish_state(row, stale, result, tick, period)
-            if came_due(published_k, k, per_second):
-                self._publish_health(tick)
-                if self.config.progress:
-                    print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
-            published_k = k
-            k = self._next_period(k, began, ts)
-        self.loop_ended = time.monotonic()
-        # leave the wheels still: a still plan, timed as every plan is
-        for _ in range(2):
-            now = time.monotonic()
-            link.send_plan(now + controller.delay, self.still_plan, ts, now)
+        if self.found_stopped:
+            self._held_since = now  # a drive found stopped: its robot rejoins the path from wherever it stands
 
-    def _next_period(self, k: int, start: float, ts: float) -> int:
-        """The index of the next deadline still ahead: one missed while period k ran is skipped
-        and counted as an overrun."""
+    def _drive(self, now: float) -> float | None:
+        """One period of the control loop, due at driving_began + k Ts. Called a whole period
+        or more after its deadline, the deadlines passed are skipped (each an overrun) and the
+        latest runs now."""
+        if self.driving_began is None:
+            self._begin_driving(now)
+        ts = self.config.ts
+        k = self._k
+        behind = math.floor((now - self.driving_began) / ts + 1e-9) - k
+        if behind > 0:
+            self.overruns += behind
+            k = self._k = k + behind
+        deadline = self.driving_began + k * ts
+        if self._end_at is not None and deadline > self._end_at + 1e-9:
+            return self._end(now)
+        if self._period(now, deadline):
+            return self._end(now)
         self.periods += 1
-        now = time.monotonic()
-        next_k = max(k + 1, math.floor((now - start) / ts) + 1)
-        self.overruns += next_k - (k + 1)
-        self.realtime.note(now, next_k > k + 1)
-        return next_k
+        self._k = k + 1
+        return self.driving_began + self._k * ts
+
+    def _period(self, tick: float, deadline: float) -> bool:
+        """Period k at `tick`: feedback, hold or rejoin, the law, the plan out, the log and
+        the telemetry. Whether the run ends here (an intrusion, by the policy)."""
+        ts, k = self.config.ts, self._k
+        controller, link, clock, robot = self.controller, self.link, self.clock, self.params.robot
+        start = self.start_monotonic
+        lateness = tick - deadline
+        self.stats["lateness"].add(lateness)
+        previous_tick, self._previous_tick = self._previous_tick, tick
+        if previous_tick is not None:
+            self.stats["period"].add(tick - previous_tick)
+        period = ts if previous_tick is None else tick - previous_tick
+        self._sync_clock(tick)
+        self._fold_reports(tick)
+        fb = self.feedback.snapshot()
+        if fb.resyncs != self.resyncs_handled:  # the firmware dropped its plan: forget it too
+            self.resyncs_handled = fb.resyncs
+            controller.reset()
+            link.forget()
+        if self._watch_intrusion(tick):
+            return True
+        if self._hold_for(fb.state, tick):
+            held_since = self._held_since = tick if self._held_since is None else self._held_since
+            self.held_periods += 1
+            controller.reset()
+            self.log.write({"t": held_since - start, "stale": 1, "lateness_s": lateness})
+            return False
+        stale = fb.pose is None or tick - fb.pose_received > self.config.stale_periods * ts
+        if self._held_since is not None:
+            stood = self._held_since - start
+            rejoin = stood if stale else self._rejoin_time(stood, fb.pose, anywhere=self.found_stopped)
+            self.found_stopped = False
+            self.reference_paused_s += (tick - self._held_since) - (rejoin - stood)
+            start = self.start_monotonic = tick - rejoin
+            self._held_since = None
+        t = self.reference_t = tick - start
+        result = None
+        if stale:
+            self.stale_periods += 1
+            controller.reset()
+            # a stop, timed as every plan is (from now + D): plans' instants grow with their numbers
+            plan, first_at = self.still_plan, tick + controller.delay
+            row = {"t": t, "stale": 1, "lateness_s": lateness}
+        else:
+            sampled = unwrap_time(clock.from_firmware(fb.pose_sampled), fb.pose_received)
+            pose_age = tick - sampled
+            self.stats["pose_age"].add(pose_age)
+            self.stats["feedback_one_way"].add(fb.pose_received - sampled)
+            result = timed_step(controller, t, fb.pose, pose_age, self.stopwatch)
+            controller.record_later_moves(t, result)
+            self.stats["step_time"].add(result.step_time_s)
+            plan, first_at = result.plan(), start + t + controller.delay
+            ref = result.ref_pose  # ref_pose and error are at the instant the pose was measured
+            row = {"t": t, "stale": 0, "x": fb.pose[0], "y": fb.pose[1], "theta": fb.pose[2],
+                   "x_ref": ref[0], "y_ref": ref[1], "theta_ref": ref[2], "pose_age_s": pose_age,
+                   "lateness_s": lateness, "e1": result.error[0], "e2": result.error[1],
+                   "e3": result.error[2], "qp_iterations": result.iterations,
+                   "solve_time_us": result.solve_time_s * 1e6, "step_time_us": result.step_time_s * 1e6,
+                   "fallback": result.fallback,
+                   "hidden_delay_s": controller.hidden_delay.delta_s if controller.hidden_delay else ""}
+        wheels = [wheel_speeds(v, w, robot.track_width_m, robot.wheel_radius_m) for v, w in plan]
+        link.send_plan(first_at, wheels, ts)
+        if not stale:
+            self.stats["pose_to_cmd"].add(link.last_sent_at - fb.pose_received)
+            scoring = self.stopwatch()
+            controller.identify()  # the hidden-delay estimate, now that the plan is out
+            self.stats["identify_time"].add(self.stopwatch() - scoring)
+        v, w = plan[0]
+        row.update({"v": v, "w": w, "wheel_left": wheels[0][0], "wheel_right": wheels[0][1],
+                    "plan_moves": len(plan), "delay_s": controller.delay,
+                    "torque_left": 0.0, "torque_right": 0.0})
+        self.log.write(row)
+        published_k, self._published_k = self._published_k, k
+        if came_due(published_k, k, self.telemetry_every):
+            self._publish_state(row, stale, result, tick, period)
+        if came_due(published_k, k, max(1, round(1 / ts))):
+            self._publish_health(tick)
+            if self.config.progress:
+                print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)
+        return False
+
+    def _end(self, now: float) -> None:
+        """The loop is over: leave the wheels still, with a still plan timed as every plan is."""
+        self.loop_ended = now
+        self.phase = Phase.ENDED
+        for _ in range(2):
+            self.link.send_plan(now + self.controller.delay, self.still_plan, self.config.ts)
 
     def _publish_health(self, tick: float) -> None:
         self.telemetry.publish("health", {
@@ -573,6 +618,31 @@ class ControllerProcess:
         }
 
 
+def serve(proc: ControllerProcess) -> None:
+    """The shell around the loop core: wait until it is due, call it with the time. The
+    loop thread enters real time as driving begins (locking the memory takes tens of ms, so
+    before the first deadline); a driving period that ended past the next deadline counts
+    towards the runaway guard."""
+    due = time.monotonic()
+    while due is not None and not proc.stop_event.is_set():
+        pause = due - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        driving = proc.phase is Phase.DRIVING
+        if driving and proc.driving_began is None:
+            proc.realtime.enter()  # the receiver and the telemetry run already, at normal priority
+        called = time.monotonic()
+        due = proc.step(called)
+        if not driving or due is None:
+            continue
+        spin_after = proc.config.spin_after
+        if spin_after and proc.reference_t >= spin_after:
+            while time.monotonic() < called + 1.2 * proc.config.ts:  # a test's runaway: every period overruns
+                pass
+        ended = time.monotonic()
+        proc.realtime.note(ended, ended > due)
+
+
 def main(config: ControllerConfig) -> int:
     """Run the controller until its duration, SIGTERM or SIGINT. The command line checked
     every value before this starts."""
@@ -599,11 +669,7 @@ def main(config: ControllerConfig) -> int:
         signal.signal(signal.SIGUSR1, lambda *_: proc.go_event.set())
     code = 0
     try:
-        proc.wait_for_firmware()
-        proc.learn_latency()
-        freeze_start_up_heap()  # no full collection walks the start-up's objects inside a period
-        proc.wait_for_go()
-        proc.run()
+        serve(proc)
         if proc.intrusions and proc.config.on_intrusion == "stop":
             code = 1
     except BusError as exc:

@@ -204,8 +204,9 @@ class Firmware:
         self._last = start
 
     def step(self, previous_tick: int, tick: int, now: float) -> None:
-        """One iteration of the loop at `now`, after ticks previous_tick+1..tick (those
-        between were missed): the dynamics, the moves that came due, and every frame due."""
+        """One iteration of the loop at `now` (this drive's clock), after ticks
+        previous_tick+1..tick (those between were missed): the dynamics, the moves that came
+        due, and every frame due, each stamped `now`. It reads no clock itself."""
         driver = self.driver
         gap, self._last = now - self._last, now
         period = 1.0 / self.config.rate
@@ -222,7 +223,7 @@ class Firmware:
                        ApplyTime=wrapped_time(now))
         for req_time, received in requests:
             self._send("ClockEcho", ReqTime=req_time, RecvTime=wrapped_time(received),
-                       SendTime=wrapped_time(self.clock()))
+                       SendTime=wrapped_time(now))
         if came_due(previous_tick, tick, self._pose_every):
             self._send_pose(now)
         for name, due_every in self._every.items():
@@ -234,7 +235,7 @@ class Firmware:
             self._watch_security(now)
             self._send("Heartbeat", State=STATE_CODES[driver.state], Faults=driver.faults, Latch=driver.latch_wire,
                        RxRejected=min(self.decoder.rejected_total(), HEARTBEAT_REJECTED_MAX),
-                       SendTime=wrapped_time(self.clock()))
+                       SendTime=wrapped_time(now))
 
     def _say(self, key: str, line: str) -> None:
         if key not in self._said:

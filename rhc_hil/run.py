@@ -584,7 +584,8 @@ def c_controller_argv(spec: RunSpec, interface: str, channel: str, out: Path) ->
     control = spec.controller
     return [spec.c_controller, *bus, "--node", str(spec.node), "--trajectory", control.trajectory,
             "--ts", str(control.ts), "--duration", str(control.duration), "--heartbeat-timeout",
-            str(C_HEARTBEAT_WAIT_S), "--out", str(out)]
+            str(C_HEARTBEAT_WAIT_S), "--out", str(out),
+            *(["--realtime", control.realtime] if control.realtime is not None else [])]
 
 
 def split_watchdog_trips(firmware: dict, controller: dict) -> tuple[list[dict], list[dict]]:

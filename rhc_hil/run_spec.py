@@ -111,7 +111,6 @@ class RunSpec:
         missing = [what for what, asked in (
             ("--key (it sends and takes unauthenticated frames only)", self.key or os.environ.get("RHC_HIL_KEY_FILE")),
             ("--fd", control.fd), ("--clock separate", control.clock != "shared"), ("--robots", self.robots > 1),
-            ("--realtime (rhc-controller has no such option yet)", control.realtime is not None),
             (f"--mode {control.mode}", control.mode != "robust")) if asked]
         if missing:
             raise SpecError(f"the C controller does not take {missing[0]}")

@@ -10,13 +10,14 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from rhc_hil.controller.base import TrackingController
+from rhc_hil.controller.base import TrackingController, timed_step
 from rhc_hil.controller.kinematics import integrate_unicycle, wheel_speeds
 from rhc_hil.controller.limits import violations
 from rhc_hil.firmware_sim.dynamics import DifferentialDrive
@@ -113,7 +114,7 @@ def simulate(controller: TrackingController, start: tuple[float, float, float], 
         t = k * ts
         plant.advance(t)
         pose = plant.pose
-        step = controller.step(t, pose)
+        step = timed_step(controller, t, pose, 0.0, time.perf_counter)
         plant.schedule(t + plant_delay, step.v, step.w)
         controller.identify()
         violation_count += bool(violations(step.v, step.w, prev[0], prev[1], ts, controller.limits))

@@ -27,6 +27,7 @@ from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking
 from tests.bounds import scenario_bound
 from tests.hil_helpers import rhc_hil, tracking_from_log, wait_for_line
 from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, shut_down
+from tests.test_realtime import UNPRIVILEGED
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
                                 reason="needs cmake and a C compiler")
@@ -80,10 +81,13 @@ def test_the_c_tree_builds_alone_with_werror_and_replays(generated, tmp_path):
         done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
         assert done.returncode == 0, done.stdout + done.stderr
     assert "-Werror" in (tree / "CMakeLists.txt").read_text()
-    # C's own test: its frames against E2E Profile 1's example and a frozen frame of Python's
+    # C's own tests: its frames against E2E Profile 1's example and a frozen frame of Python's;
+    # its loop core on a simulated clock, through two stalls, a stop and the end
     done = subprocess.run(["ctest", "--test-dir", str(tmp_path / "build"), "--output-on-failure"],
                           capture_output=True, text=True, env=env, timeout=120)
-    assert done.returncode == 0 and "100% tests passed" in done.stdout, done.stdout + done.stderr
+    assert done.returncode == 0 and "100% tests passed, 0 tests failed out of 2" in done.stdout, \
+        done.stdout + done.stderr
+    assert "protocol_check" in done.stdout and "loop_core_check" in done.stdout
     done = subprocess.run([str(tmp_path / "build" / "replay"), str(tree / "recording.bin")], capture_output=True,
                           text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -421,9 +425,9 @@ def test_hil_run_with_the_compiled_step(generated, run_cache, tmp_path):
 
 @pytest.mark.slow
 def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(run_cache, tmp_path):
-    """rhc-controller in the loop (the law, the protocol and the loop in C) against the Python
-    firmware, D = 0.3 s (bench.spread's c_controller): it tracks and learns the latency within
-    its scenario's bounds, and neither side refuses a frame (E2E, counters, ranges)."""
+    """rhc-controller in the loop (the law, the protocol and the loop in C, at SCHED_FIFO) against
+    the Python firmware, D = 0.3 s (bench.spread's c_controller): it tracks and learns the latency
+    within its scenario's bounds, and neither side refuses a frame (E2E, counters, ranges)."""
     out = tmp_path / "run"
     done = cli("run", *SCENARIOS["c_controller"][1], "--out", str(out), env=run_cache, timeout=240)
     assert done.returncode == 0, done.stderr + done.stdout
@@ -437,6 +441,9 @@ def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(run_c
     assert tracking["rms_last10s_m"] <= scenario_bound("c_controller", "rms_last10s_mm")
     assert tracking["max_last10s_m"] <= scenario_bound("c_controller", "max_last10s_mm")
     assert summary["watchdog_trips_mid_run"] == 0
+    realtime = json.loads((out / "controller.json").read_text())["realtime"]  # --realtime, handed on
+    assert realtime["asked_priority"] == 50 and realtime["granted"] == (os.geteuid() == 0)
+    assert realtime["demoted_at_monotonic_s"] is None
 
 
 @pytest.mark.slow
@@ -484,9 +491,18 @@ def test_the_c_controller_refuses_bad_input_in_one_line(generated):
                        (["--channel", "vcan0", "--remote", "127.0.0.1:1"], "give one bus"),
                        (["--remote", "127.0.0.1:1", "--node", "nan"], "--node"),
                        (["--remote", "127.0.0.1:1", "--trajectory", "spiral"], "--trajectory"),
+                       (["--remote", "127.0.0.1:1", "--realtime", "0"], "--realtime"),
+                       (["--remote", "127.0.0.1:1", "--realtime", "require:fast"], "--realtime"),
+                       (["--remote", "127.0.0.1:1", "--cpu", "4096"], "--cpu"),
                        (["--remote", "127.0.0.1:1"], "no bus server")):
         done = subprocess.run([str(binary), *argv], capture_output=True, text=True, timeout=30)
         assert done.returncode == 2, (argv, done.stderr)
         assert len(done.stderr.strip().splitlines()) == 1 and says in done.stderr, (argv, done.stderr)
     done = cli("run", "--controller", "c", "--key", str(generated / "codegen.json"))
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+    if os.geteuid() == 0 and shutil.which("setpriv"):  # without CAP_SYS_NICE, before it opens a bus
+        done = subprocess.run([*UNPRIVILEGED, str(binary), "--remote", "127.0.0.1:1", "--realtime", "require"],
+                              capture_output=True, text=True, timeout=30)
+        assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+            "rhc-controller: error: --realtime=require: not privileged for SCHED_FIFO (CAP_SYS_NICE or an rtprio "
+            "limit)"], done.stderr

@@ -21,9 +21,9 @@ TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.
                 "rhc_hil.simulate", "rhc_hil.sim_spec", "rhc_hil.paper", "rhc_hil.figures", "rhc_hil.sentinel",
                 "rhc_hil.campaign", "rhc_hil.verdict", "rhc_hil.attack", "rhc_hil.fleet", "rhc_hil.load_telemetry",
                 "rhc_hil.codegen", "rhc_hil.step_recording", "rhc_hil.child_argv")
-# no I/O, no bus, no telemetry, no command line in the law
+# no I/O, no bus, no telemetry, no command line and no clock in the law: time comes in as arguments
 LAW_FORBIDS_EXTERNAL = {"argparse", "can", "cantools", "zenoh", "socket", "subprocess", "threading", "signal",
-                        "rich", "matplotlib", "e2e", "csv", "json"}
+                        "rich", "matplotlib", "e2e", "csv", "json", "time"}
 # and the bus server that `python -m` starts in a process of its own
 ARGPARSE_ONLY_IN = (*TOP_PREFIXES, "rhc_hil.bus.wire_server")
 
@@ -104,7 +104,7 @@ def violations(name: str, path: Path) -> list[str]:
             if layer(target) not in ALLOWED[own]:
                 broken.append(f"{target} ({layer(target)} layer) from the {own} layer")
         elif own == "law" and top in LAW_FORBIDS_EXTERNAL:
-            broken.append(f"{target}: the law does no I/O and knows no bus, telemetry or command line")
+            broken.append(f"{target}: the law does no I/O and knows no bus, telemetry, command line or clock")
         elif top == "argparse" and not name.startswith(ARGPARSE_ONLY_IN):
             broken.append("argparse outside the command line")
     return broken
@@ -118,10 +118,11 @@ def test_every_module_imports_only_downwards(name):
 def test_an_upward_import_is_caught(tmp_path):
     """The check itself can fail: a law module that reached for the bus would."""
     bad = tmp_path / "rhc.py"
-    bad.write_text("from rhc_hil.bus.protocol import Encoder\nimport argparse\n")
+    bad.write_text("from rhc_hil.bus.protocol import Encoder\nimport argparse\nimport time\n")
     assert violations("rhc_hil.controller.rhc", bad) == [
-        "argparse: the law does no I/O and knows no bus, telemetry or command line",
-        "rhc_hil.bus.protocol (bus layer) from the law layer"]
+        "argparse: the law does no I/O and knows no bus, telemetry, command line or clock",
+        "rhc_hil.bus.protocol (bus layer) from the law layer",
+        "time: the law does no I/O and knows no bus, telemetry, command line or clock"]
 
 
 def test_the_layers_cover_the_tree():

@@ -53,9 +53,16 @@ target_link_libraries(protocol_check PRIVATE m)
 enable_testing()
 add_test(NAME protocol_check COMMAND protocol_check)
 
+# The controller's loop core on a simulated clock, against a drive of its own: `ctest`, or run it.
+set(CORE_SOURCES controller_core.c rhc_protocol.c rhc_moves.c latency.c rhc_dbc.c)
+add_executable(loop_core_check loop_core_check.c ${CORE_SOURCES})
+target_compile_options(loop_core_check PRIVATE ${WARNINGS})
+target_link_libraries(loop_core_check PRIVATE rhc_step m)
+add_test(NAME loop_core_check COMMAND loop_core_check)
+
 # The controller process in C: SocketCAN (Linux), or the loopback bus server.
 if(CMAKE_SYSTEM_NAME STREQUAL "Linux")
-  add_executable(rhc-controller rhc_controller.c can_link.c rhc_protocol.c rhc_moves.c latency.c rhc_dbc.c)
+  add_executable(rhc-controller rhc_controller.c ${CORE_SOURCES} can_link.c)
   target_compile_options(rhc-controller PRIVATE ${WARNINGS})
   target_link_libraries(rhc-controller PRIVATE rhc_step m)
 endif()

@@ -10,13 +10,7 @@
 
 #include <stdint.h>
 
-#define RHC_COUNTER_MODULO 15
-#define RHC_MAX_COUNTER_DELTA 3
-#define RHC_RESYNC_RUN 2
-#define RHC_LATE_WINDOW 8
-#define RHC_TIME_LSB_S 1e-4
-#define RHC_TIME_STEPS 65536
-#define RHC_TIME_WRAP_S (RHC_TIME_LSB_S * RHC_TIME_STEPS)
+#include "rhc_constants.h" /* the counter rules and the time stamps' resolution, from the DBC and bus/protocol.py */
 
 /* the message numbers (id & 0x1F) of bus/rhc.dbc */
 enum rhc_cmd {
