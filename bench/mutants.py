@@ -581,6 +581,9 @@ MUTANTS = (
     Mutant("the loop core serves a deadline a whole period old instead of skipping it", "controller/process.py",
            "        if behind > 0:\n            self.overruns += behind", "        if behind > 1:\n"
            "            self.overruns += behind", ("tests/test_loop_core.py",)),
+    Mutant("the drive's loop core makes up the ticks a late call missed", "firmware_sim/process.py",
+           "        self.tick = max(previous_tick + 1, int((now - self.start) / self.period))",
+           "        self.tick = previous_tick + 1", ("tests/test_loop_core.py",)),
     Mutant("the loop core drives on while the drive is stopped", "controller/process.py",
            "        if self._hold_for(fb.state, tick):", "        if self._hold_for(fb.state, tick) and False:",
            ("tests/test_loop_core.py",)),

@@ -626,7 +626,9 @@ def serve(proc: ControllerProcess) -> None:
     due = time.monotonic()
     while due is not None and not proc.stop_event.is_set():
         pause = due - time.monotonic()
-        if pause > 0:
+        if pause > 0 and proc.phase is Phase.GO:
+            proc.go_event.wait(pause)  # SIGUSR1 starts it at once, with the fleet's other robots
+        elif pause > 0:
             time.sleep(pause)
         driving = proc.phase is Phase.DRIVING
         if driving and proc.driving_began is None:

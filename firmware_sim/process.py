@@ -364,34 +364,57 @@ class Firmware:
         }
 
 
+class RackLoop:
+    """The drives' loop core: a fixed rate on absolute deadlines of the first drive's clock
+    (its rate and duration), each drive stepped in turn. `step(now)` takes the instant and
+    hands back when it is next due; it sleeps and reads no clock. A deadline missed by more
+    than a period is skipped, not made up in a burst (the dynamics integrate over the real gap)."""
+
+    def __init__(self, drives: list[Firmware], start: float) -> None:
+        first = drives[0]
+        self.drives = drives
+        self.period = 1.0 / first.config.rate
+        self.start = start
+        self.end = start + first.config.duration if first.config.duration else None
+        self.tick = 0
+        for drive in drives:
+            drive.begin(start)
+
+    @property
+    def due(self) -> float:
+        """The instant of the next tick, on the first drive's clock."""
+        return self.start + (self.tick + 1) * self.period
+
+    def step(self, now: float) -> float | None:
+        """The tick due at `now` (the first drive's clock; late by more than a period, the ticks
+        missed are gone, as on a real drive); the next one's instant, or None once the
+        duration is over."""
+        if self.end is not None and now >= self.end:
+            return None
+        previous_tick = self.tick
+        self.tick = max(previous_tick + 1, int((now - self.start) / self.period))
+        for drive in self.drives:
+            drive.step(previous_tick, self.tick, now)
+        return self.due
+
+
 def run_loop(drives: list[Firmware], stop_event: threading.Event) -> None:
-    """The drives' fixed-rate loop on absolute monotonic deadlines (the first drive's rate
-    and duration), each drive stepped in turn. A deadline missed by more than a period is
-    skipped, not made up in a burst (the dynamics integrate over the real gap)."""
+    """The shell around the rack's loop core: sleep until it is due, call it with the first
+    drive's clock. One loop for the rack: the first drive's scheduling, in every drive's
+    summary; a tick called a period or more late counts towards the runaway guard."""
     first = drives[0]
-    period = 1.0 / first.config.rate
-    realtime = first.realtime  # one loop for the rack: the first drive's scheduling, in every drive's summary
+    realtime = first.realtime
     for drive in drives:
         drive.realtime = realtime
     realtime.enter()  # the receiver and the telemetry run already, at normal priority
-    start = first.clock()
-    for drive in drives:
-        drive.begin(drive.clock())
-    tick = 0
-    end = start + first.config.duration if first.config.duration else None
-    while not stop_event.is_set():
-        previous_tick = tick
-        tick += 1
-        pause = start + tick * period - first.clock()
+    rack = RackLoop(drives, first.clock())
+    due: float | None = rack.due
+    while due is not None and not stop_event.is_set():
+        pause = due - first.clock()
         if pause > 0:
             time.sleep(pause)
-        else:  # late by more than a period: the ticks missed are gone, as on a real drive
-            tick = max(tick, int((first.clock() - start) / period))
-        realtime.note(time.monotonic(), pause <= -period)
-        if end is not None and first.clock() >= end:
-            break
-        for drive in drives:
-            drive.step(previous_tick, tick, drive.clock())
+        realtime.note(time.monotonic(), pause <= -rack.period)
+        due = rack.step(first.clock())
 
 
 def receive(bus: can.BusABC, drives: list[Firmware], stop_event: threading.Event) -> None:

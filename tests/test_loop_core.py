@@ -1,5 +1,5 @@
-"""The controller's loop core, `step(now) -> next due`, driven on a simulated clock: the
-controller and the simulated drive in this one process, on a python-can virtual bus, each
+"""The loop cores, `step(now) -> next due`, driven on a simulated clock: the controller's and
+the simulated drive's (its rack loop) in this one process, on a python-can virtual bus, each
 stepped at instants the test chooses and handed every frame at the instant it says. Nothing
 sleeps (time.sleep raises here), so a stall, a watchdog trip, an operator's stop and the
 rejoins after them are each seconds of robot time in a fraction of that.
@@ -21,7 +21,7 @@ from rhc_hil.bus.protocol import COUNTER_MODULO, ESTOP_REASON_OPERATOR, Encoder,
 from rhc_hil.controller.config import ControllerConfig
 from rhc_hil.controller.process import ControllerProcess, Phase
 from rhc_hil.controller.trajectory_file import make_trajectory
-from rhc_hil.firmware_sim.process import Firmware, FirmwareConfig
+from rhc_hil.firmware_sim.process import Firmware, FirmwareConfig, RackLoop
 
 TS = 0.1
 DRIVE_TICK_S = 0.01          # the drive's loop at 100 Hz, a pose each tick
@@ -59,7 +59,7 @@ class Rig:
         self.drive = Firmware(FirmwareConfig(delay=DELAY_S, rate=1 / DRIVE_TICK_S, feedback_rate=1 / DRIVE_TICK_S,
                                              watchdog=WATCHDOG_S, start=_start_on_path(), no_telemetry=True),
                               bus=self.drive_bus)
-        self.drive.begin(self.now)
+        self.rack = RackLoop([self.drive], self.now)  # the drive's own loop core
         self.tick = 0
         self.due: float | None = self.now
         self.errors: list[tuple[float, float]] = []  # (instant, |position error| m), each period driven
@@ -84,7 +84,7 @@ class Rig:
         while self.now < until - 1e-9:
             self.tick += 1
             self.now = T0 + self.tick * DRIVE_TICK_S
-            self.drive.step(self.tick - 1, self.tick, self.now)
+            assert self.rack.step(self.now) == pytest.approx(self.now + DRIVE_TICK_S)
             self._deliver(self.controller_bus, self.core.decoder, self.core.feedback.on_frame)
             if controller_runs and self.due is not None and self.now >= self.due - 1e-9:
                 driving, held = self.core.phase is Phase.DRIVING, self.core.held_periods
@@ -194,3 +194,15 @@ def test_the_loop_core_rides_out_a_stall_trips_on_a_long_one_and_rejoins_after_a
     assert rig.driving_error(stalls_from, long_from) < SETTLED_BOUND_M
     assert rig.driving_error(rejoined + SETTLE_S, estop) < SETTLED_BOUND_M
     assert rig.driving_error(resumed + SETTLE_S, math.inf) < SETTLED_BOUND_M
+
+
+def test_the_drive_s_loop_core_skips_the_ticks_a_late_call_missed_and_ends_with_its_duration(no_sleep):
+    bus = can.Bus(interface="virtual", channel=f"loop-core-{uuid.uuid4().hex}")
+    drive = Firmware(FirmwareConfig(rate=100.0, duration=1.0, no_telemetry=True), bus=bus)
+    rack = RackLoop([drive], T0)
+    assert rack.step(T0 + 0.01) == pytest.approx(T0 + 0.02) and rack.tick == 1
+    # called 0.045 s late: ticks 2 to 5 are gone, and the dynamics integrate over the whole gap
+    assert rack.step(T0 + 0.065) == pytest.approx(T0 + 0.07) and rack.tick == 6
+    assert drive.loop_gap_max_s == pytest.approx(0.055) and drive.loop_late == 1
+    assert rack.step(T0 + 1.0) is None and rack.tick == 6  # the duration is over: nothing more runs
+    bus.shutdown()

@@ -376,7 +376,7 @@ static void period(rhc_core *c, double tick, double deadline) {
     c->held_since = -1.0;
   }
   const double t = c->reference_t = tick - c->start_s;
-  double wheels[RHC_NU][2];
+  double wheels[RHC_NU > STILL_MOVES ? RHC_NU : STILL_MOVES][2]; /* a plan, or a still one */
   int n_plan;
   double first_at;
   if (stale) {

@@ -5,14 +5,16 @@
  * core is called whenever it asks to be. Nothing sleeps and no clock is read. It drives the
  * core through:
  * - the start (heartbeat, latency learnt within a tick of the delay);
- * - stalls of 0.15 and 0.25 s, inside (h - 1) Ts: ridden out; a deadline a whole period
- *   behind the first call after them is skipped and counted, one less behind is served late;
- * - a stall of 1 s, beyond (h - 1) Ts + W + D: the watchdog's FAULT, cleared by the core;
+ * - stalls of 0.15 and 0.25 s, inside (n - 1) Ts + W + D for a plan of n moves: ridden out;
+ *   a deadline a whole period behind the first call after them is skipped and counted, one
+ *   less behind is served late;
+ * - a stall 0.5 s beyond (n - 1) Ts + W + D: the watchdog's FAULT, cleared by the core;
  * - an operator's stop (ESTOP, then HELD): no plan goes out, the wheels stand still; then a
  *   resume, and the core rejoins the path;
  * - the end of its duration: ENDED, and the wheels left still.
  * The tracking is the drive's own pose against the closed-form eight (Section 5.3), once each
- * start and rejoin settled. Exit 0 when every check holds; otherwise each failure on stderr,
+ * start and rejoin settled, and through the short stalls where the plan spans them. It runs
+ * for the horizon the tree was generated for (RHC_NU moves a plan, at most 16 sent). Exit 0 when every check holds; otherwise each failure on stderr,
  * and exit 1.
  */
 #include <math.h>
@@ -33,9 +35,13 @@
 #define T0 5000.0
 #define BUFFER_MAX 64
 #define SETTLE_S 2.0
-/* every run is the same (a simulated clock); its worst settled error was 1.77 mm: 2.8x that */
+/* every run is the same (a simulated clock); its worst settled error was 1.77 mm at h = 4 (1.70,
+   1.38 and 1.38 mm at h = 2, 10 and 20): 2.8x that */
 #define SETTLED_BOUND_M 0.005
 #define PI 3.14159265358979323846
+#define PLAN_MOVES (RHC_NU < RHC_MAX_PLAN_MOVES ? RHC_NU : RHC_MAX_PLAN_MOVES)
+#define RIDE_OUT_S ((PLAN_MOVES - 1) * TS + WATCHDOG_S + DELAY_S) /* the plan buffer's rule (docs/protocol.md) */
+#define LONG_STALL_S (RIDE_OUT_S + 0.5)
 
 typedef struct {
   double act_at, left, right, available;
@@ -262,6 +268,8 @@ int main(void) {
      stall of S comes S + one tick on: the deadline S - Ts behind it is served late (0.06 s),
      each one a whole period or more behind it is skipped, an overrun. */
   run_until(T0 + 6.0, 1);
+  const int followed = (PLAN_MOVES - 1) * TS > 0.25; /* the plan spans the stalls: followed as planned */
+  if (!followed) settled_from = INFINITY;
   run_to_a_call();
   int overruns = core.overruns;
   run_until(now + 0.15, 0);
@@ -274,18 +282,19 @@ int main(void) {
   check(core.overruns - overruns == 1, "after a stall of 0.25 s the deadline 0.16 s behind was not skipped");
   check(drive.watchdog_trips == 0 && drive.state == RHC_STATE_RUNNING, "the short stall tripped the watchdog");
   check(core.held_periods == 0, "the short stall held the robot");
+  if (!followed) settled_from = core.reference_t;
 
   /* a stall beyond (h - 1) Ts + W + D: the watchdog trips, the core clears it and rejoins */
   const double long_from_t = core.reference_t;
   check(core.reference_paused_s == 0.0, "the reference stood though the robot was never held");
-  run_until(now + 1.0, 0);
+  run_until(now + LONG_STALL_S, 0);
   check(drive.state == RHC_STATE_FAULT && drive.watchdog_trips == 1, "the long stall did not trip the watchdog");
   settled_from = INFINITY; /* the tracking is judged again once the rejoin settled */
   run_until(now + 3.0, 1);
   check(drive.state == RHC_STATE_RUNNING && core.fault_clears == 1, "the core did not clear the FAULT and drive again");
   check(core.held_periods >= 1, "the core did not hold while the drive was in FAULT");
-  /* the reference went back to where the robot stopped: 0.1 s held, 0.6 s of the stall not driven */
-  check(core.reference_paused_s > 0.5 && core.reference_t < long_from_t + 4.0 - 0.5,
+  /* the reference went back to where the robot stopped: the stall's last 0.5 s not driven */
+  check(core.reference_paused_s > 0.5 && core.reference_t < long_from_t + LONG_STALL_S + 3.0 - 0.5,
         "the reference did not stand while the drive was stopped");
   settled_from = core.reference_t + SETTLE_S;
 
