@@ -165,6 +165,7 @@ class ControllerProcess:
         self.telemetry = Telemetry(config.robot or f"robot{config.node}", "controller", config.zenoh_config,
                                    enabled=not config.no_telemetry, queryables={"config": self.active_config})
         self.telemetry_every = max(1, round(1.0 / (config.ts * config.telemetry_rate))) if config.telemetry_rate else 1
+        self.health_every = max(1, round(1.0 / config.ts))  # periods: the health sample and progress, 1 Hz
         self._clock_sync_due = 0.0
         self.policy = FirmwarePolicy(config.node, config.fault_recovery)
         self.held_periods = 0       # periods with no plan sent: the firmware in ESTOP (or FAULT, held)
@@ -507,7 +508,7 @@ class ControllerProcess:
         published_k, self._published_k = self._published_k, k
         if came_due(published_k, k, self.telemetry_every):
             self._publish_state(row, stale, result, tick, period)
-        if came_due(published_k, k, max(1, round(1 / ts))):
+        if came_due(published_k, k, self.health_every):
             self._publish_health(tick)
             if self.config.progress:
                 print(json.dumps({"t": round(t, 2), "delay_s": round(controller.delay, 4)}), flush=True)

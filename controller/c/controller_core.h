@@ -25,7 +25,6 @@
 
 #define RHC_SAMPLES_MAX 20000
 #define RHC_SENT_MAX 4096
-#define RHC_FIRMWARE_POLL_S 0.05 /* how often the core looks for the drive's heartbeat before it drives */
 
 enum rhc_phase { RHC_PHASE_FIRMWARE, RHC_PHASE_LEARNING, RHC_PHASE_DRIVING, RHC_PHASE_ENDED, RHC_PHASE_FAILED };
 enum rhc_drive_state { RHC_STATE_BOOT, RHC_STATE_READY, RHC_STATE_RUNNING, RHC_STATE_FAULT, RHC_STATE_ESTOP, RHC_STATE_HELD };
