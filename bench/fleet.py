@@ -29,6 +29,7 @@ from rich.table import Table
 
 from bench.docblock import marker, write_block
 from rhc_hil.run import run_quietly, spec_of
+from rhc_hil.runtime.periods import overrun_fraction
 
 RESULTS = Path(__file__).with_name("results") / "fleet.json"
 DOC = Path(__file__).resolve().parents[1] / "docs" / "operations.md"
@@ -63,7 +64,7 @@ def one_case(robots: int, fd: bool, args: argparse.Namespace, out: Path) -> dict
         "worst_rms_m": max((r["rms_position_error_m"] or 0.0) for r in bots),
         "worst_max_m": max((r["max_position_error_m"] or 0.0) for r in bots),
         "trips_mid_run": sum(r["watchdog_trips_mid_run"] or 0 for r in bots),
-        "overrun_fraction": overruns / periods if periods else None,
+        "overrun_fraction": overrun_fraction(periods, overruns),
         "sentinel_overrun_fraction": host.get("overrun_fraction"),
         "cpu_per_robot_per_s": sum(cpu) / len(cpu) if cpu else None,
         "bus_server_cpu_per_s": (fleet["bus_server_cpu_run_s"] / duration

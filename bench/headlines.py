@@ -9,7 +9,7 @@ from bench.docblock import Block, marker
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = tuple(ROOT / "bench" / "results" / f"{name}.json" for name in (
-    "repeat", "hil", "injection-combined", "fleet", "attacks", "campaign_speedup", "mutants"))
+    "repeat", "hil", "injection-combined", "khz", "fleet", "attacks", "campaign_speedup", "mutants"))
 
 
 def render(results: dict) -> str:
@@ -27,12 +27,17 @@ def render(results: dict) -> str:
     keyed = [c for c in attacks["cases"] if "no key" not in c["case"]]
     taken = sum(c["moves_taken_beyond_the_controllers"] + c["moves_applied_not_sent_by_the_controller"] for c in keyed)
     caught, partial = mutants["counts"].get("caught", 0), mutants.get("partial_runs", [])
+    khz = results["khz"]["headline"]
     return "\n".join([
         f"- the main job (D = {run['delay_s']:g} s, Ts = {run['ts_s']:g} s, {run['duration_s']:g} s runs): "
         f"{rms['median']:.2f} mm RMS over t >= 10 s at the median, {rms['min']:.2f}-{rms['max']:.2f} over "
         f"{len(repeat['runs'])} runs (`bench.repeat`);",
         f"- at 100 Hz, {len(runs_100hz)} runs of both solvers: at most {beyond:.2f} % of the periods overran beyond "
         f"the sentinel's (`bench.hil`);",
+        f"- the C controller at 1 kHz for {results['khz']['duration_s']:g} s: {khz['overrun_pct']:.2f} % of its "
+        f"deadlines overran (its FIFO sentinel {khz['sentinel_overrun_pct']:.2f} %), {khz['rms_last10s_mm']:.2f} mm "
+        f"RMS over the last 10 s (`bench.khz`);" if "error" not in khz else
+        f"- the C controller at 1 kHz: failed, {khz['error']} (`bench.khz`);",
         f"- combined link impairments: {met} of {len(combined['combined'])} runs met "
         f"`{combined['combined_expect']}` (`bench.injection`);",
         f"- a fleet on a 500 kbit/s bus: the knee of {knees}; "

@@ -30,6 +30,7 @@ from rich.table import Table
 from bench.docblock import write_block
 from bench.fleet import OVERRUN_EXCESS
 from rhc_hil.campaign.injection import CaseFailed, run_case
+from rhc_hil.runtime.periods import overrun_fraction
 
 RESULTS = Path(__file__).with_name("results") / "hil.json"
 DOC = Path(__file__).resolve().parents[1] / "docs" / "results.md"
@@ -53,7 +54,7 @@ def run_once(ts: float, solver: str, duration: float, delay: float) -> dict:
     host = summary.get("host")
     if not host:
         return {**row, "error": "the run has no sentinel figures"}
-    overrun_share = summary["overruns"] / max(summary["periods"], 1)
+    overrun_share = overrun_fraction(summary["periods"], summary["overruns"]) or 0.0
     row.update({
         "periods": summary["periods"], "overruns": summary["overruns"],
         "sentinel_periods": host["periods"], "sentinel_overruns": host["overruns"],

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from bench.docblock import marker, publish
 from rhc_hil.campaign.injection import CaseFailed, run_case
+from rhc_hil.runtime.periods import overrun_fraction
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).with_name("results") / "load.json"
@@ -53,7 +54,7 @@ def run_once(realtime: bool, hog_count: int, ts: float, duration_s: float) -> di
             return {**row, "error": str(failure).splitlines()[-1]}
     host = summary.get("host") or {}
     row.update({"periods": summary["periods"], "overruns": summary["overruns"],
-                "overrun_pct": 100 * summary["overruns"] / max(summary["periods"], 1),
+                "overrun_pct": 100 * (overrun_fraction(summary["periods"], summary["overruns"]) or 0.0),
                 "lateness_p99_ms": summary["lateness_s_p99"] * 1e3,
                 "sentinel_overrun_pct": 100 * (host.get("overrun_fraction") or 0.0),
                 "sentinel_lateness_p99_ms": host["lateness_s_p99"] * 1e3 if host.get("lateness_s_p99") else None,

@@ -29,6 +29,7 @@ from bench import (
     frame_budget,
     hil,
     injection,
+    khz,
     load,
     modes_hil,
     mutants,
@@ -44,7 +45,7 @@ from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
 BENCHES = (repeat, robustness, filter_ratio, paper, controller, codegen, campaign_speedup, campaign_hil, hil, modes_hil,
-           secoc, attacks, stalls, fleet, foxglove, load, mutants)
+           secoc, attacks, stalls, fleet, foxglove, load, khz, mutants)
 CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
                           controller.RESULTS, controller.others_block)
 CONTROLLER_ACADOS = Block("controller_acados", controller.DOC, controller.ACADOS_BEGIN, controller.ACADOS_END,

@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 HEARTBEAT_WAIT_S = 10.0
-TS_RANGE_S = (0.01, 0.1)  # the control periods the controller supports, s
+TS_RANGE_S = (0.01, 0.1)  # the control periods the Python controller supports, s
+# and the C controller's (rhc-controller): its step at h = 40 takes about 0.2 ms, so 1 kHz
+C_TS_RANGE_S = (0.001, 0.1)
 # The plan's first move acts this long after the measured latency: room for the step's own
 # computation and the drive's loop tick, so that each move acts at the instant planned.
 PLAN_LEAD_S = 0.005

@@ -4,6 +4,7 @@ samples and actual instants on the controller's clock."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -41,8 +42,9 @@ class CommandLink:
     send instant, as a receiving bus owns the arrival's."""
 
     def __init__(self, bus, encoder: Encoder, clock: ClockOffset,
-                 send_clock: Callable[[], float] = time.monotonic) -> None:
+                 send_clock: Callable[[], float] = time.monotonic, plan_moves: int = MAX_PLAN_MOVES) -> None:
         self.bus = bus
+        self.plan_moves = min(plan_moves, MAX_PLAN_MOVES)  # what a plan puts on the bus
         self.encoder = encoder
         self.clock = clock
         self.send_clock = send_clock
@@ -59,14 +61,19 @@ class CommandLink:
         self.send_failures += not sent
         return sent
 
+    def moves_in_flight(self, latency_s: float, step_s: float, horizon: int) -> int:
+        """The moves sent within `latency_s`, whose reports are still to come, at a plan of
+        `horizon` moves every `step_s` (and two periods more)."""
+        return math.ceil(latency_s / step_s + 2) * min(horizon, self.plan_moves)
+
     def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float) -> int:
         """Each (left, right) move j to act from first_at + j step_s (controller's monotonic
-        clock), in order, as one numbered plan of at most MAX_PLAN_MOVES moves (the rest of a
+        clock), in order, as one numbered plan of at most `plan_moves` moves (the rest of a
         longer horizon is not sent), stamped with the instant it went out. Returns how many
         frames went out."""
         self.last_sent_at = now = self.send_clock()
         self.plan = plan = (self.plan + 1) % PLAN_MODULO
-        count = min(len(wheel_moves), MAX_PLAN_MOVES)
+        count = min(len(wheel_moves), self.plan_moves)
         sent = 0
         for index in range(count):
             left, right = wheel_moves[index]

@@ -52,7 +52,7 @@ from .feedback import FeedbackListener
 from .firmware_policy import FirmwarePolicy
 from .kinematics import wheel_speeds
 from .latency import LatencyEstimator
-from .link import CommandLink
+from .link import SENT_KEPT, CommandLink
 from .report import controller_state_payload
 from .runlog import LogWriter, Window
 from .trajectory import Shifted
@@ -179,7 +179,7 @@ class ControllerProcess:
     def attach(self, bus: ReconnectingBus) -> None:
         """The bus, once opened."""
         self.bus = bus
-        self.link = CommandLink(bus, self.encoder, self.clock, self.send_clock)
+        self.link = CommandLink(bus, self.encoder, self.clock, self.send_clock, self.params.rhc.plan_moves)
 
     def active_config(self) -> dict:
         """The active parameters, for the rhc/<robot>/controller/config queryable."""
@@ -360,6 +360,12 @@ class ControllerProcess:
         if not self.learning_from:
             self.learning_from, self._learning_deadline = now, now + patience
         if self.latency.learnt:
+            in_flight = self.link.moves_in_flight(self.latency.measured_s + self.latency.spread_s, self.config.ts,
+                                                  self.params.rhc.horizon)
+            if in_flight > SENT_KEPT:
+                raise BusError(f"a latency of {self.latency.measured_s * 1e3:.0f} ms at Ts = {self.config.ts:g} s "
+                               f"puts {in_flight} moves in flight, more than the {SENT_KEPT} the controller "
+                               "remembers to match the drive's reports: lower rhc.plan_moves or raise --ts")
             if not self.config.progress:
                 learnt_after = self.learnt_at - self.learning_from
                 print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "

@@ -51,6 +51,9 @@ class LimitParams:
     accel_max: float = 2.0
     ang_accel_max: float = 20.0
 
+# A plan's moves are numbered by how many follow each, in WheelCmd's 4-bit Remaining (bus/rhc.dbc)
+PLAN_MOVES_MAX = 16
+
 
 @dataclass(frozen=True)
 class RhcParams:
@@ -65,6 +68,7 @@ class RhcParams:
     r: tuple[float, float] = (0.001, 0.001)
     prediction_filter_ratio: float = 1.0
     hidden_delay_max_s: float = 0.5
+    plan_moves: int = 16      # moves of each plan put on the bus, a frame each
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,8 @@ def validate(params: Params) -> None:
     _positive("rhc.sample_time_s", rhc.sample_time_s)
     if not 1 <= rhc.horizon <= 200:
         raise ConfigError(f"rhc.horizon must be in 1..200, got {rhc.horizon}")
+    if not 2 <= rhc.plan_moves <= PLAN_MOVES_MAX:  # the drive learns a plan's step from two of its moves
+        raise ConfigError(f"rhc.plan_moves must be in 2..{PLAN_MOVES_MAX}, got {rhc.plan_moves}")
     if rhc.mode not in MODES:
         raise ConfigError(f"rhc.mode must be one of {', '.join(MODES)}, got {rhc.mode!r}")
     if not 0 <= rhc.delay_s <= 5.0:

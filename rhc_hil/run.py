@@ -368,10 +368,18 @@ def controller_for(spec: RunSpec, node: int, out: Path, key: str | None, zenoh_c
                    channel: str, offset: tuple[float, float] = (0.0, 0.0),
                    begin_on_signal: bool = False) -> ControllerConfig:
     """One controller's config: the spec's, with this process's bus, node, folder, key file,
-    Zenoh config and offset."""
+    Zenoh config, offset and stale rule."""
     return dataclasses.replace(spec.controller, interface=interface, channel=channel, node=node, out=str(out),
                                key=key, zenoh_config=zenoh_config, offset=offset, begin_on_signal=begin_on_signal,
-                               robot=spec.robot(node))
+                               robot=spec.robot(node), stale_periods=stale_periods_for(spec))
+
+
+def stale_periods_for(spec: RunSpec) -> int:
+    """The control periods without a pose before the controller holds: its own count, or as
+    many periods as three of the drive's pose periods span if that is more (a 1 kHz
+    controller hears a 100 Hz drive's pose every 10 periods)."""
+    control = spec.controller
+    return max(control.stale_periods, math.ceil(3 / (spec.drive.feedback_rate * control.ts) - 1e-9))
 
 
 def with_compiled(spec: RunSpec, say) -> RunSpec:
@@ -583,7 +591,8 @@ def c_controller_argv(spec: RunSpec, interface: str, channel: str, out: Path) ->
     # emulation): the wait for its heartbeat is long, and the run sees a drive that died
     control = spec.controller
     return [spec.c_controller, *bus, "--node", str(spec.node), "--trajectory", control.trajectory,
-            "--ts", str(control.ts), "--duration", str(control.duration), "--heartbeat-timeout",
+            "--ts", str(control.ts), "--duration", str(control.duration), "--stale-periods",
+            str(stale_periods_for(spec)), "--heartbeat-timeout",
             str(C_HEARTBEAT_WAIT_S), "--out", str(out),
             *(["--realtime", control.realtime] if control.realtime is not None else [])]
 
@@ -708,8 +717,10 @@ def print_summary(summary: dict) -> None:
                   f"{'n/a' if measured is None else f'{measured * 1e3:.1f}'} / "
                   f"{summary['delay_s'] * 1e3:.1f} ms")
     host = summary.get("host") or {}
-    host_overruns = f" (sentinel {host['overruns']} of {host['periods']})" if host else ""
-    table.add_row("overruns", f"{summary['overruns']} of {summary['periods']} periods{host_overruns}")
+    # of the deadlines due: those served and those skipped (a whole period or more behind)
+    host_overruns = f" (sentinel {host['overruns']} of {host['periods'] + host['overruns']})" if host else ""
+    table.add_row("overruns", f"{summary['overruns']} of {summary['periods'] + summary['overruns']} deadlines"
+                  f"{host_overruns}")
     step = [summary.get(f"{name}_time_us_p{q}") for name in ("step", "identify") for q in (50, 99)]
     scoring = "" if None in step[2:] else f", {step[2]:.0f} / {step[3]:.0f} us"
     table.add_row("step / hidden-delay scoring after it, p50 / p99",

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rhc_hil.controller.config import TS_RANGE_S, ControllerConfig
+from rhc_hil.controller.config import C_TS_RANGE_S, TS_RANGE_S, ControllerConfig
 from rhc_hil.firmware_sim.process import FirmwareConfig
 from rhc_hil.params import MODES
 
@@ -78,9 +78,10 @@ class RunSpec:
         if differ:
             raise SpecError(f"the drive and the controller are told different {differ[0]}: the processes of a run "
                             "share it")
-        low, high = TS_RANGE_S
+        low, high = C_TS_RANGE_S if self.program == "c" else TS_RANGE_S
         if not low <= control.ts <= high + 1e-12:
-            raise SpecError(f"--ts must be between {low} and {high} s, got {control.ts:g}")
+            which = " with --controller c" if self.program == "c" else " (--controller c: from 0.001 s)"
+            raise SpecError(f"--ts must be between {low} and {high} s{which}, got {control.ts:g}")
         if control.mode not in MODES:
             raise SpecError(f"--mode must be one of {', '.join(MODES)}, got {control.mode!r}")
         if not (math.isfinite(control.duration) and control.duration >= 0):

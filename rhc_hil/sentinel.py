@@ -26,6 +26,7 @@ from pathlib import Path
 
 from rhc_hil.bus.lifetime import stop_with_parent
 from rhc_hil.controller.runlog import Window
+from rhc_hil.runtime.periods import overrun_fraction
 from rhc_hil.runtime.realtime import RealtimeRefused, enter_realtime, request_of
 
 POLL_S = 0.002            # the longest sleep between two wake-ups
@@ -38,8 +39,8 @@ class SentinelStats:
     """Lateness at each deadline and gaps between wake-ups, kept in bounded memory."""
 
     ts: float
-    periods: int = 0
-    overruns: int = 0                  # woke after the next deadline had passed too
+    periods: int = 0                   # deadlines served
+    overruns: int = 0                  # deadlines skipped: a whole period or more had passed them
     stalls: int = 0                    # gaps more than STALL_S longer than the sleep asked for
     gap_max_s: float = 0.0
     # the controller's own window, so both percentiles are computed the same way
@@ -48,9 +49,8 @@ class SentinelStats:
     window_gap_max_s: float = 0.0
 
     def note_deadline(self, lateness: float) -> None:
-        """One deadline, reached `lateness` seconds late."""
+        """One deadline served, `lateness` seconds late."""
         self.periods += 1
-        self.overruns += lateness > self.ts
         self.lateness_s.add(lateness)
         self.window_lateness_max_s = max(self.window_lateness_max_s, lateness)
 
@@ -72,7 +72,7 @@ class SentinelStats:
     def summary(self) -> dict:
         """The figures every run summary carries."""
         return {"sample_time_s": self.ts, "periods": self.periods, "overruns": self.overruns,
-                "overrun_fraction": self.overruns / self.periods if self.periods else None,
+                "overrun_fraction": overrun_fraction(self.periods, self.overruns),
                 "lateness_s_p50": self.lateness_s.percentile(50), "lateness_s_p99": self.lateness_s.percentile(99),
                 "gap_max_s": self.gap_max_s,
                 "stalls_over_20ms": self.stalls}
@@ -94,8 +94,14 @@ def run_sentinel(ts: float, duration: float, stop, on_status=None) -> SentinelSt
         stats.note_gap(now - last, asked)
         last = now
         if now >= deadline:
-            stats.note_deadline(now - deadline)
-            k += 1  # as the controller does: a late deadline is caught up, not skipped
+            # as the controller's loop core does: the deadlines a whole period or more behind
+            # are skipped, each an overrun, and the latest is served
+            behind = math.floor((now - start) / ts + 1e-9) - k
+            if behind > 0:
+                stats.overruns += behind
+                k += behind
+            stats.note_deadline(now - (start + k * ts))
+            k += 1
         if on_status is not None and now >= status_due:
             on_status(stats.status(now))
             status_due = now + STATUS_EVERY_S

@@ -187,10 +187,11 @@ def watchdog_bound_s(watchdog_s: float, host_gap_s: float = 0.0, margin_s: float
 
 
 def plan_buffer_s(delay_s: float, ts: float = PARAMS.rhc.sample_time_s, horizon: int = PARAMS.rhc.horizon,
-                  lead_s: float = PLAN_LEAD_S) -> float:
+                  lead_s: float = PLAN_LEAD_S, plan_moves: int = PARAMS.rhc.plan_moves) -> float:
     """How long after its last plan went out a dead controller's plan still drives the wheels:
-    the plan's first move acts after the latency and the lead, and it holds h moves Ts apart."""
-    return delay_s + lead_s + horizon * ts
+    the plan's first move acts after the latency and the lead, and it holds h moves Ts apart
+    (as many as rhc.plan_moves lets on the bus)."""
+    return delay_s + lead_s + min(horizon, plan_moves) * ts
 
 
 # --- resuming after a stop ---------------------------------------------------------------------

@@ -138,7 +138,8 @@ POSITIVE = ("real", 0.0, math.inf, False, False)
 CONFIG_KINDS = {
     **{("robot", k): POSITIVE for k in DEFAULTS["robot"]},
     **{("limits", k): POSITIVE for k in DEFAULTS["limits"]},
-    ("rhc", "sample_time_s"): POSITIVE, ("rhc", "horizon"): ("int", 1, 200), ("rhc", "mode"): ("mode",),
+    ("rhc", "sample_time_s"): POSITIVE, ("rhc", "horizon"): ("int", 1, 200), ("rhc", "plan_moves"): ("int", 2, 16),
+    ("rhc", "mode"): ("mode",),
     ("rhc", "delay_s"): ("real", 0.0, 5.0, True, True),
     ("rhc", "a_r"): ("list", ("real", 0.0, 1.0, False, False), 3),
     ("rhc", "q"): ("list", ("real", 0.0, math.inf, True, False), 3),

@@ -11,23 +11,29 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from rhc_hil.bus.connect import free_port, start_fallback_server
+from rhc_hil.bus.protocol import frame_id
 from rhc_hil.controller.compiled import MOVES_MAX, TIMELINE_CDEF, CompiledRhc, StepLibrary
 from rhc_hil.controller.rhc import RecedingHorizonController
 from rhc_hil.controller.trajectory import Circle, FigureEight, Line, Shifted
 
-from bench.spread import SCENARIOS
+from bench.spread import EIGHT_START_ON_PATH, SCENARIOS
 from rhc_hil.codegen import X86_64_V3_FEATURES, build_key, cpu_target_flags, host_target_flags
 from rhc_hil.params import load_params
+from rhc_hil.runtime.periods import overrun_fraction
 from rhc_hil.simulate import KinematicPlant, position_errors, simulate, tracking_stats
 from tests.bounds import scenario_bound
-from tests.hil_helpers import rhc_hil, tracking_from_log, wait_for_line
+from tests.hil_helpers import rhc_hil, tracking_from_bus, tracking_from_log, wait_for_line
 from tests.resume_checks import Listener, assert_rejoined_after_the_resume, estop_reset_and_resume, shut_down
 from tests.test_realtime import UNPRIVILEGED
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None or shutil.which("cc") is None,
                                 reason="needs cmake and a C compiler")
@@ -444,6 +450,51 @@ def test_the_c_controller_drives_the_python_firmware_over_the_fallback_bus(run_c
     realtime = json.loads((out / "controller.json").read_text())["realtime"]  # --realtime, handed on
     assert realtime["asked_priority"] == 50 and realtime["granted"] == (os.geteuid() == 0)
     assert realtime["demoted_at_monotonic_s"] is None
+
+
+@pytest.mark.slow
+def test_the_c_controller_at_1_khz_holds_its_period_beside_a_fifo_sentinel_and_tracks_within_the_100_hz_bound(
+        run_cache, tmp_path):
+    """rhc-controller at Ts = 1 ms (examples/params/1khz.toml: h = 40, two moves a plan), the
+    drive's loop at 1 kHz, both at SCHED_FIFO, D = 0.3 s, from on the path, over the fallback
+    bus: its overruns within 0.1 % of the FIFO sentinel's (the issue's figure, as bench.fleet's
+    OVERRUN_EXCESS), tracking judged from the drive's side within the 100 Hz C controller's
+    bounds (bench.spread's c_controller), the latency within that scenario's, and no plan on
+    the bus longer than plan_moves."""
+    out = tmp_path / "run"
+    capture = out / "capture.log"
+    wall_minus_monotonic_s = time.time() - time.monotonic()
+    done = cli("run", "--controller", "c", "--config", str(ROOT / "examples" / "params" / "1khz.toml"),
+               "--ts", "0.001", "--firmware-rate", "1000", "--realtime", "--delay", "0.3", "--duration", "12",
+               f"--start={EIGHT_START_ON_PATH}", "--no-telemetry", "--record-bus", str(capture), "--out", str(out),
+               env=run_cache, timeout=300)
+    assert done.returncode == 0, done.stderr + done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sample_time_s"] == 0.001 and summary["horizon"] == 40
+    granted = os.geteuid() == 0
+    assert summary["realtime"]["granted"] == granted and summary["realtime"]["demoted_at_monotonic_s"] is None
+    host = summary["host"]
+    assert host["sample_time_s"] == 0.001
+    excess = overrun_fraction(summary["periods"], summary["overruns"]) - host["overrun_fraction"]
+    assert summary["periods"] >= 11_000 and excess <= 0.001, (summary["overruns"], host["overruns"])
+    assert 0.0 <= summary["latency_measured_s"] - 0.3 <= scenario_bound("c_controller", "latency_error_ms")
+    assert summary["stale_periods"] == 0 and summary["watchdog_trips_mid_run"] == 0
+    assert sum(summary["frames_rejected"].values()) == 0 and sum(summary["firmware"]["frames_rejected"].values()) == 0
+    drive = tracking_from_bus(capture, summary["start_monotonic_s"], wall_minus_monotonic_s)
+    assert drive["poses"] > 0.95 * 100 * 12  # the drive's 100 Hz poses
+    assert drive["rms_last10s_m"] <= scenario_bound("c_controller", "rms_last10s_mm")
+    assert drive["max_last10s_m"] <= scenario_bound("c_controller", "max_last10s_mm")
+    assert _remaining_on_the_bus(capture) == {0, 1}  # plan_moves = 2: each plan a move and the one after it
+
+
+def _remaining_on_the_bus(capture: Path) -> set[int]:
+    """The Remaining signal of every WheelCmd frame in a python-can log, decoded by cantools."""
+    from rhc_hil.bus.protocol import database
+
+    message = database().get_message_by_name("WheelCmd")
+    wheel_cmd = frame_id("WheelCmd", 1)
+    return {message.decode(m.data, decode_choices=False)["Remaining"] for m in can.LogReader(str(capture))
+            if m.arbitration_id == wheel_cmd}
 
 
 @pytest.mark.slow

@@ -37,6 +37,8 @@ def test_a_run_is_a_library_call_that_returns_its_figures(tmp_path):
 
 @pytest.mark.parametrize("change,says", [
     ({"controller": ControllerConfig(ts=0.5)}, "--ts must be between"),
+    ({"controller": ControllerConfig(ts=0.001)}, "--ts must be between 0.01 and 0.1 s .--controller c: from 0.001"),
+    ({"controller": ControllerConfig(ts=0.0005), "program": "c"}, "between 0.001 and 0.1 s with --controller c"),
     ({"drive": FirmwareConfig(fd=True)}, "told different fd"),
     ({"drive": FirmwareConfig(clock_offset=2.0)}, "--clock separate"),
     ({"robots": 3, "gateway": "--fwd-delay 0.1"}, "--robots 3 does not take --gateway"),
@@ -150,3 +152,15 @@ def test_a_run_refuses_a_bus_where_a_drive_already_answers_on_its_node(tmp_path)
     assert [line for line in second.stderr.splitlines() if "error" in line] == second.stderr.splitlines()[-1:]
     assert "Traceback" not in second.stderr
     assert not (tmp_path / "run" / "firmware.out").exists()  # nothing of its own started
+
+
+def test_a_1_khz_controller_holds_after_three_of_the_drive_s_pose_periods_not_three_of_its_own():
+    from rhc_hil.run import controller_for, stale_periods_for
+
+    at_1khz = RunSpec(controller=ControllerConfig(ts=0.001), program="c")
+    assert stale_periods_for(at_1khz) == 30  # the drive's pose comes at 100 Hz: every 10 periods
+    assert stale_periods_for(RunSpec()) == 3  # Ts = 0.1 s: its own 3 periods are the longer
+    assert stale_periods_for(RunSpec(controller=ControllerConfig(ts=0.01))) == 3  # exactly three poses
+    faster = dataclasses.replace(at_1khz, drive=FirmwareConfig(feedback_rate=1000.0))
+    assert stale_periods_for(faster) == 3
+    assert controller_for(at_1khz, 1, ".", None, None, "remote", "x").stale_periods == 30

@@ -25,6 +25,7 @@ from rhc_hil.bus.connect import RECONNECT_RETRY_S, vcan_exists
 from rhc_hil.bus.load import capture_load
 from rhc_hil.bus.protocol import STATE_NAMES, Decoder, Encoder, frame_id, wrapped_time
 
+from rhc_hil.runtime.periods import overrun_fraction
 from tests.bounds import EMULATED, LATENCY_ABOVE_TOL_S, LATENCY_TOL_S, STARVED_OVERRUN_FRACTION, VM_HIL_RMS_BOUND_M
 from tests.fault_checks import assert_nothing_unsafe
 
@@ -46,7 +47,7 @@ LIGHT_FIRMWARE = [*LIGHT, "--rate", "100"] if EMULATED else ["--no-telemetry"]
 
 def _starved(summary: dict) -> bool:
     """True inside the VM when the controller overran more than STARVED_OVERRUN_FRACTION of its periods."""
-    return EMULATED and summary["overruns"] > STARVED_OVERRUN_FRACTION * max(1, summary["periods"])
+    return EMULATED and (overrun_fraction(summary["periods"], summary["overruns"]) or 0.0) > STARVED_OVERRUN_FRACTION
 
 
 def _skip_if_starved(summary: dict) -> None:

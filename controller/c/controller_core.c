@@ -112,7 +112,7 @@ static void send_clear_errors(rhc_core *c) {
    remembered with its frame's send instant, for its report. */
 static void send_plan(rhc_core *c, double first_at, const double wheels[][2], int count) {
   c->plan_number = (c->plan_number + 1) % RHC_PLAN_MODULO;
-  if (count > RHC_MAX_PLAN_MOVES) count = RHC_MAX_PLAN_MOVES;
+  if (count > (int)RHC_PARAM_PLAN_MOVES) count = (int)RHC_PARAM_PLAN_MOVES; /* rhc.plan_moves, at most 16 */
   for (int j = 0; j < count; ++j) {
     const double planned = first_at + j * c->opt.ts;
     uint8_t data[8];
@@ -312,6 +312,17 @@ static double learn(rhc_core *c, double now) {
     c->learning_deadline = now + patience;
   }
   if (c->latency.learnt) {
+    /* every move sent within the latency must still be remembered when its report comes */
+    const int per_plan = RHC_NU < (int)RHC_PARAM_PLAN_MOVES ? RHC_NU : (int)RHC_PARAM_PLAN_MOVES;
+    const double in_flight = ceil((c->latency.measured_s + c->latency.spread_s) / c->opt.ts + 2) * per_plan;
+    if (in_flight > RHC_SENT_MAX) {
+      char why[256];
+      snprintf(why, sizeof(why), "a latency of %.0f ms at Ts = %g s puts %.0f moves in flight, more than the %d "
+               "the controller remembers to match the drive's reports: lower rhc.plan_moves or raise --ts",
+               c->latency.measured_s * 1e3, c->opt.ts, in_flight, RHC_SENT_MAX);
+      fail(c, why);
+      return NAN;
+    }
     printf("rhc-controller: latency learnt: %.1f ms (spread %.1f ms) after %.2f s\n", c->latency.measured_s * 1e3,
            c->latency.spread_s * 1e3, c->learnt_at - c->learning_from);
     c->phase = RHC_PHASE_DRIVING;

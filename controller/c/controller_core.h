@@ -24,7 +24,7 @@
 #include "timeline.h"
 
 #define RHC_SAMPLES_MAX 20000
-#define RHC_SENT_MAX 4096
+#define RHC_SENT_MAX 8192 /* moves remembered to match the drive's reports */
 
 enum rhc_phase { RHC_PHASE_FIRMWARE, RHC_PHASE_LEARNING, RHC_PHASE_DRIVING, RHC_PHASE_ENDED, RHC_PHASE_FAILED };
 enum rhc_drive_state { RHC_STATE_BOOT, RHC_STATE_READY, RHC_STATE_RUNNING, RHC_STATE_FAULT, RHC_STATE_ESTOP, RHC_STATE_HELD };

@@ -14,7 +14,7 @@
  * - the end of its duration: ENDED, and the wheels left still.
  * The tracking is the drive's own pose against the closed-form eight (Section 5.3), once each
  * start and rejoin settled, and through the short stalls where the plan spans them. It runs
- * for the horizon the tree was generated for (RHC_NU moves a plan, at most 16 sent). Exit 0 when every check holds; otherwise each failure on stderr,
+ * for the horizon the tree was generated for (RHC_NU moves a plan, at most rhc.plan_moves sent). Exit 0 when every check holds; otherwise each failure on stderr,
  * and exit 1.
  */
 #include <math.h>
@@ -39,7 +39,7 @@
    1.38 and 1.38 mm at h = 2, 10 and 20): 2.8x that */
 #define SETTLED_BOUND_M 0.005
 #define PI 3.14159265358979323846
-#define PLAN_MOVES (RHC_NU < RHC_MAX_PLAN_MOVES ? RHC_NU : RHC_MAX_PLAN_MOVES)
+#define PLAN_MOVES (RHC_NU < (int)RHC_PARAM_PLAN_MOVES ? RHC_NU : (int)RHC_PARAM_PLAN_MOVES)
 #define RIDE_OUT_S ((PLAN_MOVES - 1) * TS + WATCHDOG_S + DELAY_S) /* the plan buffer's rule (docs/protocol.md) */
 #define LONG_STALL_S (RIDE_OUT_S + 0.5)
 

@@ -339,7 +339,11 @@ static int parse(int argc, char **argv) {
       if (x < 1 || x > 63 || x != floor(x)) return usage(why);
       opt.core.node = (int)x;
     } else if (!strcmp(name, "--ts")) {
-      if (x < 0.01 || x > 0.1) return usage("--ts: the control period must be 0.01 .. 0.1 s");
+      if (x < RHC_TS_MIN_S || x > RHC_TS_MAX_S + 1e-12) {
+        static char range[80];
+        snprintf(range, sizeof range, "--ts: the control period must be %g .. %g s", RHC_TS_MIN_S, RHC_TS_MAX_S);
+        return usage(range);
+      }
       opt.core.ts = x;
     } else if (!strcmp(name, "--cpu")) {
       if (x != floor(x) || x >= sysconf(_SC_NPROCESSORS_CONF) || x >= CPU_SETSIZE) return usage("--cpu: no such CPU");

@@ -14,3 +14,11 @@ def came_due(previous_tick: int, tick: int, every: int) -> bool:
     `previous_tick` to `tick`: the two lie on either side of a multiple of `every` (at most one
     run for however many multiples a late iteration jumps over; the runs missed are gone)."""
     return tick // every > previous_tick // every
+
+
+def overrun_fraction(periods: int, overruns: int) -> float | None:
+    """The share of a loop's deadlines that it skipped: `overruns` (deadlines a whole period or
+    more behind when the loop came to them) over every deadline due, those `periods` served
+    and those skipped. None before any deadline."""
+    due = periods + overruns
+    return overruns / due if due else None
