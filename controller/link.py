@@ -4,7 +4,6 @@ samples and actual instants on the controller's clock."""
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -52,6 +51,7 @@ class CommandLink:
         # (instant stamp, plan) -> (sent at, planned at): plan k's move 1 and plan k+1's move 0 share an instant
         self._sent: OrderedDict[tuple[int, int], tuple[float, float]] = OrderedDict()
         self.plan = -1  # the number of the last plan sent
+        self.moves_sent = 0  # every move that went out
         self.unmatched_reports = 0
         self.send_failures = 0
 
@@ -60,11 +60,6 @@ class CommandLink:
         sent = send_frame(self.bus, self.encoder, name, 0.02, **signals)
         self.send_failures += not sent
         return sent
-
-    def moves_in_flight(self, latency_s: float, step_s: float, horizon: int) -> int:
-        """The moves sent within `latency_s`, whose reports are still to come, at a plan of
-        `horizon` moves every `step_s` (and two periods more)."""
-        return math.ceil(latency_s / step_s + 2) * min(horizon, self.plan_moves)
 
     def send_plan(self, first_at: float, wheel_moves: list[tuple[float, float]], step_s: float) -> int:
         """Each (left, right) move j to act from first_at + j step_s (controller's monotonic
@@ -83,6 +78,7 @@ class CommandLink:
                          ActAt=stamp):
                 self._sent[stamp_key(stamp), plan] = (now, planned)
                 sent += 1
+                self.moves_sent += 1
         while len(self._sent) > SENT_KEPT:
             self._sent.popitem(last=False)
         return sent

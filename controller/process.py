@@ -102,6 +102,7 @@ class ControllerProcess:
         self._waiting_since: float | None = None  # the first look for the drive
         self._first_state: str | None = None      # the drive's state when first heard
         self._learning_deadline = 0.0
+        self._learning_moves_from = 0  # the link's moves_sent as learning began
         self._said_ready = False
         self.driving_began: float | None = None   # the first driving period's instant: deadlines from here
         self._end_at: float | None = None
@@ -359,13 +360,13 @@ class ControllerProcess:
         patience = self.config.heartbeat_timeout + 2 * MAX_LATENCY_S
         if not self.learning_from:
             self.learning_from, self._learning_deadline = now, now + patience
+            self._learning_moves_from = self.link.moves_sent
+        if not self.latency.samples and self.link.moves_sent - self._learning_moves_from > SENT_KEPT:
+            # a report is matched to its move by what the link remembers: none can be now
+            raise BusError(f"no move report from firmware node {self.config.node} came back within the "
+                           f"{SENT_KEPT} moves the controller remembers ({now - self.learning_from:.1f} s at "
+                           f"Ts = {self.config.ts:g} s): the latency is longer; lower rhc.plan_moves or raise --ts")
         if self.latency.learnt:
-            in_flight = self.link.moves_in_flight(self.latency.measured_s + self.latency.spread_s, self.config.ts,
-                                                  self.params.rhc.horizon)
-            if in_flight > SENT_KEPT:
-                raise BusError(f"a latency of {self.latency.measured_s * 1e3:.0f} ms at Ts = {self.config.ts:g} s "
-                               f"puts {in_flight} moves in flight, more than the {SENT_KEPT} the controller "
-                               "remembers to match the drive's reports: lower rhc.plan_moves or raise --ts")
             if not self.config.progress:
                 learnt_after = self.learnt_at - self.learning_from
                 print(f"rhc-hil controller: latency learnt: {self.latency.measured_s * 1e3:.1f} ms "

@@ -155,11 +155,13 @@ def sample_timed_poses(frames: Iterable[tuple[float, str, dict]]) -> list[tuple[
 
 
 def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monotonic_s: float,
-                      settle_s: float = 10.0, last_s: float = 10.0, node: int = 1) -> dict:
+                      settle_s: float = 10.0, last_s: float = 10.0, node: int = 1,
+                      until_s: float = math.inf) -> dict:
     """Tracking errors from the drive's side: each pose the drive put on the bus (Pose, paired
     by counter with its PoseTime) at the instant the drive sampled it on its own clock, against
     the closed-form eight at that instant less the reference's start (`start_monotonic_s`, the
-    controller's t = 0). Nothing the controller computed or logged enters but that start.
+    controller's t = 0), up to t = `until_s` (the poses after the last move acted are the
+    stop's). Nothing the controller computed or logged enters but that start.
     The capture is a python-can log with wall-clock stamps; `wall_minus_monotonic_s` takes
     them to the monotonic clock, to unwrap the 6.5536 s SampleTime stamps (0.1 ms steps)."""
     import can
@@ -173,6 +175,8 @@ def tracking_from_bus(capture: Path, start_monotonic_s: float, wall_minus_monoto
     rows = []
     for sampled, x, y in sample_timed_poses(frames):
         t = sampled - start_monotonic_s
+        if t > until_s:
+            break
         x_r, y_r = eight_reference(t)
         rows.append((t, math.hypot(x - x_r, y - y_r)))
     return {**window_stats(rows, settle_s, last_s), "poses": len(rows)}

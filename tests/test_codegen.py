@@ -480,21 +480,40 @@ def test_the_c_controller_at_1_khz_holds_its_period_beside_a_fifo_sentinel_and_t
     assert 0.0 <= summary["latency_measured_s"] - 0.3 <= scenario_bound("c_controller", "latency_error_ms")
     assert summary["stale_periods"] == 0 and summary["watchdog_trips_mid_run"] == 0
     assert sum(summary["frames_rejected"].values()) == 0 and sum(summary["firmware"]["frames_rejected"].values()) == 0
-    drive = tracking_from_bus(capture, summary["start_monotonic_s"], wall_minus_monotonic_s)
+    # the last move acts the injected delay after the controller's duration: the poses after it
+    # are the stop's, as the recorder goes on hearing the drive while the run shuts down
+    drive = tracking_from_bus(capture, summary["start_monotonic_s"], wall_minus_monotonic_s, until_s=12.0 + 0.3)
     assert drive["poses"] > 0.95 * 100 * 12  # the drive's 100 Hz poses
     assert drive["rms_last10s_m"] <= scenario_bound("c_controller", "rms_last10s_mm")
     assert drive["max_last10s_m"] <= scenario_bound("c_controller", "max_last10s_mm")
-    assert _remaining_on_the_bus(capture) == {0, 1}  # plan_moves = 2: each plan a move and the one after it
+    # plan_moves = 2: each plan a move and the one after it
+    assert {m["Remaining"] for m in _wheel_cmds_on_the_bus(capture)} == {0, 1}
 
 
-def _remaining_on_the_bus(capture: Path) -> set[int]:
-    """The Remaining signal of every WheelCmd frame in a python-can log, decoded by cantools."""
+@pytest.mark.slow
+def test_a_c_controller_whose_latency_outlasts_the_moves_it_remembers_stops_in_one_line_before_it_drives(
+        run_cache, tmp_path):
+    """At 1 kHz with two moves a plan, 4.5 s of latency puts 9000 moves in flight, more than the
+    8192 rhc-controller keeps to match the drive's reports: once it has forgotten its first
+    move with no report back, one line and a failed run, and the wheels never driven."""
+    out = tmp_path / "run"
+    done = cli("run", "--controller", "c", "--config", str(ROOT / "examples" / "params" / "1khz.toml"),
+               "--ts", "0.001", "--firmware-rate", "1000", "--delay", "4.5", "--duration", "12", "--no-telemetry",
+               "--no-figures", "--record-bus", str(out / "capture.log"), "--out", str(out), env=run_cache, timeout=300)
+    assert done.returncode == 1, done.stderr + done.stdout
+    assert "came back within the 8192 moves the controller remembers" in done.stderr
+    moves = _wheel_cmds_on_the_bus(out / "capture.log")
+    assert len(moves) > 8192 and all(m["LeftSpeed"] == m["RightSpeed"] == 0.0 for m in moves)  # only still plans
+
+
+def _wheel_cmds_on_the_bus(capture: Path) -> list[dict]:
+    """The signals of every WheelCmd frame in a python-can log, decoded by cantools."""
     from rhc_hil.bus.protocol import database
 
     message = database().get_message_by_name("WheelCmd")
     wheel_cmd = frame_id("WheelCmd", 1)
-    return {message.decode(m.data, decode_choices=False)["Remaining"] for m in can.LogReader(str(capture))
-            if m.arbitration_id == wheel_cmd}
+    return [message.decode(m.data, decode_choices=False) for m in can.LogReader(str(capture))
+            if m.arbitration_id == wheel_cmd]
 
 
 @pytest.mark.slow

@@ -46,17 +46,17 @@ def _start_on_path() -> tuple[float, float, float]:
 class Rig:
     """The controller's core and the drive on one virtual bus, on a clock of the test's."""
 
-    def __init__(self, duration_s: float) -> None:
+    def __init__(self, duration_s: float, ts: float = TS, delay_s: float = DELAY_S, config: str | None = None) -> None:
         channel = f"loop-core-{uuid.uuid4().hex}"
         self.now = T0
         clock = self.clock
         self.controller_bus = can.Bus(interface="virtual", channel=channel)
         self.drive_bus = can.Bus(interface="virtual", channel=channel)
         self.operator_bus = can.Bus(interface="virtual", channel=channel)
-        self.core = ControllerProcess(ControllerConfig(ts=TS, duration=duration_s, no_telemetry=True),
+        self.core = ControllerProcess(ControllerConfig(ts=ts, duration=duration_s, no_telemetry=True, config=config),
                                       stopwatch=clock, send_clock=clock)
         self.core.attach(self.controller_bus)
-        self.drive = Firmware(FirmwareConfig(delay=DELAY_S, rate=1 / DRIVE_TICK_S, feedback_rate=1 / DRIVE_TICK_S,
+        self.drive = Firmware(FirmwareConfig(delay=delay_s, rate=1 / DRIVE_TICK_S, feedback_rate=1 / DRIVE_TICK_S,
                                              watchdog=WATCHDOG_S, start=_start_on_path(), no_telemetry=True),
                               bus=self.drive_bus)
         self.rack = RackLoop([self.drive], self.now)  # the drive's own loop core
@@ -206,3 +206,23 @@ def test_the_drive_s_loop_core_skips_the_ticks_a_late_call_missed_and_ends_with_
     assert drive.loop_gap_max_s == pytest.approx(0.055) and drive.loop_late == 1
     assert rack.step(T0 + 1.0) is None and rack.tick == 6  # the duration is over: nothing more runs
     bus.shutdown()
+
+
+def test_a_latency_longer_than_the_moves_the_core_remembers_ends_it_in_one_line_before_it_drives(tmp_path):
+    """h = 40 at Ts = 0.01 s sends 16 moves a plan; 2.7 s of latency puts 270 plans of them in
+    flight, more than the 4096 moves the link keeps to match the drive's reports, so no
+    report could be matched: one line once the link has forgotten the first move, not the
+    wait for reports that never come; and nothing driven."""
+    from rhc_hil.bus.connect import BusError
+    from rhc_hil.controller.link import SENT_KEPT
+
+    config = tmp_path / "h40.toml"
+    config.write_text("[rhc]\nhorizon = 40\n")
+    rig = Rig(20.0, ts=0.01, delay_s=2.7, config=str(config))
+    try:
+        with pytest.raises(BusError, match=f"came back within the {SENT_KEPT} moves the controller remembers"):
+            rig.run_until(T0 + 20.0)
+        # 4096 moves of 16 are 256 periods of 0.01 s: it says so then, before the reports' 2.7 s
+        assert rig.now - rig.core.learning_from < 2.7 and rig.core.phase is Phase.LEARNING and rig.core.periods == 0
+    finally:
+        rig.close()

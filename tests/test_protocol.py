@@ -270,17 +270,9 @@ def test_a_plan_puts_at_most_plan_moves_of_its_moves_on_the_bus_each_naming_how_
     with can.Bus(interface="virtual", channel=channel) as sender, can.Bus(interface="virtual", channel=channel) as bus:
         link = CommandLink(sender, Encoder(1), ClockOffset(shared=True), lambda: 5.0, plan_moves)
         assert link.send_plan(5.3, [(0.1 * j, -0.1 * j) for j in range(40)], 0.001) == plan_moves
+        assert link.moves_sent == plan_moves
         decoder = Decoder(1)
         moves = [decoder.decode(frame).signals for frame in iter(lambda: bus.recv(timeout=0.05), None)]
     assert [m["Remaining"] for m in moves] == list(range(plan_moves - 1, -1, -1))
     assert [m["LeftSpeed"] for m in moves] == pytest.approx([0.1 * j for j in range(plan_moves)], abs=0.003)
 
-
-def test_the_moves_in_flight_are_the_plans_sent_within_the_latency_each_as_long_as_the_bus_lets_it():
-    from rhc_hil.controller.clock import ClockOffset
-    from rhc_hil.controller.link import SENT_KEPT, CommandLink
-
-    link = CommandLink(None, Encoder(1), ClockOffset(shared=True), lambda: 0.0, 16)
-    assert link.moves_in_flight(0.56, 0.1, 4) == 8 * 4  # the main job: 6 periods and 2 more, h = 4 moves
-    assert link.moves_in_flight(0.3, 0.01, 40) == 32 * 16  # capped at plan_moves
-    assert link.moves_in_flight(5.0, 0.01, 40) > SENT_KEPT  # more than it remembers: the controller refuses

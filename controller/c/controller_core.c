@@ -122,6 +122,7 @@ static void send_plan(rhc_core *c, double first_at, const double wheels[][2], in
     if (send_frame(c, RHC_WHEEL_CMD, data, &sent_at) < 0) continue;
     rhc_sent_move *s = &c->sent[c->sent_next];
     c->sent_next = (c->sent_next + 1) % RHC_SENT_MAX;
+    ++c->moves_sent;
     s->stamp = stamp;
     s->plan = c->plan_number;
     s->sent_s = sent_at;
@@ -310,19 +311,18 @@ static double learn(rhc_core *c, double now) {
   if (c->learning_from == 0.0) {
     c->learning_from = now;
     c->learning_deadline = now + patience;
+    c->learning_moves_from = c->moves_sent;
+  }
+  if (c->latency.n == 0 && c->moves_sent - c->learning_moves_from > RHC_SENT_MAX) {
+    /* a report is matched to its move by what the controller remembers: none can be now */
+    char why[256];
+    snprintf(why, sizeof(why), "no move report from firmware node %d came back within the %d moves the controller "
+             "remembers (%.1f s at Ts = %g s): the latency is longer; lower rhc.plan_moves or raise --ts",
+             c->opt.node, RHC_SENT_MAX, now - c->learning_from, c->opt.ts);
+    fail(c, why);
+    return NAN;
   }
   if (c->latency.learnt) {
-    /* every move sent within the latency must still be remembered when its report comes */
-    const int per_plan = RHC_NU < (int)RHC_PARAM_PLAN_MOVES ? RHC_NU : (int)RHC_PARAM_PLAN_MOVES;
-    const double in_flight = ceil((c->latency.measured_s + c->latency.spread_s) / c->opt.ts + 2) * per_plan;
-    if (in_flight > RHC_SENT_MAX) {
-      char why[256];
-      snprintf(why, sizeof(why), "a latency of %.0f ms at Ts = %g s puts %.0f moves in flight, more than the %d "
-               "the controller remembers to match the drive's reports: lower rhc.plan_moves or raise --ts",
-               c->latency.measured_s * 1e3, c->opt.ts, in_flight, RHC_SENT_MAX);
-      fail(c, why);
-      return NAN;
-    }
     printf("rhc-controller: latency learnt: %.1f ms (spread %.1f ms) after %.2f s\n", c->latency.measured_s * 1e3,
            c->latency.spread_s * 1e3, c->learnt_at - c->learning_from);
     c->phase = RHC_PHASE_DRIVING;

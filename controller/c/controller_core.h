@@ -75,6 +75,7 @@ typedef struct {
   rhc_output step_out;
   rhc_sent_move sent[RHC_SENT_MAX];
   int sent_next;
+  unsigned long moves_sent, learning_moves_from; /* every move that went out; as learning began */
   int send_counter[32];
   rhc_counter_state receive_counter[32];
   unsigned long frames_sent[32], frames_received[32], refused[RHC_REFUSALS], send_failures;
