@@ -26,6 +26,7 @@ from pathlib import Path
 
 from bench.docblock import marker, publish
 from bench.spread import EIGHT_START_ON_PATH
+from rhc_hil.params import load_params
 from rhc_hil.run import run_quietly, spec_of
 from rhc_hil.runtime.periods import overrun_fraction
 
@@ -131,8 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--plan-moves takes numbers 2..16, got {args.plan_moves!r}")
     if args.duration <= 10 or args.sweep_duration <= 10 or not all(2 <= n <= 16 for n in counts):
         parser.error("--duration and --sweep-duration > 10 s (the RMS is over the last 10 s), --plan-moves 2..16")
-    plan_moves = int(next(line for line in CONFIG.read_text().splitlines()
-                          if line.startswith("plan_moves")).split("=")[1].split("#")[0])
+    plan_moves = load_params(CONFIG).rhc.plan_moves
     print(f"the headline: {args.duration:g} s at 1 kHz, fallback bus", flush=True)
     headline = run_once(CONFIG, args.duration, "untimed")
     print(json.dumps(headline), flush=True)
