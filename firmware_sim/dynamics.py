@@ -54,6 +54,7 @@ class DifferentialDrive:
         self.position_right = 0.0
         self._integral_left = 0.0
         self._integral_right = 0.0
+        self.powered_left = self.powered_right = True  # False: that wheel's power stage is off and it coasts
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -95,8 +96,10 @@ class DifferentialDrive:
         """Advance the PI loops, Eq. 10 and Eq. 7 by dt seconds (semi-implicit Euler)."""
         rob = self.robot
         left, right = self.wheel_speeds()
-        self.torque_left, self._integral_left = self._pi(self.target_left, left, self._integral_left, dt)
-        self.torque_right, self._integral_right = self._pi(self.target_right, right, self._integral_right, dt)
+        self.torque_left, self._integral_left = self._pi(self.target_left, left, self._integral_left, dt) \
+            if self.powered_left else (0.0, 0.0)
+        self.torque_right, self._integral_right = self._pi(self.target_right, right, self._integral_right, dt) \
+            if self.powered_right else (0.0, 0.0)
         force = (self.torque_right + self.torque_left) / rob.wheel_radius_m - self.drive.viscous_v * self.v
         moment = rob.track_width_m * (self.torque_right - self.torque_left) / (2 * rob.wheel_radius_m) \
             - self.drive.viscous_w * self.w

@@ -15,6 +15,8 @@ import pytest
 from rhc_hil.bus.arbiter import DEFAULT_TX_QUEUE
 from rhc_hil.bus.secoc import INTRUSION_FAILURES, INTRUSION_WINDOW_S
 from rhc_hil.controller.config import ControllerConfig
+from rhc_hil.firmware_sim.cia402.robot import Cia402Config
+from rhc_hil.firmware_sim.cia402.wheel_drive import load_od
 from rhc_hil.firmware_sim.process import WATCHDOG_S, FirmwareConfig
 
 from rhc_hil.argtypes import intrusion_threshold
@@ -60,6 +62,11 @@ DOCUMENTED = [
     ("docs/protocol.md", "At the defaults (h = 4, Ts = 0.1 s, D = 0.56 s)",
      lambda: (PARAMS.rhc.horizon, PARAMS.rhc.sample_time_s, ns("run").ts, ns("controller").ts, ns("run").delay),
      (4, 0.1, 0.1, 0.1, 0.56)),
+    ("docs/cia402.md", "The default profile, `rhc`", lambda: ns("firmware").profile, "rhc"),
+    ("docs/cia402.md", "every 0x1017 ms (100)", lambda: load_od(1)[0x1017].default, 100),
+    ("docs/cia402.md", "2 (the EDS's) and 6 at the quick stop deceleration",
+     lambda: load_od(1)[0x605A].default, 2),
+    ("docs/cia402.md", "1 (the EDS's) a fault", lambda: load_od(1)[0x6007].default, 1),
 ]
 
 
@@ -84,6 +91,12 @@ def test_a_process_s_command_line_defaults_are_its_typed_config_s(command, confi
     compared = {f.name: (parsed[f.name], f.default) for f in dataclasses.fields(config)
                 if f.name in parsed and f.default is not dataclasses.MISSING}
     assert len(compared) >= 20  # the options are the config's fields, by name
+    assert {name: pair for name, pair in compared.items() if pair[0] != pair[1]} == {}
+
+
+def test_the_cia402_robot_s_command_line_defaults_are_its_typed_config_s():
+    parsed = vars(ns("firmware"))
+    compared = {f.name: (parsed[f.name], f.default) for f in dataclasses.fields(Cia402Config)}
     assert {name: pair for name, pair in compared.items() if pair[0] != pair[1]} == {}
 
 

@@ -25,7 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     """The firmware's options."""
     parser = sub.add_parser("firmware", help="the simulated motor driver / robot process")
     add_bus_arguments(parser)
+    parser.add_argument("--profile", choices=("rhc", "cia402"), default="rhc",
+                        help="rhc: this project's frames (bus/rhc.dbc); cia402: a CiA 402 drive per wheel, "
+                             "nodes 2K-1 and 2K for --node K")
     parser.add_argument("--node", type=node_id, default=1)
+    parser.add_argument("--eds", default=None, metavar="FILE",
+                        help="with --profile cia402: the drives' EDS (default: firmware_sim/cia402/wheel_drive.eds)")
     parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
     parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
     parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
@@ -86,8 +91,39 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.firmware_sim.process import main as run_firmware
     from rhc_hil.runtime.realtime import request_of, require_privilege
 
+    if args.profile == "cia402":
+        return run_cia402(args)
     configs = rack_configs(args) if args.rack else [config_from(args, FirmwareConfig)]
     require_privilege(request_of(configs[0].realtime, configs[0].cpu))  # the loop is the first drive's
     if args.rack:
         return main_rack(configs)
     return run_firmware(configs[0])
+
+
+# the options that mean something to the CiA 402 robot; any other given is one line, exit 2
+CIA402_OPTIONS = ("interface", "channel", "node", "rate", "start", "duration", "config", "plant", "eds", "out")
+
+
+def run_cia402(args: argparse.Namespace) -> int:
+    """`--profile cia402`: the robot with a CiA 402 drive per wheel."""
+    import sys
+
+    from rhc_hil.firmware_sim.cia402.robot import Cia402Config
+    from rhc_hil.firmware_sim.cia402.robot import main as run_robot
+
+    defaults = args.parser.parse_args([])
+    unused = [name for name, value in vars(args).items()
+              if name not in (*CIA402_OPTIONS, "profile", "func", "parser") and value != getattr(defaults, name, value)]
+    if "key" in unused:
+        print("rhc-hil firmware: error: --key: CANopen has no authentication, so a CiA 402 drive cannot check one "
+              "(docs/cia402.md); run without --key, knowing that any node on the bus can drive it", file=sys.stderr)
+        return 2
+    if unused:
+        option = "--" + unused[0].replace("_", "-")
+        print(f"rhc-hil firmware: error: {option} is not implemented with --profile cia402", file=sys.stderr)
+        return 2
+    if args.node < 1:
+        print(f"rhc-hil firmware: error: --node {args.node}: robot K's drives are nodes 2K-1 and 2K, "
+              "so K is 1..63 with --profile cia402", file=sys.stderr)
+        return 2
+    return run_robot(config_from(args, Cia402Config))

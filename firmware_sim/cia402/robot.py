@@ -1,0 +1,147 @@
+"""`rhc-hil firmware --profile cia402`: the simulated robot with a CiA 402 drive per wheel.
+
+Robot k's wheels are nodes 2k-1 (left) and 2k (right), as a real robot's two drives would
+be. The loop core `Cia402Robot.step(now) -> next due` advances the robot's dynamics
+(firmware_sim.dynamics, with the plant file's parameters) and then each drive
+(firmware_sim.cia402.wheel_drive), whose velocity demand feeds that wheel's speed loop;
+`main` only opens the bus, waits and calls.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import canopen
+from rhc_hil.bus.connect import named_bus_can_be_there, open_bus_or_report
+
+from rhc_hil.params import load_params
+
+from ..dynamics import MAX_CATCH_UP_S, MAX_STEP_S, DifferentialDrive
+from ..plant import load_plant
+from .wheel_drive import EDS_FILE, WheelDrive
+
+
+@dataclass(frozen=True)
+class Cia402Config:
+    """What the CiA 402 robot is told (rhc-hil firmware --profile cia402's options)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    node: int = 1                         # the robot: its drives are nodes 2k-1 and 2k
+    rate: float = 500.0                   # the drives' loop, Hz
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration: float = 0.0                 # 0: run on
+    config: str | None = None
+    plant: str | None = None
+    eds: str | None = None                # the drives' EDS (None: firmware_sim/cia402/wheel_drive.eds)
+    out: str | None = None
+    fd: bool = False                      # classic CAN frames: CANopen's PDOs are 8 bytes
+
+
+def wheel_nodes(robot: int) -> tuple[int, int]:
+    """The node ids of robot `robot`'s left and right wheel drives."""
+    return 2 * robot - 1, 2 * robot
+
+
+class Cia402Robot:
+    """The loop core: one robot's dynamics and its two wheel drives, advanced by `step`."""
+
+    def __init__(self, config: Cia402Config, network: canopen.Network, now: float) -> None:
+        params = load_plant(load_params(config.config), config.plant)
+        self.plant = DifferentialDrive(params, pose=config.start)
+        left, right = wheel_nodes(config.node)
+        eds = config.eds or EDS_FILE
+        self.drives = (WheelDrive(left, network, eds), WheelDrive(right, network, eds))
+        self.period_s = 1.0 / config.rate
+        self.last = now
+        self.next_due = now
+        self.steps = 0
+        self.overruns = 0
+
+    def start(self, now: float) -> None:
+        """Boot both drives (their boot-up messages, then their heartbeats)."""
+        for drive in self.drives:
+            drive.start(now)
+
+    def step(self, now: float) -> float:
+        """Advance the robot and its drives to `now`; returns when the next step is due (the
+        deadlines a late call passed are skipped, each an overrun)."""
+        plant = self.plant
+        speeds = plant.wheel_speeds()
+        angles = (plant.position_left, plant.position_right)
+        for k, drive in enumerate(self.drives):
+            drive.step(now, speeds[k], angles[k])
+        # the time until `now` in steps of at most MAX_STEP_S, each under the demands of its
+        # start: a late call (the host stalled) still ramps a stop as the drive would have
+        elapsed = min(max(0.0, now - self.last), MAX_CATCH_UP_S)
+        self.last = now
+        steps = max(1, math.ceil(elapsed / MAX_STEP_S))
+        for _ in range(steps):
+            left, right = (drive.demand(elapsed / steps) for drive in self.drives)
+            plant.powered_left, plant.powered_right = left is not None, right is not None
+            plant.set_wheel_targets(left or 0.0, right or 0.0)
+            plant.step(elapsed / steps)
+        self.steps += 1
+        self.next_due += self.period_s
+        if now - self.next_due >= self.period_s:
+            missed = math.floor((now - self.next_due) / self.period_s)
+            self.overruns += missed
+            self.next_due += missed * self.period_s
+        return self.next_due
+
+    def summary(self) -> dict:
+        """What the run did, for firmware.json."""
+        plant = self.plant
+        return {"profile": "cia402", "steps": self.steps, "overruns": self.overruns,
+                "pose": list(plant.pose),
+                "drives": [{"node": d.id, "power": d.power.value, "nmt": d.node.nmt.state, "syncs": d.syncs,
+                            "faults": d.faults, "emcy": [f"0x{c:04X}" for c in d.emcy_sent]} for d in self.drives]}
+
+
+def main(config: Cia402Config) -> int:
+    """Run the robot until its duration, SIGTERM or SIGINT; 2 with one line if the bus or
+    the EDS cannot be had."""
+    import signal
+
+    if not named_bus_can_be_there(config, "firmware"):
+        return 2
+    bus = open_bus_or_report(config, "firmware")
+    if bus is None:
+        return 2
+    network = canopen.Network(bus)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        robot = Cia402Robot(config, network, time.monotonic())
+    except ValueError as exc:
+        print(f"rhc-hil firmware: error: {exc}", file=sys.stderr, flush=True)
+        bus.shutdown()
+        return 2
+    network.connect()  # its notifier on the bus opened above
+    nodes = ", ".join(str(d.id) for d in robot.drives)
+    print(f"rhc-hil firmware: CiA 402 drives, nodes {nodes}, on {config.interface or 'the configured bus'}",
+          file=sys.stderr, flush=True)
+    robot.start(time.monotonic())
+    started = time.monotonic()
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if config.duration and now - started >= config.duration:
+                break
+            due = robot.step(now)
+            stop.wait(max(0.0, due - time.monotonic()))
+    finally:
+        for drive in robot.drives:
+            drive.node.nmt.stop_heartbeat()
+        network.disconnect()
+        if config.out:
+            Path(config.out).mkdir(parents=True, exist_ok=True)
+            (Path(config.out) / "firmware.json").write_text(json.dumps(robot.summary(), indent=2) + "\n")
+    return 0

@@ -1,0 +1,414 @@
+"""The simulated CiA 402 wheel drive, checked against python-canopen, which nobody here
+wrote: its EDS parser reads our EDS, its State402 tables are the oracle of the power state
+machine, and its master (`BaseNode402` on a `canopen.Network`) drives our drive process over
+the fallback bus in the slow test."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import canopen
+import pytest
+from canopen.profiles.p402 import BaseNode402, OperationMode, State402
+from canopen.sdo import SdoAbortedError
+from rhc_hil.bus.connect import ReconnectingBus, free_port, start_fallback_server
+from rhc_hil.firmware_sim.cia402.pdo import ABORT_NOT_MAPPABLE, ABORT_PDO_TOO_LONG, check_mapping, entry_of
+from rhc_hil.firmware_sim.cia402.power import QUICK_STOP_CODES, Power, next_state, statusword
+from rhc_hil.firmware_sim.cia402.units import WheelUnits
+from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE, MODES, WheelDrive, load_od
+
+from tests.hil_helpers import rhc_hil
+
+# ----- the EDS --------------------------------------------------------------------------------
+
+
+def test_the_eds_parses_and_says_the_modes_the_drive_takes():
+    od = canopen.import_od(str(EDS_FILE), 5)
+    assert od[0x1400][1].default == 0x205 and od[0x1800][1].default == 0x185  # $NODEID resolved
+    supported = od[0x6502].default
+    implemented = {mode for mode in MODES if mode}
+    for name, code in OperationMode.NAME2CODE.items():
+        bits = OperationMode.SUPPORTED.get(name, 0)
+        if bits:
+            assert bool(supported & bits == bits) == (code in implemented), name
+    for index in (0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x606C, 0x60FF):
+        assert od[index].pdo_mappable, hex(index)
+
+
+def test_a_bad_eds_is_one_line_naming_the_file(tmp_path):
+    bad = tmp_path / "bad.eds"
+    bad.write_text("[1000]\nParameterName=Device type\nObjectType=0x7\nDataType=nonsense\n")
+    with pytest.raises(ValueError, match="bad.eds") as raised:
+        load_od(1, bad)
+    assert "\n" not in str(raised.value)
+
+
+# ----- the power state machine, against python-canopen's tables --------------------------------
+
+NAMES = {state.value: state for state in Power}
+
+
+@pytest.mark.parametrize(("pair", "controlword"), [
+    (pair, word) for pair, word in State402.TRANSITIONTABLE.items()
+    if pair[0] in NAMES and pair[1] in NAMES and pair[0] not in ("FAULT", "NOT READY TO SWITCH ON",
+                                                                   "FAULT REACTION ACTIVE")
+    and pair != ("QUICK STOP ACTIVE", "OPERATION ENABLED")])
+def test_each_transition_python_canopen_commands_lands_where_it_says(pair, controlword):
+    start, target = NAMES[pair[0]], NAMES[pair[1]]
+    # python-canopen's "enable operation" from READY TO SWITCH ON goes through SWITCHED ON
+    state = next_state(start, controlword, 0, quick_stop_code=2, ramp_done=False)
+    assert state is target
+
+
+def test_the_automatic_transitions_fault_reset_and_the_quick_stop_codes():
+    assert next_state(Power.NOT_READY_TO_SWITCH_ON, 0, 0, 2, False) is Power.SWITCH_ON_DISABLED  # 1
+    assert next_state(Power.FAULT_REACTION_ACTIVE, 0x0F, 0, 2, False) is Power.FAULT_REACTION_ACTIVE
+    assert next_state(Power.FAULT_REACTION_ACTIVE, 0x0F, 0, 2, True) is Power.FAULT                 # 14
+    assert next_state(Power.FAULT, 0x80, 0x00, 2, True) is Power.SWITCH_ON_DISABLED                  # 15
+    assert next_state(Power.FAULT, 0x80, 0x80, 2, True) is Power.FAULT  # a level is no edge
+    assert next_state(Power.FAULT, 0x0F, 0x00, 2, True) is Power.FAULT  # nothing else leaves FAULT
+    for code in (1, 2):  # ramp, then disable by itself
+        assert next_state(Power.QUICK_STOP_ACTIVE, 0x02, 0x0F, code, False) is Power.QUICK_STOP_ACTIVE
+        assert next_state(Power.QUICK_STOP_ACTIVE, 0x02, 0x0F, code, True) is Power.SWITCH_ON_DISABLED
+    for code in (5, 6):  # ramp and stay, until enable operation (16) or disable voltage (12)
+        assert next_state(Power.QUICK_STOP_ACTIVE, 0x02, 0x0F, code, True) is Power.QUICK_STOP_ACTIVE
+        assert next_state(Power.QUICK_STOP_ACTIVE, 0x0F, 0x02, code, True) is Power.OPERATION_ENABLED
+        assert next_state(Power.QUICK_STOP_ACTIVE, 0x00, 0x02, code, False) is Power.SWITCH_ON_DISABLED
+    assert next_state(Power.OPERATION_ENABLED, 0x02, 0x0F, 0, False) is Power.SWITCH_ON_DISABLED  # 0: coast
+    assert set(QUICK_STOP_CODES) == {0, 1, 2, 5, 6}
+
+
+@pytest.mark.parametrize("state", list(Power))
+def test_each_statusword_reads_as_its_state_in_python_canopen(state):
+    word = statusword(state)
+    read = [name for name, (mask, bits) in State402.SW_MASK.items() if word & mask == bits]
+    assert read[0] == state.value  # BaseNode402.state takes the first that matches
+
+
+# ----- units and mappings ----------------------------------------------------------------------
+
+
+def test_the_factor_group_is_honoured():
+    objects = {(0x608F, 1): 2048, (0x608F, 2): 1, (0x6091, 1): 15, (0x6091, 2): 2, (0x6092, 1): 36000,
+               (0x6092, 2): 1}
+    units = WheelUnits.from_objects(lambda index, sub: objects[(index, sub)])
+    assert units.increments(2 * math.pi) == pytest.approx(2048 * 7.5)  # one wheel turn, 7.5 motor turns
+    assert units.feed(math.pi / 2) == pytest.approx(9000)               # feed: 36000 a turn
+    assert units.radians(units.feed(1.234)) == pytest.approx(1.234)
+    objects[(0x6091, 2)] = 0
+    with pytest.raises(ValueError, match="0x6091"):
+        WheelUnits.from_objects(lambda index, sub: objects[(index, sub)])
+
+
+def test_a_mapping_of_an_unmappable_object_or_past_eight_bytes_is_refused():
+    od = load_od(1)
+
+    def mappable(index, sub):
+        obj = od[index] if isinstance(od[index], canopen.objectdictionary.ODVariable) else od[index][sub]
+        return len(obj) if obj.pdo_mappable else None
+
+    assert check_mapping([entry_of(0x60400010), entry_of(0x60FF0020)], mappable) is None
+    assert check_mapping([entry_of(0x10060020)], mappable) == ABORT_NOT_MAPPABLE    # not mappable
+    assert check_mapping([entry_of(0x60FF0010)], mappable) == ABORT_NOT_MAPPABLE    # wrong length
+    assert check_mapping([entry_of(0x60FF0020)] * 3, mappable) == ABORT_PDO_TOO_LONG
+
+
+# ----- python-canopen's master drives the drive process over the bus ---------------------------
+
+CYCLE_S = 0.01          # the master's SYNC period, and 0x1006
+TARGET_FEED_S = 10000   # 15.3 rad/s with the EDS's 4096 feed a turn: below the wheel limit
+QUICK_STOP_FEED_S2 = 40000  # the EDS's 0x6085
+
+
+class Recorder:
+    """Every TPDO pair (statusword, position, velocity) the master hears, in order, with the
+    master's own monotonic time of reception."""
+
+    def __init__(self, node: BaseNode402) -> None:
+        self.samples: list[tuple[float, int, int, int]] = []
+        self.statuswords: list[tuple[float, int]] = []
+        self._status = 0
+        node.tpdo[1].add_callback(self._on_status)
+        node.tpdo[2].add_callback(self._on_motion)
+
+    def _on_status(self, pdo) -> None:
+        self._status = pdo["Statusword"].raw
+        self.statuswords.append((time.monotonic(), self._status))
+
+    def _on_motion(self, pdo) -> None:
+        self.samples.append((time.monotonic(), self._status, pdo["Position actual value"].raw,
+                             pdo["Velocity actual value"].raw))
+
+    def since(self, t: float) -> list[tuple[float, int, int, int]]:
+        """The samples heard after `t`."""
+        return [s for s in self.samples if s[0] > t]
+
+
+def wait_until(predicate, timeout_s: float) -> bool:
+    """Whether `predicate()` came true within `timeout_s` (polled every SYNC period)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(CYCLE_S)
+    return True
+
+
+def state_of(word: int) -> str:
+    """The state python-canopen reads in a statusword."""
+    return next(name for name, (mask, bits) in State402.SW_MASK.items() if word & mask == bits)
+
+
+@pytest.fixture(scope="module")
+def driven():
+    """One drive process (robot 1: nodes 1 and 2) on a fallback bus of its own, and
+    BaseNode402 on node 1 taking it through everything the tests below look at."""
+    port = free_port()
+    server = start_fallback_server(port)
+    channel = f"127.0.0.1:{port}"
+    network = canopen.Network(ReconnectingBus("remote", channel))
+    network.connect()
+    node = BaseNode402(1, str(EDS_FILE))
+    network.add_node(node)
+    firmware = rhc_hil("firmware", "--profile", "cia402", "--interface", "remote", "--channel", channel)
+    facts: dict = {}
+    try:
+        node.nmt.wait_for_bootup(30)
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.setup_402_state_machine()
+        try:
+            node.sdo[0x1600][1].raw = 0x10060020  # the cycle period: not mappable
+        except SdoAbortedError as exc:
+            facts["refused_mapping"] = exc.code
+        node.sdo[0x1006].raw = int(CYCLE_S * 1e6)
+        recorder = Recorder(node)
+        network.sync.start(CYCLE_S)
+        node.nmt.state = "OPERATIONAL"
+        node.op_mode = "CYCLIC SYNCHRONOUS VELOCITY"
+        facts["mode"] = node.op_mode
+        node.rpdo[1]["Target velocity"].raw = 0
+        node.state = "OPERATION ENABLED"
+        facts["enabled"] = node.state
+        # cyclic synchronous velocity: the target, taken at the next SYNC
+        node.rpdo[1]["Target velocity"].raw = TARGET_FEED_S
+        facts["target_sent"] = time.monotonic()
+        node.rpdo[1].transmit()
+        time.sleep(1.0)
+        facts["following"] = recorder.since(facts["target_sent"])
+        # quick stop (0x605A = 2: down the 0x6085 ramp, then SWITCH ON DISABLED)
+        quick_stop = time.monotonic()
+        facts["states_seen"] = [state_of(word) for _, word in recorder.statuswords]
+        node.controlword = State402.CW_QUICK_STOP
+        wait_until(lambda: state_of(recorder.samples[-1][1]) == "SWITCH ON DISABLED", 3.0)
+        facts["stopping"] = recorder.since(quick_stop - 2 * CYCLE_S)
+        # enabled again, driving, then SYNC stops
+        node.state = "OPERATION ENABLED"
+        node.rpdo[1]["Target velocity"].raw = TARGET_FEED_S // 2
+        node.rpdo[1].transmit()
+        time.sleep(0.3)
+        network.sync.stop()  # the TPDOs stop with it: the statusword is read by SDO from here
+        facts["emcy"] = node.emcy.wait(timeout=2.0)
+        wait_until(lambda: state_of(node.sdo[0x6041].raw) == "FAULT", 2.0)  # after the fault reaction's ramp
+        facts["after_sync_lost"] = state_of(node.sdo[0x6041].raw)
+        facts["error_register"] = node.sdo[0x1001].raw
+        facts["history"] = node.sdo[0x1003][1].raw
+        node.controlword = 0x80  # fault reset, a rising bit 7
+        wait_until(lambda: state_of(node.sdo[0x6041].raw) != "FAULT", 1.0)
+        facts["after_reset"] = state_of(node.sdo[0x6041].raw)
+        facts["error_register_after_reset"] = node.sdo[0x1001].raw
+        yield facts
+    finally:
+        network.sync.stop()
+        network.disconnect()
+        firmware.terminate()
+        firmware.wait(timeout=10)
+        server.kill()
+        server.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_base_node_402_takes_the_drive_to_operation_enabled_in_csv(driven):
+    assert driven["mode"] == "CYCLIC SYNCHRONOUS VELOCITY"
+    assert driven["enabled"] == "OPERATION ENABLED"
+    seen = list(dict.fromkeys(driven["states_seen"]))
+    assert seen == ["SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
+
+
+@pytest.mark.slow
+def test_a_mapping_the_drive_cannot_take_is_refused_with_its_sdo_abort(driven):
+    assert driven["refused_mapping"] == ABORT_NOT_MAPPABLE
+
+
+@pytest.mark.slow
+def test_the_actual_velocity_follows_0x60ff(driven):
+    samples = driven["following"]
+    start = driven["target_sent"]
+    settled = [s for s in samples if s[0] - start > 0.5]
+    assert settled, "no TPDO heard after the target"
+    # the speed loop's ~60 rad/s bandwidth settles a 15 rad/s step well inside 0.5 s; the
+    # encoder's feed unit is 1/4096 of a turn
+    assert all(abs(s[3] - TARGET_FEED_S) <= 0.01 * TARGET_FEED_S for s in settled)
+    assert settled[-1][2] > settled[0][2]  # and the wheel turns
+
+
+@pytest.mark.slow
+def test_a_quick_stop_stops_within_the_closed_form_distance_of_0x6085(driven):
+    samples = driven["stopping"]
+    ramping = [k for k, s in enumerate(samples) if state_of(s[1]) == "QUICK STOP ACTIVE"]
+    assert ramping and ramping[0] > 0, "no TPDO showed QUICK STOP ACTIVE after one in OPERATION ENABLED"
+    before, first = samples[ramping[0] - 1], samples[ramping[0]]
+    last = samples[-1]
+    assert state_of(last[1]) == "SWITCH ON DISABLED" and abs(last[3]) < 0.01 * TARGET_FEED_S
+    # A ramp of deceleration a stops a wheel at speed v in v^2 / 2a. The drive took the quick
+    # stop between the last sample in OPERATION ENABLED and the first in QUICK STOP ACTIVE, so
+    # from the last, at v, the wheel goes on up to one SYNC period at v before its ramp starts.
+    # The speed loop (a PI loop on an inertia) tracks a ramp without a lasting lag, and makes up
+    # the lag of its start on the way down: over 6 runs the wheel stopped at 0.99 of v^2 / 2a
+    # from the last sample, hence the 10 % below. A brake 30 % weaker goes 1.43 times as far.
+    v, a = before[3], QUICK_STOP_FEED_S2
+    closed_form = v * v / (2 * a)
+    travelled = last[2] - before[2]
+    assert 0.9 * closed_form <= travelled <= closed_form + v * CYCLE_S, (travelled, closed_form)
+    assert first[3] < v  # and the ramp had begun by the first sample that said so
+
+
+@pytest.mark.slow
+def test_lost_sync_faults_the_drive_per_0x6007_with_its_emcy_and_a_reset_clears_it(driven):
+    assert driven["emcy"] is not None and driven["emcy"].code == 0x8100
+    assert driven["after_sync_lost"] == "FAULT"  # 0x6007 = 1 in the EDS: a fault
+    assert driven["error_register"] & 0x11 == 0x11 and driven["history"] == 0x8100
+    assert driven["after_reset"] == "SWITCH ON DISABLED" and driven["error_register_after_reset"] == 0
+
+
+# ----- the drive's core on a simulated clock ---------------------------------------------------
+# A drive on python-can's in-process virtual bus: its frames out are real, and the frames in
+# are handed to `on_frame` with the time the test says; `step(now, ...)` is the loop core.
+
+SYNC, RPDO1 = 0x080, 0x201
+
+
+@pytest.fixture()
+def core():
+    """Node 1 on a virtual bus, a listener on the same channel, and the wheel at rest."""
+    import can
+
+    channel = f"cia402-{time.monotonic_ns()}"
+    network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    network.NOTIFIER_CYCLE = 0.05  # its reader's poll: a quick disconnect
+    network.connect()
+    listener = can.Bus(interface="virtual", channel=channel)
+    drive = WheelDrive(1, network)
+    drive.start(0.0)
+    yield drive, listener
+    network.disconnect()
+    listener.shutdown()
+
+
+def enable_csv(drive, listener, t: float = 0.0) -> float:
+    """NMT OPERATIONAL (a real NMT frame), mode 9 and the controlword sequence to OPERATION
+    ENABLED; the time after."""
+    import can
+
+    listener.send(can.Message(arbitration_id=0x000, data=[1, 1], is_extended_id=False))
+    assert wait_until(lambda: drive.node.nmt.state == "OPERATIONAL", 2.0)
+    drive.node.sdo[0x6060].raw = 9
+    for word in (0x00, 0x06, 0x07, 0x0F):  # NOT READY TO SWITCH ON leaves by itself
+        drive.node.sdo[0x6040].raw = word
+        drive.step(t, 0.0, 0.0)
+        t += CYCLE_S
+    assert drive.power is Power.OPERATION_ENABLED
+    return t
+
+
+def rpdo1(controlword: int, target: int) -> bytes:
+    return controlword.to_bytes(2, "little") + target.to_bytes(4, "little", signed=True)
+
+
+def test_csv_takes_its_target_at_sync_and_not_before(core):
+    drive, listener = core
+    t = enable_csv(drive, listener)
+    drive.on_frame(RPDO1, rpdo1(0x0F, 4096))  # one turn a second
+    drive.step(t, 0.0, 0.0)
+    assert drive.demand(0.002) == 0.0
+    drive.on_frame(SYNC, b"")
+    drive.step(t + 0.001, 0.0, 0.0)
+    assert drive.demand(0.002) == pytest.approx(2 * math.pi)
+
+
+def test_a_lost_sync_is_one_emcy_and_the_reaction_of_0x6007(core):
+    drive, listener = core
+    t = enable_csv(drive, listener)
+    for _ in range(5):
+        drive.on_frame(SYNC, b"")
+        drive.step(t, 0.0, 0.0)
+        last_sync, t = t, t + CYCLE_S
+    drive.step(last_sync + 1.4 * CYCLE_S, 5.0, 0.0)  # 0x1006 is 10 ms in the EDS: not lost yet
+    assert drive.power is Power.OPERATION_ENABLED and not drive.emcy_sent
+    drive.step(last_sync + 1.6 * CYCLE_S, 5.0, 0.0)  # the wheel turning: its stop takes a while
+    assert drive.emcy_sent == [0x8100] and drive.power is Power.FAULT_REACTION_ACTIVE
+    drive.demand(0.002)
+    drive.step(last_sync + 0.1, 0.0, 0.0)  # at rest: the reaction is over
+    assert drive.power is Power.FAULT and drive.demand(0.002) is None
+    frames, deadline = [], time.monotonic() + 0.5  # what was sent so far (the heartbeat goes on)
+    while time.monotonic() < deadline and (frame := listener.recv(0.1)) is not None:
+        frames.append(frame)
+    emcy = [f for f in frames if f.arbitration_id == 0x081]
+    assert emcy and emcy[0].data[:2] == bytes([0x00, 0x81]) and emcy[0].data[2] & 0x11 == 0x11
+
+
+@pytest.mark.parametrize(("reaction", "state"), [(2, Power.SWITCH_ON_DISABLED), (3, Power.QUICK_STOP_ACTIVE),
+                                                 (0, Power.OPERATION_ENABLED)])
+def test_an_rpdo_missing_past_its_event_timer_reacts_as_0x6007_says(core, reaction, state):
+    drive, listener = core
+    drive.node.sdo[0x1400][5].raw = 50
+    drive.node.sdo[0x6007].raw = reaction
+    t = enable_csv(drive, listener)
+    drive.on_frame(RPDO1, rpdo1(0x0F, 0))
+    drive.step(t, 0.0, 0.0)
+    drive.step(t + 0.049, 5.0, 0.0)
+    assert drive.power is Power.OPERATION_ENABLED
+    drive.step(t + 0.051, 5.0, 0.0)  # the wheel turning: a quick stop takes a while
+    assert drive.emcy_sent == [0x8250] and drive.power is state
+
+
+def test_the_consumer_heartbeat_of_the_master(core):
+    drive, listener = core
+    drive.node.sdo[0x1016][1].raw = (0x7F << 16) | 100  # node 127's heartbeat, 100 ms
+    drive.node.sdo[0x6007].raw = 2
+    t = enable_csv(drive, listener)
+    drive.on_frame(0x77F, bytes([5]))
+    drive.step(t, 0.0, 0.0)
+    drive.step(t + 0.09, 0.0, 0.0)
+    assert not drive.emcy_sent
+    drive.step(t + 0.11, 0.0, 0.0)
+    assert drive.emcy_sent == [0x8130] and drive.power is Power.SWITCH_ON_DISABLED
+
+
+def test_a_remapped_pdo_is_followed_and_reset_communication_restores_the_eds(core):
+    drive, listener = core
+    drive.node.sdo[0x1600][0].raw = 0
+    drive.node.sdo[0x1600][1].raw = 0x60FF0020  # the target velocity alone
+    drive.node.sdo[0x1600][0].raw = 1
+    with pytest.raises(SdoAbortedError):
+        drive.node.sdo[0x1600][1].raw = 0x10060020
+    t = enable_csv(drive, listener)
+    drive.on_frame(RPDO1, (2048).to_bytes(4, "little", signed=True))
+    drive.on_frame(SYNC, b"")
+    drive.step(t, 0.0, 0.0)
+    assert drive.value(0x60FF) == 2048 and drive.demand(0.002) == pytest.approx(math.pi)
+    drive.on_frame(0x000, bytes([130, 1]))  # reset communication
+    drive.step(t + 0.01, 0.0, 0.0)
+    assert drive.node.nmt.state == "PRE-OPERATIONAL" and [e[0] for e in drive.rpdos[0].entries] == [0x6040, 0x60FF]
+    assert drive.power is Power.OPERATION_ENABLED  # the application's state is kept (a reset node would not)
+
+
+def test_profile_velocity_ramps_at_0x6083(core):
+    drive, listener = core
+    t = enable_csv(drive, listener)
+    drive.node.sdo[0x6060].raw = 3
+    drive.node.sdo[0x60FF].raw = 4096
+    drive.step(t, 0.0, 0.0)
+    accel = drive.units.radians(drive.value(0x6083))
+    assert drive.demand(0.01) == pytest.approx(accel * 0.01)
+    assert drive.demand(10.0) == pytest.approx(2 * math.pi)  # and stops at the target
