@@ -27,7 +27,6 @@ drive at r + delay (+ uniform jitter), in the order it was received.
 from __future__ import annotations
 
 import itertools
-import random
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from rhc_hil.bus.protocol import FAULT_ESTOP, FAULT_INTRUSION, FAULT_WATCHDOG, L
 
 from .dynamics import STOPPED_BELOW_RAD_S, DifferentialDrive
 from .schedule import Move, PlanSchedule
+from .transport import TransportDelay
 
 # BOOT lasts long enough for four 10 Hz heartbeats: a controller whose E2E counter state
 # belongs to the firmware before a restart rejects at most two of them (one out of sequence,
@@ -70,12 +70,8 @@ class Driver:
         self.started = started
         self.state = "BOOT"
         self.faults = 0
-        self.delay_s = config.delay_s
-        self._pending_steps = sorted(config.delay_steps)
-        self.delay_changes: list[dict] = []
-        self._rng = random.Random(config.seed)
+        self.transport = TransportDelay(config.delay_s, config.jitter_s, config.delay_steps, config.seed, started)
         self._inbox: deque[Move] = deque()   # received, not yet at the drive
-        self._last_available = 0.0
         self.schedule = PlanSchedule()
         self.in_force: Move | None = None
         self.last_move_received: float | None = None
@@ -97,10 +93,7 @@ class Driver:
         if self.state not in ("READY", "RUNNING"):
             self.moves_refused_held += self.state != "BOOT"
             return False
-        jitter = self._rng.uniform(-1, 1) * self.config.jitter_s if self.config.jitter_s else 0.0
-        # a FIFO: jitter delays a frame, it never overtakes the one before
-        available = max(self._last_available, now + max(0.0, self.delay_s + jitter))
-        self._last_available = available
+        available = self.transport.available_at(now)
         stamp = float(signals["ActAt"])
         self._inbox.append(Move(act_at=unwrap_time(stamp, now), left=float(signals["LeftSpeed"]),
                                 right=float(signals["RightSpeed"]), plan=int(signals["Plan"]),
@@ -180,7 +173,7 @@ class Driver:
         """Advance the logic to `now` (the dynamics were already advanced to it). Returns the
         moves that took effect now, oldest first; the last of them is in force."""
         self._note_gap(loop_gap)
-        self._step_delay(now)
+        self.transport.step(now)
         if self.state == "BOOT" and now - self.started >= BOOT_TIME_S:
             self.state = "READY"
         inbox = self._inbox
@@ -238,9 +231,7 @@ class Driver:
         if trip and max(abs(s) for s in self.drive.wheel_speeds()) < STOPPED_BELOW_RAD_S:
             trip["stopped_at_s"] = now - self.started
 
-    def _step_delay(self, now: float) -> None:
-        """The --delay-step changes that have come due apply to frames received from now on."""
-        while self._pending_steps and now - self.started >= self._pending_steps[0][0]:
-            at, delay = self._pending_steps.pop(0)
-            self.delay_s = delay
-            self.delay_changes.append({"at_s": at, "monotonic_s": now, "delay_s": delay})
+    @property
+    def delay_changes(self) -> list[dict]:
+        """The --delay-step changes applied so far."""
+        return self.transport.delay_changes

@@ -17,6 +17,7 @@ from rhc_hil.firmware_sim.cia402.pdo import ABORT_NOT_MAPPABLE, ABORT_PDO_TOO_LO
 from rhc_hil.firmware_sim.cia402.power import QUICK_STOP_CODES, Power, next_state, statusword
 from rhc_hil.firmware_sim.cia402.units import WheelUnits
 from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE, MODES, WheelDrive, load_od
+from rhc_hil.firmware_sim.transport import TransportDelay
 
 from tests.hil_helpers import rhc_hil
 
@@ -160,21 +161,20 @@ def state_of(word: int) -> str:
     return next(name for name, (mask, bits) in State402.SW_MASK.items() if word & mask == bits)
 
 
-@pytest.fixture(scope="module")
-def driven():
-    """One drive process (robot 1: nodes 1 and 2) on a fallback bus of its own, and
-    BaseNode402 on node 1 taking it through everything the tests below look at."""
-    port = free_port()
-    server = start_fallback_server(port)
-    channel = f"127.0.0.1:{port}"
-    network = canopen.Network(ReconnectingBus("remote", channel))
+def base_node_402_session(interface: str, channel: str, firmware_args: tuple[str, ...] = (),
+                          startup_s: float = 30.0) -> dict:
+    """One drive process (robot 1: nodes 1 and 2) on the bus `interface`:`channel`, and
+    BaseNode402 on node 1 taking it through everything the checks below look at; the facts.
+    `startup_s`: how long the drive may take to boot."""
+    network = canopen.Network(ReconnectingBus(interface, channel))
     network.connect()
     node = BaseNode402(1, str(EDS_FILE))
     network.add_node(node)
-    firmware = rhc_hil("firmware", "--profile", "cia402", "--interface", "remote", "--channel", channel)
+    firmware = rhc_hil("firmware", "--profile", "cia402", "--interface", interface, "--channel", channel,
+                       *firmware_args)
     facts: dict = {}
     try:
-        node.nmt.wait_for_bootup(30)
+        node.nmt.wait_for_bootup(startup_s)
         node.nmt.state = "PRE-OPERATIONAL"
         node.setup_402_state_machine()
         try:
@@ -217,33 +217,31 @@ def driven():
         wait_until(lambda: state_of(node.sdo[0x6041].raw) != "FAULT", 1.0)
         facts["after_reset"] = state_of(node.sdo[0x6041].raw)
         facts["error_register_after_reset"] = node.sdo[0x1001].raw
-        yield facts
+        return facts
     finally:
         network.sync.stop()
         network.disconnect()
         firmware.terminate()
         firmware.wait(timeout=10)
-        server.kill()
-        server.wait(timeout=10)
 
 
-@pytest.mark.slow
-def test_base_node_402_takes_the_drive_to_operation_enabled_in_csv(driven):
-    assert driven["mode"] == "CYCLIC SYNCHRONOUS VELOCITY"
-    assert driven["enabled"] == "OPERATION ENABLED"
-    seen = list(dict.fromkeys(driven["states_seen"]))
+def check_states(facts: dict) -> None:
+    """Through the power states, one by one, to OPERATION ENABLED in CSV."""
+    assert facts["mode"] == "CYCLIC SYNCHRONOUS VELOCITY"
+    assert facts["enabled"] == "OPERATION ENABLED"
+    seen = list(dict.fromkeys(facts["states_seen"]))
     assert seen == ["SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
 
 
-@pytest.mark.slow
-def test_a_mapping_the_drive_cannot_take_is_refused_with_its_sdo_abort(driven):
-    assert driven["refused_mapping"] == ABORT_NOT_MAPPABLE
+def check_refused_mapping(facts: dict) -> None:
+    """A mapping the drive cannot take answered with its SDO abort."""
+    assert facts["refused_mapping"] == ABORT_NOT_MAPPABLE
 
 
-@pytest.mark.slow
-def test_the_actual_velocity_follows_0x60ff(driven):
-    samples = driven["following"]
-    start = driven["target_sent"]
+def check_following(facts: dict) -> None:
+    """The actual velocity follows 0x60FF."""
+    samples = facts["following"]
+    start = facts["target_sent"]
     settled = [s for s in samples if s[0] - start > 0.5]
     assert settled, "no TPDO heard after the target"
     # the speed loop's ~60 rad/s bandwidth settles a 15 rad/s step well inside 0.5 s; the
@@ -252,9 +250,9 @@ def test_the_actual_velocity_follows_0x60ff(driven):
     assert settled[-1][2] > settled[0][2]  # and the wheel turns
 
 
-@pytest.mark.slow
-def test_a_quick_stop_stops_within_the_closed_form_distance_of_0x6085(driven):
-    samples = driven["stopping"]
+def check_quick_stop(facts: dict) -> None:
+    """A quick stop within the closed-form distance of 0x6085."""
+    samples = facts["stopping"]
     ramping = [k for k, s in enumerate(samples) if state_of(s[1]) == "QUICK STOP ACTIVE"]
     assert ramping and ramping[0] > 0, "no TPDO showed QUICK STOP ACTIVE after one in OPERATION ENABLED"
     before, first = samples[ramping[0] - 1], samples[ramping[0]]
@@ -273,12 +271,52 @@ def test_a_quick_stop_stops_within_the_closed_form_distance_of_0x6085(driven):
     assert first[3] < v  # and the ramp had begun by the first sample that said so
 
 
+def check_sync_lost(facts: dict) -> None:
+    """Lost SYNC faults the drive per 0x6007, with its EMCY; a fault reset clears it."""
+    assert facts["emcy"] is not None and facts["emcy"].code == 0x8100
+    assert facts["after_sync_lost"] == "FAULT"  # 0x6007 = 1 in the EDS: a fault
+    assert facts["error_register"] & 0x11 == 0x11 and facts["history"] == 0x8100
+    assert facts["after_reset"] == "SWITCH ON DISABLED" and facts["error_register_after_reset"] == 0
+
+
+CHECKS = (check_states, check_refused_mapping, check_following, check_quick_stop, check_sync_lost)
+
+
+@pytest.fixture(scope="module")
+def driven():
+    """The session on a fallback bus of its own."""
+    port = free_port()
+    server = start_fallback_server(port)
+    try:
+        yield base_node_402_session("remote", f"127.0.0.1:{port}")
+    finally:
+        server.kill()
+        server.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_base_node_402_takes_the_drive_to_operation_enabled_in_csv(driven):
+    check_states(driven)
+
+
+@pytest.mark.slow
+def test_a_mapping_the_drive_cannot_take_is_refused_with_its_sdo_abort(driven):
+    check_refused_mapping(driven)
+
+
+@pytest.mark.slow
+def test_the_actual_velocity_follows_0x60ff(driven):
+    check_following(driven)
+
+
+@pytest.mark.slow
+def test_a_quick_stop_stops_within_the_closed_form_distance_of_0x6085(driven):
+    check_quick_stop(driven)
+
+
 @pytest.mark.slow
 def test_lost_sync_faults_the_drive_per_0x6007_with_its_emcy_and_a_reset_clears_it(driven):
-    assert driven["emcy"] is not None and driven["emcy"].code == 0x8100
-    assert driven["after_sync_lost"] == "FAULT"  # 0x6007 = 1 in the EDS: a fault
-    assert driven["error_register"] & 0x11 == 0x11 and driven["history"] == 0x8100
-    assert driven["after_reset"] == "SWITCH ON DISABLED" and driven["error_register_after_reset"] == 0
+    check_sync_lost(driven)
 
 
 # ----- the drive's core on a simulated clock ---------------------------------------------------
@@ -328,10 +366,10 @@ def rpdo1(controlword: int, target: int) -> bytes:
 def test_csv_takes_its_target_at_sync_and_not_before(core):
     drive, listener = core
     t = enable_csv(drive, listener)
-    drive.on_frame(RPDO1, rpdo1(0x0F, 4096))  # one turn a second
+    drive.on_frame(RPDO1, rpdo1(0x0F, 4096), t)  # one turn a second
     drive.step(t, 0.0, 0.0)
     assert drive.demand(0.002) == 0.0
-    drive.on_frame(SYNC, b"")
+    drive.on_frame(SYNC, b"", t + 0.001)
     drive.step(t + 0.001, 0.0, 0.0)
     assert drive.demand(0.002) == pytest.approx(2 * math.pi)
 
@@ -340,12 +378,12 @@ def test_a_lost_sync_is_one_emcy_and_the_reaction_of_0x6007(core):
     drive, listener = core
     t = enable_csv(drive, listener)
     for _ in range(5):
-        drive.on_frame(SYNC, b"")
-        drive.step(t, 0.0, 0.0)
+        drive.on_frame(SYNC, b"", t)
+        drive.step(t + 0.008, 0.0, 0.0)  # the loop comes to it later: the SYNC counts when heard
         last_sync, t = t, t + CYCLE_S
-    drive.step(last_sync + 1.4 * CYCLE_S, 5.0, 0.0)  # 0x1006 is 10 ms in the EDS: not lost yet
+    drive.step(last_sync + 2.9 * CYCLE_S, 5.0, 0.0)  # 0x1006 is 10 ms in the EDS: not lost yet
     assert drive.power is Power.OPERATION_ENABLED and not drive.emcy_sent
-    drive.step(last_sync + 1.6 * CYCLE_S, 5.0, 0.0)  # the wheel turning: its stop takes a while
+    drive.step(last_sync + 3.1 * CYCLE_S, 5.0, 0.0)  # the wheel turning: its stop takes a while
     assert drive.emcy_sent == [0x8100] and drive.power is Power.FAULT_REACTION_ACTIVE
     drive.demand(0.002)
     drive.step(last_sync + 0.1, 0.0, 0.0)  # at rest: the reaction is over
@@ -364,7 +402,7 @@ def test_an_rpdo_missing_past_its_event_timer_reacts_as_0x6007_says(core, reacti
     drive.node.sdo[0x1400][5].raw = 50
     drive.node.sdo[0x6007].raw = reaction
     t = enable_csv(drive, listener)
-    drive.on_frame(RPDO1, rpdo1(0x0F, 0))
+    drive.on_frame(RPDO1, rpdo1(0x0F, 0), t)
     drive.step(t, 0.0, 0.0)
     drive.step(t + 0.049, 5.0, 0.0)
     assert drive.power is Power.OPERATION_ENABLED
@@ -377,7 +415,7 @@ def test_the_consumer_heartbeat_of_the_master(core):
     drive.node.sdo[0x1016][1].raw = (0x7F << 16) | 100  # node 127's heartbeat, 100 ms
     drive.node.sdo[0x6007].raw = 2
     t = enable_csv(drive, listener)
-    drive.on_frame(0x77F, bytes([5]))
+    drive.on_frame(0x77F, bytes([5]), t)
     drive.step(t, 0.0, 0.0)
     drive.step(t + 0.09, 0.0, 0.0)
     assert not drive.emcy_sent
@@ -393,11 +431,11 @@ def test_a_remapped_pdo_is_followed_and_reset_communication_restores_the_eds(cor
     with pytest.raises(SdoAbortedError):
         drive.node.sdo[0x1600][1].raw = 0x10060020
     t = enable_csv(drive, listener)
-    drive.on_frame(RPDO1, (2048).to_bytes(4, "little", signed=True))
-    drive.on_frame(SYNC, b"")
+    drive.on_frame(RPDO1, (2048).to_bytes(4, "little", signed=True), t)
+    drive.on_frame(SYNC, b"", t)
     drive.step(t, 0.0, 0.0)
     assert drive.value(0x60FF) == 2048 and drive.demand(0.002) == pytest.approx(math.pi)
-    drive.on_frame(0x000, bytes([130, 1]))  # reset communication
+    drive.on_frame(0x000, bytes([130, 1]), t + 0.01)  # reset communication
     drive.step(t + 0.01, 0.0, 0.0)
     assert drive.node.nmt.state == "PRE-OPERATIONAL" and [e[0] for e in drive.rpdos[0].entries] == [0x6040, 0x60FF]
     assert drive.power is Power.OPERATION_ENABLED  # the application's state is kept (a reset node would not)
@@ -412,3 +450,17 @@ def test_profile_velocity_ramps_at_0x6083(core):
     accel = drive.units.radians(drive.value(0x6083))
     assert drive.demand(0.01) == pytest.approx(accel * 0.01)
     assert drive.demand(10.0) == pytest.approx(2 * math.pi)  # and stops at the target
+
+
+def test_an_injected_delay_holds_each_rpdo_back_and_csv_takes_it_at_the_first_sync_after(core):
+    drive, listener = core
+    drive.transport = TransportDelay(delay_s=0.1)
+    t = enable_csv(drive, listener)
+    drive.on_frame(RPDO1, rpdo1(0x0F, 4096), t)   # heard at t: reaches the drive at t + 0.1
+    drive.step(t, 0.0, 0.0)
+    drive.on_frame(SYNC, b"", t + 0.05)
+    drive.step(t + 0.05, 0.0, 0.0)
+    assert drive.demand(0.002) == 0.0 and drive.value(0x60FF) == 0
+    drive.on_frame(SYNC, b"", t + 0.11)
+    drive.step(t + 0.11, 0.0, 0.0)
+    assert drive.demand(0.002) == pytest.approx(2 * math.pi)

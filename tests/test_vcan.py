@@ -551,3 +551,16 @@ def test_the_c_controller_on_socketcan_tracks_within_the_python_bound(tmp_path):
     assert sum(summary["frames_rejected"].values()) == 0
     assert sum(summary["firmware"]["frames_rejected"].values()) == 0
     _assert_tracks(summary)
+
+
+def test_base_node_402_drives_the_cia402_drive_on_socketcan():
+    """python-canopen's master drives the CiA 402 drive process on vcan0 (SYNC from the
+    kernel's broadcast manager) through the same session and checks as on the fallback bus
+    (tests/test_cia402.py): power states, a refused mapping, CSV following, a quick stop within
+    v^2 / 2a and lost SYNC to FAULT with its EMCY."""
+    from tests.test_cia402 import CHECKS, base_node_402_session
+
+    firmware = ("--rate", "100") if EMULATED else ()
+    facts = base_node_402_session("socketcan", "vcan0", firmware, startup_s=STARTUP_S)
+    for check in CHECKS:
+        check(facts)

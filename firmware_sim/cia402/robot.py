@@ -24,6 +24,7 @@ from rhc_hil.params import load_params
 
 from ..dynamics import MAX_CATCH_UP_S, MAX_STEP_S, DifferentialDrive
 from ..plant import load_plant
+from ..transport import TransportDelay
 from .wheel_drive import EDS_FILE, WheelDrive
 
 
@@ -35,6 +36,10 @@ class Cia402Config:
     channel: str | None = None
     node: int = 1                         # the robot: its drives are nodes 2k-1 and 2k
     rate: float = 500.0                   # the drives' loop, Hz
+    delay: float = 0.0                    # injected transport delay of the frames to the drives (RPDOs), s
+    jitter: float = 0.0                   # uniform +- on it, s
+    delay_step: tuple[tuple[float, float], ...] | None = None  # (s after start, new delay)
+    seed: int = 1
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     duration: float = 0.0                 # 0: run on
     config: str | None = None
@@ -57,7 +62,9 @@ class Cia402Robot:
         self.plant = DifferentialDrive(params, pose=config.start)
         left, right = wheel_nodes(config.node)
         eds = config.eds or EDS_FILE
-        self.drives = (WheelDrive(left, network, eds), WheelDrive(right, network, eds))
+        self.drives = tuple(WheelDrive(node, network, eds, TransportDelay(
+            config.delay, config.jitter, tuple(config.delay_step or ()), config.seed + k, now))
+            for k, node in enumerate((left, right)))
         self.period_s = 1.0 / config.rate
         self.last = now
         self.next_due = now
@@ -99,7 +106,8 @@ class Cia402Robot:
         """What the run did, for firmware.json."""
         plant = self.plant
         return {"profile": "cia402", "steps": self.steps, "overruns": self.overruns,
-                "pose": list(plant.pose),
+                "pose": list(plant.pose), "injected_delay_s": self.drives[0].transport.delay_s,
+                "delay_changes": self.drives[0].transport.delay_changes,
                 "drives": [{"node": d.id, "power": d.power.value, "nmt": d.node.nmt.state, "syncs": d.syncs,
                             "faults": d.faults, "emcy": [f"0x{c:04X}" for c in d.emcy_sent]} for d in self.drives]}
 

@@ -1,12 +1,13 @@
 """One simulated wheel drive as a CiA 402 device: python-canopen's LocalNode (SDO server,
 NMT, heartbeat, EMCY) with the drive's own glue around it (firmware_sim.cia402.pdo).
 
-`on_frame` only queues what the bus brings (it runs on the bus's thread); `step(now, ...)`
-does the rest on the loop's, in arrival order:
-- RPDOs write their mapped objects; SYNC latches 0x60FF for cyclic synchronous velocity and
-  sends the TPDOs due on it, each sampled at that step;
+`on_frame` only queues what the bus brings, with the instant it was heard (it runs on the
+bus's thread); `step(now, ...)` does the rest on the loop's, in arrival order:
+- RPDOs write their mapped objects once the injected transport delay (firmware_sim.transport)
+  is over; SYNC latches 0x60FF for cyclic synchronous velocity and sends the TPDOs due on it,
+  each sampled at that step;
 - the controlword runs the power state machine (firmware_sim.cia402.power);
-- the watchdogs: SYNC missing for 1.5 communication cycles (0x1006), an RPDO missing for
+- the watchdogs: SYNC missing for 3 communication cycles (0x1006), an RPDO missing for
   its event timer (0x140x:05), the consumer heartbeat (0x1016); each sends its EMCY and
   reacts as 0x6007 says;
 - the velocity demand for the wheel's speed loop: 0x60FF at the last SYNC (mode 9) or
@@ -16,12 +17,14 @@ does the rest on the loop's, in arrival order:
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from pathlib import Path
 
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from ..transport import TransportDelay
 from .pdo import (
     RPDO_COMMUNICATION,
     RPDO_MAPPING,
@@ -37,7 +40,9 @@ from .power import ABORT_CODES, QUICK_STOP_CODES, Power, drives_torque, next_sta
 from .units import WheelUnits
 
 EDS_FILE = Path(__file__).with_name("wheel_drive.eds")
-SYNC_LOST_CYCLES = 1.5        # SYNC missing this many communication cycles is a loss
+# SYNC missing this many communication cycles (0x1006) is a loss: three, so that a master's
+# late SYNC on a shared host (a few ms) is no loss, while a master gone is one within 30 ms
+SYNC_LOST_CYCLES = 3.0
 STOPPED_BELOW_RAD_S = 0.05    # the ramp of a stop is over once the wheel is slower than this
 MODE_PROFILE_VELOCITY, MODE_CSV = 3, 9
 MODES = (0, MODE_PROFILE_VELOCITY, MODE_CSV)  # 0x6060's values taken; 0x6502 in the EDS says the same
@@ -79,15 +84,18 @@ class _DriveNode(canopen.LocalNode):
 class WheelDrive:
     """One wheel's drive on the bus as CiA 402 node `node_id`."""
 
-    def __init__(self, node_id: int, network: canopen.Network, eds: str | Path = EDS_FILE) -> None:
+    def __init__(self, node_id: int, network: canopen.Network, eds: str | Path = EDS_FILE,
+                 transport: TransportDelay | None = None) -> None:
         self.od = load_od(node_id, eds)
         self.node = _DriveNode(node_id, self.od)
         self.id = node_id
         self.network = network
-        self._inbox: deque[tuple[int, bytes]] = deque()
+        self._inbox: deque[tuple[float, int, bytes]] = deque()
+        self.transport = transport or TransportDelay()
+        self._in_transit: deque[tuple[float, int, bytes]] = deque()  # RPDOs on their way to the drive
         self.node.add_write_callback(self._check_write)
         network.add_node(self.node)
-        network.subscribe(0x000, self.on_frame)          # NMT, to tell its two resets apart
+        network.subscribe(0x000, self._hear)          # NMT, to tell its two resets apart
         self._rpdo_cob_ids: set[int] = set()
         self._consumer_heartbeat: tuple[int, float] | None = None
         self._written = -1
@@ -105,9 +113,14 @@ class WheelDrive:
         self._heartbeat_due: float | None = None
 
     # ----- bus thread -----------------------------------------------------------------------
-    def on_frame(self, can_id: int, data: bytes, timestamp: float = 0.0) -> None:
-        """A frame the drive listens to, as the bus hands it over (on the bus's thread): queued."""
-        self._inbox.append((can_id, bytes(data)))
+    def on_frame(self, can_id: int, data: bytes, heard_at: float) -> None:
+        """A frame the drive listens to, heard at `heard_at` (monotonic s): queued for `step`."""
+        self._inbox.append((heard_at, can_id, bytes(data)))
+
+    def _hear(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """The bus thread's callback: the frame, stamped on the monotonic clock as it is heard
+        (python-can's own timestamp is wall-clock time)."""
+        self.on_frame(can_id, data, time.monotonic())
 
     def _refresh(self) -> None:
         """Read the PDOs, SYNC's COB-ID, the units and the consumer heartbeat as they stand
@@ -125,9 +138,9 @@ class WheelDrive:
         if producer:
             wanted.add(0x700 + producer)
         for cob_id in self._rpdo_cob_ids - wanted:
-            self.network.unsubscribe(cob_id, self.on_frame)
+            self.network.unsubscribe(cob_id, self._hear)
         for cob_id in wanted - self._rpdo_cob_ids:
-            self.network.subscribe(cob_id, self.on_frame)
+            self.network.subscribe(cob_id, self._hear)
         self._rpdo_cob_ids = wanted
         timeout_ms = heartbeat & 0xFFFF
         self._consumer_heartbeat = (0x700 + producer, timeout_ms / 1000.0) if producer and timeout_ms else None
@@ -229,27 +242,30 @@ class WheelDrive:
         """Take what the bus brought up to `now`, with the wheel at `speed_rad_s` and
         `angle_rad` (its TPDOs sample these), then read the controlword."""
         self._refresh()  # a master may have remapped the PDOs or changed the units over SDO
+        self.transport.step(now)
         units = self.units
         self._publish_actuals(units, speed_rad_s, angle_rad)
         if self._heartbeat_due is not None and now >= self._heartbeat_due:
             self._heartbeat_due = None
             self.node.nmt.start_heartbeat(self.value(0x1017))
         while self._inbox:
-            can_id, data = self._inbox.popleft()
+            heard, can_id, data = self._inbox.popleft()
             if can_id == 0:
                 if data[:1] and data[0] in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION) and data[1:2] in (b"\0",
                                                                                                    bytes([self.id])):
                     self._reset(data[0], now)
                 continue
             if self._consumer_heartbeat and can_id == self._consumer_heartbeat[0]:
-                self._heartbeat_seen = now
+                self._heartbeat_seen = heard
                 continue
             if self.node.nmt.state != "OPERATIONAL":
                 continue
             if can_id == self.sync_cob_id:
-                self._on_sync(now)
+                self._arrived(heard)  # what reached the drive before this SYNC counts at it
+                self._on_sync(heard)
             else:
-                self._on_rpdo(can_id, data, now)
+                self._in_transit.append((self.transport.available_at(heard), can_id, data))
+        self._arrived(now)
         if self.node.nmt.state == "OPERATIONAL":
             self._watch(now)
         controlword = self.value(0x6040)
@@ -275,15 +291,22 @@ class WheelDrive:
         self.store(0x6064, _int32(units.feed(angle_rad)))
         self.store(0x606C, _int32(units.feed(speed_rad_s)))
 
-    def _on_sync(self, now: float) -> None:
-        self.last_sync = now
+    def _on_sync(self, heard: float) -> None:
+        self.last_sync = heard
         self.syncs += 1
         self.csv_target = float(self.value(0x60FF))
         for pdo in self.tpdos:
             if pdo.valid and pdo.on_sync and self.syncs % pdo.transmission_type == 0:
                 self.network.send_message(pdo.cob_id, pack(pdo, self.node.get_data))
 
-    def _on_rpdo(self, can_id: int, data: bytes, now: float) -> None:
+    def _arrived(self, now: float) -> None:
+        """The RPDOs whose injected transport delay is over, in the order they came."""
+        transit = self._in_transit
+        while transit and transit[0][0] <= now:
+            reached, can_id, data = transit.popleft()
+            self._on_rpdo(can_id, data, reached)
+
+    def _on_rpdo(self, can_id: int, data: bytes, reached: float) -> None:
         for pdo in self.rpdos:
             if pdo.valid and pdo.cob_id == can_id:
                 try:
@@ -293,7 +316,7 @@ class WheelDrive:
                     return
                 for index, subindex, raw in values:
                     self.node.data_store.setdefault(index, {})[subindex] = raw
-                self._rpdo_seen[pdo.number] = now
+                self._rpdo_seen[pdo.number] = reached
 
     def _watch(self, now: float) -> None:
         cycle_s = self.value(0x1006) / 1e6

@@ -101,7 +101,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 # the options that mean something to the CiA 402 robot; any other given is one line, exit 2
-CIA402_OPTIONS = ("interface", "channel", "node", "rate", "start", "duration", "config", "plant", "eds", "out")
+CIA402_OPTIONS = ("interface", "channel", "node", "rate", "delay", "jitter", "delay_step", "seed", "start", "duration",
+                  "config", "plant", "eds", "out")
 
 
 def run_cia402(args: argparse.Namespace) -> int:
