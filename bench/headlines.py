@@ -3,13 +3,14 @@ line names the bench that measured it). Written by `python -m bench.report`."""
 
 from __future__ import annotations
 
+import statistics
 from pathlib import Path
 
 from bench.docblock import Block, marker
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = tuple(ROOT / "bench" / "results" / f"{name}.json" for name in (
-    "repeat", "hil", "injection-combined", "khz", "fleet", "attacks", "campaign_speedup", "mutants"))
+    "repeat", "hil", "injection-combined", "khz", "cia402", "fleet", "attacks", "campaign_speedup", "mutants"))
 
 
 def render(results: dict) -> str:
@@ -28,6 +29,7 @@ def render(results: dict) -> str:
     taken = sum(c["moves_taken_beyond_the_controllers"] + c["moves_applied_not_sent_by_the_controller"] for c in keyed)
     caught, partial = mutants["counts"].get("caught", 0), mutants.get("partial_runs", [])
     khz = results["khz"]["headline"]
+    canopen_runs = [r for r in results["cia402"]["runs"] if "error" not in r]
     return "\n".join([
         f"- the main job (D = {run['delay_s']:g} s, Ts = {run['ts_s']:g} s, {run['duration_s']:g} s runs): "
         f"{rms['median']:.2f} mm RMS over t >= 10 s at the median, {rms['min']:.2f}-{rms['max']:.2f} over "
@@ -38,6 +40,10 @@ def render(results: dict) -> str:
         f"deadlines overran (its FIFO sentinel {khz['sentinel_overrun_pct']:.2f} %), {khz['rms_last10s_mm']:.2f} mm "
         f"RMS over the last 10 s (`bench.khz`);" if "error" not in khz else
         f"- the C controller at 1 kHz: failed, {khz['error']} (`bench.khz`);",
+        f"- the controller as the CANopen master of two CiA 402 drives, on wheel odometry (D = 0.56 s): "
+        f"{statistics.median(r['rms_last10s_mm'] for r in canopen_runs):.2f} mm RMS over the last 10 s at the median "
+        f"of {len(canopen_runs)} runs (`bench.cia402`);" if canopen_runs else
+        "- the controller as the CANopen master of two CiA 402 drives: every run failed (`bench.cia402`);",
         f"- combined link impairments: {met} of {len(combined['combined'])} runs met "
         f"`{combined['combined_expect']}` (`bench.injection`);",
         f"- a fleet on a 500 kbit/s bus: the knee of {knees}; "

@@ -21,6 +21,7 @@ from bench import (
     attacks,
     campaign_hil,
     campaign_speedup,
+    cia402,
     codegen,
     controller,
     filter_ratio,
@@ -45,7 +46,7 @@ from bench.headlines import BLOCK as HEADLINES
 
 # every generated block of the documents
 BENCHES = (repeat, robustness, filter_ratio, paper, controller, codegen, campaign_speedup, campaign_hil, hil, modes_hil,
-           secoc, attacks, stalls, fleet, foxglove, load, khz, mutants)
+           secoc, attacks, stalls, fleet, foxglove, load, khz, cia402, mutants)
 CONTROLLER_OTHERS = Block("controller_others", controller.DOC, controller.OTHERS_BEGIN, controller.OTHERS_END,
                           controller.RESULTS, controller.others_block)
 CONTROLLER_ACADOS = Block("controller_acados", controller.DOC, controller.ACADOS_BEGIN, controller.ACADOS_END,

@@ -443,3 +443,14 @@ def gateway_options(text: str) -> str:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"not inject options: {exc}") from None
     return text
+
+
+def option_given_beyond(args: argparse.Namespace, parser: argparse.ArgumentParser,
+                        allowed: tuple[str, ...]) -> str | None:
+    """The first option on the command line (as --name) that is not in `allowed` (by dest) and
+    differs from its default, or None: what a profile that does not implement it refuses."""
+    defaults = parser.parse_args([])
+    for name, value in vars(args).items():
+        if name not in (*allowed, "func", "parser") and value != getattr(defaults, name, value):
+            return "--" + name.replace("_", "-")
+    return None

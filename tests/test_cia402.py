@@ -12,10 +12,10 @@ import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 from canopen.sdo import SdoAbortedError
+from rhc_hil.bus.cia402_units import WheelUnits
 from rhc_hil.bus.connect import ReconnectingBus, free_port, start_fallback_server
 from rhc_hil.firmware_sim.cia402.pdo import ABORT_NOT_MAPPABLE, ABORT_PDO_TOO_LONG, check_mapping, entry_of
 from rhc_hil.firmware_sim.cia402.power import QUICK_STOP_CODES, Power, next_state, statusword
-from rhc_hil.firmware_sim.cia402.units import WheelUnits
 from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE, MODES, WheelDrive, load_od
 from rhc_hil.firmware_sim.transport import TransportDelay
 
@@ -359,19 +359,21 @@ def enable_csv(drive, listener, t: float = 0.0) -> float:
     return t
 
 
-def rpdo1(controlword: int, target: int) -> bytes:
-    return controlword.to_bytes(2, "little") + target.to_bytes(4, "little", signed=True)
+def rpdo1(controlword: int, target: int, move: int = 0) -> bytes:
+    """RPDO1 as the EDS maps it: controlword, target velocity, move number."""
+    return controlword.to_bytes(2, "little") + target.to_bytes(4, "little", signed=True) + move.to_bytes(2, "little")
 
 
 def test_csv_takes_its_target_at_sync_and_not_before(core):
     drive, listener = core
     t = enable_csv(drive, listener)
-    drive.on_frame(RPDO1, rpdo1(0x0F, 4096), t)  # one turn a second
+    drive.on_frame(RPDO1, rpdo1(0x0F, 4096, move=7), t)  # one turn a second
     drive.step(t, 0.0, 0.0)
-    assert drive.demand(0.002) == 0.0
+    assert drive.demand(0.002) == 0.0 and drive.value(0x2001) == 0
     drive.on_frame(SYNC, b"", t + 0.001)
     drive.step(t + 0.001, 0.0, 0.0)
     assert drive.demand(0.002) == pytest.approx(2 * math.pi)
+    assert drive.value(0x2001) == 7  # the move in force, for the master to time it
 
 
 def test_a_lost_sync_is_one_emcy_and_the_reaction_of_0x6007(core):
@@ -437,7 +439,8 @@ def test_a_remapped_pdo_is_followed_and_reset_communication_restores_the_eds(cor
     assert drive.value(0x60FF) == 2048 and drive.demand(0.002) == pytest.approx(math.pi)
     drive.on_frame(0x000, bytes([130, 1]), t + 0.01)  # reset communication
     drive.step(t + 0.01, 0.0, 0.0)
-    assert drive.node.nmt.state == "PRE-OPERATIONAL" and [e[0] for e in drive.rpdos[0].entries] == [0x6040, 0x60FF]
+    assert drive.node.nmt.state == "PRE-OPERATIONAL"
+    assert [e[0] for e in drive.rpdos[0].entries] == [0x6040, 0x60FF, 0x2000]
     assert drive.power is Power.OPERATION_ENABLED  # the application's state is kept (a reset node would not)
 
 
@@ -464,3 +467,78 @@ def test_an_injected_delay_holds_each_rpdo_back_and_csv_takes_it_at_the_first_sy
     drive.on_frame(SYNC, b"", t + 0.11)
     drive.step(t + 0.11, 0.0, 0.0)
     assert drive.demand(0.002) == pytest.approx(2 * math.pi)
+
+
+# ----- our controller as the master of two of our CiA 402 drives -------------------------------
+
+MASTER_DELAY_S = 0.56     # the main job's injected delay
+MASTER_DURATION_S = 16.0  # as the clean scenario whose bounds it is held to, judged over its last 10 s
+
+
+@pytest.fixture(scope="module")
+def mastered(tmp_path_factory):
+    """`rhc-hil controller --profile cia402` driving `rhc-hil firmware --profile cia402` (D =
+    0.56 s injected, from the eight's start) on a fallback bus of its own, with every SYNC
+    heard on the bus (bench.cia402's run); its figures."""
+    from bench.cia402 import master_run
+
+    figures = master_run(tmp_path_factory.mktemp("cia402-master"), MASTER_DURATION_S, MASTER_DELAY_S)
+    assert "error" not in figures, figures["error"]
+    return figures
+
+
+@pytest.mark.slow
+def test_our_master_tracks_two_cia402_drives_within_the_rhc_profile_s_bound(mastered):
+    from tests.bounds import scenario_bound
+
+    # the drive's true pose (its pose.csv) against the closed-form eight, last 10 s
+    assert mastered["rms_last10s_mm"] * 1e-3 <= scenario_bound("clean", "rms_last10s_mm")
+    assert mastered["max_last10s_mm"] * 1e-3 <= scenario_bound("clean", "max_last10s_mm")
+
+
+@pytest.mark.slow
+def test_the_master_measures_the_injected_latency_from_the_moves_in_force(mastered):
+    # a move waits for the first SYNC after it reaches the drive: up to one SYNC period more
+    # than the injected delay, and a few ms of the bus and the drive's 2 ms loop on top
+    extra_s = mastered["latency_extra_ms"] * 1e-3
+    assert 0.0 <= extra_s <= mastered["sync_period_s"] + 0.005, extra_s
+    assert mastered["moves_timed"] >= MASTER_DURATION_S / 0.1
+
+
+@pytest.mark.slow
+def test_the_sync_period_on_the_bus_is_within_1_percent_of_0x1006(mastered):
+    assert mastered["syncs"] > 1000
+    # the producer's own schedule, over the run
+    assert abs(mastered["sync_period_on_bus_ms"] - 10.0) <= 0.01 * 10.0, mastered["sync_period_on_bus_ms"]
+
+
+@pytest.mark.slow
+def test_the_odometry_stays_with_the_drive_s_true_pose(mastered):
+    # 16 s of 10 ms samples of 4096-a-turn encoders, integrated as arcs: 0.1 mm measured at the
+    # end; along the run each sample is compared with the truth at the instant it was heard,
+    # up to a few ms after the drive sampled it (0.3 mm/ms at the eight's top speed)
+    assert mastered["odometry_end_error_mm"] < 1.0
+    assert mastered["odometry_end_heading_error_mrad"] < 1.0
+    assert mastered["odometry_worst_along_mm"] < 3.0
+
+
+@pytest.mark.slow
+def test_a_master_whose_drive_is_not_there_or_whose_eds_is_bad_says_so_in_one_line(tmp_path):
+    import subprocess
+
+    port = free_port()
+    server = start_fallback_server(port)
+    bad = tmp_path / "bad.eds"
+    bad.write_text("[1000]\nParameterName=x\nObjectType=0x7\nDataType=nonsense\n")
+    try:
+        for extra, expected in ((["--heartbeat-timeout", "1"], "node 1: no heartbeat (0x1017) within 1 s"),
+                                (["--eds", str(bad)], "bad.eds")):
+            done = rhc_hil("controller", "--profile", "cia402", "--interface", "remote", "--channel",
+                           f"127.0.0.1:{port}", *extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            stdout, stderr = done.communicate(timeout=60)
+            assert done.returncode == 1, stderr
+            lines = [line for line in stderr.splitlines() if line.strip()]
+            assert len(lines) == 1 and expected in lines[0] and "Traceback" not in stderr, stderr
+    finally:
+        server.kill()
+        server.wait(timeout=10)

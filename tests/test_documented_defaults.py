@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from rhc_hil.bus.arbiter import DEFAULT_TX_QUEUE
 from rhc_hil.bus.secoc import INTRUSION_FAILURES, INTRUSION_WINDOW_S
+from rhc_hil.controller.cia402_process import Cia402ControllerConfig
 from rhc_hil.controller.config import ControllerConfig
 from rhc_hil.firmware_sim.cia402.robot import Cia402Config
 from rhc_hil.firmware_sim.cia402.wheel_drive import load_od
@@ -94,9 +95,11 @@ def test_a_process_s_command_line_defaults_are_its_typed_config_s(command, confi
     assert {name: pair for name, pair in compared.items() if pair[0] != pair[1]} == {}
 
 
-def test_the_cia402_robot_s_command_line_defaults_are_its_typed_config_s():
-    parsed = vars(ns("firmware"))
-    compared = {f.name: (parsed[f.name], f.default) for f in dataclasses.fields(Cia402Config)}
+@pytest.mark.parametrize("command,config", [("firmware", Cia402Config), ("controller", Cia402ControllerConfig)])
+def test_a_cia402_process_s_command_line_defaults_are_its_typed_config_s(command, config):
+    parsed = vars(ns(command))
+    compared = {f.name: (parsed[f.name], f.default) for f in dataclasses.fields(config) if f.name in parsed}
+    assert len(compared) >= 10
     assert {name: pair for name, pair in compared.items() if pair[0] != pair[1]} == {}
 
 

@@ -15,7 +15,7 @@ FOLDERS = {"rhc_hil.controller": ROOT / "controller", "rhc_hil.firmware_sim": RO
            "rhc_hil.bus": ROOT / "bus", "rhc_hil": ROOT / "rhc_hil"}
 LAW = {f"rhc_hil.controller.{name}" for name in (
     "trajectory", "error_model", "predictor", "delay_id", "limits", "qp", "rhc", "base", "baselines",
-    "factory", "kinematics", "latency")} | {"rhc_hil.params"}
+    "factory", "kinematics", "latency", "odometry")} | {"rhc_hil.params"}
 PROCESS_PREFIXES = ("rhc_hil.firmware_sim", "rhc_hil.controller")  # the controller's modules not in LAW
 TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.run", "rhc_hil.estop",
                 "rhc_hil.simulate", "rhc_hil.sim_spec", "rhc_hil.paper", "rhc_hil.figures", "rhc_hil.sentinel",

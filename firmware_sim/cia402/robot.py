@@ -4,12 +4,16 @@ Robot k's wheels are nodes 2k-1 (left) and 2k (right), as a real robot's two dri
 be. The loop core `Cia402Robot.step(now) -> next due` advances the robot's dynamics
 (firmware_sim.dynamics, with the plant file's parameters) and then each drive
 (firmware_sim.cia402.wheel_drive), whose velocity demand feeds that wheel's speed loop;
-`main` only opens the bus, waits and calls.
+`main` only opens the bus, waits and calls. With --out it writes firmware.json and pose.csv,
+the robot's true pose every 10 ms on the host's monotonic clock (the simulation's ground
+truth, which no CANopen object carries).
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import logging
 import math
 import sys
 import threading
@@ -49,6 +53,9 @@ class Cia402Config:
     fd: bool = False                      # classic CAN frames: CANopen's PDOs are 8 bytes
 
 
+POSE_LOG_S = 0.01  # the true pose in the run's pose.csv, every 10 ms
+
+
 def wheel_nodes(robot: int) -> tuple[int, int]:
     """The node ids of robot `robot`'s left and right wheel drives."""
     return 2 * robot - 1, 2 * robot
@@ -70,6 +77,8 @@ class Cia402Robot:
         self.next_due = now
         self.steps = 0
         self.overruns = 0
+        self.poses: list[tuple[float, float, float, float]] = []  # (monotonic s, x, y, theta), every POSE_LOG_S
+        self._next_pose_at = now
 
     def start(self, now: float) -> None:
         """Boot both drives (their boot-up messages, then their heartbeats)."""
@@ -95,6 +104,9 @@ class Cia402Robot:
             plant.set_wheel_targets(left or 0.0, right or 0.0)
             plant.step(elapsed / steps)
         self.steps += 1
+        if now >= self._next_pose_at:
+            self.poses.append((now, *plant.pose))
+            self._next_pose_at += POSE_LOG_S
         self.next_due += self.period_s
         if now - self.next_due >= self.period_s:
             missed = math.floor((now - self.next_due) / self.period_s)
@@ -117,6 +129,7 @@ def main(config: Cia402Config) -> int:
     the EDS cannot be had."""
     import signal
 
+    logging.getLogger("canopen").setLevel(logging.ERROR)  # its warnings are ours to say, in one line
     if not named_bus_can_be_there(config, "firmware"):
         return 2
     bus = open_bus_or_report(config, "firmware")
@@ -152,4 +165,8 @@ def main(config: Cia402Config) -> int:
         if config.out:
             Path(config.out).mkdir(parents=True, exist_ok=True)
             (Path(config.out) / "firmware.json").write_text(json.dumps(robot.summary(), indent=2) + "\n")
+            with (Path(config.out) / "pose.csv").open("w", newline="") as handle:
+                writer = csv.writer(handle)
+                writer.writerow(("monotonic_s", "x", "y", "theta"))
+                writer.writerows(robot.poses)
     return 0

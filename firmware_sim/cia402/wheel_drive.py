@@ -23,6 +23,7 @@ from pathlib import Path
 
 import canopen
 from canopen.sdo import SdoAbortedError
+from rhc_hil.bus.cia402_units import WheelUnits
 
 from ..transport import TransportDelay
 from .pdo import (
@@ -37,7 +38,6 @@ from .pdo import (
     unpack,
 )
 from .power import ABORT_CODES, QUICK_STOP_CODES, Power, drives_torque, next_state, statusword
-from .units import WheelUnits
 
 EDS_FILE = Path(__file__).with_name("wheel_drive.eds")
 # SYNC missing this many communication cycles (0x1006) is a loss: three, so that a master's
@@ -295,6 +295,7 @@ class WheelDrive:
         self.last_sync = heard
         self.syncs += 1
         self.csv_target = float(self.value(0x60FF))
+        self.store(0x2001, self.value(0x2000))  # the move taken with it, for the master to time
         for pdo in self.tpdos:
             if pdo.valid and pdo.on_sync and self.syncs % pdo.transmission_type == 0:
                 self.network.send_message(pdo.cob_id, pack(pdo, self.node.get_data))

@@ -17,6 +17,7 @@ from rhc_hil.argtypes import (
     nonnegative_count,
     nonnegative_seconds,
     offset_xy,
+    option_given_beyond,
     positive_count,
     positive_seconds,
 )
@@ -37,7 +38,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     parser = sub.add_parser("controller", help="the RHC controller process")
     add_bus_arguments(parser)
+    parser.add_argument("--profile", choices=("rhc", "cia402"), default="rhc",
+                        help="rhc: this project's frames (bus/rhc.dbc); cia402: the CANopen master of robot K's "
+                             "two CiA 402 drives, nodes 2K-1 and 2K for --node K (docs/cia402.md)")
     parser.add_argument("--node", type=node_id, default=1)
+    parser.add_argument("--eds", default=None, metavar="FILE",
+                        help="with --profile cia402: the drives' EDS (default: firmware_sim/cia402/wheel_drive.eds)")
+    parser.add_argument("--sync-divisor", type=positive_count, default=10,
+                        help="with --profile cia402: SYNC every Ts / N")
     parser.add_argument("--trajectory", default="eight")
     parser.add_argument("--offset", type=offset_xy, default=(0.0, 0.0), metavar="DX,DY",
                         help="follow the trajectory moved by DX,DY m (a fleet's robots side by side)")
@@ -74,7 +82,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_realtime_arguments(parser)
     # a test's runaway: from this many s into the run, each step spins past its period (0: off)
     parser.add_argument("--spin-after", type=nonnegative_seconds, default=0.0, help=argparse.SUPPRESS)
-    parser.set_defaults(func=main)
+    parser.set_defaults(func=main, parser=parser)
+
+
+# the options that mean something to the CiA 402 master
+CIA402_OPTIONS = ("interface", "channel", "node", "trajectory", "mode", "ts", "duration", "latency_window",
+                  "plan_lead", "heartbeat_timeout", "config", "eds", "out", "sync_divisor", "profile")
+
+
+def run_cia402(args: argparse.Namespace) -> int:
+    """`--profile cia402`: the CANopen master of two CiA 402 drives."""
+    import sys
+
+    from rhc_hil.controller.cia402_process import Cia402ControllerConfig
+    from rhc_hil.controller.cia402_process import main as run_master
+
+    from .firmware import NO_KEY_IN_CANOPEN
+
+    option = option_given_beyond(args, args.parser, CIA402_OPTIONS)
+    if option == "--key":
+        print(f"rhc-hil controller: error: {NO_KEY_IN_CANOPEN}", file=sys.stderr)
+        return 2
+    if option:
+        print(f"rhc-hil controller: error: {option} is not implemented with --profile cia402", file=sys.stderr)
+        return 2
+    if args.node < 1:
+        print(f"rhc-hil controller: error: --node {args.node}: robot K's drives are nodes 2K-1 and 2K, "
+              "so K is 1..63 with --profile cia402", file=sys.stderr)
+        return 2
+    return run_master(config_from(args, Cia402ControllerConfig))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -83,6 +119,8 @@ def main(args: argparse.Namespace) -> int:
     from rhc_hil.controller.process import main as run_controller
 
     check_ts(args.ts)
+    if args.profile == "cia402":
+        return run_cia402(args)
     from rhc_hil.runtime.realtime import request_of, require_privilege
 
     require_privilege(request_of(args.realtime, args.cpu))

@@ -15,6 +15,7 @@ from rhc_hil.argtypes import (
     config_from,
     node_id,
     nonnegative_seconds,
+    option_given_beyond,
     parse_delay_step,
     parse_pose,
     positive_hz,
@@ -100,6 +101,8 @@ def main(args: argparse.Namespace) -> int:
     return run_firmware(configs[0])
 
 
+NO_KEY_IN_CANOPEN = ("--key: CANopen has no authentication, so a CiA 402 drive cannot check one (docs/cia402.md); "
+                     "run without --key, knowing that any node on the bus can drive it")
 # the options that mean something to the CiA 402 robot; any other given is one line, exit 2
 CIA402_OPTIONS = ("interface", "channel", "node", "rate", "delay", "jitter", "delay_step", "seed", "start", "duration",
                   "config", "plant", "eds", "out")
@@ -112,15 +115,11 @@ def run_cia402(args: argparse.Namespace) -> int:
     from rhc_hil.firmware_sim.cia402.robot import Cia402Config
     from rhc_hil.firmware_sim.cia402.robot import main as run_robot
 
-    defaults = args.parser.parse_args([])
-    unused = [name for name, value in vars(args).items()
-              if name not in (*CIA402_OPTIONS, "profile", "func", "parser") and value != getattr(defaults, name, value)]
-    if "key" in unused:
-        print("rhc-hil firmware: error: --key: CANopen has no authentication, so a CiA 402 drive cannot check one "
-              "(docs/cia402.md); run without --key, knowing that any node on the bus can drive it", file=sys.stderr)
+    option = option_given_beyond(args, args.parser, (*CIA402_OPTIONS, "profile"))
+    if option == "--key":
+        print(f"rhc-hil firmware: error: {NO_KEY_IN_CANOPEN}", file=sys.stderr)
         return 2
-    if unused:
-        option = "--" + unused[0].replace("_", "-")
+    if option:
         print(f"rhc-hil firmware: error: {option} is not implemented with --profile cia402", file=sys.stderr)
         return 2
     if args.node < 1:

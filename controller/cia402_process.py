@@ -1,0 +1,184 @@
+"""`rhc-hil controller --profile cia402`: the RHC law driving two CiA 402 wheel drives as
+their CANopen master (controller.cia402_master).
+
+SYNC runs at Ts / sync_divisor (10 ms at the defaults); the drives sample their wheels at
+each SYNC and take their targets at the next. Every Ts the law steps on the pose from wheel
+odometry (controller.odometry), sampled at the latest SYNC, and its first move goes to both
+drives as target velocities, numbered. A real drive holds its last target: there is no plan
+buffer here, so a controller stall shows as it would on a real robot.
+
+The latency D is measured, not assumed: each move's time from being sent until the left
+drive shows it in force (0x2001 in TPDO1), the median over the last `latency_window`. The
+robot stands still, with the law not yet stepping, until `latency_window` moves have been
+timed; then the reference clock starts.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import signal
+import statistics
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import canopen
+import numpy as np
+from rhc_hil.bus.connect import named_bus_can_be_there, open_bus_or_report
+
+from rhc_hil.params import load_params
+
+from .cia402_master import MasterError, WheelDrives, WheelSample
+from .config import HEARTBEAT_WAIT_S, PLAN_LEAD_S
+from .factory import make_controller
+from .kinematics import wheel_speeds
+from .odometry import WheelOdometry
+from .trajectory_file import make_trajectory
+
+MOVE_NUMBERS = 65535  # 0x2000 is 16 bits; 0 is "not timed"
+
+
+@dataclass(frozen=True)
+class Cia402ControllerConfig:
+    """What the CiA 402 master is told (rhc-hil controller --profile cia402's options)."""
+
+    interface: str | None = None
+    channel: str | None = None
+    node: int = 1                         # the robot: its drives are nodes 2K-1 and 2K
+    trajectory: str = "eight"
+    mode: str = "robust"
+    ts: float = 0.1
+    sync_divisor: int = 10                # SYNC every ts / sync_divisor
+    duration: float = 0.0
+    latency_window: int = 20
+    plan_lead: float = PLAN_LEAD_S
+    heartbeat_timeout: float = HEARTBEAT_WAIT_S
+    start: tuple[float, float, float] | None = None  # the odometry's start pose (None: the trajectory's)
+    config: str | None = None
+    eds: str | None = None
+    out: str | None = None
+    fd: bool = False
+
+
+class Cia402Controller:
+    """The loop core: odometry from each SYNC's sample, the law every Ts, moves numbered."""
+
+    def __init__(self, config: Cia402ControllerConfig, drives: WheelDrives) -> None:
+        params = load_params(config.config).replace("rhc", sample_time_s=config.ts)
+        self.params = params
+        self.config = config
+        self.drives = drives
+        self.trajectory = make_trajectory(config.trajectory)
+        self.law = make_controller(params, self.trajectory, config.mode)
+        start = config.start
+        if start is None:
+            ref = self.trajectory.sample(np.array([0.0]))
+            start = (float(ref.x[0]), float(ref.y[0]), float(ref.theta[0]))
+        robot = params.robot
+        self.odometry = WheelOdometry(robot.track_width_m, robot.wheel_radius_m, start)
+        self._sample: tuple[float, tuple[float, float, float]] | None = None
+        self._lock = threading.Lock()
+        self.move = 0
+        self.t0: float | None = None          # the reference's start (monotonic s)
+        self.rows: list[tuple] = []
+        drives.listener = self._on_sample
+
+    def _on_sample(self, sample: WheelSample) -> None:
+        pose = self.odometry.update(sample.left_rad, sample.right_rad)
+        with self._lock:
+            self._sample = (sample.heard_at, pose)
+
+    def latency_s(self) -> float | None:
+        """The median of the last `latency_window` moves' times to be in force."""
+        recent = self.drives.latencies[-self.config.latency_window:]
+        return statistics.median(recent) if len(recent) >= self.config.latency_window else None
+
+    def _send(self, left: float, right: float) -> None:
+        self.move = self.move % MOVE_NUMBERS + 1
+        self.drives.command(left, right, self.move)
+
+    def step(self, now: float) -> None:
+        """One control period at `now`: still while the latency is learnt, then the law."""
+        with self._lock:
+            sample = self._sample
+        latency = self.latency_s()
+        if sample is None or latency is None:
+            self._send(0.0, 0.0)
+            return
+        if self.t0 is None:
+            self.t0 = now
+        self.law.set_delay(latency + self.config.plan_lead)
+        heard_at, pose = sample
+        t = now - self.t0
+        result = self.law.step(t, pose, pose_age=max(0.0, now - heard_at))
+        robot = self.params.robot
+        left, right = wheel_speeds(result.v, result.w, robot.track_width_m, robot.wheel_radius_m)
+        self._send(left, right)
+        self.rows.append((now, t, heard_at, *pose, result.v, result.w, latency))
+
+    def summary(self) -> dict:
+        """What the run did, for controller.json."""
+        latencies = self.drives.latencies
+        return {"profile": "cia402", "reference_start_monotonic_s": self.t0, "steps": len(self.rows),
+                "samples": self.drives.samples, "moves_timed": len(latencies),
+                "latency_s_p50": statistics.median(latencies) if latencies else None,
+                "latency_estimate_s": self.latency_s(), "sync_period_s": self.config.ts / self.config.sync_divisor,
+                "odometry_pose": list(self.odometry.pose)}
+
+
+def main(config: Cia402ControllerConfig) -> int:
+    """Run the master until its duration, SIGTERM or SIGINT. A drive that will not come up is
+    one line and exit 1, with nothing driven; a bus that cannot be had, exit 2."""
+    logging.getLogger("canopen").setLevel(logging.ERROR)  # its warnings are ours to say, in one line
+    if not named_bus_can_be_there(config, "controller"):
+        return 2
+    bus = open_bus_or_report(config, "controller")
+    if bus is None:
+        return 2
+    from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE
+
+    network = canopen.Network(bus)
+    network.connect()
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    sync_s = config.ts / config.sync_divisor
+    try:
+        drives = WheelDrives(network, config.node, config.eds or str(EDS_FILE), sync_s)
+        core = Cia402Controller(config, drives)
+        drives.bring_up(config.heartbeat_timeout)
+    except MasterError as exc:
+        print(f"rhc-hil controller: error: {exc}", file=sys.stderr, flush=True)
+        network.sync.stop()
+        network.disconnect()
+        return 1
+    print(f"rhc-hil controller: CiA 402 master of nodes {', '.join(str(n.id) for n in drives.nodes)}, "
+          f"SYNC every {sync_s * 1000:g} ms", file=sys.stderr, flush=True)
+    started = time.monotonic()
+    due = started
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if config.duration and core.t0 is not None and now - core.t0 >= config.duration:
+                break
+            core.step(now)
+            due += config.ts
+            if due < now:  # a stall: the periods it passed are gone
+                due = now + config.ts
+            stop.wait(max(0.0, due - time.monotonic()))
+    finally:
+        drives.stop()
+        network.disconnect()
+        if config.out:
+            out = Path(config.out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "controller.json").write_text(json.dumps(core.summary(), indent=2) + "\n")
+            with (out / "log.csv").open("w", newline="") as handle:
+                writer = csv.writer(handle)
+                writer.writerow(("monotonic_s", "t", "sample_heard_s", "x", "y", "theta", "v", "w", "latency_s"))
+                writer.writerows(core.rows)
+    return 0
