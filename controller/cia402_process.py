@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
-import signal
 import statistics
 import sys
 import threading
@@ -26,9 +24,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import canopen
 import numpy as np
-from rhc_hil.bus.connect import named_bus_can_be_there, open_bus_or_report
+from rhc_hil.bus.canopen_network import open_canopen, stop_on_signals
 
 from rhc_hil.params import load_params
 
@@ -133,19 +130,12 @@ class Cia402Controller:
 def main(config: Cia402ControllerConfig) -> int:
     """Run the master until its duration, SIGTERM or SIGINT. A drive that will not come up is
     one line and exit 1, with nothing driven; a bus that cannot be had, exit 2."""
-    logging.getLogger("canopen").setLevel(logging.ERROR)  # its warnings are ours to say, in one line
-    if not named_bus_can_be_there(config, "controller"):
-        return 2
-    bus = open_bus_or_report(config, "controller")
-    if bus is None:
-        return 2
     from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE
 
-    network = canopen.Network(bus)
-    network.connect()
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    network = open_canopen(config, "controller")
+    if network is None:
+        return 2
+    stop = stop_on_signals()
     sync_s = config.ts / config.sync_divisor
     try:
         drives = WheelDrives(network, config.node, config.eds or str(EDS_FILE), sync_s)

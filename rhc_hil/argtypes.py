@@ -454,3 +454,21 @@ def option_given_beyond(args: argparse.Namespace, parser: argparse.ArgumentParse
         if name not in (*allowed, "func", "parser") and value != getattr(defaults, name, value):
             return "--" + name.replace("_", "-")
     return None
+
+
+NO_KEY_IN_CANOPEN = ("--key: CANopen has no authentication, so a CiA 402 drive cannot check one (docs/cia402.md); "
+                     "run without --key, knowing that any node on the bus can drive it")
+
+
+def cia402_refusal(args: argparse.Namespace, parser: argparse.ArgumentParser, allowed: tuple[str, ...]) -> str | None:
+    """Why a --profile cia402 process refuses its command line, in one line, or None: an
+    option it does not implement (`allowed` holds those it does, by dest), --key (CANopen has
+    no authentication), or a robot number whose drives would not be nodes 1..127."""
+    option = option_given_beyond(args, parser, (*allowed, "profile"))
+    if option == "--key":
+        return NO_KEY_IN_CANOPEN
+    if option:
+        return f"{option} is not implemented with --profile cia402"
+    if args.node < 1:
+        return f"--node {args.node}: robot K's drives are nodes 2K-1 and 2K, so K is 1..63 with --profile cia402"
+    return None

@@ -542,3 +542,29 @@ def test_a_master_whose_drive_is_not_there_or_whose_eds_is_bad_says_so_in_one_li
     finally:
         server.kill()
         server.wait(timeout=10)
+
+
+@pytest.mark.parametrize("command", ["firmware", "controller"])
+def test_a_cia402_command_line_is_refused_in_one_line_where_the_profile_cannot_keep_it(command):
+    from rhc_hil.argtypes import cia402_refusal
+    from rhc_hil.cli import build_parser
+
+    parser = build_parser()
+
+    def refusal(*argv: str, key: str | None = None):
+        args = parser.parse_args([command, "--profile", "cia402", *argv])
+        if key is not None:
+            args.key = key  # as a key file that loaded would leave it
+        return cia402_refusal(args, args.parser, import_options(command))
+
+    assert refusal() is None and refusal("--node", "3") is None
+    assert "CANopen has no authentication" in refusal(key="some.key")
+    assert refusal("--node", "0").startswith("--node 0: robot K's drives are nodes 2K-1 and 2K")
+    assert refusal("--fd") == "--fd is not implemented with --profile cia402"
+
+
+def import_options(command: str) -> tuple[str, ...]:
+    """The options a CiA 402 process implements, as its command module lists them."""
+    from rhc_hil.commands import controller, firmware
+
+    return (firmware if command == "firmware" else controller).CIA402_OPTIONS

@@ -13,16 +13,14 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
 import math
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import canopen
-from rhc_hil.bus.connect import named_bus_can_be_there, open_bus_or_report
+from rhc_hil.bus.canopen_network import open_canopen, stop_on_signals
 
 from rhc_hil.params import load_params
 
@@ -127,25 +125,16 @@ class Cia402Robot:
 def main(config: Cia402Config) -> int:
     """Run the robot until its duration, SIGTERM or SIGINT; 2 with one line if the bus or
     the EDS cannot be had."""
-    import signal
-
-    logging.getLogger("canopen").setLevel(logging.ERROR)  # its warnings are ours to say, in one line
-    if not named_bus_can_be_there(config, "firmware"):
+    network = open_canopen(config, "firmware")
+    if network is None:
         return 2
-    bus = open_bus_or_report(config, "firmware")
-    if bus is None:
-        return 2
-    network = canopen.Network(bus)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         robot = Cia402Robot(config, network, time.monotonic())
     except ValueError as exc:
         print(f"rhc-hil firmware: error: {exc}", file=sys.stderr, flush=True)
-        bus.shutdown()
+        network.disconnect()
         return 2
-    network.connect()  # its notifier on the bus opened above
     nodes = ", ".join(str(d.id) for d in robot.drives)
     print(f"rhc-hil firmware: CiA 402 drives, nodes {nodes}, on {config.interface or 'the configured bus'}",
           file=sys.stderr, flush=True)

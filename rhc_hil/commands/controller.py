@@ -12,12 +12,12 @@ from rhc_hil.argtypes import (
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
+    cia402_refusal,
     config_from,
     node_id,
     nonnegative_count,
     nonnegative_seconds,
     offset_xy,
-    option_given_beyond,
     positive_count,
     positive_seconds,
 )
@@ -87,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # the options that mean something to the CiA 402 master
 CIA402_OPTIONS = ("interface", "channel", "node", "trajectory", "mode", "ts", "duration", "latency_window",
-                  "plan_lead", "heartbeat_timeout", "config", "eds", "out", "sync_divisor", "profile")
+                  "plan_lead", "heartbeat_timeout", "config", "eds", "out", "sync_divisor")
 
 
 def run_cia402(args: argparse.Namespace) -> int:
@@ -97,18 +97,9 @@ def run_cia402(args: argparse.Namespace) -> int:
     from rhc_hil.controller.cia402_process import Cia402ControllerConfig
     from rhc_hil.controller.cia402_process import main as run_master
 
-    from .firmware import NO_KEY_IN_CANOPEN
-
-    option = option_given_beyond(args, args.parser, CIA402_OPTIONS)
-    if option == "--key":
-        print(f"rhc-hil controller: error: {NO_KEY_IN_CANOPEN}", file=sys.stderr)
-        return 2
-    if option:
-        print(f"rhc-hil controller: error: {option} is not implemented with --profile cia402", file=sys.stderr)
-        return 2
-    if args.node < 1:
-        print(f"rhc-hil controller: error: --node {args.node}: robot K's drives are nodes 2K-1 and 2K, "
-              "so K is 1..63 with --profile cia402", file=sys.stderr)
+    refusal = cia402_refusal(args, args.parser, CIA402_OPTIONS)
+    if refusal:
+        print(f"rhc-hil controller: error: {refusal}", file=sys.stderr)
         return 2
     return run_master(config_from(args, Cia402ControllerConfig))
 

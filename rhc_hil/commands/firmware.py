@@ -12,10 +12,10 @@ from rhc_hil.argtypes import (
     add_security_arguments,
     add_telemetry_arguments,
     add_watchdog_argument,
+    cia402_refusal,
     config_from,
     node_id,
     nonnegative_seconds,
-    option_given_beyond,
     parse_delay_step,
     parse_pose,
     positive_hz,
@@ -101,8 +101,6 @@ def main(args: argparse.Namespace) -> int:
     return run_firmware(configs[0])
 
 
-NO_KEY_IN_CANOPEN = ("--key: CANopen has no authentication, so a CiA 402 drive cannot check one (docs/cia402.md); "
-                     "run without --key, knowing that any node on the bus can drive it")
 # the options that mean something to the CiA 402 robot; any other given is one line, exit 2
 CIA402_OPTIONS = ("interface", "channel", "node", "rate", "delay", "jitter", "delay_step", "seed", "start", "duration",
                   "config", "plant", "eds", "out")
@@ -115,15 +113,8 @@ def run_cia402(args: argparse.Namespace) -> int:
     from rhc_hil.firmware_sim.cia402.robot import Cia402Config
     from rhc_hil.firmware_sim.cia402.robot import main as run_robot
 
-    option = option_given_beyond(args, args.parser, (*CIA402_OPTIONS, "profile"))
-    if option == "--key":
-        print(f"rhc-hil firmware: error: {NO_KEY_IN_CANOPEN}", file=sys.stderr)
-        return 2
-    if option:
-        print(f"rhc-hil firmware: error: {option} is not implemented with --profile cia402", file=sys.stderr)
-        return 2
-    if args.node < 1:
-        print(f"rhc-hil firmware: error: --node {args.node}: robot K's drives are nodes 2K-1 and 2K, "
-              "so K is 1..63 with --profile cia402", file=sys.stderr)
+    refusal = cia402_refusal(args, args.parser, CIA402_OPTIONS)
+    if refusal:
+        print(f"rhc-hil firmware: error: {refusal}", file=sys.stderr)
         return 2
     return run_robot(config_from(args, Cia402Config))
