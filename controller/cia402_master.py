@@ -27,10 +27,12 @@ from canopen.profiles.p402 import BaseNode402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from rhc_hil.bus.cia402_units import WheelUnits
 
+from .odometry import int32_step
+
 # what the master needs in each PDO (python-canopen's names of the maps)
 NEEDED_MAPPING = {("rpdo", 1): (0x6040, 0x60FF), ("tpdo", 1): (0x6041,), ("tpdo", 2): (0x6064, 0x606C)}
 MAPPING_INDEX = {"rpdo": 0x1600, "tpdo": 0x1A00}
-CW_ENABLE, CW_QUICK_STOP, CW_DISABLE_VOLTAGE = 0x0F, 0x02, 0x00
+CW_ENABLE, CW_QUICK_STOP = 0x0F, 0x02
 STOPPED_RAD_S = 0.05  # a wheel this slow is at rest
 BRING_UP_STEP_S = 3.0  # how long one power state or mode may take to show, at start
 MOVES_REMEMBERED = 1024  # moves awaiting their sight in force (at Ts = 0.1 s, 100 s of them)
@@ -75,7 +77,7 @@ class WheelDrives:
             node.TIMEOUT_SWITCH_STATE_FINAL = 4 * BRING_UP_STEP_S
         self.units: dict[int, WheelUnits] = {}
         self._last: dict[int, tuple[float, int, int]] = {}
-        self._unwrapped: dict[int, tuple[int, int]] = {}  # node: (last raw position, its turns of 2^32)
+        self._unwrapped: dict[int, tuple[int, int]] = {}  # node: (last raw position, the count it unwraps to)
         self._lock = threading.Lock()
         self.listener: Callable[[WheelSample], None] | None = None
         self.samples = 0
@@ -161,13 +163,10 @@ class WheelDrives:
 
     def _unwrap(self, node_id: int, raw: int) -> int:
         """A 32-bit position as a count that does not wrap."""
-        last, turns = self._unwrapped.get(node_id, (raw, 0))
-        if raw - last > 2**31:
-            turns -= 1
-        elif last - raw > 2**31:
-            turns += 1
-        self._unwrapped[node_id] = (raw, turns)
-        return raw + turns * 2**32
+        last, count = self._unwrapped.get(node_id, (raw, raw))
+        count += int32_step(raw, last)
+        self._unwrapped[node_id] = (raw, count)
+        return count
 
     def _move_seen(self, pdo) -> None:
         """TPDO1 of the left drive: a move newly in force is one latency sample."""

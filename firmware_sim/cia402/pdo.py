@@ -11,7 +11,6 @@ master's remapping takes effect at once.
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,13 +82,3 @@ def unpack(pdo: Pdo, data: bytes) -> list[tuple[int, int, bytes]]:
 def pack(pdo: Pdo, raw: Callable[[int, int], bytes]) -> bytes:
     """The data of a transmitted PDO, each mapped object's raw bytes in order."""
     return b"".join(raw(index, subindex) for index, subindex, _ in pdo.entries)
-
-
-def unsigned(data: bytes) -> int:
-    """A little-endian unsigned value of 1, 2 or 4 bytes."""
-    return int.from_bytes(data, "little", signed=False)
-
-
-def signed32(value: int) -> bytes:
-    """An INTEGER32's bytes, saturated to its range."""
-    return struct.pack("<i", max(-2**31, min(2**31 - 1, int(value))))
