@@ -30,6 +30,13 @@ def render(results: dict) -> str:
     caught, partial = mutants["counts"].get("caught", 0), mutants.get("partial_runs", [])
     khz = results["khz"]["headline"]
     canopen_runs = [r for r in results["cia402"]["runs"] if "error" not in r]
+    fleet_run = results["cia402"].get("fleet") or {}
+    fleet_cases = [c for c in fleet_run.get("cases", [])
+                   if c["profile"] == "cia402" and "error" not in c and not c["failures"]]
+    canopen_fleet = "".join(f"; {fleet_run['robots']} robots ({2 * fleet_run['robots']} drives) at "
+                            f"{str(fleet_run['bitrate']).replace('k', ' k')}bit/s: {c['load_pct']:.0f} % bus load, "
+                            f"the worst robot "
+                            f"{c['worst_rms_m'] * 1e3:.2f} mm RMS over t >= 10 s" for c in fleet_cases)
     return "\n".join([
         f"- the main job (D = {run['delay_s']:g} s, Ts = {run['ts_s']:g} s, {run['duration_s']:g} s runs): "
         f"{rms['median']:.2f} mm RMS over t >= 10 s at the median, {rms['min']:.2f}-{rms['max']:.2f} over "
@@ -42,7 +49,7 @@ def render(results: dict) -> str:
         f"- the C controller at 1 kHz: failed, {khz['error']} (`bench.khz`);",
         f"- the controller as the CANopen master of two CiA 402 drives, on wheel odometry (D = 0.56 s): "
         f"{statistics.median(r['rms_last10s_mm'] for r in canopen_runs):.2f} mm RMS over the last 10 s at the median "
-        f"of {len(canopen_runs)} runs (`bench.cia402`);" if canopen_runs else
+        f"of {len(canopen_runs)} runs{canopen_fleet} (`bench.cia402`);" if canopen_runs else
         "- the controller as the CANopen master of two CiA 402 drives: every run failed (`bench.cia402`);",
         f"- combined link impairments: {met} of {len(combined['combined'])} runs met "
         f"`{combined['combined_expect']}` (`bench.injection`);",

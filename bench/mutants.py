@@ -662,6 +662,14 @@ MUTANTS = (
     Mutant("a lost connection in CiA 402 always faults whatever 0x6007 says", "firmware_sim/cia402/wheel_drive.py",
            "        reaction = self.value(0x6007)", "        reaction = 1",
            ("tests/test_cia402.py::test_an_rpdo_missing_past_its_event_timer_reacts_as_0x6007_says",)),
+    Mutant("a CiA 402 drive with its safe torque off input open still switches on", "firmware_sim/cia402/power.py",
+           "    if torque_off and state is Power.SWITCH_ON_DISABLED:",
+           "    if False and torque_off and state is Power.SWITCH_ON_DISABLED:",
+           ("tests/test_cia402.py::test_with_its_safe_torque_off_input_open_a_drive_does_not_leave_switch_on_disabled",)),
+    Mutant("the CiA 402 master stops SYNC while its drives are still enabled", "controller/cia402_master.py",
+           "    while time.monotonic() < deadline and any(d.enabled() for d in robots):",
+           "    while time.monotonic() < deadline and False:",
+           ("tests/test_cia402.py::test_four_robots_of_two_cia402_drives_each_track_on_one_bit_timed_bus_under_one_master",)),
 )
 
 

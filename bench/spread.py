@@ -61,6 +61,11 @@ SCENARIOS = {
                                "--gateway", "--fwd-delay 0.3 --back-delay 0.01"]),
     # tests/test_realtime_hil.py: every loop at SCHED_FIFO (needs root, as here)
     "realtime": (0.3, ["--delay", "0.3", "--duration", "16", "--realtime"]),
+    # tests/test_cia402.py: 4 robots of two CiA 402 drives each under one master, at 500 kbit/s;
+    # SYNC every 20 ms and the drives' loops at 250 Hz, as eight drives, a master and the
+    # bit-timed bus's server share 2 cores (docs/cia402.md)
+    "cia402_fleet4": (0.56, ["--profile", "cia402", "--robots", "4", "--bitrate", "500k", "--sync-divisor", "5",
+                             "--firmware-rate", "250", "--delay", "0.56", "--duration", "16"]),
 }
 FIGURES = ("rms_mm", "max_mm", "rms_last10s_mm", "max_last10s_mm", "run_max_mm", "start_excess_mm", "latency_error_ms",
            "learnt_after_s", "trips_mid_run", "solver_failures", "host_gap_max_ms")
@@ -85,6 +90,7 @@ BOUNDS: dict[tuple[str, str], tuple[float, str]] = {
     **{("clock_separate", f): (3.0, "test_clock") for f in _TRACKING},
     ("plant_off5", "rms_last10s_mm"): (3.0, "test_plant"),
     **{("realtime", f): (3.0, "test_realtime_hil") for f in (*_TRACKING, "latency_error_ms")},
+    **{("cia402_fleet4", f): (3.0, "test_cia402") for f in (*_TRACKING, "latency_error_ms")},
 }
 
 

@@ -1,18 +1,21 @@
-"""The controller's side of CiA 402: a CANopen master for one robot's two wheel drives,
+"""The controller's side of CiA 402: a CANopen master of robots with two wheel drives each,
 on python-canopen's `BaseNode402`.
 
-`WheelDrives.bring_up` does what a master does at start, each step one line of error
-(`MasterError`, naming the node and the object) if the drive will not:
+`bring_up` does what a master does at start, each step one line of error (`MasterError`,
+naming the node and the object) if a drive will not:
 - waits for each drive's heartbeat (0x1017) and sets it PRE-OPERATIONAL;
 - reads its PDO mapping by SDO and checks it against what the master needs (the controlword
   and target velocity in RPDO1, the statusword in TPDO1, position and velocity actual in
   TPDO2); a mapping that differs is written by SDO, and a drive that refuses it is an error;
 - reads its units (the factor group, 0x608F-0x6092) and sets the SYNC period 0x1006;
-- starts SYNC, sets the drives OPERATIONAL, in cyclic synchronous velocity, and takes each
-  through the power states to OPERATION ENABLED.
+- starts SYNC (one producer for the whole network), sets the drives OPERATIONAL, in cyclic
+  synchronous velocity, and takes each through the power states to OPERATION ENABLED, one
+  state at a time for all drives together, so that a drive that stays put is named with the
+  state it stays in.
 
-Then every SYNC each drive sends its position and velocity; `on_sample` hears both wheels of
-one SYNC together, stamped as the first was heard. `command` sends both wheels' speeds.
+Then every SYNC each drive sends its position and velocity; a robot's `WheelDrives` hears
+both wheels of one SYNC together, stamped as the first was heard, and `command` sends both
+wheels' speeds. `stop` brings every robot to rest and then stops SYNC.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import canopen
-from canopen.profiles.p402 import BaseNode402
+from canopen.profiles.p402 import BaseNode402, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from rhc_hil.bus.cia402_units import WheelUnits
 
@@ -35,6 +38,7 @@ MAPPING_INDEX = {"rpdo": 0x1600, "tpdo": 0x1A00}
 CW_ENABLE, CW_QUICK_STOP = 0x0F, 0x02
 STOPPED_RAD_S = 0.05  # a wheel this slow is at rest
 BRING_UP_STEP_S = 3.0  # how long one power state or mode may take to show, at start
+POWER_UP = ("READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED")  # transitions 2, 3, 4
 MOVES_REMEMBERED = 1024  # moves awaiting their sight in force (at Ts = 0.1 s, 100 s of them)
 
 
@@ -71,10 +75,9 @@ class WheelDrives:
             raise MasterError(f"EDS {eds}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
         for node in self.nodes:
             network.add_node(node)
-            # BaseNode402 waits 0.4-0.8 s for a state or a mode to show; over a link that holds
-            # each RPDO back by the injected delay (up to seconds) that is too short to come up
-            node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_SWITCH_STATE_SINGLE = BRING_UP_STEP_S
-            node.TIMEOUT_SWITCH_STATE_FINAL = 4 * BRING_UP_STEP_S
+            # BaseNode402 waits 0.5 s for a mode to show; over a link that holds each frame back
+            # by the injected delay (up to seconds) that is too short to come up
+            node.TIMEOUT_SWITCH_OP_MODE = BRING_UP_STEP_S
         self.units: dict[int, WheelUnits] = {}
         self._last: dict[int, tuple[float, int, int]] = {}
         self._unwrapped: dict[int, tuple[int, int]] = {}  # node: (last raw position, the count it unwraps to)
@@ -86,8 +89,9 @@ class WheelDrives:
         self.latencies: list[float] = []      # each move's time from sent to seen in force
 
     # ----- start ------------------------------------------------------------------------------
-    def bring_up(self, timeout_s: float = 10.0) -> None:
-        """Everything a master does at start, up to both drives in OPERATION ENABLED."""
+    def configure(self, timeout_s: float = 10.0) -> None:
+        """What a master does before SYNC starts: each drive's heartbeat awaited, its PDO
+        mapping checked (and written where it lacks an object), its units read, 0x1006 set."""
         for node in self.nodes:
             try:
                 node.nmt.wait_for_heartbeat(timeout_s)
@@ -106,18 +110,15 @@ class WheelDrives:
             node.tpdo[2].add_callback(self._heard)
         if any(v.index == 0x2001 for v in self.nodes[0].tpdo[1]):
             self.nodes[0].tpdo[1].add_callback(self._move_seen)
-        self.network.sync.start(self.cycle_s)
+
+    def operational(self) -> None:
+        """Once SYNC runs: both drives OPERATIONAL, in cyclic synchronous velocity, target 0."""
         for node in self.nodes:
             node.nmt.state = "OPERATIONAL"
             node.op_mode = "CYCLIC SYNCHRONOUS VELOCITY"
             if node.op_mode != "CYCLIC SYNCHRONOUS VELOCITY":
                 raise MasterError(f"node {node.id}: 0x6061 shows {node.op_mode}, not CYCLIC SYNCHRONOUS VELOCITY")
             node.rpdo[1]["Target velocity"].raw = 0
-            try:
-                node.state = "OPERATION ENABLED"
-            except RuntimeError:
-                raise MasterError(f"node {node.id}: 0x6041 says {node.state}: the drive never reached "
-                                  "OPERATION ENABLED") from None
 
     def _check_mapping(self, node: BaseNode402) -> None:
         """The PDO mapping as the drive holds it, read by SDO; written where it lacks an object."""
@@ -194,23 +195,69 @@ class WheelDrives:
             if len(self._sent) > MOVES_REMEMBERED:
                 self._sent.pop(next(iter(self._sent)))
 
-    def stop(self, timeout_s: float = 2.0) -> None:
-        """Both wheels to rest together (target 0, so the robot does not turn as one wheel
-        coasts), then a quick stop of each, still sampled at SYNC until they stand (or
-        `timeout_s`), then SYNC stops."""
-        deadline = time.monotonic() + timeout_s
-        self.command(0.0, 0.0)
-        while time.monotonic() < deadline and not self._at_rest():
-            time.sleep(self.cycle_s)
+    def quick_stop(self) -> None:
+        """Target 0 and a quick stop (0x6040 bit 2 cleared) to each drive."""
         for node in self.nodes:
             node.rpdo[1]["Target velocity"].raw = 0
             node.controlword = CW_QUICK_STOP
-        while time.monotonic() < deadline and any(n.state == "QUICK STOP ACTIVE" for n in self.nodes):
-            time.sleep(self.cycle_s)
-        time.sleep(2 * self.cycle_s)  # the last samples, at rest
-        self.network.sync.stop()
 
-    def _at_rest(self) -> bool:
+    def enabled(self) -> bool:
+        """Whether a drive still shows OPERATION ENABLED or QUICK STOP ACTIVE (its statusword
+        as last heard)."""
+        return any(n.state in ("OPERATION ENABLED", "QUICK STOP ACTIVE") for n in self.nodes)
+
+    def at_rest(self) -> bool:
         """Both wheels' last velocity actual below STOPPED_RAD_S."""
         speeds = [(node.tpdo_values.get(0x606C), self.units[node.id]) for node in self.nodes]
         return all(speed is not None and abs(units.radians(speed)) < STOPPED_RAD_S for speed, units in speeds)
+
+
+def bring_up(network: canopen.Network, robots: list[WheelDrives], cycle_s: float, timeout_s: float) -> None:
+    """Every robot's drives configured, SYNC started (one producer for the network), then
+    each drive to OPERATION ENABLED; MasterError in one line if one will not."""
+    for drives in robots:
+        drives.configure(timeout_s)
+    network.sync.start(cycle_s)
+    for drives in robots:
+        drives.operational()
+    power_up([node for drives in robots for node in drives.nodes], cycle_s)
+
+
+def power_up(nodes: list[BaseNode402], cycle_s: float) -> None:
+    """Every drive through READY TO SWITCH ON and SWITCHED ON to OPERATION ENABLED, all of
+    them a state at a time (a link's delay is waited for once per state, not once per drive);
+    MasterError naming the first drive that does not show a state within BRING_UP_STEP_S, and
+    the state it shows instead."""
+    for state in POWER_UP:
+        for node in nodes:
+            if node.state != state:
+                try:
+                    node.controlword = State402.TRANSITIONTABLE[(node.state, state)]
+                except KeyError:
+                    raise MasterError(f"node {node.id}: 0x6041 says {node.state}: the drive cannot go to "
+                                      f"{state}") from None
+        deadline = time.monotonic() + BRING_UP_STEP_S
+        while time.monotonic() < deadline and any(node.state != state for node in nodes):
+            time.sleep(cycle_s)
+        stuck = next((node for node in nodes if node.state != state), None)
+        if stuck is not None:
+            raise MasterError(f"node {stuck.id}: 0x6041 says {stuck.state}: the drive does not go to {state}")
+
+
+def stop(network: canopen.Network, robots: list[WheelDrives], cycle_s: float, timeout_s: float = 2.0) -> None:
+    """Every robot's wheels to rest together (target 0, so no robot turns as one wheel
+    coasts), then a quick stop of each drive, still sampled at SYNC until every drive shows
+    it has left OPERATION ENABLED and QUICK STOP ACTIVE (or `timeout_s`, which must cover
+    the link's delay twice), then SYNC stops: a drive still enabled would fault on the lost
+    SYNC."""
+    deadline = time.monotonic() + timeout_s
+    for drives in robots:
+        drives.command(0.0, 0.0)
+    while time.monotonic() < deadline and not all(d.at_rest() for d in robots):
+        time.sleep(cycle_s)
+    for drives in robots:
+        drives.quick_stop()
+    while time.monotonic() < deadline and any(d.enabled() for d in robots):
+        time.sleep(cycle_s)
+    time.sleep(2 * cycle_s)  # the last samples, at rest
+    network.sync.stop()

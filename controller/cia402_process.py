@@ -1,5 +1,7 @@
-"""`rhc-hil controller --profile cia402`: the RHC law driving two CiA 402 wheel drives as
-their CANopen master (controller.cia402_master).
+"""`rhc-hil controller --profile cia402`: the RHC law driving robots of two CiA 402 wheel
+drives each, as their CANopen master (controller.cia402_master). One network has one master
+and one SYNC producer: with `robots` N > 1 this one process masters robots node..node+N-1,
+each following its own copy of the trajectory at its fleet offset (trajectory.fleet_offsets).
 
 SYNC runs at Ts / sync_divisor (10 ms at the defaults); the drives sample their wheels at
 each SYNC and take their targets at the next. Every Ts the law steps on the pose from wheel
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import statistics
 import sys
 import threading
@@ -29,11 +32,13 @@ from rhc_hil.bus.canopen_network import open_canopen, stop_on_signals
 
 from rhc_hil.params import load_params
 
-from .cia402_master import MasterError, WheelDrives, WheelSample
+from .cia402_master import MasterError, WheelDrives, WheelSample, bring_up
+from .cia402_master import stop as stop_all
 from .config import HEARTBEAT_WAIT_S, PLAN_LEAD_S
 from .factory import make_controller
 from .kinematics import wheel_speeds
 from .odometry import WheelOdometry
+from .trajectory import Shifted, fleet_offsets
 from .trajectory_file import make_trajectory
 
 MOVE_NUMBERS = 65535  # 0x2000 is 16 bits; 0 is "not timed"
@@ -45,7 +50,8 @@ class Cia402ControllerConfig:
 
     interface: str | None = None
     channel: str | None = None
-    node: int = 1                         # the robot: its drives are nodes 2K-1 and 2K
+    node: int = 1                         # the (first) robot: its drives are nodes 2K-1 and 2K
+    robots: int = 1                       # robots node..node+robots-1, each at its fleet offset
     trajectory: str = "eight"
     mode: str = "robust"
     ts: float = 0.1
@@ -54,7 +60,7 @@ class Cia402ControllerConfig:
     latency_window: int = 20
     plan_lead: float = PLAN_LEAD_S
     heartbeat_timeout: float = HEARTBEAT_WAIT_S
-    start: tuple[float, float, float] | None = None  # the odometry's start pose (None: the trajectory's)
+    start: tuple[float, float, float] | None = None  # where the (first) robot stands at start (None: on the path)
     config: str | None = None
     eds: str | None = None
     out: str | None = None
@@ -62,19 +68,25 @@ class Cia402ControllerConfig:
 
 
 class Cia402Controller:
-    """The loop core: odometry from each SYNC's sample, the law every Ts, moves numbered."""
+    """One robot's loop core: odometry from each SYNC's sample, the law every Ts, moves
+    numbered. The robot follows the trajectory moved by `offset`, from `config.start` so moved."""
 
-    def __init__(self, config: Cia402ControllerConfig, drives: WheelDrives) -> None:
+    def __init__(self, config: Cia402ControllerConfig, drives: WheelDrives,
+                 offset: tuple[float, float] = (0.0, 0.0)) -> None:
         params = load_params(config.config).replace("rhc", sample_time_s=config.ts)
         self.params = params
         self.config = config
         self.drives = drives
         self.trajectory = make_trajectory(config.trajectory)
-        self.law = make_controller(params, self.trajectory, config.mode)
         start = config.start
         if start is None:
             ref = self.trajectory.sample(np.array([0.0]))
             start = (float(ref.x[0]), float(ref.y[0]), float(ref.theta[0]))
+        start = (start[0] + offset[0], start[1] + offset[1], start[2])
+        if offset != (0.0, 0.0):
+            self.trajectory = Shifted(self.trajectory, *offset)
+        self.offset = offset
+        self.law = make_controller(params, self.trajectory, config.mode)
         robot = params.robot
         self.odometry = WheelOdometry(robot.track_width_m, robot.wheel_radius_m, start)
         self._sample: tuple[float, tuple[float, float, float]] | None = None
@@ -120,16 +132,24 @@ class Cia402Controller:
     def summary(self) -> dict:
         """What the run did, for controller.json."""
         latencies = self.drives.latencies
-        return {"profile": "cia402", "reference_start_monotonic_s": self.t0, "steps": len(self.rows),
+        return {"profile": "cia402", "nodes": [n.id for n in self.drives.nodes], "offset_m": list(self.offset),
+                "mode": self.config.mode, "trajectory": self.config.trajectory,
+                "reference_start_monotonic_s": self.t0, "steps": len(self.rows),
                 "samples": self.drives.samples, "moves_timed": len(latencies),
                 "latency_s_p50": statistics.median(latencies) if latencies else None,
                 "latency_estimate_s": self.latency_s(), "sync_period_s": self.config.ts / self.config.sync_divisor,
                 "odometry_pose": list(self.odometry.pose)}
 
 
+STOP_WAIT_MAX_S = 4.0  # the stop at the end, at most: within the 5 s a run gives a process to end
+LOG_COLUMNS = ("monotonic_s", "t", "sample_heard_s", "x", "y", "theta", "v", "w", "latency_s")
+
+
 def main(config: Cia402ControllerConfig) -> int:
-    """Run the master until its duration, SIGTERM or SIGINT. A drive that will not come up is
-    one line and exit 1, with nothing driven; a bus that cannot be had, exit 2."""
+    """Run the master until its duration (counted from the last robot's start), SIGTERM or
+    SIGINT. A drive that will not come up is one line and exit 1, with nothing driven; a bus
+    that cannot be had, exit 2. Writes controller.json and log.csv per robot (in `out`, or
+    out/robot<k> for more than one)."""
     from rhc_hil.firmware_sim.cia402.wheel_drive import EDS_FILE
 
     network = open_canopen(config, "controller")
@@ -137,38 +157,53 @@ def main(config: Cia402ControllerConfig) -> int:
         return 2
     stop = stop_on_signals()
     sync_s = config.ts / config.sync_divisor
+    robots = range(config.node, config.node + config.robots)
     try:
-        drives = WheelDrives(network, config.node, config.eds or str(EDS_FILE), sync_s)
-        core = Cia402Controller(config, drives)
-        drives.bring_up(config.heartbeat_timeout)
+        drives = [WheelDrives(network, k, config.eds or str(EDS_FILE), sync_s) for k in robots]
+        cores = [Cia402Controller(config, d, shift) for d, shift in zip(drives, fleet_offsets(config.robots),
+                                                                        strict=True)]
+        bring_up(network, drives, sync_s, config.heartbeat_timeout)
     except MasterError as exc:
         print(f"rhc-hil controller: error: {exc}", file=sys.stderr, flush=True)
         network.sync.stop()
         network.disconnect()
         return 1
-    print(f"rhc-hil controller: CiA 402 master of nodes {', '.join(str(n.id) for n in drives.nodes)}, "
-          f"SYNC every {sync_s * 1000:g} ms", file=sys.stderr, flush=True)
-    started = time.monotonic()
-    due = started
+    nodes = ", ".join(str(n.id) for d in drives for n in d.nodes)
+    print(f"rhc-hil controller: CiA 402 master of nodes {nodes}, SYNC every {sync_s * 1000:g} ms",
+          file=sys.stderr, flush=True)
+    # each robot's law at its own phase of Ts, as independent robots' would be: N solves back
+    # to back would hold the process (and its SYNC thread) for N solves at once
+    began = time.monotonic()
+    due = [began + k * config.ts / len(cores) for k in range(len(cores))]
+    periods, overruns = [0] * len(cores), [0] * len(cores)
     try:
         while not stop.is_set():
-            now = time.monotonic()
-            if config.duration and core.t0 is not None and now - core.t0 >= config.duration:
+            k = min(range(len(cores)), key=due.__getitem__)
+            if stop.wait(max(0.0, due[k] - time.monotonic())):
                 break
-            core.step(now)
-            due += config.ts
-            if due < now:  # a stall: the periods it passed are gone
-                due = now + config.ts
-            stop.wait(max(0.0, due - time.monotonic()))
+            now = time.monotonic()
+            starts = [core.t0 for core in cores]
+            if config.duration and None not in starts and now - max(starts) >= config.duration:
+                break
+            cores[k].step(now)
+            periods[k] += 1
+            due[k] += config.ts
+            if due[k] < now:  # a stall: the periods it passed are gone
+                overruns[k] += math.floor((now - due[k]) / config.ts) + 1
+                due[k] = now + config.ts
     finally:
-        drives.stop()
+        # over a link that holds each frame back by D, the stop takes two of them
+        latency = max((core.latency_s() or 0.0) for core in cores)
+        stop_all(network, drives, sync_s, timeout_s=min(STOP_WAIT_MAX_S, 1.0 + 2.5 * latency))
+        if config.out:  # before the disconnect, which waits for the bus thread's last read
+            for k, core in enumerate(cores):
+                out = Path(config.out) if config.robots == 1 else Path(config.out) / f"robot{robots[k]}"
+                out.mkdir(parents=True, exist_ok=True)
+                summary = {**core.summary(), "periods": periods[k], "overruns": overruns[k]}
+                (out / "controller.json").write_text(json.dumps(summary, indent=2) + "\n")
+                with (out / "log.csv").open("w", newline="") as handle:
+                    writer = csv.writer(handle)
+                    writer.writerow(LOG_COLUMNS)
+                    writer.writerows(core.rows)
         network.disconnect()
-        if config.out:
-            out = Path(config.out)
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "controller.json").write_text(json.dumps(core.summary(), indent=2) + "\n")
-            with (out / "log.csv").open("w", newline="") as handle:
-                writer = csv.writer(handle)
-                writer.writerow(("monotonic_s", "t", "sample_heard_s", "x", "y", "theta", "v", "w", "latency_s"))
-                writer.writerows(core.rows)
     return 0

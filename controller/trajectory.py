@@ -249,6 +249,18 @@ class Shifted(Trajectory):
         return x + self.dx, y + self.dy, dx, dy, ddx, ddy
 
 
+# a fleet's robots side by side: the eight spans 1.6 m x 2 m, so robots 2.5 m apart in x,
+# four to a row, rows 3 m apart
+FLEET_SPACING_M = (2.5, 3.0)
+FLEET_ROW = 4
+
+
+def fleet_offsets(robots: int) -> list[tuple[float, float]]:
+    """Each robot's (dx, dy) from the trajectory as given, in a fleet of `robots`: robot 1
+    follows it unmoved."""
+    return [(FLEET_SPACING_M[0] * (k % FLEET_ROW), FLEET_SPACING_M[1] * (k // FLEET_ROW)) for k in range(robots)]
+
+
 NAMED = {"eight": FigureEight, "circle": Circle, "line": Line}
 
 

@@ -456,6 +456,15 @@ def option_given_beyond(args: argparse.Namespace, parser: argparse.ArgumentParse
     return None
 
 
+def cia402_only_refusal(args: argparse.Namespace, cia402_only: tuple[str, ...]) -> str | None:
+    """Why an `rhc` profile command line refuses an option that only --profile cia402 takes
+    (`cia402_only`, by dest), given differing from its default; None if it gave none."""
+    defaults = args.parser.parse_args([])
+    given = [name for name in cia402_only if getattr(args, name) != getattr(defaults, name)]
+    return f"--{given[0].replace('_', '-')} is for --profile cia402" if given else None
+
+
+CIA402_MAX_ROBOT = 63  # robot K's drives are nodes 2K-1 and 2K, and CANopen's node ids end at 127
 NO_KEY_IN_CANOPEN = ("--key: CANopen has no authentication, so a CiA 402 drive cannot check one (docs/cia402.md); "
                      "run without --key, knowing that any node on the bus can drive it")
 
@@ -469,6 +478,8 @@ def cia402_refusal(args: argparse.Namespace, parser: argparse.ArgumentParser, al
         return NO_KEY_IN_CANOPEN
     if option:
         return f"{option} is not implemented with --profile cia402"
-    if args.node < 1:
-        return f"--node {args.node}: robot K's drives are nodes 2K-1 and 2K, so K is 1..63 with --profile cia402"
+    last = args.node + getattr(args, "robots", 1) - 1
+    if args.node < 1 or last > CIA402_MAX_ROBOT:
+        return (f"--node {args.node}: robot K's drives are nodes 2K-1 and 2K, so K is 1..{CIA402_MAX_ROBOT} with "
+                f"--profile cia402" + (f" (--robots {args.robots} goes to {last})" if last != args.node else ""))
     return None

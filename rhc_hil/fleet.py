@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from rhc_hil.controller.trajectory import fleet_offsets as offsets
 from rhc_hil.controller.trajectory_file import make_trajectory
 
 from .child_argv import options_of
@@ -40,16 +41,6 @@ from .run_spec import RunSpec, RunSummary
 # (16 robots' 32 processes started up in 19-22 s on this 2-core host, bench/results/fleet.json)
 READY_WAIT_S = 120.0
 READY_LINE = "rhc-hil controller: ready"
-# the eight spans 1.6 m x 2 m: robots 2.5 m apart in x, four to a row, rows 3 m apart
-SPACING_M = (2.5, 3.0)
-ROW = 4
-
-
-def offsets(robots: int) -> list[tuple[float, float]]:
-    """Each robot's (dx, dy) from the trajectory as given: robot 1 follows it unmoved."""
-    return [(SPACING_M[0] * (k % ROW), SPACING_M[1] * (k // ROW)) for k in range(robots)]
-
-
 def process_cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of a live process so far (Linux /proc)."""
     try:

@@ -345,6 +345,16 @@ def run_frame(spec: RunSpec, out: Path, console: Console, what: str = ""):
             publisher.stop()
 
 
+def start_recorder(spec: RunSpec, frame: RunFrame, out: Path) -> subprocess.Popen | None:
+    """With --record-bus, `rhc-hil record-bus` on the run's (the controller's side of the)
+    bus, as python-can logs it, hearing before any frame of the run goes out; else None."""
+    if not spec.record_bus:
+        return None
+    recorder = _spawn(["record-bus", *frame.bus_args, "--out", spec.record_bus], out / "record-bus.out")
+    wait_until_said(recorder, out / "record-bus.out", RECORDING, "--record-bus: the recorder")
+    return recorder
+
+
 def outcome(out: Path, failures: list[str], interrupted: bool, summary: dict | None,
             missed: list[str] = ()) -> RunSummary:
     """The run's RunSummary: 130 when interrupted, 1 (each failure said in a line) when a
@@ -452,6 +462,10 @@ def run(spec: RunSpec) -> RunSummary:
 
     require_privilege(request_of(spec.controller.realtime, None))
     with held_folder(Path(spec.out)):  # made, and this run's alone
+        if spec.profile == "cia402":
+            from .cia402_run import run_cia402
+
+            return run_cia402(spec)
         if spec.robots > 1:
             from .fleet import run_fleet
 
@@ -499,10 +513,7 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
         try:
             if gateway_argv:
                 gateway = _spawn(gateway_argv, out / "gateway.out")
-            if spec.record_bus:  # what the controller's side of the bus carried, as python-can logs it
-                recorder = _spawn(["record-bus", *frame.bus_args, "--out", spec.record_bus], out / "record-bus.out")
-                # before any frame of the run goes out
-                wait_until_said(recorder, out / "record-bus.out", RECORDING, "--record-bus: the recorder")
+            recorder = start_recorder(spec, frame, out)
             drive = drive_for(spec, spec.node, start, out, keys.key_file("Firmware", spec.node), zenoh_config,
                               *firmware_bus)
             firmware = _spawn(["firmware", *options_of("firmware", drive)], out / "firmware.out",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,15 @@ from rhc_hil.controller.config import C_TS_RANGE_S, TS_RANGE_S, ControllerConfig
 from rhc_hil.firmware_sim.process import FirmwareConfig
 from rhc_hil.params import MODES
 
-from .argtypes import MAX_ROBOTS, RUN_DELAY_S, RUN_DURATION_S, UsageError, parse_pose, wire_problem
+from .argtypes import (
+    MAX_ROBOTS,
+    NO_KEY_IN_CANOPEN,
+    RUN_DELAY_S,
+    RUN_DURATION_S,
+    UsageError,
+    parse_pose,
+    wire_problem,
+)
 from .sim_spec import SpecError
 from .verdict import Bound
 
@@ -29,6 +37,12 @@ from .verdict import Bound
 SHARED = ("config", "zenoh_config", "robot", "telemetry_rate", "no_telemetry", "on_intrusion", "intrusion_threshold",
           "new_state", "fd", "realtime")
 PROGRAMS = ("python", "c")
+PROFILES = ("rhc", "cia402")
+# what a --profile cia402 run's drives and master take from its options (besides PER_PROCESS)
+CIA402_DRIVE = frozenset({"delay", "jitter", "delay_step", "seed", "rate", "config", "plant", "no_telemetry",
+                          "duration"})
+CIA402_CONTROLLER = frozenset({"trajectory", "mode", "ts", "duration", "config", "plan_lead", "latency_window",
+                               "heartbeat_timeout", "no_telemetry"})
 
 
 @dataclass(frozen=True)
@@ -71,6 +85,9 @@ class RunSpec:
     c_controller: str | None = None   # the built rhc-controller, for program c
     key: str | None = None            # the master key file (None: RHC_HIL_KEY_FILE, else unauthenticated)
     report: bool = True               # show progress and the summary's table (a campaign's runs do not)
+    profile: str = "rhc"              # rhc: bus/rhc.dbc's frames; cia402: a CiA 402 drive per wheel, one master
+    eds: str | None = None            # cia402: the drives' EDS (None: firmware_sim/cia402/wheel_drive.eds)
+    sync_divisor: int = 10            # cia402: SYNC every Ts / sync_divisor
 
     def __post_init__(self) -> None:
         drive, control = self.drive, self.controller
@@ -93,6 +110,7 @@ class RunSpec:
         if self.program not in PROGRAMS:
             raise SpecError(f"--controller must be one of {', '.join(PROGRAMS)}, got {self.program!r}")
         self._check_bus()
+        self._check_profile()
         if self.program == "c":
             self._check_c()
         if self.robots > 1:
@@ -106,6 +124,29 @@ class RunSpec:
         problem = wire_problem(self.drive.fd, self.bus.bitrate, self.bus.data_bitrate, self.bus.tx_queue)
         if problem:
             raise SpecError(problem)
+
+    def _check_profile(self) -> None:
+        if self.profile not in PROFILES:
+            raise SpecError(f"--profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
+        if not (isinstance(self.sync_divisor, int) and self.sync_divisor >= 1):
+            raise SpecError(f"--sync-divisor must be a whole number >= 1, got {self.sync_divisor!r}")
+        if self.profile == "rhc":
+            given = [flag for flag, asked in (("--eds", self.eds), ("--sync-divisor", self.sync_divisor != 10))
+                     if asked]
+            if given:
+                raise SpecError(f"{given[0]} is for --profile cia402")
+            return
+        if self.key or self.drive.key:
+            raise SpecError(NO_KEY_IN_CANOPEN)
+        beyond = [f"--{RUN_OPTION_OF.get((type(config), name), name).replace('_', '-')}"
+                  for config, allowed in ((self.drive, CIA402_DRIVE), (self.controller, CIA402_CONTROLLER))
+                  for name in (f.name for f in fields(config))
+                  if name not in allowed | PER_PROCESS and getattr(config, name) != getattr(type(config)(), name)]
+        beyond += [flag for flag, given in (("--gateway", self.gateway), ("--foxglove", self.foxglove is not None),
+                                            ("--netns", self.bus.netns), ("--controller c", self.program != "python"))
+                   if given]
+        if beyond:
+            raise SpecError(f"{beyond[0]} is not implemented with --profile cia402")
 
     def _check_c(self) -> None:
         control = self.controller
@@ -189,8 +230,6 @@ def process_config(config_type, options):
     """A process's config from `rhc-hil run`'s options: every field the run has an option for,
     by its name (RUN_OPTION_OF where the run's differs), but the ones set per process. So a
     field of the config and its option in the run's parser are all a new option needs."""
-    from dataclasses import fields
-
     values = {}
     for f in fields(config_type):
         name = RUN_OPTION_OF.get((config_type, f.name), f.name)
@@ -214,4 +253,5 @@ def spec_from_options(options, figures: bool = True) -> RunSpec:
                    drive_rack=options.drive_rack, gateway=options.gateway, stall=tuple(options.stall or ()),
                    record_bus=options.record_bus, foxglove=options.foxglove, out=options.out,
                    expect=tuple(options.expect or ()),
-                   figures=figures, program=options.controller, key=options.key)
+                   figures=figures, program=options.controller, key=options.key, profile=options.profile,
+                   eds=options.eds, sync_divisor=options.sync_divisor)

@@ -80,6 +80,15 @@ def test_the_automatic_transitions_fault_reset_and_the_quick_stop_codes():
     assert set(QUICK_STOP_CODES) == {0, 1, 2, 5, 6}
 
 
+def test_with_its_safe_torque_off_input_open_a_drive_does_not_leave_switch_on_disabled():
+    shutdown, enable = State402.CW_SHUTDOWN, State402.CW_OPERATION_ENABLED
+    assert next_state(Power.SWITCH_ON_DISABLED, shutdown, 0, 2, False) is Power.READY_TO_SWITCH_ON  # 2
+    for word in (shutdown, State402.CW_SWITCH_ON, enable):
+        assert next_state(Power.SWITCH_ON_DISABLED, word, 0, 2, False, torque_off=True) is Power.SWITCH_ON_DISABLED
+    # a fault is still reset into SWITCH ON DISABLED, and stays there
+    assert next_state(Power.FAULT, 0x80, 0x00, 2, True, torque_off=True) is Power.SWITCH_ON_DISABLED
+
+
 @pytest.mark.parametrize("state", list(Power))
 def test_each_statusword_reads_as_its_state_in_python_canopen(state):
     word = statusword(state)
@@ -477,39 +486,65 @@ MASTER_DURATION_S = 16.0  # as the clean scenario whose bounds it is held to, ju
 
 @pytest.fixture(scope="module")
 def mastered(tmp_path_factory):
-    """`rhc-hil controller --profile cia402` driving `rhc-hil firmware --profile cia402` (D =
-    0.56 s injected, from the eight's start) on a fallback bus of its own, with every SYNC
-    heard on the bus (bench.cia402's run); its figures."""
-    from bench.cia402 import master_run
+    """`rhc-hil run --profile cia402` as a library call: our master driving two of our drives
+    (D = 0.56 s injected, from the eight's start) on a fallback bus of its own, with the bus
+    recorded; its RunSummary."""
+    from rhc_hil.run import run, spec_of
 
-    figures = master_run(tmp_path_factory.mktemp("cia402-master"), MASTER_DURATION_S, MASTER_DELAY_S)
-    assert "error" not in figures, figures["error"]
-    return figures
+    base = tmp_path_factory.mktemp("cia402-run")
+    spec = spec_of(["--profile", "cia402", "--delay", str(MASTER_DELAY_S), "--duration", str(MASTER_DURATION_S),
+                    "--no-telemetry", "--no-figures", "--record-bus", str(base / "bus.log"), "--out",
+                    str(base / "run")], report=False)
+    summary = run(spec)
+    assert summary.exit_code == 0, summary.failures
+    return summary
+
+
+def eight_at(t: float) -> tuple[float, float]:
+    """The paper's figure-eight in closed form (Section 5), written here from the paper."""
+    return 0.8 * math.sin(4 * math.pi * t / 30), math.sin(2 * math.pi * t / 30)
 
 
 @pytest.mark.slow
 def test_our_master_tracks_two_cia402_drives_within_the_rhc_profile_s_bound(mastered):
+    import csv
+    import json
+
     from tests.bounds import scenario_bound
 
-    # the drive's true pose (its pose.csv) against the closed-form eight, last 10 s
-    assert mastered["rms_last10s_mm"] * 1e-3 <= scenario_bound("clean", "rms_last10s_mm")
-    assert mastered["max_last10s_mm"] * 1e-3 <= scenario_bound("clean", "max_last10s_mm")
+    # the drive's true pose (its pose.csv, on its own process's clock) against the closed-form
+    # eight from the instant the master started the reference, over the master's last 10 s
+    folder = mastered.out
+    t0 = json.loads((folder / "controller.json").read_text())["reference_start_monotonic_s"]
+    with (folder / "log.csv").open() as handle:
+        end = float(list(csv.DictReader(handle))[-1]["t"])
+    with (folder / "pose.csv").open() as handle:
+        errors = [math.hypot(float(r["x"]) - eight_at(t)[0], float(r["y"]) - eight_at(t)[1])
+                  for r in csv.DictReader(handle) if end - 10.0 <= (t := float(r["monotonic_s"]) - t0) <= end]
+    rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+    assert len(errors) > 900  # 10 s of the drive's 10 ms poses
+    assert rms <= scenario_bound("clean", "rms_last10s_mm"), rms
+    assert max(errors) <= scenario_bound("clean", "max_last10s_mm"), max(errors)
+    # and the run's own summary says the same
+    assert mastered.rms_last10s_m == pytest.approx(rms, rel=0.02)
+    assert mastered.max_last10s_m == pytest.approx(max(errors), rel=0.02)
 
 
 @pytest.mark.slow
 def test_the_master_measures_the_injected_latency_from_the_moves_in_force(mastered):
     # a move waits for the first SYNC after it reaches the drive: up to one SYNC period more
     # than the injected delay, and a few ms of the bus and the drive's 2 ms loop on top
-    extra_s = mastered["latency_extra_ms"] * 1e-3
-    assert 0.0 <= extra_s <= mastered["sync_period_s"] + 0.005, extra_s
-    assert mastered["moves_timed"] >= MASTER_DURATION_S / 0.1
+    extra_s = mastered.latency_measured_s - MASTER_DELAY_S
+    assert 0.0 <= extra_s <= mastered.summary["sync_period_s"] + 0.005, extra_s
+    assert mastered.summary["moves_timed"] >= MASTER_DURATION_S / 0.1
 
 
 @pytest.mark.slow
 def test_the_sync_period_on_the_bus_is_within_1_percent_of_0x1006(mastered):
-    assert mastered["syncs"] > 1000
+    assert mastered.summary["syncs"] > 1000
     # the producer's own schedule, over the run
-    assert abs(mastered["sync_period_on_bus_ms"] - 10.0) <= 0.01 * 10.0, mastered["sync_period_on_bus_ms"]
+    period = mastered.summary["sync_period_on_bus_s"]
+    assert abs(period - 0.010) <= 0.01 * 0.010, period
 
 
 @pytest.mark.slow
@@ -517,31 +552,79 @@ def test_the_odometry_stays_with_the_drive_s_true_pose(mastered):
     # 16 s of 10 ms samples of 4096-a-turn encoders, integrated as arcs: 0.1 mm measured at the
     # end; along the run each sample is compared with the truth at the instant it was heard,
     # up to a few ms after the drive sampled it (0.3 mm/ms at the eight's top speed)
-    assert mastered["odometry_end_error_mm"] < 1.0
-    assert mastered["odometry_end_heading_error_mrad"] < 1.0
-    assert mastered["odometry_worst_along_mm"] < 3.0
+    figures = mastered.summary
+    assert figures["odometry_end_error_m"] < 1e-3
+    assert figures["odometry_end_heading_error_rad"] < 1e-3
+    assert figures["odometry_worst_along_m"] < 3e-3
+
+
+STANDARD_COB_IDS = {0x000, 0x080} | {base + n for n in (1, 2) for base in (
+    0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400, 0x480, 0x500, 0x580, 0x600, 0x700)}
 
 
 @pytest.mark.slow
-def test_a_master_whose_drive_is_not_there_or_whose_eds_is_bad_says_so_in_one_line(tmp_path):
+def test_the_recorded_bus_is_candump_and_python_canopen_decodes_the_drives_from_it(mastered):
+    import can
+
+    # what `rhc-hil run --record-bus` wrote, read by python-can and decoded by python-canopen's
+    # own PDO maps, taken from the EDS: a network with no bus, fed the log
+    frames = list(can.LogReader(str(mastered.out.parent / "bus.log")))
+    assert {f.arbitration_id for f in frames} <= STANDARD_COB_IDS
+    assert not any(f.is_extended_id or f.is_fd for f in frames)
+    network = canopen.Network()
+    nodes = [network.add_node(canopen.RemoteNode(n, canopen.import_od(str(EDS_FILE), n))) for n in (1, 2)]
+    states: dict[int, set[str]] = {1: set(), 2: set()}
+    positions: dict[int, list[int]] = {1: [], 2: []}
+    for node in nodes:
+        node.tpdo.read(from_od=True)
+        node.tpdo[1].add_callback(lambda pdo, n=node.id: states[n].add(state_of(pdo["Statusword"].raw)))
+        node.tpdo[2].add_callback(lambda pdo, n=node.id: positions[n].append(pdo["Position actual value"].raw))
+    for frame in frames:
+        network.notify(frame.arbitration_id, frame.data, frame.timestamp)
+    syncs = sum(1 for f in frames if f.arbitration_id == 0x080)
+    assert abs(syncs - mastered.summary["syncs"]) <= 0.01 * syncs  # the recorder and the run heard one bus
+    for n in (1, 2):
+        assert {"SWITCH ON DISABLED", "OPERATION ENABLED"} <= states[n], states[n]
+        # a TPDO2 at each SYNC, from the first the drive sent (once OPERATIONAL) on
+        first = next(f.timestamp for f in frames if f.arbitration_id == 0x280 + n)
+        assert len(positions[n]) >= 0.99 * sum(1 for f in frames if f.arbitration_id == 0x080 and f.timestamp >= first)
+        # the eight drives both wheels forwards: 16 s of it turns each wheel many times
+        assert positions[n][-1] - positions[n][0] > 10 * 4096
+
+
+@pytest.mark.slow
+def test_a_master_whose_drive_is_not_there_has_a_bad_eds_or_stays_switch_on_disabled_says_so_in_one_line(tmp_path):
+    import csv
     import subprocess
 
     port = free_port()
     server = start_fallback_server(port)
+    bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
     bad = tmp_path / "bad.eds"
     bad.write_text("[1000]\nParameterName=x\nObjectType=0x7\nDataType=nonsense\n")
+    # a drive whose safe torque off input is open: it answers, maps and boots, but its power
+    # stage never switches on
+    drive = rhc_hil("firmware", "--profile", "cia402", *bus, "--safe-torque-off", "--start=0,0,0", "--out",
+                    str(tmp_path / "drive"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        for extra, expected in ((["--heartbeat-timeout", "1"], "node 1: no heartbeat (0x1017) within 1 s"),
-                                (["--eds", str(bad)], "bad.eds")):
-            done = rhc_hil("controller", "--profile", "cia402", "--interface", "remote", "--channel",
-                           f"127.0.0.1:{port}", *extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for extra, expected in (
+                (["--eds", str(bad)], "bad.eds"),
+                (["--node", "2", "--heartbeat-timeout", "1"], "node 3: no heartbeat (0x1017) within 1 s"),
+                ([], "node 1: 0x6041 says SWITCH ON DISABLED: the drive does not go to READY TO SWITCH ON")):
+            done = rhc_hil("controller", "--profile", "cia402", *bus, *extra, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
             stdout, stderr = done.communicate(timeout=60)
             assert done.returncode == 1, stderr
             lines = [line for line in stderr.splitlines() if line.strip()]
             assert len(lines) == 1 and expected in lines[0] and "Traceback" not in stderr, stderr
     finally:
+        drive.terminate()
+        drive.wait(timeout=10)
         server.kill()
         server.wait(timeout=10)
+    with (tmp_path / "drive" / "pose.csv").open() as handle:  # and nothing moved
+        poses = list(csv.DictReader(handle))
+    assert len(poses) > 100 and all(float(r["x"]) == float(r["y"]) == float(r["theta"]) == 0.0 for r in poses)
 
 
 @pytest.mark.parametrize("command", ["firmware", "controller"])
@@ -568,3 +651,68 @@ def import_options(command: str) -> tuple[str, ...]:
     from rhc_hil.commands import controller, firmware
 
     return (firmware if command == "firmware" else controller).CIA402_OPTIONS
+
+
+@pytest.mark.parametrize(("argv", "said"), [
+    ([], "CANopen has no authentication"),  # with a key file
+    (["--fd", "--bitrate", "500k", "--data-bitrate", "2M"], "--fd is not implemented with --profile cia402"),
+    (["--watchdog", "0.5"], "--watchdog is not implemented"),
+    (["--feedback-rate", "50"], "--feedback-rate is not implemented"),
+    (["--clock", "separate"], "--clock is not implemented"),
+    (["--solver", "codegen"], "--solver is not implemented"),
+    (["--realtime"], "--realtime is not implemented"),
+    (["--gateway", "--fwd-delay 0.1"], "--gateway is not implemented"),
+    (["--controller", "c"], "--controller c is not implemented"),
+])
+def test_a_cia402_run_refuses_in_one_line_what_the_profile_does_not_implement(argv, said):
+    from rhc_hil.run import spec_of
+    from rhc_hil.sim_spec import SpecError
+
+    with pytest.raises(SpecError) as refused:
+        spec_of(["--profile", "cia402", *argv], **({} if argv else {"key": "some.key"}))
+    assert said in str(refused.value) and "\n" not in str(refused.value)
+    spec = spec_of(["--profile", "cia402", "--delay", "0.3", "--firmware-rate", "200", "--robots", "4",
+                    "--bitrate", "500k", "--no-telemetry"])
+    assert (spec.profile, spec.robots, spec.drive.rate) == ("cia402", 4, 200.0)
+
+
+@pytest.mark.parametrize(("command", "argv"), [("run", ["--eds", "x.eds"]), ("run", ["--sync-divisor", "5"]),
+                                               ("controller", ["--robots", "2"]), ("controller", ["--start=0,0,0"]),
+                                               ("firmware", ["--safe-torque-off"])])
+def test_an_option_of_the_cia402_profile_alone_is_refused_without_it(command, argv):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "rhc_hil.cli", command, *argv, "--duration", "1"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "is for --profile cia402" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_four_robots_of_two_cia402_drives_each_track_on_one_bit_timed_bus_under_one_master(tmp_path):
+    import json
+
+    from bench.spread import SCENARIOS
+    from rhc_hil.run import run, spec_of
+    from tests.bounds import scenario_bound
+
+    # 8 drives and one master (one SYNC producer for the network) at 500 kbit/s, D = 0.56 s
+    delay_s, options = SCENARIOS["cia402_fleet4"]
+    result = run(spec_of([*options, "--no-telemetry", "--no-figures", "--out", str(tmp_path)], report=False))
+    assert result.exit_code == 0, result.failures
+    fleet = json.loads((tmp_path / "fleet.json").read_text())
+    assert fleet["profile"] == "cia402" and fleet["count"] == 4
+    for k in range(1, 5):
+        robot = json.loads((tmp_path / f"robot{k}" / "summary.json").read_text())
+        assert robot["nodes"] == [2 * k - 1, 2 * k]
+        assert robot["rms_position_error_last10s_m"] <= scenario_bound("cia402_fleet4", "rms_last10s_mm"), k
+        assert robot["max_position_error_last10s_m"] <= scenario_bound("cia402_fleet4", "max_last10s_mm"), k
+        assert all(not d["emcy"] and d["power"] == "SWITCH ON DISABLED" for d in robot["firmware"]["drives"]), k
+        # never below the injected delay: a move is in force at the first SYNC after it arrives
+        error_s = robot["latency_measured_s"] - delay_s
+        assert 0.0 <= error_s <= scenario_bound("cia402_fleet4", "latency_error_ms"), k
+    bus = fleet["bus"]
+    assert bus["bitrate"] == 500_000 and bus["dropped"] == 0 and 0 < bus["load_pct"] < 100
+    period = robot["sync_period_s"]  # 0x1006, as the master set it
+    assert abs(fleet["sync_period_on_bus_s"] - period) <= 0.01 * period

@@ -20,7 +20,7 @@ PROCESS_PREFIXES = ("rhc_hil.firmware_sim", "rhc_hil.controller")  # the control
 TOP_PREFIXES = ("rhc_hil.cli", "rhc_hil.argtypes", "rhc_hil.commands", "rhc_hil.run", "rhc_hil.estop",
                 "rhc_hil.simulate", "rhc_hil.sim_spec", "rhc_hil.paper", "rhc_hil.figures", "rhc_hil.sentinel",
                 "rhc_hil.campaign", "rhc_hil.verdict", "rhc_hil.attack", "rhc_hil.fleet", "rhc_hil.load_telemetry",
-                "rhc_hil.codegen", "rhc_hil.step_recording", "rhc_hil.child_argv")
+                "rhc_hil.codegen", "rhc_hil.step_recording", "rhc_hil.child_argv", "rhc_hil.cia402_run")
 # no I/O, no bus, no telemetry, no command line and no clock in the law: time comes in as arguments
 LAW_FORBIDS_EXTERNAL = {"argparse", "can", "cantools", "zenoh", "socket", "subprocess", "threading", "signal",
                         "rich", "matplotlib", "e2e", "csv", "json", "time"}

@@ -65,10 +65,12 @@ def command_of(controlword: int) -> str | None:
 
 
 def next_state(state: Power, controlword: int, previous_controlword: int, quick_stop_code: int,
-               ramp_done: bool) -> Power:
+               ramp_done: bool, torque_off: bool = False) -> Power:
     """The state after the drive reads `controlword` in `state` (the word before it was
     `previous_controlword`, for the fault reset's edge). `ramp_done`: the quick stop's or
-    the fault reaction's deceleration has brought the wheel to rest."""
+    the fault reaction's deceleration has brought the wheel to rest. `torque_off`: the
+    drive's safe torque off input is open, so its power stage cannot be switched on and it
+    does not leave SWITCH ON DISABLED (transition 2 is not taken)."""
     if state is Power.NOT_READY_TO_SWITCH_ON:
         return Power.SWITCH_ON_DISABLED                                          # 1
     if state is Power.FAULT_REACTION_ACTIVE:
@@ -76,6 +78,8 @@ def next_state(state: Power, controlword: int, previous_controlword: int, quick_
     if state is Power.FAULT:
         rising = controlword & FAULT_RESET and not previous_controlword & FAULT_RESET
         return Power.SWITCH_ON_DISABLED if rising else state                     # 15
+    if torque_off and state is Power.SWITCH_ON_DISABLED:
+        return state
     command = command_of(controlword)
     if state is Power.QUICK_STOP_ACTIVE:
         if command == "disable voltage":

@@ -49,6 +49,7 @@ class Cia402Config:
     eds: str | None = None                # the drives' EDS (None: firmware_sim/cia402/wheel_drive.eds)
     out: str | None = None
     fd: bool = False                      # classic CAN frames: CANopen's PDOs are 8 bytes
+    safe_torque_off: bool = False         # both drives' STO inputs open: they stay in SWITCH ON DISABLED
 
 
 POSE_LOG_S = 0.01  # the true pose in the run's pose.csv, every 10 ms
@@ -70,6 +71,8 @@ class Cia402Robot:
         self.drives = tuple(WheelDrive(node, network, eds, TransportDelay(
             config.delay, config.jitter, tuple(config.delay_step or ()), config.seed + k, now))
             for k, node in enumerate((left, right)))
+        for drive in self.drives:
+            drive.safe_torque_off = config.safe_torque_off
         self.period_s = 1.0 / config.rate
         self.last = now
         self.next_due = now
@@ -150,12 +153,12 @@ def main(config: Cia402Config) -> int:
     finally:
         for drive in robot.drives:
             drive.node.nmt.stop_heartbeat()
-        network.disconnect()
-        if config.out:
+        if config.out:  # before the disconnect, which waits for the bus thread's last read
             Path(config.out).mkdir(parents=True, exist_ok=True)
             (Path(config.out) / "firmware.json").write_text(json.dumps(robot.summary(), indent=2) + "\n")
             with (Path(config.out) / "pose.csv").open("w", newline="") as handle:
                 writer = csv.writer(handle)
                 writer.writerow(("monotonic_s", "x", "y", "theta"))
                 writer.writerows(robot.poses)
+        network.disconnect()
     return 0

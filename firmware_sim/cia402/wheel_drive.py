@@ -111,6 +111,7 @@ class WheelDrive:
         self.emcy_sent: list[int] = []
         self.faults = 0
         self._heartbeat_due: float | None = None
+        self.safe_torque_off = False     # the STO input open: the drive stays in SWITCH ON DISABLED
 
     # ----- bus thread -----------------------------------------------------------------------
     def on_frame(self, can_id: int, data: bytes, heard_at: float) -> None:
@@ -270,7 +271,8 @@ class WheelDrive:
             self._watch(now)
         controlword = self.value(0x6040)
         ramp_done = abs(self.demand_rad_s) == 0.0 and abs(speed_rad_s) < STOPPED_BELOW_RAD_S
-        state = next_state(self.power, controlword, self._previous_controlword, self.value(0x605A), ramp_done)
+        state = next_state(self.power, controlword, self._previous_controlword, self.value(0x605A), ramp_done,
+                           self.safe_torque_off)
         if self.power is Power.FAULT and state is Power.SWITCH_ON_DISABLED:
             self.store(0x1001, 0)
             self.store(0x603F, 0)

@@ -12,14 +12,17 @@ from rhc_hil.argtypes import (
     add_security_arguments,
     add_solver_argument,
     add_telemetry_arguments,
+    cia402_only_refusal,
     cia402_refusal,
     config_from,
     node_id,
     nonnegative_count,
     nonnegative_seconds,
     offset_xy,
+    parse_pose,
     positive_count,
     positive_seconds,
+    robot_count,
 )
 from rhc_hil.controller.config import TS_RANGE_S
 from rhc_hil.params import MODES
@@ -42,6 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="rhc: this project's frames (bus/rhc.dbc); cia402: the CANopen master of robot K's "
                              "two CiA 402 drives, nodes 2K-1 and 2K for --node K (docs/cia402.md)")
     parser.add_argument("--node", type=node_id, default=1)
+    parser.add_argument("--robots", type=robot_count, default=1,
+                        help="with --profile cia402: master robots NODE..NODE+N-1 on one network (one SYNC "
+                             "producer), each at its fleet offset")
+    parser.add_argument("--start", type=parse_pose, default=None, metavar="X,Y,THETA",
+                        help="with --profile cia402: where the (first) robot stands at start, its odometry's origin "
+                             "(default: the trajectory's start on its path)")
     parser.add_argument("--eds", default=None, metavar="FILE",
                         help="with --profile cia402: the drives' EDS (default: firmware_sim/cia402/wheel_drive.eds)")
     parser.add_argument("--sync-divisor", type=positive_count, default=10,
@@ -87,7 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # the options that mean something to the CiA 402 master
 CIA402_OPTIONS = ("interface", "channel", "node", "trajectory", "mode", "ts", "duration", "latency_window",
-                  "plan_lead", "heartbeat_timeout", "config", "eds", "out", "sync_divisor")
+                  "plan_lead", "heartbeat_timeout", "config", "eds", "out", "sync_divisor", "robots", "start")
+CIA402_ONLY = ("eds", "sync_divisor", "robots", "start")
 
 
 def run_cia402(args: argparse.Namespace) -> int:
@@ -112,6 +122,9 @@ def main(args: argparse.Namespace) -> int:
     check_ts(args.ts)
     if args.profile == "cia402":
         return run_cia402(args)
+    refusal = cia402_only_refusal(args, CIA402_ONLY)
+    if refusal:
+        raise UsageError(refusal)
     from rhc_hil.runtime.realtime import request_of, require_privilege
 
     require_privilege(request_of(args.realtime, args.cpu))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rhc_hil.argtypes import (
+    UsageError,
     add_bus_arguments,
     add_clock_offset_argument,
     add_fd_argument,
@@ -12,6 +13,7 @@ from rhc_hil.argtypes import (
     add_security_arguments,
     add_telemetry_arguments,
     add_watchdog_argument,
+    cia402_only_refusal,
     cia402_refusal,
     config_from,
     node_id,
@@ -32,6 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--node", type=node_id, default=1)
     parser.add_argument("--eds", default=None, metavar="FILE",
                         help="with --profile cia402: the drives' EDS (default: firmware_sim/cia402/wheel_drive.eds)")
+    parser.add_argument("--safe-torque-off", action="store_true",
+                        help="with --profile cia402: the drives' STO inputs open, so they stay in SWITCH ON DISABLED")
     parser.add_argument("--delay", type=nonnegative_seconds, default=0.0, help="injected actuation delay, s")
     parser.add_argument("--jitter", type=nonnegative_seconds, default=0.0, help="uniform +- jitter on it, s")
     parser.add_argument("--delay-step", type=parse_delay_step, action="append", metavar="T:D",
@@ -94,6 +98,9 @@ def main(args: argparse.Namespace) -> int:
 
     if args.profile == "cia402":
         return run_cia402(args)
+    refusal = cia402_only_refusal(args, CIA402_ONLY)
+    if refusal:
+        raise UsageError(refusal)
     configs = rack_configs(args) if args.rack else [config_from(args, FirmwareConfig)]
     require_privilege(request_of(configs[0].realtime, configs[0].cpu))  # the loop is the first drive's
     if args.rack:
@@ -103,7 +110,8 @@ def main(args: argparse.Namespace) -> int:
 
 # the options that mean something to the CiA 402 robot; any other given is one line, exit 2
 CIA402_OPTIONS = ("interface", "channel", "node", "rate", "delay", "jitter", "delay_step", "seed", "start", "duration",
-                  "config", "plant", "eds", "out")
+                  "config", "plant", "eds", "out", "safe_torque_off")
+CIA402_ONLY = ("eds", "safe_torque_off")
 
 
 def run_cia402(args: argparse.Namespace) -> int:

@@ -26,6 +26,7 @@ from rhc_hil.argtypes import (
     parse_delay_step,
     parse_stall,
     port_number,
+    positive_count,
     positive_hz,
     positive_seconds,
     robot_count,
@@ -47,6 +48,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     """The main job's options."""
     run = sub.add_parser("run", help="the main job: firmware + controller over CAN")
     add_bus_arguments(run)
+    run.add_argument("--profile", choices=("rhc", "cia402"), default="rhc",
+                     help="rhc: this project's frames (bus/rhc.dbc); cia402: a CiA 402 drive per wheel (robot K's "
+                          "are nodes 2K-1 and 2K) under one CANopen master (docs/cia402.md)")
+    run.add_argument("--eds", default=None, metavar="FILE",
+                     help="with --profile cia402: the drives' EDS (default: firmware_sim/cia402/wheel_drive.eds)")
+    run.add_argument("--sync-divisor", type=positive_count, default=10,
+                     help="with --profile cia402: SYNC every Ts / N")
     run.add_argument("--trajectory", default="eight")
     run.add_argument("--mode", choices=MODES, default="robust")
     run.add_argument("--delay", type=nonnegative_seconds, default=RUN_DELAY_S, help="injected actuation delay, s")
