@@ -137,6 +137,7 @@ class Cia402Controller:
                 "reference_start_monotonic_s": self.t0, "steps": len(self.rows),
                 "samples": self.drives.samples, "moves_timed": len(latencies),
                 "latency_s_p50": statistics.median(latencies) if latencies else None,
+                "latency_s_p99": sorted(latencies)[int(0.99 * (len(latencies) - 1))] if latencies else None,
                 "latency_estimate_s": self.latency_s(), "sync_period_s": self.config.ts / self.config.sync_divisor,
                 "odometry_pose": list(self.odometry.pose)}
 

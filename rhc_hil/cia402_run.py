@@ -19,7 +19,6 @@ import json
 import math
 import os
 import subprocess
-import sys
 import threading
 import time
 from bisect import bisect_left
@@ -44,6 +43,8 @@ from .run import (
     _spawn,
     bus_rows,
     child_failure,
+    judged,
+    length_text,
     outcome,
     run_frame,
     show_progress,
@@ -269,22 +270,14 @@ def run_cia402(spec: RunSpec) -> RunSummary:
     summary = summaries.get(spec.node)
     if summary is not None and spec.report:
         print_cia402(summary)
-    if interrupted or failures or not spec.expect or summary is None:
+    if interrupted or failures or summary is None:
         return outcome(out, failures, interrupted, summary)
-    from .verdict import check
-
-    missed = check(list(spec.expect), summary)
-    summary["expect"] = {"bounds": [b.text for b in spec.expect], "missed": missed}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    for line in missed:
-        print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
-    return outcome(out, failures, interrupted, summary, missed)
+    return outcome(out, failures, interrupted, summary, judged(spec, summary, out / "summary.json", console))
 
 
 def print_cia402(summary: dict) -> None:
     """A CiA 402 run's summary as a rich table."""
-    def mm(value):
-        return "n/a" if value is None else f"{value * 1e3:.2f} mm"
+    mm = length_text
 
     def ms(value):
         return "n/a" if value is None else f"{value * 1e3:.1f} ms"

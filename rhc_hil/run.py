@@ -573,18 +573,29 @@ def _run(spec: RunSpec, keys: RunKeys) -> RunSummary:
                 print(f"rhc-hil run: {line} (--on-intrusion count: it drove on)", file=sys.stderr)
     if interrupted or failures:
         return outcome(out, failures, interrupted, summary)
-    missed = []
-    if spec.expect:
-        from .verdict import check
+    return outcome(out, failures, interrupted, summary, judged(spec, summary, out / "summary.json", console))
 
-        missed = check(list(spec.expect), summary)
-        summary["expect"] = {"bounds": [b.text for b in spec.expect], "missed": missed}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        for line in missed:
-            print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
-        if not missed:
-            console.print(f"every expectation met: {', '.join(b.text for b in spec.expect)}")
-    return outcome(out, failures, interrupted, summary, missed)
+
+def judged(spec: RunSpec, summary: dict, summary_path: Path, console: Console) -> list[str]:
+    """The bounds of --expect that `summary` missed, each said in a line (none: said so), and
+    the verdict written into the summary at `summary_path`; [] without --expect."""
+    if not spec.expect:
+        return []
+    from .verdict import check
+
+    missed = check(list(spec.expect), summary)
+    summary["expect"] = {"bounds": [b.text for b in spec.expect], "missed": missed}
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    for line in missed:
+        print(f"rhc-hil run: expectation not met: {line}", file=sys.stderr)
+    if not missed:
+        console.print(f"every expectation met: {', '.join(b.text for b in spec.expect)}")
+    return missed
+
+
+def length_text(value: float | None) -> str:
+    """A length in m as a table shows it: mm with two decimals, or n/a."""
+    return "n/a" if value is None else f"{value * 1e3:.2f} mm"
 
 
 C_HEARTBEAT_WAIT_S = 180.0
@@ -709,8 +720,7 @@ def intrusion_lines(summary: dict) -> list[str]:
 
 def print_summary(summary: dict) -> None:
     """The run summary as a rich table."""
-    def mm(value):
-        return "n/a" if value is None else f"{value * 1e3:.2f} mm"
+    mm = length_text
     table = Table(title="rhc-hil run")
     table.add_column("quantity")
     table.add_column("value", justify="right")

@@ -558,6 +558,19 @@ def test_the_odometry_stays_with_the_drive_s_true_pose(mastered):
     assert figures["odometry_worst_along_m"] < 3e-3
 
 
+@pytest.mark.slow
+def test_a_frozen_master_stops_sync_and_its_drives_fault_and_the_run_fails_naming_them(tmp_path):
+    from rhc_hil.run import run, spec_of
+
+    # SIGSTOP on the master 7 s after its start (its drives up and the robot driving by then):
+    # SYNC stops with it, and a drive faults after 3 SYNC periods without one, as real drives do
+    result = run(spec_of(["--profile", "cia402", "--delay", "0", "--duration", "5", "--stall", "controller:7:0.5",
+                          "--no-telemetry", "--no-figures", "--out", str(tmp_path)], report=False))
+    assert result.exit_code == 1
+    assert result.failures == tuple(f"robot 1: node {n} sent EMCY 0x8100 and ended in FAULT" for n in (1, 2))
+    assert result.summary["watchdog_trips_mid_run"] == 2
+
+
 STANDARD_COB_IDS = {0x000, 0x080} | {base + n for n in (1, 2) for base in (
     0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400, 0x480, 0x500, 0x580, 0x600, 0x700)}
 
@@ -592,8 +605,22 @@ def test_the_recorded_bus_is_candump_and_python_canopen_decodes_the_drives_from_
         assert positions[n][-1] - positions[n][0] > 10 * 4096
 
 
+def unmappable_target_eds(path) -> str:
+    """Our EDS with RPDO1 mapping only the controlword and the move number, and 0x60FF not
+    mappable: a drive the master cannot map as it needs."""
+    import re
+
+    text = EDS_FILE.read_text()
+    for section, key, value in (("1600sub0", "DefaultValue", "2"), ("1600sub2", "DefaultValue", "0x20000010"),
+                                ("1600sub3", "DefaultValue", "0"), ("60FF", "PDOMapping", "0")):
+        text, count = re.subn(rf"(\[{section}\][^\[]*?\n{key}=)[^\n]*", rf"\g<1>{value}", text)
+        assert count == 1, section
+    path.write_text(text)
+    return str(path)
+
+
 @pytest.mark.slow
-def test_a_master_whose_drive_is_not_there_has_a_bad_eds_or_stays_switch_on_disabled_says_so_in_one_line(tmp_path):
+def test_a_master_whose_drive_is_not_there_has_a_bad_eds_refuses_its_mapping_or_stays_disabled_says_so(tmp_path):
     import csv
     import subprocess
 
@@ -602,14 +629,17 @@ def test_a_master_whose_drive_is_not_there_has_a_bad_eds_or_stays_switch_on_disa
     bus = ["--interface", "remote", "--channel", f"127.0.0.1:{port}"]
     bad = tmp_path / "bad.eds"
     bad.write_text("[1000]\nParameterName=x\nObjectType=0x7\nDataType=nonsense\n")
-    # a drive whose safe torque off input is open: it answers, maps and boots, but its power
-    # stage never switches on
-    drive = rhc_hil("firmware", "--profile", "cia402", *bus, "--safe-torque-off", "--start=0,0,0", "--out",
-                    str(tmp_path / "drive"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # robot 1's drives have their safe torque off inputs open: they answer, map and boot, but
+    # their power stages never switch on; robot 2's cannot map the target velocity
+    drives = [rhc_hil("firmware", "--profile", "cia402", *bus, *extra, "--start=0,0,0", "--out",
+                      str(tmp_path / f"robot{k}"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+              for k, extra in ((1, ["--safe-torque-off"]),
+                               (2, ["--node", "2", "--eds", unmappable_target_eds(tmp_path / "map.eds")]))]
     try:
         for extra, expected in (
                 (["--eds", str(bad)], "bad.eds"),
-                (["--node", "2", "--heartbeat-timeout", "1"], "node 3: no heartbeat (0x1017) within 1 s"),
+                (["--node", "3", "--heartbeat-timeout", "1"], "node 5: no heartbeat (0x1017) within 1 s"),
+                (["--node", "2"], "node 3: 0x1600: the drive refuses the mapping"),
                 ([], "node 1: 0x6041 says SWITCH ON DISABLED: the drive does not go to READY TO SWITCH ON")):
             done = rhc_hil("controller", "--profile", "cia402", *bus, *extra, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
@@ -618,13 +648,15 @@ def test_a_master_whose_drive_is_not_there_has_a_bad_eds_or_stays_switch_on_disa
             lines = [line for line in stderr.splitlines() if line.strip()]
             assert len(lines) == 1 and expected in lines[0] and "Traceback" not in stderr, stderr
     finally:
-        drive.terminate()
-        drive.wait(timeout=10)
+        for drive in drives:
+            drive.terminate()
+            drive.wait(timeout=15)
         server.kill()
         server.wait(timeout=10)
-    with (tmp_path / "drive" / "pose.csv").open() as handle:  # and nothing moved
-        poses = list(csv.DictReader(handle))
-    assert len(poses) > 100 and all(float(r["x"]) == float(r["y"]) == float(r["theta"]) == 0.0 for r in poses)
+    for k in (1, 2):  # and nothing moved
+        with (tmp_path / f"robot{k}" / "pose.csv").open() as handle:
+            poses = list(csv.DictReader(handle))
+        assert len(poses) > 100 and all(float(r["x"]) == float(r["y"]) == float(r["theta"]) == 0.0 for r in poses)
 
 
 @pytest.mark.parametrize("command", ["firmware", "controller"])
