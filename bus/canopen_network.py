@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 
 import canopen
@@ -26,6 +27,21 @@ def open_canopen(config, program: str) -> canopen.Network | None:
     network = canopen.Network(bus)
     network.connect()  # its notifier, on the bus opened above
     return network
+
+
+CLOSE_WAIT_S = 3.0  # how long leaving the bus may take at the end
+
+
+def close_canopen(network: canopen.Network, program: str, timeout_s: float = CLOSE_WAIT_S) -> None:
+    """`network.disconnect()` (the PDOs stopped, the notifier's thread joined, the bus shut),
+    given `timeout_s`: on a loaded host it has hung past a run's 10 s of grace, and a process
+    whose files are written ends on time rather than be killed. One line says so."""
+    closer = threading.Thread(target=network.disconnect, daemon=True)
+    closer.start()
+    closer.join(timeout_s)
+    if closer.is_alive():
+        print(f"rhc-hil {program}: the bus did not close within {timeout_s:g} s: left open as the process ends",
+              file=sys.stderr, flush=True)
 
 
 def stop_on_signals() -> threading.Event:

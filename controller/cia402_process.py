@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from rhc_hil.bus.canopen_network import open_canopen, stop_on_signals
+from rhc_hil.bus.canopen_network import close_canopen, open_canopen, stop_on_signals
 
 from rhc_hil.params import load_params
 
@@ -206,5 +206,5 @@ def main(config: Cia402ControllerConfig) -> int:
                     writer = csv.writer(handle)
                     writer.writerow(LOG_COLUMNS)
                     writer.writerows(core.rows)
-        network.disconnect()
+        close_canopen(network, "controller")
     return 0

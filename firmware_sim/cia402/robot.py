@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import canopen
-from rhc_hil.bus.canopen_network import open_canopen, stop_on_signals
+from rhc_hil.bus.canopen_network import close_canopen, open_canopen, stop_on_signals
 
 from rhc_hil.params import load_params
 
@@ -160,5 +160,5 @@ def main(config: Cia402Config) -> int:
                 writer = csv.writer(handle)
                 writer.writerow(("monotonic_s", "x", "y", "theta"))
                 writer.writerows(robot.poses)
-        network.disconnect()
+        close_canopen(network, "firmware")
     return 0
