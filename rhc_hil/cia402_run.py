@@ -102,9 +102,9 @@ def _read(path: Path) -> dict | None:
         return None
 
 
-def true_pose_at(true: list[tuple[float, float, float, float]], at: float) -> tuple[float, float]:
-    """The drive's true (x, y) at monotonic `at`, between the logged poses around it."""
-    times = [p[0] for p in true]
+def true_pose_at(true: list[tuple[float, float, float, float]], times: list[float], at: float) -> tuple[float, float]:
+    """The drive's true (x, y) at monotonic `at`, between the logged poses around it
+    (`times`: the poses' own, in order)."""
     k = min(max(bisect_left(times, at), 1), len(true) - 1)
     a, b = true[k - 1], true[k]
     f = (at - a[0]) / (b[0] - a[0]) if b[0] > a[0] else 0.0
@@ -136,8 +136,9 @@ def robot_figures(folder: Path, trajectory, injected_s: float) -> dict | None:
     # NaN (no samples in the window: a run shorter than it) is written as None
     rms, worst, rms_last, worst_last = (None if math.isnan(v) else float(v) for v in (
         *tracking_stats(t, err, SETTLE_TIME_S), *tracking_stats(t, err, end - LAST_WINDOW_S)))
+    times = [p[0] for p in true]
     along = [math.hypot(float(r["x"]) - x, float(r["y"]) - y)
-             for r in log for x, y in [true_pose_at(true, float(r["sample_heard_s"]))]]
+             for r in log for x, y in [true_pose_at(true, times, float(r["sample_heard_s"]))]]
     odometry, final = master["odometry_pose"], drive.get("pose")
     figures.update({
         "rms_position_error_m": rms, "max_position_error_m": worst, "rms_position_error_last10s_m": rms_last,
